@@ -201,12 +201,28 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
     if damage:
         raise FrameError(f"damaged JPEG data (libjpeg: {damage.group(0).strip()})", path,
                          fix="re-export or remove the frame")
+    if sniff_format(data) == "JPEG":
+        _check_dc_desync(data, image, path)
     if messages.strip():  # harmless codec warnings (and other threads' text) pass through
         try:
             sys.stderr.write(messages if messages.endswith("\n") else messages + "\n")
         except (OSError, ValueError):
             pass
     return image
+
+
+def _check_dc_desync(data: bytes, image: np.ndarray, path: Path) -> None:
+    """Refuse a JPEG that libjpeg decoded out of step without a warning
+    (:mod:`difftex.jpegdesync`); ``DIFFTEX_JPEG_DESYNC_CHECK=0`` turns the check off."""
+    if os.environ.get("DIFFTEX_JPEG_DESYNC_CHECK", "1").strip() == "0":
+        return
+    from .jpegdesync import find_dc_desync, mcu_size
+    mcu = mcu_size(data)
+    found = find_dc_desync(image, mcu) if mcu is not None else None
+    if found is not None:
+        raise FrameError(f"damaged JPEG data: {found.describe()}", path,
+                         fix="re-export or remove the frame (DIFFTEX_JPEG_DESYNC_CHECK=0 "
+                             "skips this check)")
 
 
 def _decode_watching_stderr(data: bytes) -> tuple[np.ndarray | None, str]:

@@ -6,8 +6,9 @@ Damage that no decoder reports: bytes flipped inside JPEG entropy-coded data oft
 decoder in step (Huffman codes resynchronise), and libjpeg then returns a picture whose blocks
 after the damage carry a wrong DC value, without a warning. What libjpeg does notice (its
 "Corrupt JPEG data" warnings, which OpenCV only prints) makes the frame unusable
-(:mod:`difftex.imageio`); the silent rest is the scorer's to catch, and
-:func:`test_silent_jpeg_desync_is_not_used` records that it does not yet (docs/reliability.md).
+(:mod:`difftex.imageio`); the silent rest is found by its shape (:mod:`difftex.jpegdesync`),
+and :func:`test_silent_jpeg_desync_is_not_used` checks that such frames are not used
+(docs/reliability.md).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import pytest
 import yaml
 
 from difftex.capture import open_capture
+from difftex.errors import CaptureError
 from difftex.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -241,9 +243,10 @@ def jpeg_capture(src: Path, dst: Path) -> tuple[Path, dict]:
     return root, doc
 
 
-def test_jpeg_entropy_damage_that_libjpeg_reports_is_dropped(sim_capture, tmp_path):
-    """Flipped runs at a quarter, half and three quarters of each frame's entropy data: what
-    libjpeg notices must be unusable with its reason; at least some of it is noticed."""
+def test_jpeg_entropy_damage_is_dropped_with_its_reason(sim_capture, tmp_path):
+    """Flipped runs at a quarter, half and three quarters of each frame's entropy data: libjpeg
+    notices some (its warning is the reason), the desynchronisation check others (the offset is
+    the reason); what both miss must be harmless (under 2 levels of mean damage)."""
     root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
     originals = {}
     for index, frame in enumerate(doc["frames"][1:], start=1):
@@ -251,49 +254,74 @@ def test_jpeg_entropy_damage_that_libjpeg_reports_is_dropped(sim_capture, tmp_pa
         originals[index] = cv2.imread(str(path))
         path.write_bytes(flip_jpeg_entropy(path.read_bytes(), (0.25, 0.5, 0.75)[index % 3]))
     capture = open_capture(root)
-    flagged, silent = 0, {}
+    by_libjpeg, by_desync, passed = 0, 0, {}
     for index in originals:
         image, why = capture.try_load(index)
         if image is None:
-            assert why.startswith("damaged JPEG data (libjpeg: Corrupt JPEG data"), why
-            flagged += 1
+            if why.startswith("damaged JPEG data (libjpeg: Corrupt JPEG data"):
+                by_libjpeg += 1
+            else:
+                assert why.startswith("damaged JPEG data: colours offset by"), why
+                assert "libjpeg does not report" in why, why
+                by_desync += 1
         else:
             clean = cv2.imdecode(np.frombuffer(jpeg_bytes(originals[index]), np.uint8), 1)
-            silent[index] = float(np.abs(np.float32(capture.load_raw(index)) - clean).mean())
-    print(f"\nlibjpeg reported {flagged} of 12 damaged frames; silent ones, mean damage in "
-          f"levels: {silent}")
-    assert flagged >= 6, (flagged, silent)
-    assert flagged + len(silent) == 12
+            passed[index] = float(np.abs(np.float32(capture.load_raw(index)) - clean).mean())
+    print(f"\nlibjpeg reported {by_libjpeg} of 12 damaged frames, the desync check "
+          f"{by_desync}; passed, mean damage in levels: {passed}")
+    assert by_libjpeg >= 6, (by_libjpeg, by_desync, passed)
+    assert by_libjpeg + by_desync + len(passed) == 12
+    assert all(damage <= 2.0 for damage in passed.values()), passed
 
 
-@pytest.mark.xfail(reason="silent JPEG desyncs (a wrong DC from some block on, no decoder "
-                          "warning) pass the NCC scorer and are composited: the scorer needs "
-                          "a local check against the reference (docs/reliability.md)",
-                   strict=False)
-def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache):
+def silent_desync(root: Path, doc: dict, index: int, monkeypatch) -> bool:
+    """Damage frame ``index`` of ``root`` in place with the first flipped run (at 20 %..80 % of
+    its entropy data) that libjpeg decodes without a warning and that changes the picture by
+    more than 2 levels on average; False (frame untouched) if there is none."""
+    path = root / doc["frames"][index]["image"]
+    data = path.read_bytes()
+    clean = cv2.imdecode(np.frombuffer(data, np.uint8), 1)
+    with monkeypatch.context() as patch:
+        patch.setenv("DIFFTEX_JPEG_DESYNC_CHECK", "0")
+        for fraction in np.linspace(0.2, 0.8, 13):
+            path.write_bytes(flip_jpeg_entropy(data, float(fraction)))
+            try:
+                image, why = open_capture(root).try_load(index)
+            except CaptureError:  # the reference, damaged in a way libjpeg reports
+                continue
+            if image is not None and np.abs(np.float32(image) * 255 -
+                                            np.float32(clean)).mean() > 2:
+                return True
+    path.write_bytes(data)
+    return False
+
+
+def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache, monkeypatch):
+    """Frames the clean run used, damaged so that libjpeg says nothing: none is used again,
+    each is dropped as desynchronised, and the run still makes its texture."""
     root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
     out_clean = tmp_path / "clean"
     assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
                 "--out", str(out_clean), "--no-cache", "--no-debug"])[0] == 0
     used = [i for i in json.loads((out_clean / "report.json").read_text())["frames"]["used"]
             if i != 0]
-    silent = []
-    for index in used:
-        path = root / doc["frames"][index]["image"]
-        data = path.read_bytes()
-        for fraction in np.linspace(0.2, 0.8, 13):
-            damaged = flip_jpeg_entropy(data, float(fraction))
-            path.write_bytes(damaged)
-            image, why = open_capture(root).try_load(index)
-            if image is not None and np.abs(np.float32(image) - np.float32(
-                    cv2.imdecode(np.frombuffer(data, np.uint8), 1)) / 255).mean() > 2 / 255:
-                silent.append(index)
-                break
-        else:
-            path.write_bytes(data)
-    assert silent, "no silent desync found to test with"
+    silent = [i for i in used if silent_desync(root, doc, i, monkeypatch)]
+    assert len(silent) >= 2, "too few silent desyncs found to test with"
     out = tmp_path / "out"
     assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
                 "--out", str(out), "--no-cache", "--no-debug"])[0] == 0
     frames = json.loads((out / "report.json").read_text())["frames"]
     assert not set(silent) & set(frames["used"]), (silent, frames["used"], frames["dropped"])
+    for i in silent:
+        assert "libjpeg does not report" in frames["dropped"][str(i)], frames["dropped"]
+    assert (out / "texture.png").is_file()
+
+
+def test_silent_desync_of_the_reference_is_refused(sim_capture, tmp_path, isolated_cache,
+                                                   monkeypatch):
+    root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
+    assert silent_desync(root, doc, 0, monkeypatch)
+    code, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
+                     "--out", str(tmp_path / "out"), "--no-debug"])
+    assert code == 2 and "libjpeg does not report" in err and "0000.jpg" in err, err
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,135 @@
+"""The JPEG desynchronisation check (difftex.jpegdesync): damage libjpeg does not report is
+found, clean pictures of many kinds are not flagged, and the MCU comes from the header."""
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from difftex.errors import FrameError
+from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr, read_image
+from difftex.jpegdesync import find_dc_desync, mcu_size
+
+from test_corrupt_frames import entropy_span, flip_run
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def encode(image: np.ndarray, quality: int = 92, sampling=None) -> bytes:
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality]
+    if sampling is not None:
+        params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, sampling]
+    return cv2.imencode(".jpg", image, params)[1].tobytes()
+
+
+def decode(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_mcu_size_from_the_sampling_factors():
+    image = np.zeros((40, 48, 3), np.uint8)
+    assert mcu_size(encode(image, sampling=cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420)) == (16, 16)
+    assert mcu_size(encode(image, sampling=cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422)) == (16, 8)
+    assert mcu_size(encode(image, sampling=cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444)) == (8, 8)
+    assert mcu_size(encode(np.zeros((40, 48), np.uint8))) == (8, 8)
+    assert mcu_size(b"\xff\xd8\xff\xd9") is None
+
+
+@pytest.fixture(scope="module")
+def frames(sim_capture_factory):
+    """Good 8-bit frames of three scenes (textured, plain with prints, two materials)."""
+    out = []
+    for scene in ("studio", "featureless_plate", "two_materials"):
+        root = sim_capture_factory(scene)
+        out += [cv2.imread(str(p)) for p in sorted((root / "frames").iterdir())[::2]]
+    return out
+
+
+def test_damage_libjpeg_misses_is_found_and_clean_frames_are_not_flagged(frames):
+    """Random flipped runs (1, 4 or 16 bytes) in the entropy data of each frame: of the damaged
+    pictures libjpeg returns without a warning that differ from the clean one by more than 2
+    levels on average, the check finds at least 85 %; none of the clean ones (quality 95, 85 and
+    70; 4:2:0 and 4:4:4) is flagged."""
+    rng = random.Random(3)
+    silent = found = 0
+    for image in frames:
+        for quality in (95, 85, 70):
+            for sampling in (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
+                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444):
+                data = encode(image, quality, sampling)
+                assert find_dc_desync(decode(data), mcu_size(data)) is None, (quality, sampling)
+        data = encode(image)
+        clean = decode(data).astype(np.float32)
+        start, end = entropy_span(data)
+        for _ in range(8):
+            damaged = flip_run(data, rng.randrange(start, end - 20), rng.choice([1, 4, 16]))
+            picture, messages = _decode_watching_stderr(damaged)
+            if picture is None or _JPEG_DAMAGE.search(messages):
+                continue  # libjpeg reports this one
+            if np.abs(picture.astype(np.float32) - clean).mean() <= 2:
+                continue  # harmless
+            silent += 1
+            found += find_dc_desync(picture, mcu_size(damaged)) is not None
+    print(f"\nsilent damage found: {found} of {silent}")
+    assert silent >= 20
+    assert found >= 0.85 * silent, (found, silent)
+
+
+def test_a_pure_dc_offset_from_one_mcu_on_is_found_and_located():
+    """The model itself: a textured picture whose Y is offset by 6 levels from MCU (row 5,
+    column 7) to the end, as libjpeg would decode a desynchronised DC predictor."""
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(40, 200, (320, 480, 3)).astype(np.float32), (0, 0), 2)
+    ycc = cv2.cvtColor(base, cv2.COLOR_BGR2YCrCb)
+    h, w = ycc.shape[:2]
+    order = np.arange((h // 16) * (w // 16)).reshape(h // 16, w // 16)
+    shifted = np.kron(order >= 5 * (w // 16) + 7, np.ones((16, 16))).astype(bool)
+    ycc[..., 0][shifted] += 6
+    damaged = np.clip(cv2.cvtColor(ycc, cv2.COLOR_YCrCb2BGR), 0, 255).round().astype(np.uint8)
+    found = find_dc_desync(damaged, (16, 16))
+    assert found is not None
+    assert (found.row, found.column) == (5 * 16, 7 * 16)
+    assert abs(found.offset[0] - 6) < 1.0 and abs(found.offset[1]) < 1 and abs(found.offset[2]) < 1
+    clean = np.clip(base, 0, 255).round().astype(np.uint8)
+    assert find_dc_desync(clean, (16, 16)) is None
+
+
+@pytest.mark.skipif(not (SHARED / "oxford" / "wall").is_dir(), reason="shared data absent")
+def test_real_photos_and_textures_are_not_flagged():
+    paths = sorted((SHARED / "oxford" / "wall").glob("img*.ppm")) + \
+        sorted((SHARED / "textures").glob("*.jpg"))
+    assert paths
+    for path in paths:
+        image = cv2.imread(str(path))
+        for quality in (95, 75):
+            data = encode(image, quality)
+            assert find_dc_desync(decode(data), mcu_size(data)) is None, (path.name, quality)
+
+
+def test_read_image_refuses_a_desynchronised_jpeg_and_the_switch_turns_it_off(tmp_path,
+                                                                              monkeypatch):
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.uniform(40, 200, (256, 320, 3)).astype(np.float32), (0, 0), 2)
+    data = encode(base.astype(np.uint8), 95)
+    start, end = entropy_span(data)
+    for position in range(start + (end - start) // 3, end - 20, 97):
+        damaged = flip_run(data, position, 16)
+        path = tmp_path / "frame.jpg"
+        path.write_bytes(damaged)
+        try:
+            monkeypatch.setenv("DIFFTEX_JPEG_DESYNC_CHECK", "0")
+            picture = read_image(path)
+        except FrameError:
+            continue  # libjpeg reported it
+        if np.abs(picture.astype(np.float32) - decode(data)).mean() > 4:
+            break
+    else:
+        pytest.fail("no silent damage found")
+    monkeypatch.setenv("DIFFTEX_JPEG_DESYNC_CHECK", "1")
+    with pytest.raises(FrameError) as info:
+        read_image(path)
+    assert "libjpeg does not report" in info.value.message
+    assert "frame.jpg" in str(info.value)
