@@ -1,6 +1,6 @@
 """Benchmark the rectangle fitters (not a test): accuracy, refinement gain, OpenCL speed-up.
 
-    python benchmarks/bench_fitter.py              # 640x480 and 1280x960 views, 3 repeats
+    python benchmarks/bench_fitter.py              # 640x480, 1280x960, 4032x3024 views, 3 repeats
     python benchmarks/bench_fitter.py --quick      # 640x480 only, 1 repeat
     python benchmarks/bench_fitter.py --json out.json
 
@@ -13,8 +13,9 @@ the true rectangle, or for the notched view the rectangle with the notch trimmed
   the sub-pixel refinement (the refinement's gain), and of ``fitter.annealing_opencl``;
 - the projected area found and the corner distance between the reference and OpenCL results;
 - timings, the best of the repeats, interleaved: the reference stage (numpy), the OpenCL stage
-  with ``population: 1`` (the reference's 7 x 200 search on the device), and with 32 chains per
-  restart; the annealing step alone (the chains), the polish, and the whole stage.
+  with its default population, with ``population: 1`` (the reference's 7 x 200 search on the
+  device), and with 32 chains per restart; the annealing step alone (the chains), the polish,
+  and the whole stage (starts and refinement included), and the whole stage's speed-up.
 
 Figures are for this machine and its OpenCL device (printed first); on a CPU device chains run
 only as far as there are cores, on a GPU all chains of a population run side by side.
@@ -73,8 +74,11 @@ def cases(quick: bool):
            ("640 notched", dict(tilt=30, angle=0.1, notch=(-0.02, 0.01, 0.02), **small), None),
            ("640 imu 2deg off", dict(tilt=40, yaw=10, angle=0.2, **small), 2.0)]
     if not quick:
+        huge = dict(size=(4032, 3024), f=3780.0)
         out += [("1280 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **big), None),
-                ("1280 tilted 55", dict(tilt=55, yaw=-60, angle=0.6, **big), None)]
+                ("1280 tilted 55", dict(tilt=55, yaw=-60, angle=0.6, **big), None),
+                ("4032 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **huge), None),
+                ("4032 fronto", dict(tilt=0, angle=0.3, **huge), None)]
     return out
 
 
@@ -90,6 +94,7 @@ def main(argv=None) -> int:
     print(f"OpenCL device: {device}")
     Ref, Dev = timed(AnnealingFitter), timed(AnnealingOpenclFitter)
     variants = [("reference", Ref, {}), ("reference, no refine", Ref, {"refine": False}),
+                ("opencl default", Dev, {}),
                 ("opencl pop 1", Dev, {"population": 1}),
                 ("opencl pop 32", Dev, {"population": 32})]
     results = []

@@ -271,7 +271,7 @@ def reprojector_section(sizes, repeats: int) -> None:
     from difftex.plugins import reprojector as ref
     print("\n== reprojector: kernel vs reprojector.warp (cv2 supersampled warp + INTER_AREA) ==")
     ocl = opencl.get_context()
-    for interp in ("linear", "cubic"):   # build + first launch outside the timings
+    for interp in ("linear", "cubic", "lanczos"):   # build + first launch outside the timings
         rp.reproject_opencl(ocl, np.zeros((48, 64, 3), np.float32),
                             [[2, 2], [60, 3], [61, 45], [3, 44]], (50, 40), interp)
     for name in sizes:
@@ -287,7 +287,7 @@ def reprojector_section(sizes, repeats: int) -> None:
             s = ref.supersample_factor(corners, tex_size)
             print(f"{name:>10s} {label}: texture {tex_size[0]}x{tex_size[1]}, reference "
                   f"supersample {s}")
-            for interp in ("linear", "cubic"):
+            for interp in ("linear", "cubic", "lanczos"):
                 t_ref = t_k = t_t = float("inf")
                 for _ in range(repeats):   # interleaved, so machine load hits all alike
                     t, out_ref = best_of(lambda: ref.reproject(pattern, corners, tex_size,
@@ -299,9 +299,12 @@ def reprojector_section(sizes, repeats: int) -> None:
                     t, (out_t, _) = best_of(lambda: rp.reproject_opencl(
                         ocl, pattern, corners, tex_size, interp, footprint="texel"), 1)
                     t_t = min(t_t, t)
-                diff = float(np.abs(out_k - out_ref)[1:-1, 1:-1].max() * 255)
+                inner_diff = np.abs(out_k - out_ref)[1:-1, 1:-1].max(axis=2) * 255
+                diff = float(inner_diff.max())
+                within = 100 * float((inner_diff < 1).mean())
                 line = (f"{'':>12s}{interp:>7s}: reference {t_ref:.3f} s, kernel {t_k:.3f} s "
-                        f"(ratio {t_k / t_ref:.2f}, max diff {diff:.3f} levels), "
+                        f"(ratio {t_k / t_ref:.2f}, max diff {diff:.3f} levels, "
+                        f"{within:.3f} % within 1), "
                         f"texel footprint {t_t:.3f} s (ratio {t_t / t_ref:.2f})")
                 if pattern is not image:
                     def rms(x):

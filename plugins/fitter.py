@@ -238,12 +238,17 @@ def propose(state, move: int, step: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- initialisation
 
+def _as_uint8(mask) -> np.ndarray:
+    """A bool mask as 0/1 uint8 for OpenCV (a view, no copy, of a contiguous bool array)."""
+    return np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+
+
 def _contour_on_plane(problem: RectangleProblem) -> tuple[np.ndarray, np.ndarray]:
     """The mask's largest outer contour as a polygon on the plane: (vertices (N, 2), on_border
     (N,)), the pixel contour simplified first (Douglas-Peucker, 1.5 px) so that its sides are
     long, straight chords; ``on_border`` marks vertices on the image's outermost pixels (a cut
     by the border, not an edge of the sample)."""
-    contours, _ = cv2.findContours(problem.mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+    contours, _ = cv2.findContours(_as_uint8(problem.mask), cv2.RETR_EXTERNAL,
                                    cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.zeros((0, 2)), np.zeros(0, bool)
@@ -327,15 +332,88 @@ def _bounding_state(plane_contour, theta: float) -> np.ndarray:
 
 
 def _square_at(problem: RectangleProblem, pixel, radius: float, theta: float):
-    """A feasible small square on the plane centred under ``pixel``, about ``radius`` px in
-    size, or None: shrunk until its outline is all material."""
+    """A small square on the plane centred under ``pixel``, about ``radius`` px in size (before
+    :func:`_shrink_to_fit`), or None where the pixel does not map onto the plane."""
     centre = problem.to_plane(np.asarray(pixel, np.float64)[None])[0]
     if not np.all(np.isfinite(centre)):
         return None
     offsets = np.array([[radius, 0], [-radius, 0], [0, radius], [0, -radius]], np.float64)
     ring = problem.to_plane(np.asarray(pixel, np.float64) + offsets)
     half = 0.7 * float(np.min(np.linalg.norm(ring - centre, axis=1)))
-    return _shrink_to_fit(problem, np.array([centre[0], centre[1], half, half, theta]))
+    return np.array([centre[0], centre[1], half, half, theta])
+
+
+def _kth_true(selected: np.ndarray, row_ends: np.ndarray, k: int) -> tuple[int, int]:
+    """(row, column) of the ``k``-th True of a 2-D bool array in row-major order (what
+    ``np.nonzero(selected)[.][k]`` gives, without building the index arrays of a 12-Mpx mask);
+    ``row_ends``: the cumulative count of Trues at the end of each row."""
+    row = int(np.searchsorted(row_ends, k, side="right"))
+    before = int(row_ends[row - 1]) if row > 0 else 0
+    return row, int(np.flatnonzero(selected[row])[k - before])
+
+
+def material_distance(mask: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """``cv2.distanceTransform(mask, DIST_L2, 5)`` of the material's bounding box and a ring
+    of one background pixel round it (clipped to the image), and the box's (x0, y0).
+
+    Outside the box the distance is 0, and inside it equals the whole image's: every chamfer
+    path to a background pixel beyond the ring is longer than one to the ring. A sample
+    covering a third of a 12-Mpx image costs a third of the time.
+    """
+    mask8 = _as_uint8(mask)
+    x, y, w, h = cv2.boundingRect(mask8)
+    if w == 0 or h == 0:
+        return np.zeros((0, 0), np.float32), (0, 0)
+    x0, y0 = max(x - 1, 0), max(y - 1, 0)
+    x1, y1 = min(x + w + 1, mask8.shape[1]), min(y + h + 1, mask8.shape[0])
+    return cv2.distanceTransform(mask8[y0:y1, x0:x1], cv2.DIST_L2, 5), (x0, y0)
+
+
+@dataclass
+class StartCandidates:
+    """The restarts' starting rectangles before they are made feasible: ``states[r]`` (plane
+    state or None) is scaled about its centre until it fits (:func:`_shrink_to_fit`); those in
+    ``push`` then have their edges pushed out once (:func:`push_edges`, 1 pass, 8 bisections).
+    """
+
+    states: list
+    push: frozenset
+
+
+def start_candidates(problem: RectangleProblem, restarts: int,
+                     rng: np.random.Generator) -> StartCandidates:
+    """The unshrunk starts of :func:`initial_states` (all its random draws, in its order)."""
+    dist, (ox, oy) = material_distance(problem.mask)
+    peak = float(dist.max()) if dist.size else 0.0
+    if peak <= 0:
+        return StartCandidates([None] * restarts, frozenset())
+    contour, on_border = _contour_on_plane(problem)
+    angles = dominant_angles(contour, on_border)
+    theta0 = angles[0]
+    best = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    best = (best[0] + oy, best[1] + ox)
+    deep = dist >= 0.5 * peak
+    deep_rows = np.cumsum(np.count_nonzero(deep, axis=1))
+    states, push = [], set()
+    for r in range(restarts):
+        if r == 0 and len(contour) >= 3:
+            states.append(_bounding_state(contour, theta0))
+            push.add(0)
+            continue
+        if r <= 1:
+            pixel, radius, theta = (best[1], best[0]), peak, theta0
+        else:
+            y, x = _kth_true(deep, deep_rows, int(rng.integers(int(deep_rows[-1]))))
+            pixel = (x + ox, y + oy)
+            radius = float(dist[y, x])
+            if r % 2 == 0:
+                theta = theta0 + rng.normal(0.0, math.radians(2.0))
+            elif len(angles) > 1:
+                theta = angles[1]
+            else:
+                theta = rng.uniform(-math.pi / 4, math.pi / 4)
+        states.append(_square_at(problem, pixel, radius, theta))
+    return StartCandidates(states, frozenset(push))
 
 
 def initial_states(problem: RectangleProblem, restarts: int, rng: np.random.Generator):
@@ -349,39 +427,18 @@ def initial_states(problem: RectangleProblem, restarts: int, rng: np.random.Gene
     restart 1 a small square in the mask's largest inscribed circle (the distance transform's
     maximum), same angle; the others small squares at random deep interior pixels (distance at
     least half the maximum), even ones at the dominant angle jittered by 2 degrees, odd ones at
-    the second dominant angle (or a random one when there is none). Annealing then takes each
-    from there. Draws from ``rng`` in a fixed order (the OpenCL fitter gets the same starts).
+    the second dominant angle (or a random one when there is none), each shrunk until its
+    outline is all material. Annealing then takes each from there. Draws from ``rng`` in a
+    fixed order (:func:`start_candidates`; the OpenCL fitter makes the same candidates feasible
+    on its device).
     """
-    mask8 = problem.mask.astype(np.uint8)
-    dist = cv2.distanceTransform(mask8, cv2.DIST_L2, 5)
-    peak = float(dist.max())
-    if peak <= 0:
-        return [None] * restarts
-    contour, on_border = _contour_on_plane(problem)
-    angles = dominant_angles(contour, on_border)
-    theta0 = angles[0]
-    best = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    deep_y, deep_x = np.nonzero(dist >= 0.5 * peak)
+    candidates = start_candidates(problem, restarts, rng)
     states = []
-    for r in range(restarts):
-        if r == 0 and len(contour) >= 3:
-            start = _shrink_to_fit(problem, _bounding_state(contour, theta0))
-            states.append(None if start is None else push_edges(problem, start, passes=1,
-                                                                  bisections=8))
-            continue
-        if r <= 1:
-            pixel, radius, theta = (best[1], best[0]), peak, theta0
-        else:
-            k = int(rng.integers(len(deep_x)))
-            pixel = (deep_x[k], deep_y[k])
-            radius = float(dist[deep_y[k], deep_x[k]])
-            if r % 2 == 0:
-                theta = theta0 + rng.normal(0.0, math.radians(2.0))
-            elif len(angles) > 1:
-                theta = angles[1]
-            else:
-                theta = rng.uniform(-math.pi / 4, math.pi / 4)
-        states.append(_square_at(problem, pixel, radius, theta))
+    for r, state in enumerate(candidates.states):
+        start = None if state is None else _shrink_to_fit(problem, state)
+        if start is not None and r in candidates.push:
+            start = push_edges(problem, start, passes=1, bisections=8)
+        states.append(start)
     return states
 
 
@@ -541,15 +598,19 @@ def anneal_rectangle(mask, K, R_cam_from_world=None, restarts: int = 7, iteratio
     return finish_annealing(problem, starts, results, polish)
 
 
-def finish_annealing(problem: RectangleProblem, starts, results, polish=True):
+def finish_annealing(problem: RectangleProblem, starts, results, polish=True,
+                     start_areas=None):
     """Pick the best restart, polish it and order its corners (shared with the OpenCL fitter).
 
     ``results``: per restart (state, area, acceptance) or None. ``polish``: True for
     :func:`polish_state`, False for none, or a function state -> state (the OpenCL fitter's).
+    ``start_areas``: the starts' areas for the record if known (else evaluated here).
     """
+    if start_areas is None:
+        start_areas = [None if s is None else problem.evaluate(s) for s in starts]
     info = {"restart_areas": [None if r is None else float(r[1]) for r in results],
             "acceptance": [None if r is None else float(r[2]) for r in results],
-            "start_areas": [None if s is None else float(problem.evaluate(s)) for s in starts]}
+            "start_areas": [None if a is None else float(a) for a in start_areas]}
     scored = [(r[1], i) for i, r in enumerate(results) if r is not None]
     if not scored:
         info["aspect"] = None
@@ -627,8 +688,64 @@ def _edge_offsets(m, g, offsets, min_gradient: float, window: int = 6, half: int
     return found, np.where(strong, s, s_mask)
 
 
+def _gradients(image, blur_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """x and y derivatives of the grey image, Gaussian-blurred first (replicated border)."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    if blur_sigma > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    return gx, gy
+
+
+def _sample_profiles(maskf, gx, gy, pts, n, origin=(0, 0)):
+    """Bilinear mask (outside = material) and directional-derivative profiles at ``pts``
+    (N, S, 2) image points, of images whose pixel (0, 0) is image pixel ``origin``."""
+    mx = pts[..., 0].astype(np.float32) - np.float32(origin[0])
+    my = pts[..., 1].astype(np.float32) - np.float32(origin[1])
+    m = cv2.remap(maskf, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=1.0)
+    g = np.abs(cv2.remap(gx, mx, my, cv2.INTER_LINEAR) * n[0]
+               + cv2.remap(gy, mx, my, cv2.INTER_LINEAR) * n[1])
+    return m, g
+
+
+#: profiles of one edge are sampled in crops about this long (px) along the edge
+CROP_LENGTH_PX = 64.0
+
+
+def _cropped_sampler(image, mask, blur_sigma: float):
+    """A ``sample(pts, n) -> (m, g)`` that computes the blurred gradients only in small crops
+    round the profiles (a few percent of a 12-Mpx image) instead of the whole image, giving
+    the same numbers: a crop is clipped to the image (whose border it then replicates as the
+    whole image would), reaches the blur's radius plus the Sobel's and bilinear's pixel beyond
+    the profiles, and float32 coordinates minus an integer origin are exact."""
+    h, w = mask.shape[:2]
+    margin = int(round(4 * max(blur_sigma, 0.0))) + 4
+
+    def sample(pts, n):
+        count = len(pts)
+        spacing = float(np.linalg.norm(pts[-1, 0] - pts[0, 0])) / max(count - 1, 1)
+        per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
+        ms, gs = [], []
+        for k in range(0, count, per):
+            chunk = pts[k:k + per]
+            ends = chunk[[0, 0, -1, -1], [0, -1, 0, -1]]      # the profiles' grid's corners
+            lo = np.floor(ends.min(axis=0)).astype(int) - margin
+            hi = np.floor(ends.max(axis=0)).astype(int) + margin + 2
+            x0, y0 = min(max(lo[0], 0), w - 1), min(max(lo[1], 0), h - 1)
+            x1, y1 = max(min(hi[0], w), x0 + 1), max(min(hi[1], h), y0 + 1)
+            gx, gy = _gradients(image[y0:y1, x0:x1], blur_sigma)
+            maskf = np.asarray(mask[y0:y1, x0:x1], dtype=np.float32)
+            m, g = _sample_profiles(maskf, gx, gy, chunk, n, (x0, y0))
+            ms.append(m)
+            gs.append(g)
+        return np.concatenate(ms), np.concatenate(gs)
+    return sample
+
+
 def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: float = 0.5,
-                   min_gradient: float = 0.01, blur_sigma: float = 1.0):
+                   min_gradient: float = 0.01, blur_sigma: float = 1.0, crop: bool = False):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 
     The annealed quad is the largest one whose outline pixels are material, so it sits up to a
@@ -647,15 +764,21 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
     y = -0.5, H - 0.5: a cut sample ends at the image's edge); corners are the intersections of
     consecutive lines. The whole refinement is
     dropped if a corner would move more than ``2 * search_px``.
+
+    ``crop``: compute the gradients only round the profiles (:func:`_cropped_sampler`: the
+    same result, several times faster on large images); the reference differentiates the
+    whole image.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     img = np.asarray(image, dtype=np.float32)
-    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
-    if blur_sigma > 0:
-        grey = cv2.GaussianBlur(grey, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    maskf = np.asarray(mask, dtype=np.float32)
+    if crop:
+        sample = _cropped_sampler(img, np.asarray(mask), blur_sigma)
+    else:
+        maskf = np.asarray(mask, dtype=np.float32)
+        gx, gy = _gradients(img, blur_sigma)
+
+        def sample(pts, n):
+            return _sample_profiles(maskf, gx, gy, pts, n)
     centre = c.mean(axis=0)
     offsets = np.arange(-search_px, search_px + 1e-9, 0.25)
     lines, edges_info = [], []
@@ -670,11 +793,7 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
         t = np.linspace(0.08, 0.92, count)
         base = p + t[:, None] * (q - p)
         pts = base[:, None, :] + offsets[None, :, None] * n
-        mx, my = pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32)
-        m = cv2.remap(maskf, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                      borderValue=1.0)
-        g = np.abs(cv2.remap(gx, mx, my, cv2.INTER_LINEAR) * n[0]
-                   + cv2.remap(gy, mx, my, cv2.INTER_LINEAR) * n[1])
+        m, g = sample(pts, n)
         hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
         found = base[hit] + s_edge[hit, None] * n
         fraction = float(hit.mean())
@@ -691,7 +810,7 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
                 entry.update(refined=True, shift_px=round(shift, 3))
                 edges_info.append(entry)
                 continue
-        border = _border_line(p, q, maskf.shape)
+        border = _border_line(p, q, np.shape(mask))
         if border is not None:
             entry["on_image_border"] = True
             lines.append(border)
@@ -804,9 +923,21 @@ class AnnealingFitter(Stage):
         K, R, source = capture_geometry(ctx, capture, m.shape)
         ctx.record["projection"] = source
         problem = RectangleProblem.create(m, K, R)
-        starts = initial_states(problem, int(ctx.params["restarts"]), ctx.rng)
+        starts = self.initial_states(ctx, problem)
         results = self.anneal(ctx, problem, starts)
         return {"quad": self.finish(ctx, capture, diffuse, problem, starts, results)}
+
+    def initial_states(self, ctx, problem):
+        """:func:`initial_states` (overridden by the OpenCL fitter)."""
+        return initial_states(problem, int(ctx.params["restarts"]), ctx.rng)
+
+    def start_areas(self, problem, starts):
+        """The starts' areas for the record (None: :func:`finish_annealing` evaluates them)."""
+        return None
+
+    def refine(self, diffuse, problem, corners, search):
+        """:func:`refine_corners` (overridden by the OpenCL fitter)."""
+        return refine_corners(diffuse.pixels, problem.mask, corners, search)
 
     def anneal(self, ctx, problem, starts):
         """Per restart (state, area, acceptance) or None (overridden by the OpenCL fitter)."""
@@ -820,7 +951,8 @@ class AnnealingFitter(Stage):
 
     def finish(self, ctx, capture, diffuse, problem, starts, results) -> Quad:
         polisher = (lambda s: self.polish(ctx, problem, s)) if ctx.params["polish"] else False
-        corners, area, info = finish_annealing(problem, starts, results, polisher)
+        corners, area, info = finish_annealing(problem, starts, results, polisher,
+                                               self.start_areas(problem, starts))
         ctx.record.update(jsonable({k: info[k] for k in ("restart_areas", "acceptance",
                                                          "start_areas", "annealed_area",
                                                          "polished_area") if k in info}))
@@ -835,7 +967,7 @@ class AnnealingFitter(Stage):
         refine_info = None
         if ctx.params["refine"]:
             search = refine_search_radius(ctx.params["refine_search_px"], problem.mask.shape)
-            refined, refine_info = refine_corners(diffuse.pixels, problem.mask, corners, search)
+            refined, refine_info = self.refine(diffuse, problem, corners, search)
             refine_info["search_px"] = round(search, 3)
             moved = float(np.abs(refined - corners).max())
             ctx.record["refine"] = jsonable(refine_info | {"moved": moved > 1e-6,

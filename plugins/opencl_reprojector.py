@@ -5,7 +5,9 @@ texture at ``s`` times its size with ``cv2.warpPerspective`` (``s`` = the larges
 over the quad, rounded up) and box-reduces it with INTER_AREA. The kernel
 (``kernels/reproject.cl``) computes the same average of ``s x s`` perspective-correct samples per
 texel, with the same interpolation (linear, cubic or Lanczos-4 as OpenCV does them), border
-replication and clipping, but directly, without the ``s^2``-times larger intermediate.
+replication and clipping, but directly, without the ``s^2``-times larger intermediate. For
+Lanczos it also puts the samples where OpenCV's double-precision 1/32-pixel rounding does
+(float-float coordinates), so the two agree within a fraction of a level on every texel.
 
 ``footprint: texel`` goes further: each texel gets its own sample grid from the Jacobian of the
 homography at its centre (the number of image pixels it spans along each texture axis, rounded
@@ -127,10 +129,15 @@ def reproject_opencl(ocl: opencl.OpenCLContext, image: np.ndarray, corners, size
     T = texture_to_reference(corners, (tw, th))
     m = np.zeros(16, dtype=np.float32)
     m[:9] = (T / T[2, 2]).ravel()
+    ms_hi, ms_lo = np.zeros(16, dtype=np.float32), np.zeros(16, dtype=np.float32)
+    if grid > 0:   # Lanczos maps the supersampled texture's pixels as OpenCV does (kernel doc)
+        Ts = texture_to_reference(corners, (tw * grid, th * grid)).ravel()
+        ms_hi[:9] = Ts
+        ms_lo[:9] = Ts - ms_hi[:9].astype(np.float64)
     if interpolation == "linear" or image.size == 0:
         lo, hi = -np.inf, np.inf
     else:  # the reference clips cubic/Lanczos overshoot to the image's range
-        lo, hi = float(image.min()), float(image.max())
+        lo, hi = cv2.minMaxLoc(image.reshape(-1))[:2]      # one pass (numpy makes two)
     kernel, table = _kernel_and_table(ocl, interpolation)
     # bicubic and Lanczos read 16 or 64 taps per sample: one aligned float4 load each pays for
     # padding the image to BGRA; bilinear reads the image as it is
@@ -141,7 +148,8 @@ def reproject_opencl(ocl: opencl.OpenCLContext, image: np.ndarray, corners, size
     dst, inside = opencl.output_buffer(ocl, texture), opencl.output_buffer(ocl, valid)
     groups = (_round_up(-(-tw // LANES), LOCAL_SIZE[0]), _round_up(th, LOCAL_SIZE[1]))
     kernel(ocl.queue, groups, LOCAL_SIZE, src, np.int32(iw), np.int32(ih),
-           m.view(cl.cltypes.float16)[0], table, np.int32(grid), np.int32(max_grid),
+           m.view(cl.cltypes.float16)[0], ms_hi.view(cl.cltypes.float16)[0],
+           ms_lo.view(cl.cltypes.float16)[0], table, np.int32(grid), np.int32(max_grid),
            np.float32(lo), np.float32(hi), dst, inside, np.int32(tw), np.int32(th))
     opencl.fetch(ocl, dst, texture)
     opencl.fetch(ocl, inside, valid)
@@ -162,7 +170,7 @@ class OpenclReprojector(Stage):
               "(as reprojector.warp), 'texel' = each texel's own footprint (sharper where the "
               "texture magnifies)", choices=FOOTPRINTS),
     ) + opencl.OPENCL_PARAMS
-    version = "1"
+    version = "2"
 
     def run(self, ctx: StageContext, capture: Capture, diffuse: Image, quad: Quad):
         ocl = opencl.context_for_stage(ctx, capture.yaml_path)

@@ -19,9 +19,10 @@ from difftex.artifacts import Image, Mask
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.metrics import best_corner_shift, quad_mask
-from difftex.plugins.fitter import (AnnealingFitter, RectangleProblem, anneal_rectangle,
-                                    camera_from_world, dominant_angles, order_corners,
-                                    outline_pixels, plane_homography, signed_area)
+from difftex.plugins.fitter import (AnnealingFitter, RectangleProblem, _kth_true,
+                                    anneal_rectangle, camera_from_world, dominant_angles,
+                                    material_distance, order_corners, outline_pixels,
+                                    plane_homography, refine_corners, signed_area)
 from difftex.plugins.geometry import camera_direction
 from difftex.stage import StageContext
 
@@ -201,6 +202,37 @@ def test_order_corners_is_clockwise_and_top_left_first():
     ordered, aspect = order_corners(wide, np.eye(3))
     np.testing.assert_allclose(ordered[0], [10, 10])
     assert aspect == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0), (-0.2, 0.0), (0.0, 0.2)])
+def test_material_distance_is_the_whole_image_transform(centre):
+    mask = make_view(tilt=30, angle=0.3, centre=centre).mask
+    full = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    crop, (x0, y0) = material_distance(mask)
+    assert crop.shape[0] * crop.shape[1] < 0.7 * mask.size
+    inside = np.zeros_like(full)
+    inside[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
+    np.testing.assert_array_equal(inside, full)
+    assert material_distance(np.zeros((5, 7), bool))[0].size == 0
+
+
+def test_kth_true_is_nonzero_in_row_major_order():
+    selected = np.random.default_rng(0).random((40, 30)) < 0.2
+    ys, xs = np.nonzero(selected)
+    ends = np.cumsum(np.count_nonzero(selected, axis=1))
+    for k in (0, 1, 17, len(xs) - 1):
+        assert _kth_true(selected, ends, k) == (ys[k], xs[k])
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0), (-0.2, 0.0)])
+def test_cropped_refinement_gives_the_reference_corners(centre):
+    view = make_view(tilt=40, yaw=25, angle=-0.2, centre=centre, size=(640, 480), f=600.0)
+    start = view.corners + np.random.default_rng(1).normal(0, 0.7, (4, 2))
+    full, info = refine_corners(view.image, view.mask, start, 3.0)
+    cropped, info_crop = refine_corners(view.image, view.mask, start, 3.0, crop=True)
+    assert np.abs(full - start).max() > 0.3                       # the refinement moved them
+    np.testing.assert_array_equal(cropped, full)
+    assert info_crop == info
 
 
 # ---------------------------------------------------------------------------- reference function

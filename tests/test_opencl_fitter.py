@@ -6,9 +6,13 @@ import pytest
 
 from difftex import opencl
 from difftex.errors import StageError
-from difftex.plugins.fitter import AnnealingFitter, RectangleProblem, camera_from_world, \
-    initial_states
-from difftex.plugins.opencl_fitter import AnnealingOpenclFitter, DeviceProblem
+from difftex.artifacts import Image
+from difftex.capture import open_capture
+from difftex.plugins.fitter import AnnealingFitter, RectangleProblem, Schedule, anneal_chain, \
+    camera_from_world, initial_states, polish_state
+from difftex.plugins.opencl_fitter import AnnealingOpenclFitter, DeviceProblem, device_starts
+from difftex.plugins.segmenter import FloodfillSegmenter
+from difftex.stage import StageContext
 from test_fitter import corner_distances, fit, make_view
 
 needs_device = pytest.mark.skipif(opencl.get_context() is None,
@@ -68,12 +72,76 @@ def test_same_seed_same_result(tmp_path):
 
 
 @needs_device
+def test_device_starts_are_the_reference_starts():
+    view = make_view(**VIEWS["notched"])
+    problem = RectangleProblem.create(view.mask, view.K, camera_from_world(view.q))
+    device = DeviceProblem(opencl.get_context(), problem)
+    host = initial_states(problem, 7, np.random.default_rng(3))
+    dev, areas = device_starts(device, 7, np.random.default_rng(3))
+    for h, d, a in zip(host, dev, areas):
+        assert problem.evaluate(h) > 0 and a > 0
+        assert a == pytest.approx(problem.evaluate(h), rel=1e-3)
+        np.testing.assert_allclose(d, h, rtol=1e-3, atol=1e-3)
+
+
+@needs_device
+@pytest.mark.parametrize("name", ["tilted", "notched"])
+def test_device_polish_is_the_reference_polish(name):
+    """The device's pushes and turns (float32) end where the reference's (float64) do; a
+    PoCL miscompile once made every device push a no-op, which only this catches."""
+    view = make_view(**VIEWS[name])
+    problem = RectangleProblem.create(view.mask, view.K, camera_from_world(view.q))
+    device = DeviceProblem(opencl.get_context(), problem)
+    rng = np.random.default_rng(2)
+    start = initial_states(problem, 2, rng)[1]
+    state = anneal_chain(problem, start, Schedule(iterations=60), rng)[0]
+    state = np.asarray(state, np.float32).astype(np.float64)     # what the device sees
+    host = polish_state(problem, state)
+    dev = device.polish(state)
+    assert problem.evaluate(host) > problem.evaluate(state) * 1.005      # the polish matters
+    assert device.evaluate([dev])[0] == pytest.approx(problem.evaluate(host), rel=2e-4)
+    d, _ = corner_distances(problem.image_corners(dev)[0], problem.image_corners(host)[0])
+    assert d.max() < 0.05, d
+
+
+def scene_problem(sim_capture_factory, scene):
+    """A simulated scene's capture, its true diffuse image and the segmenter's mask of it."""
+    capture = open_capture(sim_capture_factory(scene))
+    diffuse = Image(capture.truth.load("diffuse_reference"))
+    ctx = StageContext("segment", FloodfillSegmenter.defaults(), seed=0)
+    mask = FloodfillSegmenter().run(ctx, capture=capture, diffuse=diffuse)["mask"]
+    return capture, diffuse, mask
+
+
+@needs_device
+@pytest.mark.parametrize("scene", ["studio", "featureless_plate", "two_materials"])
+def test_parity_on_simulated_scenes(sim_capture_factory, scene):
+    """The issue's bar: area within 1 % of the reference's, corners within 1 px, same seed
+    same result (default parameters: refinement on)."""
+    capture, diffuse, mask = scene_problem(sim_capture_factory, scene)
+    quads = {}
+    for cls in (AnnealingFitter, AnnealingOpenclFitter, AnnealingOpenclFitter):
+        ctx = StageContext("fit", cls.defaults(), seed=0)
+        quad = cls().run(ctx, capture=capture, diffuse=diffuse, mask=mask)["quad"]
+        quads.setdefault(cls.name, []).append((quad, ctx.record))
+    (ref, ref_rec), = quads["fitter.annealing"]
+    (dev, dev_rec), (again, _) = quads["fitter.annealing_opencl"]
+    assert dev_rec["device_chains"] > 0
+    assert dev_rec["area_px"] == pytest.approx(ref_rec["area_px"], rel=0.01)
+    assert dev_rec["polished_area"] >= dev_rec["annealed_area"]
+    d, _ = corner_distances(dev.corners, ref.corners)
+    assert d.max() < 1.0, d
+    np.testing.assert_array_equal(again.corners, dev.corners)
+    truth = capture.truth.material_corners
+    assert corner_distances(dev.corners, truth)[0].max() < 1.5
+
+
+@needs_device
 def test_population_never_loses_to_one_chain():
     view = make_view(**VIEWS["notched"])
     problem = RectangleProblem.create(view.mask, view.K, camera_from_world(view.q))
     device = DeviceProblem(opencl.get_context(), problem)
     starts = np.array([s for s in initial_states(problem, 7, np.random.default_rng(0))])
-    from difftex.plugins.fitter import Schedule
     one = device.anneal(starts, 1, Schedule(), 11)
     many = device.anneal(starts, 16, Schedule(), 11)
     # member 0 of every restart runs the same random stream in both runs

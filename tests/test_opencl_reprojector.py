@@ -70,15 +70,25 @@ def test_default_size_supersamples_like_the_reference(ocl):
     assert supersample_factor(CORNERS, size) == 2  # the case the test above covers
 
 
-def test_lanczos_matches_except_rare_1_32_pixel_rounding_flips(ocl):
-    """OpenCV rounds Lanczos sample points to 1/32 pixel in double precision; in float32 a
-    point within ~1e-3 of a rounding boundary can land on the other side (a 1/32 px shift)."""
-    image = smooth_image(sigma=1.0)
-    texture, _ = reproject_opencl(ocl, image, CORNERS, (300, 220), "lanczos")
-    ref = reproject(image, CORNERS, (300, 220), "lanczos")
+def white_noise(seed=5) -> np.ndarray:
+    """Independent pixels: a 1/32 px shift of a sample point moves Lanczos by several levels."""
+    return np.random.default_rng(seed).random((H, W, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("size", [(300, 220), None, (120, 90)])
+@pytest.mark.parametrize("pattern", ["smooth", "noise"])
+def test_lanczos_matches_reprojector_warp_within_a_level_everywhere(ocl, size, pattern):
+    """OpenCV rounds Lanczos sample points to 1/32 pixel in double precision; the kernel maps
+    them in float-float, so even white noise (where a 1/32 px flip costs several levels) stays
+    within a level on every texel off the 1-px border (magnified 1x, default 2x, minified 3x)."""
+    size = size or texture_size(CORNERS, ASPECT)
+    image = smooth_image(sigma=1.0) if pattern == "smooth" else white_noise()
+    texture, _ = reproject_opencl(ocl, image, CORNERS, size, "lanczos")
+    ref = reproject(image, CORNERS, size, "lanczos")
     diff = inner(np.abs(texture - ref).max(axis=2))
-    assert (diff < LEVEL).mean() > 0.999
-    assert diff.max() < 3 * LEVEL
+    assert diff.max() < LEVEL, (np.mean(diff >= LEVEL), diff.max() / LEVEL)
+    shifted = reproject(image, CORNERS + [1 / 32, 0.0], size, "lanczos")
+    assert np.abs(inner(shifted - ref)).max() > LEVEL or pattern == "smooth"
 
 
 def test_lanczos_table_is_opencvs(ocl):

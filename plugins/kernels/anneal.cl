@@ -10,8 +10,8 @@
  *   objective = projected area in pixels (shoelace).
  * Random numbers: Philox4x32-10, counter (iteration, member, restart, 0), key (seed, 0x5eed):
  * a chain's stream does not depend on the population size, so more members never do worse.
- * One work-item runs one chain (anneal_chains) or one polish (polish_state); evaluate_states
- * evaluates one state per work-item (for parity tests).
+ * One work-item runs one chain (anneal_chains), makes one start feasible (shrink_states) or runs
+ * one polish (polish_state); evaluate_states evaluates one state per work-item.
  */
 
 #define MIN_HALF 0.5f
@@ -103,27 +103,32 @@ inline float evaluate(__global const uchar *mask, int width, int height,
     return 0.5f * fabs(area);
 }
 
+/* Helpers never assign to a by-value struct parameter: PoCL 3.0 (LLVM) miscompiles that (a
+ * push_edges written that way never moved an edge), so each builds its result in a copy. */
 inline rect_t move_edge(rect_t s, int edge, float delta)
 {
+    rect_t out = s;
     float ct = cos(s.v[4]), st = sin(s.v[4]);
     float ax = (edge < 2) ? ct : -st, ay = (edge < 2) ? st : ct;
     float sign = (edge == 0 || edge == 2) ? 1.0f : -1.0f;
     float hd = 0.5f * delta;
-    s.v[0] += sign * hd * ax;
-    s.v[1] += sign * hd * ay;
-    s.v[(edge < 2) ? 2 : 3] += hd;
-    return s;
+    int size_index = (edge < 2) ? 2 : 3;
+    out.v[0] = s.v[0] + sign * hd * ax;
+    out.v[1] = s.v[1] + sign * hd * ay;
+    out.v[size_index] = s.v[size_index] + hd;
+    return out;
 }
 
 inline rect_t rotate_inside(rect_t s, float delta)
 {
+    rect_t out = s;
     float a = s.v[2], b = s.v[3];
     float c = cos(delta), sn = fabs(sin(delta));
     float k = fmin(a / (a * c + b * sn), b / (a * sn + b * c));
-    s.v[2] = a * k;
-    s.v[3] = b * k;
-    s.v[4] += delta;
-    return s;
+    out.v[2] = a * k;
+    out.v[3] = b * k;
+    out.v[4] = s.v[4] + delta;
+    return out;
 }
 
 inline rect_t load_rect(__global const float *p)
@@ -194,33 +199,68 @@ __kernel void anneal_chains(__global const uchar *mask, int width, int height,
     accepted_out[chain] = accepted;
 }
 
-inline rect_t push_edges(__global const uchar *mask, int width, int height,
-                         __constant float *H, rect_t s, int passes, int bisections)
+/* how far edge ``edge`` of s can be pushed out: doubling from 1 % of a + b, then bisection */
+inline float push_distance(__global const uchar *mask, int width, int height,
+                           __constant float *H, rect_t s, int edge, int bisections)
 {
-    for (int p = 0; p < passes; ++p) {
-        for (int edge = 0; edge < 4; ++edge) {
-            float lo = 0.0f, hi = 0.01f * (s.v[2] + s.v[3]);
-            int grew = 1;
-            for (int i = 0; i < 30; ++i) {
-                if (evaluate(mask, width, height, H, move_edge(s, edge, hi)) <= 0.0f) {
-                    grew = 0;
-                    break;
-                }
-                lo = hi;
-                hi = 2.0f * hi;
-            }
-            if (grew) hi = lo;
-            for (int i = 0; i < bisections; ++i) {
-                float mid = 0.5f * (lo + hi);
-                if (evaluate(mask, width, height, H, move_edge(s, edge, mid)) > 0.0f)
-                    lo = mid;
-                else
-                    hi = mid;
-            }
-            s = move_edge(s, edge, lo);
-        }
+    float lo = 0.0f, hi = 0.01f * (s.v[2] + s.v[3]);
+    int doublings = 0;
+    while (doublings < 30 && evaluate(mask, width, height, H, move_edge(s, edge, hi)) > 0.0f) {
+        lo = hi;
+        hi = 2.0f * hi;
+        ++doublings;
     }
+    if (doublings == 30) return lo;
+    for (int i = 0; i < bisections; ++i) {
+        float mid = 0.5f * (lo + hi);
+        if (evaluate(mask, width, height, H, move_edge(s, edge, mid)) > 0.0f)
+            lo = mid;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+inline rect_t push_edges(__global const uchar *mask, int width, int height,
+                         __constant float *H, rect_t start, int passes, int bisections)
+{
+    rect_t s = start;
+    for (int p = 0; p < passes; ++p)
+        for (int edge = 0; edge < 4; ++edge)
+            s = move_edge(s, edge, push_distance(mask, width, height, H, s, edge, bisections));
     return s;
+}
+
+/* make starting rectangles feasible, one per work-item (the reference's _shrink_to_fit, then
+ * push_edges for those with push[g] != 0): a state that does not fit is scaled about its centre
+ * by the largest feasible factor in (0, 1] (bisection); none fitting gives a = b = -1 */
+__kernel void shrink_states(__global const uchar *mask, int width, int height,
+                            __constant float *H, __global const float *states,
+                            __global const int *push, int count, int bisections,
+                            __global float *out)
+{
+    int g = get_global_id(0);
+    if (g >= count) return;
+    rect_t s = load_rect(states + 5 * g);
+    if (!(evaluate(mask, width, height, H, s) > 0.0f)) {
+        float lo = 0.0f, hi = 1.0f;
+        for (int i = 0; i < bisections; ++i) {
+            float mid = 0.5f * (lo + hi);
+            rect_t trial = s;
+            trial.v[2] = s.v[2] * mid;
+            trial.v[3] = s.v[3] * mid;
+            if (evaluate(mask, width, height, H, trial) > 0.0f)
+                lo = mid;
+            else
+                hi = mid;
+        }
+        rect_t shrunk = s;
+        shrunk.v[2] = lo > 0.0f ? s.v[2] * lo : -1.0f;
+        shrunk.v[3] = lo > 0.0f ? s.v[3] * lo : -1.0f;
+        s = shrunk;
+    }
+    if (s.v[2] > 0.0f && push[g] != 0) s = push_edges(mask, width, height, H, s, 1, 8);
+    store_rect(out + 5 * g, s);
 }
 
 /* the reference's polish_state: push the edges out, then keep turns that gain area */

@@ -13,6 +13,15 @@
  * not blurred along the other. Results are clipped to [lo, hi] (the image's range, against
  * bicubic/Lanczos overshoot). `valid` is 1 where the texel centre maps inside the image.
  *
+ * Lanczos with a texture-wide grid reproduces OpenCV's sample points exactly: OpenCV maps the
+ * supersampled texture's integer pixels through its homography in double and rounds them to
+ * the nearest 1/32 pixel (ties to even); in float32 a point near a rounding boundary (about
+ * 0.1 % of them) lands on the other side, a 1/32 px shift that moves a sharp edge's value by
+ * more than a level. So that path maps the supersampled pixels through the supersampled
+ * homography (`ms`, each entry as a float32 pair hi + lo) in float-float arithmetic (error-free
+ * products by fma, two-sums; about 44 bits), which rounds as double does except within ~1e-13
+ * px of a boundary.
+ *
  * The image is float32 BGR or BGRA (CHANNELS), the texture BGR. Each work item does 8
  * adjacent texels of a row, coordinates and weights in float8 arithmetic: PoCL (CPU OpenCL)
  * does not vectorise such a kernel across work items (see composite_min.cl), and does not
@@ -50,6 +59,52 @@
 /* floor of v for v > -offset (coordinates are clamped first, so the offset is known) */
 #define FLOOR_INT(v, offset) (convert_int8((v) + (float)(offset)) - (offset))
 
+#pragma OPENCL FP_CONTRACT OFF
+
+/* float-float arithmetic: a value is hi + lo with |lo| <= ulp(hi) / 2 */
+inline float8 two_sum(const float8 a, const float8 b, float8 *err)
+{
+    const float8 s = a + b, bb = s - a;
+    *err = (a - (s - bb)) + (b - bb);
+    return s;
+}
+
+/* (hi, lo) of m * X + n * Y + k for float-float m, n, k and integers X, Y below 2^24 */
+inline float8 ff_affine(const float mh, const float ml, const float nh, const float nl,
+                        const float kh, const float kl, const float8 X, const float8 Y,
+                        float8 *lo)
+{
+    const float8 p = mh * X, q = nh * Y;
+    const float8 pe = fma((float8)(mh), X, -p) + ml * X;
+    const float8 qe = fma((float8)(nh), Y, -q) + nl * Y;
+    float8 e1, e2;
+    const float8 s1 = two_sum(p, q, &e1);
+    const float8 s2 = two_sum(s1, (float8)(kh), &e2);
+    const float8 tail = e1 + e2 + pe + qe + kl;
+    const float8 hi = s2 + tail;
+    *lo = tail - (hi - s2);
+    return hi;
+}
+
+/* round(32 * (nh + nl) / (dh + dl)) to the nearest integer, ties to even, clamped to
+ * [32 * low, 32 * high]: OpenCV's fixed-point sample coordinate, as its double gives it */
+inline int8 ff_fixed32(const float8 nh, const float8 nl, const float8 dh, const float8 dl,
+                       const float low, const float high)
+{
+    const float8 q1 = nh / dh;
+    const float8 r = fma(-q1, dh, nh) + (nl - q1 * dl);
+    const float8 q2 = r / dh;
+    const float8 th = 32.0f * q1, tl = 32.0f * q2;
+    const float8 n = floor(th);
+    const float8 d = (th - n) + tl;
+    const float8 even = fmod(n, 2.0f) == 0.0f ? 0.0f : 1.0f;
+    float8 v = d > 0.5f ? n + 1.0f : (d < 0.5f ? n : n + even);
+    v = d < -0.5f ? n - 1.0f : v;
+    v = dh != 0.0f ? v : 0.0f;               /* OpenCV's convention for W == 0 */
+    v = !(v >= 32.0f * low) ? 32.0f * low : (v > 32.0f * high ? 32.0f * high : v);
+    return convert_int8(v);
+}
+
 /* interpolation weights of the TAPS taps starting BEFORE pixels left of floor(coordinate) */
 inline void tap_weights(const float8 f, const int8 q, __constant const float *table,
                         float8 *w)
@@ -73,25 +128,13 @@ inline void tap_weights(const float8 f, const int8 q, __constant const float *ta
 #endif
 }
 
-/* add weight * (interpolated image at (sx, sy), border replicated) to acc[lane] */
-inline void accumulate(__global const IMAGE_T *image, const int iw, const int ih,
-                       __constant const float *table, float8 sx, float8 sy,
-                       const float8 weight, float4 *acc)
+/* add weight * (interpolated image, border replicated) to acc[lane] at the pixel (x0, y0) plus
+ * the fraction (fx, fy) (bilinear, bicubic) or (qx, qy) / 32 (Lanczos) */
+inline void accumulate_at(__global const IMAGE_T *image, const int iw, const int ih,
+                          __constant const float *table, const int8 x0, const int8 y0,
+                          const float8 fx, const float8 fy, const int8 qx, const int8 qy,
+                          const float8 weight, float4 *acc)
 {
-    sx = !(sx >= -8.0f) ? -8.0f : (sx > (float)iw + 8.0f ? (float)iw + 8.0f : sx);
-    sy = !(sy >= -8.0f) ? -8.0f : (sy > (float)ih + 8.0f ? (float)ih + 8.0f : sy);
-#if INTERP == 2
-    /* OpenCV rounds Lanczos sample points to the nearest 1/32 pixel, ties to even */
-    const float8 tx = sx * 32.0f, ty = sy * 32.0f;
-    int8 X = FLOOR_INT(tx + 0.5f, 512), Y = FLOOR_INT(ty + 0.5f, 512);
-    X -= convert_float8(X) - tx == 0.5f && (X & 1) ? 1 : 0;
-    Y -= convert_float8(Y) - ty == 0.5f && (Y & 1) ? 1 : 0;
-    const int8 x0 = X >> 5, y0 = Y >> 5, qx = X & 31, qy = Y & 31;
-    const float8 fx = 0.0f, fy = 0.0f;
-#else
-    const int8 x0 = FLOOR_INT(sx, 16), y0 = FLOOR_INT(sy, 16), qx = 0, qy = 0;
-    const float8 fx = sx - convert_float8(x0), fy = sy - convert_float8(y0);
-#endif
     float8 wx[TAPS], wy[TAPS];
     tap_weights(fx, qx, table, wx);
     tap_weights(fy, qy, table, wy);
@@ -116,6 +159,43 @@ inline void accumulate(__global const IMAGE_T *image, const int iw, const int ih
     }
 }
 
+/* add weight * (interpolated image at (sx, sy), border replicated) to acc[lane] */
+inline void accumulate(__global const IMAGE_T *image, const int iw, const int ih,
+                       __constant const float *table, float8 sx, float8 sy,
+                       const float8 weight, float4 *acc)
+{
+    sx = !(sx >= -8.0f) ? -8.0f : (sx > (float)iw + 8.0f ? (float)iw + 8.0f : sx);
+    sy = !(sy >= -8.0f) ? -8.0f : (sy > (float)ih + 8.0f ? (float)ih + 8.0f : sy);
+#if INTERP == 2
+    /* OpenCV rounds Lanczos sample points to the nearest 1/32 pixel, ties to even */
+    const float8 tx = sx * 32.0f, ty = sy * 32.0f;
+    int8 X = FLOOR_INT(tx + 0.5f, 512), Y = FLOOR_INT(ty + 0.5f, 512);
+    X -= convert_float8(X) - tx == 0.5f && (X & 1) ? 1 : 0;
+    Y -= convert_float8(Y) - ty == 0.5f && (Y & 1) ? 1 : 0;
+    accumulate_at(image, iw, ih, table, X >> 5, Y >> 5, 0.0f, 0.0f, X & 31, Y & 31, weight,
+                  acc);
+#else
+    const int8 x0 = FLOOR_INT(sx, 16), y0 = FLOOR_INT(sy, 16);
+    accumulate_at(image, iw, ih, table, x0, y0, sx - convert_float8(x0),
+                  sy - convert_float8(y0), 0, 0, weight, acc);
+#endif
+}
+
+#if INTERP == 2
+/* add weight * (Lanczos image at the float-float point (xh + xl, yh + yl) / (wh + wl), as
+ * OpenCV's double-precision fixed-point mapping puts it) to acc[lane] */
+inline void accumulate_exact(__global const IMAGE_T *image, const int iw, const int ih,
+                             __constant const float *table, const float8 xh, const float8 xl,
+                             const float8 yh, const float8 yl, const float8 wh,
+                             const float8 wl, const float8 weight, float4 *acc)
+{
+    const int8 FX = ff_fixed32(xh, xl, wh, wl, -8.0f, (float)iw + 8.0f);
+    const int8 FY = ff_fixed32(yh, yl, wh, wl, -8.0f, (float)ih + 8.0f);
+    accumulate_at(image, iw, ih, table, FX >> 5, FY >> 5, 0.0f, 0.0f, FX & 31, FY & 31, weight,
+                  acc);
+}
+#endif
+
 /* grid size along one axis for a texel spanning `span` image pixels */
 inline int8 grid_for(const float8 span, const int max_grid)
 {
@@ -133,7 +213,8 @@ inline int lane_max(const int8 v)
 }
 
 __kernel void reproject(__global const IMAGE_T *image, const int iw, const int ih,
-                        const float16 m, __constant const float *table, const int grid,
+                        const float16 m, const float16 ms_hi, const float16 ms_lo,
+                        __constant const float *table, const int grid,
                         const int max_grid, const float lo, const float hi,
                         __global float *texture, __global uchar *valid, const int tw,
                         const int th)
@@ -160,6 +241,25 @@ __kernel void reproject(__global const IMAGE_T *image, const int iw, const int i
     float4 acc[LANES];
     for (int k = 0; k < LANES; ++k)
         acc[k] = 0.0f;
+#if INTERP == 2
+    if (grid > 0) {
+        const float8 lane = (float8)(0.0f, 1.0f, 2.0f, 3.0f, 4.0f, 5.0f, 6.0f, 7.0f);
+        const float weight = 1.0f / (float)(grid * grid);
+        const float16 h = ms_hi, l = ms_lo;
+        for (int j = 0; j < grid; ++j) {
+            const float8 Y = (float8)((float)(grid * y + j));
+            for (int i = 0; i < grid; ++i) {
+                const float8 X = (float)grid * ((float)x + lane) + (float)i;
+                float8 xl, yl, wl;
+                const float8 xh = ff_affine(h.s0, l.s0, h.s1, l.s1, h.s2, l.s2, X, Y, &xl);
+                const float8 yh = ff_affine(h.s3, l.s3, h.s4, l.s4, h.s5, l.s5, X, Y, &yl);
+                const float8 wh = ff_affine(h.s6, l.s6, h.s7, l.s7, h.s8, l.s8, X, Y, &wl);
+                accumulate_exact(image, iw, ih, table, xh, xl, yh, yl, wh, wl,
+                                 (float8)(weight), acc);
+            }
+        }
+    } else
+#endif
     if (mu == 1 && mv == 1) {
         accumulate(image, iw, ih, table, sx, sy, (float8)(1.0f), acc);
     } else {
