@@ -1,6 +1,7 @@
 # Beyond the paper's fidelity (docs/best.md): the default pipeline with SIFT + RANSAC checked
 # against the IMU-predicted homography (correlation fallback), sub-pixel ECC alignment on the sample, every frame that passes the NCC threshold, and the noise- and glare-aware
-# lower envelope in linear radiance (with a confidence map) instead of the plain minimum.
+# lower envelope in linear radiance (with a confidence map) instead of the plain minimum; the
+# texture is reprojected from the vignetting-free diffuse image.
 difftex_pipeline: 1
 name: best
 description: IMU-guided SIFT + RANSAC refined by pyramid ECC on the sample, all frames above NCC 0.75, noise- and glare-aware robust minimum with confidence
@@ -25,3 +26,4 @@ stages:
     with: {restarts: 7, iterations: 200}
   - id: reproject
     use: reprojector.opencl
+    inputs: {diffuse: composite.diffuse_flat}   # the texture is flat (no vignetting)

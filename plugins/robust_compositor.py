@@ -36,7 +36,12 @@ auto`` it comes from the capture's ``metadata.sensor`` (``read_noise``, ``shot_n
 MAD across the frames, binned by level, fitted by non-negative least squares) when it is not,
 and for JPEG frames the larger of the two is used at each level.
 
-Outputs: ``diffuse`` (encoded like the frames) and ``confidence``: per pixel the fraction of the
+Outputs: ``diffuse`` (encoded like the frames), ``diffuse_flat`` and ``confidence``. With a
+vignetting strength in the sensor block, ``diffuse`` carries the reference frame's vignetting
+(``vignetting_output: reference``: what the reference camera records, as the truth's
+``diffuse_reference``) and ``diffuse_flat`` does not (the flat texture, as ``diffuse_texture``):
+wire the reprojector to ``diffuse_flat`` so the texture is flat (best.yaml does); without
+vignetting both are the same image. ``confidence``: per pixel the fraction of the
 used frames that agree on the diffuse value (``agreeing / frames used``, grey, [0, 1]). A pixel
 where fewer than ``min_support`` frames agree is *unconfirmed*: no two frames saw it with the
 same (lowest) value, so it may never have been seen without a highlight; the record gives their
@@ -616,7 +621,7 @@ class RobustMinCompositor(Stage):
     summary = ("noise-aware lower envelope in linear radiance (exposure-compensated, "
                "resolution-aware two-band), with a confidence map")
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
-    outputs = {"diffuse": Image, "confidence": Image}
+    outputs = {"diffuse": Image, "confidence": Image, "diffuse_flat": Image}
     params = (
         Param("k", "float", 3.0, "agreement tolerance in noise sd: a frame agrees with the "
               "value (confidence) within it; window/two_band also average within it",
@@ -639,9 +644,10 @@ class RobustMinCompositor(Stage):
               "channel are not applied (glare, blur and highlight edges bias the estimate by "
               "up to ~5 percent)", minimum=0.0),
         Param("vignetting", "bool", True, "undo the vignetting given in metadata.sensor"),
-        Param("vignetting_output", "str", "reference", "with vignetting undone: reference "
-              "(re-apply the reference frame's, as diffuse_reference records it) or none (a "
-              "flat texture, as diffuse_texture is)", choices=("reference", "none")),
+        Param("vignetting_output", "str", "reference", "diffuse with vignetting undone: "
+              "reference (re-apply the reference frame's, as diffuse_reference records it) or "
+              "none (flat, as diffuse_texture is); diffuse_flat is always flat",
+              choices=("reference", "none")),
         Param("method", "str", "emg", "emg: maximum likelihood under noise plus exponential "
               "glare, samples weighted by resolution; two_band: low band from the least-glare "
               "frames, high band from the best-resolved clean ones; window: mean of the samples "
@@ -734,6 +740,13 @@ class RobustMinCompositor(Stage):
                 effective[r0:r1] = result.high_band_frames[inner]
         image = np.clip(tone.from_linear(value), 0.0, 1.0).astype(np.float32)
         image[~covered] = 0.0
+        flat = image
+        if vignetting and p["vignetting_output"] == "reference":
+            ys, xs = np.mgrid[0:capture.height, 0:capture.width]
+            v_ref = vignette_at(xs, ys, capture.width, capture.height, vignetting)
+            flat = np.clip(tone.from_linear(value / np.maximum(v_ref, 1e-3)[..., None]),
+                           0.0, 1.0).astype(np.float32)
+            flat[~covered] = 0.0
         used = [pl.index for pl in plans]
         for i, reason in sorted(skipped.items()):
             ctx.warn(f"frame {i} not composited: {reason}")
@@ -761,7 +774,11 @@ class RobustMinCompositor(Stage):
         info = {"compositor": self.name, "frames_used": used}
         conf_image = Image(pixels=np.repeat(confidence[..., None], 3, axis=2), valid=covered,
                            info={"frames_used": len(plans), "min_support": p["min_support"]})
+        flat_info = dict(info, vignetting="none" if vignetting else "none given")
+        info["vignetting"] = ("reference" if vignetting and p["vignetting_output"] == "reference"
+                              else flat_info["vignetting"])
         return {"diffuse": Image(pixels=image, valid=covered, info=info),
+                "diffuse_flat": Image(pixels=flat, valid=covered, info=flat_info),
                 "confidence": conf_image}
 
     def _gains(self, ctx, loader: BandLoader, plans, ref_linear, capture, p) -> dict:

@@ -26,14 +26,14 @@ from .environment import brightest_direction, irradiance, radiance_map, sun_dire
 from .geometry import (Intrinsics, apply_homography, material_corners_world, matrix_to_quaternion,
                        plane_homography, project, texture_to_plane)
 from .scene import Scene
-from .sensor import Sensor
+from .sensor import Sensor, exposure_gains
 from .textures import TextureSpec, albedo, grey_map
 from .trajectory import ImuModel, imu_orientations, plan_trajectory, reference_distance
 
 #: texels per reference pixel when texture_px is automatic: slightly coarser than the reference
 #: sees, so every frame sees the texture magnified or 1:1 (a band-limited truth)
 TEXELS_PER_REFERENCE_PIXEL = 0.75
-_STREAMS = {"trajectory": 1, "imu": 2, "noise": 3, "render": 4, "drift": 5}
+_STREAMS = {"trajectory": 1, "imu": 2, "noise": 3, "render": 4, "drift": 5, "exposure": 6}
 
 
 def code_version() -> str:
@@ -296,6 +296,8 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
     h_ref = plane_homography(intr, planned[0].pose)
     light = (sun_direction(scene.environment) if scene.environment.type == "sun"
              else brightest_direction(env, scene.environment.rotation_deg))
+    gains = exposure_gains(n, scene.camera.exposure_jitter, scene.camera.white_balance_jitter,
+                           rng_for(scene, "exposure"))
 
     for i in range(n):
         if i == 0:
@@ -303,7 +305,8 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
         else:
             diffuse, specular, _ = render_linear(i)
         t0 = time.perf_counter()
-        pixels = sensor.record(diffuse + specular, rng_for(scene, "noise", i))
+        jittered = None if np.all(gains[i] == 1.0) else gains[i]
+        pixels = sensor.record(diffuse + specular, rng_for(scene, "noise", i), jittered)
         name = f"frames/{i:04d}{sensor.suffix}"
         write_atomic(out / name, sensor.encode(pixels))
         timings["encode_s"] += time.perf_counter() - t0
@@ -311,7 +314,7 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
         h_frame = plane_homography(intr, pose)
         homography = h_ref @ np.linalg.inv(h_frame)
         homography /= homography[2, 2]
-        spec_signal = specular * sensor.exposure
+        spec_signal = specular * sensor.exposure * (1.0 if jittered is None else jittered)
         frames_yaml.append({"image": name, "time": round(planned[i].time, 6),
                             "orientation": _floats(reported[i], 10)})
         truth_frames.append({
@@ -323,7 +326,8 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
             "distance_m": round(planned[i].distance_m, 6),
             "specular_max": round(float(spec_signal.max()), 6),
             "clipped_fraction": round(float(np.mean(np.any(
-                sensor.signal(diffuse + specular) >= 1.0, axis=2))), 6),
+                sensor.signal(diffuse + specular, jittered) >= 1.0, axis=2))), 6),
+            "exposure_gain_rgb": _floats(gains[i], 8),
         })
         if progress is not None:
             progress(i + 1, n, name)

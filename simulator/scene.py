@@ -87,6 +87,8 @@ class CameraSpec:
     bit_depth: int = 8
     jpeg_quality: int | None = None
     vignetting: float = 0.0              # linear gain falls to 1 - v at the image corners
+    exposure_jitter: float = 0.0         # sd of each frame's log gain (all channels); ref: 1
+    white_balance_jitter: float = 0.0    # sd of each frame's extra log gain per channel
 
 
 @dataclass
@@ -317,8 +319,8 @@ def _camera(node: Node | None) -> CameraSpec:
         return c
     node.check_keys(["width", "height", "fov_deg", "fx", "cx", "cy", "exposure",
                      "exposure_target", "diffuse_headroom", "read_noise", "shot_noise",
-                     "bit_depth", "jpeg_quality",
-                     "vignetting"])
+                     "bit_depth", "jpeg_quality", "vignetting", "exposure_jitter",
+                     "white_balance_jitter"])
     c.width = node.get("width", int, c.width, minimum=16, maximum=8192)
     c.height = node.get("height", int, c.height, minimum=16, maximum=8192)
     if node.has("fov_deg") and node.has("fx"):
@@ -339,6 +341,10 @@ def _camera(node: Node | None) -> CameraSpec:
     if c.jpeg_quality is not None and c.bit_depth != 8:
         node.fail("JPEG frames are 8-bit", "jpeg_quality", fix="set bit_depth: 8")
     c.vignetting = node.get("vignetting", float, c.vignetting, minimum=0.0, maximum=0.9)
+    c.exposure_jitter = node.get("exposure_jitter", float, c.exposure_jitter, minimum=0.0,
+                                 maximum=0.5)
+    c.white_balance_jitter = node.get("white_balance_jitter", float, c.white_balance_jitter,
+                                      minimum=0.0, maximum=0.5)
     return c
 
 

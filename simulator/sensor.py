@@ -9,6 +9,12 @@ sample (its median luminance to ``exposure_target``) but never so bright that th
 diffuse part exceeds ``diffuse_headroom`` (a careful capture keeps the diffuse colour unclipped;
 highlights clip freely). The same model without noise produces the diffuse truth, so the truth
 is what a noiseless camera with the same exposure records.
+
+Phones drift even with the exposure locked (the ISO step, white balance, auto-exposure creep),
+so a frame may carry a per-channel ``gain`` on top of the locked exposure
+(:func:`exposure_gains`: log-normal, ``exposure_jitter`` common to the channels plus
+``white_balance_jitter`` per channel; the reference frame's gain is 1, so the truth is
+unchanged). The gain scales the signal before the noise, as a longer exposure would.
 """
 from __future__ import annotations
 
@@ -29,6 +35,8 @@ class Sensor:
     bit_depth: int = 8
     jpeg_quality: int | None = None
     vignetting: float = 0.0
+    exposure_jitter: float = 0.0
+    white_balance_jitter: float = 0.0
 
     @classmethod
     def locked(cls, spec: CameraSpec, reference_linear: np.ndarray,
@@ -43,7 +51,8 @@ class Sensor:
             exposure = min(spec.exposure_target / max(median, 1e-12),
                            spec.diffuse_headroom / max(brightest, 1e-12))
         return cls(float(exposure), spec.read_noise, spec.shot_noise, spec.bit_depth,
-                   spec.jpeg_quality, spec.vignetting)
+                   spec.jpeg_quality, spec.vignetting, spec.exposure_jitter,
+                   spec.white_balance_jitter)
 
     @property
     def dtype(self):
@@ -61,12 +70,17 @@ class Sensor:
         r2 = ((x - (width - 1) / 2) ** 2 + (y - (height - 1) / 2) ** 2)
         return (1 - self.vignetting * r2 / r2.max()).astype(np.float32)
 
-    def signal(self, linear: np.ndarray) -> np.ndarray:
-        return linear * self.exposure * self.vignette(*linear.shape[:2])[..., None]
+    def signal(self, linear: np.ndarray, gain=None) -> np.ndarray:
+        """Exposed linear signal (1 = clipping); ``gain`` (RGB) is a frame's exposure jitter."""
+        x = linear * self.exposure * self.vignette(*linear.shape[:2])[..., None]
+        if gain is not None:
+            x = x * np.asarray(gain, np.float32)
+        return x
 
-    def record(self, linear: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+    def record(self, linear: np.ndarray, rng: np.random.Generator | None,
+               gain=None) -> np.ndarray:
         """Linear radiance (RGB) -> stored pixel values (RGB, uint8/uint16), noisy if ``rng``."""
-        x = self.signal(linear).astype(np.float64)
+        x = self.signal(linear, gain).astype(np.float64)
         if rng is not None and (self.read_noise > 0 or self.shot_noise > 0):
             sigma = np.sqrt(self.shot_noise * np.clip(x, 0, None) + self.read_noise ** 2)
             x = x + sigma * rng.standard_normal(x.shape)
@@ -90,8 +104,8 @@ class Sensor:
     def metadata(self) -> dict:
         """The noise model, for noise-aware consumers (capture.yaml ``metadata.sensor``)."""
         return {
-            "model": "x = exposure * vignette * radiance; x += N(0, shot_noise * x + "
-                     "read_noise^2); clip to [0, 1]; tone curve; quantise",
+            "model": "x = exposure * frame_gain * vignette * radiance; x += N(0, shot_noise * x"
+                     " + read_noise^2); clip to [0, 1]; tone curve; quantise",
             "exposure": self.exposure,
             "read_noise": self.read_noise,
             "shot_noise": self.shot_noise,
@@ -102,5 +116,20 @@ class Sensor:
             "tone_curve": "srgb",
             "jpeg_quality": self.jpeg_quality,
             "vignetting": self.vignetting,
+            "exposure_jitter": self.exposure_jitter,
+            "white_balance_jitter": self.white_balance_jitter,
             "noise_domain": "linear signal before the tone curve, 1.0 = clipping",
         }
+
+
+def exposure_gains(frames: int, exposure_jitter: float, white_balance_jitter: float,
+                   rng: np.random.Generator) -> np.ndarray:
+    """(frames, 3) RGB gains: frame 0 (the reference, where the exposure was locked) 1, every
+    other ``exp(exposure_jitter * z + white_balance_jitter * z_c)`` with ``z`` one standard
+    normal per frame (exposure: all channels) and ``z_c`` one per channel (white balance).
+    Drawn whatever the jitter, so a jitter of 0 gives exactly 1 and leaves the other random
+    streams alone."""
+    z = rng.standard_normal((frames, 4))
+    gains = np.exp(exposure_jitter * z[:, :1] + white_balance_jitter * z[:, 1:])
+    gains[0] = 1.0
+    return gains

@@ -78,3 +78,13 @@ def test_repetitive_checker(sim_capture_factory, cache_dir, tmp_path):
     default = run("default", capture, tmp_path / "default", cache_dir)["metrics"]
     assert best["diffuse_mse"] < default["diffuse_mse"] / 3
     assert best["corner_error_px"] <= 0.5
+
+
+def test_texture_reprojected_from_the_flat_diffuse():
+    """diffuse.png keeps the reference's vignetting (as diffuse_reference), texture.png must be
+    flat (as diffuse_texture): best.yaml reprojects the compositor's diffuse_flat."""
+    from difftex.pipeline import load_pipeline
+    pipeline = load_pipeline(PIPELINES / "best.yaml")
+    stages = {spec.id: spec for spec in pipeline.stages}
+    assert stages["reproject"].inputs["diffuse"] == ("composite", "diffuse_flat")
+    assert stages["segment"].inputs["diffuse"] == ("composite", "diffuse")

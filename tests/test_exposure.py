@@ -1,12 +1,10 @@
 """Exposure compensation: per-frame per-channel gains relative to the reference.
 
-The simulator locks the exposure (as the paper's capture app does) and has no per-frame exposure
-jitter yet, so the jitter is made here: the frames of a simulated studio capture are scaled by
-known per-channel gains in linear space and re-encoded.
+The jittered capture is the small studio scene rendered with the simulator's per-frame exposure
+jitter (``camera.exposure_jitter``, ``camera.white_balance_jitter``); its truth records every
+frame's true gains (``exposure_gain_rgb``) and its diffuse truth is the un-jittered one.
 """
 from __future__ import annotations
-
-import shutil
 
 import cv2
 import numpy as np
@@ -20,10 +18,8 @@ from difftex.plugins.exposure import (ToneCurve, estimate_contrast_gain, estimat
 from difftex.plugins.robust_compositor import RobustMinCompositor
 from difftex.stage import StageContext
 
-GAINS = {  # frame -> BGR gain applied to the linear signal (away from 1 by more than 6 %)
-    2: (0.80, 0.82, 0.85), 4: (1.18, 1.15, 1.12), 5: (0.86, 0.88, 0.84), 9: (0.78, 0.80, 0.79),
-    10: (1.14, 1.20, 1.17),
-}
+#: the jittered studio capture: 8 % exposure drift (all channels) plus 2 % white balance drift
+JITTER = {"camera__exposure_jitter": 0.08, "camera__white_balance_jitter": 0.02}
 
 
 def test_srgb_round_trip_and_slope():
@@ -62,17 +58,13 @@ def test_contrast_gain_ignores_additive_glare():
 
 
 @pytest.fixture(scope="module")
-def jittered(sim_capture, tmp_path_factory):
-    """The studio capture with frames of GAINS re-exposed; the original, for the truth."""
-    original = open_capture(sim_capture)
-    root = tmp_path_factory.mktemp("jitter") / "capture"
-    shutil.copytree(sim_capture, root)
-    for i, gain in GAINS.items():
-        frame = original.frames[i]
-        linear = srgb_to_linear(original.load(i)) * np.array(gain, np.float32)
-        encoded = np.clip(np.rint(linear_to_srgb(linear) * 255), 0, 255).astype(np.uint8)
-        cv2.imwrite(str(root / frame.image), encoded)
-    return open_capture(root), original
+def jittered(sim_capture_factory, sim_capture):
+    """The studio capture with per-frame exposure jitter, and the same capture without."""
+    return open_capture(sim_capture_factory("studio", **JITTER)), open_capture(sim_capture)
+
+
+def true_gains_bgr(capture) -> list[np.ndarray]:
+    return [np.array(f["exposure_gain_rgb"], np.float64)[::-1] for f in capture.truth.raw["frames"]]
 
 
 def composite(capture, **params):
@@ -94,25 +86,42 @@ def material_mse(capture, image):
     return float(np.mean(err[mask] ** 2))
 
 
-def test_gains_recovered(jittered):
+@pytest.fixture(scope="module")
+def compensated(jittered):
+    """The jittered capture composited with exposure compensation: (image, record)."""
+    return composite(jittered[0], exposure=True)
+
+
+def test_gains_recovered(jittered, compensated):
+    """Every gain the stage applies is within 4.5 % of the simulator's true gain; every frame
+    more than 10 % off gets its gain applied; frames it leaves alone are within 6 % of 1 or
+    flagged unreliable."""
     capture, _ = jittered
-    _, record = composite(capture, exposure=True)
-    for i, gain in GAINS.items():
-        entry = record["gains"][str(i)]
-        assert entry["applied"] == "yes", entry
-        assert np.allclose(entry["gain_bgr"], gain, rtol=0.05), (i, entry)
-    untouched = [v for k, v in record["gains"].items() if int(k) not in GAINS]
-    assert untouched and all(v["applied"] != "yes" for v in untouched)
+    truth = true_gains_bgr(capture)
+    assert np.all(truth[0] == 1.0)
+    assert max(np.abs(g - 1).max() for g in truth) > 0.15      # the jitter is real
+    _, record = compensated
+    applied = 0
+    for key, entry in record["gains"].items():
+        true = truth[int(key)]
+        if entry["applied"] == "yes":
+            applied += 1
+            assert np.allclose(entry["gain_bgr"], true, rtol=0.045), (key, true, entry)
+        elif "unreliable" not in entry["applied"]:
+            assert np.abs(true - 1).max() < 0.10, (key, true, entry)
+    assert applied >= 6
 
 
-def test_exposure_jitter_compensated(jittered):
-    """Without compensation the under-exposed frames win the lower envelope everywhere (MSE in
-    the hundreds); with it the result is close to that of the unjittered capture."""
+def test_exposure_jitter_compensated(jittered, compensated):
+    """Without compensation the under-exposed frames win the lower envelope (MSE ~80); with it
+    the result is as good as the un-jittered capture's."""
     capture, original = jittered
+    assert capture.truth.load("diffuse_reference").tobytes() == \
+        original.truth.load("diffuse_reference").tobytes()
     off, _ = composite(capture, exposure=False)
-    on, _ = composite(capture, exposure=True)
+    on, _ = compensated
     clean, _ = composite(original, exposure=False)
-    mse_off, mse_on, mse_clean = (material_mse(original, im) for im in (off, on, clean))
+    mse_off, mse_on, mse_clean = (material_mse(capture, im) for im in (off, on, clean))
     assert mse_off > 40
-    assert mse_on < 0.25 * mse_off
-    assert mse_on < 2.0 * mse_clean + 3.0
+    assert mse_on < 0.1 * mse_off
+    assert mse_on < 1.25 * mse_clean + 0.5

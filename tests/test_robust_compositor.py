@@ -270,3 +270,42 @@ def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     assert rec1["bands"] == 1 and rec2["bands"] > 1
     assert rec2["frame_decodes"] > rec1["frame_decodes"]
     assert np.abs(banded["diffuse"].pixels - whole["diffuse"].pixels).max() < 1e-5
+
+
+def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_flat(tmp_path):
+    """Frames with 30 % vignetting, shifted so each texel lies at another image radius in each:
+    ``diffuse`` matches the truth as the reference camera records it (its vignette),
+    ``diffuse_flat`` the flat truth (diffuse_texture's contract), the minimum neither."""
+    from difftex.plugins.exposure import vignette_at
+    rng = np.random.default_rng(5)
+    strength = 0.3
+    diffuse = textured_diffuse(rng)
+    ys, xs = np.mgrid[0:H, 0:W]
+    v = vignette_at(xs, ys, W, H, strength)[..., None]
+    shifts = [(0, 0), (9, 0), (-9, 0), (0, 7), (0, -7), (8, 6), (-8, -6), (8, -6)]
+    frames, homographies = [], {}
+    for k, (dx, dy) in enumerate(shifts):
+        # frame pixel q shows reference pixel q + (dx, dy)
+        moved = cv2.warpAffine(diffuse, np.float32([[1, 0, dx], [0, 1, dy]]), (W, H),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REFLECT)
+        frames.append(record(moved * v, rng))
+        homographies[k] = np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1]])
+    block = sensor_block() | {"vignetting": strength}
+    capture = write_capture(tmp_path / "cap", frames, {"sensor": block})
+    out, rec = run_stage(RobustMinCompositor, capture, homographies)
+    inner = np.zeros((H, W), bool)
+    inner[10:-10, 12:-12] = True
+    mse_ref, _ = levels_error(out["diffuse"].pixels, diffuse * v, inner)
+    mse_flat, _ = levels_error(out["diffuse_flat"].pixels, diffuse, inner)
+    cross, bias = levels_error(out["diffuse_flat"].pixels, diffuse * v, inner)
+    assert rec["vignetting_undone"] == strength
+    assert out["diffuse"].info["vignetting"] == "reference"
+    assert out["diffuse_flat"].info["vignetting"] == "none"
+    assert mse_ref < 4.0 and mse_flat < 4.0, (mse_ref, mse_flat)
+    assert cross > 10 and bias > 2                   # the flat image is brighter off-centre
+    plain, _ = run_stage(MinCompositor, capture, homographies)
+    assert levels_error(plain["diffuse"].pixels, diffuse * v, inner)[0] > 3 * mse_ref
+    same, _ = run_stage(RobustMinCompositor, capture, homographies, vignetting_output="none")
+    assert np.array_equal(same["diffuse"].pixels, same["diffuse_flat"].pixels)
+    assert levels_error(same["diffuse"].pixels, diffuse, inner)[0] < 4.0

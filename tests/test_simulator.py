@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from difftex.capture import open_capture
+from difftex.errors import YamlError
 from difftex.simulator import load_scene
 from difftex.simulator import mitsuba_render as mr
 from difftex.simulator.diffuse import diffuse_pass
@@ -290,3 +291,34 @@ def test_same_seed_same_bytes_and_seed_matters(tmp_path):
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
     assert (a / "frames/0001.png").read_bytes() != (c / "frames/0001.png").read_bytes()
+
+
+def test_exposure_jitter_scales_frames_and_keeps_the_truth(tmp_path):
+    """camera.exposure_jitter / white_balance_jitter: frame i is frame i of the locked capture
+    times its recorded gain (linear, per channel); the reference and the diffuse truth are
+    unchanged."""
+    from difftex.simulator.colour import srgb_to_linear
+    small = dict(camera__width=96, camera__height=72, trajectory__frames=3, render__spp=2)
+    clean = make_capture(tmp_path / "clean", "studio", **small)
+    jit = make_capture(tmp_path / "jit", "studio", camera__exposure_jitter=0.1,
+                       camera__white_balance_jitter=0.03, **small)
+    truth = _truth_yaml(jit)
+    gains = np.array([f["exposure_gain_rgb"] for f in truth["frames"]])
+    assert np.all(gains[0] == 1.0) and np.all(np.abs(np.log(gains[1:])) < 0.6)
+    assert np.abs(gains[1:] - 1).max() > 0.03
+    assert np.all([f["exposure_gain_rgb"] == [1.0, 1.0, 1.0]
+                   for f in _truth_yaml(clean)["frames"]])
+    for rel in ("frames/0000.png", "ground_truth/diffuse_reference.png",
+                "ground_truth/diffuse_texture.png"):
+        assert (clean / rel).read_bytes() == (jit / rel).read_bytes(), rel
+    for i in (1, 2, 3):
+        a = srgb_to_linear(cv2.imread(str(clean / f"frames/{i:04d}.png"))[..., ::-1] / 255.0)
+        b = srgb_to_linear(cv2.imread(str(jit / f"frames/{i:04d}.png"))[..., ::-1] / 255.0)
+        for c in range(3):
+            use = (a[..., c] > 0.03) & (a[..., c] < 0.8) & (b[..., c] < 0.95)
+            ratio = float(np.median(b[..., c][use] / a[..., c][use]))
+            assert ratio == pytest.approx(gains[i, c], rel=0.01), (i, c)
+    meta = open_capture(jit).metadata["sensor"]
+    assert meta["exposure_jitter"] == 0.1 and meta["white_balance_jitter"] == 0.03
+    with pytest.raises(YamlError, match="exposure_jitter"):
+        load_scene(builtin_scene_path("studio"), values={"camera.exposure_jitter": -0.1})

@@ -223,3 +223,23 @@ def test_builtin_scene_lookup():
     assert builtin_scene_path("sample").name == "sample.yaml"
     with pytest.raises(YamlError, match="no built-in scene"):
         builtin_scene_path("nonesuch")
+
+
+def test_exposure_jitter_keys_validate(tmp_path):
+    """camera.exposure_jitter / white_balance_jitter parse (default 0) and bad values name the
+    line, through the same path `difftex validate` takes."""
+    from difftex.simulator.scene import validate_scene_file
+    body = "difftex_scene: 1\nmaterial:\n  albedo: {generator: wood}\nenvironment: {type: studio}\n"
+    assert load_scene(_scene_file(tmp_path, body, "plain.yaml")).camera.exposure_jitter == 0.0
+    good = _scene_file(tmp_path, body + "camera:\n  exposure_jitter: 0.05\n"
+                                        "  white_balance_jitter: 0.01\n", "jitter.yaml")
+    validate_scene_file(good)
+    camera = load_scene(good).camera
+    assert (camera.exposure_jitter, camera.white_balance_jitter) == (0.05, 0.01)
+    bad = _scene_file(tmp_path, body + "camera:\n  exposure_jitter: 0.05\n"
+                                       "  white_balance_jitter: lots\n", "bad.yaml")
+    with pytest.raises(YamlError) as exc:
+        validate_scene_file(bad)
+    assert exc.value.line == 7 and "white_balance_jitter" in str(exc.value)
+    with pytest.raises(YamlError, match="exposure_jitter must be <= 0.5"):
+        load_scene(good, ["camera.exposure_jitter=0.9"])
