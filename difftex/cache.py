@@ -74,12 +74,15 @@ def code_digest(cls: type) -> str:
 
 
 def stage_key(*, plugin: str, version: str, code: str, params: dict, seed: int, stage_id: str,
-              inputs: dict[str, str]) -> str:
-    """The cache key of one stage execution."""
-    blob = json.dumps({"format": FORMAT, "difftex": __version__, "plugin": plugin,
-                       "version": version, "code": code, "params": jsonable(params),
-                       "seed": seed, "stage_id": stage_id, "inputs": inputs},
-                      sort_keys=True, separators=(",", ":"))
+              inputs: dict[str, str], context: dict | None = None) -> str:
+    """The cache key of one stage execution; ``context``: what else the results depend on
+    (:meth:`difftex.stage.Stage.cache_context`, e.g. the OpenCL device)."""
+    fields = {"format": FORMAT, "difftex": __version__, "plugin": plugin,
+              "version": version, "code": code, "params": jsonable(params),
+              "seed": seed, "stage_id": stage_id, "inputs": inputs}
+    if context:
+        fields["context"] = jsonable(context)
+    blob = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

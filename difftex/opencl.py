@@ -358,6 +358,16 @@ def build_seconds() -> dict[str, float]:
             for k, v in _state.build_seconds.items()}
 
 
+def cache_context(stage_cls, params: dict) -> dict:
+    """``{"opencl_device": description or None}`` for a stage class that declares
+    :data:`DEVICE_PARAM` (the device it would run on with ``params``; None: its reference path),
+    ``{}`` for any other stage (:meth:`difftex.stage.Stage.cache_context`)."""
+    if DEVICE_PARAM not in getattr(stage_cls, "params", ()):
+        return {}
+    ocl = get_context(params.get("device"))
+    return {"opencl_device": ocl.description if ocl is not None else None}
+
+
 def context_for_stage(ctx, path: str | Path | None = None) -> OpenCLContext | None:
     """The OpenCL context an OpenCL stage should use, honouring its ``device``/``strict`` params.
 

@@ -116,7 +116,7 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         input_digests = {slot: digests[src] for slot, src in spec.inputs.items()}
         key = stage_key(plugin=spec.use, version=spec.cls.version, code=code_digest(spec.cls),
                         params=spec.params, seed=pipeline.seed, stage_id=spec.id,
-                        inputs=input_digests)
+                        inputs=input_digests, context=spec.cls.cache_context(spec.params))
         t0 = time.perf_counter()
         cached = cache.load(key, spec.cls.outputs) if cache else None
         if cached is not None:

@@ -64,6 +64,15 @@ class Stage:
     def defaults(cls) -> dict[str, Any]:
         return {p.name: p.default for p in cls.params}
 
+    @classmethod
+    def cache_context(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """What the stage's results depend on besides its parameters, seed, inputs and code
+        (JSON-able; part of the cache key). By default the OpenCL device a stage that takes
+        :mod:`difftex.opencl`'s ``device`` parameter would run on, so that results computed on
+        one device (or on the reference path) are not reused on another."""
+        from . import opencl
+        return opencl.cache_context(cls, params)
+
 
 class StageContext:
     """What a running stage may use: its parameters, seeds, a report record, progress and

@@ -188,3 +188,37 @@ def test_input_and_output_buffers_round_trip(fresh):
     other = np.zeros_like(data)  # a different array: fetch copies
     opencl.fetch(ocl, dst, other)
     np.testing.assert_array_equal(other, 2 * data)
+
+
+def test_cache_keys_name_the_device_of_opencl_stages_only(fresh, monkeypatch):
+    """A result computed on the OpenCL device is not reused on the reference path (or another
+    device), and stages without OpenCL are keyed as before."""
+    from difftex.plugins.opencl_compositor import MinOpenclCompositor
+    from difftex.plugins.compositor import MinCompositor
+    params = MinOpenclCompositor.defaults()
+    on_device = MinOpenclCompositor.cache_context(params)
+    if opencl.get_context() is None:
+        pytest.skip(opencl.no_device_reason())
+    assert on_device == {"opencl_device": opencl.get_context().description}
+    assert MinOpenclCompositor.cache_context(params | {"device": "none"}) == \
+        {"opencl_device": None}
+    assert MinCompositor.cache_context(MinCompositor.defaults()) == {}
+
+
+def test_a_run_on_the_reference_path_does_not_reuse_device_results(sim_capture, tmp_path,
+                                                                    monkeypatch):
+    import json
+    from pathlib import Path
+    import difftex
+    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
+    if opencl.get_context() is None:
+        pytest.skip(opencl.no_device_reason())
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
+    difftex.run(pipeline, capture=sim_capture, out=tmp_path / "a", debug=False)
+    monkeypatch.setattr(opencl, "_state", opencl._State())
+    monkeypatch.setenv(opencl.ENV_DEVICE, "none")
+    difftex.run(pipeline, capture=sim_capture, out=tmp_path / "b", debug=False)
+    stages = json.loads((tmp_path / "b" / "report.json").read_text())["stages"]
+    cached = {s["id"]: s["cached"] for s in stages}
+    assert cached["select"] and cached["align"] and cached["score"], cached
+    assert not cached["composite"] and not cached["fit"] and not cached["reproject"], cached
