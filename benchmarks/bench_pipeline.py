@@ -14,6 +14,7 @@ in the same process, and prints seconds per stage, the ratio baseline / difftex,
 
     python benchmarks/bench_pipeline.py            # both sizes
     python benchmarks/bench_pipeline.py --quick    # 640x480, 12 frames (a smoke run)
+    python benchmarks/bench_pipeline.py --only 4032x3024x6 --repeat 2
 """
 from __future__ import annotations
 
@@ -147,16 +148,21 @@ def measure(name: str, values: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one small capture only")
+    parser.add_argument("--only", choices=sorted(SIZES), action="append",
+                        help="measure only this capture (repeatable)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="measure each capture this many times (timings are noisy)")
     args = parser.parse_args()
-    names = ["640x480x12"] if args.quick else ["1280x960x30", "4032x3024x6"]
+    names = args.only or (["640x480x12"] if args.quick else ["1280x960x30", "4032x3024x6"])
     # Build the OpenCL programs once (first-call build time is reported by bench_kernels.py).
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         difftex.run(ROOT / "pipelines" / "default.yaml", capture=make_capture(SIZES["640x480x12"]),
                     out=Path(tmp) / "warm", use_cache=False, debug=False)
         print(f"warm-up run (builds the OpenCL programs): {time.perf_counter() - start:.1f} s")
-    for name in names:
-        measure(name, SIZES[name])
+    for _ in range(max(1, args.repeat)):
+        for name in names:
+            measure(name, SIZES[name])
 
 
 if __name__ == "__main__":

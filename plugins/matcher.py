@@ -10,7 +10,11 @@ variants. This is the pipeline's hot path, so the work is arranged for speed:
 - the reference's features are computed once and indexed once (FLANN kd-trees for SIFT, a
   brute-force Hamming matcher for binary descriptors), each frame is only queried against it;
 - Lowe's ratio test keeps distinctive matches; a robust estimator (``estimator``: OpenCV's
-  RANSAC as in the paper, or one of its USAC variants) fits the homography.
+  RANSAC as in the paper, or one of its USAC variants) fits the homography;
+- a frame whose fit falls short of ``min_inliers`` (a feature-poor or repetitive sample: the
+  ratio test throws away every grout crossing, since each has look-alikes) is matched again
+  near where that first homography sends each feature (guided matching, :func:`rematch`),
+  which recovers it, while a wrong first homography finds no support and stays dropped.
 
 A frame that cannot be aligned is dropped with its reason (too few features, matches or inliers;
 a degenerate homography, see :func:`difftex.plugins.geometry.homography_defect`); every
@@ -33,6 +37,7 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
@@ -92,6 +97,10 @@ class MatchConfig:
     confidence: float = 0.995
     max_scale: float = 8.0
     seed: int = 0
+    rematch: bool = True
+    rematch_radius: float = 0.01
+    rematch_from: int = 6
+    rematch_min_inliers: int = 30
 
 
 @dataclass
@@ -251,37 +260,156 @@ def align_to_reference(frame: Features, reference: Features, index: "DescriptorI
                                     f"min_inliers)", info)
     matches = ratio_matches(index, frame.descriptors, config.ratio)
     info["n_matches"] = len(matches)
-    if len(matches) < need:
+    floor = min(need, config.rematch_from) if config.rematch else need
+    if len(matches) < max(floor, 4):
         return FrameAlignment(None, f"too few matches: {len(matches)} of {len(frame)} features "
-                                    f"pass the ratio test {config.ratio:g} (need {need}, "
-                                    f"min_inliers)", info)
+                                    f"pass the ratio test {config.ratio:g} (need {floor}, "
+                                    f"{'rematch_from' if floor < need else 'min_inliers'})",
+                              info)
     qi = matches[:, 0].astype(np.int64)
     ti = matches[:, 1].astype(np.int64)
     src = frame.points[qi].astype(np.float32)
     dst = reference.points[ti].astype(np.float32)
-    cv2.setRNGSeed(int(config.seed))
-    H, mask = cv2.findHomography(src, dst, ESTIMATORS[config.estimator], config.ransac_threshold,
-                                 maxIters=config.max_iters, confidence=config.confidence)
-    if H is None or mask is None:
+    H, inl = _robust_homography(src, dst, config)
+    if H is None:
         return FrameAlignment(None, f"no homography found by {config.estimator}", info)
-    H = np.asarray(H, dtype=np.float64)
-    if abs(H[2, 2]) > 1e-12:
-        H = H / H[2, 2]
-    inl = mask.ravel().astype(bool)
     n_inliers = int(inl.sum())
+    if config.rematch and config.rematch_from <= n_inliers < need:
+        H, inl, matches = rematch(frame, reference, H, inl, matches, config, width, height)
+        n_inliers = int(inl.sum())
+        qi = matches[:, 0].astype(np.int64)
+        ti = matches[:, 1].astype(np.int64)
+        src = frame.points[qi].astype(np.float32)
+        dst = reference.points[ti].astype(np.float32)
+        info["n_guided_matches"] = len(matches)
+        need = max(need, config.rematch_min_inliers)
     residual = np.linalg.norm(project_points(H, src[inl]) - dst[inl], axis=1)
     info.update(n_inliers=n_inliers, inlier_ratio=round(n_inliers / len(matches), 4),
                 inlier_rmse_px=round(float(np.sqrt(np.mean(residual ** 2))), 4)
                 if n_inliers else None)
     inliers = np.column_stack([qi[inl], ti[inl]])
     if n_inliers < need:
+        which = "rematch_min_inliers" if "n_guided_matches" in info else "min_inliers"
         return FrameAlignment(H, f"too few inliers: {n_inliers} of {len(matches)} matches within "
-                                 f"{config.ransac_threshold:g} px (need {need}, min_inliers)",
+                                 f"{config.ransac_threshold:g} px (need {need}, {which})",
                               info, inliers)
     defect = homography_defect(H, width, height, points=src[inl], max_scale=config.max_scale)
     if defect is not None:
         return FrameAlignment(H, f"degenerate homography: {defect}", info, inliers)
     return FrameAlignment(H, None, info, inliers)
+
+
+def _robust_homography(src: np.ndarray, dst: np.ndarray,
+                       config: MatchConfig) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``cv2.findHomography`` with the configured estimator, OpenCV's RNG seeded first:
+    ``(H normalised to H[2, 2] = 1, bool inlier mask)`` or ``(None, None)``."""
+    cv2.setRNGSeed(int(config.seed))
+    H, mask = cv2.findHomography(np.asarray(src, np.float32), np.asarray(dst, np.float32),
+                                 ESTIMATORS[config.estimator], config.ransac_threshold,
+                                 maxIters=config.max_iters, confidence=config.confidence)
+    if H is None or mask is None:
+        return None, None
+    H = np.asarray(H, dtype=np.float64)
+    if abs(H[2, 2]) > 1e-12:
+        H = H / H[2, 2]
+    return H, mask.ravel().astype(bool)
+
+
+def rematch(frame: Features, reference: Features, H: np.ndarray, inliers: np.ndarray,
+            matches: np.ndarray, config: MatchConfig, width: int,
+            height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Guided matching (Hartley & Zisserman, 4.8): grow a first homography's support.
+
+    Used for frames whose first fit has at least ``rematch_from`` but fewer than
+    ``min_inliers`` inliers; frames that pass keep the plain result (on small, sharp frames the
+    extra, less distinctive guided matches were measured to cost precision).
+
+    A feature-poor or repetitive frame gives a first RANSAC fit to a handful of distinctive
+    matches, often clustered, so the homography is loose away from them (tens of pixels on a
+    tiled sample). Matching again near where ``H`` sends every feature
+    (:func:`guided_matches`, radius ``rematch_radius`` of the image diagonal, then twice the
+    RANSAC threshold) finds the many features the global ratio test threw away as ambiguous;
+    RANSAC refits on them, and a final least-squares fit to all guided matches within the
+    threshold, repeated until that set is stable, removes the bias of RANSAC's minimal sample.
+
+    A wrong first homography predicts unrelated places, where hardly any descriptor is close
+    enough (``max_distance``: 1.25 x the largest descriptor distance among the first inliers),
+    so its support does not grow and ``min_inliers`` still rejects it. A refit with less
+    support than the previous one is not taken. Returns ``(H, inlier mask, matches)``.
+    """
+    max_distance = float(matches[inliers, 2].max()) * 1.25
+    n_inliers = int(inliers.sum())
+    for radius in (config.rematch_radius * float(np.hypot(width, height)),
+                   2.0 * config.ransac_threshold):
+        rows = guided_matches(frame, reference, H, radius, config.ratio, max_distance)
+        if len(rows) < max(n_inliers, 4):
+            break
+        H_g, inl_g = _robust_homography(frame.points[rows[:, 0].astype(np.int64)],
+                                        reference.points[rows[:, 1].astype(np.int64)], config)
+        if H_g is None or int(inl_g.sum()) < n_inliers:
+            break
+        H, inliers, matches, n_inliers = H_g, inl_g, rows, int(inl_g.sum())
+    src = frame.points[matches[:, 0].astype(np.int64)]
+    dst = reference.points[matches[:, 1].astype(np.int64)]
+    for _ in range(10):
+        H_ls, _ = cv2.findHomography(src[inliers], dst[inliers], 0)
+        if H_ls is None or abs(H_ls[2, 2]) < 1e-12:
+            break
+        H_ls = H_ls / H_ls[2, 2]
+        inl_ls = np.linalg.norm(project_points(H_ls, src) - dst, axis=1) < config.ransac_threshold
+        if int(inl_ls.sum()) < n_inliers:
+            break
+        stable = np.array_equal(inl_ls, inliers)
+        H, inliers, n_inliers = H_ls, inl_ls, int(inl_ls.sum())
+        if stable:
+            break
+    return H, inliers, matches
+
+
+def guided_matches(frame: Features, reference: Features, H: np.ndarray, radius: float,
+                   ratio: float, max_distance: float) -> np.ndarray:
+    """Matches found again with a homography's help (guided matching): ``(M, 3)`` rows of
+    (frame index, reference index, distance) as :func:`ratio_matches` returns them.
+
+    Each frame feature is compared only with the reference features within ``radius``
+    (full-resolution pixels) of where ``H`` sends it. On a repetitive texture (tiles, grout
+    crossings) Lowe's ratio test against the *whole* reference rejects every match, since each
+    crossing has look-alikes one period away; against the few features near the predicted
+    position it is decisive again. The nearest must still pass the ratio test against the
+    second nearest in the neighbourhood, if there is one, and lie within ``max_distance``
+    (the caller passes a margin over its RANSAC inliers' distances), so an unrelated feature
+    that merely happens to be close is not taken. One match per reference feature (its closest).
+    """
+    if frame.descriptors is None or len(frame) == 0 or len(reference) == 0:
+        return np.zeros((0, 3))
+    pred = project_points(H, frame.points)
+    finite = np.nonzero(np.all(np.isfinite(pred), axis=1))[0]
+    near = cKDTree(reference.points).query_ball_point(pred[finite], radius)
+    counts = np.fromiter((len(n) for n in near), np.int64, len(near))
+    if counts.sum() == 0:
+        return np.zeros((0, 3))
+    rows = np.repeat(finite, counts)
+    cols = np.concatenate([np.asarray(n, np.int64) for n in near if n])
+    fd = np.asarray(frame.descriptors, np.float32)
+    rd = np.asarray(reference.descriptors, np.float32)
+    dist = np.empty(len(rows), np.float64)
+    for start in range(0, len(rows), 8192):
+        sl = slice(start, start + 8192)
+        dist[sl] = np.linalg.norm(fd[rows[sl]] - rd[cols[sl]], axis=1)
+    order = np.lexsort((cols, dist, rows))
+    rows, cols, dist = rows[order], cols[order], dist[order]
+    best = np.nonzero(np.r_[True, rows[1:] != rows[:-1]])[0]
+    runner_up = np.minimum(best + 1, len(rows) - 1)
+    second = np.where(rows[runner_up] == rows[best], dist[runner_up], np.inf)
+    second[runner_up == best] = np.inf
+    keep = (dist[best] <= max_distance) & (dist[best] < ratio * second)
+    out = np.column_stack([rows[best][keep], cols[best][keep], dist[best][keep]]).astype(
+        np.float64)
+    if len(out) == 0:
+        return np.zeros((0, 3))
+    out = out[np.lexsort((out[:, 0], out[:, 2]))]
+    _, first_ref = np.unique(out[:, 1], return_index=True)
+    return out[np.sort(first_ref)]
 
 
 def _high_pass(image: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -346,7 +474,7 @@ class FeatureMatcher(Stage):
     binary: bool = False
     #: scale between pyramid levels for detectors whose positions need the half-pixel fix
     pyramid_scale: float | None = None
-    version = "1"
+    version = "2"
 
     def make_detector(self, params: dict):
         raise NotImplementedError
@@ -369,7 +497,10 @@ class FeatureMatcher(Stage):
         config = MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
                              ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
                              max_iters=p["max_iters"], confidence=p["confidence"],
-                             max_scale=p["max_scale"])
+                             max_scale=p["max_scale"], rematch=p["rematch"],
+                             rematch_radius=p["rematch_radius"],
+                             rematch_from=p["rematch_from"],
+                             rematch_min_inliers=p["rematch_min_inliers"])
         homographies = {ref_index: np.eye(3)}
         dropped: dict[int, str] = {}
         info: dict[int, dict] = {ref_index: {"reference": True, "n_features": len(reference),
@@ -490,6 +621,20 @@ def _common_params(working_size: int, ratio: float, max_features: int, matcher: 
         Param("ransac_threshold", "float", 3.0,
               "inlier reprojection threshold in full-resolution pixels", minimum=0.1),
         Param("min_inliers", "int", 15, "frames with fewer inliers are dropped", minimum=4),
+        Param("rematch", "bool", True,
+              "guided matching for frames short of min_inliers: match again near where the first "
+              "homography sends each feature (ratio test among neighbours) and refit; recovers "
+              "feature-poor and repetitive frames"),
+        Param("rematch_radius", "float", 0.01,
+              "first guided-matching search radius, a fraction of the image diagonal",
+              minimum=0.0, maximum=0.2),
+        Param("rematch_from", "int", 6,
+              "guided matching starts from a first homography with at least this many inliers "
+              "(the result must still reach min_inliers)", minimum=4),
+        Param("rematch_min_inliers", "int", 30,
+              "inliers a guided re-match must reach (its matches are less distinctive than the "
+              "ratio test's: on a small repetitive frame it can lock one period off with 25)",
+              minimum=4),
         Param("max_iters", "int", 2000, "maximum robust-estimator iterations", minimum=10,
               maximum=1_000_000),
         Param("confidence", "float", 0.995, "robust-estimator confidence", minimum=0.5,
@@ -590,6 +735,8 @@ def match_pair(image: np.ndarray, reference: np.ndarray, method: str = "sift",
     config = MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
                          ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
                          max_iters=p["max_iters"], confidence=p["confidence"],
-                         max_scale=p["max_scale"], seed=seed)
+                         max_scale=p["max_scale"], seed=seed, rematch=p["rematch"],
+                         rematch_radius=p["rematch_radius"], rematch_from=p["rematch_from"],
+                         rematch_min_inliers=p["rematch_min_inliers"])
     height, width = image.shape[:2]
     return align_to_reference(frame, ref, index, config, width, height)

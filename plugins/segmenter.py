@@ -37,6 +37,8 @@ Steps (:func:`segment_floodfill`):
    cuts thin spurs and speckle, a closing (``close_radius``) fills notches where sample pixels
    resemble the table at its edge; the largest 8-connected component is the sample; enclosed
    holes (not connected to the image edge or a seed) are filled.
+   Optionally (``sample_tolerance``, :func:`drop_foreign`), parts unlike the sample's own
+   colour model are cut off first: marks printed on a base plate that touch a plain sample.
 7. **Edges** (``edge_refine``): a threshold near the background colour makes every partly
    covered edge pixel sample, so the mask would be ~0.5 px too large all round; each boundary
    pixel is re-decided by whether it is at least half sample (:func:`refine_edges`).
@@ -111,12 +113,35 @@ def robust_inliers(samples: np.ndarray, outlier_sigma: float,
 
 
 def mahalanobis(lab: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Per-pixel Mahalanobis distance of ``lab`` (... x 3) to (mean, cov)."""
-    chol = np.linalg.cholesky(cov)
-    whiten = np.linalg.inv(chol).astype(np.float32)
-    diff = lab.reshape(-1, 3) - mean.astype(np.float32)
-    z = diff @ whiten.T
-    return np.sqrt(np.einsum("ij,ij->i", z, z)).reshape(lab.shape[:-1])
+    """Per-pixel Mahalanobis distance of ``lab`` (... x 3) to (mean, cov), float32.
+
+    Whitened by the inverse Cholesky factor in one affine ``cv2.transform`` (a 3 x 3 matmul
+    per pixel is memory-bound and numpy's is several times slower on so thin a matrix)."""
+    chol = np.linalg.cholesky(np.asarray(cov, np.float64))
+    whiten = np.linalg.inv(chol)
+    affine = np.hstack([whiten, -(whiten @ np.asarray(mean, np.float64))[:, None]])
+    shape = lab.shape[:-1]
+    pixels = np.ascontiguousarray(lab, dtype=np.float32).reshape(-1, 1, 3)
+    z = cv2.transform(pixels, affine.astype(np.float32))
+    squared = cv2.transform(cv2.multiply(z, z), np.ones((1, 3), np.float32))
+    return cv2.sqrt(squared).reshape(shape)
+
+
+def masked_mean_cov(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Mean (3,), unbiased covariance (3, 3) and count of the ``mask`` pixels of an H x W x 3
+    float32 image, without gathering them (OpenCV's masked means accumulate in float64)."""
+    m8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    n = int(cv2.countNonZero(m8))
+    if n < 2:
+        return np.zeros(3), np.zeros((3, 3)), n
+    mean = np.array(cv2.mean(image, m8)[:3])
+    channels = cv2.split(np.ascontiguousarray(image - mean.astype(np.float32), np.float32))
+    cov = np.empty((3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            cov[i, j] = cov[j, i] = cv2.mean(cv2.multiply(channels[i], channels[j]),
+                                             m8)[0] * n / (n - 1)
+    return mean, cov, n
 
 
 def _mean_cov(chosen: np.ndarray, noise_floor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -186,17 +211,32 @@ def refine_edges(image: np.ndarray, mask: np.ndarray, valid: np.ndarray,
     and only where ``s`` and ``b`` differ by at least EDGE_MIN_CONTRAST.
     """
     m8 = mask.astype(np.uint8)
-    inner = cv2.erode(m8, _disk(2)).astype(bool) & valid
-    outer = ~cv2.dilate(m8, _disk(2)).astype(bool) & valid
     band = (cv2.dilate(m8, _disk(1)) ^ cv2.erode(m8, _disk(1))).astype(bool) & valid
+    out = mask.copy()
+    ys, xs = np.nonzero(band)
+    if len(ys) == 0:
+        return out
+    # Only the band is decided: work in its bounding box grown by the blur's reach (OpenCV's
+    # float Gaussian kernel radius is 4 sigma) plus the 2 px erosion, which gives the same
+    # numbers as the whole image.
+    reach = int(np.ceil(4 * sigma)) + 4
+    h, w = mask.shape
+    y0, y1 = max(0, ys.min() - reach), min(h, ys.max() + reach + 1)
+    x0, x1 = max(0, xs.min() - reach), min(w, xs.max() + reach + 1)
+    box = (slice(y0, y1), slice(x0, x1))
+    m8, valid_box, image = m8[box], valid[box], np.asarray(image[box], np.float32)
+    inner = cv2.erode(m8, _disk(2)).astype(bool) & valid_box
+    outer = ~cv2.dilate(m8, _disk(2)).astype(bool) & valid_box
     sample, w_sample = _normalised_blur(image, inner, sigma)
     backgr, w_backgr = _normalised_blur(image, outer, sigma)
-    d = sample - backgr
-    contrast2 = (d * d).sum(axis=2)
-    alpha = ((image - backgr) * d).sum(axis=2) / np.maximum(contrast2, 1e-12)
-    decide = band & (w_sample > 0.05) & (w_backgr > 0.05) & (contrast2 >= EDGE_MIN_CONTRAST ** 2)
-    out = mask.copy()
-    out[decide] = alpha[decide] >= 0.5
+    by, bx = ys - y0, xs - x0
+    s_px, b_px, i_px = sample[by, bx], backgr[by, bx], image[by, bx]
+    d = s_px - b_px
+    contrast2 = (d * d).sum(axis=1)
+    alpha = ((i_px - b_px) * d).sum(axis=1) / np.maximum(contrast2, 1e-12)
+    decide = ((w_sample[by, bx] > 0.05) & (w_backgr[by, bx] > 0.05)
+              & (contrast2 >= EDGE_MIN_CONTRAST ** 2))
+    out[ys[decide], xs[decide]] = alpha[decide] >= 0.5
     return out
 
 
@@ -214,6 +254,37 @@ def _components_touching(region: np.ndarray, seeds: np.ndarray,
     return hit[labels]
 
 
+def drop_foreign(lab: np.ndarray, mask: np.ndarray, tolerance: float, noise_floor: float,
+                 radius: int) -> tuple[np.ndarray, int]:
+    """Cut off parts of the mask that have neither the background's colour nor the sample's.
+
+    The flood fill makes sample of everything unlike the table, so dark marks printed on a base
+    plate that touch the sample join its component. The sample's own colour model (mean and
+    covariance of the mask's core: eroded by a twentieth of its inscribed size) tells them
+    apart: pixels farther than ``tolerance`` from it, in blobs wider than an opening of
+    ``radius`` (so the 1 px blended edge and pixel noise are not touched), are removed, and the
+    part still connected to the core is kept. Sample pixels of an unusual colour inside the
+    sample come back as enclosed holes; the caller fills those. Returns (mask, pixels removed).
+    """
+    m8 = mask.astype(np.uint8)
+    inscribed = float(cv2.distanceTransform(m8, cv2.DIST_L2, 3).max())
+    core = cv2.erode(m8, _disk(max(2, int(inscribed / 20)))).astype(bool)
+    if core.sum() < 16:
+        return mask, 0
+    samples = lab[core][:: max(1, int(core.sum()) // 50000)]
+    mean, cov, _ = fit_background(samples, 3.0, noise_floor)
+    far = (mahalanobis(lab, mean, cov) > tolerance) & mask
+    if radius > 0:
+        far = cv2.morphologyEx(far.astype(np.uint8), cv2.MORPH_OPEN, _disk(radius)).astype(bool)
+    if not far.any():
+        return mask, 0
+    rest = (mask & ~far).astype(np.uint8)
+    if radius > 0:
+        rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _disk(2 * radius))
+    kept = _components_touching(rest.astype(bool), core & ~far, connectivity=8)
+    return kept, int(mask.sum() - kept.sum())
+
+
 @dataclass
 class Segmentation:
     """Result of :func:`segment_floodfill`: the mask (True = sample), the per-pixel Mahalanobis
@@ -229,7 +300,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
                       tolerance: float = 4.0, noise_floor: float = 0.5, median_ksize: int = 3,
                       shading_sigma: float = 0.05, refine_passes: int = 4,
                       open_radius: int = 2, close_radius: int = 4,
-                      edge_refine: bool = True) -> Segmentation:
+                      edge_refine: bool = True, sample_tolerance: float = 0.0) -> Segmentation:
     """The sample mask of a highlight-free BGR float image (``valid``: pixels holding data).
 
     See the module docstring for the method. Raises :class:`SegmentationError` when no
@@ -262,8 +333,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
     while passes < refine_passes and background.sum() >= 4 and sigma_px > 0:
         local = local_background(lab, background, sigma_px, mean)
         residual = lab - local
-        residual_cov = np.cov(residual[background].astype(np.float64), rowvar=False) \
-            + np.eye(3) * noise_floor ** 2
+        residual_cov = masked_mean_cov(residual, background)[1] + np.eye(3) * noise_floor ** 2
         distance = mahalanobis(residual, np.zeros(3), residual_cov)
         candidate = valid & (distance <= tolerance)
         seeds = border_seeds & candidate
@@ -285,6 +355,9 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
     areas = stats[1:, cv2.CC_STAT_AREA]
     largest = 1 + int(np.argmax(areas))
     mask = labels == largest
+    foreign_px = 0
+    if sample_tolerance > 0:
+        mask, foreign_px = drop_foreign(lab, mask, sample_tolerance, noise_floor, open_radius)
     edge = np.zeros((h, w), dtype=bool)
     edge[0] = edge[-1] = edge[:, 0] = edge[:, -1] = True
     outside = _components_touching(~mask, edge | seeds, connectivity=4)
@@ -323,6 +396,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         "components_dropped": int(n - 2),
         "area_dropped_px": int(areas.sum() - areas.max()),
         "holes_filled_px": int(holes.sum()),
+        "foreign_px_dropped": foreign_px,
         "edge_pixels_changed": edge_changed,
         "unknown_px": int((~valid).sum()),
     }
@@ -368,6 +442,10 @@ class FloodfillSegmenter(Stage):
               minimum=0),
         Param("close_radius", "int", 4, "closing radius in px (fills notches at the edge)",
               minimum=0),
+        Param("sample_tolerance", "float", 0.0, "if > 0, cut off parts of the mask farther than "
+              "this Mahalanobis distance from the sample's own (single) colour model, e.g. dark "
+              "marks of a printed base plate touching a plain sample; off by default: it cuts "
+              "into multi-coloured samples (tiles, grout)", minimum=0.0),
         Param("min_area_fraction", "float", 0.01, "smallest acceptable sample area as a "
               "fraction of the image", minimum=0.0, maximum=1.0),
         Param("working_size", "int", 1600,
@@ -396,7 +474,7 @@ class FloodfillSegmenter(Stage):
                 noise_floor=p["noise_floor"], median_ksize=p["median_ksize"],
                 shading_sigma=p["shading_sigma"], refine_passes=p["refine_passes"],
                 open_radius=p["open_radius"], close_radius=p["close_radius"],
-                edge_refine=p["edge_refine"])
+                edge_refine=p["edge_refine"], sample_tolerance=p["sample_tolerance"])
         except SegmentationError as exc:
             raise StageError(f"segmentation failed: {exc}", path=capture.yaml_path,
                              fix=exc.fix) from None

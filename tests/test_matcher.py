@@ -15,8 +15,8 @@ from difftex.errors import StageError
 from difftex.plugins.geometry import (corner_distances, homography_corner_error,
                                       homography_defect, project_points, resize_transform,
                                       scale_homography)
-from difftex.plugins.matcher import (AkazeMatcher, OrbMatcher, SiftMatcher, match_pair,
-                                     working_grey)
+from difftex.plugins.matcher import (AkazeMatcher, Features, OrbMatcher, SiftMatcher,
+                                     find_features, guided_matches, match_pair, working_grey)
 from difftex.stage import StageContext
 
 W, H = 640, 480
@@ -109,7 +109,8 @@ def test_matcher_recovers_homography_within_a_pixel(synthetic, method):
         err = homography_corner_error(alignment.homographies[i], truth(i), W, H)
         assert err < 1.0, f"{method} frame {i}: corner error {err:.3f} px"
         assert alignment.info[i]["n_inliers"] >= 15
-        assert alignment.info[i]["n_inliers"] <= alignment.info[i]["n_matches"]
+        assert alignment.info[i]["n_inliers"] <= alignment.info[i].get(
+            "n_guided_matches", alignment.info[i]["n_matches"])
     assert alignment.aligned == [0, 1, 2]
     assert ctx.record["aligned"] == 3
     json.dumps(alignment.to_state()[0])
@@ -162,7 +163,9 @@ def test_too_few_inliers_drops_frame_but_keeps_its_homography(tmp_path):
     loose, _ = run_matcher(SiftMatcher, capture)
     info = loose.info[1]
     assert info["n_matches"] > 100 and info["n_inliers"] < 0.4 * info["n_matches"]
-    strict, _ = run_matcher(SiftMatcher, capture, min_inliers=info["n_inliers"] + 1)
+    # without guided matching, which would find the rest of that quadrant's support
+    strict, _ = run_matcher(SiftMatcher, capture, min_inliers=info["n_inliers"] + 1,
+                            rematch=False)
     assert strict.dropped[1].startswith(f"too few inliers: {info['n_inliers']} of")
     assert 1 in strict.homographies and strict.aligned == [0, 2]
 
@@ -300,3 +303,66 @@ def test_threads_do_not_change_the_result(synthetic, method):
     assert sorted(one.homographies) == sorted(two.homographies)
     for i in one.homographies:
         assert np.array_equal(one.homographies[i], two.homographies[i])
+
+
+def repeated_tiles(size=(900, 700), period=60, marks=3, seed=3) -> np.ndarray:
+    """One motif repeated on a grid (grout lines, a dot, a stroke) with a few unique dark marks:
+    every grid feature has look-alikes one period away, so the global ratio test keeps only the
+    handful of matches on the marks (BGR float in [0, 1])."""
+    rng = np.random.default_rng(seed)
+    motif = np.full((period, period), 0.55, np.float32)
+    cv2.rectangle(motif, (0, 0), (period - 1, 5), 0.9, -1)
+    cv2.rectangle(motif, (0, 0), (5, period - 1), 0.9, -1)
+    cv2.circle(motif, (period // 2, period // 2), 9, 0.25, -1)
+    cv2.line(motif, (15, 40), (45, 22), 0.8, 3)
+    w, h = size
+    img = np.tile(motif, (h // period + 1, w // period + 1))[:h, :w].copy()
+    for _ in range(marks):
+        centre = (int(rng.integers(100, w - 100)), int(rng.integers(100, h - 100)))
+        axes = (int(rng.integers(6, 14)), int(rng.integers(3, 8)))
+        cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360,
+                    float(rng.uniform(0, 0.2)), -1)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    return np.repeat(img[..., None], 3, axis=2)
+
+
+def test_guided_rematching_aligns_a_repetitive_frame_the_ratio_test_alone_drops():
+    tex = repeated_tiles()
+    ref, frame = view(tex, A_REF), view(tex, A_FRAMES[2])
+    old = match_pair(frame, ref, "sift", rematch=False)
+    assert old.reason is not None and old.reason.startswith("too few matches"), old.reason
+    assert old.info["n_matches"] < 15
+    new = match_pair(frame, ref, "sift")
+    assert new.reason is None, new.reason
+    assert new.info["n_inliers"] > 10 * old.info["n_matches"]
+    assert homography_corner_error(new.H, truth(2), W, H) < 1.0
+
+
+def test_guided_rematching_does_not_grow_a_wrong_homography():
+    """A first homography from a few chance matches between unrelated textures predicts
+    unrelated places: the guided matches do not agree on it and the frame stays dropped, even
+    when guided matching may start from 4 inliers."""
+    unrelated = view(canvas(seed=5), A_FRAMES[1])
+    result = match_pair(unrelated, view(canvas(), A_REF), "sift", rematch_from=4)
+    assert result.reason is not None and result.reason.startswith("too few inliers")
+    assert result.info["n_inliers"] < 15
+
+
+def test_guided_matches_follow_the_homography_they_are_given():
+    """Near the true homography nearly every feature finds its partner; 25 px off, with a 10 px
+    search radius, almost nothing passes the neighbourhood ratio test and distance limit."""
+    tex = canvas()
+    p = SiftMatcher.defaults()
+    detector = SiftMatcher().make_detector(p)
+    ref, _, _ = find_features(detector, view(tex, A_REF), None, "none", None)
+    frame, _, _ = find_features(detector, view(tex, A_FRAMES[1]), None, "none", None)
+    assert isinstance(ref, Features) and len(ref) > 200
+    right = guided_matches(frame, ref, truth(1), 10.0, 0.75, max_distance=200.0)
+    shift = np.array([[1, 0, 25.0], [0, 1, 0], [0, 0, 1]])
+    wrong = guided_matches(frame, ref, shift @ truth(1), 10.0, 0.75, max_distance=200.0)
+    residual = np.linalg.norm(project_points(truth(1), frame.points[right[:, 0].astype(int)])
+                              - ref.points[right[:, 1].astype(int)], axis=1)
+    assert len(right) > 0.4 * min(len(frame), len(ref))
+    assert np.mean(residual < 1.0) > 0.95
+    assert len(wrong) < 0.05 * len(right)
+    assert len(np.unique(right[:, 1])) == len(right)  # one match per reference feature

@@ -11,7 +11,8 @@ from difftex.artifacts import Image
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.plugins.segmenter import (FloodfillSegmenter, border_pixels, fit_background,
-                                       mask_overlay, segment_floodfill, to_lab)
+                                       mahalanobis, mask_overlay, masked_mean_cov,
+                                       refine_edges, segment_floodfill, to_lab)
 from difftex.stage import StageContext
 
 W, H = 400, 300
@@ -197,3 +198,66 @@ def test_plain_table_without_sample_is_a_stage_error(tmp_path):
     with pytest.raises(StageError) as err:
         FloodfillSegmenter().run(ctx, capture=capture, diffuse=Image(image))
     assert "capture.yaml" in str(err.value) and "tolerance" in str(err.value)
+
+
+def test_fast_distance_and_covariance_equal_the_plain_numpy_formulas():
+    rng = np.random.default_rng(4)
+    lab = (rng.random((60, 80, 3)) * [100, 40, 40] - [0, 20, 20]).astype(np.float32)
+    mean = np.array([50.0, 3.0, -2.0])
+    a = rng.normal(size=(3, 3))
+    cov = a @ a.T + np.eye(3)
+    diff = lab.reshape(-1, 3).astype(np.float64) - mean
+    expected = np.sqrt(np.einsum("ij,jk,ik->i", diff, np.linalg.inv(cov), diff)).reshape(60, 80)
+    assert np.allclose(mahalanobis(lab, mean, cov), expected, rtol=1e-4, atol=1e-4)
+    mask = rng.random((60, 80)) > 0.3
+    m, c, n = masked_mean_cov(lab, mask)
+    assert n == mask.sum()
+    assert np.allclose(m, lab[mask].mean(axis=0), atol=1e-4)
+    assert np.allclose(c, np.cov(lab[mask].astype(np.float64), rowvar=False), rtol=1e-5,
+                       atol=1e-4)
+
+
+def test_edge_refinement_in_the_band_box_equals_the_whole_image_rule():
+    """The band-only edge refinement decides every boundary pixel as the whole-image
+    formulation of its docstring does."""
+    image, truth = render(plain_table, QUAD, seed=2)
+    grown = cv2.dilate(truth.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    valid = np.ones_like(truth)
+    got = refine_edges(image, grown, valid)
+    disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)  # noqa
+    m8 = grown.astype(np.uint8)
+    inner = cv2.erode(m8, disk(2)).astype(np.float32)
+    outer = 1 - cv2.dilate(m8, disk(2)).astype(np.float32)
+    band = (cv2.dilate(m8, disk(1)) ^ cv2.erode(m8, disk(1))).astype(bool)
+    blur = lambda x: cv2.GaussianBlur(x, (0, 0), 3.0)  # noqa: E731
+    sample = blur(image * inner[..., None]) / np.maximum(blur(inner), 1e-6)[..., None]
+    backgr = blur(image * outer[..., None]) / np.maximum(blur(outer), 1e-6)[..., None]
+    d = sample - backgr
+    alpha = ((image - backgr) * d).sum(axis=2) / np.maximum((d * d).sum(axis=2), 1e-12)
+    decide = band & (blur(inner) > 0.05) & (blur(outer) > 0.05) & ((d * d).sum(axis=2) >= 0.04 ** 2)
+    expected = grown.copy()
+    expected[decide] = alpha[decide] >= 0.5
+    assert (got != expected).sum() == 0
+    assert iou(got, truth) > iou(grown, truth)
+
+
+def test_printed_marks_touching_a_plain_sample_are_cut_off_when_asked():
+    """A plain grey sample on a light plate with black dots and strokes, some touching the
+    sample: the flood fill makes them sample; ``sample_tolerance`` cuts them off again."""
+    h, w = 240, 320
+    image = np.full((h, w, 3), 0.85, np.float32)
+    for (x, y), r in (((88, 100), 12), ((232, 150), 10), ((40, 40), 8), ((160, 183), 9)):
+        cv2.circle(image, (x, y), r, (0.1, 0.1, 0.1), -1, cv2.LINE_AA)
+    cv2.line(image, (234, 70), (300, 30), (0.1, 0.1, 0.1), 5, cv2.LINE_AA)
+    truth = np.zeros((h, w), np.uint8)  # the sample lies on the plate, over its marks
+    quad = np.array([[90, 60], [230, 55], [235, 180], [85, 185]], np.int32)
+    cv2.fillConvexPoly(truth, quad, 1)
+    image[truth > 0] = (0.55, 0.57, 0.6)
+    image = np.clip(image + np.random.default_rng(0).normal(0, 0.01, image.shape), 0, 1)
+    image = image.astype(np.float32)
+    truth = truth.astype(bool)
+    plain = segment_floodfill(image)
+    cut = segment_floodfill(image, sample_tolerance=4.0)
+    assert iou(plain.mask, truth) < 0.95
+    assert iou(cut.mask, truth) > 0.98
+    assert cut.record["foreign_px_dropped"] > 500
