@@ -3,6 +3,7 @@
     python benchmarks/bench_kernels.py                 # everything (a few minutes)
     python benchmarks/bench_kernels.py --quick         # 1280x960 only, fewer repeats
     python benchmarks/bench_kernels.py --only build    # one section: build, compositor, reprojector
+    python benchmarks/bench_kernels.py --only reprojector --runs 3   # ratios of 3 runs
 
 Prints, each figure measured in this run on this machine (timings as the best of a few repeats,
 ratio = kernel / reference, below 1 means the kernel is faster):
@@ -17,8 +18,10 @@ ratio = kernel / reference, below 1 means the kernel is faster):
   process of its own (on a CPU device the device buffers are host memory, so they count);
 - reprojector: ``reprojector.opencl`` (both footprints) against ``reprojector.warp`` (OpenCV
   warp at the supersampling factor, INTER_AREA down: the same anti-aliasing as the kernel's
-  default), linear and cubic, at the default texture size and at a quarter of it on a fine
-  pattern, with each result's aliasing (RMS against the pattern's flat area average).
+  default), linear, cubic and Lanczos, at the default texture size and at a quarter of it on a
+  fine pattern, with each result's aliasing (RMS against the pattern's flat area average);
+  short cases repeat until each side ran a second, and ``--runs N`` repeats the section and
+  lists every run's ratio with the load average (the machine is shared).
 """
 from __future__ import annotations
 
@@ -265,15 +268,17 @@ def stripes(width: int, height: int) -> np.ndarray:
     return np.repeat(s[..., None], 3, axis=2).astype(np.float32)
 
 
-def reprojector_section(sizes, repeats: int) -> None:
-    from difftex import opencl
-    from difftex.plugins import opencl_reprojector as rp
+#: each timed side of a reprojector case runs at least this long in total (short cases repeat
+#: more often, so that a moment of load on the shared machine cannot decide their ratio)
+REPROJECT_MIN_SECONDS = 1.0
+REPROJECT_MAX_ROUNDS = 40
+
+
+def reprojector_cases(sizes):
+    """(image size name, label, image, corners, texture size, pattern) of every timed case: a
+    smooth image at the default texture size (supersampled 2x by the reference) and fine stripes
+    at a quarter of it (5x)."""
     from difftex.plugins import reprojector as ref
-    print("\n== reprojector: kernel vs reprojector.warp (cv2 supersampled warp + INTER_AREA) ==")
-    ocl = opencl.get_context()
-    for interp in ("linear", "cubic", "lanczos"):   # build + first launch outside the timings
-        rp.reproject_opencl(ocl, np.zeros((48, 64, 3), np.float32),
-                            [[2, 2], [60, 3], [61, 45], [3, 44]], (50, 40), interp)
     for name in sizes:
         width, height = SIZES[name]
         rng = np.random.default_rng(2)
@@ -282,37 +287,80 @@ def reprojector_section(sizes, repeats: int) -> None:
                             [0.82 * width, 0.90 * height], [0.15 * width, 0.85 * height]])
         size = ref.texture_size(corners, 4 / 3)
         small = (max(1, size[0] // 4), max(1, size[1] // 4))
-        for label, tex_size, pattern in (("default size", size, image),
-                                         ("1/4 size, stripes", small, stripes(width, height))):
+        yield name, "default size", image, corners, size, False
+        yield name, "1/4 size, stripes", stripes(width, height), corners, small, True
+
+
+def reprojector_timing(ocl, pattern, corners, tex_size, interp, repeats: int):
+    """Best seconds of (reference, kernel, texel-footprint kernel) and their outputs, the three
+    interleaved round by round so that the load of a shared machine hits all alike; at least
+    ``repeats`` rounds and until each side ran :data:`REPROJECT_MIN_SECONDS`."""
+    from difftex.plugins import opencl_reprojector as rp
+    from difftex.plugins import reprojector as ref
+    sides = {"reference": lambda: ref.reproject(pattern, corners, tex_size, interp),
+             "kernel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)[0],
+             "texel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp,
+                                                  footprint="texel")[0]}
+    best = dict.fromkeys(sides, float("inf"))
+    spent = dict.fromkeys(sides, 0.0)
+    outputs = {}
+    rounds = 0
+    while rounds < repeats or (min(spent.values()) < REPROJECT_MIN_SECONDS
+                               and rounds < REPROJECT_MAX_ROUNDS):
+        for key, fn in sides.items():
+            t, outputs[key] = best_of(fn, 1)
+            best[key] = min(best[key], t)
+            spent[key] += t
+        rounds += 1
+    return best, outputs, rounds
+
+
+def reprojector_section(sizes, repeats: int, runs: int = 1) -> None:
+    from difftex import opencl
+    from difftex.plugins import opencl_reprojector as rp
+    from difftex.plugins import reprojector as ref
+    print("\n== reprojector: kernel vs reprojector.warp (cv2 supersampled warp + INTER_AREA) ==")
+    ocl = opencl.get_context()
+    cases = list(reprojector_cases(sizes))
+    for interp in ("linear", "cubic", "lanczos"):   # build + first launches outside the timings
+        for _, _, pattern, corners, tex_size, _ in cases:
+            rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)
+            rp.reproject_opencl(ocl, pattern, corners, tex_size, interp, footprint="texel")
+    summary: dict = {}
+    for run in range(runs):
+        if runs > 1:
+            print(f"-- run {run + 1} of {runs}")
+        for name, label, pattern, corners, tex_size, striped in cases:
             s = ref.supersample_factor(corners, tex_size)
             print(f"{name:>10s} {label}: texture {tex_size[0]}x{tex_size[1]}, reference "
-                  f"supersample {s}")
+                  f"supersample {s}, load average {os.getloadavg()[0]:.2f}")
             for interp in ("linear", "cubic", "lanczos"):
-                t_ref = t_k = t_t = float("inf")
-                for _ in range(repeats):   # interleaved, so machine load hits all alike
-                    t, out_ref = best_of(lambda: ref.reproject(pattern, corners, tex_size,
-                                                               interp), 1)
-                    t_ref = min(t_ref, t)
-                    t, (out_k, _) = best_of(lambda: rp.reproject_opencl(
-                        ocl, pattern, corners, tex_size, interp), 1)
-                    t_k = min(t_k, t)
-                    t, (out_t, _) = best_of(lambda: rp.reproject_opencl(
-                        ocl, pattern, corners, tex_size, interp, footprint="texel"), 1)
-                    t_t = min(t_t, t)
-                inner_diff = np.abs(out_k - out_ref)[1:-1, 1:-1].max(axis=2) * 255
-                diff = float(inner_diff.max())
-                within = 100 * float((inner_diff < 1).mean())
+                best, out, rounds = reprojector_timing(ocl, pattern, corners, tex_size, interp,
+                                                       repeats)
+                t_ref, t_k, t_t = best["reference"], best["kernel"], best["texel"]
+                summary.setdefault((name, label, interp), []).append(
+                    (t_k / t_ref, os.getloadavg()[0]))
+                inner_diff = np.abs(out["kernel"] - out["reference"])[1:-1, 1:-1].max(axis=2)
+                inner_diff = inner_diff * 255
                 line = (f"{'':>12s}{interp:>7s}: reference {t_ref:.3f} s, kernel {t_k:.3f} s "
-                        f"(ratio {t_k / t_ref:.2f}, max diff {diff:.3f} levels, "
-                        f"{within:.3f} % within 1), "
-                        f"texel footprint {t_t:.3f} s (ratio {t_t / t_ref:.2f})")
-                if pattern is not image:
+                        f"(ratio {t_k / t_ref:.2f}, max diff {float(inner_diff.max()):.3f} "
+                        f"levels, {100 * float((inner_diff < 1).mean()):.3f} % within 1), "
+                        f"texel footprint {t_t:.3f} s (ratio {t_t / t_ref:.2f}), "
+                        f"best of {rounds}")
+                if striped:
                     def rms(x):
                         return float(np.sqrt(np.mean((x[2:-2, 2:-2] - 0.5) ** 2)) * 255)
                     plain = ref.reproject(pattern, corners, tex_size, interp, max_supersample=1)
                     line += (f"; aliasing RMS levels: no filter {rms(plain):.1f}, reference "
-                             f"{rms(out_ref):.1f}, kernel {rms(out_k):.1f}, texel {rms(out_t):.1f}")
+                             f"{rms(out['reference']):.1f}, kernel {rms(out['kernel']):.1f}, "
+                             f"texel {rms(out['texel']):.1f}")
                 print(line)
+    if runs > 1:
+        print("kernel / reference time ratio per run (load average after each):")
+        for (name, label, interp), values in summary.items():
+            figures = "  ".join(f"{r:.2f} ({load:.1f})" for r, load in values)
+            print(f"  {name:>10s} {label:18s} {interp:>7s}: {figures}   "
+                  f"worst {max(r for r, _ in values):.2f}")
     print(f"(device: {ocl.description})")
 
 
@@ -320,6 +368,8 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="1280x960 only, 2 repeats")
     parser.add_argument("--only", choices=["build", "compositor", "reprojector"])
+    parser.add_argument("--runs", type=int, default=1,
+                        help="repeat the reprojector section this often and sum up the ratios")
     parser.add_argument("--worker", nargs=4, metavar=("SIDE", "SIZE", "FRAMES", "REPEATS"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -337,7 +387,7 @@ def main(argv=None) -> None:
     if args.only in (None, "compositor"):
         compositor_section(sizes, repeats)
     if args.only in (None, "reprojector"):
-        reprojector_section(sizes, repeats)
+        reprojector_section(sizes, repeats, max(args.runs, 1))
 
 
 if __name__ == "__main__":

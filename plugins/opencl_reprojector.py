@@ -84,6 +84,17 @@ def texel_grid(corners, size, max_grid: int = DEFAULT_MAX_SUPERSAMPLE,
     return int(n.min()), int(n.max())
 
 
+def spread_table(table: np.ndarray) -> np.ndarray:
+    """``table`` (fractions x taps) with each tap's weight repeated for B, G and R and the row
+    padded with zeros to whole float8 chunks: the kernel weighs a contiguous row of BGR taps
+    with one vector multiply per chunk."""
+    q, taps = table.shape
+    row = -(-3 * taps // 8) * 8
+    out = np.zeros((q, row), dtype=np.float32)
+    out[:, :3 * taps] = np.repeat(table, 3, axis=1)
+    return out
+
+
 _TABLES: dict = {}
 
 
@@ -91,15 +102,13 @@ def _kernel_and_table(ocl: opencl.OpenCLContext, interpolation: str):
     """The reproject kernel built for ``interpolation`` and the Lanczos table on the device
     (both made once per device)."""
     import pyopencl as cl
-    channels = 3 if interpolation == "linear" else 4
     program = opencl.build_program(ocl, opencl.kernel_source(__package__, KERNEL_FILE),
-                                   (f"-DINTERP={INTERP_CODES[interpolation]}",
-                                    f"-DCHANNELS={channels}"))
+                                   (f"-DINTERP={INTERP_CODES[interpolation]}",))
     table = _TABLES.get(ocl.index)
     if table is None or table.context != ocl.context:
         table = _TABLES[ocl.index] = cl.Buffer(
             ocl.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-            hostbuf=lanczos4_table())
+            hostbuf=spread_table(lanczos4_table()))
     return opencl.get_kernel(program, "reproject"), table
 
 
@@ -139,10 +148,7 @@ def reproject_opencl(ocl: opencl.OpenCLContext, image: np.ndarray, corners, size
     else:  # the reference clips cubic/Lanczos overshoot to the image's range
         lo, hi = cv2.minMaxLoc(image.reshape(-1))[:2]      # one pass (numpy makes two)
     kernel, table = _kernel_and_table(ocl, interpolation)
-    # bicubic and Lanczos read 16 or 64 taps per sample: one aligned float4 load each pays for
-    # padding the image to BGRA; bilinear reads the image as it is
-    padded = interpolation != "linear"
-    src = opencl.input_buffer(ocl, cv2.cvtColor(image, cv2.COLOR_BGR2BGRA) if padded else image)
+    src = opencl.input_buffer(ocl, image)   # read as it is: a row of taps is contiguous BGR
     texture = np.empty((th, tw, 3), dtype=np.float32)
     valid = np.empty((th, tw), dtype=np.uint8)
     dst, inside = opencl.output_buffer(ocl, texture), opencl.output_buffer(ocl, valid)
@@ -170,7 +176,7 @@ class OpenclReprojector(Stage):
               "(as reprojector.warp), 'texel' = each texel's own footprint (sharper where the "
               "texture magnifies)", choices=FOOTPRINTS),
     ) + opencl.OPENCL_PARAMS
-    version = "2"
+    version = "3"
 
     def run(self, ctx: StageContext, capture: Capture, diffuse: Image, quad: Quad):
         ocl = opencl.context_for_stage(ctx, capture.yaml_path)

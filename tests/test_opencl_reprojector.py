@@ -12,7 +12,7 @@ from difftex.artifacts import Image, Quad
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.plugins.opencl_reprojector import (OpenclReprojector, lanczos4_table,
-                                                reproject_opencl)
+                                                reproject_opencl, spread_table)
 from difftex.plugins.reprojector import (WarpReprojector, reproject, supersample_factor,
                                          texture_coverage, texture_size)
 from difftex.stage import StageContext
@@ -95,6 +95,9 @@ def test_lanczos_table_is_opencvs(ocl):
     """A 1/32 px shift of a step edge gives exactly OpenCV's Lanczos values."""
     table = lanczos4_table()
     np.testing.assert_allclose(table.sum(axis=1), 1.0, atol=1e-6)
+    spread = spread_table(table)   # the kernel's layout: tap t's weight on floats 3t .. 3t + 2
+    assert spread.shape == (32, 24)
+    np.testing.assert_array_equal(spread.reshape(32, 8, 3), np.repeat(table[:, :, None], 3, 2))
     step = np.zeros((16, 48, 3), np.float32)
     step[:, 24:] = 1.0
     full = np.array([[-0.5, -0.5], [47.5, -0.5], [47.5, 15.5], [-0.5, 15.5]])
@@ -113,6 +116,32 @@ def test_outside_the_image_the_border_is_repeated_like_the_reference(ocl):
     assert 0.7 < valid.mean() < 0.95
     np.testing.assert_array_equal(valid, texture_coverage(image.shape, corners, size))
     assert np.abs(inner(texture - reproject(image, corners, size, "cubic"))).max() < LEVEL
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "cubic", "lanczos"])
+@pytest.mark.parametrize("size", [None, (300, 220)])
+def test_quad_over_the_right_and_bottom_edges_matches_the_reference(ocl, interpolation, size):
+    """The kernel reads a row of taps as whole float8 chunks where they fit in the image and
+    clamps tap by tap where they do not: texels on both sides of that boundary, and beyond the
+    image, still match the reference (2x supersampled and magnified)."""
+    corners = CORNERS + [70.0, 45.0]
+    size = size or texture_size(corners, ASPECT)
+    image = smooth_image(2, sigma=1.0)
+    texture, valid = reproject_opencl(ocl, image, corners, size, interpolation)
+    ref = reproject(image, corners, size, interpolation)
+    assert 0.6 < valid.mean() < 0.95
+    assert np.abs(inner(texture - ref)).max() < LEVEL
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "cubic", "lanczos"])
+def test_image_narrower_than_a_row_of_taps_is_border_replicated(ocl, interpolation):
+    """A 5 x 4 image is narrower than a row of bicubic or Lanczos taps: every sample takes the
+    clamped path, and the result is still the reference's."""
+    image = smooth_image(3)[100:104, 100:105]
+    corners = np.array([[-0.3, -0.6], [4.8, -0.2], [4.6, 3.3], [-0.5, 3.1]])
+    texture, _ = reproject_opencl(ocl, image, corners, (9, 7), interpolation)
+    np.testing.assert_allclose(texture, reproject(image, corners, (9, 7), interpolation),
+                               atol=LEVEL / 4)
 
 
 def test_texel_footprint_is_one_sample_where_the_texture_magnifies(ocl):
