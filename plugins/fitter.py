@@ -45,6 +45,7 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage
 
+from .exposure import tone_curve_for
 from .geometry import camera_direction, quaternion_to_rotation, resize_transform
 
 #: OpenCV camera axes from Android device axes (x right, y down, z forward = device -z)
@@ -744,8 +745,112 @@ def _cropped_sampler(image, mask, blur_sigma: float):
     return sample
 
 
+#: the coverage estimator's local sample / background colours are the profile's means between
+#: these distances (px) inside / outside the current edge estimate
+COVERAGE_SIDE_PX = (1.0, 2.0)
+#: half width (px) of the window whose area places the edge (it holds the blended pixels)
+COVERAGE_HALF_WINDOW_PX = 1.0
+#: the coverage profiles reach this far (px) beyond the gradient search on either side
+COVERAGE_PAD_PX = 3.0
+#: least linear sample/background contrast (projected, per channel units) for a coverage profile
+COVERAGE_MIN_CONTRAST = 0.01
+#: encoded values at or above this are clipped (no longer a linear blend)
+CLIP_LEVEL = 0.995
+
+
+def _coverage_offsets(values, blocked, offsets, start, min_contrast: float = COVERAGE_MIN_CONTRAST,
+                      iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel edge positions from the area under each profile: (usable (N,) bool, offset).
+
+    ``values``: (N, S, C) *linear* colour profiles at ``offsets`` (S,) along the outward
+    normal, ``blocked`` (N, S) samples that touch a clipped pixel, ``start`` (N,) the first
+    estimate. Each pixel is a linear blend ``alpha * s + (1 - alpha) * b`` of the material
+    colour ``s`` and the background colour ``b`` (box-filtered pixels), and bilinear
+    interpolation keeps that profile's area, so with ``s`` and ``b`` the mean colours
+    COVERAGE_SIDE_PX inside and outside the estimate, ``alpha`` each sample's projection onto
+    ``s - b``, the edge lies at ``e0 + integral of alpha`` over the window
+    ``[e0 - w, e0 + w]`` (w = COVERAGE_HALF_WINDOW_PX, material towards negative offsets).
+    That is exact where the window holds the whole transition; the +-1 px window cuts the
+    ends of a bilinear ramp when the edge is off a pixel centre (up to 0.03 px), a trade for
+    keeping texture next to the edge (a tile's bright rim) out, which wider windows let in
+    (simulated scenes: 0.02-0.11 px with +-1, 0.04-0.24 px with +-1.5). A gradient peak
+    instead moves with such texture and, in an sRGB-encoded image, with the contrast's sign. Repeated ``iterations``
+    times from the new estimate; a profile is unusable where the contrast is below
+    ``min_contrast``, a side window is empty, or the window touches a clipped pixel.
+    """
+    step = float(offsets[1] - offsets[0])
+    near, far = COVERAGE_SIDE_PX
+    half = COVERAGE_HALF_WINDOW_PX
+    s = np.asarray(start, dtype=np.float64).copy()
+    usable = np.zeros(len(s), dtype=bool)
+    for _ in range(iterations):
+        x = offsets[None, :] - s[:, None]
+        inner = ((x >= -far) & (x <= -near)).astype(np.float32)
+        outer = ((x >= near) & (x <= far)).astype(np.float32)
+        n_in, n_out = inner.sum(axis=1), outer.sum(axis=1)
+        sample = np.einsum("ns,nsc->nc", inner, values) / np.maximum(n_in, 1)[:, None]
+        backgr = np.einsum("ns,nsc->nc", outer, values) / np.maximum(n_out, 1)[:, None]
+        d = sample - backgr
+        contrast2 = np.einsum("nc,nc->n", d, d)
+        alpha = (np.einsum("nsc,nc->ns", values - backgr[:, None, :], d)
+                 / np.maximum(contrast2, 1e-12)[:, None])
+        # the window as a box of width 2 * half over the samples (fractional weights at its ends)
+        weight = np.clip((half - np.abs(x)) / step + 0.5, 0.0, 1.0)
+        edge = s - half + (alpha * weight).sum(axis=1) * step
+        touched = (blocked & ((x >= -far) & (x <= far))).any(axis=1)
+        usable = ((contrast2 >= min_contrast ** 2) & (n_in > 0) & (n_out > 0) & ~touched
+                  & np.isfinite(edge))
+        s = np.where(usable, edge, s)
+    return usable, s
+
+
+def _value_sampler(values, to_linear, crop: bool, clip_level: float = CLIP_LEVEL):
+    """A ``sample(pts) -> (linear (N, S, C), blocked (N, S))`` of the colour image ``values``
+    (as encoded) decoded by ``to_linear`` (None: already linear), bilinear, border replicated;
+    ``blocked`` where a sample's pixels include a clipped one (any channel >= ``clip_level``).
+    ``crop``: decode only crops round the profiles (pointwise decoding and integer crop origins
+    give the same numbers as decoding the whole image)."""
+    values = np.asarray(values, dtype=np.float32)
+    if values.ndim == 2:
+        values = values[..., None]
+    decode = (lambda v: np.asarray(v, np.float32)) if to_linear is None else to_linear
+    h, w = values.shape[:2]
+
+    def remap(image, clipped, pts, origin):
+        mx = pts[..., 0].astype(np.float32) - np.float32(origin[0])
+        my = pts[..., 1].astype(np.float32) - np.float32(origin[1])
+        out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        hit = cv2.remap(clipped, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(pts.shape[:2] + (image.shape[2] if image.ndim == 3 else 1,)), hit > 0
+
+    def clipped_of(encoded):
+        return (encoded.max(axis=2) >= clip_level).astype(np.float32)
+
+    if not crop:
+        whole, clipped = decode(values), clipped_of(values)
+        return lambda pts: remap(whole, clipped, pts, (0, 0))
+
+    def sample(pts):
+        ends = pts[[0, 0, -1, -1], [0, -1, 0, -1]]
+        lo = np.floor(ends.min(axis=0)).astype(int) - 2
+        hi = np.floor(ends.max(axis=0)).astype(int) + 3
+        x0, y0 = min(max(lo[0], 0), w - 1), min(max(lo[1], 0), h - 1)
+        x1, y1 = max(min(hi[0], w), x0 + 1), max(min(hi[1], h), y0 + 1)
+        part = values[y0:y1, x0:x1]
+        return remap(np.ascontiguousarray(decode(part)), clipped_of(part), pts, (x0, y0))
+
+    def chunked(pts):
+        count = len(pts)
+        spacing = float(np.linalg.norm(pts[-1, 0] - pts[0, 0])) / max(count - 1, 1)
+        per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
+        parts = [sample(pts[k:k + per]) for k in range(0, count, per)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return chunked
+
+
 def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: float = 0.5,
-                   min_gradient: float = 0.01, blur_sigma: float = 1.0, crop: bool = False):
+                   min_gradient: float = 0.01, blur_sigma: float = 1.0, crop: bool = False,
+                   method: str = "gradient", values=None, to_linear=None):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 
     The annealed quad is the largest one whose outline pixels are material, so it sits up to a
@@ -765,12 +870,25 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
     consecutive lines. The whole refinement is
     dropped if a corner would move more than ``2 * search_px``.
 
-    ``crop``: compute the gradients only round the profiles (:func:`_cropped_sampler`: the
-    same result, several times faster on large images); the reference differentiates the
-    whole image.
+    ``method="coverage"``: the gradient's points are only the first estimate; each profile,
+    extended by COVERAGE_PAD_PX on both sides, of ``values`` (the colour image, ``image`` if
+    None) decoded to linear radiance by ``to_linear`` (None: already linear) places the edge
+    where its area says (:func:`_coverage_offsets`), and those points are fitted instead when at
+    least ``min_fraction`` of the profiles give one within 1.5 px of the first estimate (else
+    the gradient's points are).
+
+    ``crop``: compute the gradients (and decode the values) only round the profiles
+    (:func:`_cropped_sampler`, :func:`_value_sampler`: the same result, several times faster on
+    large images); the reference differentiates the whole image.
     """
+    if method not in ("gradient", "coverage"):
+        raise ValueError(f"unknown edge refinement method {method!r}")
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     img = np.asarray(image, dtype=np.float32)
+    coverage = method == "coverage"
+    if coverage:
+        sample_values = _value_sampler(img if values is None else values, to_linear, crop)
+        pad = np.arange(0.25, COVERAGE_PAD_PX + 1e-9, 0.25)
     if crop:
         sample = _cropped_sampler(img, np.asarray(mask), blur_sigma)
     else:
@@ -798,6 +916,17 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
         found = base[hit] + s_edge[hit, None] * n
         fraction = float(hit.mean())
         entry = {"profiles": count, "fraction": round(fraction, 3), "refined": False}
+        if coverage and fraction >= min_fraction:
+            wide = np.concatenate([offsets[0] - pad[::-1], offsets, offsets[-1] + pad])
+            linear, blocked = sample_values(base[:, None, :] + wide[None, :, None] * n)
+            usable, s_cov = _coverage_offsets(linear, blocked, wide, s_edge)
+            usable &= hit & (np.abs(s_cov - s_edge) <= 1.5)
+            entry["coverage_fraction"] = round(float(usable.mean()), 3)
+            if usable.mean() >= min_fraction and usable.sum() >= 4:
+                found = base[usable] + s_cov[usable, None] * n
+                entry["estimator"] = "coverage"
+            else:
+                entry["estimator"] = "gradient"
         if fraction >= min_fraction and len(found) >= 4:
             vx, vy, x0, y0 = cv2.fitLine(np.asarray(found, np.float32), cv2.DIST_HUBER, 0,
                                          0.01, 0.01).ravel()
@@ -852,6 +981,17 @@ FITTER_PARAMS = (
           "how far (px, for a 1280-px image; scaled with the image size) refinement looks "
           "for an edge on either side of the fitted one",
           minimum=0.5),
+    Param("refine_image", "str", "diffuse",
+          "image whose edges the refinement finds: diffuse (the composite) or reference (the "
+          "reference frame itself, unresampled: a minimum over warped frames loses the "
+          "blended edge pixels to the darker side)", choices=("diffuse", "reference")),
+    Param("refine_method", "str", "gradient",
+          "gradient: the directional derivative's peak; coverage: where each edge profile's "
+          "area in linear radiance puts the edge (unbiased by texture at the edge and by the "
+          "contrast's sign)", choices=("gradient", "coverage")),
+    Param("tone_curve", "str", "auto", "the images' encoding for refine_method coverage: "
+          "srgb, linear, or auto (sensor block, else linear for float frames)",
+          choices=("auto", "srgb", "linear")),
 )
 
 
@@ -879,6 +1019,30 @@ def capture_geometry(ctx, capture: Capture, shape) -> tuple[np.ndarray, np.ndarr
                  "plane; fitting fronto-parallel instead")
         return K, None, f"fronto-parallel (camera elevation {elevation:.2f} too low)"
     return K, camera_from_world(q), "reference frame orientation"
+
+
+def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict, str]:
+    """(image, :func:`refine_corners` options, what it is) for the edge refinement: the
+    diffuse image or, with ``refine_image: reference``, the reference frame (the diffuse
+    image if that cannot be read or has another size, with a warning), and for
+    ``refine_method: coverage`` the decoding to linear radiance."""
+    p = ctx.params
+    image, source = diffuse.pixels, "diffuse"
+    if p.get("refine_image", "diffuse") == "reference":
+        frame, reason = capture.try_load(capture.reference)
+        if frame is None:
+            ctx.warn(f"cannot read the reference frame ({reason}); refining on the diffuse image")
+        elif frame.shape[:2] != image.shape[:2]:
+            ctx.warn(f"the reference frame is {frame.shape[1]}x{frame.shape[0]}, the diffuse "
+                     f"image {image.shape[1]}x{image.shape[0]}; refining on the diffuse image")
+        else:
+            image, source = frame, "reference frame"
+    options = {"method": p.get("refine_method", "gradient")}
+    if options["method"] == "coverage":
+        tone = tone_curve_for(capture.metadata, capture.bit_depth, p.get("tone_curve", "auto"))
+        options["to_linear"] = tone.to_linear
+        source += f", {tone.name} decoded"
+    return image, options, source
 
 
 def schedule_from(params) -> Schedule:
@@ -935,9 +1099,9 @@ class AnnealingFitter(Stage):
         """The starts' areas for the record (None: :func:`finish_annealing` evaluates them)."""
         return None
 
-    def refine(self, diffuse, problem, corners, search):
-        """:func:`refine_corners` (overridden by the OpenCL fitter)."""
-        return refine_corners(diffuse.pixels, problem.mask, corners, search)
+    def refine(self, image, problem, corners, search, **options):
+        """:func:`refine_corners` of ``image`` (overridden by the OpenCL fitter)."""
+        return refine_corners(image, problem.mask, corners, search, **options)
 
     def anneal(self, ctx, problem, starts):
         """Per restart (state, area, acceptance) or None (overridden by the OpenCL fitter)."""
@@ -967,8 +1131,11 @@ class AnnealingFitter(Stage):
         refine_info = None
         if ctx.params["refine"]:
             search = refine_search_radius(ctx.params["refine_search_px"], problem.mask.shape)
-            refined, refine_info = self.refine(diffuse, problem, corners, search)
+            image, options, source = edge_source(ctx, capture, diffuse)
+            refined, refine_info = self.refine(image, problem, corners, search, **options)
             refine_info["search_px"] = round(search, 3)
+            refine_info["image"] = source
+            refine_info["method"] = options["method"]
             moved = float(np.abs(refined - corners).max())
             ctx.record["refine"] = jsonable(refine_info | {"moved": moved > 1e-6,
                                                           "max_move_px": round(moved, 4)})

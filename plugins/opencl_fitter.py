@@ -275,7 +275,7 @@ class AnnealingOpenclFitter(AnnealingFitter):
             return state
         return polished
 
-    def refine(self, diffuse, problem, corners, search):
+    def refine(self, image, problem, corners, search, **options):
         if self._device is None:
-            return super().refine(diffuse, problem, corners, search)
-        return refine_corners(diffuse.pixels, problem.mask, corners, search, crop=True)
+            return super().refine(image, problem, corners, search, **options)
+        return refine_corners(image, problem.mask, corners, search, crop=True, **options)

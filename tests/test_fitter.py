@@ -19,8 +19,9 @@ from difftex.artifacts import Image, Mask
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.metrics import best_corner_shift, quad_mask
-from difftex.plugins.fitter import (AnnealingFitter, RectangleProblem, _kth_true,
-                                    anneal_rectangle, camera_from_world, dominant_angles,
+from difftex.plugins.exposure import linear_to_srgb, srgb_to_linear
+from difftex.plugins.fitter import (AnnealingFitter, RectangleProblem, _coverage_offsets,
+                                    _kth_true, anneal_rectangle, camera_from_world, dominant_angles,
                                     material_distance, order_corners, outline_pixels,
                                     plane_homography, refine_corners, signed_area)
 from difftex.plugins.geometry import camera_direction
@@ -110,6 +111,16 @@ def make_view(tilt=0.0, yaw=0.0, angle=0.0, centre=(0.0, 0.0), rect=(0.2, 0.15),
     tex = np.clip(0.55 + (tex - tex.mean()) * 1.2, 0, 1)
     image = np.asarray(BACKGROUND, np.float32) * (1 - cov) + tex * cov
     return View(K, q, corners, image.astype(np.float32), mask, rect, project, expected)
+
+
+def srgb_view(view: View, material=0.6, background=0.02) -> np.ndarray:
+    """The view's rectangle as a phone stores it: a plain ``material`` sample on a
+    ``background`` table (linear), blended by coverage in linear radiance, sRGB-encoded."""
+    h, w = view.mask.shape
+    cov = cv2.resize(_coverage((h, w), view.corners).astype(np.float32), (w, h),
+                     interpolation=cv2.INTER_AREA)[..., None]
+    colour = np.full(3, material, np.float32)
+    return linear_to_srgb(np.float32(background) * (1 - cov) + colour * cov)
 
 
 def write_view_capture(root, view: View, orientation=True):
@@ -363,3 +374,98 @@ def test_mask_of_another_size_is_a_stage_error(tmp_path):
     with pytest.raises(StageError, match="mask"):
         AnnealingFitter().run(ctx, capture=capture, diffuse=Image(view.image),
                               mask=Mask(view.mask[:100]))
+
+
+# ---------------------------------------------------------------------------- coverage refinement
+
+@pytest.mark.parametrize("edge,contrast", [(0.3, 1.0), (-0.45, 1.0), (0.1, -1.0), (0.77, 0.4)])
+def test_coverage_offsets_place_a_blended_step(edge, contrast):
+    """Box-filtered pixels across an edge at ``edge`` (material below it), linear blends of
+    two colours, sampled bilinearly along the normal: the area puts the edge back (to 0.04
+    px: the +-1 px window cuts the interpolated ramp's ends where the edge is off-centre)."""
+    x = np.arange(-12, 13, dtype=np.float64)                       # pixel centres
+    alpha = np.clip(edge - (x - 0.5), 0.0, 1.0)                     # material fraction
+    b, s = np.array([0.2, 0.3, 0.1]), np.array([0.2, 0.3, 0.1]) + contrast * 0.3
+    pixels = alpha[:, None] * s + (1 - alpha[:, None]) * b
+    offsets = np.arange(-6, 6.001, 0.25)
+    profile = np.stack([np.interp(offsets, x, pixels[:, c]) for c in range(3)], axis=1)
+    values = np.repeat(profile[None], 2, axis=0).astype(np.float32)
+    blocked = np.zeros(values.shape[:2], bool)
+    usable, found = _coverage_offsets(values, blocked, offsets, np.array([edge + 0.4, edge - 0.3]))
+    assert usable.all()
+    np.testing.assert_allclose(found, edge, atol=0.04)
+    blocked[:, np.abs(offsets - edge) < 0.5] = True                 # a clipped pixel at the edge
+    assert not _coverage_offsets(values, blocked, offsets, np.array([edge, edge]))[0].any()
+
+
+def test_coverage_refinement_is_unbiased_where_the_gradient_is_not():
+    """A bright sample on a dark table, sRGB-encoded: a half-covered pixel's encoded value is
+    well above the two sides' encoded midpoint, so the derivative's peak (on the encoded image)
+    lies outside the edge; the area in linear radiance does not."""
+    view = make_view(tilt=40, yaw=25, angle=-0.2)
+    image = srgb_view(view)
+    start = view.corners + np.random.default_rng(1).normal(0, 0.7, (4, 2))
+    gradient, _ = refine_corners(image, view.mask, start, 3.0)
+    coverage, info = refine_corners(image, view.mask, start, 3.0, method="coverage",
+                                    to_linear=srgb_to_linear)
+    assert corner_distances(gradient, view.corners)[0].mean() > 0.12
+    assert corner_distances(coverage, view.corners)[0].max() < 0.04
+    assert [e["estimator"] for e in info["edges"]] == ["coverage"] * 4
+    cropped, info_crop = refine_corners(image, view.mask, start, 3.0, method="coverage",
+                                        to_linear=srgb_to_linear, crop=True)
+    np.testing.assert_array_equal(cropped, coverage)
+    assert info_crop == info
+
+
+def test_clipped_edges_fall_back_to_the_gradient():
+    view = make_view(tilt=20, angle=0.3)
+    image = srgb_view(view, material=1.5)                           # the sample clips at 1
+    start = view.corners + np.random.default_rng(2).normal(0, 0.5, (4, 2))
+    corners, info = refine_corners(image, view.mask, start, 3.0, method="coverage",
+                                   to_linear=srgb_to_linear)
+    assert [e["estimator"] for e in info["edges"]] == ["gradient"] * 4
+    np.testing.assert_array_equal(corners, refine_corners(image, view.mask, start, 3.0)[0])
+
+
+def eroded_minimum(image: np.ndarray) -> np.ndarray:
+    """What a per-pixel minimum over resampled frames does to a bright sample's outline: each
+    warped frame's edge is blurred, and the minimum keeps the darker, table side of each."""
+    return np.minimum(image, cv2.GaussianBlur(image, (0, 0), 1.2))
+
+
+def reference_frame_refinement(tmp_path, stage_cls, **extra):
+    """Fit a view whose diffuse image's outline shrank (:func:`eroded_minimum`) while the
+    capture's reference frame is exact, with the default refinement and with ``refine_image:
+    reference, refine_method: coverage``: {name: (corner distances, refine record)}."""
+    view = make_view(tilt=40, yaw=25, angle=-0.2)
+    sharp = srgb_view(view)
+    capture = write_view_capture(tmp_path / "cap", View(**{**view.__dict__, "image": sharp}))
+    diffuse = Image(eroded_minimum(sharp))
+    results = {}
+    for key, params in (("default", {}),
+                        ("reference", {"refine_image": "reference", "refine_method": "coverage"})):
+        ctx = StageContext("fit", stage_cls.defaults() | extra | params, seed=0)
+        quad = stage_cls().run(ctx, capture=capture, diffuse=diffuse, mask=Mask(view.mask))["quad"]
+        results[key] = (corner_distances(quad.corners, view.corners)[0], ctx.record["refine"])
+    return results
+
+
+def test_stage_refines_on_the_reference_frame(tmp_path):
+    results = reference_frame_refinement(tmp_path, AnnealingFitter)
+    assert results["default"][0].mean() > 0.2, results["default"][0]
+    assert results["reference"][0].max() < 0.06, results["reference"][0]
+    assert results["reference"][1]["image"] == "reference frame, srgb decoded"
+    assert results["reference"][1]["method"] == "coverage"
+    assert results["default"][1]["image"] == "diffuse"
+
+
+def test_reference_of_another_size_falls_back_to_the_diffuse_image(tmp_path):
+    view = make_view(tilt=20, angle=0.3)
+    small = make_view(tilt=20, angle=0.3, size=(160, 120), f=150.0)
+    capture = write_view_capture(tmp_path / "cap", small)
+    ctx = StageContext("fit", AnnealingFitter.defaults() | {"refine_image": "reference"}, seed=0)
+    quad = AnnealingFitter().run(ctx, capture=capture, diffuse=Image(view.image),
+                                 mask=Mask(view.mask))["quad"]
+    assert ctx.record["refine"]["image"] == "diffuse"
+    assert any("reference frame is 160x120" in w for w in ctx.warnings)
+    assert corner_distances(quad.corners, view.corners)[0].max() < 1.0

@@ -13,7 +13,7 @@ from difftex.plugins.fitter import AnnealingFitter, RectangleProblem, Schedule, 
 from difftex.plugins.opencl_fitter import AnnealingOpenclFitter, DeviceProblem, device_starts
 from difftex.plugins.segmenter import FloodfillSegmenter
 from difftex.stage import StageContext
-from test_fitter import corner_distances, fit, make_view
+from test_fitter import corner_distances, fit, make_view, reference_frame_refinement
 
 needs_device = pytest.mark.skipif(opencl.get_context() is None,
                                   reason=f"no OpenCL device: {opencl.no_device_reason()}")
@@ -60,6 +60,17 @@ def test_parity_with_the_reference(tmp_path, name):
     d, _ = corner_distances(dev.corners, ref.corners)
     assert d.max() < 1.0, d
     assert dev.aspect == pytest.approx(ref.aspect, rel=0.01)
+
+
+@needs_device
+def test_reference_frame_coverage_refinement_as_the_reference_fitter(tmp_path):
+    """The device fitter's cropped refinement on the reference frame: the same accuracy."""
+    dev = reference_frame_refinement(tmp_path / "dev", AnnealingOpenclFitter, population=4)
+    ref = reference_frame_refinement(tmp_path / "ref", AnnealingFitter)
+    assert dev["default"][0].mean() > 0.2
+    assert dev["reference"][0].max() < 0.06, dev["reference"][0]
+    assert dev["reference"][1]["image"] == ref["reference"][1]["image"]
+    assert [e.get("estimator") for e in dev["reference"][1]["edges"]] == ["coverage"] * 4
 
 
 @needs_device
