@@ -13,6 +13,11 @@ The paper's per-pixel minimum has faults that this stage removes:
   pixel comes from the frames' low bands, where noise is small (:func:`glare_scale_map`).
   ``method: window`` is the simpler inverse-variance mean of the samples within ``k`` sigma of
   the lowest supported cluster (:func:`robust_envelope`).
+- **The lean's noise.** The default glare prior (``glare_multiplier`` 3) leans towards the
+  lowest samples: it takes off part of the smooth glare floor every frame carries, and picks
+  each pixel's luckiest noise draw. With ``lean_sigma_px`` > 0 the envelope is also solved
+  with the glare as measured (``detail_glare_multiplier``) and only the low band of the
+  lean's offset is kept (:func:`split_lean`): the floor correction without its noise.
 - **Blur from oblique frames.** A frame seen at a grazing angle, warped onto the reference, is
   an enlargement of fewer pixels; a minimum keeps its darker, blurred value on fine texture.
   Each sample is weighted by how well its frame resolves that pixel (:func:`warp_resolution`:
@@ -480,12 +485,23 @@ def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare:
 
 def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_support=2,
                   low_sigma=2.0, resolution_power=2.0, glare_multiplier=1.0,
-                  outlier_sigma=4.0, noise_excess_weight=1.0) -> Combined:
+                  outlier_sigma=4.0, noise_excess_weight=1.0, detail_glare_multiplier=None,
+                  lean_sigma=0.0) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
     from the frames' low bands (:func:`glare_scale_map` x ``glare_multiplier``), each sample
     weighted by ``min(resolution, 1) ** resolution_power`` (an enlarged, blurred frame has
     less say on fine texture), started from the lowest supported cluster
-    (:func:`robust_envelope`, which also gives the value where no frame has a low band)."""
+    (:func:`robust_envelope`, which also gives the value where no frame has a low band).
+
+    **Split lean** (``lean_sigma > 0``): a glare scale inflated by ``glare_multiplier`` makes
+    the estimate lean towards the lowest samples, which takes off part of the glare that
+    every frame carries, but also picks each pixel's luckiest noise draw. The first is smooth
+    (the glare floor is), the second is fine-grained. So the envelope is solved twice: with
+    ``detail_glare_multiplier`` (the glare as measured: close to the mean of the clean
+    samples, little noise) and with ``glare_multiplier``; the result is the first plus the
+    Gaussian (``lean_sigma``) low band of their difference: the lean's offset without its
+    noise (:func:`split_lean`). ``lean_sigma = 0``: the ``glare_multiplier`` envelope alone.
+    """
     n = stack.shape[0]
     lows = np.empty_like(stack)
     low_valid = np.empty_like(valid)
@@ -498,16 +514,36 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
     factor = np.minimum(1.0, lowpass_noise_factor(low_sigma) / np.sqrt(res))
     low_sigma_map = np.median(sigma * factor[..., None], axis=0)
-    glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight) \
-        * np.float32(glare_multiplier)
+    glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight)
     del lows
-    value = emg_envelope(stack, valid, sigma, glare, seed, res ** np.float32(resolution_power),
-                         outlier_sigma=outlier_sigma)
     covered = valid.any(axis=0)
+    weights = res ** np.float32(resolution_power)
+    value = emg_envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
+                         weights, outlier_sigma=outlier_sigma)
+    if lean_sigma > 0:
+        detail_multiplier = 1.0 if detail_glare_multiplier is None else detail_glare_multiplier
+        detail = emg_envelope(stack, valid, sigma, glare * np.float32(detail_multiplier),
+                              seed, weights, outlier_sigma=outlier_sigma)
+        value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
     agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)
              ).sum(axis=0)
     return Combined(value, agree, covered)
+
+
+def split_lean(detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray,
+               sigma: float) -> np.ndarray:
+    """Reference function: ``detail`` plus the low band (Gaussian ``sigma``, normalised over
+    ``covered``) of ``leaning - detail``.
+
+    ``leaning`` is an estimate pulled towards the lowest samples (less of the glare floor, more
+    noise and a noise bias), ``detail`` one close to the mean of the clean samples: the low
+    band of the difference is the smooth offset of leaning (the part of the floor it removes,
+    and the average of its noise bias), its high band the extra noise, which is left out.
+    """
+    diff = np.where(covered[..., None], leaning - detail, 0.0).astype(np.float32)
+    offset, _ = masked_lowpass(diff, covered, sigma)
+    return (detail + offset).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -654,6 +690,12 @@ class RobustMinCompositor(Stage):
               "within k sd of the lowest cluster", choices=("emg", "two_band", "window")),
         Param("glare_multiplier", "float", 3.0, "emg: scale the glare estimated from the "
               "low bands by this (larger: closer to the minimum)", minimum=0.01),
+        Param("lean_sigma_px", "float", 6.0, "emg: keep only the smooth part (Gaussian sd, "
+              "reference pixels) of the glare_multiplier lean; the detail comes from the "
+              "envelope with detail_glare_multiplier (less noise); 0 = the leaning envelope "
+              "alone", minimum=0.0),
+        Param("detail_glare_multiplier", "float", 1.0, "emg with lean_sigma_px > 0: glare "
+              "multiplier of the envelope that gives the detail", minimum=0.01),
         Param("noise_excess_weight", "float", 0.75, "emg: how much of the spread that noise "
               "alone gives the low bands is taken off the glare estimate (0..1)", minimum=0.0,
               maximum=1.0),
@@ -675,7 +717,7 @@ class RobustMinCompositor(Stage):
               "block, else linear for float frames)", choices=("auto", "srgb", "linear")),
         Param("memory_mb", "float", 1024.0, "memory for the stacked band of frames", minimum=16),
     )
-    version = "1"
+    version = "2"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
         p = ctx.params
@@ -696,6 +738,8 @@ class RobustMinCompositor(Stage):
                 continue
             plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
         halo = int(math.ceil(3 * p["low_sigma_px"])) + 2 if p["method"] != "window" else 0
+        if p["method"] == "emg" and p["lean_sigma_px"] > 0:
+            halo += int(math.ceil(4 * p["lean_sigma_px"]))
         rows = band_rows(capture.height, capture.width, len(plans), p["memory_mb"], halo)
         loader = BandLoader(capture, plans, tone, vignetting, keep_frames=rows >= capture.height,
                             reapply_reference_vignette=p["vignetting_output"] == "reference")
@@ -718,7 +762,9 @@ class RobustMinCompositor(Stage):
                                        resolution_power=p["resolution_power"],
                                        glare_multiplier=p["glare_multiplier"],
                                        outlier_sigma=p["outlier_sigma"],
-                                       noise_excess_weight=p["noise_excess_weight"])
+                                       noise_excess_weight=p["noise_excess_weight"],
+                                       detail_glare_multiplier=p["detail_glare_multiplier"],
+                                       lean_sigma=p["lean_sigma_px"])
             elif p["method"] == "two_band":
                 result = two_band_composite(stack, valid, resolution, noise, k=p["k"],
                                             iterations=p["iterations"],
@@ -848,4 +894,4 @@ __all__ = ["RobustMinCompositor", "NoiseModel", "FrameNoise", "sensor_noise", "e
            "robust_envelope", "single_band_composite", "two_band_composite", "masked_lowpass",
            "warp_resolution", "inverse_map", "band_rows", "quantisation_variance",
            "lowpass_noise_factor", "glare_scale_map", "emg_envelope", "emg_composite",
-           "noise_excess_factor", "BandLoader", "FramePlan", "Combined"]
+           "noise_excess_factor", "split_lean", "BandLoader", "FramePlan", "Combined"]

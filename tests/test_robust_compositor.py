@@ -105,7 +105,7 @@ def test_noise_bias_removed(highlight_capture):
     """The minimum of 8 noisy samples sits ~1.4 sigma (~3.6 levels) below the truth; the
     robust envelope averages the samples consistent with the lowest (measured: bias -1.1
     levels with the default glare prior, which leans towards the minimum on purpose; MSE
-    4.2 against 16.8)."""
+    3.6 against 16.8; 4.2 with lean_sigma_px 0)."""
     capture, diffuse = highlight_capture
     plain, _ = run_stage(MinCompositor, capture)
     robust, rec = run_stage(RobustMinCompositor, capture)
@@ -164,7 +164,9 @@ def test_blur_from_oblique_frames(tmp_path):
     """Fine texture; two sharp frames (each with a highlight elsewhere) and five frames seen at
     a grazing angle (x squeezed 3x: warped back they are blurred), no highlight. The minimum
     keeps the blurred frames' darker values on every bright texel; weighting samples by the
-    warp's resolution keeps the detail: the remedy halves the error or better."""
+    warp's resolution keeps the detail: the remedy about halves the error (measured: MSE 37
+    weighted, 74 unweighted, 69 for the minimum; 34 / 70 with ``lean_sigma_px: 0``, where the
+    leaning envelope also trims the broad highlights' tails in the fine detail)."""
     rng = np.random.default_rng(2)
     diffuse = textured_diffuse(rng, fine=True)
     squeeze = 1 / 3
@@ -186,8 +188,8 @@ def test_blur_from_oblique_frames(tmp_path):
     mse_min = levels_error(plain["diffuse"].pixels, diffuse, inner)[0]
     mse_weighted = levels_error(weighted["diffuse"].pixels, diffuse, inner)[0]
     mse_unweighted = levels_error(unweighted["diffuse"].pixels, diffuse, inner)[0]
-    assert mse_weighted < 0.5 * mse_unweighted
-    assert mse_weighted < 0.5 * mse_min
+    assert mse_weighted < 0.55 * mse_unweighted
+    assert mse_weighted < 0.55 * mse_min
 
 
 def test_warp_resolution():
@@ -309,3 +311,55 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
     same, _ = run_stage(RobustMinCompositor, capture, homographies, vignetting_output="none")
     assert np.array_equal(same["diffuse"].pixels, same["diffuse_flat"].pixels)
     assert levels_error(same["diffuse"].pixels, diffuse, inner)[0] < 4.0
+
+
+def test_split_lean_keeps_the_smooth_offset_and_drops_the_noise():
+    """``split_lean``: a leaning estimate = detail + a smooth offset + fine noise; the split
+    gives back detail + offset (the noise is gone), and is the identity when they agree."""
+    from difftex.plugins.robust_compositor import split_lean
+
+    rng = np.random.default_rng(7)
+    detail = textured_diffuse(rng, fine=True)
+    ys, xs = np.mgrid[0:H, 0:W]
+    offset = (-0.01 - 0.004 * np.sin(xs / 30.0))[..., None].astype(np.float32) * np.ones(3)
+    leaning = detail + offset + rng.normal(0, 0.01, detail.shape).astype(np.float32)
+    covered = np.ones((H, W), bool)
+    out = split_lean(detail, leaning, covered, 6.0)
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(out - (detail + offset))[inner].std() < 0.0015      # noise sd 0.01 in
+    assert abs(float((out - detail)[inner].mean()) - float(offset[inner].mean())) < 5e-4
+    assert np.allclose(split_lean(detail, detail, covered, 6.0), detail, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def glare_floor_capture(tmp_path_factory):
+    """12 aligned frames of a fine texture, strong noise, a moving highlight each and a smooth
+    glare that every frame carries (a coat reflecting its surroundings: +0.01 to +0.03
+    linear): the case where the leaning envelope's offset helps and its noise hurts."""
+    rng = np.random.default_rng(8)
+    diffuse = textured_diffuse(rng, fine=True)
+    ys, xs = np.mgrid[0:H, 0:W]
+    frames = []
+    read, shot = 4 * READ, 4 * SHOT
+    for k in range(12):
+        floor = (0.01 + 0.02 * rng.random()) * (1 + 0.3 * np.cos(xs / 40.0 + k))
+        lit = diffuse + floor[..., None].astype(np.float32) + blob(8 + 8 * k, 36, 6, 0.4)
+        frames.append(record(lit, rng, read=read, shot=shot))
+    root = tmp_path_factory.mktemp("floor") / "capture"
+    block = sensor_block(read=read, shot=shot)
+    return write_capture(root, frames, {"sensor": block}), diffuse
+
+
+def test_split_lean_cuts_the_noise_of_the_leaning_envelope(glare_floor_capture):
+    """lean_sigma_px = 0 (the leaning envelope alone) keeps each pixel's lowest noise draws;
+    with the split the detail comes from the measured-glare envelope: the error drops at about
+    the same mean offset (measured: MSE 11.3 -> 9.1 levels^2)."""
+    capture, diffuse = glare_floor_capture
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True
+    split, _ = run_stage(RobustMinCompositor, capture)
+    leaning, _ = run_stage(RobustMinCompositor, capture, lean_sigma_px=0.0)
+    mse_split, bias_split = levels_error(split["diffuse"].pixels, diffuse, inner)
+    mse_lean, bias_lean = levels_error(leaning["diffuse"].pixels, diffuse, inner)
+    assert mse_split < 0.85 * mse_lean, (mse_split, mse_lean)
+    assert abs(bias_split - bias_lean) < 0.5, (bias_split, bias_lean)
