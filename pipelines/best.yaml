@@ -23,7 +23,9 @@ stages:
     use: segmenter.floodfill
   - id: fit
     use: fitter.annealing_opencl
-    with: {restarts: 7, iterations: 200}
+    # edges refined on the reference frame itself (no resampled, softened outline) by
+    # linear-radiance coverage
+    with: {restarts: 7, iterations: 200, refine_image: reference, refine_method: coverage}
   - id: reproject
     use: reprojector.opencl
     inputs: {diffuse: composite.diffuse_flat}   # the texture is flat (no vignetting)
