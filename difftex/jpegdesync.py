@@ -155,8 +155,8 @@ def _window(steps: np.ndarray, k: int, j: int) -> np.ndarray:
 
 
 def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarray):
-    """(row k, split j, offset C-vector, coherence, channel) of the strongest coherent staircase whose
-    median step reaches ``min_offset`` (per channel) in some channel, or None.
+    """(row k, split j, offset C-vector, coherence, channel) of the strongest coherent
+    staircase whose median step reaches ``min_offset`` (per channel) in some channel, or None.
 
     A staircase counts when, in that channel, at least MIN_COHERENCE of its steps agree with
     its median, at least half the picture's width was measurable, and (when both parts hold
@@ -188,7 +188,7 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
                 continue
             tolerance = max(1.0, 2.0 * spread[ch], 0.35 * abs(median))
             coherence = float(np.mean(np.abs(values[ok] - median) <= tolerance))
-            one_sided = not (np.isfinite(window[:j, ch]).any() and np.isfinite(window[j:, ch]).any())
+            one_sided = not (np.isfinite(values[:j]).any() and np.isfinite(values[j:]).any())
             if coherence < (MIN_COHERENCE_ONE_SIDED if one_sided else MIN_COHERENCE):
                 continue
             parts_ok = True
@@ -196,7 +196,8 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
                 part = part[np.isfinite(part)]
                 if len(part) >= 3:
                     m = float(np.median(part))
-                    parts_ok &= bool(np.sign(m) == np.sign(median) and abs(m) >= 0.5 * abs(median))
+                    parts_ok &= bool(np.sign(m) == np.sign(median)
+                                     and abs(m) >= 0.5 * abs(median))
             if parts_ok:
                 best_value = abs(median)
                 with np.errstate(all="ignore"):
