@@ -74,7 +74,12 @@ def _png_size(data: bytes):
     return None
 
 
-def _jpeg_size(data: bytes):
+_JPEG_SOF = (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF)
+
+
+def jpeg_frame_header(data: bytes) -> int | None:
+    """Offset of a JPEG's start-of-frame marker (baseline, progressive, lossless...), found by
+    walking the marker segments; None if there is none before the end of the data."""
     i = 2
     n = len(data)
     while i + 9 < n:
@@ -85,13 +90,18 @@ def _jpeg_size(data: bytes):
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
             i += 1 if marker == 0xFF else 2
             continue
-        length = struct.unpack(">H", data[i + 2:i + 4])[0]
-        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE,
-                      0xCF):
-            h, w = struct.unpack(">HH", data[i + 5:i + 9])
-            return w, h
-        i += 2 + length
+        if marker in _JPEG_SOF:
+            return i
+        i += 2 + struct.unpack(">H", data[i + 2:i + 4])[0]
     return None
+
+
+def _jpeg_size(data: bytes):
+    i = jpeg_frame_header(data)
+    if i is None:
+        return None
+    h, w = struct.unpack(">HH", data[i + 5:i + 9])
+    return w, h
 
 
 def _tiff_size(data: bytes):
@@ -188,7 +198,8 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
     check_container(data, path, pixel_budget)
     if path.suffix.lower() == ".exr":
         os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
-    if sniff_format(data) == "JPEG":  # libjpeg's damage warnings are needed on every decode
+    is_jpeg = sniff_format(data) == "JPEG"
+    if is_jpeg:  # libjpeg's damage warnings are needed on every decode
         image, messages = _decode_watching_stderr(data)
     else:  # other codecs fail outright; their message is fetched only then
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -201,7 +212,7 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
     if damage:
         raise FrameError(f"damaged JPEG data (libjpeg: {damage.group(0).strip()})", path,
                          fix="re-export or remove the frame")
-    if sniff_format(data) == "JPEG":
+    if is_jpeg:
         _check_dc_desync(data, image, path)
     if messages.strip():  # harmless codec warnings (and other threads' text) pass through
         try:

@@ -23,11 +23,12 @@ that) makes no staircase and is not found here.
 """
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from .imageio import jpeg_frame_header
 
 #: smallest offset (8-bit levels, in Y, Cb or Cr) reported; smaller ones barely change a frame
 MIN_OFFSET = 2.5
@@ -40,7 +41,6 @@ MIN_COHERENCE_ONE_SIDED = 0.85
 #: rows between MCU boundaries used as the controls (never a block boundary for 8-row blocks)
 CONTROL_OFFSETS = (3, 5)
 
-_SOF = (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF)
 
 
 @dataclass(frozen=True)
@@ -64,30 +64,18 @@ def mcu_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) in pixels of the MCU of a baseline or progressive JPEG, from the frame
     header's sampling factors (16 x 16 for 4:2:0, 8 x 8 for 4:4:4 and grey); None when the
     header cannot be read."""
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            i += 1
-            continue
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01, 0xFF) or 0xD0 <= marker <= 0xD7:
-            i += 1 if marker == 0xFF else 2
-            continue
-        length = struct.unpack(">H", data[i + 2:i + 4])[0]
-        if marker in _SOF:
-            count = data[i + 9] if i + 9 < n else 0
-            factors = data[i + 10:i + 10 + 3 * count]
-            if count == 0 or len(factors) < 3 * count:
-                return None
-            h = max(factors[3 * c + 1] >> 4 for c in range(count))
-            v = max(factors[3 * c + 1] & 15 for c in range(count))
-            if count == 1:  # a single component is never interleaved: 8 x 8 blocks
-                h = v = 1
-            return (8 * h, 8 * v) if h and v else None
-        if marker == 0xDA:
-            return None
-        i += 2 + length
-    return None
+    i = jpeg_frame_header(data)
+    if i is None:
+        return None
+    count = data[i + 9] if i + 9 < len(data) else 0
+    factors = data[i + 10:i + 10 + 3 * count]
+    if count == 0 or len(factors) < 3 * count:
+        return None
+    h = max(factors[3 * c + 1] >> 4 for c in range(count))
+    v = max(factors[3 * c + 1] & 15 for c in range(count))
+    if count == 1:  # a single component is never interleaved: 8 x 8 blocks
+        h = v = 1
+    return (8 * h, 8 * v) if h and v else None
 
 
 def _masked_median(values: np.ndarray, drop: np.ndarray) -> np.ndarray:
