@@ -29,6 +29,7 @@ Reference function: :func:`align_to_reference` (one frame against precomputed re
 """
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -45,6 +46,7 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage
 
+from .flow_refine import FlowConfig, flow_image, reference_corners, refine_homography_flow
 from .geometry import (homography_corner_error, homography_defect, project_points,
                        resize_transform)
 
@@ -486,8 +488,9 @@ class FeatureMatcher(Stage):
         keep_images = ctx.debug_enabled
         ref_index = capture.reference
         reference_image = capture.load(ref_index)
+        work_long = working_size(p, capture.width, capture.height)
         reference, work_size, ref_stretched = find_features(
-            detector, reference_image, p["working_size"], p["contrast"], p["max_features"],
+            detector, reference_image, work_long, p["contrast"], p["max_features"],
             p["stretch_below"], keep_images, self.pyramid_scale)
         if len(reference) < p["min_inliers"]:
             raise StageError(f"the reference frame has only {len(reference)} {self.name} "
@@ -501,6 +504,11 @@ class FeatureMatcher(Stage):
                              rematch_radius=p["rematch_radius"],
                              rematch_from=p["rematch_from"],
                              rematch_min_inliers=p["rematch_min_inliers"])
+        flow = None
+        if p["polish"] == "flow":
+            config_flow = flow_config(p, max(capture.width, capture.height), max(work_size))
+            reference_flow = flow_image(reference_image, config_flow.size)
+            flow = (reference_flow, reference_corners(reference_flow), config_flow)
         homographies = {ref_index: np.eye(3)}
         dropped: dict[int, str] = {}
         info: dict[int, dict] = {ref_index: {"reference": True, "n_features": len(reference),
@@ -531,11 +539,13 @@ class FeatureMatcher(Stage):
                 return i, None, f"cannot load frame: {why}", None, 0.0
             det, idx = tools()
             frame, _, stretched = find_features(
-                det, image, p["working_size"], p["contrast"], p["max_features"],
+                det, image, work_long, p["contrast"], p["max_features"],
                 p["stretch_below"], keep_images, self.pyramid_scale)
             frame_config = replace(config, seed=(base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
             result = align_to_reference(frame, reference, idx, frame_config, capture.width,
                                         capture.height)
+            if result.reason is None and flow is not None:
+                result = self._polish(result, image, frame, flow, frame_config.seed, p)
             if result.reason is None and p["refine"]:
                 support = frame.points[result.inliers[:, 0]]
                 result = self._refine(result, image, reference_image, support, capture, p)
@@ -577,6 +587,21 @@ class FeatureMatcher(Stage):
                     f"matcher")
         return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
 
+    @staticmethod
+    def _polish(result: FrameAlignment, image, frame: Features, flow, seed: int, p):
+        """Sub-pixel polish by sparse optical flow (:mod:`.flow_refine`); a refused polish keeps
+        the feature homography and records why."""
+        reference_flow, corners, config = flow
+        support = frame.points[result.inliers[:, 0]]
+        polished, info = refine_homography_flow(
+            flow_image(image, config.size), reference_flow, corners, result.H,
+            replace(config, seed=seed), support, p["max_scale"], (image.shape[1], image.shape[0]))
+        result.info.update(info)
+        result.info["polished"] = polished is not None
+        if polished is not None:
+            result.H = polished
+        return result
+
     def _refine(self, result: FrameAlignment, image, reference_image, support, capture, p):
         refined = refine_homography_ecc(image, reference_image, result.H)
         shift = None
@@ -600,12 +625,36 @@ class FeatureMatcher(Stage):
         ctx.record["debug_frame"] = chosen
 
 
+def flow_config(p: dict, full_long: int, work_long: int) -> FlowConfig:
+    """The flow polish's settings from the stage params, for frames whose long side is
+    ``full_long`` pixels and features found at ``work_long``: the feature homography's error
+    grows with the downscale between them, and so do the LK pyramid (in flow pixels) and the
+    shift allowed (in full-resolution pixels)."""
+    flow_long = min(full_long, p["flow_size"] or full_long)
+    levels = p["flow_levels"]
+    if levels is None:
+        levels = max(1, math.ceil(math.log2(max(flow_long / work_long, 1.0))))
+    return FlowConfig(window=p["flow_window"], levels=levels, size=p["flow_size"],
+                      max_shift_px=p["flow_max_shift_px"] * max(full_long / work_long, 1.0))
+
+
+def working_size(p: dict, width: int, height: int) -> int | None:
+    """The long side features are found at: ``working_size``, but never a downscale beyond
+    ``max_downscale`` (a 12 Mpx frame at 640 px keeps too few features of a fine texture)."""
+    if p["working_size"] is None:
+        return None
+    return max(p["working_size"], math.ceil(max(width, height) / p["max_downscale"]))
+
+
 def _common_params(working_size: int, ratio: float, max_features: int, matcher: str,
-                   estimator: str = "ransac"):
+                   estimator: str = "ransac", polish: str = "flow"):
     return (
         Param("working_size", "int", working_size,
               "long side in pixels of the image features are found on (null: full resolution)",
               minimum=64, maximum=65536, nullable=True),
+        Param("max_downscale", "float", 4.0,
+              "find features at no less than the frame's long side / max_downscale, whatever "
+              "working_size says (large frames)", minimum=1.0),
         Param("max_features", "int", max_features,
               "keep at most this many strongest features per frame (null: all)", minimum=4,
               nullable=True),
@@ -651,6 +700,24 @@ def _common_params(working_size: int, ratio: float, max_features: int, matcher: 
         Param("refine", "bool", False,
               "refine each homography at full resolution by ECC (slower; helps small "
               "working_size)"),
+        Param("polish", "str", polish,
+              "sub-pixel polish of each homography at full resolution: flow (Lucas-Kanade "
+              "tracks of the reference's corners into the warped frame, RANSAC refit; a few ms "
+              "a frame, lets a small working_size reach full-resolution precision) or none",
+              choices=("none", "flow")),
+        Param("flow_window", "int", 25, "Lucas-Kanade window side in pixels (polish: flow)",
+              minimum=5, maximum=101),
+        Param("flow_levels", "int", None,
+              "Lucas-Kanade pyramid levels above the flow's resolution (polish: flow; null: one "
+              "per halving from there to the working resolution, at least one)",
+              minimum=0, maximum=8, nullable=True),
+        Param("flow_size", "int", 2048,
+              "long side of the images the flow runs on (polish: flow; larger frames are "
+              "downscaled: their pixels are softer than a 25 px window needs; null: full)",
+              minimum=64, nullable=True),
+        Param("flow_max_shift_px", "float", 3.0,
+              "a polish that moves the feature inliers further than this many working-"
+              "resolution pixels is refused (polish: flow)", minimum=0.1),
         Param("threads", "int", None,
               "frames matched at once (null: one per CPU core); results do not depend on it",
               minimum=1, nullable=True),
@@ -662,7 +729,7 @@ class SiftMatcher(FeatureMatcher):
 
     name = "matcher.sift"
     summary = "SIFT features, ratio test, robust homography to the reference (the paper's)"
-    params = _common_params(1024, 0.75, 4000, "flann") + (
+    params = _common_params(640, 0.75, 4000, "flann") + (
         Param("contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0),
     )
 
@@ -723,13 +790,14 @@ def match_pair(image: np.ndarray, reference: np.ndarray, method: str = "sift",
     cls = {"sift": SiftMatcher, "orb": OrbMatcher, "akaze": AkazeMatcher}[method]
     p = cls.defaults() | params
     detector = cls().make_detector(p)
-    ref, _, _ = find_features(detector, reference, p["working_size"], p["contrast"],
-                              p["max_features"], p["stretch_below"],
-                              pyramid_scale=cls.pyramid_scale)
+    work_long = working_size(p, reference.shape[1], reference.shape[0])
+    ref, ref_size, _ = find_features(detector, reference, work_long, p["contrast"],
+                                     p["max_features"], p["stretch_below"],
+                                     pyramid_scale=cls.pyramid_scale)
     if len(ref) < 2:
         return FrameAlignment(None, f"reference has only {len(ref)} features", {})
     index = DescriptorIndex(ref.descriptors, cls.binary, p["matcher"], seed, p["flann_checks"])
-    frame, _, _ = find_features(detector, image, p["working_size"], p["contrast"],
+    frame, _, _ = find_features(detector, image, work_long, p["contrast"],
                                 p["max_features"], p["stretch_below"],
                                 pyramid_scale=cls.pyramid_scale)
     config = MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
@@ -739,4 +807,10 @@ def match_pair(image: np.ndarray, reference: np.ndarray, method: str = "sift",
                          rematch_radius=p["rematch_radius"], rematch_from=p["rematch_from"],
                          rematch_min_inliers=p["rematch_min_inliers"])
     height, width = image.shape[:2]
-    return align_to_reference(frame, ref, index, config, width, height)
+    result = align_to_reference(frame, ref, index, config, width, height)
+    if result.reason is None and p["polish"] == "flow":
+        config_flow = flow_config(p, max(width, height), max(ref_size))
+        reference_flow = flow_image(reference, config_flow.size)
+        flow = (reference_flow, reference_corners(reference_flow), config_flow)
+        result = FeatureMatcher._polish(result, image, frame, flow, seed, p)
+    return result

@@ -32,12 +32,25 @@ def error_px(capture, i, H):
     return float(np.linalg.norm(project_points(H, frame_pts) - pts, axis=1).mean())
 
 
+#: SIFT + RANSAC alone, as in the paper: no sub-pixel polish, features at 1024 px
+PAPER_SIFT = {"polish": "none", "working_size": 1024}
+
+
+@pytest.fixture(scope="module")
+def polished(sim_capture):
+    """The matcher's default: SIFT at 640 px polished by optical flow (plugins/flow_refine.py)."""
+    capture = open_capture(sim_capture)
+    selection = Selection(indices=list(range(len(capture.frames))))
+    return SiftMatcher().run(StageContext("align", SiftMatcher.defaults()), capture=capture,
+                             selection=selection)["alignment"]
+
+
 @pytest.fixture(scope="module")
 def aligned(sim_capture):
     capture = open_capture(sim_capture)
     selection = Selection(indices=list(range(len(capture.frames))))
-    sift = SiftMatcher().run(StageContext("align", SiftMatcher.defaults()), capture=capture,
-                             selection=selection)["alignment"]
+    sift = SiftMatcher().run(StageContext("align", SiftMatcher.defaults() | PAPER_SIFT),
+                             capture=capture, selection=selection)["alignment"]
     ctx = StageContext("refine", EccRefiner.defaults())
     refined = EccRefiner().run(ctx, capture=capture, alignment=sift)["alignment"]
     return capture, sift, refined, ctx.record
@@ -69,9 +82,24 @@ def test_residual_reported_per_frame(aligned):
     assert set(record["residual_px"]) == {str(i) for i in refined.aligned if i}
 
 
-def test_seams_from_misalignment(aligned):
+def test_flow_polish_reaches_sub_pixel(aligned, polished):
+    """The matcher's default polish (Lucas-Kanade tracks into the warped frame, over the whole
+    frame) brings SIFT + RANSAC within 0.4 px on every frame of this small capture, 0.13 px on
+    average (measured: 0.03-0.32); ECC on the sample alone does better still (0.15 px max)."""
+    capture, sift, _, _ = aligned
+    before = {i: error_px(capture, i, sift.homographies[i]) for i in sift.aligned if i}
+    after = {i: error_px(capture, i, polished.homographies[i]) for i in polished.aligned if i}
+    assert len(after) >= 0.8 * len(before) >= 6
+    assert all(polished.info[i]["polished"] for i in after)
+    assert max(after.values()) < 0.4, after
+    assert np.mean(list(after.values())) < 0.2, after
+    assert np.mean(list(after.values())) < 0.5 * np.mean(list(before.values()))
+
+
+def test_seams_from_misalignment(aligned, polished):
     """The paper's minimum over every aligned frame: SIFT's sub-pixel errors leave dark seams
-    along the tile edges (measured MSE ~15), the refined homographies do not (~4.7)."""
+    along the tile edges (measured MSE ~15), the refined homographies do not (~4.7), nor do the
+    flow-polished ones."""
     capture, sift, refined, _ = aligned
     truth = capture.truth.load("diffuse_reference")
     mask = material(capture)
@@ -84,10 +112,13 @@ def test_seams_from_misalignment(aligned):
         err = np.rint(out * 255) - np.rint(truth * 255)
         return float(np.mean(err[mask] ** 2))
 
-    common = sorted(set(sift.aligned) & set(refined.aligned))
+    common = sorted(set(sift.aligned) & set(refined.aligned) & set(polished.aligned))
     only = lambda a: Alignment({i: a.homographies[i] for i in common})  # noqa: E731
     mse_sift, mse_refined = composite_mse(only(sift)), composite_mse(only(refined))
+    mse_polished = composite_mse(only(polished))
+    print(f"composite MSE: sift {mse_sift:.2f}, ecc {mse_refined:.2f}, flow {mse_polished:.2f}")
     assert mse_refined < 0.5 * mse_sift, (mse_refined, mse_sift)
+    assert mse_polished < 0.5 * mse_sift, (mse_polished, mse_sift)
 
 
 def test_perturbed_homography_recovered(sim_capture):
