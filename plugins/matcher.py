@@ -14,7 +14,13 @@ variants. This is the pipeline's hot path, so the work is arranged for speed:
 - a frame whose fit falls short of ``min_inliers`` (a feature-poor or repetitive sample: the
   ratio test throws away every grout crossing, since each has look-alikes) is matched again
   near where that first homography sends each feature (guided matching, :func:`rematch`),
-  which recovers it, while a wrong first homography finds no support and stays dropped.
+  which recovers it, while a wrong first homography finds no support and stays dropped;
+- each accepted homography is then polished at full resolution by optical flow (``polish:
+  flow``, :mod:`.flow_refine`): Lucas-Kanade tracks of the reference's corners into the frame
+  warped by it, and a RANSAC refit. Features on a 640 px image and the polish cost less than
+  features on a 1024 px one (OpenCV's SIFT doubles its input, so its cost grows with the working
+  area) and land 4x closer to the truth (studio 1280 x 960: median 0.15 px over the sample
+  against 0.6 px at 1024 without it).
 
 A frame that cannot be aligned is dropped with its reason (too few features, matches or inliers;
 a degenerate homography, see :func:`difftex.plugins.geometry.homography_defect`); every

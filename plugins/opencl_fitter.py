@@ -20,8 +20,8 @@ evaluates a few thousand.
 
 With ``population: 1`` the device runs the reference's search (with other random numbers). The
 default (null) is 32 chains per restart on a GPU, where they run side by side for about the price
-of one, and on a CPU ``max(1, compute units // restarts)``, since a CPU device runs only as many
-chains at once as it has cores. Without an OpenCL device the stage warns once and runs the
+of one, and on a CPU ``max(4, compute units // restarts)`` (a CPU device runs only as many chains
+at once as it has cores, and one chain per restart too often ends in a local optimum). Without an OpenCL device the stage warns once and runs the
 reference (``strict: true`` makes that an error); :mod:`difftex.opencl` chooses the device and
 caches the program. benchmarks/bench_fitter.py measures both stages.
 """
@@ -54,13 +54,21 @@ def _kernels(program) -> dict:
     return entry[1]
 
 
+#: fewest chains per restart on a CPU device when ``population`` is null
+MIN_CPU_POPULATION = 4
+
+
 def auto_population(ocl: opencl.OpenCLContext, restarts: int) -> int:
     """Chains per restart when ``population`` is null: 32 on a GPU or accelerator (hundreds of
-    chains cost about as much as one there), on a CPU enough to give each compute unit a chain
-    (a CPU runs chains side by side only as far as it has cores)."""
+    chains cost about as much as one there); on a CPU enough to give each compute unit a chain
+    (a CPU runs chains side by side only as far as it has cores), and at least
+    ``MIN_CPU_POPULATION``: one chain per restart is a lottery where the mask's outline has
+    bays (measured on featureless_plate's composite: 3 of 6 seeds ended 15 px short of the
+    sample's bottom edge with one chain, none of 6 with four, at 17 ms instead of 9 on two
+    cores)."""
     if not ocl.is_cpu:
         return 32
-    return max(1, int(ocl.device.max_compute_units) // max(int(restarts), 1))
+    return max(MIN_CPU_POPULATION, int(ocl.device.max_compute_units) // max(int(restarts), 1))
 
 
 class DeviceProblem:
@@ -237,7 +245,7 @@ class AnnealingOpenclFitter(AnnealingFitter):
               "32 on a GPU, on a CPU one per compute unit and restart (at least 1)",
               minimum=1, maximum=4096, nullable=True),
     ) + opencl.OPENCL_PARAMS
-    version = "2"
+    version = "3"
 
     def run(self, ctx, capture, diffuse, mask):
         self._ocl = opencl.context_for_stage(ctx, capture.yaml_path)

@@ -181,3 +181,19 @@ def test_reference_and_opencl_stages_share_parameters():
     assert ref <= dev and dev - ref == {"population", "device", "strict"}
     assert AnnealingOpenclFitter.defaults()["restarts"] == 7
     assert AnnealingOpenclFitter.defaults()["iterations"] == 200
+
+
+def test_auto_population_gives_a_cpu_several_chains_per_restart():
+    """One chain per restart ended 15 px short on featureless_plate's composite for 3 of 6
+    seeds (a bay in the mask's outline); four never did. A GPU gets 32."""
+    from types import SimpleNamespace
+
+    from difftex.plugins.opencl_fitter import MIN_CPU_POPULATION, auto_population
+
+    def device(cpu, units):
+        return SimpleNamespace(is_cpu=cpu, device=SimpleNamespace(max_compute_units=units))
+
+    assert MIN_CPU_POPULATION == 4
+    assert auto_population(device(True, 2), 7) == 4
+    assert auto_population(device(True, 64), 7) == 9
+    assert auto_population(device(False, 80), 7) == 32
