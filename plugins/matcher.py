@@ -578,7 +578,8 @@ class FeatureMatcher(Stage):
         ctx.record.update(
             reference=ref_index, reference_features=len(reference),
             working_size=list(work_size), estimator=p["estimator"],
-            aligned=len(aligned), dropped=len(dropped),
+            aligned=len(aligned), dropped=len(dropped), polish=p["polish"],
+            polished=sum(1 for i in aligned if info[i].get("polished")),
             inliers_median=float(np.median([info[i]["n_inliers"] for i in aligned
                                             if i != ref_index] or [0])),
             seconds_per_frame=round(float(np.mean(seconds)), 4) if seconds else None)

@@ -91,6 +91,7 @@ def test_flow_polish_reaches_sub_pixel(aligned, polished):
     after = {i: error_px(capture, i, polished.homographies[i]) for i in polished.aligned if i}
     assert len(after) >= 0.8 * len(before) >= 6
     assert all(polished.info[i]["polished"] for i in after)
+    assert all(polished.info[i]["flow_inliers"] >= 30 for i in after)
     assert max(after.values()) < 0.4, after
     assert np.mean(list(after.values())) < 0.2, after
     assert np.mean(list(after.values())) < 0.5 * np.mean(list(before.values()))
