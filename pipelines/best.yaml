@@ -18,7 +18,7 @@ stages:
     use: scorer.ncc
     with: {fraction: 1.0, threshold: 0.75}
   - id: composite
-    use: compositor.robust_min   # lean_sigma_px 6: only the smooth part of the glare lean (docs/best.md)
+    use: compositor.robust_min_opencl   # compositor.robust_min with its envelope on OpenCL (same result); lean_sigma_px 6: only the smooth part of the glare lean (docs/best.md)
   - id: segment
     use: segmenter.floodfill
   - id: fit

@@ -486,7 +486,7 @@ def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare:
 def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_support=2,
                   low_sigma=2.0, resolution_power=2.0, glare_multiplier=1.0,
                   outlier_sigma=4.0, noise_excess_weight=1.0, detail_glare_multiplier=None,
-                  lean_sigma=0.0) -> Combined:
+                  lean_sigma=0.0, envelope: Callable = emg_envelope) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
     from the frames' low bands (:func:`glare_scale_map` x ``glare_multiplier``), each sample
     weighted by ``min(resolution, 1) ** resolution_power`` (an enlarged, blurred frame has
@@ -501,6 +501,8 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     samples, little noise) and with ``glare_multiplier``; the result is the first plus the
     Gaussian (``lean_sigma``) low band of their difference: the lean's offset without its
     noise (:func:`split_lean`). ``lean_sigma = 0``: the ``glare_multiplier`` envelope alone.
+    ``envelope``: the function that solves it, :func:`emg_envelope` or one with its signature
+    and results (a device kernel).
     """
     n = stack.shape[0]
     lows = np.empty_like(stack)
@@ -518,12 +520,12 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     del lows
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
-    value = emg_envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
-                         weights, outlier_sigma=outlier_sigma)
+    value = envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
+                     weights, outlier_sigma=outlier_sigma)
     if lean_sigma > 0:
         detail_multiplier = 1.0 if detail_glare_multiplier is None else detail_glare_multiplier
-        detail = emg_envelope(stack, valid, sigma, glare * np.float32(detail_multiplier),
-                              seed, weights, outlier_sigma=outlier_sigma)
+        detail = envelope(stack, valid, sigma, glare * np.float32(detail_multiplier),
+                          seed, weights, outlier_sigma=outlier_sigma)
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
     agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)
@@ -750,6 +752,7 @@ class RobustMinCompositor(Stage):
         agree = np.zeros((capture.height, capture.width), np.int32)
         covered = np.zeros((capture.height, capture.width), bool)
         effective = np.zeros((capture.height, capture.width), np.float32)
+        envelope = self.emg_envelope_function(ctx, capture) if p["method"] == "emg" else None
         bands = list(range(0, capture.height, rows))
         for r0 in ctx.progress(bands, len(bands), f"{ctx.stage_id}: bands"):
             r1 = min(capture.height, r0 + rows)
@@ -764,7 +767,7 @@ class RobustMinCompositor(Stage):
                                        outlier_sigma=p["outlier_sigma"],
                                        noise_excess_weight=p["noise_excess_weight"],
                                        detail_glare_multiplier=p["detail_glare_multiplier"],
-                                       lean_sigma=p["lean_sigma_px"])
+                                       lean_sigma=p["lean_sigma_px"], envelope=envelope)
             elif p["method"] == "two_band":
                 result = two_band_composite(stack, valid, resolution, noise, k=p["k"],
                                             iterations=p["iterations"],
@@ -826,6 +829,11 @@ class RobustMinCompositor(Stage):
         return {"diffuse": Image(pixels=image, valid=covered, info=info),
                 "diffuse_flat": Image(pixels=flat, valid=covered, info=flat_info),
                 "confidence": conf_image}
+
+    def emg_envelope_function(self, ctx: StageContext, capture: Capture) -> Callable:
+        """The solver of ``method: emg``'s envelope, asked once per run: :func:`emg_envelope`
+        (a subclass returns a faster one with the same signature and results)."""
+        return emg_envelope
 
     def _gains(self, ctx, loader: BandLoader, plans, ref_linear, capture, p) -> dict:
         info: dict = {}
