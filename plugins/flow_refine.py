@@ -1,27 +1,32 @@
 """Sub-pixel polish of a feature homography by sparse optical flow (coarse to fine alignment).
 
 Why: SIFT's cost is its scale-space pyramid, and OpenCV's SIFT doubles the image before building
-it, so detection time grows with the working size's area four times over. Features found on a
-small working image locate the homography to a pixel or a few at the sample's corners (positions
-quantised by the working scale, extrapolated by the fit); features on a large one cost 4-5 times
-as much. Here the homography from a small working size is polished at full resolution instead:
+it, so detection time grows with the working image's area (about 4x from 640 to 1024 px on a
+1280 x 960 frame). Features found on a small working image locate the homography to a pixel or
+a few at the sample's corners (positions quantised by the working scale, extrapolated by the
+fit). Here the homography from a small working size is polished at full resolution instead:
 
-1. the reference's corners (Shi-Tomasi, :func:`reference_corners`) are found once per run;
-2. the frame is warped onto the reference by the feature homography, so what is left between
-   them is a small shift (a pixel or a few) that varies smoothly over the image;
-3. pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) tracks every corner from the reference
-   into the warped frame, and back again: a track that does not return within
-   ``FORWARD_BACKWARD_PX`` (a highlight that moved, an occlusion, a texture with look-alikes
-   nearby) is dropped;
+1. the reference's corners (Shi-Tomasi, :func:`reference_corners`, 400 spread over the image,
+   none near clipped highlights) are found once per run, on :func:`flow_image`: high-passed
+   grey, so a highlight's smooth rise or an exposure change does not bias the tracks;
+2. the frame's flow image is warped onto the reference by the feature homography, so what is
+   left between them is a small shift (a pixel or a few) that varies smoothly over the image;
+3. pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``) tracks every corner whose window lies
+   inside the frame and off its clipped highlights from the reference into the warped frame,
+   and back again: a track that does not return within ``FORWARD_BACKWARD_PX`` (a highlight
+   that moved, an occlusion, a texture with look-alikes nearby) is dropped;
 4. the tracked points, mapped back into frame pixels by the inverse homography, and their
    reference corners give a new homography by RANSAC with a one-pixel threshold (OpenCV refines
-   the winner on its inliers by Levenberg-Marquardt); a second pass from it tracks again.
+   the winner on its inliers by Levenberg-Marquardt). ``passes`` > 1 tracks again from it; one
+   pass is the default (a second moved the 90th percentile of the error from 0.48 to 0.43 px on
+   the studio capture, for twice the time).
 
-LK with a 25 px window is precise to a tenth of a pixel on textured patches and takes a few
-milliseconds for a thousand points, against ~100 ms for a larger SIFT working image. The polish
-is refused (the feature homography kept, with the reason) when too few tracks survive, when it
-leaves the plane (:func:`~.geometry.homography_defect`) or when it would move the inliers further
-than ``max_shift_px``: a polish only ever corrects a homography that was already right.
+LK with a 25 px window is precise to a tenth of a pixel on textured patches and takes about
+10 ms for 400 points on a 1280 x 960 frame, against ~90 ms more for SIFT at 1024 instead of
+640 px. The polish is refused (the feature homography kept, with the reason) when too few
+tracks survive, when it leaves the plane (:func:`~.geometry.homography_defect`) or when it
+would move the inliers further than ``max_shift_px``: a polish only ever corrects a homography
+that was already right.
 
 Reference implementation; its result is tested against the simulator's true homographies.
 """
