@@ -77,7 +77,7 @@ class FlowImage:
 
 
 def flow_image(image: np.ndarray, size: int | None = None) -> FlowImage:
-    """The :class:`FlowImage` of a BGR float [0, 1] image.
+    """The :class:`FlowImage` of a BGR float [0, 1] image (or of its grey).
 
     Downscaled (``INTER_AREA``) so its long side is at most ``size``: a phone's 12 Mpx frame is
     softer per pixel than its texture, and a 25 px window there sees too little structure to
@@ -91,7 +91,9 @@ def flow_image(image: np.ndarray, size: int | None = None) -> FlowImage:
     clipped (measured on a synthetic pair: 0.12 px over the frame from one broad highlight,
     0.003 px without it). A linear ramp has no high-pass part, and a dim, flat sample gets
     the same number of grey levels as a contrasty one."""
-    grey = cv2.cvtColor(np.asarray(image, np.float32), cv2.COLOR_BGR2GRAY)
+    grey = np.asarray(image, np.float32)
+    if grey.ndim == 3:
+        grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
     height, width = grey.shape
     to_flow = np.eye(3)
     if size is not None and max(width, height) > size:

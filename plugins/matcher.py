@@ -122,17 +122,24 @@ class FrameAlignment:
     inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
+def as_grey(image: np.ndarray) -> np.ndarray:
+    """float32 grey of a BGR image; a 2-D image is taken as grey already (the matcher converts
+    each frame once for its features and its flow polish)."""
+    image = np.asarray(image, dtype=np.float32)
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
 def working_grey(image: np.ndarray, working_size: int | None,
                  contrast: str = "stretch") -> tuple[np.ndarray, np.ndarray]:
-    """``image`` (BGR float [0,1]) as the uint8 grey picture features are found on, and the 3 x 3
-    map from full-resolution to working pixels.
+    """``image`` (BGR float [0,1], or its grey already) as the uint8 grey picture features are
+    found on, and the 3 x 3 map from full-resolution to working pixels.
 
     Downscaled (``INTER_AREA``, never enlarged) so the long side is ``working_size``.
     ``contrast="stretch"`` maps the 1st..99th grey percentile to 0..255 first: detectors threshold
     absolute contrast, and a dim, low-contrast material (bare concrete) otherwise yields a handful
     of features; a linear stretch moves no edge, so positions are unaffected.
     """
-    grey = cv2.cvtColor(np.asarray(image, dtype=np.float32), cv2.COLOR_BGR2GRAY)
+    grey = as_grey(image)
     height, width = grey.shape
     size = (width, height)
     if working_size is not None and max(width, height) > working_size:
@@ -495,8 +502,9 @@ class FeatureMatcher(Stage):
         ref_index = capture.reference
         reference_image = capture.load(ref_index)
         work_long = working_size(p, capture.width, capture.height)
+        reference_grey = as_grey(reference_image)
         reference, work_size, ref_stretched = find_features(
-            detector, reference_image, work_long, p["contrast"], p["max_features"],
+            detector, reference_grey, work_long, p["contrast"], p["max_features"],
             p["stretch_below"], keep_images, self.pyramid_scale)
         if len(reference) < p["min_inliers"]:
             raise StageError(f"the reference frame has only {len(reference)} {self.name} "
@@ -513,7 +521,7 @@ class FeatureMatcher(Stage):
         flow = None
         if p["polish"] == "flow":
             config_flow = flow_config(p, max(capture.width, capture.height), max(work_size))
-            reference_flow = flow_image(reference_image, config_flow.size)
+            reference_flow = flow_image(reference_grey, config_flow.size)
             flow = (reference_flow, reference_corners(reference_flow), config_flow)
         homographies = {ref_index: np.eye(3)}
         dropped: dict[int, str] = {}
@@ -544,14 +552,15 @@ class FeatureMatcher(Stage):
             if image is None:
                 return i, None, f"cannot load frame: {why}", None, 0.0
             det, idx = tools()
+            grey = as_grey(image)
             frame, _, stretched = find_features(
-                det, image, work_long, p["contrast"], p["max_features"],
+                det, grey, work_long, p["contrast"], p["max_features"],
                 p["stretch_below"], keep_images, self.pyramid_scale)
             frame_config = replace(config, seed=(base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
             result = align_to_reference(frame, reference, idx, frame_config, capture.width,
                                         capture.height)
             if result.reason is None and flow is not None:
-                result = self._polish(result, image, frame, flow, frame_config.seed, p)
+                result = self._polish(result, grey, frame, flow, frame_config.seed, p)
             if result.reason is None and p["refine"]:
                 support = frame.points[result.inliers[:, 0]]
                 result = self._refine(result, image, reference_image, support, capture, p)
@@ -596,8 +605,8 @@ class FeatureMatcher(Stage):
 
     @staticmethod
     def _polish(result: FrameAlignment, image, frame: Features, flow, seed: int, p):
-        """Sub-pixel polish by sparse optical flow (:mod:`.flow_refine`); a refused polish keeps
-        the feature homography and records why."""
+        """Sub-pixel polish by sparse optical flow (:mod:`.flow_refine`) of ``image`` (BGR or
+        grey); a refused polish keeps the feature homography and records why."""
         reference_flow, corners, config = flow
         support = frame.points[result.inliers[:, 0]]
         polished, info = refine_homography_flow(
