@@ -13,9 +13,12 @@ parent's code, unchanged, which gets the envelope through
 :meth:`RobustMinCompositor.emg_envelope_function`.
 
 Arithmetic is double where the device has ``cl_khr_fp64`` (PoCL's CPU device has it): on PoCL
-its results are identical to the reference's and it is 5.7x faster on 640x480x29x3
-(benchmarks/bench_emg.py; float is 13x, but pixels whose 12 steps have not converged can then
-differ by up to ~1.3e-4 linear). Devices without fp64 get the float kernel. Without an OpenCL
+its results are identical to the reference's and it is 14x faster on 640x480x29x3
+(benchmarks/bench_emg.py). The double kernel computes the normal CDF from W. J. Cody's rational
+approximations of erfc / erfcx (kept scaled, so nothing underflows) instead of SLEEF's erfc,
+and its outlier weight without a log: 2.4x faster than with them, and now a little faster than
+the float kernel (13x, and pixels whose 12 steps have not converged can differ there by up to
+~1.3e-4 linear). Devices without fp64 get the float kernel. Without an OpenCL
 device the stage warns once and computes the envelope with the numpy reference, or fails with
 exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 """

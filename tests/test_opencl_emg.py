@@ -127,6 +127,41 @@ def test_dark_outliers_do_not_drag_the_estimate(ocl):
                                          [0, 0, 0], abs=TOLERANCE)
 
 
+def test_double_log_ndtr_and_mills_ratio_match_scipy(ocl):
+    """The double kernel's log Phi(z) and phi(z) / Phi(z) (W. J. Cody's erfc / erfcx
+    rationals, kernel ``log_ndtr_ratio``) against scipy's log_ndtr and erfcx (S. G. Johnson's
+    Faddeeva code) over z in [-1e9, 1e3], dense on [-40, 40]; phi / Phi with the reference's
+    constant exp(-0.9189385) for 1 / sqrt(2 pi). Measured on PoCL 3.0 (CPU): log Phi 6.4e-16
+    relative (z < 0), 2.8e-16 absolute (z >= 0); phi / Phi 1.1e-15 relative. A wrong digit in
+    a coefficient shows as 1e-12 or more."""
+    from scipy.special import erfcx, log_ndtr, ndtr
+    from difftex.plugins.opencl_emg import KERNEL_FILE
+    if not has_fp64(ocl):
+        pytest.skip("the device has no cl_khr_fp64")
+    program = opencl.build_program(ocl, opencl.kernel_source("difftex.plugins", KERNEL_FILE),
+                                   ("-DUSE_DOUBLE",))
+    z = np.concatenate([np.linspace(-40.0, 40.0, 200_000), -np.geomspace(40.0, 1e9, 4000),
+                        np.geomspace(40.0, 1e3, 4000)])
+    log_cdf, ratio = np.empty_like(z), np.empty_like(z)
+    buffers = [opencl.input_buffer(ocl, z), opencl.output_buffer(ocl, log_cdf),
+               opencl.output_buffer(ocl, ratio)]
+    opencl.get_kernel(program, "log_ndtr_ratio")(ocl.queue, (z.size // 4,), None, *buffers)
+    opencl.fetch(ocl, buffers[1], log_cdf)
+    opencl.fetch(ocl, buffers[2], ratio)
+    negative = z < 0
+    expected = log_ndtr(z)
+    assert np.all(np.abs(log_cdf - expected)[negative] <= 4e-15 * -expected[negative])
+    assert np.abs(log_cdf - expected)[~negative].max() <= 1e-15
+    c = np.exp(-0.9189385)
+    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
+        expected = np.where(negative, 2 * c / erfcx(-z / np.sqrt(2)),
+                            c * np.exp(-0.5 * z * z) / ndtr(z))
+    normal = expected > 1e-290                      # z < 36.6; beyond, near subnormal
+    assert normal[z < 36].all()
+    assert np.abs(ratio[normal] / expected[normal] - 1).max() <= 4e-15
+    assert np.all(ratio[~normal] <= 1.01e-290)
+
+
 # --------------------------------------------------------------------------- the stage
 
 @pytest.fixture(scope="module")
