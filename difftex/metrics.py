@@ -58,7 +58,8 @@ SSIM_K1, SSIM_K2 = 0.01, 0.03
 
 METRIC_KEYS = ("diffuse_mse", "texture_mse", "texture_mse_aligned", "corner_error_px",
                "diffuse_psnr", "texture_psnr", "texture_ssim", "diffuse_ssim",
-               "highlight_residual", "highlight_residual_reference", "highlight_pixels")
+               "highlight_residual", "highlight_residual_reference", "highlight_pixels",
+               "floor_mse", "diffuse_mse_floor")
 
 
 # ---------------------------------------------------------------------------- basics
@@ -446,6 +447,36 @@ def texture_mse_aligned(texture: np.ndarray, truth_texture: np.ndarray,
 
 # ---------------------------------------------------------------------------- entry point
 
+def floor_metrics(out: dict, skip, load, truth_ref: np.ndarray, diffuse: np.ndarray | None,
+                  true_corners) -> None:
+    """``floor_mse`` and ``diffuse_mse_floor``, where the truth has ``diffuse_floor_reference``.
+
+    The floor reference is the diffuse truth plus, per pixel, the least specular light any frame
+    of the capture recorded there: under distant light on a flat sample that part is in every
+    frame and no method working from the frames alone can tell it from albedo (docs/best.md,
+    "Glare"). ``floor_mse`` is what it alone costs against ``diffuse_reference`` (a property of
+    the capture, the same for every pipeline); ``diffuse_mse_floor`` is the diffuse image's MSE
+    against it: the error the method leaves that the capture did not force. Both inside the true
+    quad, eroded like ``diffuse_mse``.
+    """
+    keys = ["floor_mse", "diffuse_mse_floor"]
+    floor_ref, reason = load("diffuse_floor_reference")
+    if floor_ref is None:
+        skip(keys, reason)
+        return
+    if floor_ref.shape != truth_ref.shape:
+        skip(keys, f"diffuse_floor_reference is {floor_ref.shape}, truth is {truth_ref.shape}")
+        return
+    try:
+        out["floor_mse"] = diffuse_mse(floor_ref, truth_ref, true_corners)
+        if diffuse is not None:
+            out["diffuse_mse_floor"] = diffuse_mse(diffuse, floor_ref, true_corners)
+        else:
+            skip(["diffuse_mse_floor"], "no diffuse image")
+    except ValueError as exc:            # quad (nearly) outside the image
+        skip(keys, str(exc))
+
+
 def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
                     texture: np.ndarray | None = None, corners=None,
                     reference_frame: np.ndarray | None = None,
@@ -492,12 +523,13 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
 
     image_keys = ["diffuse_mse", "diffuse_psnr", "diffuse_ssim", "highlight_residual"]
     reference_keys = ["highlight_residual_reference", "highlight_pixels"]
+    floor_keys = ["floor_mse", "diffuse_mse_floor"]
     if diffuse is None and reference_frame is None:
-        skip(image_keys + reference_keys, "no diffuse image or reference frame")
+        skip(image_keys + reference_keys + floor_keys, "no diffuse image or reference frame")
     else:
         truth_ref, reason = load("diffuse_reference")
         if truth_ref is None or true_corners is None:
-            skip(image_keys + reference_keys, reason or corners_reason)
+            skip(image_keys + reference_keys + floor_keys, reason or corners_reason)
         else:
             if diffuse is not None and np.shape(diffuse) != truth_ref.shape:
                 skip(image_keys, f"diffuse is {np.shape(diffuse)}, truth is {truth_ref.shape}")
@@ -525,6 +557,7 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
                         diffuse, truth_ref, reference_frame, true_corners)
             else:
                 skip(reference_keys + ["highlight_residual"], "no reference frame")
+            floor_metrics(out, skip, load, truth_ref, diffuse, true_corners)
 
     texture_keys = ["texture_mse", "texture_mse_aligned", "texture_psnr", "texture_ssim"]
     if texture is None:

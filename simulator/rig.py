@@ -23,6 +23,7 @@ from . import mitsuba_render
 from .colour import linear_to_srgb, srgb_to_linear
 from .diffuse import FlatScene, diffuse_pass, texture_radiance
 from .environment import brightest_direction, irradiance, radiance_map, sun_direction
+from .floor import SpecularFloor
 from .geometry import (Intrinsics, apply_homography, material_corners_world, matrix_to_quaternion,
                        plane_homography, project, texture_to_plane)
 from .scene import Scene
@@ -202,13 +203,18 @@ def _highlight(setup: Setup, light: np.ndarray) -> dict:
 
 def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.ndarray,
                        ref_cover: np.ndarray, light: np.ndarray, imu: ImuModel,
-                       truth_frames: list) -> None:
+                       truth_frames: list, floor: np.ndarray | None = None) -> None:
     """ground_truth/: truth.yaml and its images (docs/DESIGN.md section 2)."""
     intr, planned, tex, flat = setup.intr, setup.planned, setup.textures, setup.flat
     m, tex_wh, e_rgb = setup.scene.material, setup.texture_wh, setup.irradiance
     h_ref = plane_homography(intr, planned[0].pose)
     ref_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse), 0, 1)))
     write_atomic(gt / "diffuse_reference.png", sensor.encode(ref_truth, lossy=False))
+    if floor is not None:
+        floor_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse + floor),
+                                                             0, 1)))
+        write_atomic(gt / "diffuse_floor_reference.png",
+                     sensor.encode(floor_truth, lossy=False))
     tex_sensor = Sensor(sensor.exposure, 0, 0, sensor.bit_depth)
     tex_signal = np.clip(texture_radiance(flat) * sensor.exposure, 0, 1)
     tex_truth = tex_sensor.quantise(linear_to_srgb(tex_signal))
@@ -233,6 +239,8 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
         "difftex_truth": 1,
         "diffuse_reference": "diffuse_reference.png",
         "diffuse_texture": "diffuse_texture.png",
+        "diffuse_floor_reference": ("diffuse_floor_reference.png" if floor is not None
+                                    else None),
         "albedo": "albedo.png",
         "albedo_encoding": "srgb",
         "material_size_m": _floats(m.size_m, 8),
@@ -299,6 +307,7 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
     gains = exposure_gains(n, scene.camera.exposure_jitter, scene.camera.white_balance_jitter,
                            rng_for(scene, "exposure"))
 
+    floor = SpecularFloor(intr.height, intr.width)
     for i in range(n):
         if i == 0:
             diffuse, specular = ref_diffuse, ref_specular
@@ -314,6 +323,7 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
         h_frame = plane_homography(intr, pose)
         homography = h_ref @ np.linalg.inv(h_frame)
         homography /= homography[2, 2]
+        floor.add(specular, homography)
         spec_signal = specular * sensor.exposure * (1.0 if jittered is None else jittered)
         frames_yaml.append({"image": name, "time": round(planned[i].time, 6),
                             "orientation": _floats(reported[i], 10)})
@@ -333,7 +343,7 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
             progress(i + 1, n, name)
 
     write_ground_truth(out / "ground_truth", setup, sensor, ref_diffuse, ref_cover, light, imu,
-                       truth_frames)
+                       truth_frames, floor.result())
 
     capture = {
         "difftex_capture": 1,

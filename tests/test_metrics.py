@@ -279,10 +279,12 @@ def test_weak_highlight_and_highlight_outside_the_quad_are_not_counted():
 
 # ----------------------------------------------------------------------------- entry point
 
-def write_truth(tmp_path, diffuse_reference=None, diffuse_texture=None, corners=QUAD):
+def write_truth(tmp_path, diffuse_reference=None, diffuse_texture=None, corners=QUAD,
+                diffuse_floor_reference=None):
     raw = {"difftex_truth": 1}
     for key, image in (("diffuse_reference", diffuse_reference),
-                       ("diffuse_texture", diffuse_texture)):
+                       ("diffuse_texture", diffuse_texture),
+                       ("diffuse_floor_reference", diffuse_floor_reference)):
         if image is not None:
             cv2.imwrite(str(tmp_path / f"{key}.png"), image)
             raw[key] = f"{key}.png"
@@ -293,7 +295,8 @@ def write_truth(tmp_path, diffuse_reference=None, diffuse_texture=None, corners=
 def test_compute_metrics_full(tmp_path):
     truth_ref, reference, disc = painted_highlight(40)
     truth_tex = np.rint(smooth_texture(150, 200, seed=2) * 255).astype(np.uint8)
-    truth = write_truth(tmp_path, truth_ref, truth_tex)
+    floor_ref = truth_ref + np.uint8(5)           # a specular floor of 5 levels in every frame
+    truth = write_truth(tmp_path, truth_ref, truth_tex, diffuse_floor_reference=floor_ref)
     diffuse = (truth_ref + np.uint8(2)).astype(np.float32) / 255
     texture = translate(truth_tex.astype(np.float32) / 255, 2.0, 0.0)
     details = {}
@@ -309,6 +312,8 @@ def test_compute_metrics_full(tmp_path):
     assert result["highlight_pixels"] == disc.sum()
     assert result["highlight_residual_reference"] == pytest.approx(40.0, abs=1e-3)
     assert result["highlight_residual"] == pytest.approx(2.0, abs=1e-3)
+    assert result["floor_mse"] == pytest.approx(25.0, rel=1e-4)
+    assert result["diffuse_mse_floor"] == pytest.approx(9.0, rel=1e-4)   # 2 levels up, 5 owed
     assert result["texture_mse"] > 10 * result["texture_mse_aligned"]
     assert result["texture_mse_aligned"] < 0.5
     assert result["texture_psnr"] == pytest.approx(m.psnr(result["texture_mse"]))
@@ -340,3 +345,4 @@ def test_compute_metrics_skips_a_diffuse_of_the_wrong_size(tmp_path):
                                reference_frame=reference, details=details)
     assert set(result) == {"highlight_pixels", "highlight_residual_reference"}
     assert "(10, 10, 3)" in details["skipped"]["diffuse_mse"]
+    assert details["skipped"]["floor_mse"] == "truth has no diffuse_floor_reference"

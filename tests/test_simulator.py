@@ -322,3 +322,52 @@ def test_exposure_jitter_scales_frames_and_keeps_the_truth(tmp_path):
     assert meta["exposure_jitter"] == 0.1 and meta["white_balance_jitter"] == 0.03
     with pytest.raises(YamlError, match="exposure_jitter"):
         load_scene(builtin_scene_path("studio"), values={"camera.exposure_jitter": -0.1})
+
+
+def test_specular_floor_takes_the_least_specular_through_the_true_warp():
+    """Frame A (identity) carries 5 everywhere; frame B, shifted 10 px right onto the
+    reference, carries 1 in its columns < 20 and 9 elsewhere. The floor is 1 exactly where B's
+    dim columns land (10..29, not -10..9: the warp's direction), 5 where only A sees the
+    pixel or B is brighter, 9 where only B does, 0 where no frame does."""
+    from difftex.simulator.floor import SpecularFloor
+    floor = SpecularFloor(20, 60)
+    floor.add(np.full((20, 40, 3), 5.0, np.float32), np.eye(3))
+    b = np.full((20, 40, 3), 9.0, np.float32)
+    b[:, :20] = 1.0
+    floor.add(b, np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]]))
+    got = floor.result()[10, :, 0]
+    np.testing.assert_allclose(got[10:29], 1.0)
+    np.testing.assert_allclose(got[:10], 5.0)
+    np.testing.assert_allclose(got[31:40], 5.0)
+    np.testing.assert_allclose(got[41:49], 9.0)      # only B: A ends at column 39
+    np.testing.assert_allclose(got[50:], 0.0)        # B's last column lands on 49
+
+
+def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
+    """diffuse_floor_reference = diffuse_reference + the least specular any frame recorded:
+    never below the truth, and the per-pixel minimum of the recorded frames (through the true
+    homographies) lies on it up to the minimum's noise bias, never far above it."""
+    from difftex import metrics
+    from difftex.simulator.colour import srgb_to_linear
+    cap = open_capture(sim_capture)
+    truth = _truth_yaml(sim_capture)
+    assert truth["diffuse_floor_reference"] == "diffuse_floor_reference.png"
+    t = cap.truth.load("diffuse_reference")
+    f = cap.truth.load("diffuse_floor_reference")
+    mask = metrics.quad_mask(t.shape, cap.truth.material_corners, erode_px=3)
+    gap = (metrics.to_levels(f) - metrics.to_levels(t))[mask]
+    assert gap.min() >= -0.5 and gap.mean() > 0.3           # studio: the softboxes' coat glare
+    lowest = np.full(t.shape, np.inf, np.float32)
+    for i, h in enumerate(cap.truth.homographies):
+        lin = srgb_to_linear(cap.load(i))
+        warped = cv2.warpPerspective(lin, np.asarray(h), (cap.width, cap.height),
+                                     flags=cv2.INTER_LINEAR, borderValue=(np.inf,) * 3)
+        lowest = np.minimum(lowest, warped)
+    floor_lin = srgb_to_linear(f)
+    sigma = math.sqrt(cap.metadata["sensor"]["read_noise"] ** 2
+                      + cap.metadata["sensor"]["shot_noise"] * 0.2)
+    excess = ((lowest - floor_lin) / sigma)[mask]
+    excess = excess[np.isfinite(excess)]
+    # the minimum keeps some noise bias (a floor of 0 would put the median near +0.7 sd)
+    assert -1.5 < float(np.median(excess)) < 0.0        # studio: -0.3
+    assert float(np.quantile(excess, 0.95)) < 2.0

@@ -16,7 +16,8 @@ DIRECTIONS = {**METRIC_DIRECTION, **RESOURCE_DIRECTION}
 
 #: the metrics tabulated in summary.md and report.html (all of them are in results.csv)
 SUMMARY_METRICS = ("texture_mse_aligned", "texture_mse", "diffuse_mse", "corner_error_px",
-                   "texture_ssim", "diffuse_ssim", "highlight_residual")
+                   "texture_ssim", "diffuse_ssim", "highlight_residual", "diffuse_mse_floor",
+                   "floor_mse")
 METRIC_NOTES = {
     "texture_mse_aligned": "MSE of texture.png against the truth after ECC alignment, interior "
                            "(radiometric error; the paper's 1.83)",
@@ -27,6 +28,10 @@ METRIC_NOTES = {
     "diffuse_ssim": "SSIM of diffuse.png inside the true quad",
     "highlight_residual": "mean positive error left where the reference frame has highlights "
                           "(levels)",
+    "diffuse_mse_floor": "MSE of diffuse.png against diffuse_floor_reference: the error the "
+                         "method leaves beyond the specular floor every frame carries",
+    "floor_mse": "MSE the specular floor alone costs (the least specular any frame recorded, "
+                 "per pixel): a property of the capture, the same for every pipeline",
 }
 
 

@@ -1,0 +1,42 @@
+"""The specular floor: per reference pixel, the least specular light any frame recorded there.
+
+It is what no lower envelope of the frames can take off (docs/best.md, "Glare"), written to
+the ground truth as ``diffuse_floor_reference`` so that benchmarks can tell the error a method
+leaves from the error the capture leaves (``floor_mse``, ``diffuse_mse_floor``).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+class SpecularFloor:
+    """Per reference pixel, the least specular radiance any frame recorded there.
+
+    For a flat sample under distant light the specular radiance a camera sees at a point is a
+    function of the viewing direction alone, so ``diffuse + c`` and ``specular - c`` explain
+    every frame equally well for any ``c`` up to the least specular the frames show: what
+    every frame carries at a pixel is not in the frames, and a per-pixel lower envelope reaches
+    at best ``diffuse + floor``. The floor comes from the noise-free specular passes warped to
+    the reference by the true plane homographies (bilinear; a pixel counts for a frame only
+    where the whole interpolation footprint lies inside it). The passes' own Monte Carlo noise
+    makes the minimum a slight under-estimate, so the floor is a lower bound.
+    """
+
+    def __init__(self, height: int, width: int):
+        self.size = (width, height)
+        self.value = np.full((height, width, 3), np.inf, np.float32)
+
+    def add(self, specular: np.ndarray, homography: np.ndarray) -> None:
+        """Fold in one frame's specular pass (linear radiance, frame pixels)."""
+        flags = cv2.INTER_LINEAR
+        warped = cv2.warpPerspective(specular.astype(np.float32), homography, self.size,
+                                     flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        inside = cv2.warpPerspective(np.ones(specular.shape[:2], np.float32), homography,
+                                     self.size, flags=flags, borderMode=cv2.BORDER_CONSTANT,
+                                     borderValue=0) >= 0.999
+        np.minimum(self.value, np.where(inside[..., None], warped, np.inf), out=self.value)
+
+    def result(self) -> np.ndarray:
+        """(H, W, 3) float32 linear radiance; 0 where no frame saw the pixel."""
+        return np.where(np.isfinite(self.value), self.value, 0.0).astype(np.float32)
