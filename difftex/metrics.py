@@ -59,7 +59,7 @@ SSIM_K1, SSIM_K2 = 0.01, 0.03
 METRIC_KEYS = ("diffuse_mse", "texture_mse", "texture_mse_aligned", "corner_error_px",
                "diffuse_psnr", "texture_psnr", "texture_ssim", "diffuse_ssim",
                "highlight_residual", "highlight_residual_reference", "highlight_pixels",
-               "floor_mse", "diffuse_mse_floor")
+               "floor_mse", "diffuse_mse_floor", "texture_floor_mse")
 
 
 # ---------------------------------------------------------------------------- basics
@@ -559,7 +559,8 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
                 skip(reference_keys + ["highlight_residual"], "no reference frame")
             floor_metrics(out, skip, load, truth_ref, diffuse, true_corners)
 
-    texture_keys = ["texture_mse", "texture_mse_aligned", "texture_psnr", "texture_ssim"]
+    texture_keys = ["texture_mse", "texture_mse_aligned", "texture_psnr", "texture_ssim",
+                    "texture_floor_mse"]
     if texture is None:
         skip(texture_keys, "no texture")
     else:
@@ -575,6 +576,15 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
             out["texture_mse_aligned"] = texture_mse_aligned(texture, truth_tex,
                                                              alignment=alignment)
             notes["texture_alignment"] = alignment.info()
+            floor_tex, why = load("diffuse_floor_texture")
+            if floor_tex is None:
+                skip(["texture_floor_mse"], why)
+            elif floor_tex.shape != truth_tex.shape:
+                skip(["texture_floor_mse"], f"diffuse_floor_texture is {floor_tex.shape}, "
+                                            f"truth is {truth_tex.shape}")
+            else:   # the floor alone, on the interior texture_mse_aligned scores
+                out["texture_floor_mse"] = _mse_levels(
+                    to_levels(floor_tex), to_levels(truth_tex), interior_mask(truth_tex.shape))
     if not skipped:
         notes.pop("skipped")
     return {key: out[key] for key in METRIC_KEYS if key in out}

@@ -235,12 +235,21 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
     tex_to_ref = h_ref @ texture_to_plane(m.size_m, tex_wh)
     tex_to_ref /= tex_to_ref[2, 2]
     assert np.allclose(apply_homography(tex_to_ref, tex_corner_px), corners_ref, atol=1e-6)
+    if floor is not None:
+        # the floor in texture space: reference radiance sampled at each texel's centre
+        floor_tex = cv2.warpPerspective(floor, tex_to_ref, (int(tw), int(th)),
+                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_REPLICATE)
+        floor_signal = np.clip((texture_radiance(flat) + floor_tex) * sensor.exposure, 0, 1)
+        write_atomic(gt / "diffuse_floor_texture.png", sensor.encode(
+            tex_sensor.quantise(linear_to_srgb(floor_signal)), lossy=False))
     truth = {
         "difftex_truth": 1,
         "diffuse_reference": "diffuse_reference.png",
         "diffuse_texture": "diffuse_texture.png",
         "diffuse_floor_reference": ("diffuse_floor_reference.png" if floor is not None
                                     else None),
+        "diffuse_floor_texture": "diffuse_floor_texture.png" if floor is not None else None,
         "albedo": "albedo.png",
         "albedo_encoding": "srgb",
         "material_size_m": _floats(m.size_m, 8),

@@ -280,11 +280,12 @@ def test_weak_highlight_and_highlight_outside_the_quad_are_not_counted():
 # ----------------------------------------------------------------------------- entry point
 
 def write_truth(tmp_path, diffuse_reference=None, diffuse_texture=None, corners=QUAD,
-                diffuse_floor_reference=None):
+                diffuse_floor_reference=None, diffuse_floor_texture=None):
     raw = {"difftex_truth": 1}
     for key, image in (("diffuse_reference", diffuse_reference),
                        ("diffuse_texture", diffuse_texture),
-                       ("diffuse_floor_reference", diffuse_floor_reference)):
+                       ("diffuse_floor_reference", diffuse_floor_reference),
+                       ("diffuse_floor_texture", diffuse_floor_texture)):
         if image is not None:
             cv2.imwrite(str(tmp_path / f"{key}.png"), image)
             raw[key] = f"{key}.png"
@@ -296,7 +297,11 @@ def test_compute_metrics_full(tmp_path):
     truth_ref, reference, disc = painted_highlight(40)
     truth_tex = np.rint(smooth_texture(150, 200, seed=2) * 255).astype(np.uint8)
     floor_ref = truth_ref + np.uint8(5)           # a specular floor of 5 levels in every frame
-    truth = write_truth(tmp_path, truth_ref, truth_tex, diffuse_floor_reference=floor_ref)
+    floor_tex = truth_tex.copy()
+    h, w = floor_tex.shape[:2]
+    floor_tex[h // 2:] += np.uint8(4)             # the floor on half the texture's rows
+    truth = write_truth(tmp_path, truth_ref, truth_tex, diffuse_floor_reference=floor_ref,
+                        diffuse_floor_texture=floor_tex)
     diffuse = (truth_ref + np.uint8(2)).astype(np.float32) / 255
     texture = translate(truth_tex.astype(np.float32) / 255, 2.0, 0.0)
     details = {}
@@ -314,6 +319,9 @@ def test_compute_metrics_full(tmp_path):
     assert result["highlight_residual"] == pytest.approx(2.0, abs=1e-3)
     assert result["floor_mse"] == pytest.approx(25.0, rel=1e-4)
     assert result["diffuse_mse_floor"] == pytest.approx(9.0, rel=1e-4)   # 2 levels up, 5 owed
+    inner = m.interior_mask(floor_tex.shape)
+    assert result["texture_floor_mse"] == pytest.approx(
+        16.0 * inner[h // 2:].sum() / inner.sum(), rel=1e-6)
     assert result["texture_mse"] > 10 * result["texture_mse_aligned"]
     assert result["texture_mse_aligned"] < 0.5
     assert result["texture_psnr"] == pytest.approx(m.psnr(result["texture_mse"]))

@@ -357,6 +357,12 @@ def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
     mask = metrics.quad_mask(t.shape, cap.truth.material_corners, erode_px=3)
     gap = (metrics.to_levels(f) - metrics.to_levels(t))[mask]
     assert gap.min() >= -0.5 and gap.mean() > 0.3           # studio: the softboxes' coat glare
+    # the same floor in texture space (studio has no vignetting: the same levels on average)
+    tt, ft = cap.truth.load("diffuse_texture"), cap.truth.load("diffuse_floor_texture")
+    assert ft.shape == tt.shape
+    gap_tex = metrics.to_levels(ft) - metrics.to_levels(tt)
+    assert gap_tex.min() >= -0.5
+    np.testing.assert_allclose(gap_tex.mean(axis=(0, 1)), gap.mean(axis=0), atol=0.3)
     lowest = np.full(t.shape, np.inf, np.float32)
     for i, h in enumerate(cap.truth.homographies):
         lin = srgb_to_linear(cap.load(i))

@@ -21,7 +21,7 @@ METRIC_DIRECTION = {
     "diffuse_mse": -1, "texture_mse": -1, "texture_mse_aligned": -1, "corner_error_px": -1,
     "diffuse_psnr": +1, "texture_psnr": +1, "texture_ssim": +1, "diffuse_ssim": +1,
     "highlight_residual": -1, "highlight_residual_reference": 0, "highlight_pixels": 0,
-    "floor_mse": 0, "diffuse_mse_floor": -1,
+    "floor_mse": 0, "diffuse_mse_floor": -1, "texture_floor_mse": 0,
 }
 #: measured resources, lower is better; never part of the serial == Dask comparison
 RESOURCE_DIRECTION = {"seconds_total": -1, "peak_rss_mb": -1}

@@ -17,7 +17,7 @@ DIRECTIONS = {**METRIC_DIRECTION, **RESOURCE_DIRECTION}
 #: the metrics tabulated in summary.md and report.html (all of them are in results.csv)
 SUMMARY_METRICS = ("texture_mse_aligned", "texture_mse", "diffuse_mse", "corner_error_px",
                    "texture_ssim", "diffuse_ssim", "highlight_residual", "diffuse_mse_floor",
-                   "floor_mse")
+                   "floor_mse", "texture_floor_mse")
 METRIC_NOTES = {
     "texture_mse_aligned": "MSE of texture.png against the truth after ECC alignment, interior "
                            "(radiometric error; the paper's 1.83)",
@@ -32,6 +32,8 @@ METRIC_NOTES = {
                          "method leaves beyond the specular floor every frame carries",
     "floor_mse": "MSE the specular floor alone costs (the least specular any frame recorded, "
                  "per pixel): a property of the capture, the same for every pipeline",
+    "texture_floor_mse": "the same in texture space, on texture_mse_aligned's interior: the "
+                         "least texture_mse_aligned the frames allow without a prior",
 }
 
 
