@@ -117,7 +117,7 @@ class RobustMinOpenclCompositor(RobustMinCompositor):
     summary = ("noise-aware lower envelope in linear radiance with a confidence map "
                "(compositor.robust_min), its EMG envelope as an OpenCL kernel")
     params = RobustMinCompositor.params + opencl.OPENCL_PARAMS
-    version = "1"
+    version = "2"
 
     def emg_envelope_function(self, ctx: StageContext, capture: Capture) -> Callable:
         """The device envelope, or after one warning (or StageError with ``strict``) the

@@ -483,12 +483,30 @@ def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare:
     return D.astype(np.float32)
 
 
+def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
+    """:func:`glare_scale_map` of the frames' Gaussian ``band_sigma`` low bands, and where it
+    is defined (at least two frames have a low band there). ``sigma`` (N, h, w, 3): each
+    sample's noise sd; ``res`` (N, h, w): resolution (an enlarged frame's noise is correlated
+    over several reference pixels, so its low band keeps more of it)."""
+    lows = np.empty_like(stack)
+    low_valid = np.empty_like(valid)
+    for i in range(stack.shape[0]):
+        lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], band_sigma)
+    low_valid &= valid
+    factor = np.minimum(1.0, lowpass_noise_factor(band_sigma) / np.sqrt(res))
+    low_sigma_map = np.median(sigma * factor[..., None], axis=0)
+    glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight)
+    return glare, low_valid.sum(axis=0) >= 2
+
+
 def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_support=2,
-                  low_sigma=2.0, resolution_power=2.0, glare_multiplier=1.0,
+                  glare_sigma=8.0, glare_fine_sigma=2.0, resolution_power=2.0,
+                  glare_multiplier=1.0,
                   outlier_sigma=4.0, noise_excess_weight=1.0, detail_glare_multiplier=None,
                   lean_sigma=0.0, envelope: Callable = emg_envelope) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
-    from the frames' low bands (:func:`glare_scale_map` x ``glare_multiplier``), each sample
+    from the frames' low bands (Gaussian ``glare_sigma``; :func:`glare_scale_map` x
+    ``glare_multiplier``), each sample
     weighted by ``min(resolution, 1) ** resolution_power`` (an enlarged, blurred frame has
     less say on fine texture), started from the lowest supported cluster
     (:func:`robust_envelope`, which also gives the value where no frame has a low band).
@@ -503,21 +521,25 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     noise (:func:`split_lean`). ``lean_sigma = 0``: the ``glare_multiplier`` envelope alone.
     ``envelope``: the function that solves it, :func:`emg_envelope` or one with its signature
     and results (a device kernel).
+
+    **Glare bands** (``glare_sigma``, ``glare_fine_sigma``): the glare scale is the frames'
+    spread above the lowest one that noise does not explain, and each band over-states it for
+    its own reason. On a fine texture a narrow band spreads without any glare: an oblique
+    frame's blur and a residual misalignment of 0.1 px both move a 2 px band of stone or print
+    by more than its noise, and that, read as glare, made the envelope lean on a coat with none
+    (mirror: -0.9 levels, docs/best.md). A wide band spreads a compact highlight over its
+    neighbours. So the scale is measured on both and the smaller taken per pixel (the wide
+    band alone where the fine one is 0 = off; the fine one where the wide band has fewer than
+    two frames, near data edges).
     """
-    n = stack.shape[0]
-    lows = np.empty_like(stack)
-    low_valid = np.empty_like(valid)
-    for i in range(n):
-        lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], low_sigma)
-    low_valid &= valid
     seed = np.where(valid[..., None], stack, np.float32(np.inf)).min(axis=0)
     seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
     sigma = np.sqrt(noise(seed))
     res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
-    factor = np.minimum(1.0, lowpass_noise_factor(low_sigma) / np.sqrt(res))
-    low_sigma_map = np.median(sigma * factor[..., None], axis=0)
-    glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight)
-    del lows
+    glare, defined = band_glare(stack, valid, sigma, res, glare_sigma, noise_excess_weight)
+    if glare_fine_sigma > 0:
+        fine, _ = band_glare(stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight)
+        glare = np.where(defined[..., None], np.minimum(glare, fine), fine)
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
     value = envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
@@ -698,13 +720,20 @@ class RobustMinCompositor(Stage):
               "alone", minimum=0.0),
         Param("detail_glare_multiplier", "float", 1.0, "emg with lean_sigma_px > 0: glare "
               "multiplier of the envelope that gives the detail", minimum=0.01),
-        Param("noise_excess_weight", "float", 0.75, "emg: how much of the spread that noise "
-              "alone gives the low bands is taken off the glare estimate (0..1)", minimum=0.0,
+        Param("noise_excess_weight", "float", 1.0, "emg: how much of the spread that noise "
+              "alone gives the low bands is taken off the glare estimate (0..1; below 1 the "
+              "leftover noise reads as glare and the envelope leans further)", minimum=0.0,
               maximum=1.0),
+        Param("glare_sigma_px", "float", 8.0, "emg: Gaussian sd of the bands the glare scale is "
+              "measured on, reference pixels (coarse: an oblique frame's blur and residual "
+              "misalignment of fine texture must not read as glare)", minimum=0.3),
+        Param("glare_fine_sigma_px", "float", 2.0, "emg: the glare scale is also measured on "
+              "bands of this sd and the smaller taken per pixel (a wide band spreads compact "
+              "highlights); 0 = the wide band alone", minimum=0.0),
         Param("outlier_sigma", "float", 4.0, "emg: samples this many sd below the estimate "
               "count as outliers (seams, dead pixels)", minimum=1.0),
-        Param("low_sigma_px", "float", 2.0, "Gaussian sd of the low band, reference pixels",
-              minimum=0.3),
+        Param("low_sigma_px", "float", 2.0, "two_band: Gaussian sd of the low band, reference "
+              "pixels", minimum=0.3),
         Param("k_low", "float", 1.0, "low band: samples within k_low low-band noise sd of "
               "the lowest are averaged (small: take the least-glare frame)", minimum=0.1),
         Param("glare_tolerance", "float", 0.1, "high band: frames whose low band is within "
@@ -719,7 +748,7 @@ class RobustMinCompositor(Stage):
               "block, else linear for float frames)", choices=("auto", "srgb", "linear")),
         Param("memory_mb", "float", 1024.0, "memory for the stacked band of frames", minimum=16),
     )
-    version = "2"
+    version = "3"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
         p = ctx.params
@@ -739,7 +768,8 @@ class RobustMinCompositor(Stage):
                 skipped[i] = reason
                 continue
             plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
-        halo = int(math.ceil(3 * p["low_sigma_px"])) + 2 if p["method"] != "window" else 0
+        band_sigma = p["glare_sigma_px"] if p["method"] == "emg" else p["low_sigma_px"]
+        halo = int(math.ceil(3 * band_sigma)) + 2 if p["method"] != "window" else 0
         if p["method"] == "emg" and p["lean_sigma_px"] > 0:
             halo += int(math.ceil(4 * p["lean_sigma_px"]))
         rows = band_rows(capture.height, capture.width, len(plans), p["memory_mb"], halo)
@@ -761,7 +791,8 @@ class RobustMinCompositor(Stage):
             if p["method"] == "emg":
                 result = emg_composite(stack, valid, resolution, noise, k=p["k"],
                                        min_support=p["min_support"],
-                                       low_sigma=p["low_sigma_px"],
+                                       glare_sigma=p["glare_sigma_px"],
+                                       glare_fine_sigma=p["glare_fine_sigma_px"],
                                        resolution_power=p["resolution_power"],
                                        glare_multiplier=p["glare_multiplier"],
                                        outlier_sigma=p["outlier_sigma"],

@@ -103,9 +103,10 @@ def highlight_capture(tmp_path_factory):
 
 def test_noise_bias_removed(highlight_capture):
     """The minimum of 8 noisy samples sits ~1.4 sigma (~3.6 levels) below the truth; the
-    robust envelope averages the samples consistent with the lowest (measured: bias -1.1
+    robust envelope averages the samples consistent with the lowest (measured: bias -0.6
     levels with the default glare prior, which leans towards the minimum on purpose; MSE
-    3.6 against 16.8; 4.2 with lean_sigma_px 0)."""
+    2.7 against 16.8; 3.1 with lean_sigma_px 0; with the glare measured on the 8 px band
+    alone, glare_fine_sigma_px 0, the blurred highlights inflate it: bias -2.0, MSE 10)."""
     capture, diffuse = highlight_capture
     plain, _ = run_stage(MinCompositor, capture)
     robust, rec = run_stage(RobustMinCompositor, capture)
@@ -164,9 +165,9 @@ def test_blur_from_oblique_frames(tmp_path):
     """Fine texture; two sharp frames (each with a highlight elsewhere) and five frames seen at
     a grazing angle (x squeezed 3x: warped back they are blurred), no highlight. The minimum
     keeps the blurred frames' darker values on every bright texel; weighting samples by the
-    warp's resolution keeps the detail: the remedy about halves the error (measured: MSE 37
-    weighted, 74 unweighted, 69 for the minimum; 34 / 70 with ``lean_sigma_px: 0``, where the
-    leaning envelope also trims the broad highlights' tails in the fine detail)."""
+    warp's resolution keeps the detail: the remedy about halves the error (measured: MSE 37.6
+    weighted, 66 unweighted, 69 for the minimum; before the glare scale was measured on two
+    bands the unweighted envelope read 74)."""
     rng = np.random.default_rng(2)
     diffuse = textured_diffuse(rng, fine=True)
     squeeze = 1 / 3
@@ -188,7 +189,7 @@ def test_blur_from_oblique_frames(tmp_path):
     mse_min = levels_error(plain["diffuse"].pixels, diffuse, inner)[0]
     mse_weighted = levels_error(weighted["diffuse"].pixels, diffuse, inner)[0]
     mse_unweighted = levels_error(unweighted["diffuse"].pixels, diffuse, inner)[0]
-    assert mse_weighted < 0.55 * mse_unweighted
+    assert mse_weighted < 0.6 * mse_unweighted
     assert mse_weighted < 0.55 * mse_min
 
 
@@ -353,7 +354,7 @@ def glare_floor_capture(tmp_path_factory):
 def test_split_lean_cuts_the_noise_of_the_leaning_envelope(glare_floor_capture):
     """lean_sigma_px = 0 (the leaning envelope alone) keeps each pixel's lowest noise draws;
     with the split the detail comes from the measured-glare envelope: the error drops at about
-    the same mean offset (measured: MSE 11.3 -> 9.1 levels^2)."""
+    the same mean offset (measured: MSE 9.6 -> 7.2 levels^2)."""
     capture, diffuse = glare_floor_capture
     inner = np.zeros((H, W), bool)
     inner[8:-8, 8:-8] = True
