@@ -19,18 +19,26 @@ class SpecularFloor:
     every frame carries at a pixel is not in the frames, and a per-pixel lower envelope reaches
     at best ``diffuse + floor``. The floor comes from the noise-free specular passes warped to
     the reference by the true plane homographies (bilinear; a pixel counts for a frame only
-    where the whole interpolation footprint lies inside it). The passes' own Monte Carlo noise
-    makes the minimum a slight under-estimate, so the floor is a lower bound.
+    where the whole interpolation footprint lies inside it). Each pass is first smoothed
+    (Gaussian ``denoise_px``): its Monte Carlo noise would otherwise pull the minimum over 30
+    frames down by about two sd (on low_albedo at 16 spp, 0.0025 linear or 2 levels, a fifth of
+    the floor). What smoothing leaves of that noise still biases it low: the floor is a lower
+    bound.
     """
 
-    def __init__(self, height: int, width: int):
+    def __init__(self, height: int, width: int, denoise_px: float = 2.0):
         self.size = (width, height)
+        self.denoise_px = float(denoise_px)
         self.value = np.full((height, width, 3), np.inf, np.float32)
 
     def add(self, specular: np.ndarray, homography: np.ndarray) -> None:
         """Fold in one frame's specular pass (linear radiance, frame pixels)."""
         flags = cv2.INTER_LINEAR
-        warped = cv2.warpPerspective(specular.astype(np.float32), homography, self.size,
+        specular = specular.astype(np.float32)
+        if self.denoise_px > 0:
+            specular = cv2.GaussianBlur(specular, (0, 0), self.denoise_px,
+                                        borderType=cv2.BORDER_REPLICATE)
+        warped = cv2.warpPerspective(specular, homography, self.size,
                                      flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         inside = cv2.warpPerspective(np.ones(specular.shape[:2], np.float32), homography,
                                      self.size, flags=flags, borderMode=cv2.BORDER_CONSTANT,

@@ -330,7 +330,7 @@ def test_specular_floor_takes_the_least_specular_through_the_true_warp():
     dim columns land (10..29, not -10..9: the warp's direction), 5 where only A sees the
     pixel or B is brighter, 9 where only B does, 0 where no frame does."""
     from difftex.simulator.floor import SpecularFloor
-    floor = SpecularFloor(20, 60)
+    floor = SpecularFloor(20, 60, denoise_px=0)
     floor.add(np.full((20, 40, 3), 5.0, np.float32), np.eye(3))
     b = np.full((20, 40, 3), 9.0, np.float32)
     b[:, :20] = 1.0
