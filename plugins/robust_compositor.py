@@ -768,7 +768,8 @@ class RobustMinCompositor(Stage):
                 skipped[i] = reason
                 continue
             plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
-        band_sigma = p["glare_sigma_px"] if p["method"] == "emg" else p["low_sigma_px"]
+        band_sigma = (max(p["glare_sigma_px"], p["glare_fine_sigma_px"]) if p["method"] == "emg"
+                      else p["low_sigma_px"])
         halo = int(math.ceil(3 * band_sigma)) + 2 if p["method"] != "window" else 0
         if p["method"] == "emg" and p["lean_sigma_px"] > 0:
             halo += int(math.ceil(4 * p["lean_sigma_px"]))
