@@ -218,7 +218,8 @@ def summary_lines(results: dict, plots: dict[str, Path] | None = None) -> list[s
     for metric in SUMMARY_METRICS:
         if metric not in present:
             continue
-        better = {1: "higher is better", -1: "lower is better"}.get(METRIC_DIRECTION[metric], "")
+        better = {1: "higher is better", -1: "lower is better"}.get(
+            METRIC_DIRECTION[metric], "a property of the capture")
         extra = []
         if metric == "highlight_residual":
             ref = {r["scene"]: r["metrics"].get("highlight_residual_reference") for r in rows}
