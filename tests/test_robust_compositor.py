@@ -364,3 +364,45 @@ def test_split_lean_cuts_the_noise_of_the_leaning_envelope(glare_floor_capture):
     mse_lean, bias_lean = levels_error(leaning["diffuse"].pixels, diffuse, inner)
     assert mse_split < 0.85 * mse_lean, (mse_split, mse_lean)
     assert abs(bias_split - bias_lean) < 0.5, (bias_split, bias_lean)
+
+
+@pytest.fixture(scope="module")
+def no_glare_fine_capture(tmp_path_factory):
+    """The mirror scene's case: a fine texture under no glare at all, 16 frames, each 0.1-0.3 px
+    off (what sub-pixel alignment leaves) and half of them softened as an oblique frame is
+    (Gaussian 0.8 px): the frames differ only by noise, blur and misalignment."""
+    rng = np.random.default_rng(11)
+    diffuse = textured_diffuse(rng, fine=True)
+    frames = []
+    for k in range(16):
+        angle = rng.uniform(0, 2 * np.pi)
+        shift = 0.0 if k == 0 else rng.uniform(0.1, 0.3)
+        M = np.array([[1, 0, shift * np.cos(angle)], [0, 1, shift * np.sin(angle)]])
+        img = cv2.warpAffine(diffuse, M, (W, H), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT)
+        if k % 2:
+            img = cv2.GaussianBlur(img, (0, 0), 0.8)
+        frames.append(record(img, rng))
+    root = tmp_path_factory.mktemp("noglare") / "capture"
+    return write_capture(root, frames, {"sensor": sensor_block()}), diffuse
+
+
+def test_texture_spread_is_not_read_as_glare(no_glare_fine_capture):
+    """Without any glare the envelope must not lean below the truth: on fine texture a 2 px
+    band spreads by more than its noise when frames are blurred or 0.1 px off, and with the
+    glare scale measured there alone (the former default) that spread leans the estimate
+    down; the 8 px band does not see it (measured: bias +0.08 levels against -2.05 with the
+    2 px band alone and 0.75 of the noise excess; the MSE, 29 against 31, is mostly the blurred
+    frames' lost detail, which resolution weights cannot see here: every homography is the
+    identity)."""
+    capture, diffuse = no_glare_fine_capture
+    inner = np.zeros((H, W), bool)
+    inner[12:-12, 12:-12] = True
+    new, rec = run_stage(RobustMinCompositor, capture)
+    old, _ = run_stage(RobustMinCompositor, capture, glare_sigma_px=2.0, glare_fine_sigma_px=0.0,
+                       noise_excess_weight=0.75)
+    mse_new, bias_new = levels_error(new["diffuse"].pixels, diffuse, inner)
+    mse_old, bias_old = levels_error(old["diffuse"].pixels, diffuse, inner)
+    assert bias_old < -1.0
+    assert abs(bias_new) < 0.2 * abs(bias_old)
+    assert mse_new < mse_old
