@@ -18,7 +18,10 @@ stages:
     use: scorer.ncc
     with: {fraction: 1.0, threshold: 0.75}
   - id: composite
-    use: compositor.robust_min_opencl   # compositor.robust_min with its envelope on OpenCL (same result); lean_sigma_px 6: only the smooth part of the glare lean (docs/best.md)
+    # compositor.robust_min with its envelope on OpenCL (same result); glare scale from 8 px and
+    # 2 px bands, the smaller per pixel; lean_sigma_px 6: only the smooth part of the glare lean
+    # (docs/best.md)
+    use: compositor.robust_min_opencl
   - id: segment
     use: segmenter.floodfill
   - id: fit
