@@ -203,20 +203,20 @@ def _highlight(setup: Setup, light: np.ndarray) -> dict:
 
 def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.ndarray,
                        ref_cover: np.ndarray, light: np.ndarray, imu: ImuModel,
-                       truth_frames: list, floor: np.ndarray | None = None) -> None:
-    """ground_truth/: truth.yaml and its images (docs/DESIGN.md section 2)."""
+                       truth_frames: list, floor: np.ndarray) -> None:
+    """ground_truth/: truth.yaml and its images (docs/DESIGN.md section 2). ``floor``: the
+    specular floor in reference pixels, linear radiance (:class:`SpecularFloor`)."""
     intr, planned, tex, flat = setup.intr, setup.planned, setup.textures, setup.flat
     m, tex_wh, e_rgb = setup.scene.material, setup.texture_wh, setup.irradiance
     h_ref = plane_homography(intr, planned[0].pose)
     ref_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse), 0, 1)))
     write_atomic(gt / "diffuse_reference.png", sensor.encode(ref_truth, lossy=False))
-    if floor is not None:
-        floor_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse + floor),
-                                                             0, 1)))
-        write_atomic(gt / "diffuse_floor_reference.png",
-                     sensor.encode(floor_truth, lossy=False))
+    floor_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse + floor),
+                                                         0, 1)))
+    write_atomic(gt / "diffuse_floor_reference.png", sensor.encode(floor_truth, lossy=False))
     tex_sensor = Sensor(sensor.exposure, 0, 0, sensor.bit_depth)
-    tex_signal = np.clip(texture_radiance(flat) * sensor.exposure, 0, 1)
+    tex_radiance = texture_radiance(flat)
+    tex_signal = np.clip(tex_radiance * sensor.exposure, 0, 1)
     tex_truth = tex_sensor.quantise(linear_to_srgb(tex_signal))
     write_atomic(gt / "diffuse_texture.png", sensor.encode(tex_truth, lossy=False))
     write_atomic(gt / "albedo.png", sensor.encode(tex.albedo_srgb, lossy=False))
@@ -235,21 +235,19 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
     tex_to_ref = h_ref @ texture_to_plane(m.size_m, tex_wh)
     tex_to_ref /= tex_to_ref[2, 2]
     assert np.allclose(apply_homography(tex_to_ref, tex_corner_px), corners_ref, atol=1e-6)
-    if floor is not None:
-        # the floor in texture space: reference radiance sampled at each texel's centre
-        floor_tex = cv2.warpPerspective(floor, tex_to_ref, (int(tw), int(th)),
-                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                        borderMode=cv2.BORDER_REPLICATE)
-        floor_signal = np.clip((texture_radiance(flat) + floor_tex) * sensor.exposure, 0, 1)
-        write_atomic(gt / "diffuse_floor_texture.png", sensor.encode(
-            tex_sensor.quantise(linear_to_srgb(floor_signal)), lossy=False))
+    # the floor in texture space: reference radiance sampled at each texel's centre
+    floor_tex = cv2.warpPerspective(floor, tex_to_ref, (int(tw), int(th)),
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REPLICATE)
+    floor_signal = np.clip((tex_radiance + floor_tex) * sensor.exposure, 0, 1)
+    write_atomic(gt / "diffuse_floor_texture.png", sensor.encode(
+        tex_sensor.quantise(linear_to_srgb(floor_signal)), lossy=False))
     truth = {
         "difftex_truth": 1,
         "diffuse_reference": "diffuse_reference.png",
         "diffuse_texture": "diffuse_texture.png",
-        "diffuse_floor_reference": ("diffuse_floor_reference.png" if floor is not None
-                                    else None),
-        "diffuse_floor_texture": "diffuse_floor_texture.png" if floor is not None else None,
+        "diffuse_floor_reference": "diffuse_floor_reference.png",
+        "diffuse_floor_texture": "diffuse_floor_texture.png",
         "albedo": "albedo.png",
         "albedo_encoding": "srgb",
         "material_size_m": _floats(m.size_m, 8),
