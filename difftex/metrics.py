@@ -452,9 +452,9 @@ def floor_metrics(out: dict, skip, load, truth_ref: np.ndarray, diffuse: np.ndar
     """``floor_mse`` and ``diffuse_mse_floor``, where the truth has ``diffuse_floor_reference``.
 
     The floor reference is the diffuse truth plus, per pixel, the least specular light any frame
-    of the capture recorded there: under distant light on a flat sample that part is in every
-    frame and no method working from the frames alone can tell it from albedo (docs/best.md,
-    "Glare"). ``floor_mse`` is what it alone costs against ``diffuse_reference`` (a property of
+    of the capture recorded there: that part is in every frame, so no per-pixel lower envelope
+    can take it off, and its constant part no method working from the frames alone can tell
+    from albedo (docs/best.md, "The specular floor, measured"). ``floor_mse`` is what it alone costs against ``diffuse_reference`` (a property of
     the capture, the same for every pipeline); ``diffuse_mse_floor`` is the diffuse image's MSE
     against it: the error the method leaves that the capture did not force. Both inside the true
     quad, eroded like ``diffuse_mse``.

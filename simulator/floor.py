@@ -1,8 +1,9 @@
 """The specular floor: per reference pixel, the least specular light any frame recorded there.
 
-It is what no lower envelope of the frames can take off (docs/best.md, "Glare"), written to
-the ground truth as ``diffuse_floor_reference`` so that benchmarks can tell the error a method
-leaves from the error the capture leaves (``floor_mse``, ``diffuse_mse_floor``).
+It is what no per-pixel lower envelope of the frames can take off (docs/best.md, "The specular
+floor, measured"), written to the ground truth as ``diffuse_floor_reference`` (and
+``diffuse_floor_texture``) so that benchmarks can tell the error a method leaves from the error
+the capture leaves (``floor_mse``, ``texture_floor_mse``, ``diffuse_mse_floor``).
 """
 from __future__ import annotations
 
@@ -15,9 +16,10 @@ class SpecularFloor:
 
     For a flat sample under distant light the specular radiance a camera sees at a point is a
     function of the viewing direction alone, so ``diffuse + c`` and ``specular - c`` explain
-    every frame equally well for any ``c`` up to the least specular the frames show: what
-    every frame carries at a pixel is not in the frames, and a per-pixel lower envelope reaches
-    at best ``diffuse + floor``. The floor comes from the noise-free specular passes warped to
+    every frame equally well for any constant ``c`` up to the least specular of any direction
+    the frames saw (the floor's minimum: beyond every method); and a per-pixel lower envelope,
+    which cannot see below what every frame carries at that pixel, reaches at best
+    ``diffuse + floor``. The floor comes from the noise-free specular passes warped to
     the reference by the true plane homographies (bilinear; a pixel counts for a frame only
     where the whole interpolation footprint lies inside it). Each pass is first smoothed
     (Gaussian ``denoise_px``): its Monte Carlo noise would otherwise pull the minimum over 30
