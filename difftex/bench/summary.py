@@ -33,7 +33,8 @@ METRIC_NOTES = {
     "floor_mse": "MSE the specular floor alone costs (the least specular any frame recorded, "
                  "per pixel): a property of the capture, the same for every pipeline",
     "texture_floor_mse": "the same in texture space, on texture_mse_aligned's interior: the "
-                         "least texture_mse_aligned the frames allow without a prior",
+                         "least texture_mse_aligned a per-pixel envelope reaches without a "
+                         "prior on the floor",
 }
 
 
