@@ -57,11 +57,11 @@ def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
 
 def srgb_slope(linear: np.ndarray) -> np.ndarray:
     """d(linear)/d(encoded) at ``linear``: how an encoded step (quantisation) maps to linear."""
-    x = np.maximum(np.asarray(linear, dtype=np.float32), np.float32(1e-7))
-    e = linear_to_srgb(x)
+    # with e = 1.055 x^(1/2.4) - 0.055: 2.4 / 1.055 ((e + 0.055) / 1.055)^1.4 = 2.4 / 1.055
+    # x^(7/12), one power instead of two (the noise model calls this on every stacked sample)
+    x = np.clip(np.asarray(linear, dtype=np.float32), np.float32(1e-7), np.float32(1.0))
     return np.where(x <= 0.0031308, np.float32(1 / 12.92),
-                    np.float32(2.4 / 1.055) * ((e + np.float32(0.055)) / np.float32(1.055))
-                    ** np.float32(1.4)).astype(np.float32)
+                    np.float32(2.4 / 1.055) * x ** np.float32(7 / 12)).astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -413,23 +413,32 @@ def glare_scale_map(lows: np.ndarray, low_valid: np.ndarray,
     has little noise, so this measures glare; the median ignores the few frames with a strong
     highlight there. (h, w, 3) float32; 0 where fewer than two frames have a low band.
     """
-    import warnings
-
-    data = np.where(low_valid[..., None], lows, np.float32(np.nan))
-    lowest = np.where(low_valid[..., None], lows, np.float32(np.inf)).min(axis=0)
-    ordered = np.sort(data - lowest[None], axis=0)      # 0 first, nan last
-    if ordered.shape[0] < 2:
+    if lows.shape[0] < 2:
         return np.zeros(lows.shape[1:], np.float32)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(ordered[1:], axis=0)
-    median = np.where(np.isfinite(median), median, 0.0)
+    ordered = np.sort(np.where(low_valid[..., None], lows, np.float32(np.inf)), axis=0)
+    count = low_valid.sum(axis=0)                         # (h, w); the lowest is ordered[0]
+    median = sorted_median_excess(ordered, count)
     if low_sigma is not None:
-        count = low_valid.sum(axis=0)
         factors = np.array([noise_excess_factor(int(c)) for c in range(ordered.shape[0] + 1)],
                            np.float32)
         median = np.maximum(median - noise_weight * factors[count][..., None] * low_sigma, 0.0)
     return (median / math.log(2.0)).astype(np.float32)
+
+
+def sorted_median_excess(ordered: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Median of ``ordered[1:count] - ordered[0]`` per pixel and channel (the excess of the other
+    samples over the lowest), 0 where ``count < 2``. ``ordered`` (N, h, w, C) sorted along axis
+    0 with each pixel's ``count`` valid samples first: the median is read off the sorted array
+    (the middle one, or the mean of the middle two), as ``np.nanmedian`` would give it without
+    sorting again."""
+    others = np.maximum(count - 1, 1)[None, ..., None]    # samples besides the lowest
+    lo = 1 + (others - 1) // 2
+    hi = 1 + others // 2
+    middle = (np.take_along_axis(ordered, np.broadcast_to(lo, (1,) + ordered.shape[1:]), 0)
+              + np.take_along_axis(ordered, np.broadcast_to(hi, (1,) + ordered.shape[1:]), 0))
+    with np.errstate(invalid="ignore"):                 # inf - inf where nothing is valid
+        median = middle[0] * np.float32(0.5) - ordered[0]
+    return np.where((count >= 2)[..., None], median, 0.0).astype(np.float32)
 
 
 def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare: np.ndarray,

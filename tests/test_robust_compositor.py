@@ -406,3 +406,25 @@ def test_texture_spread_is_not_read_as_glare(no_glare_fine_capture):
     assert bias_old < -1.0
     assert abs(bias_new) < 0.2 * abs(bias_old)
     assert mse_new < mse_old
+
+
+def test_sorted_median_excess_is_the_nanmedian_of_the_others():
+    """The glare map reads the median off the sorted stack instead of a second nanmedian pass:
+    the same numbers, with 0 where fewer than two samples are valid."""
+    from difftex.plugins.robust_compositor import sorted_median_excess
+    rng = np.random.default_rng(3)
+    values = rng.random((9, 6, 7, 3)).astype(np.float32)
+    valid = rng.random((9, 6, 7)) > 0.4
+    valid[:, 0, 0] = False
+    valid[:, 0, 1] = False
+    valid[4, 0, 1] = True                       # one sample only
+    ordered = np.sort(np.where(valid[..., None], values, np.float32(np.inf)), axis=0)
+    got = sorted_median_excess(ordered, valid.sum(axis=0))
+    for y in range(6):
+        for x in range(7):
+            v = values[valid[:, y, x], y, x]
+            if len(v) < 2:
+                assert np.all(got[y, x] == 0)
+                continue
+            v = np.sort(v, axis=0)
+            np.testing.assert_allclose(got[y, x], np.median(v[1:] - v[0], axis=0), atol=1e-6)
