@@ -374,6 +374,7 @@ def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
                       + cap.metadata["sensor"]["shot_noise"] * 0.2)
     excess = ((lowest - floor_lin) / sigma)[mask]
     excess = excess[np.isfinite(excess)]
-    # the minimum keeps some noise bias (a floor of 0 would put the median near +0.7 sd)
-    assert -1.5 < float(np.median(excess)) < 0.0        # studio: -0.3
+    # the minimum keeps some noise bias (measured -0.4 sd; without the floor, against the
+    # truth itself, the same median reads +0.2)
+    assert -1.5 < float(np.median(excess)) < 0.0
     assert float(np.quantile(excess, 0.95)) < 2.0
