@@ -47,6 +47,13 @@ SATURATED = 0.98
 HIGH_PASS_SIGMA = 4.0
 
 
+def as_grey(image: np.ndarray) -> np.ndarray:
+    """float32 grey of a BGR image; a 2-D image is taken as grey already (the matcher converts
+    each frame once for its features and its flow polish; the ECC refinement uses it too)."""
+    image = np.asarray(image, dtype=np.float32)
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
 @dataclass
 class FlowConfig:
     """Parameters of :func:`refine_homography_flow` (the matcher's ``flow_*`` params)."""
@@ -91,9 +98,7 @@ def flow_image(image: np.ndarray, size: int | None = None) -> FlowImage:
     clipped (measured on a synthetic pair: 0.12 px over the frame from one broad highlight,
     0.003 px without it). A linear ramp has no high-pass part, and a dim, flat sample gets
     the same number of grey levels as a contrasty one."""
-    grey = np.asarray(image, np.float32)
-    if grey.ndim == 3:
-        grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
+    grey = as_grey(image)
     height, width = grey.shape
     to_flow = np.eye(3)
     if size is not None and max(width, height) > size:

@@ -52,7 +52,8 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage
 
-from .flow_refine import FlowConfig, flow_image, reference_corners, refine_homography_flow
+from .flow_refine import (FlowConfig, as_grey, flow_image, reference_corners,
+                          refine_homography_flow)
 from .geometry import (homography_corner_error, homography_defect, project_points,
                        resize_transform)
 
@@ -120,13 +121,6 @@ class FrameAlignment:
     reason: str | None
     info: dict
     inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
-
-
-def as_grey(image: np.ndarray) -> np.ndarray:
-    """float32 grey of a BGR image; a 2-D image is taken as grey already (the matcher converts
-    each frame once for its features and its flow polish)."""
-    image = np.asarray(image, dtype=np.float32)
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 def working_grey(image: np.ndarray, working_size: int | None,

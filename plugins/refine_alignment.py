@@ -45,6 +45,7 @@ from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
 from .fitter import camera_from_world
+from .flow_refine import as_grey
 from .geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from .matcher import SiftMatcher
 from .segmenter import SegmentationError, segment_floodfill
@@ -54,11 +55,6 @@ SATURATED = 0.98
 
 
 # --------------------------------------------------------------------------- images
-
-def grey(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image, np.float32)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-
 
 def high_pass(grey_image: np.ndarray, sigma: float) -> np.ndarray:
     """``grey - Gaussian(sigma)``: removes shading and broad glare, keeps the texture ECC and
@@ -113,7 +109,7 @@ def refine_ecc_pyramid(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
     homography conjugated to that level. Returns ``(H_refined, correlation)`` at full
     resolution; raises :class:`EccFailure` if a level does not converge.
     """
-    ref_g, img_g = grey(reference), grey(frame)
+    ref_g, img_g = as_grey(reference), as_grey(frame)
     rh, rw = ref_g.shape
     fh, fw = img_g.shape
     region = np.ones((rh, rw), bool) if region is None else np.asarray(region, bool)
@@ -199,7 +195,7 @@ def residual_misalignment(frame: np.ndarray, reference: np.ndarray, H: np.ndarra
     is right leaves only noise, a few hundredths of a pixel; one that is off, or a surface that
     is not the plane, shows as displacement in some cells.
     """
-    ref_g, img_g = grey(reference), grey(frame)
+    ref_g, img_g = as_grey(reference), as_grey(frame)
     h, w = ref_g.shape
     region = np.ones((h, w), bool) if region is None else np.asarray(region, bool)
     warped, valid = warp_to_reference(img_g, H, (w, h))
@@ -403,13 +399,13 @@ def register_by_correlation(frame: np.ndarray, reference: np.ndarray, H_pred: np
     high-passed, Hann window); the peak with the highest response gives the translation.
     Returns ``(H, response)``.
     """
-    ref_g = grey(reference)
+    ref_g = as_grey(reference)
     h, w = ref_g.shape
     scale = min(1.0, working_size / max(w, h))
     size = (max(16, round(w * scale)), max(16, round(h * scale)))
     S = resize_transform((w, h), size)
     ref_small = high_pass(cv2.resize(ref_g, size, interpolation=cv2.INTER_AREA), 2.0)
-    img_g = grey(frame)
+    img_g = as_grey(frame)
     fh, fw = img_g.shape
     F = resize_transform((fw, fh), size if (fw, fh) == (w, h) else
                          (max(16, round(fw * scale)), max(16, round(fh * scale))))
