@@ -6,9 +6,13 @@ parameters, the pipeline seed and stage id (they seed its RNG), and the keys of 
 re-running a pipeline with only the segmenter swapped reuses selection, alignment and
 compositing, and changing one parameter recomputes that stage and those after it.
 
-Entries are JSON plus an ``.npz`` loaded with ``allow_pickle=False``; the JSON holds the SHA-256
-of the ``.npz`` and a corrupt or partial entry is recomputed, never trusted. Entries are built in
-a temporary folder and renamed into place, so concurrent runs sharing a cache are safe.
+Entries are JSON plus ``.npz`` files loaded with ``allow_pickle=False``. The JSON holds the
+SHA-256 and size of each ``.npz`` and a SHA-256 over all of itself (metadata, record and those
+payload digests), and every entry is verified before use: a corrupt, partial, stale or edited
+entry is a miss with a warning and is recomputed, never trusted. Files are read with
+:func:`difftex.safeio.read_regular` (regular files only, size-capped), so a FIFO or a device in
+an entry cannot hang a run or exhaust memory. Entries are built in a temporary folder and renamed
+into place, so concurrent runs sharing a cache are safe.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ import logging
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +32,13 @@ import numpy as np
 
 from . import __version__
 from .artifacts import ARTIFACT_TYPES, Artifact, jsonable
+from .safeio import read_regular
 
 log = logging.getLogger("difftex")
-FORMAT = 1
+FORMAT = 2
+#: the largest ``entry.json`` and ``.npz`` a load reads; larger stage outputs are not cached
+MAX_ENTRY_BYTES = 16 * 2**20
+MAX_ARRAYS_BYTES = 2**30
 
 
 def default_cache_dir() -> Path:
@@ -87,72 +96,159 @@ def stage_key(*, plugin: str, version: str, code: str, params: dict, seed: int, 
 
 
 class StageCache:
-    """Stores and retrieves ``{slot: artifact}`` dicts plus the stage's report record."""
+    """Stores and retrieves ``{slot: artifact}`` dicts plus the stage's report record.
+
+    Reading and writing the cache never fails a run: an entry that cannot be read or verified is
+    a miss (with a warning) and the stage recomputes; a cache that cannot be written (missing
+    permission, a file where the folder should be, a full disk) is warned about once and the
+    run goes on without storing."""
 
     def __init__(self, root: Path | None = None):
         self.root = Path(root) if root is not None else default_cache_dir()
+        self._unwritable = False  # warned once; later stores are skipped
 
     def _dir(self, key: str) -> Path:
         return self.root / "stages" / key[:2] / key
 
     def load(self, key: str, outputs: dict[str, type]) -> tuple[dict[str, Any], dict] | None:
-        """The cached outputs and record, or None when absent or damaged."""
+        """The cached outputs and record, or None when absent, damaged, stale or tampered."""
         entry = self._dir(key)
         meta_path = entry / "entry.json"
-        if not meta_path.exists():
+        try:
+            os.lstat(meta_path)
+        except (FileNotFoundError, NotADirectoryError):  # absent (or the root is a file)
+            return None
+        except OSError as exc:
+            log.warning("cannot read the stage cache at %s (%s); running without it", self.root,
+                        exc.strerror or exc)
             return None
         try:
-            meta = json.loads(meta_path.read_text())
-            if meta.get("format") != FORMAT or meta.get("key") != key:
-                raise ValueError("format or key mismatch")
+            meta = _verified_entry(read_regular(meta_path, MAX_ENTRY_BYTES, "cache entry"), key)
             artifacts = {}
             for slot in outputs:
                 info = meta["outputs"][slot]
                 cls = ARTIFACT_TYPES[info["kind"]]
                 arrays = {}
                 if info["arrays"]:
-                    raw = (entry / info["arrays"]).read_bytes()
-                    if hashlib.sha256(raw).hexdigest() != info["sha256"]:
-                        raise ValueError(f"checksum mismatch for {slot}")
-                    with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
-                        arrays = {name: npz[name] for name in npz.files}
+                    arrays = _load_arrays(entry, info)
                 artifacts[slot] = cls.from_state(info["meta"], arrays)
             return artifacts, meta.get("record", {})
-        except Exception as exc:  # corrupt entries are recomputed, never trusted
-            log.warning("cache entry %s is damaged (%s); recomputing", key[:12], exc)
-            shutil.rmtree(entry, ignore_errors=True)
+        except Exception as exc:  # damaged or tampered entries are recomputed, never trusted
+            log.warning("cache entry %s is damaged (%s); recomputing",
+                        key[:12], " ".join(str(exc).split()))
+            _discard(entry)
             return None
+
+    def _cannot_write(self, exc: BaseException) -> None:
+        if not self._unwritable:
+            reason = getattr(exc, "strerror", None) or exc
+            log.warning("cannot write the stage cache at %s (%s); running without caching; "
+                        "set DIFFTEX_CACHE_DIR to a writable folder or pass --no-cache",
+                        self.root, reason)
+        self._unwritable = True
 
     def store(self, key: str, artifacts: dict[str, Artifact], record: dict) -> None:
         """Write an entry atomically; failures only cost the cache, never the run."""
+        if self._unwritable:
+            return
         final = self._dir(key)
         try:
             final.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{key[:12]}.", dir=final.parent))
         except OSError as exc:
-            log.warning("cannot write the stage cache at %s (%s)", self.root, exc)
+            self._cannot_write(exc)
             return
         try:
             outputs = {}
             for slot, artifact in artifacts.items():
                 meta, arrays = artifact.to_state()
                 info = {"kind": artifact.kind, "meta": jsonable(meta), "arrays": None,
-                        "sha256": None}
+                        "sha256": None, "size": None}
                 if arrays:
                     buf = io.BytesIO()
                     np.savez(buf, **arrays)
                     raw = buf.getvalue()
-                    name = f"{slot}.npz"
-                    (tmp / name).write_bytes(raw)
-                    info["arrays"] = name
-                    info["sha256"] = hashlib.sha256(raw).hexdigest()
+                    if len(raw) > MAX_ARRAYS_BYTES:  # load() would refuse it: do not store
+                        log.info("stage output %s is too large to cache (%d bytes)", slot,
+                                 len(raw))
+                        shutil.rmtree(tmp, ignore_errors=True)
+                        return
+                    name = f"{len(outputs)}.npz"  # not the slot name: slots may be any string
+                    _write_file(tmp / name, raw)
+                    info.update(arrays=name, sha256=hashlib.sha256(raw).hexdigest(),
+                                size=len(raw))
                 outputs[slot] = info
-            entry = {"format": FORMAT, "key": key, "outputs": outputs, "record": jsonable(record)}
-            (tmp / "entry.json").write_text(json.dumps(entry))
+            body = {"format": FORMAT, "key": key, "outputs": outputs, "record": jsonable(record)}
+            body["digest"] = _body_digest(body)
+            _write_file(tmp / "entry.json", _canonical(body))
             try:
                 os.rename(tmp, final)
             except OSError:  # another run stored the same key first: keep theirs
                 shutil.rmtree(tmp, ignore_errors=True)
+        except OSError as exc:  # ENOSPC, EDQUOT, EROFS, EIO ...
+            shutil.rmtree(tmp, ignore_errors=True)
+            self._cannot_write(exc)
         except Exception as exc:
             shutil.rmtree(tmp, ignore_errors=True)
             log.warning("could not cache stage outputs (%s)", exc)
+
+
+def _write_file(path: Path, raw: bytes) -> None:
+    """Create ``path`` (it must not exist) holding ``raw``."""
+    with open(path, "xb") as f:
+        f.write(raw)
+
+
+def _canonical(body: dict) -> bytes:
+    """The one serialisation of an entry, so that its digest can be recomputed after parsing."""
+    return json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+
+
+def _body_digest(body: dict) -> str:
+    """SHA-256 of everything in an entry but its ``digest`` field: the metadata, the record and
+    (through their ``sha256`` and ``size``) the payloads."""
+    return hashlib.sha256(_canonical({k: v for k, v in body.items() if k != "digest"})).hexdigest()
+
+
+def _verified_entry(raw: bytes, key: str) -> dict:
+    """The parsed ``entry.json`` once its format, key and digest match; raises ValueError."""
+    meta = json.loads(raw)
+    if not isinstance(meta, dict):
+        raise ValueError("entry.json is not an object")
+    if meta.get("format") != FORMAT or meta.get("key") != key:
+        raise ValueError("format or key mismatch")
+    if meta.get("digest") != _body_digest(meta):
+        raise ValueError("entry.json does not match its digest")
+    return meta
+
+
+def _load_arrays(entry: Path, info: dict) -> dict[str, np.ndarray]:
+    """The arrays of one output, after checking the payload's size and SHA-256 and the sizes
+    its members expand to (so that no entry can make a load use unbounded memory)."""
+    name, size = info["arrays"], info["size"]
+    if not isinstance(name, str) or "/" in name or name.startswith(".") or os.sep in name:
+        raise ValueError(f"bad payload name {name!r}")
+    if not isinstance(size, int) or not 0 < size <= MAX_ARRAYS_BYTES:
+        raise ValueError(f"bad payload size {size!r}")
+    raw = read_regular(entry / name, size, "cache payload", follow_symlinks=False)
+    if len(raw) != size or hashlib.sha256(raw).hexdigest() != info["sha256"]:
+        raise ValueError(f"checksum mismatch for {name}")
+    with zipfile.ZipFile(io.BytesIO(raw)) as archive:  # np.savez writes stored members
+        if sum(member.file_size for member in archive.infolist()) > size:
+            raise ValueError(f"{name} expands beyond its size")
+    with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
+        return {array: npz[array] for array in npz.files}
+
+
+def _discard(entry: Path) -> None:
+    """Remove a damaged entry so that the recomputed one can take its place; a symlink or file
+    in its place is unlinked (never followed), a folder renamed away first and then deleted."""
+    try:
+        if entry.is_symlink() or not entry.is_dir():
+            entry.unlink()
+            return
+        doomed = Path(tempfile.mkdtemp(prefix=".discard.", dir=entry.parent))
+        os.rename(entry, doomed / "entry")
+        shutil.rmtree(doomed, ignore_errors=True)
+    except OSError:
+        shutil.rmtree(entry, ignore_errors=True)
