@@ -33,7 +33,9 @@ after the first. It reads ``POCL_CACHE_DIR`` once, when the OpenCL platforms are
 the process; if that variable is unset when this module first lists them, it is pointed at
 ``pocl/`` in difftex's cache dir (:func:`difftex.cache.default_cache_dir`: ``$DIFFTEX_CACHE_DIR``,
 else ``~/.cache/difftex``) so that difftex's caches live in one place. ``POCL_KERNEL_CACHE=0``
-switches PoCL's cache off; an explicit ``POCL_CACHE_DIR`` is always respected. If other code
+switches PoCL's cache off; an explicit ``POCL_CACHE_DIR`` is respected. Either folder must be
+writable with some free space, else the cache is switched off with a warning (PoCL aborts the
+process when a cache write fails). If other code
 listed the platforms earlier in the same process, PoCL has already chosen its directory and the
 setting has no effect (nothing breaks). PoCL also compiles a kernel again for each new work-group
 size at its first launch; that is cached the same way.
@@ -42,7 +44,9 @@ from __future__ import annotations
 
 import hashlib
 import importlib.resources
+import logging
 import os
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +58,7 @@ from .cache import default_cache_dir
 from .errors import StageError
 from .params import Param
 
+log = logging.getLogger("difftex")
 ENV_DEVICE = "DIFFTEX_OPENCL_DEVICE"
 DISABLED_SPECS = ("none", "off", "disabled")
 #: every kernel is OpenCL C 1.2 without vendor extensions
@@ -110,21 +115,45 @@ def reset() -> None:
 
 
 def configure_pocl_cache() -> str | None:
-    """Point PoCL's kernel cache into difftex's cache dir unless ``POCL_CACHE_DIR`` is set.
+    """Point PoCL's kernel cache into difftex's cache dir unless ``POCL_CACHE_DIR`` is set, and
+    switch it off (``POCL_KERNEL_CACHE=0``) when that folder is not writable or its file system
+    has less than :data:`POCL_MIN_FREE_BYTES` free: PoCL aborts the whole process (SIGABRT) when
+    a kernel cache write fails, where difftex would only lose the cache.
 
     Only effective before the platforms are first listed in the process; returns the directory
-    PoCL will use (None when it keeps its own default because the cache dir cannot be made).
+    PoCL will use, or None when its cache is off.
     """
+    if os.environ.get("POCL_KERNEL_CACHE", "").strip() == "0":
+        return None
     current = os.environ.get("POCL_CACHE_DIR")
-    if current:
-        return current
-    target = default_cache_dir() / "pocl"
-    try:
-        target.mkdir(parents=True, exist_ok=True)
-    except OSError:
+    target = Path(current) if current else default_cache_dir() / "pocl"
+    reason = _unusable_cache_dir(target)
+    if reason is not None:
+        os.environ["POCL_KERNEL_CACHE"] = "0"
+        log.warning("PoCL's kernel cache at %s is off (%s); kernels are compiled on every run",
+                    target, reason)
         return None
     os.environ["POCL_CACHE_DIR"] = str(target)
     return str(target)
+
+
+#: the free space PoCL's kernel cache folder needs before difftex lets PoCL write there
+POCL_MIN_FREE_BYTES = 64 * 2**20
+
+
+def _unusable_cache_dir(target: Path) -> str | None:
+    """Why PoCL could not write its cache in ``target`` (made if absent), or None."""
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        fs = os.statvfs(target)
+        if fs.f_bavail * fs.f_frsize < POCL_MIN_FREE_BYTES:
+            return f"less than {POCL_MIN_FREE_BYTES // 2**20} MB free"
+        with tempfile.TemporaryFile(dir=target) as probe:  # permissions, read-only, quota
+            probe.write(b"\0" * 4096)
+            probe.flush()
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
 
 
 def _load_platforms() -> list:
