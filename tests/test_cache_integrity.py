@@ -83,3 +83,220 @@ def test_read_regular_missing_file(tmp_path):
         read_regular(tmp_path / "nope", 10)
     with pytest.raises(UnsafeFileError):
         read_regular(tmp_path / "nope" / "under-a-missing", 10)
+
+
+# ---------------------------------------------------------------- the stage cache
+
+import contextlib  # noqa: E402
+import errno  # noqa: E402
+import hashlib  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from difftex import cache as cache_mod  # noqa: E402
+from difftex.artifacts import Image, Quad  # noqa: E402
+from difftex.cache import StageCache  # noqa: E402
+
+KEY = hashlib.sha256(b"a stage").hexdigest()
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _quad():
+    corners = np.array([[1.0, 2.0], [30.0, 2.5], [29.0, 20.0], [0.5, 19.0]])
+    return Quad(corners=corners, aspect=1.33, info={"score": 0.5})
+
+
+def _stored(tmp_path, artifacts=None):
+    cache = StageCache(tmp_path / "cache")
+    artifacts = artifacts or {"quad": _quad()}
+    cache.store(KEY, artifacts, {"record": {"n": 1}})
+    entry = cache._dir(KEY)
+    assert (entry / "entry.json").is_file()
+    return cache, entry
+
+
+def _load(cache, caplog, outputs=None):
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="difftex"):
+        return cache.load(KEY, outputs or {"quad": Quad})
+
+
+def test_a_stored_entry_loads_back_exactly(tmp_path, caplog):
+    cache, _ = _stored(tmp_path)
+    got, record = _load(cache, caplog)
+    assert got["quad"].aspect == 1.33 and np.array_equal(got["quad"].corners, _quad().corners)
+    assert record == {"record": {"n": 1}} and not caplog.records
+
+
+@pytest.mark.parametrize("edit", ["aspect", "record", "drop-digest", "key", "format"])
+def test_edited_metadata_is_a_miss_with_a_warning(tmp_path, caplog, edit):
+    """The issue's case: aspect * 1.5 in entry.json was trusted; any edit is now a miss."""
+    cache, entry = _stored(tmp_path)
+    meta = json.loads((entry / "entry.json").read_text())
+    if edit == "aspect":
+        meta["outputs"]["quad"]["meta"]["aspect"] *= 1.5
+    elif edit == "record":
+        meta["record"]["record"]["n"] = 2
+    elif edit == "drop-digest":
+        del meta["digest"]
+    elif edit == "key":
+        meta["key"] = "0" * 64
+    else:
+        meta["format"] = 1
+    (entry / "entry.json").write_text(json.dumps(meta))
+    assert _load(cache, caplog) is None
+    assert any("damaged" in r.getMessage() for r in caplog.records)
+    assert not entry.exists()  # discarded, so the recomputed entry can be stored
+    cache.store(KEY, {"quad": _quad()}, {"record": {"n": 1}})
+    assert _load(cache, caplog)[0]["quad"].aspect == 1.33
+
+
+def _image():
+    pixels = np.random.default_rng(1).random((12, 16, 3), dtype=np.float32)
+    return Image(pixels=pixels, valid=pixels[..., 0] > 0.5)
+
+
+def test_an_edited_payload_is_a_miss(tmp_path, caplog):
+    cache, entry = _stored(tmp_path, {"diffuse": _image()})
+    meta = json.loads((entry / "entry.json").read_text())
+    npz = entry / meta["outputs"]["diffuse"]["arrays"]
+    raw = bytearray(npz.read_bytes())
+    raw[-200] ^= 1
+    npz.write_bytes(bytes(raw))
+    assert _load(cache, caplog, {"diffuse": Image}) is None
+    assert any("checksum" in r.getMessage() for r in caplog.records)
+
+
+def test_a_fifo_in_place_of_an_entry_file_does_not_hang(tmp_path, caplog):
+    for victim in ("entry.json", "0.npz"):
+        cache, entry = _stored(tmp_path / victim, {"diffuse": _image()})
+        (entry / victim).unlink()
+        os.mkfifo(entry / victim)
+        finished, value = _in_thread(lambda: _load(cache, caplog, {"diffuse": Image}))
+        assert finished, f"a FIFO as {victim} hung the load"
+        assert value is None
+        assert any("FIFO" in r.getMessage() for r in caplog.records)
+
+
+def test_a_payload_linked_to_dev_zero_is_refused_without_reading(tmp_path):
+    """In a fresh process, so that its peak memory is this load's alone."""
+    cache, entry = _stored(tmp_path, {"diffuse": _image()})
+    (entry / "0.npz").unlink()
+    (entry / "0.npz").symlink_to("/dev/zero")
+    script = (
+        "import resource, sys, logging\n"
+        "from difftex.cache import StageCache\nfrom difftex.artifacts import Image\n"
+        f"got = StageCache(sys.argv[1]).load({KEY!r}, {{'diffuse': Image}})\n"
+        "peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
+        "print(got is None, peak)\n")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "cache")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    missed, peak = done.stdout.split()
+    assert missed == "True" and int(peak) < 2**30
+    assert "symbolic link" in done.stderr
+
+
+def test_a_payload_that_expands_beyond_its_size_is_refused(tmp_path, caplog):
+    """A deflated member would make np.load allocate far more than the file's size."""
+    import zipfile
+    cache, entry = _stored(tmp_path, {"diffuse": _image()})
+    buf = io.BytesIO()
+    big = np.zeros((4096, 1024), dtype=np.float32)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("pixels.npy", "w") as member:
+            np.lib.format.write_array(member, big)
+    raw = buf.getvalue()
+    (entry / "0.npz").write_bytes(raw)
+    meta = json.loads((entry / "entry.json").read_text())
+    meta["outputs"]["diffuse"].update(sha256=hashlib.sha256(raw).hexdigest(), size=len(raw))
+    meta["digest"] = cache_mod._body_digest(meta)  # a consistent forgery
+    (entry / "entry.json").write_bytes(cache_mod._canonical(meta))
+    assert _load(cache, caplog, {"diffuse": Image}) is None
+    assert any("expands" in r.getMessage() for r in caplog.records)
+
+
+def test_disk_full_while_storing_warns_once_and_never_fails(tmp_path, caplog, monkeypatch):
+    calls = []
+
+    def full(path, raw):
+        calls.append(path)
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(cache_mod, "_write_file", full)
+    cache = StageCache(tmp_path / "cache")
+    with caplog.at_level(logging.WARNING, logger="difftex"):
+        cache.store(KEY, {"diffuse": _image()}, {})
+        cache.store(hashlib.sha256(b"other").hexdigest(), {"diffuse": _image()}, {})
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 1 and "No space left" in warnings[0]
+    assert "DIFFTEX_CACHE_DIR" in warnings[0]
+    assert len(calls) == 1  # the second store was skipped
+    assert not [p for p in (tmp_path / "cache").rglob("*") if p.is_file() or
+                p.name.startswith(".")]
+    assert cache.load(KEY, {"diffuse": Image}) is None
+
+
+def test_a_cache_root_under_a_regular_file_is_no_cache(tmp_path, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cache = StageCache(blocker / "cache")
+    with caplog.at_level(logging.WARNING, logger="difftex"):
+        assert cache.load(KEY, {"quad": Quad}) is None
+        cache.store(KEY, {"quad": _quad()}, {})
+    assert [r for r in caplog.records if "cannot write the stage cache" in r.getMessage()]
+    assert blocker.read_text() == "not a folder"
+
+
+# ---------------------------------------------------------------- whole runs
+
+def _cli(argv, env):
+    """``python -m difftex`` in a subprocess (its own environment); (rc, stderr)."""
+    done = subprocess.run([sys.executable, "-m", "difftex", *argv], capture_output=True,
+                          text=True, timeout=600, env={**os.environ, **env})
+    return done.returncode, done.stderr
+
+
+NUMPY = str(REPO / "pipelines" / "numpy.yaml")
+
+
+def test_a_tampered_quad_entry_is_recomputed_in_a_run(sim_capture, tmp_path):
+    """The issue's reproduction: aspect * 1.5 in the fit stage's entry changed texture_size."""
+    env = {"DIFFTEX_CACHE_DIR": str(tmp_path / "cache")}
+    base = ["run", NUMPY, "--capture", str(sim_capture), "--no-debug"]
+    rc, err = _cli([*base, "--out", str(tmp_path / "a")], env)
+    assert rc == 0, err
+    first = json.loads((tmp_path / "a" / "report.json").read_text())
+    tampered = 0
+    for path in (tmp_path / "cache" / "stages").glob("*/*/entry.json"):
+        meta = json.loads(path.read_text())
+        for info in meta["outputs"].values():
+            if info["kind"] == "quad":
+                info["meta"]["aspect"] *= 1.5
+                tampered += 1
+                path.write_text(json.dumps(meta))
+    assert tampered == 1
+    rc, err = _cli([*base, "--out", str(tmp_path / "b")], env)
+    assert rc == 0, err
+    assert "damaged" in err
+    second = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert second["texture_size"] == first["texture_size"]
+    cached = {s["id"]: s["cached"] for s in second["stages"]}
+    assert cached["fit"] is False and cached["select"] is True
+    assert (tmp_path / "b" / "texture.png").read_bytes() == \
+        (tmp_path / "a" / "texture.png").read_bytes()
+
+
+def test_a_run_with_an_unusable_cache_dir_goes_on_without_it(sim_capture, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    rc, err = _cli(["run", NUMPY, "--capture", str(sim_capture), "--no-debug",
+                    "--out", str(tmp_path / "out")], {"DIFFTEX_CACHE_DIR": str(blocker / "c")})
+    assert rc == 0, err
+    assert "cannot write the stage cache" in err and (tmp_path / "out" / "texture.png").is_file()
