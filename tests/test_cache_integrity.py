@@ -300,3 +300,150 @@ def test_a_run_with_an_unusable_cache_dir_goes_on_without_it(sim_capture, tmp_pa
                     "--out", str(tmp_path / "out")], {"DIFFTEX_CACHE_DIR": str(blocker / "c")})
     assert rc == 0, err
     assert "cannot write the stage cache" in err and (tmp_path / "out" / "texture.png").is_file()
+
+
+# ---------------------------------------------------------------- the implicit import
+
+from difftex.capture import open_capture  # noqa: E402
+from difftex.importer import import_folder  # noqa: E402
+
+
+def _bmp_folder(folder: Path, seed: int, n: int = 3) -> list[np.ndarray]:
+    """``n`` random BMP photos (a BMP's size depends only on its dimensions)."""
+    folder.mkdir(exist_ok=True)
+    rng = np.random.default_rng(seed)
+    images = [rng.integers(0, 256, (24, 32, 3), dtype=np.uint8) for _ in range(n)]
+    for i, image in enumerate(images):
+        cv2.imwrite(str(folder / f"{i}.bmp"), image)
+    return images
+
+
+def test_photos_rewritten_with_the_same_size_and_mtime_are_imported_again(tmp_path,
+                                                                           monkeypatch):
+    """The issue's stale import: same names, sizes and mtimes, new pixels."""
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
+    folder = tmp_path / "photos"
+    _bmp_folder(folder, seed=0)
+    first = import_folder(folder)
+    stamps = {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in folder.iterdir()}
+    new = _bmp_folder(folder, seed=1)
+    for p in folder.iterdir():
+        size, mtime = stamps[p.name]
+        assert p.stat().st_size == size
+        os.utime(p, ns=(mtime, mtime))
+    second = import_folder(folder)
+    assert second != first
+    cap = open_capture(second)
+    assert all(np.array_equal(cap.load_raw(i), new[i]) for i in range(3))
+    assert import_folder(folder) == second  # unchanged now: reused
+
+
+@pytest.mark.parametrize("edit", ["capture.yaml", "frame", "record", "extra file"])
+def test_an_edited_import_is_imported_again(tmp_path, monkeypatch, caplog, edit):
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
+    folder = tmp_path / "photos"
+    images = _bmp_folder(folder, seed=0)
+    target = import_folder(folder)
+    yaml_before = (target / "capture.yaml").read_bytes()
+    if edit == "capture.yaml":
+        (target / "capture.yaml").write_text(yaml_before.decode().replace("reference: 0",
+                                                                          "reference: 2"))
+    elif edit == "frame":
+        frame = next(p for p in target.rglob("*.png"))
+        frame.unlink()  # a new file, not the photo's inode
+        cv2.imwrite(str(frame), np.zeros((24, 32, 3), np.uint8))
+    elif edit == "record":
+        record = target.with_suffix(".json")
+        record.write_text(record.read_text().replace('"format": 1', '"format": 9'))
+    else:
+        (target / "frames" / "extra.png").write_bytes(b"x")
+    with caplog.at_level(logging.WARNING, logger="difftex.importer"):
+        again = import_folder(folder)
+    assert again == target
+    assert any("stale or damaged" in r.getMessage() for r in caplog.records)
+    assert (target / "capture.yaml").read_bytes() == yaml_before
+    cap = open_capture(again)
+    assert all(np.array_equal(cap.load_raw(i), images[i]) for i in range(3))
+    assert not (target / "frames" / "extra.png").exists()
+
+
+def test_a_fifo_among_the_photos_does_not_hang_the_import_digest(tmp_path, monkeypatch):
+    from difftex.importer.implicit import file_digest
+    os.mkfifo(tmp_path / "x.jpg")
+    finished, value = _in_thread(lambda: file_digest(tmp_path / "x.jpg"))
+    assert finished and isinstance(value, UnsafeFileError)
+
+
+def test_a_photo_folder_with_an_unusable_cache_dir_is_exit_2(tmp_path):
+    folder = tmp_path / "photos"
+    _bmp_folder(folder, seed=0)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    rc, err = _cli(["run", NUMPY, "--capture", str(folder), "--out", str(tmp_path / "out")],
+                   {"DIFFTEX_CACHE_DIR": str(blocker / "cache")})
+    assert rc == 2, err
+    line = err.strip().splitlines()[-1]
+    assert str(blocker / "cache" / "imports") in line and "DIFFTEX_CACHE_DIR" in line
+    assert blocker.read_text() == "x" and not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------- PoCL's kernel cache
+
+from difftex import opencl  # noqa: E402
+
+
+@pytest.fixture
+def pocl_env(monkeypatch, tmp_path):
+    monkeypatch.delenv("POCL_CACHE_DIR", raising=False)
+    monkeypatch.delenv("POCL_KERNEL_CACHE", raising=False)
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path
+
+
+def test_pocl_cache_on_a_full_file_system_is_switched_off(pocl_env, monkeypatch):
+    real = os.statvfs
+
+    def full(path):
+        st = real(path)
+        return os.statvfs_result((st.f_bsize, st.f_frsize, st.f_blocks, 0, 0, st.f_files,
+                                  st.f_ffree, st.f_favail, st.f_flag, st.f_namemax))
+    monkeypatch.setattr(os, "statvfs", full)
+    assert opencl.configure_pocl_cache() is None
+    assert os.environ["POCL_KERNEL_CACHE"] == "0" and "POCL_CACHE_DIR" not in os.environ
+
+
+def test_pocl_cache_under_a_regular_file_is_switched_off(pocl_env, monkeypatch):
+    (pocl_env / "file").write_text("x")
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(pocl_env / "file" / "cache"))
+    assert opencl.configure_pocl_cache() is None
+    assert os.environ["POCL_KERNEL_CACHE"] == "0"
+    monkeypatch.setenv("POCL_CACHE_DIR", str(pocl_env / "file" / "pocl"))  # explicit, unusable
+    monkeypatch.delenv("POCL_KERNEL_CACHE")
+    assert opencl.configure_pocl_cache() is None and os.environ["POCL_KERNEL_CACHE"] == "0"
+
+
+def test_pocl_cache_in_a_writable_folder_is_used(pocl_env):
+    assert opencl.configure_pocl_cache() == str(pocl_env / "cache" / "pocl")
+    assert "POCL_KERNEL_CACHE" not in os.environ
+
+
+def test_a_fresh_process_with_an_unusable_cache_builds_kernels(tmp_path):
+    """With the cache dir under a file, a kernel still builds and runs (no SIGABRT)."""
+    from test_opencl import DOUBLE
+    script = (
+        "import os, pyopencl as cl\nfrom difftex import opencl\n"
+        "ocl = opencl.get_context()\nassert ocl is not None, opencl.no_device_reason()\n"
+        "buf = cl.Buffer(ocl.context, cl.mem_flags.READ_WRITE, 256)\n"
+        f"k = opencl.get_kernel(opencl.build_program(ocl, {DOUBLE!r}), 'twice')\n"
+        "k(ocl.queue, (64,), None, buf)\nocl.queue.finish()\n"
+        "print(os.environ.get('POCL_KERNEL_CACHE'))\n")
+    (tmp_path / "file").write_text("x")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("POCL_CACHE_DIR", "POCL_KERNEL_CACHE", opencl.ENV_DEVICE)}
+    env["DIFFTEX_CACHE_DIR"] = str(tmp_path / "file" / "cache")
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=120)
+    if "no OpenCL" in done.stderr:
+        pytest.skip("no OpenCL device")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["0"]
