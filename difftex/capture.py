@@ -22,10 +22,33 @@ from .artifacts import Artifact
 from .errors import CaptureError, FrameError
 from .imageio import (DEFAULT_PIXEL_BUDGET, IMAGE_SUFFIXES, check_container,
                       configured_pixel_budget, read_image, to_float)
-from .yamlio import Node, load_yaml
+from .yamlio import Node, _short_number, load_yaml
 
 CAPTURE_FILE = "capture.yaml"
 TRUTH_FILE = "ground_truth/truth.yaml"
+FRAME_CACHE_ENV = "DIFFTEX_FRAME_CACHE_MB"
+DEFAULT_FRAME_CACHE_MB = 512
+#: the largest frame cache accepted (1 TiB): a larger figure is a typo
+FRAME_CACHE_MAX_MB = 2**20
+#: the largest image side a capture's camera block may give (the pixel budget bounds the area)
+MAX_SIDE = 2**20
+#: focal lengths within these multiples of the image's longer side (a 0.06 to 179.9 degree
+#: field of view); principal points within this many image sizes of the image
+FOCAL_RANGE = (1e-3, 1e3)
+PRINCIPAL_RANGE = 2.0
+#: the keys of ``metadata.sensor`` that difftex reads: (kind, minimum, maximum); noise figures
+#: are in units of ``white_level`` (checked against it separately)
+SENSOR_KEYS = {
+    "read_noise": (float, 0.0, None), "shot_noise": (float, 0.0, None),
+    "gain": (float, 0.0, None), "white_level": (float, 1e-3, 2.0**32),
+    "black_level": (float, 0.0, 2.0**32), "bit_depth": (int, 1, 32),
+    "exposure": (float, 1e-12, 1e12), "vignetting": (float, 0.0, 0.99),
+    "exposure_jitter": (float, 0.0, 5.0), "white_balance_jitter": (float, 0.0, 5.0),
+    "jpeg_quality": ((int, type(None)), 1, 100), "tone_curve": (str, None, None),
+    "model": (str, None, None), "noise_domain": (str, None, None),
+}
+TONE_CURVES = ("srgb", "linear")
+QUATERNION_LIMIT = 1e6
 #: horizontal field of view assumed when a capture gives no intrinsics (a typical phone
 #: main camera is 64-70 degrees wide in 4:3)
 DEFAULT_HFOV_DEG = 66.0
@@ -201,10 +224,21 @@ class Capture(Artifact):
 
 
 def _frame_cache_bytes() -> int:
+    """``$DIFFTEX_FRAME_CACHE_MB`` in bytes (default 512 MB; 0 turns the cache off); anything
+    but a number from 0 to FRAME_CACHE_MAX_MB is a :class:`CaptureError` naming the variable."""
+    text = os.environ.get(FRAME_CACHE_ENV, "").strip()
+    if not text:
+        return DEFAULT_FRAME_CACHE_MB * 2**20
     try:
-        return max(0, int(float(os.environ.get("DIFFTEX_FRAME_CACHE_MB", "512")) * 2**20))
+        value = float(text)
     except ValueError:
-        return 512 * 2**20
+        value = math.nan
+    if not 0 <= value <= FRAME_CACHE_MAX_MB:  # also false for nan
+        raise CaptureError(f"{FRAME_CACHE_ENV}={text!r} is not a number of megabytes from 0 to "
+                           f"{FRAME_CACHE_MAX_MB}", FRAME_CACHE_ENV,
+                           fix=f"set {FRAME_CACHE_ENV} to e.g. {DEFAULT_FRAME_CACHE_MB}, 0 for "
+                               "no cache, or unset it")
+    return int(value * 2**20)
 
 
 def _inside(root: Path, rel: str) -> Path | None:
@@ -241,15 +275,67 @@ def _quaternion(value, name: str, path: Path, mark) -> np.ndarray:
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise CaptureError(f"{name} must be a list of four numbers [w, x, y, z]", path, line, col,
                            fix="write orientation: [w, x, y, z]")
+    marks = getattr(value, "item_marks", None) or [mark] * 4
+    for k, v in enumerate(value):
+        try:
+            number = float(v)
+        except OverflowError:  # an integer of 400 digits
+            number = math.inf
+        # a unit quaternion written out: a component beyond QUATERNION_LIMIT is a corrupt file
+        if not abs(number) <= QUATERNION_LIMIT:
+            raise CaptureError(f"{name} has a non-finite value or one beyond "
+                               f"{QUATERNION_LIMIT:g} (component {k}: {_short_number(v)})",
+                               path, *marks[k], fix="fix or remove this frame's orientation")
     q = np.array(value, dtype=np.float64)
-    if not np.all(np.isfinite(q)):
-        raise CaptureError(f"{name} has a non-finite value", path, line, col,
-                           fix="fix or remove this frame's orientation")
     norm = float(np.linalg.norm(q))
     if norm < 1e-6:
         raise CaptureError(f"{name} is a zero quaternion", path, line, col,
                            fix="fix or remove this frame's orientation")
     return q / norm
+
+
+def _camera(node: Node) -> Camera:
+    """The camera block, with intrinsics bounded by the image size: a focal length or principal
+    point far outside them makes the fitter's matrices singular rather than giving a message."""
+    node.check_keys(["width", "height", "fx", "fy", "cx", "cy"],
+                    ["width", "height", "fx", "fy", "cx", "cy"])
+    width = node.get("width", int, minimum=1, maximum=MAX_SIDE)
+    height = node.get("height", int, minimum=1, maximum=MAX_SIDE)
+    side = max(width, height)
+    lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    fx = node.get("fx", float, minimum=lo, maximum=hi)
+    fy = node.get("fy", float, minimum=lo, maximum=hi)
+    cx = node.get("cx", float, minimum=-PRINCIPAL_RANGE * width,
+                  maximum=(1 + PRINCIPAL_RANGE) * width)
+    cy = node.get("cy", float, minimum=-PRINCIPAL_RANGE * height,
+                  maximum=(1 + PRINCIPAL_RANGE) * height)
+    return Camera(width, height, fx, fy, cx, cy)
+
+
+def _check_sensor(metadata: Node) -> None:
+    """Type and range of every ``metadata.sensor`` key that a stage reads (others are carried
+    along unread): a negative noise or a vignetting of -10 would otherwise give a wrong texture
+    without a word."""
+    if metadata.data.get("sensor") is None:
+        return
+    sensor = metadata.child("sensor")
+    values = {}
+    for key, (kind, minimum, maximum) in SENSOR_KEYS.items():
+        if sensor.has(key):
+            values[key] = sensor.get(key, kind, minimum=minimum, maximum=maximum)
+    white = values.get("white_level", 1.0)
+    for key in ("read_noise", "shot_noise", "gain"):
+        if values.get(key, 0.0) > white:
+            sensor.fail(f"{sensor.context}.{key} = {values[key]} exceeds the white level "
+                        f"({white:g}): noise larger than the whole signal range", key,
+                        fix="give noise in the units of white_level (1 = clipping without one)")
+    if values.get("black_level", 0.0) >= white:
+        sensor.fail(f"{sensor.context}.black_level must be below the white level ({white:g})",
+                    "black_level", fix="give black_level and white_level in the same units")
+    if "tone_curve" in values and values["tone_curve"].lower() not in TONE_CURVES:
+        sensor.fail(f"{sensor.context}.tone_curve must be one of {', '.join(TONE_CURVES)}, "
+                    f"not {values['tone_curve']!r}", "tone_curve",
+                    fix="write tone_curve: srgb (8/16-bit phone frames) or linear")
 
 
 def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capture:
@@ -259,6 +345,7 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
     (None: ``$DIFFTEX_PIXEL_BUDGET``, else DEFAULT_PIXEL_BUDGET)."""
     if pixel_budget is None:
         pixel_budget = configured_pixel_budget()
+    _frame_cache_bytes()  # a bad $DIFFTEX_FRAME_CACHE_MB is refused before any work
     root = Path(directory)
     if not root.is_dir():
         raise CaptureError("capture directory not found", root,
@@ -280,11 +367,11 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
     if cam_node is not None:
         cam_node.check_keys(["width", "height", "fx", "fy", "cx", "cy"],
                             ["width", "height", "fx", "fy", "cx", "cy"])
-        camera = Camera(cam_node.get("width", int, minimum=1), cam_node.get("height", int, minimum=1),
-                        cam_node.get("fx", float, minimum=1e-6),
-                        cam_node.get("fy", float, minimum=1e-6),
-                        cam_node.get("cx", float), cam_node.get("cy", float))
-    metadata = node.get("metadata", dict, {}) or {}
+        camera = _camera(cam_node)
+    metadata = node.get("metadata", (dict, type(None)), {}) or {}
+    if "sensor" in metadata:
+        _check_sensor(Node(metadata, yaml_path, "metadata", node.value_mark("metadata"),
+                           CaptureError))
     frames: list[Frame] = []
     items = node.items_of("frames")
     if not items:
@@ -343,19 +430,37 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
                    unusable=unusable, pixel_budget=pixel_budget)
 
 
+#: truth coordinates and matrix entries beyond this are a corrupt file, not a geometry
+TRUTH_LIMIT = 1e12
+
+
+def _numbers(value, shape) -> bool:
+    """Whether ``value`` is nested lists of numbers (not booleans, not strings) of ``shape``."""
+    if not shape:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, list) and len(value) == shape[0] and \
+        all(_numbers(v, shape[1:]) for v in value)
+
+
 def _matrix(value, shape, name, path, mark) -> np.ndarray:
-    try:
-        m = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        m = None
-    if m is None or m.shape != shape or not np.all(np.isfinite(m)):
+    m = None
+    if _numbers(value, shape):
+        try:
+            m = np.array(value, dtype=np.float64)
+        except OverflowError:  # an integer of 400 digits
+            m = None
+    if m is None or m.shape != shape or not np.all(np.isfinite(m)) or \
+            np.any(np.abs(m) > TRUTH_LIMIT):
         what = f"a {shape[0]}x{shape[1]} matrix" if len(shape) == 2 else f"{shape[0]} numbers"
-        raise CaptureError(f"{name} must be {what} of finite numbers", path, *mark,
+        raise CaptureError(f"{name} must be {what} of finite numbers (at most "
+                           f"{TRUTH_LIMIT:g} in size)", path, *mark,
                            fix="regenerate the ground truth")
     return m
 
 
-def _open_truth(root: Path, n_frames: int) -> Truth | None:
+def _open_truth(root: Path, n_frames: int | None) -> Truth | None:
+    """The capture's truth file, or None; ``n_frames`` None (validating the file alone) skips
+    the check of its frame count."""
     path = root / TRUTH_FILE
     if not path.exists():
         return None
@@ -371,7 +476,7 @@ def _open_truth(root: Path, n_frames: int) -> Truth | None:
                                          node.value_mark("material_corners"))
     if node.has("frames"):
         items = node.items_of("frames")
-        if len(items) != n_frames:
+        if n_frames is not None and len(items) != n_frames:
             node.fail(f"truth lists {len(items)} frames but the capture has {n_frames}", "frames",
                       fix="regenerate the ground truth")
         for i, (item, mark) in enumerate(items):

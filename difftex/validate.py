@@ -37,7 +37,10 @@ def validate_file(path: str | Path) -> str:
         open_capture(path.parent)
     elif key == "difftex_truth":
         from .capture import _open_truth
-        _open_truth(path.parent.parent, len(data.get("frames", []) or []))
+        if path.name != "truth.yaml" or path.parent.name != "ground_truth":
+            raise YamlError("a truth file must be ground_truth/truth.yaml", path,
+                            fix="keep it as ground_truth/truth.yaml inside its capture directory")
+        _open_truth(path.parent.parent, None)  # alone, its frame count has nothing to match
     else:
         for ep in metadata.entry_points(group=VALIDATORS_GROUP):
             if ep.name == key:

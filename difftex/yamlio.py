@@ -20,6 +20,8 @@ from .errors import YamlError
 
 #: larger YAML files are refused unread (a capture.yaml of 100k frames is about 15 MB)
 MAX_YAML_BYTES = 64 * 1024 * 1024
+#: the largest integer a difftex YAML value may hold (numpy's and OpenCV's int64)
+INT64_MAX = 2**63 - 1
 #: refuse documents whose aliases expand to more values than this ("billion laughs"): every
 #: consumer walks the expanded tree, so a few hundred bytes could otherwise take hours
 MAX_YAML_VALUES = 2_000_000
@@ -100,6 +102,14 @@ class _MarkingLoader(yaml.SafeLoader):
                 kept.append((key_node, value_node))
         node.value = list(reversed(kept)) + explicit
 
+    def construct_yaml_int(self, node):
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError:  # more digits than Python converts (sys.get_int_max_str_digits)
+            line, col = _pos(node)
+            raise YamlError(f"integer of {len(node.value)} characters is too long", self._filename,
+                            line, col, fix="write a number that fits in 64 bits") from None
+
     def construct_yaml_seq(self, node):
         data = MarkedList()
         data.mark = _pos(node)
@@ -111,6 +121,7 @@ class _MarkingLoader(yaml.SafeLoader):
 
 _MarkingLoader.add_constructor("tag:yaml.org,2002:map", _MarkingLoader.construct_yaml_map)
 _MarkingLoader.add_constructor("tag:yaml.org,2002:seq", _MarkingLoader.construct_yaml_seq)
+_MarkingLoader.add_constructor("tag:yaml.org,2002:int", _MarkingLoader.construct_yaml_int)
 
 
 def _expanded_size(root, limit: int) -> int:
@@ -136,10 +147,57 @@ def _expanded_size(root, limit: int) -> int:
     return sizes[id(root)]
 
 
+def _count_values(text: str, limit: int) -> tuple[int, int] | None:
+    """(line, column) of the value at which the event stream of ``text`` has expanded to more
+    than ``limit`` values (aliases counted in full), or None if it stays within.
+
+    Counted from parser events, before any node exists, so refusing a large document costs
+    little memory; libyaml's parser makes it about 1.5 us per value (PyYAML's own parser, used
+    without libyaml, about 25 us). A syntax error ends the count: the full loader reports it."""
+    parser = yaml.cyaml.CParser(text) if yaml.__with_libyaml__ else yaml.SafeLoader(text)
+    total = 0
+    starts: list[tuple[int, str | None]] = []  # per open collection: total at its start, anchor
+    sizes: dict[str, int] = {}                  # anchor -> expanded size of its node
+    try:
+        while True:
+            event = parser.get_event()
+            if event is None or isinstance(event, yaml.StreamEndEvent):
+                return None
+            if isinstance(event, yaml.ScalarEvent):
+                total += 1
+                if event.anchor is not None:
+                    sizes[event.anchor] = 1
+            elif isinstance(event, yaml.AliasEvent):
+                total += sizes.get(event.anchor, 0)  # an open (recursive) anchor: refused later
+            elif isinstance(event, yaml.CollectionStartEvent):
+                starts.append((total, event.anchor))
+                total += 1
+            elif isinstance(event, yaml.CollectionEndEvent) and starts:
+                start, anchor = starts.pop()
+                if anchor is not None:
+                    sizes[anchor] = total - start
+            if total > limit:
+                mark = event.start_mark
+                return (mark.line + 1, mark.column + 1) if mark else (None, None)
+    except Exception:  # noqa: BLE001 - any parser failure is reported by the full loader
+        return None
+    finally:
+        if hasattr(parser, "dispose"):
+            parser.dispose()
+
+
 def loads_yaml(text: str, filename: str = "<string>") -> Any:
     """Parse YAML text; errors name ``filename`` and the line."""
     loader = None
     try:
+        # every value takes at least one character: only aliases let a shorter text hold more
+        where = _count_values(text, MAX_YAML_VALUES) \
+            if "*" in text or len(text) > MAX_YAML_VALUES else None
+        if where is not None:
+            raise YamlError(f"the document holds or expands to more than {MAX_YAML_VALUES} "
+                            "values", filename, *where,
+                            fix="split the data, or write aliases ('*') out instead of nesting "
+                                "them")
         loader = _MarkingLoader(text, filename)  # the reader checks the characters here
         node = loader.get_single_node()
         if node is None:
@@ -312,6 +370,13 @@ def _short_repr(value) -> str:
     return _REPR.repr(value)
 
 
+def _short_number(value) -> str:
+    """A number for a message: huge integers by their digit count, not their 400 digits."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**15:
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
+    return _short_repr(value)
+
+
 _KIND_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
                list: "a list", dict: "a mapping", "number": "a number"}
 
@@ -329,13 +394,22 @@ def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximu
     for k in kinds:
         if k in (float, "number"):
             if isinstance(value, (int, float)) and not isinstance(value, bool):
-                if not math.isfinite(float(value)):
-                    fail(f"{name} must be a finite number, not {value}")
-                value = float(value)
+                try:
+                    number = float(value)
+                except OverflowError:  # an integer beyond the float range
+                    number = math.inf
+                if not math.isfinite(number):
+                    fail(f"{name} must be a finite number, not {_short_number(value)}",
+                         fix=f"give {name} a finite value")
+                value = number
                 ok = True
                 break
         elif k is int:
             if isinstance(value, int) and not isinstance(value, bool):
+                # numpy and OpenCV take at most 64-bit integers: larger is an OverflowError there
+                if abs(value) > INT64_MAX:
+                    fail(f"{name} must be an integer of at most {INT64_MAX}, not "
+                         f"{_short_number(value)}", fix=f"give {name} a smaller value")
                 ok = True
                 break
         elif k is None or k is type(None):
@@ -353,7 +427,7 @@ def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximu
         fail(f"{name} must be one of {', '.join(map(str, choices))}, not {value!r}"
              f"{did_you_mean(value, choices)}")
     if minimum is not None and isinstance(value, (int, float)) and value < minimum:
-        fail(f"{name} must be >= {minimum}, not {value}")
+        fail(f"{name} must be >= {minimum}, not {_short_number(value)}")
     if maximum is not None and isinstance(value, (int, float)) and value > maximum:
-        fail(f"{name} must be <= {maximum}, not {value}")
+        fail(f"{name} must be <= {maximum}, not {_short_number(value)}")
     return value
