@@ -30,7 +30,7 @@ from typing import Any
 from .errors import PipelineError
 from .registry import Registry, default_registry
 from .stage import Stage
-from .yamlio import Node, did_you_mean, load_yaml, loads_yaml
+from .yamlio import INT64_MAX as SEED_MAX, Node, did_you_mean, load_yaml, loads_yaml
 
 SOURCE = "capture"  # the pseudo-stage that provides the Capture
 _ID_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
@@ -83,7 +83,7 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
         node.fail(f"unsupported pipeline version {version}", "difftex_pipeline",
                   fix="this difftex reads difftex_pipeline: 1")
     name = node.get("name", str, path.stem)
-    seed = node.get("seed", int, 0, minimum=0, maximum=2**63 - 1)
+    seed = node.get("seed", int, 0, minimum=0, maximum=SEED_MAX)
     description = node.get("description", str, "")
     items = node.items_of("stages")
     if not items:
@@ -249,9 +249,9 @@ def apply_overrides(pipeline: Pipeline, overrides) -> None:
                 seed = loads_yaml(value, where)
             except Exception:
                 seed = None
-            if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-                raise PipelineError(f"seed must be a non-negative integer, not {value!r}", where,
-                                    fix="write --set seed=N")
+            if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= SEED_MAX:
+                raise PipelineError(f"seed must be a non-negative integer of at most {SEED_MAX}, "
+                                    f"not {value[:40]!r}", where, fix="write --set seed=N")
             pipeline.seed = seed
             continue
         stage_id, dot, param = key.partition(".")
