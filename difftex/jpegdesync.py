@@ -38,6 +38,14 @@ CONTROL_MARGIN = 2.0
 MIN_COHERENCE = 0.75
 #: ... for staircases with one part beyond the picture (damage starting in the first MCU row)
 MIN_COHERENCE_ONE_SIDED = 0.85
+#: an offset this large (levels) may have fewer steps agreeing (MIN_COHERENCE_STRONG) when
+#: both parts of the staircase show it in MIN_PART_AGREEING steps or more: a natural edge that
+#: lies on the damaged boundary adds its own step to the offset in the columns it covers
+STRONG_OFFSET = 10.0
+MIN_COHERENCE_STRONG = 0.55
+MIN_PART_AGREEING = 3
+#: ... and at most this fraction of its steps is flat (near 0: no edge that could hide it)
+MAX_FLAT_STRONG = 0.2
 #: rows between MCU boundaries used as the controls (never a block boundary for 8-row blocks)
 CONTROL_OFFSETS = (3, 5)
 
@@ -175,17 +183,31 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
             if sign * median < min_offset[ch] or abs(median) <= best_value:
                 continue
             tolerance = max(1.0, 2.0 * spread[ch], 0.35 * abs(median))
-            coherence = float(np.mean(np.abs(values[ok] - median) <= tolerance))
+            with np.errstate(invalid="ignore"):
+                agree = np.abs(values - median) <= tolerance      # False where not measured
+            coherence = float(np.mean(agree[ok]))
             one_sided = not (np.isfinite(values[:j]).any() and np.isfinite(values[j:]).any())
-            if coherence < (MIN_COHERENCE_ONE_SIDED if one_sided else MIN_COHERENCE):
-                continue
+            if one_sided:  # damage from MCU row 0 offsets boundary 1 from its first column
+                first = int(np.argmax(ok))
+                if coherence < MIN_COHERENCE_ONE_SIDED or not agree[first]:
+                    continue
+            elif coherence < MIN_COHERENCE:
+                # a large offset that both parts show, the other steps hidden by edges
+                # (flat columns, steps near 0, are no edge and count against it)
+                flat = float(np.mean(np.abs(values[ok]) <= tolerance))
+                if not (abs(median) >= STRONG_OFFSET and coherence >= MIN_COHERENCE_STRONG
+                        and flat <= MAX_FLAT_STRONG
+                        and agree[:j].sum() >= MIN_PART_AGREEING
+                        and agree[j:].sum() >= MIN_PART_AGREEING):
+                    continue
             parts_ok = True
-            for part in (values[:j], values[j:]):
-                part = part[np.isfinite(part)]
-                if len(part) >= 3:
-                    m = float(np.median(part))
-                    parts_ok &= bool(np.sign(m) == np.sign(median)
-                                     and abs(m) >= 0.5 * abs(median))
+            if coherence >= MIN_COHERENCE or one_sided:  # each part's median agrees on its own
+                for part in (values[:j], values[j:]):
+                    part = part[np.isfinite(part)]
+                    if len(part) >= 3:
+                        m = float(np.median(part))
+                        parts_ok &= bool(np.sign(m) == np.sign(median)
+                                         and abs(m) >= 0.5 * abs(median))
             if parts_ok:
                 best_value = abs(median)
                 with np.errstate(all="ignore"):
@@ -232,6 +254,10 @@ def find_dc_desync(image: np.ndarray, mcu: tuple[int, int]) -> Desync | None:
                for control in (boundary_steps(image, mcu, shift, skip_clipped)
                                for shift in CONTROL_OFFSETS)):
             continue  # as strong a staircase off the grid: the picture's own structure
+        others = grid.copy()
+        others[k:k + 2] = np.nan
+        if _best_staircase(others, floor, _spread(grid)) is not None:
+            continue  # a second one on the grid: edges on the MCU grid (tiles, stripes)
         return Desync(row=k * mcu[1], column=j * mcu[0],
                       offset=tuple(round(float(v), 2) for v in offset), coherence=coherence)
     return None

@@ -26,6 +26,9 @@ import yaml
 from difftex.capture import open_capture
 from difftex.errors import CaptureError
 from difftex.cli import main
+from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr
+
+from helpers import write_capture
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -317,11 +320,32 @@ def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache, m
     assert (out / "texture.png").is_file()
 
 
-def test_silent_desync_of_the_reference_is_refused(sim_capture, tmp_path, isolated_cache,
-                                                   monkeypatch):
-    root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
-    assert silent_desync(root, doc, 0, monkeypatch)
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+def test_the_desync_fixture_is_silent_damage():
+    """tests/fixtures/desync-reference.jpg is desync-reference-clean.jpg (the studio capture's
+    reference, quality 95) with 16 bytes flipped at 20 % of its entropy data: libjpeg decodes
+    it without a warning, and a band of the picture is 34 levels darker."""
+    clean = (FIXTURES / "desync-reference-clean.jpg").read_bytes()
+    damaged = (FIXTURES / "desync-reference.jpg").read_bytes()
+    assert flip_jpeg_entropy(clean, 0.2) == damaged
+    picture, messages = _decode_watching_stderr(damaged)
+    assert picture is not None and not _JPEG_DAMAGE.search(messages), messages
+    diff = np.float32(picture) - cv2.imdecode(np.frombuffer(clean, np.uint8), 1)
+    assert np.abs(diff).mean() > 20
+    assert np.abs(diff[:48]).max() == 0 and np.median(diff[64:]) < -20
+
+
+def test_silent_desync_of_the_reference_is_refused(tmp_path, isolated_cache):
+    root = write_capture(tmp_path / "cap", n_frames=4, size=(320, 240))
+    doc = yaml.safe_load((root / "capture.yaml").read_text())
+    install(root, doc, 0, ".jpg", (FIXTURES / "desync-reference.jpg").read_bytes())
+    save(root, doc)
     code, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
                      "--out", str(tmp_path / "out"), "--no-debug"])
-    assert code == 2 and "libjpeg does not report" in err and "0000.jpg" in err, err
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert "libjpeg does not report" in err and "damaged-0000.jpg" in err, err
+    assert "from pixel row 48" in err and "Y -34" in err, err
     assert not (tmp_path / "out").exists()

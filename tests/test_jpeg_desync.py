@@ -133,3 +133,60 @@ def test_read_image_refuses_a_desynchronised_jpeg_and_the_switch_turns_it_off(tm
         read_image(path)
     assert "libjpeg does not report" in info.value.message
     assert "frame.jpg" in str(info.value)
+
+
+def clean_picture(kind: str, rng: np.random.Generator, size=(240, 320)) -> np.ndarray:
+    """A seeded synthetic 8-bit BGR picture of one kind; the grid-aligned kinds put edges on
+    the MCU boundaries, where a desynchronisation's steps are looked for."""
+    h, w = size
+    if kind == "smooth":
+        sigma = rng.uniform(1, 6)
+        base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w, 3)).astype(np.float32), (0, 0), sigma)
+        base = (base - base.mean()) * rng.uniform(2, 8) + rng.uniform(60, 200)
+    elif kind == "gradient":
+        yy, xx = np.mgrid[:h, :w].astype(np.float32)
+        base = np.stack([rng.uniform(-0.6, 0.6) * yy + rng.uniform(-0.4, 0.4) * xx
+                         + rng.uniform(20, 200) for _ in range(3)], -1)
+        base += rng.normal(0, rng.uniform(0, 3), base.shape)
+    elif kind in ("tiles", "rectangles"):
+        step = 16 if kind == "tiles" else None
+        base = np.full((h, w, 3), rng.uniform(20, 230, 3), np.float32)
+        for _ in range(int(rng.integers(3, 12))):
+            if step:  # edges on the 16-pixel grid
+                y0, x0 = rng.integers(0, h // step) * step, rng.integers(0, w // step) * step
+                y1 = min(h, y0 + rng.integers(1, 8) * step)
+                x1 = min(w, x0 + rng.integers(1, 12) * step)
+            else:
+                y0, x0 = rng.integers(0, h - 8), rng.integers(0, w - 8)
+                y1, x1 = y0 + rng.integers(8, h // 2), x0 + rng.integers(8, w // 2)
+            base[y0:y1, x0:x1] = rng.uniform(0, 255, 3)
+        base += rng.normal(0, rng.uniform(0, 6), base.shape)
+    elif kind == "stripes":
+        period = rng.choice([16, 32, 48]) if rng.random() < 0.5 else rng.uniform(5, 60)
+        yy = np.arange(h, dtype=np.float32)[:, None, None]
+        base = np.broadcast_to(np.where((yy // (period / 2)) % 2 == 0, rng.uniform(0, 120, 3),
+                                        rng.uniform(120, 255, 3)), (h, w, 3)).astype(np.float32)
+        base = base + rng.normal(0, 4, base.shape)
+    else:  # "noise": independent pixels
+        base = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)
+    return np.clip(base, 0, 255).round().astype(np.uint8)
+
+
+def test_fifty_seeded_clean_pictures_are_never_flagged():
+    """False positives: 50 seeded synthetic pictures (smooth texture, gradients, grid-aligned
+    tiles, free rectangles, stripes, noise), each encoded at two qualities from 95 to 40 and in
+    4:2:0 or 4:4:4, none flagged."""
+    kinds = ("smooth", "gradient", "tiles", "rectangles", "stripes", "noise")
+    qualities = (95, 85, 70, 55, 40)
+    samplings = (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444)
+    flagged = []
+    for n in range(50):
+        rng = np.random.default_rng(1000 + n)
+        kind = kinds[n % len(kinds)]
+        image = clean_picture(kind, rng)
+        for quality in (qualities[n % 5], qualities[(n + 2) % 5]):
+            data = encode(image, quality, samplings[n % 2])
+            found = find_dc_desync(decode(data), mcu_size(data))
+            if found is not None:
+                flagged.append((n, kind, quality, found))
+    assert not flagged, flagged
