@@ -113,14 +113,14 @@ def synthetic_frames(width: int, height: int, count: int, seed: int = 0):
 
 def composite_reference(frames, homographies, size):
     from difftex.imageio import to_float
-    from difftex.plugins.compositor import composite_min
+    from difftex.plugins.composite.minimum import composite_min
     from difftex.plugins.geometry import warp_to_reference
     return composite_min(warp_to_reference(to_float(frames[k % len(frames)]), H, size)
                          for k, H in enumerate(homographies))
 
 
 def composite_kernel(ocl, frames, homographies, size):
-    from difftex.plugins.opencl_compositor import FusedMinimum
+    from difftex.plugins.composite.minimum_opencl import FusedMinimum
     acc = FusedMinimum(ocl, *size)
     for k, H in enumerate(homographies):
         acc.add(frames[k % len(frames)], H)
@@ -187,13 +187,14 @@ import json, time
 t0 = time.perf_counter()
 import numpy as np
 from difftex import opencl
-from difftex.plugins import opencl_compositor, opencl_reprojector
+from difftex.plugins.composite import minimum_opencl as opencl_compositor
+from difftex.plugins.reproject import warp_opencl as opencl_reprojector
 t1 = time.perf_counter()
 ocl = opencl.get_context()
 t2 = time.perf_counter()
-src = opencl.kernel_source("difftex.plugins", "composite_min.cl")
+src = opencl.kernel_source("difftex.plugins.composite", "composite_min.cl")
 opencl.build_program(ocl, src, ("-DPIXEL=uchar", "-DSCALE=" + float(np.float32(1/255)).hex() + "f"))
-rsrc = opencl.kernel_source("difftex.plugins", "reproject.cl")
+rsrc = opencl.kernel_source("difftex.plugins.reproject", "reproject.cl")
 opencl.build_program(ocl, rsrc, ("-DINTERP=1",))
 t3 = time.perf_counter()
 frame = np.zeros((960, 1280, 3), np.uint8)
@@ -278,7 +279,7 @@ def reprojector_cases(sizes):
     """(image size name, label, image, corners, texture size, pattern) of every timed case: a
     smooth image at the default texture size (supersampled 2x by the reference) and fine stripes
     at a quarter of it (5x)."""
-    from difftex.plugins import reprojector as ref
+    from difftex.plugins.reproject import warp as ref
     for name in sizes:
         width, height = SIZES[name]
         rng = np.random.default_rng(2)
@@ -295,8 +296,8 @@ def reprojector_timing(ocl, pattern, corners, tex_size, interp, repeats: int):
     """Best seconds of (reference, kernel, texel-footprint kernel) and their outputs, the three
     interleaved round by round so that the load of a shared machine hits all alike; at least
     ``repeats`` rounds and until each side ran :data:`REPROJECT_MIN_SECONDS`."""
-    from difftex.plugins import opencl_reprojector as rp
-    from difftex.plugins import reprojector as ref
+    from difftex.plugins.reproject import warp_opencl as rp
+    from difftex.plugins.reproject import warp as ref
     sides = {"reference": lambda: ref.reproject(pattern, corners, tex_size, interp),
              "kernel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)[0],
              "texel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp,
@@ -317,8 +318,8 @@ def reprojector_timing(ocl, pattern, corners, tex_size, interp, repeats: int):
 
 def reprojector_section(sizes, repeats: int, runs: int = 1) -> None:
     from difftex import opencl
-    from difftex.plugins import opencl_reprojector as rp
-    from difftex.plugins import reprojector as ref
+    from difftex.plugins.reproject import warp_opencl as rp
+    from difftex.plugins.reproject import warp as ref
     print("\n== reprojector: kernel vs reprojector.warp (cv2 supersampled warp + INTER_AREA) ==")
     ocl = opencl.get_context()
     cases = list(reprojector_cases(sizes))

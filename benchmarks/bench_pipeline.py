@@ -30,9 +30,9 @@ import difftex
 from difftex import metrics
 from difftex.artifacts import Image
 from difftex.capture import open_capture
-from difftex.plugins.fitter import AnnealingFitter
-from difftex.plugins.reprojector import WarpReprojector
-from difftex.plugins.segmenter import FloodfillSegmenter
+from difftex.plugins.fit.annealing import AnnealingFitter
+from difftex.plugins.reproject.warp import WarpReprojector
+from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext
 
 ROOT = Path(__file__).resolve().parents[1]

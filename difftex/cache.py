@@ -57,28 +57,90 @@ def code_digest(cls: type) -> str:
     """SHA-256 of the code a stage's results depend on.
 
     Coarse on purpose, because a stale cache is worse than a recomputation: every ``.py`` file
-    beside the module of each class in the stage's MRO (its helpers live there), and the
-    ``kernels/*.cl`` folder beside them."""
+    beside the module of each class in the stage's MRO (for a built-in stage, its whole family
+    package, e.g. ``plugins/fit/``) and the ``kernels/*.cl`` beside them, plus what those files
+    import, followed transitively: another family package whole, and a shared module
+    (``difftex.geometry``, ``difftex.imaging``, a module directly in ``plugins/``) by its file.
+    The framework's other modules are covered by difftex's version in the key.
+
+    Notes
+    -----
+    Files enter the digest under their path inside their package, so an editable and an
+    installed copy of the same code digest alike.
+    """
+    import ast
+    import importlib.util
+
     key = f"{cls.__module__}.{cls.__qualname__}"
-    if key not in _SOURCE_DIGESTS:
-        folders = []
-        for klass in cls.__mro__:
-            if klass.__module__ in ("builtins", "difftex.stage"):
+    if key in _SOURCE_DIGESTS:
+        return _SOURCE_DIGESTS[key]
+    # the folders whose modules are shared one by one, not as a family, and their package names
+    shared_roots = {}
+    for pkg in ("difftex", "difftex.plugins"):
+        for folder in importlib.util.find_spec(pkg).submodule_search_locations or ():
+            shared_roots[Path(folder).resolve()] = pkg
+    files: dict[Path, None] = {}
+    pending = []
+    for klass in cls.__mro__:
+        if klass.__module__ in ("builtins", "difftex.stage"):
+            continue
+        try:
+            pending.append((klass.__module__, Path(inspect.getfile(klass)).resolve()))
+        except (OSError, TypeError):
+            continue
+    own_top = cls.__module__.partition(".")[0]
+    while pending:
+        module, path = pending.pop()
+        if path in files:
+            continue
+        group = [path] if path.parent in shared_roots else (
+            sorted(path.parent.glob("*.py")) + sorted((path.parent / "kernels").glob("*.cl")))
+        for src in group:
+            files[src] = None
+            if src.suffix != ".py":
                 continue
+            package = module.rpartition(".")[0] if src.name != "__init__.py" else module
             try:
-                folder = Path(inspect.getfile(klass)).resolve().parent
-            except (OSError, TypeError):
+                tree = ast.parse(src.read_bytes())
+            except (OSError, SyntaxError, ValueError):
                 continue
-            if folder not in folders:
-                folders.append(folder)
-        h = hashlib.sha256(key.encode())
-        for folder in folders:
-            for src in sorted(folder.glob("*.py")) + sorted((folder / "kernels").glob("*.cl")):
-                try:
-                    h.update(src.name.encode() + hashlib.sha256(src.read_bytes()).digest())
-                except OSError:
-                    pass
-        _SOURCE_DIGESTS[key] = h.hexdigest()
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom):
+                    base = node.module or ""
+                    if node.level:
+                        base = ".".join(package.split(".")[:len(package.split(".")) - node.level + 1]
+                                        + ([base] if base else []))
+                    names = [base] + [f"{base}.{a.name}" for a in node.names]
+                else:
+                    continue
+                for name in names:
+                    followed = (name.startswith(("difftex.plugins.", "difftex.geometry",
+                                                 "difftex.imaging"))
+                                or (own_top != "difftex" and name.partition(".")[0] == own_top))
+                    if not followed:
+                        continue
+                    try:
+                        spec = importlib.util.find_spec(name)
+                    except (ImportError, ValueError):
+                        continue
+                    if spec is not None and spec.origin and spec.origin.endswith(".py"):
+                        pending.append((name, Path(spec.origin).resolve()))
+    def label(src: Path) -> str:
+        # "difftex.plugins:fit/kernels/anneal.cl": the same for an editable and an installed copy
+        for root in sorted(shared_roots, key=lambda p: -len(p.parts)):
+            if src.is_relative_to(root):
+                return f"{shared_roots[root]}:{src.relative_to(root).as_posix()}"
+        return f"{src.parent.name}/{src.name}"
+
+    h = hashlib.sha256(key.encode())
+    for name, src in sorted((label(p), p) for p in files):
+        try:
+            h.update(name.encode() + hashlib.sha256(src.read_bytes()).digest())
+        except OSError:
+            pass
+    _SOURCE_DIGESTS[key] = h.hexdigest()
     return _SOURCE_DIGESTS[key]
 
 
@@ -106,6 +168,7 @@ class StageCache:
     def __init__(self, root: Path | None = None):
         self.root = Path(root) if root is not None else default_cache_dir()
         self._unwritable = False  # warned once; later stores are skipped
+        self._unreadable = False  # warned once
 
     def _dir(self, key: str) -> Path:
         return self.root / "stages" / key[:2] / key
@@ -118,9 +181,12 @@ class StageCache:
             os.lstat(meta_path)
         except (FileNotFoundError, NotADirectoryError):  # absent (or the root is a file)
             return None
-        except OSError as exc:
-            log.warning("cannot read the stage cache at %s (%s); running without it", self.root,
-                        exc.strerror or exc)
+        except OSError as exc:  # e.g. no permission on the folder: warned about once
+            if not self._unreadable:
+                log.warning("cannot read the stage cache at %s (%s); running without it; set "
+                            "DIFFTEX_CACHE_DIR to a readable folder or pass --no-cache",
+                            self.root, exc.strerror or exc)
+            self._unreadable = True
             return None
         try:
             meta = _verified_entry(read_regular(meta_path, MAX_ENTRY_BYTES, "cache entry"), key)

@@ -11,7 +11,7 @@ import yaml
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.compositor import (LumaMinCompositor, MedianCompositor, MinCompositor,
+from difftex.plugins.composite.minimum import (LumaMinCompositor, MedianCompositor, MinCompositor,
                                         PercentileCompositor, ReferenceCompositor,
                                         composite_luma_min, composite_median, composite_min,
                                         composite_percentile, luminance, min_over_frames)

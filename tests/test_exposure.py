@@ -12,10 +12,10 @@ import pytest
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.exposure import (ToneCurve, estimate_contrast_gain, estimate_gain,
+from difftex.plugins.composite.exposure import (ToneCurve, estimate_contrast_gain, estimate_gain,
                                       linear_to_srgb, srgb_slope, srgb_to_linear, tone_curve_for,
                                       vignette_at)
-from difftex.plugins.robust_compositor import RobustMinCompositor
+from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 #: the jittered studio capture: 8 % exposure drift (all channels) plus 2 % white balance drift

@@ -19,8 +19,8 @@ from difftex.artifacts import Image, Mask
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.metrics import best_corner_shift, quad_mask
-from difftex.plugins.exposure import linear_to_srgb, srgb_to_linear
-from difftex.plugins.fitter import (AnnealingFitter, RectangleProblem, _coverage_offsets,
+from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
+from difftex.plugins.fit.annealing import (AnnealingFitter, RectangleProblem, _coverage_offsets,
                                     _kth_true, anneal_rectangle, camera_from_world, dominant_angles,
                                     material_distance, order_corners, outline_pixels,
                                     plane_homography, refine_corners, signed_area)
@@ -197,7 +197,7 @@ def test_plane_homography_matches_the_camera_model():
 def test_dominant_angle_of_a_rotated_rectangle():
     view = make_view(tilt=35, yaw=-20, angle=0.3)
     problem = RectangleProblem.create(view.mask, view.K, camera_from_world(view.q))
-    from difftex.plugins.fitter import _contour_on_plane
+    from difftex.plugins.fit.annealing import _contour_on_plane
     angle = dominant_angles(*_contour_on_plane(problem))[0]
     # the plane's axes are the world's up to a rotation the yaw does not change
     assert abs((angle - 0.3 + math.pi / 4) % (math.pi / 2) - math.pi / 4) < math.radians(1.0)

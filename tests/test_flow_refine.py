@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from difftex.plugins.flow_refine import (FlowConfig, flow_image, reference_corners,
+from difftex.plugins.align.polish import (FlowConfig, flow_image, reference_corners,
                                          refine_homography_flow)
 from difftex.plugins.geometry import project_points
-from difftex.plugins.matcher import SiftMatcher, match_pair, working_size
+from difftex.plugins.align.matcher import SiftMatcher, match_pair, working_size
 
 WIDTH, HEIGHT = 1280, 960
 

@@ -15,7 +15,7 @@ from difftex.errors import StageError
 from difftex.plugins.geometry import (corner_distances, homography_corner_error,
                                       homography_defect, project_points, resize_transform,
                                       scale_homography)
-from difftex.plugins.matcher import (AkazeMatcher, Features, OrbMatcher, SiftMatcher,
+from difftex.plugins.align.matcher import (AkazeMatcher, Features, OrbMatcher, SiftMatcher,
                                      find_features, guided_matches, match_pair, working_grey)
 from difftex.stage import StageContext
 

@@ -97,7 +97,7 @@ def test_programs_are_built_once_per_source_and_options(fresh):
 
 
 def test_kernel_source_reads_the_plugins_kernel_folder():
-    text = opencl.kernel_source("difftex.plugins", "composite_min.cl")
+    text = opencl.kernel_source("difftex.plugins.composite", "composite_min.cl")
     assert "__kernel void min_update" in text
 
 
@@ -193,8 +193,8 @@ def test_input_and_output_buffers_round_trip(fresh):
 def test_cache_keys_name_the_device_of_opencl_stages_only(fresh, monkeypatch):
     """A result computed on the OpenCL device is not reused on the reference path (or another
     device), and stages without OpenCL are keyed as before."""
-    from difftex.plugins.opencl_compositor import MinOpenclCompositor
-    from difftex.plugins.compositor import MinCompositor
+    from difftex.plugins.composite.minimum_opencl import MinOpenclCompositor
+    from difftex.plugins.composite.minimum import MinCompositor
     params = MinOpenclCompositor.defaults()
     on_device = MinOpenclCompositor.cache_context(params)
     if opencl.get_context() is None:

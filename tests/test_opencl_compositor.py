@@ -13,9 +13,9 @@ from difftex import opencl
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.compositor import MinCompositor, composite_min, min_over_frames
+from difftex.plugins.composite.minimum import MinCompositor, composite_min, min_over_frames
 from difftex.plugins.geometry import warp_to_reference
-from difftex.plugins.opencl_compositor import (FusedMinimum, MinOpenclCompositor,
+from difftex.plugins.composite.minimum_opencl import (FusedMinimum, MinOpenclCompositor,
                                                min_over_frames_opencl)
 from difftex.stage import StageContext
 

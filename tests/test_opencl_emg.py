@@ -1,4 +1,4 @@
-"""The EMG envelope kernel (plugins/kernels/emg.cl) against the numpy reference
+"""The EMG envelope kernel (plugins/composite/kernels/emg.cl) against the numpy reference
 ``emg_envelope``, and compositor.robust_min_opencl against compositor.robust_min.
 
 Synthetic stacks: per (pixel, channel) a diffuse value, per sample Gaussian noise of its own
@@ -25,9 +25,9 @@ from difftex import opencl
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.opencl_emg import (RobustMinOpenclCompositor, emg_envelope_opencl,
+from difftex.plugins.composite.robust_opencl import (RobustMinOpenclCompositor, emg_envelope_opencl,
                                         has_fp64)
-from difftex.plugins.robust_compositor import RobustMinCompositor, emg_envelope
+from difftex.plugins.composite.robust import RobustMinCompositor, emg_envelope
 from difftex.stage import StageContext
 
 cl = pytest.importorskip("pyopencl")
@@ -135,10 +135,10 @@ def test_double_log_ndtr_and_mills_ratio_match_scipy(ocl):
     relative (z < 0), 2.8e-16 absolute (z >= 0); phi / Phi 1.1e-15 relative. A wrong digit in
     a coefficient shows as 1e-12 or more."""
     from scipy.special import erfcx, log_ndtr, ndtr
-    from difftex.plugins.opencl_emg import KERNEL_FILE
+    from difftex.plugins.composite.robust_opencl import KERNEL_FILE
     if not has_fp64(ocl):
         pytest.skip("the device has no cl_khr_fp64")
-    program = opencl.build_program(ocl, opencl.kernel_source("difftex.plugins", KERNEL_FILE),
+    program = opencl.build_program(ocl, opencl.kernel_source("difftex.plugins.composite", KERNEL_FILE),
                                    ("-DUSE_DOUBLE",))
     z = np.concatenate([np.linspace(-40.0, 40.0, 200_000), -np.geomspace(40.0, 1e9, 4000),
                         np.geomspace(40.0, 1e3, 4000)])

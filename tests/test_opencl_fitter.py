@@ -8,10 +8,10 @@ from difftex import opencl
 from difftex.errors import StageError
 from difftex.artifacts import Image
 from difftex.capture import open_capture
-from difftex.plugins.fitter import AnnealingFitter, RectangleProblem, Schedule, anneal_chain, \
+from difftex.plugins.fit.annealing import AnnealingFitter, RectangleProblem, Schedule, anneal_chain, \
     camera_from_world, initial_states, polish_state
-from difftex.plugins.opencl_fitter import AnnealingOpenclFitter, DeviceProblem, device_starts
-from difftex.plugins.segmenter import FloodfillSegmenter
+from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter, DeviceProblem, device_starts
+from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext
 from test_fitter import corner_distances, fit, make_view, reference_frame_refinement
 
@@ -188,7 +188,7 @@ def test_auto_population_gives_a_cpu_several_chains_per_restart():
     seeds (a bay in the mask's outline); four never did. A GPU gets 32."""
     from types import SimpleNamespace
 
-    from difftex.plugins.opencl_fitter import MIN_CPU_POPULATION, auto_population
+    from difftex.plugins.fit.annealing_opencl import MIN_CPU_POPULATION, auto_population
 
     def device(cpu, units):
         return SimpleNamespace(is_cpu=cpu, device=SimpleNamespace(max_compute_units=units))

@@ -11,9 +11,9 @@ from difftex import opencl
 from difftex.artifacts import Image, Quad
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.opencl_reprojector import (OpenclReprojector, lanczos4_table,
+from difftex.plugins.reproject.warp_opencl import (OpenclReprojector, lanczos4_table,
                                                 reproject_opencl, spread_table)
-from difftex.plugins.reprojector import (WarpReprojector, reproject, supersample_factor,
+from difftex.plugins.reproject.warp import (WarpReprojector, reproject, supersample_factor,
                                          texture_coverage, texture_size)
 from difftex.stage import StageContext
 

@@ -23,8 +23,8 @@ import yaml
 from difftex.artifacts import Selection
 from difftex.capture import open_capture
 from difftex.plugins.geometry import project_points, warp_to_reference
-from difftex.plugins.matcher import SiftMatcher
-from difftex.plugins.scorer import masked_ncc
+from difftex.plugins.align.matcher import SiftMatcher
+from difftex.plugins.score.ncc import masked_ncc
 from difftex.stage import StageContext
 
 WALL = Path(__file__).resolve().parents[2] / "shared" / "data" / "oxford" / "wall"

@@ -8,10 +8,10 @@ import pytest
 
 from difftex.artifacts import Alignment, Scores, Selection
 from difftex.capture import open_capture
-from difftex.plugins.compositor import MinCompositor
+from difftex.plugins.composite.minimum import MinCompositor
 from difftex.plugins.geometry import project_points
-from difftex.plugins.matcher import SiftMatcher
-from difftex.plugins.refine_alignment import (EccRefiner, GuidedSiftMatcher,
+from difftex.plugins.align.matcher import SiftMatcher
+from difftex.plugins.align.ecc import (EccRefiner, GuidedSiftMatcher,
                                               frame_homography_prior, prediction_disagreement,
                                               refine_ecc_pyramid, residual_misalignment,
                                               sample_region)
@@ -38,7 +38,7 @@ PAPER_SIFT = {"polish": "none", "working_size": 1024}
 
 @pytest.fixture(scope="module")
 def polished(sim_capture):
-    """The matcher's default: SIFT at 640 px polished by optical flow (plugins/flow_refine.py)."""
+    """The matcher's default: SIFT at 640 px polished by optical flow (plugins/align/polish.py)."""
     capture = open_capture(sim_capture)
     selection = Selection(indices=list(range(len(capture.frames))))
     return SiftMatcher().run(StageContext("align", SiftMatcher.defaults()), capture=capture,

@@ -8,7 +8,7 @@ import pytest
 from difftex.artifacts import Image, Quad
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.reprojector import (WarpReprojector, default_size, minification, reproject,
+from difftex.plugins.reproject.warp import (WarpReprojector, default_size, minification, reproject,
                                          supersample_factor, texture_size, texture_to_reference)
 from difftex.stage import StageContext
 from helpers import write_capture

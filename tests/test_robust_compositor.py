@@ -14,9 +14,9 @@ import yaml
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.compositor import MinCompositor
-from difftex.plugins.exposure import linear_to_srgb, srgb_to_linear
-from difftex.plugins.robust_compositor import (NoiseModel, RobustMinCompositor,
+from difftex.plugins.composite.minimum import MinCompositor
+from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
+from difftex.plugins.composite.robust import (NoiseModel, RobustMinCompositor,
                                                emg_envelope, estimate_noise, robust_envelope,
                                                sensor_noise, warp_resolution)
 from difftex.stage import StageContext
@@ -263,7 +263,7 @@ def test_confidence_flags_pixels_never_seen_clean(tmp_path):
 
 def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     """A memory budget that forces several bands of rows (with their halo) changes nothing."""
-    from difftex.plugins import robust_compositor
+    from difftex.plugins.composite import robust as robust_compositor
 
     capture, _ = highlight_capture
     whole, rec1 = run_stage(RobustMinCompositor, capture)
@@ -279,7 +279,7 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
     """Frames with 30 % vignetting, shifted so each texel lies at another image radius in each:
     ``diffuse`` matches the truth as the reference camera records it (its vignette),
     ``diffuse_flat`` the flat truth (diffuse_texture's contract), the minimum neither."""
-    from difftex.plugins.exposure import vignette_at
+    from difftex.plugins.composite.exposure import vignette_at
     rng = np.random.default_rng(5)
     strength = 0.3
     diffuse = textured_diffuse(rng)
@@ -317,7 +317,7 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
 def test_split_lean_keeps_the_smooth_offset_and_drops_the_noise():
     """``split_lean``: a leaning estimate = detail + a smooth offset + fine noise; the split
     gives back detail + offset (the noise is gone), and is the identity when they agree."""
-    from difftex.plugins.robust_compositor import split_lean
+    from difftex.plugins.composite.robust import split_lean
 
     rng = np.random.default_rng(7)
     detail = textured_diffuse(rng, fine=True)
@@ -411,7 +411,7 @@ def test_texture_spread_is_not_read_as_glare(no_glare_fine_capture):
 def test_sorted_median_excess_is_the_nanmedian_of_the_others():
     """The glare map reads the median off the sorted stack instead of a second nanmedian pass:
     the same numbers, with 0 where fewer than two samples are valid."""
-    from difftex.plugins.robust_compositor import sorted_median_excess
+    from difftex.plugins.composite.robust import sorted_median_excess
     rng = np.random.default_rng(3)
     values = rng.random((9, 6, 7, 3)).astype(np.float32)
     valid = rng.random((9, 6, 7)) > 0.4

@@ -10,7 +10,7 @@ import yaml
 from difftex.artifacts import Image
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.segmenter import (FloodfillSegmenter, border_pixels, fit_background,
+from difftex.plugins.segment.floodfill import (FloodfillSegmenter, border_pixels, fit_background,
                                        mahalanobis, mask_overlay, masked_mean_cov,
                                        refine_edges, segment_floodfill, to_lab)
 from difftex.stage import StageContext

@@ -12,7 +12,7 @@ import yaml
 
 from difftex.capture import open_capture
 from difftex.plugins.geometry import angle_deg, camera_direction, quaternion_to_rotation
-from difftex.plugins.selector import (AllFramesSelector, HemisphereSelector, evenly_spaced,
+from difftex.plugins.select.selector import (AllFramesSelector, HemisphereSelector, evenly_spaced,
                                       hemisphere_directions, rotation_to_axis,
                                       select_by_direction)
 from difftex.stage import StageContext

@@ -24,7 +24,7 @@ from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
 from difftex.errors import FrameError
 from difftex.imageio import to_float
-from difftex.plugins.compositor import (MinCompositor, composite_record, contact_sheet,
+from difftex.plugins.composite.minimum import (MinCompositor, composite_record, contact_sheet,
                                         frames_to_use)
 from difftex.plugins.geometry import resize_transform, warp_to_reference
 from difftex.stage import Stage, StageContext

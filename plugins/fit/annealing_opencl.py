@@ -32,7 +32,7 @@ import numpy as np
 from difftex import opencl
 from difftex.params import Param
 
-from .fitter import (FITTER_PARAMS, MIN_HALF_SIZE, POLISH_TURNS_DEG, ROTATION_SCALE,
+from .annealing import (FITTER_PARAMS, MIN_HALF_SIZE, POLISH_TURNS_DEG, ROTATION_SCALE,
                      AnnealingFitter, RectangleProblem, _shrink_to_fit, refine_corners,
                      schedule_from, start_candidates)
 

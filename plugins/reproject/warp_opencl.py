@@ -31,7 +31,7 @@ from difftex.artifacts import Image, Quad, jsonable
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.params import Param
-from difftex.plugins.reprojector import (DEFAULT_MAX_SUPERSAMPLE, WarpReprojector, minification,
+from difftex.plugins.reproject.warp import (DEFAULT_MAX_SUPERSAMPLE, WarpReprojector, minification,
                                          supersample_factor, texture_size, texture_to_reference)
 from difftex.stage import Stage, StageContext
 

@@ -44,11 +44,11 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
-from .fitter import camera_from_world
-from .flow_refine import as_grey
-from .geometry import homography_defect, project_points, resize_transform, warp_to_reference
+from ..fit.annealing import camera_from_world
+from .polish import as_grey
+from ..geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from .matcher import SiftMatcher
-from .segmenter import SegmentationError, segment_floodfill
+from ..segment.floodfill import SegmentationError, segment_floodfill
 
 #: grey values at or above this are treated as clipped highlights and masked out
 SATURATED = 0.98

@@ -32,7 +32,7 @@ from difftex import opencl
 from difftex.capture import Capture
 from difftex.stage import StageContext
 
-from .robust_compositor import RobustMinCompositor, emg_envelope
+from .robust import RobustMinCompositor, emg_envelope
 
 KERNEL_FILE = "emg.cl"
 KERNEL_NAME = "emg_envelope"

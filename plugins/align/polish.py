@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import homography_defect, project_points, resize_transform
+from ..geometry import homography_defect, project_points, resize_transform
 
 #: a track must come back to within this distance of its start (flow pixels)
 FORWARD_BACKWARD_PX = 0.5

@@ -45,8 +45,8 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage
 
-from .exposure import tone_curve_for
-from .geometry import camera_direction, quaternion_to_rotation, resize_transform
+from ..composite.exposure import tone_curve_for
+from ..geometry import camera_direction, quaternion_to_rotation, resize_transform
 
 #: OpenCV camera axes from Android device axes (x right, y down, z forward = device -z)
 DEVICE_TO_CV = np.diag([1.0, -1.0, -1.0])

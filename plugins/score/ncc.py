@@ -27,7 +27,7 @@ from difftex.capture import Capture
 from difftex.params import Param
 from difftex.stage import Stage
 
-from .geometry import resize_transform, warp_to_reference
+from ..geometry import resize_transform, warp_to_reference
 
 #: fewer valid pixels than this fraction of the reference: the overlap is too small to judge
 MIN_OVERLAP = 0.05

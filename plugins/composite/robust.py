@@ -72,9 +72,9 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
-from .compositor import composite_record, frames_to_use
+from .minimum import composite_record, frames_to_use
 from .exposure import ToneCurve, frame_gain, tone_curve_for, vignette_at
-from .geometry import warp_to_reference
+from ..geometry import warp_to_reference
 
 MAD_TO_SIGMA = 1.4826
 #: a gain estimate whose per-channel ratio spread (robust sd) exceeds this is not trusted

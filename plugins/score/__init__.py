@@ -1,0 +1,1 @@
+"""Frame scoring: how well each aligned frame agrees with the reference (``scorer.*``)."""

@@ -1,0 +1,1 @@
+"""Segmentation: the material's mask in the composite (``segmenter.*``)."""

@@ -1,0 +1,1 @@
+"""Frame selection: which frames of the capture the later stages use (``selector.*``)."""
