@@ -7,7 +7,9 @@ Subcommands beyond run/validate/plugins come from the ``difftex.commands`` entry
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import os
 import sys
 import traceback
 import warnings
@@ -134,6 +136,49 @@ def _setup_logging(verbose: bool, quiet: bool):
     return restore
 
 
+class _StdoutError(Exception):
+    """Standard output could not be written (a full disk, /dev/full, a closed pipe)."""
+
+    def __init__(self, exc: OSError):
+        super().__init__(exc.strerror or str(exc))
+        self.errno = exc.errno
+
+
+class _GuardedStdout:
+    """sys.stdout for one CLI call: a failed write or flush becomes :class:`_StdoutError`, so
+    it is told apart from an OSError that is a bug."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except OSError as exc:
+            raise _StdoutError(exc) from None
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except OSError as exc:
+            raise _StdoutError(exc) from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _drop_stdout(stream) -> None:
+    """Point stdout's descriptor at /dev/null, so the interpreter's last flush of what could
+    not be written does not fail again at exit (and print a traceback)."""
+    try:
+        fd = stream.fileno()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
@@ -143,8 +188,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     restore_logging = _setup_logging(getattr(args, "verbose", False),
                                      getattr(args, "quiet", False))
+    stdout = sys.stdout
+    if stdout is not None:
+        sys.stdout = _GuardedStdout(stdout)
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        if sys.stdout is not None:
+            sys.stdout.flush()  # here, not at exit, so that a failure is reported
+        return status
+    except _StdoutError as exc:
+        _drop_stdout(stdout)
+        if exc.errno == errno.EPIPE:  # the reader stopped reading (`difftex plugins | head`)
+            return 0
+        print(f"difftex: error: <stdout>: cannot write to the standard output ({exc}); free "
+              f"some space or send the output elsewhere", file=sys.stderr)
+        return 2
     except DifftexError as exc:
         print(f"difftex: error: {exc}", file=sys.stderr)
         return 2
@@ -162,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
         return 1
     finally:
+        if isinstance(sys.stdout, _GuardedStdout):
+            sys.stdout = stdout
         restore_logging()
 
 

@@ -34,6 +34,14 @@ from .yamlio import INT64_MAX as SEED_MAX, Node, did_you_mean, load_yaml, loads_
 
 SOURCE = "capture"  # the pseudo-stage that provides the Capture
 _ID_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
+# a pipeline name becomes a folder name: no slash, no NUL, not '.' or '..', within NAME_MAX
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def _label(stem: str) -> str:
+    """The default name, from the file's stem: any other character becomes '_'."""
+    label = re.sub(r"[^A-Za-z0-9._-]", "_", stem).lstrip("._-")[:64]
+    return label or "pipeline"
 
 
 @dataclass
@@ -82,7 +90,12 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
     if version != 1:
         node.fail(f"unsupported pipeline version {version}", "difftex_pipeline",
                   fix="this difftex reads difftex_pipeline: 1")
-    name = node.get("name", str, path.stem)
+    name = node.get("name", str, _label(path.stem))
+    if not _NAME_RE.fullmatch(name):
+        node.fail(f"pipeline name {name[:40]!r}{'...' if len(name) > 40 else ''} is not a plain "
+                  f"label (it names the run folder runs/<name>-<time>)", "name",
+                  fix="use 1 to 64 letters, digits, '.', '_' or '-', starting with a letter or "
+                      "digit, e.g. 'name: my-pipeline'")
     seed = node.get("seed", int, 0, minimum=0, maximum=SEED_MAX)
     description = node.get("description", str, "")
     items = node.items_of("stages")

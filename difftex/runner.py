@@ -6,7 +6,6 @@ only see their inputs and a :class:`~difftex.stage.StageContext`.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import platform
 import sys
@@ -17,7 +16,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from . import __version__
-from .artifacts import Alignment, Artifact, Image, Quad, Scores, Selection, jsonable
+from .artifacts import (Alignment, Artifact, Image, Quad, Scores, Selection, jsonable,
+                        register_artifact_type)
 from .cache import StageCache, code_digest, stage_key
 from .capture import Capture
 from .imageio import from_float
@@ -70,6 +70,32 @@ class Progress:
             log.info("[%d/%d] %s (%s): %s", index, total, spec.id, spec.use, note)
 
 
+class DebugPictures(Artifact):
+    """A stage's debug pictures (name -> uint8 array), cached beside its outputs so a rerun
+    from the cache writes the same OUT/debug/ as the run that computed it."""
+
+    kind = "debug_pictures"
+
+    def __init__(self, images: dict[str, np.ndarray]):
+        self.images = images
+
+    def to_state(self):
+        return {"names": sorted(self.images)}, {f"p{i}": self.images[name] for i, name
+                                                  in enumerate(sorted(self.images))}
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        return cls({name: arrays[f"p{i}"] for i, name in enumerate(meta["names"])})
+
+
+register_artifact_type(DebugPictures)
+
+
+def _debug_key(key: str) -> str:
+    """The cache key of the debug pictures of the stage execution ``key``."""
+    return hashlib.sha256(f"{key}:debug".encode()).hexdigest()
+
+
 class InternalError(RuntimeError):
     """A stage broke its contract (bug in a plugin): exit 1, not 2."""
 
@@ -86,7 +112,7 @@ def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
     try:
         report = _execute(pipeline, capture, outdir, use_cache, cache_dir, debug, progress,
                           capture_label)
-        outdir.write_bytes("report.json", json.dumps(report, indent=2).encode() + b"\n")
+        outdir.write_report(report)
         stop_point("commit")
         outdir.commit()
         return report
@@ -106,9 +132,12 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
     warnings_all: list[str] = []
     order = pipeline.order()
 
+    pictures: dict[str, np.ndarray] = {}  # the current stage's debug pictures, for the cache
+
     def debug_writer(name: str, image: np.ndarray):
         if image.dtype != np.uint8:
             image = from_float(np.asarray(image, dtype=np.float32), np.uint8)
+        pictures[name] = image
         outdir.write_image(f"debug/{name}.png", image)
 
     for n, spec in enumerate(order, start=1):
@@ -119,6 +148,15 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
                         inputs=input_digests, context=spec.cls.cache_context(spec.params))
         t0 = time.perf_counter()
         cached = cache.load(key, spec.cls.outputs) if cache else None
+        if cached is not None and debug:
+            # a stage from the cache writes the debug pictures it drew when it ran; an entry
+            # stored by a --no-debug run has none, so the stage runs again to draw them
+            drawn = cache.load(_debug_key(key), {"pictures": DebugPictures})
+            if drawn is None:
+                cached = None
+            else:
+                for name, image in drawn[0]["pictures"].images.items():
+                    debug_writer(name, image)
         if cached is not None:
             outputs, saved = cached
             record, stage_warnings = saved.get("record", {}), saved.get("warnings", [])
@@ -126,6 +164,7 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
             for w in stage_warnings:
                 log.warning("%s: %s (cached)", spec.id, w)
         else:
+            pictures.clear()
             ctx = StageContext(spec.id, spec.params, pipeline.seed,
                                progress=progress.frames,
                                debug_writer=debug_writer if debug else None)
@@ -141,6 +180,8 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
             if cache:
                 cache.store(key, outputs, {"record": record, "warnings": stage_warnings,
                                            "seconds": seconds})
+                if debug:
+                    cache.store(_debug_key(key), {"pictures": DebugPictures(dict(pictures))}, {})
         progress.stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
         stop_point(f"stage:{spec.id}")
         warnings_all.extend(f"{spec.id}: {w}" for w in stage_warnings)
