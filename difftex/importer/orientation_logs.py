@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import logging
 import math
 import re
@@ -33,10 +34,18 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CaptureError
+from ..safeio import UnsafeFileError, open_regular
 from . import quaternions as quat
 
 log = logging.getLogger("difftex.importer")
 
+#: larger logs are refused unread (an hour at 1 kHz with five columns is about 200 MB)
+MAX_LOG_BYTES = 512 * 2**20
+#: rows and values (rows x columns) kept: 8 bytes a value, so at most 200 MB of table
+MAX_LOG_ROWS = 10_000_000
+MAX_LOG_CELLS = 25_000_000
+#: a line longer than this is no sensor sample
+MAX_LOG_LINE = 1 << 20
 LOG_FORMATS = ("auto", "android", "ios")
 SYNC_MODES = ("auto", "relative", "epoch")
 #: CoreMotion's north-west-up reference -> east-north-up: +90 degrees about z
@@ -138,37 +147,134 @@ def _unit_from_interval(values: np.ndarray) -> str:
     return "ns"
 
 
-def _decode_text(path: Path) -> str:
+class _Table:
+    """The log read as a header row and a float table, streamed: rows become float64 arrays
+    a chunk at a time, so a 100 MB log never exists as millions of Python strings at once."""
+
+    CHUNK = 65536
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.header: list[str] | None = None   # the first row, as text
+        self.chunks: list[np.ndarray] = []
+        self.pending: list[list[float]] = []
+        self.rows = 0
+        self.width = 0
+        self.first_line = 0                     # file line of the first row
+        self.short_line: int | None = None      # file line of the first row shorter than the header
+
+    def add(self, row: list[str], line: int, comma_decimals: bool) -> None:
+        if self.header is None:
+            self.header, self.first_line = row, line
+            return
+        if not any(c.strip() for c in row):
+            return
+        if self.short_line is None and len(row) < len(self.header):
+            self.short_line = line
+        self.width = max(self.width, len(row))
+        self.rows += 1
+        if self.rows * max(self.width, len(self.header)) > MAX_LOG_CELLS or \
+                self.rows > MAX_LOG_ROWS:
+            raise CaptureError(f"the orientation log has more than {MAX_LOG_ROWS} rows or "
+                               f"{MAX_LOG_CELLS} values (at line {line})", self.path,
+                               fix="cut the log to the capture's time span")
+        if comma_decimals:  # decimal commas, as European locales write them
+            row = [cell.replace(",", ".") for cell in row]
+        self.pending.append([_to_float(c) for c in row])
+        if len(self.pending) >= self.CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self.pending:
+            width = max(len(r) for r in self.pending)
+            chunk = np.full((len(self.pending), width), np.nan)
+            for i, row in enumerate(self.pending):
+                chunk[i, :len(row)] = row
+            self.chunks.append(chunk)
+            self.pending = []
+
+    def table(self, width: int) -> np.ndarray:
+        """All rows after the first, padded with NaN to ``width`` columns."""
+        self._flush()
+        out = np.full((self.rows, width), np.nan)
+        at = 0
+        for chunk in self.chunks:
+            out[at:at + len(chunk), :chunk.shape[1]] = chunk
+            at += len(chunk)
+        self.chunks = []
+        return out
+
+
+def _lines(text, counter: list[int]):
+    """The lines that hold data (not blank, not '#' comments); ``counter[0]`` is the file line
+    of the last one yielded."""
+    number = 0
+    while True:
+        line = text.readline(MAX_LOG_LINE + 1)  # bounded: a file without newlines is one line
+        if not line:
+            return
+        number += 1
+        if len(line) > MAX_LOG_LINE:
+            raise _LineTooLong(number)
+        if line.strip() and not line.lstrip().startswith("#"):
+            counter[0] = number
+            yield line
+
+
+class _LineTooLong(Exception):
+    pass
+
+
+def _read_table(path: Path, encoding: str) -> _Table:
+    table = _Table(path)
+    counter = [0]
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise CaptureError("orientation log not found", path, fix="check the --log path") from None
-    except OSError as exc:
-        raise CaptureError(f"cannot read the orientation log: {exc.strerror}", path,
-                           fix="check the file") from None
-    for encoding in ("utf-8-sig", "latin-1"):
+        raw = open_regular(path, MAX_LOG_BYTES, what="orientation log")
+    except UnsafeFileError as exc:
+        if exc.reason == "does not exist":
+            raise CaptureError("orientation log not found", path, fix="check the --log path") \
+                from None
+        raise CaptureError(f"cannot read the orientation log: it {exc.reason}", path,
+                           fix=exc.fix or "pass the log's CSV file") from None
+    with raw, io.TextIOWrapper(raw, encoding=encoding, newline="") as text:
+        lines = _lines(text, counter)
         try:
-            return raw.decode(encoding)
-        except UnicodeDecodeError:
-            continue
-    raise CaptureError("the orientation log is not text", path, fix="export the log as CSV")
+            first = next(lines, None)
+            if first is None:
+                raise CaptureError("the orientation log is empty", path,
+                                   fix="export the log again; docs/import.md lists the accepted "
+                                       "layouts")
+            counts = {d: first.count(d) for d in (",", ";", "\t", "|")}
+            delimiter = max(counts, key=counts.get)
+            if counts[delimiter] == 0:
+                table.add(first.split(), counter[0], False)
+                for line in lines:
+                    table.add(line.split(), counter[0], False)
+                return table
+            rows = csv.reader(itertools.chain([first], lines), delimiter=delimiter)
+            for row in rows:
+                table.add(row, counter[0], delimiter != ",")
+        except csv.Error as exc:
+            raise CaptureError(f"the orientation log is not valid CSV at line {counter[0]}: "
+                               f"{exc}", path, counter[0],
+                               fix="export the log again as CSV (no field over "
+                                   f"{csv.field_size_limit()} characters)") from None
+        except _LineTooLong as exc:
+            raise CaptureError(f"line {exc.args[0]} of the orientation log is longer than "
+                               f"{MAX_LOG_LINE} characters", path, exc.args[0],
+                               fix="export the log again as CSV, one sample per line") from None
+        except OSError as exc:
+            raise CaptureError(f"cannot read the orientation log: {exc.strerror or exc}", path,
+                               fix="check the file") from None
+    return table
 
 
-def _rows(path: Path) -> list[list[str]]:
-    text = _decode_text(path)
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise CaptureError("the orientation log is empty", path,
-                           fix="export the log again; docs/import.md lists the accepted layouts")
-    first = lines[0]
-    counts = {d: first.count(d) for d in (",", ";", "\t", "|")}
-    delimiter = max(counts, key=counts.get)
-    if counts[delimiter] == 0:
-        return [ln.split() for ln in lines]
-    rows = list(csv.reader(io.StringIO("\n".join(lines)), delimiter=delimiter))
-    if delimiter != ",":  # decimal commas, as European locales write them
-        rows = [[cell.replace(",", ".") for cell in row] for row in rows]
-    return rows
+def _rows(path: Path) -> _Table:
+    """The log's rows: UTF-8 (with or without a BOM), else Latin-1, which decodes any byte."""
+    try:
+        return _read_table(path, "utf-8-sig")
+    except UnicodeDecodeError:
+        return _read_table(path, "latin-1")
 
 
 def _to_float(cell: str) -> float:
@@ -241,18 +347,21 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
     if log_format not in LOG_FORMATS:
         raise CaptureError(f"unknown log format {log_format!r}", path,
                            fix="use --log-format auto, android or ios")
-    rows = _rows(path)
-    header = rows[0]
+    read = _rows(path)
+    header = read.header
     has_header = not all(_is_number(c) for c in header if c.strip())
-    data = rows[1:] if has_header else rows
-    data = [r for r in data if any(c.strip() for c in r)]
-    if len(data) < 2:
-        raise CaptureError(f"the orientation log has {len(data)} sample rows; at least 2 are "
+    n_rows = read.rows + (0 if has_header or not any(c.strip() for c in header) else 1)
+    if n_rows < 2:
+        raise CaptureError(f"the orientation log has {n_rows} sample rows; at least 2 are "
                            "needed", path, fix="record the sensor for the whole capture")
-    width = max(len(r) for r in data)
-    table = np.full((len(data), width), np.nan)
-    for i, row in enumerate(data):
-        table[i, :len(row)] = [_to_float(c) for c in row]
+    # a header longer than every row still names its columns (they read as missing values)
+    width = max(read.width, len(header))
+    table = read.table(width)
+    if not has_header:  # the first row is a sample too
+        first = np.full((1, width), np.nan)
+        first[0, :len(header)] = [_to_float(c) for c in header]
+        table = np.concatenate([first, table])
+    short_line = read.short_line if has_header else None
 
     if has_header:
         raw_names = [c.strip() for c in header] + [""] * max(0, width - len(header))
@@ -298,8 +407,10 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
     dropped = int(np.count_nonzero(~good))
     if not good.any():
         what = "unit quaternions" if "w" in cols else "rotation vectors (|x,y,z| <= 1)"
+        short = (f" (line {short_line} and maybe others have fewer fields than the header)"
+                 if short_line is not None else "")
         raise CaptureError(f"no row of the orientation log holds {what} in columns "
-                           f"{', '.join(layout_cols)}", path,
+                           f"{', '.join(layout_cols)}{short}", path, short_line,
                            fix="pass the rotation-vector or attitude log (not accelerometer "
                                "or Euler angles); docs/import.md lists the layouts")
     times, q = times[good], q[good] / norms[good, None]
