@@ -5,6 +5,7 @@ runner, metrics and the CLI; the stages themselves are plugins (``difftex.plugin
 package that registers in the ``difftex.stages`` entry-point group).
 """
 __version__ = "0.1.0"
+__import__("os").environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # before any cv2 import
 
 from .errors import DifftexError  # noqa: E402,F401
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from .artifacts import Artifact
 from .errors import CaptureError, FrameError
-from .imageio import (DEFAULT_PIXEL_BUDGET, IMAGE_SUFFIXES, check_container,
+from .imageio import (DEFAULT_PIXEL_BUDGET, IMAGE_SUFFIXES, check_frame_file,
                       configured_pixel_budget, read_image, to_float)
 from .yamlio import Node, _short_number, load_yaml
 
@@ -210,6 +210,9 @@ class Capture(Artifact):
         for frame in self.frames:
             h.update(frame.image.encode("utf-8", "surrogateescape"))
             try:  # a FIFO or device would block or never end: only regular files are read
+                if frame.index in self.unusable:  # not read again (it may be 2 GiB)
+                    h.update(f"<unusable: {self.unusable[frame.index]}>".encode())
+                    continue
                 h.update(hashlib.sha256(frame.path.read_bytes()).digest()
                          if frame.path.is_file() else b"<missing>")
             except OSError:
@@ -405,7 +408,7 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
         try:
             if not frame.path.is_file():
                 raise FrameError("image file not found", frame.path, fix="check the frame path")
-            check_container(frame.path.read_bytes(), frame.path, pixel_budget)
+            check_frame_file(frame.path, pixel_budget)  # by its size first, then its header
         except FrameError as exc:
             unusable[frame.index] = exc.message
         except OSError as exc:

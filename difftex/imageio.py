@@ -37,6 +37,16 @@ _JPEG_DAMAGE = re.compile(r"Corrupt JPEG data[^\n]*|Premature end of JPEG file|I
                           r"parameters[^\n]*|Inconsistent progression sequence[^\n]*|"
                           r"Application transferred too few scanlines")
 _STDERR_LOCK = threading.Lock()
+#: a frame file may hold at most this many bytes per pixel (4 float32 channels, uncompressed) ...
+BYTES_PER_PIXEL_CAP = 16
+#: ... plus this much metadata
+METADATA_BYTES_CAP = 16 * 2**20
+#: cap for a file whose header gives no picture size (it cannot decode as a frame anyway)
+UNPARSED_BYTES_CAP = 256 * 2**20
+#: bytes read first to find the picture size in the header (JPEG's can follow 64 KiB of EXIF)
+HEADER_BYTES = 2**20
+#: the values a float (linear radiance) frame may hold; 65504 is the largest half float
+FLOAT_RANGE = (-1.0, 65504.0)
 
 
 def configured_pixel_budget(default: int = DEFAULT_PIXEL_BUDGET) -> int:
@@ -104,22 +114,26 @@ def _jpeg_size(data: bytes):
     return w, h
 
 
-def _tiff_size(data: bytes):
-    """(width, height) of the first image of a classic or BigTIFF file, or None."""
+def _tiff_size(data: bytes, read=None):
+    """(width, height) of the first image of a classic or BigTIFF file, or None; ``read(offset,
+    count)`` fetches bytes beyond ``data`` (the IFD may sit at the end of a large file)."""
+    read = read or (lambda start, count: data[start:start + count])
     try:
         order = "<" if data[:2] == b"II" else ">"
         big = struct.unpack(order + "H", data[2:4])[0] == 43
         if big:
             offset = struct.unpack(order + "Q", data[8:16])[0]
-            count = struct.unpack(order + "Q", data[offset:offset + 8])[0]
+            count = struct.unpack(order + "Q", read(offset, 8))[0]
             first, step, head, vfmt = offset + 8, 20, 12, "Q"
         else:
             offset = struct.unpack(order + "I", data[4:8])[0]
-            count = struct.unpack(order + "H", data[offset:offset + 2])[0]
+            count = struct.unpack(order + "H", read(offset, 2))[0]
             first, step, head, vfmt = offset + 2, 12, 8, "I"
+        count = min(count, 4096)
+        table = read(first, count * step)
         found = {}
-        for k in range(min(count, 4096)):
-            entry = data[first + k * step:first + (k + 1) * step]
+        for k in range(count):
+            entry = table[k * step:(k + 1) * step]
             tag, kind = struct.unpack(order + "HH", entry[:4])
             if tag in (256, 257):
                 value = entry[head:]
@@ -184,21 +198,90 @@ def check_container(data: bytes, path: Path, pixel_budget: int | None = None) ->
                          fix=f"downscale it or raise the budget ({PIXEL_BUDGET_ENV})")
 
 
+def header_size(head: bytes, read=None) -> tuple[int, int] | None:
+    """(width, height) that a PNG, JPEG, TIFF or EXR header promises, from the file's first
+    bytes (``read(offset, count)``: more of the file, for a TIFF's IFD); None if unreadable."""
+    fmt = sniff_format(head)
+    if fmt == "PNG":
+        return _png_size(head)
+    if fmt == "JPEG":
+        return _jpeg_size(head)
+    if fmt == "TIFF":
+        return _tiff_size(head, read)
+    if fmt == "EXR":
+        return _exr_size(head)
+    return None
+
+
+def frame_byte_cap(pixels: int) -> int:
+    """The largest file a frame of ``pixels`` pixels can need: 4 float32 channels, stored
+    uncompressed, plus metadata (EXIF, ICC, XMP, thumbnails)."""
+    return pixels * BYTES_PER_PIXEL_CAP + METADATA_BYTES_CAP
+
+
+def read_frame_bytes(path: str | Path, pixel_budget: int | None = None) -> bytes:
+    """The bytes of the image file ``path``, after checking by its size alone, before reading
+    it, that it can be a frame: a regular file no larger than :func:`frame_byte_cap` of the
+    pixels its header promises (of the pixel budget when the header is unreadable, at most
+    UNPARSED_BYTES_CAP). Raises :class:`FrameError`."""
+    from .safeio import UnsafeFileError, open_regular
+    path = Path(path)
+    budget = configured_pixel_budget() if pixel_budget is None else pixel_budget
+    limit = frame_byte_cap(budget)
+    try:
+        with open_regular(path, limit, "frame") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(HEADER_BYTES)
+
+            def read(start: int, count: int) -> bytes:
+                if start + count <= len(head):
+                    return head[start:start + count]
+                f.seek(start)
+                return f.read(min(count, HEADER_BYTES))
+
+            promised = header_size(head, read)
+            if promised is not None and promised[0] > 0 and promised[1] > 0:
+                limit = min(limit, frame_byte_cap(promised[0] * promised[1]))
+                what = f"a {promised[0]}x{promised[1]} picture"
+            else:
+                limit = min(limit, UNPARSED_BYTES_CAP)
+                what = "a frame whose header gives no size"
+            if size > limit:
+                raise FrameError(f"file of {size} bytes is larger than {what} can need "
+                                 f"({limit} bytes)", path,
+                                 fix="re-export the frame (the file is damaged or padded)")
+            f.seek(0)
+            data = f.read(limit + 1)
+    except UnsafeFileError as exc:
+        if "does not exist" in exc.reason:
+            raise FrameError("image file not found", path, fix="check the frame path") from None
+        raise FrameError(f"cannot read image: it {exc.reason}", path, fix=exc.fix) from None
+    except OSError as exc:
+        raise FrameError(f"cannot read image: {exc.strerror or exc}", path,
+                         fix="check the file") from None
+    if len(data) > limit:
+        raise FrameError(f"file grew past {limit} bytes while being read", path,
+                         fix="let the frame finish writing")
+    return data
+
+
+def check_frame_file(path: str | Path, pixel_budget: int | None = None) -> None:
+    """:func:`read_frame_bytes` and :func:`check_container`: the cheap checks of a frame file
+    made without decoding it. Raises :class:`FrameError`."""
+    check_container(read_frame_bytes(path, pixel_budget), Path(path), pixel_budget)
+
+
 def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
     """Decode an image as stored (uint8/uint16/float32, 1, 3 or 4 channels, BGR order);
     ``pixel_budget`` None: :func:`configured_pixel_budget`."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise FrameError("image file not found", path, fix="check the frame path") from None
-    except OSError as exc:
-        raise FrameError(f"cannot read image: {exc.strerror}", path,
-                         fix="check the file") from None
+    data = read_frame_bytes(path, pixel_budget)
     check_container(data, path, pixel_budget)
-    if path.suffix.lower() == ".exr":
-        os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
     is_jpeg = sniff_format(data) == "JPEG"
+    if sniff_format(data) == "EXR":
+        image = _decode_exr(data, path)
+        _check_radiometric(image, path)
+        return image
     if is_jpeg:  # libjpeg's damage warnings are needed on every decode
         image, messages = _decode_watching_stderr(data)
     else:  # other codecs fail outright; their message is fetched only then
@@ -219,6 +302,53 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
             sys.stderr.write(messages if messages.endswith("\n") else messages + "\n")
         except (OSError, ValueError):
             pass
+    _check_radiometric(image, path)
+    return image
+
+
+def _check_radiometric(image: np.ndarray, path: Path) -> None:
+    """Refuse a float frame holding NaN, infinity or values no radiance can take (beyond
+    FLOAT_RANGE): the stages' arithmetic would overflow or assert on them."""
+    if image.dtype.kind != "f":
+        return
+    low, high = FLOAT_RANGE
+    finite = np.isfinite(image)
+    if not finite.all():
+        bad = int(image.size - np.count_nonzero(finite))
+        raise FrameError(f"float image holds {bad} non-finite values (NaN or infinity)", path,
+                         fix="re-export the frame with finite values")
+    lo, hi = float(image.min()), float(image.max())
+    if lo < low or hi > high:
+        raise FrameError(f"float image holds values from {lo:.3g} to {hi:.3g}, outside the "
+                         f"radiometric range {low:g}..{high:g} (1 is white)", path,
+                         fix="re-export the frame scaled so that white is 1")
+
+
+def _decode_exr(data: bytes, path: Path) -> np.ndarray:
+    """An OpenEXR frame as float32 (BGR, BGRA or grey, like OpenCV's reader): through OpenCV
+    where it was built with OpenEXR, else through Mitsuba's bitmap reader (a dependency)."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is not None and image.size:
+        return image.astype(np.float32, copy=False)
+    try:
+        import mitsuba as mi
+        stream = mi.MemoryStream()
+        stream.write(data)
+        stream.seek(0)
+        bitmap = mi.Bitmap(stream)
+    except ImportError:
+        raise FrameError("cannot decode EXR: neither OpenCV nor Mitsuba can read OpenEXR here",
+                         path, fix="install mitsuba or convert the frame to 16-bit PNG or TIFF") \
+            from None
+    except Exception as exc:  # Mitsuba raises RuntimeError for any damaged file
+        detail = " ".join(str(exc).split())[:200]
+        raise FrameError(f"cannot decode image (corrupt or unsupported EXR: {detail})", path,
+                         fix="re-export the frame") from None
+    image = np.array(bitmap, dtype=np.float32, copy=True)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    elif image.ndim == 3 and image.shape[2] in (3, 4):  # RGB(A) -> BGR(A), as OpenCV gives
+        image = np.ascontiguousarray(image[..., [2, 1, 0, 3][:image.shape[2]]])
     return image
 
 

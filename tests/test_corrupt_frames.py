@@ -349,3 +349,133 @@ def test_silent_desync_of_the_reference_is_refused(tmp_path, isolated_cache):
     assert "libjpeg does not report" in err and "damaged-0000.jpg" in err, err
     assert "from pixel row 48" in err and "Y -34" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def write_exr(path: Path, image: np.ndarray) -> None:
+    """A float32 EXR (BGR like OpenCV's): OpenCV's writer where it has one, else Mitsuba's."""
+    if cv2.haveImageWriter(str(path)):
+        assert cv2.imwrite(str(path), image)
+        return
+    import mitsuba as mi
+    rgb = image[..., ::-1] if image.ndim == 3 else image
+    mi.Bitmap(np.ascontiguousarray(rgb, dtype=np.float32)).write(str(path))
+
+
+def float_capture(root: Path, suffix: str, n_frames: int = 3, seed: int = 5) -> tuple[Path, dict,
+                                                                                    list]:
+    """A capture of seeded float32 frames (linear, 0..1.5) stored with ``suffix``."""
+    rng = np.random.default_rng(seed)
+    (root / "frames").mkdir(parents=True)
+    images, frames = [], []
+    for i in range(n_frames):
+        image = rng.uniform(0, 1.5, (48, 64, 3)).astype(np.float32)
+        name = f"frames/{i:04d}{suffix}"
+        if suffix == ".exr":
+            write_exr(root / name, image)
+        else:
+            assert cv2.imwrite(str(root / name), image)
+        images.append(image)
+        frames.append({"image": name})
+    doc = {"difftex_capture": 1, "reference": 0, "frames": frames}
+    save(root, doc)
+    return root, doc, images
+
+
+def test_exr_frames_load_with_their_values(tmp_path):
+    root, doc, images = float_capture(tmp_path / "cap", ".exr")
+    capture = open_capture(root)
+    assert capture.dtype == np.float32 and (capture.width, capture.height) == (64, 48)
+    for index, image in enumerate(images):
+        loaded = capture.load(index)
+        assert loaded.shape == (48, 64, 3)
+        np.testing.assert_array_equal(loaded, image)  # BGR order kept, no scaling
+
+
+def test_a_damaged_exr_is_dropped_with_its_reason(tmp_path):
+    root, doc, _ = float_capture(tmp_path / "cap", ".exr")
+    path = root / doc["frames"][1]["image"]
+    path.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2])
+    image, why = open_capture(root).try_load(1)
+    assert image is None and "cannot decode image" in why, why
+
+
+@pytest.mark.parametrize("value, reason", [(1e30, "outside the radiometric range"),
+                                           (np.nan, "non-finite"), (np.inf, "non-finite"),
+                                           (-5.0, "outside the radiometric range")])
+def test_absurd_float_tiff_values_are_refused(tmp_path, isolated_cache, value, reason):
+    """A block of 1e30 (or NaN, infinity, -5) in a float32 TIFF: dropped with the reason as a
+    frame, exit 2 naming the file as the reference, never an assertion in a stage."""
+    root, doc, _ = float_capture(tmp_path / "cap", ".tif", n_frames=4)
+    for index in (0, 2):
+        path = root / doc["frames"][index]["image"]
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        image[10:20, 10:30] = value
+        assert cv2.imwrite(str(path), image)
+    capture_error = None
+    try:
+        open_capture(root)
+    except CaptureError as exc:
+        capture_error = str(exc)
+    assert capture_error and "0000.tif" in capture_error and reason in capture_error
+    doc["reference"] = 1
+    save(root, doc)
+    image, why = open_capture(root).try_load(2)
+    assert image is None and reason in why, why
+    doc["reference"] = 0
+    save(root, doc)
+    out = tmp_path / "out"
+    rc, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
+                   "--out", str(out), "--no-debug"])
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "frames/0000.tif" in err and reason in err, err
+    assert not out.exists()
+
+
+def sparse_frame(path: Path, size: int = 2**31) -> None:
+    """A valid 64x48 PNG padded (sparsely, no disk used) to ``size`` bytes."""
+    data = png_bytes(np.full((48, 64, 3), 100, np.uint8))
+    with open(path, "wb") as f:
+        f.write(data)
+        f.truncate(size)
+
+
+def test_a_2_gib_frame_is_dropped_by_its_size_before_it_is_read(tmp_path, isolated_cache):
+    root = write_capture(tmp_path / "cap", n_frames=4)
+    doc = yaml.safe_load((root / "capture.yaml").read_text())
+    sparse_frame(root / doc["frames"][2]["image"])
+    capture = open_capture(root)
+    why = capture.unusable[2]
+    assert why.startswith("file of 2147483648 bytes is larger than a 64x48 picture can need"), \
+        why
+    assert capture.try_load(2) == (None, why)
+    capture.digest()  # does not read the padded file either
+    sparse_frame(root / doc["frames"][0]["image"])
+    out = tmp_path / "out"
+    rc, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
+                   "--out", str(out), "--no-debug"])
+    assert rc == 2 and "frames/0000.png" in err and "2147483648 bytes" in err, err
+    assert not out.exists()
+
+
+def test_the_2_gib_frame_costs_little_memory(tmp_path):
+    """Peak memory of a process that opens the capture and loads every frame: under 1 GB (the
+    padded file is never read into memory)."""
+    import subprocess
+    import sys
+    import textwrap
+    root = write_capture(tmp_path / "cap", n_frames=3)
+    doc = yaml.safe_load((root / "capture.yaml").read_text())
+    sparse_frame(root / doc["frames"][1]["image"])
+    script = textwrap.dedent(f"""
+        import resource
+        from difftex.capture import open_capture
+        capture = open_capture({str(root)!r})
+        capture.digest()
+        print([capture.try_load(i)[1] is None for i in range(3)],
+              resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            check=True)
+    usable, peak = result.stdout.split("]")
+    assert usable + "]" == "[True, False, True]"
+    assert int(peak) < 2**30, peak
