@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture import Camera
+from ..capture import FOCAL_RANGE, Camera
 from ..errors import CaptureError
 from . import quaternions as quat
 from .orientation_logs import OrientationLog, synchronise
@@ -105,7 +105,14 @@ def orientations_from_log(orientation_log: OrientationLog | None, times_relative
 
 
 def camera_block(width: int, height: int, focal_px: float | None) -> dict | None:
+    """The capture's camera block, or None (the default field of view) when the focal length is
+    missing or outside what a capture may hold (an EXIF tag of 1e30 mm is a corrupt tag)."""
     if focal_px is None:
+        return None
+    side = max(width, height)
+    if not FOCAL_RANGE[0] * side <= focal_px <= FOCAL_RANGE[1] * side:  # also false for nan
+        log.warning("a focal length of %g px is no lens for a %dx%d image; using the default "
+                    "field of view (pass --hfov)", focal_px, width, height)
         return None
     return {"width": width, "height": height, "fx": focal_px, "fy": focal_px,
             "cx": width / 2 - 0.5, "cy": height / 2 - 0.5}
@@ -115,7 +122,15 @@ def focal_from_hfov(width: int, hfov_deg: float) -> float:
     return Camera.default(width, 1, hfov_deg).fx
 
 
-def check_options(time_offset: float, hfov: float | None, source: Path) -> None:
+def check_options(time_offset: float, hfov: float | None, source: Path, *,
+                  sensor_width_mm: float | None = None, blur_ratio: float | None = None) -> None:
+    """Refuse command-line numbers that no capture can use (nan, inf, out of range)."""
+    if sensor_width_mm is not None and not 0.5 <= sensor_width_mm <= 100.0:
+        raise CaptureError(f"--sensor-width-mm {sensor_width_mm:g} is not a sensor width", source,
+                           fix="pass the sensor's long side in millimetres (0.5 to 100)")
+    if blur_ratio is not None and not 0.0 <= blur_ratio <= 1.0:
+        raise CaptureError(f"--blur-ratio {blur_ratio:g} must be from 0 to 1", source,
+                           fix="pass e.g. --blur-ratio 0.3 (0 keeps every frame)")
     if not math.isfinite(time_offset):
         raise CaptureError("--time-offset must be a finite number of seconds", source,
                            fix="pass e.g. --time-offset -1.5")

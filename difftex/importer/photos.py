@@ -174,7 +174,7 @@ def import_photos(folder: str | Path, out: str | Path, *, orientation_log: Orien
     folder = Path(folder)
     if not folder.is_dir():
         raise CaptureError("photo folder not found", folder, fix="pass an existing folder")
-    check_options(time_offset, hfov, folder)
+    check_options(time_offset, hfov, folder, sensor_width_mm=sensor_width_mm)
     photos, skipped = probe_folder(folder)
     first = next((p.time_abs for p in photos if p.time_abs is not None), None)
     times_rel = [None if p.time_abs is None else p.time_abs - first for p in photos]

@@ -179,7 +179,7 @@ def import_video(video: str | Path, out: str | Path, *, orientation_log: Orienta
     video = Path(video)
     if not video.is_file():
         raise CaptureError("video file not found", video, fix="check the path")
-    check_options(time_offset, hfov, video)
+    check_options(time_offset, hfov, video, blur_ratio=blur_ratio)
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise CaptureError(f"--fps {fps:g} must be positive", video, fix="pass e.g. --fps 3")
     if count is not None and count < 1:
