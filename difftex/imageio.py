@@ -7,8 +7,10 @@ promises more pixels than a budget (decompression bombs: PNG, JPEG, TIFF and EXR
 read) before decoding. libjpeg reports damaged entropy-coded data only as a warning printed on
 stderr and returns the damaged picture anyway, so JPEG decodes watch stderr and such a warning
 makes the frame unusable (damage that desynchronises nothing decodes silently and is left to
-the scorer; docs/reliability.md). Writes go to a temporary name in the same folder and are
-renamed into place.
+the scorer; docs/reliability.md). A file larger than its header's picture can need is refused
+by its size before it is read (:func:`read_frame_bytes`); float frames holding non-finite or
+absurd values are refused after decoding; EXR decodes through Mitsuba where OpenCV has no
+OpenEXR codec. Writes go to a temporary name in the same folder and are renamed into place.
 """
 from __future__ import annotations
 
