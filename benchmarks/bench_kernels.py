@@ -114,7 +114,7 @@ def synthetic_frames(width: int, height: int, count: int, seed: int = 0):
 def composite_reference(frames, homographies, size):
     from difftex.imageio import to_float
     from difftex.plugins.composite.minimum import composite_min
-    from difftex.plugins.geometry import warp_to_reference
+    from difftex.geometry import warp_to_reference
     return composite_min(warp_to_reference(to_float(frames[k % len(frames)]), H, size)
                          for k, H in enumerate(homographies))
 
@@ -163,7 +163,7 @@ def compositor_parity(size, count=6) -> tuple[float, float]:
     float32 resolves at this image width, so OpenCV and the kernel may disagree whether that
     frame counts there."""
     from difftex import opencl
-    from difftex.plugins.geometry import warp_to_reference
+    from difftex.geometry import warp_to_reference
     frames, homographies = synthetic_frames(*size, count, seed=1)
     ocl = opencl.get_context()
     a, _ = composite_kernel(ocl, frames, homographies, size)

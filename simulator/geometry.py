@@ -5,6 +5,11 @@ z = 0 centred on the origin, its texture's top edge towards north. Camera matric
 OpenCV camera frame (x right, y down, z forward, pixel centre of the top-left pixel at (0, 0)); the
 phone's device frame is x right, y up along the screen, z out of the screen, so the back camera
 looks along device -z and ``R_device = R_camera @ diag(1, -1, -1)``.
+
+The simulator keeps this geometry of its own on purpose, rather than importing
+:mod:`difftex.geometry` (the plugins' and importer's): the ground truth it writes stays
+independent of the code it is used to check, so a convention error in one shows up as a test
+failure instead of agreeing with itself.
 """
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from difftex.plugins.composite.minimum import (LumaMinCompositor, MedianComposit
                                         PercentileCompositor, ReferenceCompositor,
                                         composite_luma_min, composite_median, composite_min,
                                         composite_percentile, luminance, min_over_frames)
-from difftex.plugins.geometry import warp_to_reference
+from difftex.geometry import warp_to_reference
 from difftex.stage import StageContext
 
 W, H = 200, 150

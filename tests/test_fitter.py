@@ -24,7 +24,7 @@ from difftex.plugins.fit.annealing import (AnnealingFitter, RectangleProblem, _c
                                     _kth_true, anneal_rectangle, camera_from_world, dominant_angles,
                                     material_distance, order_corners, outline_pixels,
                                     plane_homography, refine_corners, signed_area)
-from difftex.plugins.geometry import camera_direction
+from difftex.geometry import camera_direction
 from difftex.stage import StageContext
 
 SIZE = (320, 240)

@@ -8,7 +8,7 @@ import pytest
 
 from difftex.plugins.align.polish import (FlowConfig, flow_image, reference_corners,
                                          refine_homography_flow)
-from difftex.plugins.geometry import project_points
+from difftex.geometry import project_points
 from difftex.plugins.align.matcher import SiftMatcher, match_pair, working_size
 
 WIDTH, HEIGHT = 1280, 960

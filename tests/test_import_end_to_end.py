@@ -14,7 +14,7 @@ from difftex.capture import open_capture
 from difftex.importer import import_source
 from test_importer import (exif_for, log_samples, save_photo, write_android_log,
                            write_video)
-from difftex.importer import quaternions as quat
+from difftex import geometry as quat
 
 PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
 # Keep every frame that passes the NCC threshold: with 13 frames, the best-20 % rule keeps 3,

@@ -27,7 +27,7 @@ from difftex.importer import (folder_has_images, import_folder, import_source, r
                               synchronise)
 from difftex.importer import cli as import_cli
 from difftex.importer import exif as exif_mod
-from difftex.importer import quaternions as quat
+from difftex import geometry as quat
 from difftex.importer.assemble import view_direction
 from difftex.importer.orientation_logs import IOS_TO_ENU
 from difftex.importer.video import sharpness
@@ -516,7 +516,7 @@ def test_slerp_and_sign_continuity():
     assert angle_deg(mid, quat.about_axis([0, 0, 1], math.pi / 4)) < 1e-9
     flipped = quat.make_continuous(np.array([a, -a, a]))
     assert np.all(flipped @ a > 0)
-    m = quat.to_matrix(b)
+    m = quat.quaternion_to_rotation(b)
     assert np.allclose(m @ [1, 0, 0], [0, 1, 0])  # +90 about z: east -> north
     assert angle_deg(quat.from_matrix(m), b) < 1e-9
 

@@ -12,7 +12,7 @@ import yaml
 from difftex.artifacts import Selection
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.geometry import (corner_distances, homography_corner_error,
+from difftex.geometry import (corner_distances, homography_corner_error,
                                       homography_defect, project_points, resize_transform,
                                       scale_homography)
 from difftex.plugins.align.matcher import (AkazeMatcher, Features, OrbMatcher, SiftMatcher,

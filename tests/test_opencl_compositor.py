@@ -14,7 +14,7 @@ from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.plugins.composite.minimum import MinCompositor, composite_min, min_over_frames
-from difftex.plugins.geometry import warp_to_reference
+from difftex.geometry import warp_to_reference
 from difftex.plugins.composite.minimum_opencl import (FusedMinimum, MinOpenclCompositor,
                                                min_over_frames_opencl)
 from difftex.stage import StageContext

@@ -22,7 +22,7 @@ import yaml
 
 from difftex.artifacts import Selection
 from difftex.capture import open_capture
-from difftex.plugins.geometry import project_points, warp_to_reference
+from difftex.geometry import project_points, warp_to_reference
 from difftex.plugins.align.matcher import SiftMatcher
 from difftex.plugins.score.ncc import masked_ncc
 from difftex.stage import StageContext

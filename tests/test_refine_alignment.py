@@ -9,7 +9,7 @@ import pytest
 from difftex.artifacts import Alignment, Scores, Selection
 from difftex.capture import open_capture
 from difftex.plugins.composite.minimum import MinCompositor
-from difftex.plugins.geometry import project_points
+from difftex.geometry import project_points
 from difftex.plugins.align.matcher import SiftMatcher
 from difftex.plugins.align.ecc import (EccRefiner, GuidedSiftMatcher,
                                               frame_homography_prior, prediction_disagreement,

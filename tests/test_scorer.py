@@ -13,7 +13,7 @@ import yaml
 
 from difftex.artifacts import Alignment
 from difftex.capture import open_capture
-from difftex.plugins.geometry import warp_to_reference
+from difftex.geometry import warp_to_reference
 from difftex.plugins.score.ncc import NccScorer, choose_frames, masked_ncc, score_frames
 from difftex.stage import StageContext
 

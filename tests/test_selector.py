@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from difftex.capture import open_capture
-from difftex.plugins.geometry import angle_deg, camera_direction, quaternion_to_rotation
+from difftex.geometry import angle_deg, camera_direction, quaternion_to_rotation
 from difftex.plugins.select.selector import (AllFramesSelector, HemisphereSelector, evenly_spaced,
                                       hemisphere_directions, rotation_to_axis,
                                       select_by_direction)

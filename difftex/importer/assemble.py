@@ -10,7 +10,7 @@ import numpy as np
 
 from ..capture import FOCAL_RANGE, Camera
 from ..errors import CaptureError
-from . import quaternions as quat
+from .. import geometry as quat
 from .orientation_logs import OrientationLog, synchronise
 
 log = logging.getLogger("difftex.importer")
@@ -46,7 +46,7 @@ class ImportResult:
 
 def view_direction(q) -> np.ndarray:
     """World direction from the surface towards the camera: ``R @ [0, 0, 1]``."""
-    return quat.to_matrix(q) @ np.array([0.0, 0.0, 1.0])
+    return quat.camera_direction(q)
 
 
 def most_fronto_parallel(orientations: list) -> tuple[int, str]:

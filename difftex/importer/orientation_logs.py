@@ -35,7 +35,7 @@ import numpy as np
 
 from ..errors import CaptureError
 from ..safeio import UnsafeFileError, open_regular
-from . import quaternions as quat
+from .. import geometry as quat
 
 log = logging.getLogger("difftex.importer")
 

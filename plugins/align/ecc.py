@@ -44,23 +44,14 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
-from ..fit.annealing import camera_from_world
-from .polish import as_grey
-from ..geometry import homography_defect, project_points, resize_transform, warp_to_reference
+from difftex.geometry import (camera_from_world, homography_defect, project_points,
+                              resize_transform, warp_to_reference)
+from difftex.imaging import SATURATED, as_grey, high_pass
+
 from .matcher import SiftMatcher
 from ..segment.floodfill import SegmentationError, segment_floodfill
 
-#: grey values at or above this are treated as clipped highlights and masked out
-SATURATED = 0.98
-
-
 # --------------------------------------------------------------------------- images
-
-def high_pass(grey_image: np.ndarray, sigma: float) -> np.ndarray:
-    """``grey - Gaussian(sigma)``: removes shading and broad glare, keeps the texture ECC and
-    phase correlation lock onto."""
-    return (grey_image - cv2.GaussianBlur(grey_image, (0, 0), sigma)).astype(np.float32)
-
 
 def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> int:
     """How many levels to use: at most ``levels``, the coarsest short side at least

@@ -52,9 +52,9 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage
 
-from .polish import (FlowConfig, as_grey, flow_image, reference_corners,
-                          refine_homography_flow)
-from ..geometry import (homography_corner_error, homography_defect, project_points,
+from .polish import FlowConfig, flow_image, reference_corners, refine_homography_flow
+from difftex.imaging import as_grey
+from difftex.geometry import (homography_corner_error, homography_defect, project_points,
                        resize_transform)
 
 #: robust estimators of cv2.findHomography by parameter value

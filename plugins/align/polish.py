@@ -37,21 +37,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..geometry import homography_defect, project_points, resize_transform
+from difftex.geometry import homography_defect, project_points, resize_transform
+from difftex.imaging import SATURATED, as_grey
 
 #: a track must come back to within this distance of its start (flow pixels)
 FORWARD_BACKWARD_PX = 0.5
-#: grey values (float, [0, 1]) at or above this are clipped highlights
-SATURATED = 0.98
 #: sigma (flow pixels) of the local mean the texture image is taken relative to
 HIGH_PASS_SIGMA = 4.0
-
-
-def as_grey(image: np.ndarray) -> np.ndarray:
-    """float32 grey of a BGR image; a 2-D image is taken as grey already (the matcher converts
-    each frame once for its features and its flow polish; the ECC refinement uses it too)."""
-    image = np.asarray(image, dtype=np.float32)
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 @dataclass

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..geometry import resize_transform, warp_to_reference
+from difftex.geometry import resize_transform, warp_to_reference
 
 #: linear values below this are too dark for a gain ratio (noise dominates); above the ceiling
 #: they may be clipped

@@ -34,7 +34,7 @@ import numpy as np
 
 from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
-from difftex.plugins.geometry import warp_to_reference
+from difftex.geometry import warp_to_reference
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 

@@ -26,7 +26,8 @@ from difftex.errors import FrameError
 from difftex.imageio import to_float
 from difftex.plugins.composite.minimum import (MinCompositor, composite_record, contact_sheet,
                                         frames_to_use)
-from difftex.plugins.geometry import resize_transform, warp_to_reference
+from difftex.geometry import resize_transform, warp_to_reference
+from difftex.imaging import round_up
 from difftex.stage import Stage, StageContext
 
 KERNEL_FILE = "composite_min.cl"
@@ -39,10 +40,6 @@ PIXEL_TYPES = {np.dtype(np.uint8): ("uchar", np.float32(1 / 255)),
                np.dtype(np.uint16): ("ushort", np.float32(1 / 65535)),
                np.dtype(np.float32): ("float", np.float32(1.0))}
 THUMB_WIDTH = 200
-
-
-def _round_up(n: int, step: int) -> int:
-    return (n + step - 1) // step * step
 
 
 class FusedMinimum:
@@ -60,7 +57,7 @@ class FusedMinimum:
         import pyopencl as cl
         self.ocl = ocl
         self.width, self.height = int(width), int(height)
-        self.padded_width = _round_up(self.width, LANES)
+        self.padded_width = round_up(self.width, LANES)
         self.frames = 0
         self._pending = None
         size = 16 * self.padded_width * self.height
@@ -94,8 +91,8 @@ class FusedMinimum:
         m = np.zeros(16, dtype=np.float32)
         m[:9] = np.linalg.inv(np.asarray(H, dtype=np.float64)).ravel()
         kernel = self._kernel("min_update", frame.dtype)
-        event = kernel(self.ocl.queue, (_round_up(self.padded_width // LANES, LOCAL_SIZE[0]),
-                                        _round_up(self.height, LOCAL_SIZE[1])),
+        event = kernel(self.ocl.queue, (round_up(self.padded_width // LANES, LOCAL_SIZE[0]),
+                                        round_up(self.height, LOCAL_SIZE[1])),
                        LOCAL_SIZE, frame_buf, np.int32(fw), np.int32(fh),
                        m.view(cl.cltypes.float16)[0], self._running,
                        np.int32(self.padded_width), np.int32(self.height))
@@ -120,7 +117,7 @@ class FusedMinimum:
         out = opencl.output_buffer(self.ocl, image)
         covered = opencl.output_buffer(self.ocl, valid)
         finish = self._kernel("min_finish", np.dtype(np.uint8))
-        finish(self.ocl.queue, (_round_up(self.width, 32), _round_up(self.height, 4)), (32, 4),
+        finish(self.ocl.queue, (round_up(self.width, 32), round_up(self.height, 4)), (32, 4),
                self._running, np.int32(self.padded_width), np.int32(self.width),
                np.int32(self.height), out, covered)
         opencl.fetch(self.ocl, out, image)

@@ -46,10 +46,10 @@ from difftex.params import Param
 from difftex.stage import Stage
 
 from ..composite.exposure import tone_curve_for
-from ..geometry import camera_direction, quaternion_to_rotation, resize_transform
+from difftex.geometry import (camera_direction, camera_from_world, plane_homography,
+                              project_with_depth, resize_transform)
+from difftex.imaging import as_grey
 
-#: OpenCV camera axes from Android device axes (x right, y down, z forward = device -z)
-DEVICE_TO_CV = np.diag([1.0, -1.0, -1.0])
 #: smallest half size of a candidate, in plane units (about pixels)
 MIN_HALF_SIZE = 0.5
 #: standard deviation of a rotation move at amplitude 1, radians (the angle starts close: the
@@ -63,33 +63,6 @@ MIN_CAMERA_ELEVATION = 0.1
 
 
 # ---------------------------------------------------------------------------- geometry
-
-def camera_from_world(q) -> np.ndarray:
-    """Rotation world -> OpenCV camera for the device -> world quaternion ``q = [w, x, y, z]``."""
-    return DEVICE_TO_CV @ quaternion_to_rotation(q).T
-
-
-def plane_homography(K, R_cam_from_world=None) -> np.ndarray:
-    """Homography plane (X, Y) -> image pixels, the camera ``K[0, 0]`` units above the origin.
-
-    ``R_cam_from_world=None`` is the fronto-parallel view (camera looking straight down, image
-    x along world X, image y along world -Y). The third homogeneous coordinate of ``H @ (X, Y, 1)``
-    is the point's depth in front of the camera (positive when visible).
-    """
-    K = np.asarray(K, dtype=np.float64)
-    R = DEVICE_TO_CV if R_cam_from_world is None else np.asarray(R_cam_from_world, np.float64)
-    height = K[0, 0]
-    return K @ np.column_stack([R[:, 0], R[:, 1], -height * R[:, 2]])
-
-
-def project(H, points) -> tuple[np.ndarray, np.ndarray]:
-    """``H`` applied to (N, 2) points: (pixels (N, 2), depth w (N,))."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    hom = pts @ H[:, :2].T + H[:, 2]
-    w = hom[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return hom[:, :2] / w[:, None], w
-
 
 def rectangle_corners(state) -> np.ndarray:
     """Plane corners (4, 2) of ``state = (cx, cy, a, b, theta)`` (centre, half sizes along the
@@ -175,10 +148,10 @@ class RectangleProblem:
         return self.mask.shape[0]
 
     def image_corners(self, state) -> tuple[np.ndarray, np.ndarray]:
-        return project(self.H, rectangle_corners(state))
+        return project_with_depth(self.H, rectangle_corners(state))
 
     def to_plane(self, pixels) -> np.ndarray:
-        return project(self.H_inv, pixels)[0]
+        return project_with_depth(self.H_inv, pixels)[0]
 
     def inside_image(self, corners, depth) -> bool:
         eps = 1e-9
@@ -558,7 +531,7 @@ def order_corners(corners, H_inv) -> tuple[np.ndarray, float]:
         score = up / norm - 1e-6 * (s[0, 0] + s[0, 1]) / (1.0 + np.abs(c).max())
         if score > best_score:
             best, best_score = s, score
-    plane = project(H_inv, best)[0]
+    plane = project_with_depth(H_inv, best)[0]
     width = 0.5 * (np.linalg.norm(plane[1] - plane[0]) + np.linalg.norm(plane[2] - plane[3]))
     height = 0.5 * (np.linalg.norm(plane[3] - plane[0]) + np.linalg.norm(plane[2] - plane[1]))
     return best, float(width / height)
@@ -691,7 +664,7 @@ def _edge_offsets(m, g, offsets, min_gradient: float, window: int = 6, half: int
 
 def _gradients(image, blur_sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """x and y derivatives of the grey image, Gaussian-blurred first (replicated border)."""
-    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    grey = as_grey(image)
     if blur_sigma > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)

@@ -33,6 +33,7 @@ from difftex.errors import StageError
 from difftex.params import Param
 from difftex.plugins.reproject.warp import (DEFAULT_MAX_SUPERSAMPLE, WarpReprojector, minification,
                                          supersample_factor, texture_size, texture_to_reference)
+from difftex.imaging import round_up
 from difftex.stage import Stage, StageContext
 
 KERNEL_FILE = "reproject.cl"
@@ -42,10 +43,6 @@ INTERP_CODES = {"linear": 0, "cubic": 1, "lanczos": 2}
 LANES = 8
 LOCAL_SIZE = (16, 8)
 FOOTPRINTS = ("texture", "texel")
-
-
-def _round_up(n: int, step: int) -> int:
-    return (n + step - 1) // step * step
 
 
 def lanczos4_table() -> np.ndarray:
@@ -152,7 +149,7 @@ def reproject_opencl(ocl: opencl.OpenCLContext, image: np.ndarray, corners, size
     texture = np.empty((th, tw, 3), dtype=np.float32)
     valid = np.empty((th, tw), dtype=np.uint8)
     dst, inside = opencl.output_buffer(ocl, texture), opencl.output_buffer(ocl, valid)
-    groups = (_round_up(-(-tw // LANES), LOCAL_SIZE[0]), _round_up(th, LOCAL_SIZE[1]))
+    groups = (round_up(-(-tw // LANES), LOCAL_SIZE[0]), round_up(th, LOCAL_SIZE[1]))
     kernel(ocl.queue, groups, LOCAL_SIZE, src, np.int32(iw), np.int32(ih),
            m.view(cl.cltypes.float16)[0], ms_hi.view(cl.cltypes.float16)[0],
            ms_lo.view(cl.cltypes.float16)[0], table, np.int32(grid), np.int32(max_grid),

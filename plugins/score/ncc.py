@@ -27,7 +27,8 @@ from difftex.capture import Capture
 from difftex.params import Param
 from difftex.stage import Stage
 
-from ..geometry import resize_transform, warp_to_reference
+from difftex.geometry import resize_transform, warp_to_reference
+from difftex.imaging import as_grey
 
 #: fewer valid pixels than this fraction of the reference: the overlap is too small to judge
 MIN_OVERLAP = 0.05
@@ -57,17 +58,12 @@ def masked_ncc(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) ->
     return float(np.clip(np.dot(x, y) / denom, -1.0, 1.0))
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image, dtype=np.float32)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-
-
 class ReferenceGrid:
     """The reference prepared once for scoring: its grey image at the working size, and the map
     from full-resolution reference pixels to working pixels."""
 
     def __init__(self, reference: np.ndarray, working_size: int | None = None):
-        grey = _grey(reference)
+        grey = as_grey(reference)
         height, width = grey.shape
         size = (width, height)
         if working_size is not None and max(width, height) > working_size:
@@ -80,7 +76,7 @@ class ReferenceGrid:
 
     def score(self, image: np.ndarray, H) -> tuple[float, float]:
         """(ncc, overlap) of ``image`` (BGR float, full resolution) warped by ``H``."""
-        grey = _grey(image)
+        grey = as_grey(image)
         frame_size = grey.shape[1::-1]
         if frame_size != self.size:
             frame_to_work = resize_transform(frame_size, self.size)

@@ -22,7 +22,7 @@ from difftex.capture import Capture
 from difftex.params import Param
 from difftex.stage import Stage
 
-from ..geometry import angle_deg, camera_direction
+from difftex.geometry import angle_deg, camera_direction
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 

@@ -1,18 +1,26 @@
-"""Shared geometry of frames, cameras and homographies.
+"""Shared geometry of frames, cameras and homographies, for the stage plugins and the importer.
 
 Several stages need the same small pieces of projective geometry: the selector turns orientations
 into viewing directions, the matcher checks that an estimated homography is plausible, the scorer
-and the compositor warp frames onto the reference, the tests measure how far a homography is from
-the truth. They live here once, as plain numpy/OpenCV functions, so every stage agrees on the
-conventions:
+and the compositor warp frames onto the reference, the fitter and the ECC refinement map the
+material's plane into a frame, the importer interpolates and re-expresses orientations. They live
+here once, as plain numpy/OpenCV functions, so every user agrees on the conventions:
 
 - pixel coordinates follow OpenCV (centre of the top-left pixel is (0, 0), x right, y down);
 - homographies are float64 3 x 3 and map frame pixels to reference pixels;
 - quaternions are ``[w, x, y, z]``, device -> world (Android's rotation vector; world z up).
 
-Public API (kept stable; other stages import it):
+The framework never imports this module at start-up (``difftex --version`` stays fast); the
+simulator keeps its own geometry on purpose, so that its ground truth does not share code with
+what it checks.
 
-``quaternion_to_rotation(q)``, ``camera_direction(q)``, ``angle_deg(u, v)``,
+Public API (kept stable; stages and the importer import it):
+
+quaternions: ``normalize``, ``multiply``, ``conjugate``, ``about_axis``, ``angle_between``,
+``canonical``, ``make_continuous``, ``slerp``, ``from_matrix`` (the importer calls them as
+``quat.<name>``), ``quaternion_to_rotation(q)``;
+cameras: ``camera_direction(q)``, ``camera_from_world(q)``, ``angle_deg(u, v)``;
+plane homographies and projections: ``plane_homography(K, R)``, ``project_with_depth(H, points)``,
 ``image_corners(width, height)``, ``project_points(H, points)``,
 ``corner_distances(H_a, H_b, width, height)``, ``homography_corner_error(H_a, H_b, width, height)``,
 ``resize_transform(src_size, dst_size)``, ``scale_homography(H, frame_to_work, ref_to_work)``,
@@ -21,12 +29,101 @@ Public API (kept stable; other stages import it):
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 #: the direction, in device axes, from the screen towards the user: the back camera looks along -z,
 #: so this is the direction from the photographed surface back to the camera
 DEVICE_BACK = np.array([0.0, 0.0, 1.0])
+#: device axes -> OpenCV camera axes (x same; y and z flipped: the back camera looks along -z)
+DEVICE_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+# ---------------------------------------------------------------------------- quaternions
+
+def normalize(q) -> np.ndarray:
+    """``q`` (or each row of an N x 4 array) scaled to unit length."""
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def multiply(a, b) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def conjugate(q) -> np.ndarray:
+    """The inverse rotation of the unit quaternion ``q``."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def about_axis(axis, angle_rad: float) -> np.ndarray:
+    """The rotation by ``angle_rad`` about ``axis`` (right-handed)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate([[math.cos(angle_rad / 2)], math.sin(angle_rad / 2) * axis])
+
+
+def angle_between(a, b) -> float:
+    """Rotation angle in radians taking ``a`` to ``b`` (``q`` and ``-q`` are the same rotation)."""
+    d = abs(float(np.dot(normalize(a), normalize(b))))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+def canonical(q) -> np.ndarray:
+    """``q`` or ``-q``, whichever has ``w >= 0`` (one spelling per rotation in files)."""
+    q = normalize(q)
+    return -q if q[0] < 0 else q
+
+
+def make_continuous(qs: np.ndarray) -> np.ndarray:
+    """Flip signs so consecutive samples lie in one hemisphere (slerp takes the short way)."""
+    out = np.array(qs, dtype=np.float64, copy=True)
+    for i in range(1, len(out)):
+        if np.dot(out[i - 1], out[i]) < 0:
+            out[i] = -out[i]
+    return out
+
+
+def slerp(a, b, t: float) -> np.ndarray:
+    """Spherical linear interpolation from ``a`` (t=0) to ``b`` (t=1), the short way round."""
+    a = normalize(a)
+    b = normalize(b)
+    d = float(np.dot(a, b))
+    if d < 0:
+        b, d = -b, -d
+    if d > 0.9995:  # nearly equal: linear interpolation is exact enough and stable
+        return normalize(a + t * (b - a))
+    theta = math.acos(d)
+    s = math.sin(theta)
+    return (math.sin((1 - t) * theta) * a + math.sin(t * theta) * b) / s
+
+
+def from_matrix(m) -> np.ndarray:
+    """Unit quaternion of rotation matrix ``m`` (Shepperd's method, stable for any angle)."""
+    m = np.asarray(m, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    return canonical(q)
 
 
 def quaternion_to_rotation(q) -> np.ndarray:
@@ -51,12 +148,51 @@ def camera_direction(q) -> np.ndarray:
     return quaternion_to_rotation(q) @ DEVICE_BACK
 
 
+# ---------------------------------------------------------------------------- cameras
+
+def camera_from_world(q) -> np.ndarray:
+    """Rotation world -> OpenCV camera for the device -> world quaternion ``q = [w, x, y, z]``."""
+    return DEVICE_TO_CV @ quaternion_to_rotation(q).T
+
+
 def angle_deg(u, v) -> float:
     """Angle between two vectors in degrees (robust near 0 and 180 degrees)."""
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), np.dot(u, v))))
 
+
+# ---------------------------------------------------------------------------- plane homographies
+
+def plane_homography(K, R_cam_from_world=None) -> np.ndarray:
+    """Homography plane (X, Y) -> image pixels, the camera ``K[0, 0]`` units above the origin.
+
+    ``R_cam_from_world=None`` is the fronto-parallel view (camera looking straight down, image
+    x along world X, image y along world -Y). The third homogeneous coordinate of ``H @ (X, Y, 1)``
+    is the point's depth in front of the camera (positive when visible).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    R = DEVICE_TO_CV if R_cam_from_world is None else np.asarray(R_cam_from_world, np.float64)
+    height = K[0, 0]
+    return K @ np.column_stack([R[:, 0], R[:, 1], -height * R[:, 2]])
+
+
+def project_with_depth(H, points) -> tuple[np.ndarray, np.ndarray]:
+    """``H`` applied to (N, 2) points: (pixels (N, 2), depth w (N,)).
+
+    Notes
+    -----
+    Computed as ``points @ H[:, :2].T + H[:, 2]``, which can differ from :func:`project_points`
+    in the last bit; the fitter's results are defined by this form.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    hom = pts @ H[:, :2].T + H[:, 2]
+    w = hom[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return hom[:, :2] / w[:, None], w
+
+
+# ---------------------------------------------------------------------------- projections
 
 def image_corners(width: int, height: int) -> np.ndarray:
     """The four outer pixel centres of a ``width`` x ``height`` image, clockwise from top-left,
