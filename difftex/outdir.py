@@ -280,10 +280,12 @@ class OutputDir:
             if isinstance(data, dict) and data.get("difftex_report") == 1:
                 record = _parse_record(data.get(MANIFEST_KEY))
             if record is None:
-                raise OutputError("report.json in the output directory is not the report of a "
-                                  "difftex run (no valid record of the files it wrote)",
-                                  out / "report.json",
-                                  fix="move it out of OUT, or choose another --out")
+                raise OutputError("report.json in the output directory has no valid record of "
+                                  f"the files its run wrote ('{MANIFEST_KEY}'), so nothing in "
+                                  "OUT is known to be difftex's (hand-written, or an older "
+                                  "difftex's)", out / "report.json",
+                                  fix="move OUT's files elsewhere yourself, or choose another "
+                                      "--out")
             complete = True
         elif (out / JOURNAL).exists():
             data = _read_json(out / JOURNAL)
