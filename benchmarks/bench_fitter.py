@@ -34,7 +34,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from difftex import opencl  # noqa: E402
 from difftex.artifacts import Image, Mask  # noqa: E402
-from difftex.plugins.fit.annealing import AnnealingFitter, quad_area  # noqa: E402
+from difftex.plugins.fit.stage import AnnealingFitter  # noqa: E402
+from difftex.plugins.fit.rectangle import quad_area  # noqa: E402
 from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter  # noqa: E402
 from difftex.stage import StageContext  # noqa: E402
 from test_fitter import corner_distances, make_view, perturbed, write_view_capture  # noqa: E402

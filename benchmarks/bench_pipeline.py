@@ -30,7 +30,7 @@ import difftex
 from difftex import metrics
 from difftex.artifacts import Image
 from difftex.capture import open_capture
-from difftex.plugins.fit.annealing import AnnealingFitter
+from difftex.plugins.fit.stage import AnnealingFitter
 from difftex.plugins.reproject.warp import WarpReprojector
 from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext

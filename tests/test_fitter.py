@@ -20,10 +20,12 @@ from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.metrics import best_corner_shift, quad_mask
 from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
-from difftex.plugins.fit.annealing import (AnnealingFitter, RectangleProblem, _coverage_offsets,
-                                    _kth_true, anneal_rectangle, camera_from_world, dominant_angles,
-                                    material_distance, order_corners, outline_pixels,
-                                    plane_homography, refine_corners, signed_area)
+from difftex.plugins.fit.stage import AnnealingFitter
+from difftex.plugins.fit.rectangle import RectangleProblem, outline_pixels, signed_area
+from difftex.plugins.fit.edges import _coverage_offsets, refine_corners
+from difftex.plugins.fit.annealing import (_kth_true, anneal_rectangle, dominant_angles,
+                                           material_distance, order_corners)
+from difftex.geometry import camera_from_world, plane_homography
 from difftex.geometry import camera_direction
 from difftex.stage import StageContext
 

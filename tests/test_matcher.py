@@ -15,8 +15,8 @@ from difftex.errors import StageError
 from difftex.geometry import (corner_distances, homography_corner_error,
                                       homography_defect, project_points, resize_transform,
                                       scale_homography)
-from difftex.plugins.align.matcher import (AkazeMatcher, Features, OrbMatcher, SiftMatcher,
-                                     find_features, guided_matches, match_pair, working_grey)
+from difftex.plugins.align.matcher import AkazeMatcher, OrbMatcher, SiftMatcher, match_pair
+from difftex.plugins.align.features import Features, find_features, guided_matches, working_grey
 from difftex.stage import StageContext
 
 W, H = 640, 480
@@ -144,13 +144,6 @@ def test_matching_is_deterministic_and_order_independent(synthetic):
     assert np.array_equal(a.homographies[2], b.homographies[2])
     assert np.array_equal(a.homographies[1], c.homographies[1])
     assert a.info == c.info
-
-
-def test_optional_ecc_refinement_is_accepted_and_stays_accurate(synthetic):
-    alignment, _ = run_matcher(SiftMatcher, synthetic, indices=[0, 1], working_size=320,
-                               refine=True)
-    assert alignment.info[1]["refined"] is True
-    assert homography_corner_error(alignment.homographies[1], truth(1), W, H) < 0.5
 
 
 def test_too_few_inliers_drops_frame_but_keeps_its_homography(tmp_path):

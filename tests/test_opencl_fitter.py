@@ -8,8 +8,10 @@ from difftex import opencl
 from difftex.errors import StageError
 from difftex.artifacts import Image
 from difftex.capture import open_capture
-from difftex.plugins.fit.annealing import AnnealingFitter, RectangleProblem, Schedule, anneal_chain, \
-    camera_from_world, initial_states, polish_state
+from difftex.plugins.fit.stage import AnnealingFitter
+from difftex.plugins.fit.rectangle import RectangleProblem
+from difftex.plugins.fit.annealing import Schedule, anneal_chain, initial_states, polish_state
+from difftex.geometry import camera_from_world
 from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter, DeviceProblem, device_starts
 from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext

@@ -11,10 +11,10 @@ from difftex.capture import open_capture
 from difftex.plugins.composite.minimum import MinCompositor
 from difftex.geometry import project_points
 from difftex.plugins.align.matcher import SiftMatcher
-from difftex.plugins.align.ecc import (EccRefiner, GuidedSiftMatcher,
-                                              frame_homography_prior, prediction_disagreement,
-                                              refine_ecc_pyramid, residual_misalignment,
-                                              sample_region)
+from difftex.plugins.align.ecc import (EccRefiner, refine_ecc_pyramid, residual_misalignment,
+                                       sample_region)
+from difftex.plugins.align.guided import (GuidedSiftMatcher, frame_homography_prior,
+                                          prediction_disagreement)
 from difftex.stage import StageContext
 
 

@@ -1,5 +1,6 @@
 """Alignment: one homography per frame onto the reference view (``matcher.*``, ``aligner.*``).
 
-``matcher`` detects and matches features (SIFT, ORB, AKAZE) and fits a homography per frame;
-``polish`` refines it by optical flow; ``ecc`` refines it by ECC on the plane (``aligner.refine_ecc``)
-and holds the guided matcher (``matcher.guided``)."""
+``features`` detects and matches features (SIFT, ORB, AKAZE) and fits a homography per frame;
+``matcher`` holds the matcher stages; ``polish`` refines a homography by optical flow; ``ecc``
+refines it by ECC on the sample (``aligner.refine_ecc``); ``guided`` is the orientation-guarded
+SIFT matcher (``matcher.guided``)."""

@@ -1,11 +1,11 @@
-"""Sub-pixel alignment: ``aligner.refine_ecc`` refines every homography against the reference,
-``matcher.guided`` guards SIFT + RANSAC with the orientation-predicted homography.
+"""Sub-pixel alignment: ``aligner.refine_ecc`` refines every homography against the reference by
+ECC on the sample.
 
 Why: the per-pixel minimum is unforgiving. A homography 0.5 px off puts a dark texel of one frame
-on a bright texel of the reference along every edge, and the minimum keeps it: dark seams (wood
-MSE 3.9 -> 39 in the issue). SIFT keypoints on a working-size image and a RANSAC fit to them are
-typically 0.3-3 px off; on a repetitive texture (tiles, a checker) whole homographies are one
-period off.
+on a bright texel of the reference along every edge, and the minimum keeps it: dark seams
+(docs/plugins.md gives the measurements). SIFT keypoints on a working-size image and a RANSAC
+fit to them are typically a fraction of a pixel to a few pixels off; on a repetitive texture
+(tiles, a checker) whole homographies are one period off.
 
 ``aligner.refine_ecc`` (:func:`refine_ecc_pyramid`): maximise the enhanced correlation
 coefficient (``cv2.findTransformECCWithMask``, homography motion) between the high-passed grey
@@ -13,7 +13,7 @@ frame and reference, coarse to fine over an image pyramid (each level's result s
 on the *sample* only: the reference's flood-fill segmentation (the homography is that of the
 sample's plane, and a table below it or a background at another depth would pull the fit), with
 saturated pixels masked in both images. A frame whose refinement raises, leaves the plane
-(:func:`~difftex.plugins.geometry.homography_defect`), jumps further than ``max_shift_px`` or
+(:func:`~difftex.geometry.homography_defect`), jumps further than ``max_shift_px`` or
 keeps a residual above ``max_residual_px`` is dropped with its reason.
 
 The residual misalignment is measured independently of ECC (:func:`residual_misalignment`):
@@ -21,15 +21,6 @@ the warped frame and the reference are cut into tiles over the sample, each tile
 measured by phase correlation (sub-pixel), and the median and 90th percentile of the shift
 lengths, in reference pixels, go to ``Alignment.info[i]`` (``residual_px``,
 ``residual_max_px``), with the ECC correlation and the refinement's own shift.
-
-``matcher.guided``: the frame's orientation (IMU) and the reference's predict the homography up
-to the unknown camera distance and aim point (:func:`frame_homography_prior`). The prediction
-verifies each SIFT + RANSAC homography (a wrong one disagrees in rotation and perspective,
-:func:`prediction_disagreement`) and, where SIFT fails or disagrees, seeds an alternative: the
-frame warped by the prediction is registered to the reference by a search over scale with
-phase correlation of the whole images (the sample's outline is unique even when its texture
-repeats), then refined by ECC. Each candidate is scored by the ECC correlation over the whole
-image after refinement, and the better kept.
 """
 from __future__ import annotations
 
@@ -38,20 +29,16 @@ import math
 import cv2
 import numpy as np
 
-from difftex.artifacts import Alignment, Selection
+from difftex.artifacts import Alignment
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
-
-from difftex.geometry import (camera_from_world, homography_defect, project_points,
-                              resize_transform, warp_to_reference)
+from difftex.geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from difftex.imaging import SATURATED, as_grey, high_pass
 
-from .matcher import SiftMatcher
 from ..segment.floodfill import SegmentationError, segment_floodfill
 
-# --------------------------------------------------------------------------- images
 
 def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> int:
     """How many levels to use: at most ``levels``, the coarsest short side at least
@@ -331,205 +318,3 @@ class EccRefiner(Stage):
             return (f"residual misalignment {residual:.2f} px after ECC above max_residual_px "
                     f"{limit:g}"), H
         return None, H
-
-
-# --------------------------------------------------------------------------- guided matching
-
-def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
-    """The homography frame -> reference predicted from the two orientations alone.
-
-    Both cameras are placed at the same height ``d = K[0, 0]`` above the plane z = 0 (plane
-    units about pixels, as :func:`difftex.plugins.fitter.plane_homography` does), each on its
-    own optical axis through the plane's origin: ``C = -(d / cos) a`` for the optical axis
-    ``a`` (world) at angle ``cos = -a_z`` to the normal. Then plane -> image is
-    ``K [r1, r2, -R C]`` (``R``: world -> camera from the quaternion; yaw bias common to both
-    cancels, the plane being invariant under turns about its normal). What the orientations
-    cannot tell, the distance ratio and the aim points, is a scale and a shift in the
-    reference: :func:`prediction_disagreement` compares up to a similarity.
-    """
-    d = float(K[0, 0])
-
-    def plane_to_image(q):
-        R = camera_from_world(q)
-        axis = R.T @ np.array([0.0, 0.0, 1.0])      # optical axis in world coordinates
-        if axis[2] >= -1e-6:
-            raise ValueError("camera does not look down at the plane")
-        centre = -(d / -axis[2]) * axis
-        return K @ np.column_stack([R[:, 0], R[:, 1], -R @ centre])
-
-    H = plane_to_image(q_reference) @ np.linalg.inv(plane_to_image(q_frame))
-    return H / H[2, 2]
-
-
-def prediction_disagreement(H: np.ndarray, H_pred: np.ndarray, width: int,
-                            height: int) -> float:
-    """How far ``H`` is from ``H_pred`` up to the similarity the prediction leaves free: the
-    largest distance (px) at the image corners between ``H`` and the best similarity applied
-    after ``H_pred`` (least squares at the corners)."""
-    corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]],
-                       np.float64)
-    frame_pts = corners
-    a = project_points(H_pred, frame_pts)
-    b = project_points(H, frame_pts)
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-        return float("inf")
-    M, _ = cv2.estimateAffinePartial2D(a.astype(np.float32), b.astype(np.float32),
-                                       method=cv2.LMEDS)
-    if M is None:
-        return float("inf")
-    fitted = a @ M[:, :2].T + M[:, 2]
-    return float(np.max(np.linalg.norm(fitted - b, axis=1)))
-
-
-def register_by_correlation(frame: np.ndarray, reference: np.ndarray, H_pred: np.ndarray,
-                            scales=None, working_size: int = 320) -> tuple[np.ndarray, float]:
-    """The prediction completed by a scale search and phase correlation of the whole images.
-
-    For each scale ``s`` (about the reference's centre) the frame is warped by
-    ``S(s) @ H_pred`` at ``working_size`` and phase-correlated with the reference (grey,
-    high-passed, Hann window); the peak with the highest response gives the translation.
-    Returns ``(H, response)``.
-    """
-    ref_g = as_grey(reference)
-    h, w = ref_g.shape
-    scale = min(1.0, working_size / max(w, h))
-    size = (max(16, round(w * scale)), max(16, round(h * scale)))
-    S = resize_transform((w, h), size)
-    ref_small = high_pass(cv2.resize(ref_g, size, interpolation=cv2.INTER_AREA), 2.0)
-    img_g = as_grey(frame)
-    fh, fw = img_g.shape
-    F = resize_transform((fw, fh), size if (fw, fh) == (w, h) else
-                         (max(16, round(fw * scale)), max(16, round(fh * scale))))
-    img_small = cv2.resize(img_g, (max(16, round(fw * scale)), max(16, round(fh * scale))),
-                           interpolation=cv2.INTER_AREA)
-    window = cv2.createHanningWindow(size, cv2.CV_32F)
-    centre = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
-    best = (None, -1.0)
-    for s in (scales if scales is not None else np.exp(np.linspace(-0.5, 0.5, 21))):
-        Z = np.array([[s, 0, (1 - s) * centre[0]], [0, s, (1 - s) * centre[1]], [0, 0, 1.0]])
-        Hs = Z @ S @ H_pred @ np.linalg.inv(F)
-        warped, valid = warp_to_reference(img_small, Hs, size)
-        fill = float(np.median(warped[valid])) if valid.any() else 0.0
-        warped = np.where(valid, warped, fill).astype(np.float32)
-        (dx, dy), response = cv2.phaseCorrelate(ref_small, high_pass(warped, 2.0), window)
-        if response > best[1]:
-            T = np.array([[1, 0, -dx], [0, 1, -dy], [0, 0, 1.0]])
-            Hw = T @ Hs
-            H = np.linalg.inv(S) @ Hw @ F
-            best = (H / H[2, 2], float(response))
-    return best
-
-
-class GuidedSiftMatcher(SiftMatcher):
-    """SIFT + RANSAC verified by the orientation prior, with a correlation-seeded alternative.
-
-    For each frame with an orientation (and a reference with one): the SIFT homography, if
-    any, is compared with the prediction (:func:`prediction_disagreement`); when it disagrees
-    by more than ``max_disagreement`` (a fraction of the image diagonal) or SIFT failed, the
-    prior-plus-correlation homography (:func:`register_by_correlation`) is tried. Candidates are
-    refined by ECC on the whole image (the sample's outline is what tells repeated texture
-    apart) and the one with the higher correlation wins. Frames without orientation keep the
-    plain SIFT result.
-    """
-
-    name = "matcher.guided"
-    summary = "SIFT + RANSAC verified by the IMU-predicted homography, correlation fallback"
-    params = SiftMatcher.params + (
-        Param("max_disagreement", "float", 0.05, "SIFT homographies farther than this "
-              "fraction of the image diagonal from the prediction (up to a similarity) are "
-              "challenged by the correlation candidate", minimum=0.0),
-        Param("always_challenge", "bool", False, "try the correlation candidate for every "
-                                                 "frame, not only doubtful ones"),
-        Param("guide_working_size", "int", 320, "long side of the correlation search images",
-              minimum=64),
-    )
-
-    def run(self, ctx, capture: Capture, selection: Selection):
-        p = ctx.params
-        try:
-            result = super().run(ctx, capture, selection)
-            alignment = result["alignment"]
-        except StageError:
-            alignment = Alignment(homographies={capture.reference: np.eye(3)})
-        ref_index = capture.reference
-        ref_frame = capture.frames[ref_index]
-        if ref_frame.orientation is None:
-            ctx.record["guided"] = "reference has no orientation: plain SIFT"
-            return {"alignment": alignment}
-        K = capture.intrinsics().matrix()
-        reference = capture.load(ref_index)
-        diag = math.hypot(capture.width, capture.height)
-        homographies = dict(alignment.homographies)
-        dropped = dict(alignment.dropped)
-        info = {i: dict(v) for i, v in alignment.info.items()}
-        decisions = {}
-        todo = [i for i in dict.fromkeys(int(i) for i in selection.indices)
-                if i != ref_index and 0 <= i < len(capture.frames)]
-        for i in ctx.progress(todo, len(todo), f"{ctx.stage_id}: guiding"):
-            q = capture.frames[i].orientation
-            if q is None:
-                continue
-            try:
-                H_pred = frame_homography_prior(K, q, ref_frame.orientation)
-            except (ValueError, np.linalg.LinAlgError):
-                continue
-            image, why = capture.try_load(i)
-            if image is None:
-                continue
-            entry = info.setdefault(i, {})
-            sift_ok = i in homographies and i not in dropped
-            disagreement = (prediction_disagreement(homographies[i], H_pred, capture.width,
-                                                    capture.height) if sift_ok else None)
-            entry["prior_disagreement_px"] = (None if disagreement is None
-                                              else round(disagreement, 2))
-            doubtful = (not sift_ok or disagreement > p["max_disagreement"] * diag)
-            if not doubtful and not p["always_challenge"]:
-                decisions[str(i)] = "sift (agrees with the prior)"
-                continue
-            candidates = {}
-            if sift_ok:
-                candidates["sift"] = homographies[i]
-            H_corr, response = register_by_correlation(image, reference, H_pred,
-                                                       working_size=p["guide_working_size"])
-            entry["correlation_response"] = round(response, 4)
-            if H_corr is not None:
-                candidates["prior"] = H_corr
-            best = self._best_candidate(image, reference, candidates, capture)
-            if best is None:
-                decisions[str(i)] = "no candidate converged"
-                continue
-            name, H, corr = best
-            homographies[i] = H
-            entry["guided_choice"] = name
-            entry["guided_ecc_correlation"] = round(corr, 5)
-            decisions[str(i)] = name
-            if name == "prior" and i in dropped:
-                del dropped[i]
-        ctx.record["guided"] = decisions
-        if todo and not [i for i in homographies if i not in dropped and i != ref_index]:
-            raise StageError(f"none of the {len(todo)} selected frames could be aligned to the "
-                             f"reference, with or without the orientation prior",
-                             path=capture.yaml_path,
-                             fix=f"relax {ctx.stage_id}.min_inliers or ratio with --set, or "
-                                 f"check the frames' orientations")
-        return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
-
-    @staticmethod
-    def _best_candidate(image, reference, candidates, capture):
-        best = None
-        for name, H in candidates.items():
-            try:
-                H_ref, corr = refine_ecc_pyramid(image, reference, H, None, levels=3)
-            except EccFailure:
-                continue
-            if homography_defect(H_ref, capture.width, capture.height) is not None:
-                continue
-            if best is None or corr > best[2]:
-                best = (name, H_ref, corr)
-        return best
-
-
-__all__ = ["EccRefiner", "GuidedSiftMatcher", "refine_ecc_pyramid", "residual_misalignment",
-           "sample_region", "high_pass", "pyramid_levels", "region_shift", "EccFailure",
-           "frame_homography_prior", "prediction_disagreement",
-           "register_by_correlation"]

@@ -32,9 +32,10 @@ import numpy as np
 from difftex import opencl
 from difftex.params import Param
 
-from .annealing import (FITTER_PARAMS, MIN_HALF_SIZE, POLISH_TURNS_DEG, ROTATION_SCALE,
-                     AnnealingFitter, RectangleProblem, _shrink_to_fit, refine_corners,
-                     schedule_from, start_candidates)
+from .stage import FITTER_PARAMS, AnnealingFitter, schedule_from
+from .rectangle import MIN_HALF_SIZE, ROTATION_SCALE, RectangleProblem
+from .annealing import POLISH_TURNS_DEG, _shrink_to_fit, start_candidates
+from .edges import refine_corners
 
 KERNEL_FILE = "anneal.cl"
 KERNEL_NAMES = ("evaluate_states", "shrink_states", "anneal_chains", "polish_state")

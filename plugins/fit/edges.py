@@ -1,0 +1,339 @@
+"""Sub-pixel refinement of the fitted quad's edges (:func:`refine_corners`): each edge is moved
+onto the image's gradient peak (``gradient``) or onto the 50 % crossing of the material's
+coverage (``coverage``), along profiles across it.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from difftex.imaging import as_grey
+
+
+def _line_intersection(p1, d1, p2, d2):
+    """Intersection of lines p1 + s d1 and p2 + t d2, or None if (nearly) parallel."""
+    det = d1[0] * (-d2[1]) + d2[0] * d1[1]
+    if abs(det) < 1e-9:
+        return None
+    rhs = p2 - p1
+    s = (rhs[0] * (-d2[1]) + d2[0] * rhs[1]) / det
+    return p1 + s * d1
+
+
+def _border_line(p, q, shape, tol: float = 0.75):
+    """The image border line (point, direction) that edge p-q runs along (both ends within
+    ``tol`` px of it), or None: a sample cut by the border ends exactly at the image's edge."""
+    h, w = shape[:2]
+    for axis, value in ((0, -0.5), (0, w - 0.5), (1, -0.5), (1, h - 0.5)):
+        if abs(p[axis] - value) <= tol and abs(q[axis] - value) <= tol:
+            point = np.array(p, dtype=np.float64)
+            point[axis] = value
+            return point, np.array([0.0, 1.0]) if axis == 0 else np.array([1.0, 0.0])
+    return None
+
+
+def _edge_offsets(m, g, offsets, min_gradient: float, window: int = 6, half: int = 8):
+    """Where each profile crosses the material's edge: (found (N,) bool, offset (N,) px).
+
+    ``m``/``g``: (N, S) bilinear mask and gradient-magnitude profiles at ``offsets`` (S,). The
+    mask crossing (1 -> 0) nearest the quad's edge, linearly interpolated; within ``window``
+    samples of it the gradient's peak; if that is at least ``min_gradient``, the centroid of the
+    peak above 30 % of its height within ``half`` samples, computed twice (the second window
+    centred on the first centroid, so a peak sampled off-centre is not cut asymmetrically),
+    else the mask crossing.
+    """
+    step = float(offsets[1] - offsets[0])
+    count, n = m.shape
+    rows = np.arange(count)
+    idx = np.arange(n)[None, :]
+    cross = (m[:, :-1] >= 0.5) & (m[:, 1:] < 0.5)
+    found = cross.any(axis=1)
+    k = np.argmin(np.where(cross, np.abs(offsets[:-1])[None, :], np.inf), axis=1)
+    drop = m[rows, k] - m[rows, k + 1]
+    s_mask = offsets[k] + (m[rows, k] - 0.5) / np.where(drop > 0, drop, 1.0) * step
+    k_mask = np.rint((s_mask - offsets[0]) / step).astype(np.intp)
+    lo, hi = np.maximum(k_mask - window, 1), np.minimum(k_mask + window, n - 2)
+    in_window = (idx >= lo[:, None]) & (idx <= hi[:, None])
+    kk = np.argmax(np.where(in_window, g, -np.inf), axis=1)
+    peak = g[rows, kk]
+    strong = found & (hi > lo) & (peak >= min_gradient)
+    above = np.clip(g - 0.3 * peak[:, None], 0.0, None)
+    s = offsets[kk].astype(np.float64)
+    for _ in range(2):
+        centre = np.rint((s - offsets[0]) / step).astype(np.intp)[:, None]
+        weight = np.where((idx >= centre - half) & (idx <= centre + half), above, 0.0)
+        total = weight.sum(axis=1)
+        s = np.where(total > 0, (weight @ offsets) / np.where(total > 0, total, 1.0), s)
+    return found, np.where(strong, s, s_mask)
+
+
+def _gradients(image, blur_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """x and y derivatives of the grey image, Gaussian-blurred first (replicated border)."""
+    grey = as_grey(image)
+    if blur_sigma > 0:
+        grey = cv2.GaussianBlur(grey, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    return gx, gy
+
+
+def _sample_profiles(maskf, gx, gy, pts, n, origin=(0, 0)):
+    """Bilinear mask (outside = material) and directional-derivative profiles at ``pts``
+    (N, S, 2) image points, of images whose pixel (0, 0) is image pixel ``origin``."""
+    mx = pts[..., 0].astype(np.float32) - np.float32(origin[0])
+    my = pts[..., 1].astype(np.float32) - np.float32(origin[1])
+    m = cv2.remap(maskf, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=1.0)
+    g = np.abs(cv2.remap(gx, mx, my, cv2.INTER_LINEAR) * n[0]
+               + cv2.remap(gy, mx, my, cv2.INTER_LINEAR) * n[1])
+    return m, g
+
+
+#: profiles of one edge are sampled in crops about this long (px) along the edge
+CROP_LENGTH_PX = 64.0
+
+
+def _cropped_sampler(image, mask, blur_sigma: float):
+    """A ``sample(pts, n) -> (m, g)`` that computes the blurred gradients only in small crops
+    round the profiles (a few percent of a 12-Mpx image) instead of the whole image, giving
+    the same numbers: a crop is clipped to the image (whose border it then replicates as the
+    whole image would), reaches the blur's radius plus the Sobel's and bilinear's pixel beyond
+    the profiles, and float32 coordinates minus an integer origin are exact."""
+    h, w = mask.shape[:2]
+    margin = int(round(4 * max(blur_sigma, 0.0))) + 4
+
+    def sample(pts, n):
+        count = len(pts)
+        spacing = float(np.linalg.norm(pts[-1, 0] - pts[0, 0])) / max(count - 1, 1)
+        per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
+        ms, gs = [], []
+        for k in range(0, count, per):
+            chunk = pts[k:k + per]
+            ends = chunk[[0, 0, -1, -1], [0, -1, 0, -1]]      # the profiles' grid's corners
+            lo = np.floor(ends.min(axis=0)).astype(int) - margin
+            hi = np.floor(ends.max(axis=0)).astype(int) + margin + 2
+            x0, y0 = min(max(lo[0], 0), w - 1), min(max(lo[1], 0), h - 1)
+            x1, y1 = max(min(hi[0], w), x0 + 1), max(min(hi[1], h), y0 + 1)
+            gx, gy = _gradients(image[y0:y1, x0:x1], blur_sigma)
+            maskf = np.asarray(mask[y0:y1, x0:x1], dtype=np.float32)
+            m, g = _sample_profiles(maskf, gx, gy, chunk, n, (x0, y0))
+            ms.append(m)
+            gs.append(g)
+        return np.concatenate(ms), np.concatenate(gs)
+    return sample
+
+
+#: the coverage estimator's local sample / background colours are the profile's means between
+#: these distances (px) inside / outside the current edge estimate
+COVERAGE_SIDE_PX = (1.0, 2.0)
+#: half width (px) of the window whose area places the edge (it holds the blended pixels)
+COVERAGE_HALF_WINDOW_PX = 1.0
+#: the coverage profiles reach this far (px) beyond the gradient search on either side
+COVERAGE_PAD_PX = 3.0
+#: least linear sample/background contrast (projected, per channel units) for a coverage profile
+COVERAGE_MIN_CONTRAST = 0.01
+#: encoded values at or above this are clipped (no longer a linear blend)
+CLIP_LEVEL = 0.995
+
+
+def _coverage_offsets(values, blocked, offsets, start, min_contrast: float = COVERAGE_MIN_CONTRAST,
+                      iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel edge positions from the area under each profile: (usable (N,) bool, offset).
+
+    ``values``: (N, S, C) *linear* colour profiles at ``offsets`` (S,) along the outward
+    normal, ``blocked`` (N, S) samples that touch a clipped pixel, ``start`` (N,) the first
+    estimate. Each pixel is a linear blend ``alpha * s + (1 - alpha) * b`` of the material
+    colour ``s`` and the background colour ``b`` (box-filtered pixels), and bilinear
+    interpolation keeps that profile's area, so with ``s`` and ``b`` the mean colours
+    COVERAGE_SIDE_PX inside and outside the estimate, ``alpha`` each sample's projection onto
+    ``s - b``, the edge lies at ``e0 + integral of alpha`` over the window
+    ``[e0 - w, e0 + w]`` (w = COVERAGE_HALF_WINDOW_PX, material towards negative offsets).
+    That is exact where the window holds the whole transition; the +-1 px window cuts the
+    ends of a bilinear ramp when the edge is off a pixel centre (up to 0.03 px), a trade for
+    keeping texture next to the edge (a tile's bright rim) out, which wider windows let in
+    (simulated scenes: 0.02-0.11 px with +-1, 0.04-0.24 px with +-1.5). A gradient peak
+    instead moves with such texture and, in an sRGB-encoded image, with the contrast's sign. Repeated ``iterations``
+    times from the new estimate; a profile is unusable where the contrast is below
+    ``min_contrast``, a side window is empty, or the window touches a clipped pixel.
+    """
+    step = float(offsets[1] - offsets[0])
+    near, far = COVERAGE_SIDE_PX
+    half = COVERAGE_HALF_WINDOW_PX
+    s = np.asarray(start, dtype=np.float64).copy()
+    usable = np.zeros(len(s), dtype=bool)
+    for _ in range(iterations):
+        x = offsets[None, :] - s[:, None]
+        inner = ((x >= -far) & (x <= -near)).astype(np.float32)
+        outer = ((x >= near) & (x <= far)).astype(np.float32)
+        n_in, n_out = inner.sum(axis=1), outer.sum(axis=1)
+        sample = np.einsum("ns,nsc->nc", inner, values) / np.maximum(n_in, 1)[:, None]
+        backgr = np.einsum("ns,nsc->nc", outer, values) / np.maximum(n_out, 1)[:, None]
+        d = sample - backgr
+        contrast2 = np.einsum("nc,nc->n", d, d)
+        alpha = (np.einsum("nsc,nc->ns", values - backgr[:, None, :], d)
+                 / np.maximum(contrast2, 1e-12)[:, None])
+        # the window as a box of width 2 * half over the samples (fractional weights at its ends)
+        weight = np.clip((half - np.abs(x)) / step + 0.5, 0.0, 1.0)
+        edge = s - half + (alpha * weight).sum(axis=1) * step
+        touched = (blocked & ((x >= -far) & (x <= far))).any(axis=1)
+        usable = ((contrast2 >= min_contrast ** 2) & (n_in > 0) & (n_out > 0) & ~touched
+                  & np.isfinite(edge))
+        s = np.where(usable, edge, s)
+    return usable, s
+
+
+def _value_sampler(values, to_linear, crop: bool, clip_level: float = CLIP_LEVEL):
+    """A ``sample(pts) -> (linear (N, S, C), blocked (N, S))`` of the colour image ``values``
+    (as encoded) decoded by ``to_linear`` (None: already linear), bilinear, border replicated;
+    ``blocked`` where a sample's pixels include a clipped one (any channel >= ``clip_level``).
+    ``crop``: decode only crops round the profiles (pointwise decoding and integer crop origins
+    give the same numbers as decoding the whole image)."""
+    values = np.asarray(values, dtype=np.float32)
+    if values.ndim == 2:
+        values = values[..., None]
+    decode = (lambda v: np.asarray(v, np.float32)) if to_linear is None else to_linear
+    h, w = values.shape[:2]
+
+    def remap(image, clipped, pts, origin):
+        mx = pts[..., 0].astype(np.float32) - np.float32(origin[0])
+        my = pts[..., 1].astype(np.float32) - np.float32(origin[1])
+        out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        hit = cv2.remap(clipped, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(pts.shape[:2] + (image.shape[2] if image.ndim == 3 else 1,)), hit > 0
+
+    def clipped_of(encoded):
+        return (encoded.max(axis=2) >= clip_level).astype(np.float32)
+
+    if not crop:
+        whole, clipped = decode(values), clipped_of(values)
+        return lambda pts: remap(whole, clipped, pts, (0, 0))
+
+    def sample(pts):
+        ends = pts[[0, 0, -1, -1], [0, -1, 0, -1]]
+        lo = np.floor(ends.min(axis=0)).astype(int) - 2
+        hi = np.floor(ends.max(axis=0)).astype(int) + 3
+        x0, y0 = min(max(lo[0], 0), w - 1), min(max(lo[1], 0), h - 1)
+        x1, y1 = max(min(hi[0], w), x0 + 1), max(min(hi[1], h), y0 + 1)
+        part = values[y0:y1, x0:x1]
+        return remap(np.ascontiguousarray(decode(part)), clipped_of(part), pts, (x0, y0))
+
+    def chunked(pts):
+        count = len(pts)
+        spacing = float(np.linalg.norm(pts[-1, 0] - pts[0, 0])) / max(count - 1, 1)
+        per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
+        parts = [sample(pts[k:k + per]) for k in range(0, count, per)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return chunked
+
+
+def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: float = 0.5,
+                   min_gradient: float = 0.01, blur_sigma: float = 1.0, crop: bool = False,
+                   method: str = "gradient", values=None, to_linear=None):
+    """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
+
+    The annealed quad is the largest one whose outline pixels are material, so it sits up to a
+    pixel inside the true edge (and, with a noisy IMU orientation, its edges may be slightly
+    turned). For each edge, profiles along its outward normal (``+-search_px``, 0.25 px steps)
+    at points between 8 % and 92 % of its length look for the mask's transition (bilinear mask
+    crossing 0.5; pixels outside the image count as material) and, within 1.5 px of it, the peak
+    of the image's directional derivative (grey, Gaussian ``blur_sigma``, Sobel, bilinear
+    profile), located by the centroid of the peak above 30 % of its height within 2 px
+    (:func:`_edge_offsets`: within 0.02 px for a step edge, where a parabola through a bilinear
+    profile is off by up to 0.28 px); the mask crossing when the peak is weaker than
+    ``min_gradient`` per px.
+    A robust (Huber) line through those points replaces the edge when at least ``min_fraction``
+    of the profiles found a transition (an edge that follows a notch or the image border keeps
+    its place, and one along the image border snaps onto the border line x = -0.5, W - 0.5 or
+    y = -0.5, H - 0.5: a cut sample ends at the image's edge); corners are the intersections of
+    consecutive lines. The whole refinement is
+    dropped if a corner would move more than ``2 * search_px``.
+
+    ``method="coverage"``: the gradient's points are only the first estimate; each profile,
+    extended by COVERAGE_PAD_PX on both sides, of ``values`` (the colour image, ``image`` if
+    None) decoded to linear radiance by ``to_linear`` (None: already linear) places the edge
+    where its area says (:func:`_coverage_offsets`), and those points are fitted instead when at
+    least ``min_fraction`` of the profiles give one within 1.5 px of the first estimate (else
+    the gradient's points are).
+
+    ``crop``: compute the gradients (and decode the values) only round the profiles
+    (:func:`_cropped_sampler`, :func:`_value_sampler`: the same result, several times faster on
+    large images); the reference differentiates the whole image.
+    """
+    if method not in ("gradient", "coverage"):
+        raise ValueError(f"unknown edge refinement method {method!r}")
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    img = np.asarray(image, dtype=np.float32)
+    coverage = method == "coverage"
+    if coverage:
+        sample_values = _value_sampler(img if values is None else values, to_linear, crop)
+        pad = np.arange(0.25, COVERAGE_PAD_PX + 1e-9, 0.25)
+    if crop:
+        sample = _cropped_sampler(img, np.asarray(mask), blur_sigma)
+    else:
+        maskf = np.asarray(mask, dtype=np.float32)
+        gx, gy = _gradients(img, blur_sigma)
+
+        def sample(pts, n):
+            return _sample_profiles(maskf, gx, gy, pts, n)
+    centre = c.mean(axis=0)
+    offsets = np.arange(-search_px, search_px + 1e-9, 0.25)
+    lines, edges_info = [], []
+    for i in range(4):
+        p, q = c[i], c[(i + 1) % 4]
+        d = (q - p) / np.linalg.norm(q - p)
+        n = np.array([d[1], -d[0]])
+        if np.dot(n, (p + q) / 2 - centre) < 0:
+            n = -n
+        length = float(np.linalg.norm(q - p))
+        count = int(np.clip(length, 8, 600))
+        t = np.linspace(0.08, 0.92, count)
+        base = p + t[:, None] * (q - p)
+        pts = base[:, None, :] + offsets[None, :, None] * n
+        m, g = sample(pts, n)
+        hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
+        found = base[hit] + s_edge[hit, None] * n
+        fraction = float(hit.mean())
+        entry = {"profiles": count, "fraction": round(fraction, 3), "refined": False}
+        if coverage and fraction >= min_fraction:
+            wide = np.concatenate([offsets[0] - pad[::-1], offsets, offsets[-1] + pad])
+            linear, blocked = sample_values(base[:, None, :] + wide[None, :, None] * n)
+            usable, s_cov = _coverage_offsets(linear, blocked, wide, s_edge)
+            usable &= hit & (np.abs(s_cov - s_edge) <= 1.5)
+            entry["coverage_fraction"] = round(float(usable.mean()), 3)
+            if usable.mean() >= min_fraction and usable.sum() >= 4:
+                found = base[usable] + s_cov[usable, None] * n
+                entry["estimator"] = "coverage"
+            else:
+                entry["estimator"] = "gradient"
+        if fraction >= min_fraction and len(found) >= 4:
+            vx, vy, x0, y0 = cv2.fitLine(np.asarray(found, np.float32), cv2.DIST_HUBER, 0,
+                                         0.01, 0.01).ravel()
+            direction = np.array([vx, vy], np.float64)
+            point = np.array([x0, y0], np.float64)
+            shift = float(np.dot(point - (p + q) / 2, n))
+            turn = abs(float(direction[0] * d[1] - direction[1] * d[0]))
+            if abs(shift) <= search_px and turn < math.sin(math.radians(5)):
+                lines.append((point, direction))
+                entry.update(refined=True, shift_px=round(shift, 3))
+                edges_info.append(entry)
+                continue
+        border = _border_line(p, q, np.shape(mask))
+        if border is not None:
+            entry["on_image_border"] = True
+            lines.append(border)
+        else:
+            lines.append((p, d))
+        edges_info.append(entry)
+    refined = []
+    for i in range(4):
+        x = _line_intersection(*lines[(i - 1) % 4], *lines[i])
+        refined.append(c[i] if x is None else x)
+    refined = np.array(refined)
+    moves = np.linalg.norm(refined - c, axis=1)
+    info = {"edges": edges_info, "corner_moves_px": [round(float(v), 3) for v in moves]}
+    if not np.all(np.isfinite(refined)) or moves.max() > 2 * search_px:
+        info["rejected"] = "a corner would move more than 2 * search_px"
+        return c, info
+    return refined, info
