@@ -18,6 +18,37 @@ _TYPES = {"int": int, "float": float, "bool": bool, "str": str, "list": list, "d
 INT_LIMIT = 2**31 - 1
 
 
+class ParamConflict(ValueError):
+    """Values that each pass their :class:`Param` check but not together (a product of two
+    parameters bounded by time or memory). A stage raises it from its optional classmethod
+    ``check_params(params)``, which the pipeline loader calls once every value (the ``--set``
+    overrides included) is checked, and turns it into a :class:`PipelineError` at the stage's
+    line: exit 2 at load time. ``fix`` says what to change."""
+
+    def __init__(self, message: str, fix: str | None = None):
+        super().__init__(message)
+        self.fix = fix
+
+
+def check_product(params: dict, names: tuple[str, ...], maximum: float, what: str) -> None:
+    """Raise :class:`ParamConflict` when the product of ``params[name]`` for ``names`` exceeds
+    ``maximum``; a null (automatic) value is not known at load time and is skipped. ``what``
+    names the product in the message ("annealing steps")."""
+    values = [params[name] for name in names if params.get(name) is not None]
+    if len(values) < 2:
+        return
+    product = 1
+    for value in values:
+        product *= value
+    if product > maximum:
+        shown = " x ".join(f"{name} {params[name]:g}" for name in names
+                           if params.get(name) is not None)
+        raise ParamConflict(f"{shown} = {product:g} {what}, more than the {maximum:g} the "
+                            f"stage can do in reasonable time and memory",
+                            fix=f"lower {' or '.join(names)} so that the product is at most "
+                                f"{maximum:g}")
+
+
 @dataclass(frozen=True)
 class Param:
     """One parameter: ``Param("count", "int", 30, "frames to select", minimum=1)``.

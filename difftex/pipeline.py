@@ -18,7 +18,8 @@ An input slot that is not wired explicitly takes the output of the same name fro
 earlier stage (``capture`` comes from the capture itself), so swapping a stage is a one-line
 change of ``use:``. Everything is checked here, before anything runs: unknown keys, unknown
 plugins (with "did you mean"), parameter types and ranges, wiring, cycles. ``--set`` overrides
-(:func:`apply_overrides`) go through the same checks.
+(:func:`apply_overrides`) go through the same checks; then a stage's optional classmethod
+``check_params(params)`` checks values that are bounded together (:class:`~.params.ParamConflict`).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import PipelineError
+from .params import ParamConflict
 from .registry import Registry, default_registry
 from .stage import Stage
 from .yamlio import INT64_MAX as SEED_MAX, Node, did_you_mean, load_yaml, loads_yaml
@@ -140,8 +142,23 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
     _wire(pipeline)
     if overrides:
         apply_overrides(pipeline, overrides)
+    for spec in pipeline.stages:
+        _check_together(spec, path)
     _topological(pipeline)
     return pipeline
+
+
+def _check_together(spec: StageSpec, path: Path) -> None:
+    """The stage's ``check_params`` hook (if it has one): bounds that span several parameters,
+    checked once the overrides are applied; a :class:`ParamConflict` is exit 2 at the stage."""
+    check = getattr(spec.cls, "check_params", None)
+    if check is None:
+        return
+    try:
+        check(spec.params)
+    except ParamConflict as exc:
+        raise PipelineError(f"stage {spec.id!r} ({spec.use}): {exc}", path, *spec.mark,
+                            fix=exc.fix) from None
 
 
 def _check_params(cls: type[Stage], snode: Node, path: Path, stage_id: str) -> dict[str, Any]:
