@@ -5,7 +5,7 @@
     python benchmarks/bench_emg.py --precision both     # the kernel in double and in float
 
 Prints, measured in this run on this machine: the numpy reference
-(:func:`difftex.plugins.composite.robust.emg_envelope`, one run: it takes tens of seconds)
+(:func:`difftex.plugins.composite.emg.emg_envelope`, one run: it takes tens of seconds)
 and the kernel (:func:`difftex.plugins.composite.robust_opencl.emg_envelope_opencl`, best of ``--runs``
 after a warm-up launch that builds the program), their ratio (reference / kernel: how many
 times faster the kernel is) and the largest difference of the results (linear). The stack is
@@ -60,7 +60,7 @@ def main() -> None:
 
     from difftex import opencl
     from difftex.plugins.composite.robust_opencl import emg_envelope_opencl, has_fp64
-    from difftex.plugins.composite.robust import emg_envelope
+    from difftex.plugins.composite.emg import emg_envelope
 
     ocl = opencl.get_context()
     if ocl is None:

@@ -27,7 +27,8 @@ from difftex.capture import open_capture
 from difftex.errors import StageError
 from difftex.plugins.composite.robust_opencl import (RobustMinOpenclCompositor, emg_envelope_opencl,
                                         has_fp64)
-from difftex.plugins.composite.robust import RobustMinCompositor, emg_envelope
+from difftex.plugins.composite.emg import emg_envelope
+from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 cl = pytest.importorskip("pyopencl")

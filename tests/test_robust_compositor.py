@@ -16,9 +16,11 @@ from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
 from difftex.plugins.composite.minimum import MinCompositor
 from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
-from difftex.plugins.composite.robust import (NoiseModel, RobustMinCompositor,
-                                               emg_envelope, estimate_noise, robust_envelope,
-                                               sensor_noise, warp_resolution)
+from difftex.plugins.composite.emg import emg_envelope
+from difftex.plugins.composite.envelope import robust_envelope
+from difftex.plugins.composite.jacobian import warp_resolution
+from difftex.plugins.composite.noise_model import NoiseModel, estimate_noise, sensor_noise
+from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 W, H = 96, 72
@@ -263,7 +265,7 @@ def test_confidence_flags_pixels_never_seen_clean(tmp_path):
 
 def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     """A memory budget that forces several bands of rows (with their halo) changes nothing."""
-    from difftex.plugins.composite import robust as robust_compositor
+    from difftex.plugins.composite import bands as robust_compositor
 
     capture, _ = highlight_capture
     whole, rec1 = run_stage(RobustMinCompositor, capture)
@@ -317,7 +319,7 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
 def test_split_lean_keeps_the_smooth_offset_and_drops_the_noise():
     """``split_lean``: a leaning estimate = detail + a smooth offset + fine noise; the split
     gives back detail + offset (the noise is gone), and is the identity when they agree."""
-    from difftex.plugins.composite.robust import split_lean
+    from difftex.plugins.composite.emg import split_lean
 
     rng = np.random.default_rng(7)
     detail = textured_diffuse(rng, fine=True)
@@ -411,7 +413,7 @@ def test_texture_spread_is_not_read_as_glare(no_glare_fine_capture):
 def test_sorted_median_excess_is_the_nanmedian_of_the_others():
     """The glare map reads the median off the sorted stack instead of a second nanmedian pass:
     the same numbers, with 0 where fewer than two samples are valid."""
-    from difftex.plugins.composite.robust import sorted_median_excess
+    from difftex.plugins.composite.emg import sorted_median_excess
     rng = np.random.default_rng(3)
     values = rng.random((9, 6, 7, 3)).astype(np.float32)
     valid = rng.random((9, 6, 7)) > 0.4

@@ -1,9 +1,9 @@
 """compositor.robust_min_opencl: ``compositor.robust_min`` with its EMG envelope on the device.
 
 The default ``method: emg`` of the robust compositor spends most of its time in
-:func:`~difftex.plugins.robust_compositor.emg_envelope`: 12 damped Newton iterations over
-every (sample, pixel, channel) in float64 numpy, two ``log_ndtr`` per sample and iteration and
-a dozen full-stack temporaries. ``kernels/emg.cl`` runs the same iterations with one work item
+:func:`~difftex.plugins.composite.emg.emg_envelope`: damped Newton iterations over every
+(sample, pixel, channel) in float64 numpy, two ``log_ndtr`` per sample and iteration and a
+dozen full-stack temporaries. ``kernels/emg.cl`` runs the same iterations with one work item
 per 4 (double) or 8 (float) consecutive (pixel, channel) elements as an OpenCL vector (PoCL
 does not vectorise a kernel body with loops, so the vector types are what puts erfc, exp and
 log on SIMD lanes), reads the samples in place and writes nothing but the result; each
@@ -13,14 +13,13 @@ parent's code, unchanged, which gets the envelope through
 :meth:`RobustMinCompositor.emg_envelope_function`.
 
 Arithmetic is double where the device has ``cl_khr_fp64`` (PoCL's CPU device has it): on PoCL
-its results are identical to the reference's and it is 14x faster on 640x480x29x3
-(benchmarks/bench_emg.py). The double kernel computes the normal CDF from W. J. Cody's rational
-approximations of erfc / erfcx (kept scaled, so nothing underflows) instead of SLEEF's erfc,
-and its outlier weight without a log: 2.4x faster than with them, and now a little faster than
-the float kernel (13x, and pixels whose 12 steps have not converged can differ there by up to
-~1.3e-4 linear). Devices without fp64 get the float kernel. Without an OpenCL
-device the stage warns once and computes the envelope with the numpy reference, or fails with
-exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
+its results are identical to the reference's (speed: docs/best.md, benchmarks/bench_emg.py).
+The double kernel computes the normal CDF from W. J. Cody's rational approximations of erfc /
+erfcx (kept scaled, so nothing underflows) instead of SLEEF's erfc, and its outlier weight
+without a log, both for speed. Devices without fp64 get the float kernel, whose pixels that
+have not converged in their iterations can differ slightly from the reference. Without an
+OpenCL device the stage warns once and computes the envelope with the numpy reference, or
+fails with exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 """
 from __future__ import annotations
 
@@ -30,9 +29,11 @@ import numpy as np
 
 from difftex import opencl
 from difftex.capture import Capture
+from difftex.imaging import round_up
 from difftex.stage import StageContext
 
-from .robust import RobustMinCompositor, emg_envelope
+from .emg import emg_envelope
+from .robust import RobustMinCompositor
 
 KERNEL_FILE = "emg.cl"
 KERNEL_NAME = "emg_envelope"
@@ -61,7 +62,7 @@ def emg_envelope_opencl(ocl: opencl.OpenCLContext, stack: np.ndarray, valid: np.
                         sigma: np.ndarray, glare: np.ndarray, start: np.ndarray,
                         weights: np.ndarray | None = None, *, outlier_sigma: float = 4.0,
                         iterations: int = 12, use_double: bool | None = None) -> np.ndarray:
-    """:func:`~difftex.plugins.robust_compositor.emg_envelope` on the device: same arguments
+    """:func:`~difftex.plugins.composite.emg.emg_envelope` on the device: same arguments
     (plus the context), same model and iterations; (h, w, C) float32.
 
     Inputs travel as float32 ``stack``/``sigma`` (N, h, w, C), uint8 ``valid`` (N, h, w),
@@ -94,7 +95,7 @@ def emg_envelope_opencl(ocl: opencl.OpenCLContext, stack: np.ndarray, valid: np.
         raise ValueError(f"{n} samples per pixel do not fit the device's local memory")
     local = min(LOCAL_SIZE, room)
     items = (h * w * c + lanes - 1) // lanes
-    global_size = (items + local - 1) // local * local
+    global_size = round_up(items, local)
     out = np.empty((h, w, c), np.float32)
     buffers = [opencl.input_buffer(ocl, a) for a in (stack, valid, sigma, glare, start)]
     buffers.append(opencl.input_buffer(ocl, weights if weights is not None

@@ -1,6 +1,6 @@
 /* The maximum-likelihood diffuse value under additive exponential glare: the same model and
  * damped Newton iterations as the numpy reference
- * difftex.plugins.robust_compositor.emg_envelope (see it for the model).
+ * difftex.plugins.composite.emg.emg_envelope (see it for the model).
  *
  * Each work item handles VEC consecutive (pixel, channel) elements as one OpenCL vector:
  * PoCL vectorises a work group only over loop-free kernel bodies, and this one loops over
@@ -54,7 +54,7 @@ typedef XCAT(REAL, VEC) realv;
 /* the reference's truncated log(sqrt(2 pi)) in phi / Phi */
 #define REF_LOG_SQRT_2PI ((real)0.9189385)
 #define MIN_SIGMA ((real)1e-7)
-/* glare below sigma / MAX_NOISE_TO_GLARE is treated as that (robust_compositor) */
+/* glare below sigma / MAX_NOISE_TO_GLARE is treated as that (MAX_NOISE_TO_GLARE in plugins/composite/emg.py) */
 #define MAX_NOISE_TO_GLARE ((real)20.0)
 
 #ifdef USE_DOUBLE

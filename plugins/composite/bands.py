@@ -1,0 +1,165 @@
+"""The stacks ``compositor.robust_min`` combines: each planned frame warped onto a band of
+reference rows in linear radiance, with vignetting and its exposure gain undone.
+
+Memory: the frames are warped onto the reference in bands of rows and stacked as float32;
+each band holds about ``TEMPORARIES x frames x width x 3 x 4`` bytes per row, and the band
+height is chosen so that this stays under ``memory_mb`` (:func:`band_rows`; a halo of rows
+around each band keeps the low bands exact, :func:`band_halo`). With one band every frame is
+decoded once; with more, once per band.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from difftex.artifacts import Alignment
+from difftex.capture import Capture
+from difftex.geometry import warp_to_reference
+
+from .exposure import ToneCurve, frame_gain, vignette_at
+from .jacobian import inverse_map, warp_resolution
+
+#: bytes of temporaries per stacked float32 sample during combination (sort, masks, weights)
+TEMPORARIES = 12
+#: a gain estimate whose per-channel ratio spread (robust sd) exceeds this is not trusted
+MAX_GAIN_SPREAD = 0.1
+
+
+@dataclass
+class FramePlan:
+    """One frame to composite: homography, per-channel gain, and its decoded linear pixels
+    (kept only while the stack fits in one band)."""
+
+    index: int
+    H: np.ndarray
+    gain: np.ndarray = field(default_factory=lambda: np.ones(3))
+    linear: np.ndarray | None = None
+
+
+class BandLoader:
+    """Warps the planned frames onto bands of reference rows, in linear radiance, vignetting
+    and gain undone: the stack a band is combined from."""
+
+    def __init__(self, capture: Capture, plans: list[FramePlan], tone: ToneCurve,
+                 vignetting: float, keep_frames: bool, reapply_reference_vignette: bool = True):
+        self.capture = capture
+        self.plans = plans
+        self.tone = tone
+        self.vignetting = vignetting
+        self.keep = keep_frames
+        self.reapply = reapply_reference_vignette
+        self.decodes = 0
+
+    def linear(self, plan: FramePlan) -> np.ndarray:
+        if plan.linear is not None:
+            return plan.linear
+        image = self.capture.load(plan.index)
+        self.decodes += 1
+        linear = self.tone.to_linear(image)
+        if self.keep:
+            plan.linear = linear
+        return linear
+
+    def band(self, r0: int, r1: int):
+        """(stack (N, h, W, 3), valid (N, h, W), resolution (N, h, W)) for rows [r0, r1)."""
+        cap = self.capture
+        width, h = cap.width, r1 - r0
+        n = len(self.plans)
+        stack = np.empty((n, h, width, 3), np.float32)
+        valid = np.empty((n, h, width), bool)
+        resolution = np.empty((n, h, width), np.float32)
+        shift = np.array([[1.0, 0, 0], [0, 1.0, -r0], [0, 0, 1.0]])
+        ys, xs = np.mgrid[r0:r1, 0:width].astype(np.float64)
+        v_ref = (vignette_at(xs, ys, cap.width, cap.height, self.vignetting) if self.reapply
+                 else np.ones(xs.shape, np.float32))
+        for k, plan in enumerate(self.plans):
+            warped, ok = warp_to_reference(self.linear(plan), shift @ plan.H, (width, h))
+            if self.vignetting:
+                qx, qy, _ = inverse_map(plan.H, xs, ys)
+                v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
+                warped *= (v_ref / np.maximum(v_frame, 1e-3))[..., None]
+            warped /= plan.gain.astype(np.float32)
+            stack[k], valid[k] = warped, ok
+            resolution[k] = warp_resolution(plan.H, width, (r0, r1))
+        return stack, valid, resolution
+
+
+def band_rows(height: int, width: int, frames: int, memory_mb: float,
+              halo: int) -> int:
+    """Rows per band so the band's stack and temporaries stay under ``memory_mb``."""
+    per_row = frames * width * 3 * 4 * TEMPORARIES
+    rows = int(memory_mb * 2 ** 20 // max(per_row, 1)) - 2 * halo
+    return max(16, min(height, rows))
+
+
+def band_halo(method: str, glare_sigma: float, glare_fine_sigma: float, low_sigma: float,
+              lean_sigma: float) -> int:
+    """Rows read above and below each band so that its low bands (3 sd of the widest Gaussian)
+    and, for ``emg``, the split lean's low band (4 sd) are those of the whole image; ``window``
+    works per pixel and needs none."""
+    if method == "window":
+        return 0
+    band_sigma = max(glare_sigma, glare_fine_sigma) if method == "emg" else low_sigma
+    halo = int(math.ceil(3 * band_sigma)) + 2
+    if method == "emg" and lean_sigma > 0:
+        halo += int(math.ceil(4 * lean_sigma))
+    return halo
+
+
+def plan_frames(capture: Capture, alignment: Alignment, order: list[int],
+                ref_linear: np.ndarray, skipped: dict[int, str]) -> list[FramePlan]:
+    """A plan per frame of ``order`` that decodes, the reference with its ``ref_linear`` pixels;
+    a frame that does not decode is added to ``skipped`` with its reason."""
+    plans: list[FramePlan] = []
+    for i in order:
+        if i == capture.reference:
+            plans.append(FramePlan(i, np.eye(3), linear=ref_linear))
+            continue
+        image, reason = capture.try_load(i)
+        if image is None:
+            skipped[i] = reason
+            continue
+        plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
+    return plans
+
+
+def estimate_gains(loader: BandLoader, plans: list[FramePlan], ref_linear: np.ndarray,
+                   reference_index: int, method: str, min_correction: float) -> dict:
+    """Sets each plan's per-channel ``gain`` against the reference where it is trusted and
+    large enough to matter; returns the record of every estimate (``exposure: true``).
+
+    A gain whose ratio spread exceeds :data:`MAX_GAIN_SPREAD` is unreliable and one within
+    ``min_correction`` of 1 in every channel is as likely bias (glare, blur) as exposure: both
+    are recorded and left at 1. With vignetting, both frames are flattened first.
+    """
+    info: dict = {}
+    for plan in plans:
+        if plan.index == reference_index:
+            continue
+        linear = loader.linear(plan)
+        if loader.vignetting:
+            h, w = linear.shape[:2]
+            ys, xs = np.mgrid[0:h, 0:w]
+            linear = linear / vignette_at(xs, ys, w, h, loader.vignetting)[..., None]
+            reference = ref_linear / vignette_at(xs, ys, w, h, loader.vignetting)[..., None]
+        else:
+            reference = ref_linear
+        estimate = frame_gain(linear, plan.H, reference, method=method)
+        entry = estimate.info()
+        spread = float(np.nanmean(estimate.spread)) if estimate.spread else float("nan")
+        deviation = float(np.max(np.abs(estimate.gain - 1.0)))
+        if not np.isfinite(spread) or spread > MAX_GAIN_SPREAD:
+            entry["applied"] = "no: unreliable (ratio spread above %g)" % MAX_GAIN_SPREAD
+        elif deviation < min_correction:
+            entry["applied"] = f"no: within min_gain_correction {min_correction:g}"
+        else:
+            plan.gain = estimate.gain
+            entry["applied"] = "yes"
+        info[str(plan.index)] = entry
+    return info
+
+
+__all__ = ["FramePlan", "BandLoader", "band_rows", "band_halo", "plan_frames", "estimate_gains",
+           "TEMPORARIES", "MAX_GAIN_SPREAD"]

@@ -1,0 +1,209 @@
+"""The noise model of ``compositor.robust_min``: how far apart two honest samples of the same
+diffuse value may lie, which every consistency test and every envelope of the stage needs.
+
+Variance ``shot * x + read^2 + quant * slope(x)^2`` for the linear signal x (1 = clipping),
+where ``slope`` maps an encoded step to linear and ``quant`` is the encoded quantisation
+(step^2 / 12) plus, for JPEG, compression error (:class:`NoiseModel`). With ``noise: auto`` it
+comes from the capture's ``metadata.sensor`` (``read_noise``, ``shot_noise``, ``bit_depth``)
+when present; it is estimated from the data (:func:`estimate_noise`: per-pixel MAD across the
+frames, binned by level, fitted by non-negative least squares) when it is not, and for JPEG
+frames the larger of the two is used at each level (:func:`capture_noise`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from difftex.capture import Capture
+from difftex.errors import StageError
+
+from .exposure import ToneCurve
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Variance of one linear sample: ``shot * x + read^2 + quant * slope(x)^2``."""
+
+    read_noise: float
+    shot_noise: float
+    quant: float                     # encoded-domain variance (quantisation, compression)
+    tone: ToneCurve = ToneCurve("srgb")
+    source: str = "sensor"
+    floor: "NoiseModel | None" = None  # take the larger variance of self and floor
+
+    def variance(self, linear: np.ndarray) -> np.ndarray:
+        x = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
+        slope = self.tone.slope(x)
+        var = (np.float32(self.shot_noise) * x + np.float32(self.read_noise ** 2)
+               + np.float32(self.quant) * slope * slope)
+        if self.floor is not None:
+            var = np.maximum(var, self.floor.variance(x))
+        return var.astype(np.float32)
+
+    def sigma_levels(self, linear: float = 0.18) -> float:
+        """The noise at ``linear`` in 8-bit levels of the encoded value (for the record)."""
+        x = np.float32(linear)
+        return float(np.sqrt(self.variance(np.array([x]))[0]) / self.tone.slope(np.array([x]))[0]
+                     * 255.0)
+
+    def info(self) -> dict:
+        out = {"source": self.source, "read_noise": float(self.read_noise),
+               "shot_noise": float(self.shot_noise), "quant": float(self.quant),
+               "tone_curve": self.tone.name,
+               "sigma_levels_at_0.18": round(self.sigma_levels(0.18), 4),
+               "sigma_levels_at_0.03": round(self.sigma_levels(0.03), 4)}
+        if self.floor is not None:
+            out["floor"] = self.floor.info()
+        return out
+
+    def scaled(self, scale: float) -> "NoiseModel":
+        """This model with every sd multiplied by ``scale`` (variances by ``scale^2``); the floor
+        is scaled alike and keeps this model's tone curve."""
+        floor = None if self.floor is None else NoiseModel(
+            self.floor.read_noise * scale, self.floor.shot_noise * scale ** 2,
+            self.floor.quant * scale ** 2, self.tone, self.floor.source)
+        return NoiseModel(self.read_noise * scale, self.shot_noise * scale ** 2,
+                          self.quant * scale ** 2, self.tone, self.source + "*scale", floor)
+
+
+def quantisation_variance(bit_depth: int) -> float:
+    """Encoded-domain variance of rounding to ``bit_depth`` bits (0 for float frames)."""
+    if bit_depth >= 32:
+        return 0.0
+    step = 1.0 / (2 ** bit_depth - 1)
+    return step * step / 12.0
+
+
+def sensor_noise(metadata: dict | None, bit_depth: int, tone: ToneCurve) -> NoiseModel | None:
+    """The noise model of the capture's ``metadata.sensor`` block, or None if it has none.
+
+    Keys read: ``read_noise`` (sd, linear units, 1 = clipping), ``shot_noise`` (variance per
+    unit signal; ``gain`` is accepted as its alias), ``white_level`` (values are rescaled so it
+    is 1), ``bit_depth``.
+    """
+    sensor = (metadata or {}).get("sensor")
+    if not isinstance(sensor, dict):
+        return None
+    read = sensor.get("read_noise")
+    shot = sensor.get("shot_noise", sensor.get("gain"))
+    if not isinstance(read, (int, float)) or not isinstance(shot, (int, float)):
+        return None
+    white = float(sensor.get("white_level") or 1.0)
+    bits = int(sensor.get("bit_depth") or bit_depth)
+    return NoiseModel(float(read) / white, float(shot) / white, quantisation_variance(bits),
+                      tone, "sensor")
+
+
+def estimate_noise(stack: np.ndarray, valid: np.ndarray, tone: ToneCurve, bit_depth: int,
+                   bins: int = 16, min_frames: int = 4) -> NoiseModel | None:
+    """Reference function: a noise model fitted to the spread of aligned linear samples.
+
+    ``stack`` (N, H, W, 3) linear, ``valid`` (N, H, W). For every pixel-channel seen by at least
+    ``min_frames`` frames, the MAD about the median (x 1.4826) is a highlight-robust estimate of
+    one sample's sd (a highlight raises a minority of samples). Pixels are binned by their median
+    level (quantiles); each bin's median sd squared is one point of ``variance(x)``, and
+    ``a x + b + c slope(x)^2`` is fitted by non-negative least squares. Texture that small
+    misalignments or blur disturb raises the spread; that is the spread the consistency test
+    must tolerate, so it is kept. Returns None with too few samples.
+    """
+    from scipy.optimize import nnls
+
+    n = valid.sum(axis=0)
+    use = n >= min_frames
+    if use.sum() < bins * 20:
+        return None
+    data = np.where(valid[..., None], stack, np.nan)[:, use]       # (N, P, 3)
+    med = np.nanmedian(data, axis=0)
+    mad = np.nanmedian(np.abs(data - med[None]), axis=0) * MAD_TO_SIGMA
+    med, mad = med.ravel(), mad.ravel()
+    # MAD of n samples under-estimates sd slightly for small n; finite-sample factor
+    finite = np.isfinite(med) & np.isfinite(mad) & (med < 0.95)
+    med, mad = med[finite], mad[finite]
+    if med.size < bins * 20:
+        return None
+    edges = np.quantile(med, np.linspace(0, 1, bins + 1))
+    xs, vs = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (med >= lo) & (med <= hi)
+        if sel.sum() < 20:
+            continue
+        xs.append(float(np.median(med[sel])))
+        vs.append(float(np.median(mad[sel])) ** 2)
+    if len(xs) < 3:
+        return None
+    x = np.array(xs)
+    slope = tone.slope(x.astype(np.float32)).astype(np.float64)
+    design = np.column_stack([x, np.ones_like(x), slope ** 2])
+    weights = 1.0 / np.maximum(np.array(vs), 1e-12)       # relative error per bin
+    coef, _ = nnls(design * weights[:, None] ** 0.5, np.array(vs) * weights ** 0.5)
+    shot, read2, quant = (float(c) for c in coef)
+    return NoiseModel(math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone,
+                      "data")
+
+
+class FrameNoise:
+    """Per-frame variance of gain-compensated samples: a frame recorded ``g`` times the
+    reference's signal, divided by ``g``, has variance ``variance(g x) / g^2``."""
+
+    def __init__(self, model: NoiseModel, gains: np.ndarray):
+        self.model = model
+        self.gains = np.asarray(gains, np.float32).reshape(-1, 1, 1, 3)
+
+    def __call__(self, mu: np.ndarray) -> np.ndarray:
+        """(N, h, w, 3) variances of each frame's sample at the value ``mu`` (h, w, 3)."""
+        return self.model.variance(self.gains * mu[None]) / (self.gains * self.gains)
+
+
+def capture_noise(capture: Capture, sample_band: Callable[[int, int], tuple], tone: ToneCurve,
+                  choice: str, scale: float, rows: int,
+                  warn: Callable[[str], None]) -> NoiseModel:
+    """The noise model a run uses, following ``noise: choice`` (auto, sensor or data).
+
+    Parameters
+    ----------
+    sample_band
+        ``(r0, r1) -> (stack, valid, resolution)`` of reference rows [r0, r1)
+        (:meth:`~difftex.plugins.composite.bands.BandLoader.band`); the data estimate is taken
+        from the ``rows`` middle rows, one band's worth.
+    scale
+        ``noise_scale``: every sd is multiplied by it (:meth:`NoiseModel.scaled`).
+    warn
+        Called once when the frames are too few to estimate the noise and the capture gives
+        none: 1 level of 8 bits is assumed.
+
+    Raises
+    ------
+    StageError
+        ``noise: sensor`` on a capture without a ``metadata.sensor`` block.
+    """
+    from_sensor = sensor_noise(capture.metadata, capture.bit_depth, tone)
+    sensor = (capture.metadata or {}).get("sensor") or {}
+    jpeg = sensor.get("jpeg_quality") is not None or any(
+        f.path.suffix.lower() in (".jpg", ".jpeg") for f in capture.frames[:1])
+    want_data = choice == "data" or from_sensor is None or (choice == "auto" and jpeg)
+    if choice == "sensor" and from_sensor is None:
+        raise StageError("noise: sensor but capture.yaml has no metadata.sensor block",
+                         path=capture.yaml_path, fix="use noise: auto or data")
+    model = from_sensor
+    if want_data and choice != "sensor":
+        r0 = max(0, capture.height // 2 - rows // 2)
+        stack, valid, _ = sample_band(r0, min(capture.height, r0 + rows))
+        measured = estimate_noise(stack, valid, tone, capture.bit_depth)
+        del stack, valid
+        if measured is None and from_sensor is None:
+            warn("too few frames to estimate the noise; assuming 1 level of 8 bits")
+            measured = NoiseModel(0.0, 0.0, (1 / 255) ** 2, tone, "assumed")
+        if measured is not None:
+            model = (NoiseModel(measured.read_noise, measured.shot_noise, measured.quant,
+                                tone, "sensor+data", floor=from_sensor)
+                     if from_sensor is not None and choice == "auto" else measured)
+    return model.scaled(scale) if scale != 1.0 else model
+
+
+__all__ = ["NoiseModel", "FrameNoise", "quantisation_variance", "sensor_noise", "estimate_noise",
+           "capture_noise", "MAD_TO_SIGMA"]
