@@ -14,6 +14,7 @@ OpenEXR codec. Writes go to a temporary name in the same folder and are renamed 
 """
 from __future__ import annotations
 
+import io
 import os
 import re
 import struct
@@ -328,30 +329,38 @@ def _check_radiometric(image: np.ndarray, path: Path) -> None:
 
 def _decode_exr(data: bytes, path: Path) -> np.ndarray:
     """An OpenEXR frame as float32 (BGR, BGRA or grey, like OpenCV's reader): through OpenCV
-    where it was built with OpenEXR, else through Mitsuba's bitmap reader (a dependency)."""
+    where it was built with OpenEXR, else through the ``OpenEXR`` package (a dependency: the
+    OpenCV wheels on PyPI ship without the codec)."""
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is not None and image.size:
         return image.astype(np.float32, copy=False)
+    import OpenEXR
     try:
-        import mitsuba as mi
-        stream = mi.MemoryStream()
-        stream.write(data)
-        stream.seek(0)
-        bitmap = mi.Bitmap(stream)
-    except ImportError:
-        raise FrameError("cannot decode EXR: neither OpenCV nor Mitsuba can read OpenEXR here",
-                         path, fix="install mitsuba or convert the frame to 16-bit PNG or TIFF") \
-            from None
-    except Exception as exc:  # Mitsuba raises RuntimeError for any damaged file
+        with OpenEXR.File(io.BytesIO(data)) as exr:
+            channels = {name: channel.pixels for name, channel in exr.channels().items()}
+    except Exception as exc:  # the bindings raise RuntimeError for any damaged file
         detail = " ".join(str(exc).split())[:200]
         raise FrameError(f"cannot decode image (corrupt or unsupported EXR: {detail})", path,
                          fix="re-export the frame") from None
-    image = np.array(bitmap, dtype=np.float32, copy=True)
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[..., 0]
-    elif image.ndim == 3 and image.shape[2] in (3, 4):  # RGB(A) -> BGR(A), as OpenCV gives
-        image = np.ascontiguousarray(image[..., [2, 1, 0, 3][:image.shape[2]]])
-    return image
+    return _exr_planes_as_bgr(channels, path)
+
+
+def _exr_planes_as_bgr(channels: dict, path: Path) -> np.ndarray:
+    """OpenEXR's channels (interleaved ``RGB``/``RGBA``, separate ``R``, ``G``, ``B``(, ``A``) or
+    ``Y``) in OpenCV's channel order."""
+    for name in ("RGBA", "RGB"):
+        if name in channels and np.ndim(channels[name]) == 3:
+            rgb = np.asarray(channels[name], np.float32)
+            order = [2, 1, 0, 3][:rgb.shape[2]]
+            return np.ascontiguousarray(rgb[..., order])
+    if all(c in channels for c in "RGB"):
+        names = "BGRA" if "A" in channels else "BGR"
+        return np.ascontiguousarray(
+            np.stack([np.asarray(channels[c], np.float32) for c in names], axis=-1))
+    if "Y" in channels and np.ndim(channels["Y"]) == 2:
+        return np.asarray(channels["Y"], np.float32)
+    raise FrameError(f"EXR holds no RGB or Y channels (it has {', '.join(sorted(channels))})",
+                     path, fix="re-export the frame with R, G, B (or Y) channels")
 
 
 def _check_dc_desync(data: bytes, image: np.ndarray, path: Path) -> None:
