@@ -6,7 +6,7 @@ at load time with the file position, never a surprise inside a stage.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from .yamlio import check_value, loads_yaml
@@ -28,6 +28,17 @@ class ParamConflict(ValueError):
     def __init__(self, message: str, fix: str | None = None):
         super().__init__(message)
         self.fix = fix
+
+
+class StageConfig:
+    """Base of a stage's typed config (a dataclass whose fields are parameter names):
+    ``Config.from_params(ctx.params)`` reads the stage's validated params into it, so the
+    functions a stage calls take one typed object instead of a dict."""
+
+    @classmethod
+    def from_params(cls, params: dict):
+        """The config of a stage's validated params (extra ones, such as OpenCL's, ignored)."""
+        return cls(**{f.name: params[f.name] for f in fields(cls)})
 
 
 def check_product(params: dict, names: tuple[str, ...], maximum: float, what: str) -> None:

@@ -24,6 +24,7 @@ pixel (i, j) is centred on (i, j) and nothing shifts. Samples are bicubic by def
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -31,7 +32,7 @@ import numpy as np
 from difftex.artifacts import Image, Quad, jsonable
 from difftex.capture import Capture
 from difftex.errors import StageError
-from difftex.params import Param
+from difftex.params import Param, StageConfig, check_product
 from difftex.stage import Stage
 
 #: sampling filters; bicubic reproduces a smooth texture from a near 1:1 view with about a third
@@ -42,6 +43,12 @@ INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
 DEFAULT_MAX_SUPERSAMPLE = 8
 #: supersampled pixels rendered at a time (strips of texture rows keep memory bounded)
 STRIP_SAMPLES = 1 << 22
+#: longest texture side: a side given alone (the other from the aspect) stays within MAX_TEXELS
+#: for aspects up to 4
+MAX_SIDE = 4096
+#: most texels of a texture: a run holds some 40 bytes per texel at its peak (the texture, its
+#: coverage, their copies for the outputs and PNGs), so 2^24 texels stay under about 1 GB
+MAX_TEXELS = 1 << 24
 
 
 def texture_to_reference(corners, size) -> np.ndarray:
@@ -149,16 +156,74 @@ def reproject(image, corners, size, interpolation: str = "cubic",
 
 
 def texture_coverage(image_shape, corners, size) -> np.ndarray:
-    """Bool (H, W) of texture pixels whose centre maps inside the reference image."""
+    """Bool (H, W) of texture pixels whose centre maps inside the reference image (computed in
+    strips of rows, STRIP_SAMPLES texels each, so its float64 temporaries stay small)."""
     w, h = int(size[0]), int(size[1])
     T = texture_to_reference(corners, (w, h))
-    ys, xs = np.mgrid[0:h, 0:w]
-    hom = np.stack([xs.ravel(), ys.ravel(), np.ones(w * h)]).T @ T.T
-    uv = hom[:, :2] / hom[:, 2:3]
     ih, iw = image_shape[:2]
-    inside = ((uv[:, 0] >= -0.5) & (uv[:, 0] <= iw - 0.5) & (uv[:, 1] >= -0.5)
-              & (uv[:, 1] <= ih - 0.5))
-    return inside.reshape(h, w)
+    inside = np.empty((h, w), dtype=bool)
+    rows = max(1, STRIP_SAMPLES // max(w, 1))
+    for r0 in range(0, h, rows):
+        r1 = min(r0 + rows, h)
+        ys, xs = np.mgrid[r0:r1, 0:w]
+        hom = np.stack([xs.ravel(), ys.ravel(), np.ones(w * (r1 - r0))]).T @ T.T
+        uv = hom[:, :2] / hom[:, 2:3]
+        inside[r0:r1] = ((uv[:, 0] >= -0.5) & (uv[:, 0] <= iw - 0.5) & (uv[:, 1] >= -0.5)
+                         & (uv[:, 1] <= ih - 0.5)).reshape(r1 - r0, w)
+    return inside
+
+
+@dataclass(frozen=True)
+class WarpConfig(StageConfig):
+    """``reprojector.warp``'s parameters, typed (see :attr:`WarpReprojector.params`)."""
+
+    width: int | None
+    height: int | None
+    interpolation: str
+    max_supersample: int
+
+
+def check_texture_params(params: dict) -> None:
+    """Load-time bound of width x height (each side is bounded by its Param)."""
+    check_product(params, ("width", "height"), MAX_TEXELS, "texels")
+
+
+def checked_quad(stage_id: str, capture: Capture, quad: Quad) -> tuple[np.ndarray, float]:
+    """(corners (4, 2), aspect) of ``quad``; a :class:`StageError` if they are not finite."""
+    corners = np.asarray(quad.corners, dtype=np.float64).reshape(4, 2)
+    aspect = float(quad.aspect)
+    if not np.all(np.isfinite(corners)) or not (np.isfinite(aspect) and aspect > 0):
+        raise StageError(f"{stage_id}: the fitted quad is degenerate (corners "
+                         f"{corners.tolist()}, aspect {aspect})", capture.yaml_path,
+                         fix="check the fitter's debug picture")
+    return corners, aspect
+
+
+def checked_texture_size(stage_id: str, capture: Capture, corners, aspect: float,
+                         config: WarpConfig) -> tuple[int, int]:
+    """:func:`texture_size`, refused (StageError) when the side derived from the aspect takes
+    the texture past MAX_SIDE or MAX_TEXELS (the load-time check only sees given sides)."""
+    size = texture_size(corners, aspect, config.width, config.height)
+    if max(size) > MAX_SIDE or size[0] * size[1] > MAX_TEXELS:
+        raise StageError(f"{stage_id}: a {size[0]}x{size[1]} texture (aspect {aspect:.3g}) is "
+                         f"beyond {MAX_SIDE} px a side or {MAX_TEXELS} texels",
+                         capture.yaml_path, fix="give a smaller width or height")
+    return size
+
+
+def texture_record(corners, aspect: float, size, s: int, coverage: np.ndarray) -> dict:
+    """What both reprojectors record: size, aspect, supersampling, minification, the part of
+    the texture outside the reference image."""
+    T = texture_to_reference(corners, size)
+    return {"texture_size": list(size), "aspect": aspect, "supersample": s,
+            "minification": round(minification(T, size), 4),
+            "outside_image_fraction": round(float(1.0 - coverage.mean()), 5)}
+
+
+def warn_outside(ctx, coverage: np.ndarray) -> None:
+    if not coverage.all():
+        ctx.warn(f"{1.0 - coverage.mean():.1%} of the texture lies outside the reference "
+                 "image (border pixels repeated there)")
 
 
 class WarpReprojector(Stage):
@@ -168,12 +233,13 @@ class WarpReprojector(Stage):
     summary = "perspective-correct, anti-aliased warp of the fitted quad to a rectangular texture"
     inputs = {"capture": Capture, "diffuse": Image, "quad": Quad}
     outputs = {"texture": Image}
+    products = {"texture": "texture.png"}
     params = (
         Param("width", "int", None, "texture width in pixels; null = from height and the "
               "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
-              minimum=1, maximum=32768, nullable=True),
-        Param("height", "int", None, "texture height in pixels; null = width / aspect",
-              minimum=1, maximum=32768, nullable=True),
+              minimum=1, maximum=MAX_SIDE, nullable=True),
+        Param("height", "int", None, "texture height in pixels; null = width / aspect (width "
+              f"x height at most {MAX_TEXELS})", minimum=1, maximum=MAX_SIDE, nullable=True),
         Param("interpolation", "str", "cubic", "sampling filter (linear, cubic, lanczos)",
               choices=tuple(INTERPOLATIONS)),
         Param("max_supersample", "int", DEFAULT_MAX_SUPERSAMPLE,
@@ -182,26 +248,18 @@ class WarpReprojector(Stage):
     )
     version = "1"
 
+    check_params = staticmethod(check_texture_params)
+
     def run(self, ctx, capture, diffuse, quad):
-        corners = np.asarray(quad.corners, dtype=np.float64).reshape(4, 2)
-        aspect = float(quad.aspect)
-        if not np.all(np.isfinite(corners)) or not (np.isfinite(aspect) and aspect > 0):
-            raise StageError(f"{ctx.stage_id}: the fitted quad is degenerate (corners "
-                             f"{corners.tolist()}, aspect {aspect})", capture.yaml_path,
-                             fix="check the fitter's debug picture")
-        size = texture_size(corners, aspect, ctx.params["width"], ctx.params["height"])
-        s = supersample_factor(corners, size, ctx.params["max_supersample"])
-        texture = reproject(diffuse.pixels, corners, size, ctx.params["interpolation"],
-                            ctx.params["max_supersample"])
+        config = WarpConfig.from_params(ctx.params)
+        corners, aspect = checked_quad(ctx.stage_id, capture, quad)
+        size = checked_texture_size(ctx.stage_id, capture, corners, aspect, config)
+        s = supersample_factor(corners, size, config.max_supersample)
+        texture = reproject(diffuse.pixels, corners, size, config.interpolation,
+                            config.max_supersample)
         coverage = texture_coverage(diffuse.pixels.shape, corners, size)
-        T = texture_to_reference(corners, size)
-        ctx.record.update(jsonable({
-            "texture_size": list(size), "aspect": aspect, "supersample": s,
-            "minification": round(minification(T, size), 4),
-            "outside_image_fraction": round(float(1.0 - coverage.mean()), 5)}))
-        if not coverage.all():
-            ctx.warn(f"{1.0 - coverage.mean():.1%} of the texture lies outside the reference "
-                     "image (border pixels repeated there)")
+        ctx.record.update(jsonable(texture_record(corners, aspect, size, s, coverage)))
+        warn_outside(ctx, coverage)
         ctx.debug("texture", np.clip(texture, 0.0, 1.0))
         return {"texture": Image(texture.astype(np.float32), valid=coverage,
                                  info={"texture_size": list(size), "supersample": s})}

@@ -22,6 +22,7 @@ with exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -29,10 +30,11 @@ import numpy as np
 from difftex import opencl
 from difftex.artifacts import Image, Quad, jsonable
 from difftex.capture import Capture
-from difftex.errors import StageError
 from difftex.params import Param
-from difftex.plugins.reproject.warp import (DEFAULT_MAX_SUPERSAMPLE, WarpReprojector, minification,
-                                         supersample_factor, texture_size, texture_to_reference)
+from difftex.plugins.reproject.warp import (DEFAULT_MAX_SUPERSAMPLE, WarpConfig, WarpReprojector,
+                                            check_texture_params, checked_quad,
+                                            checked_texture_size, supersample_factor,
+                                            texture_record, texture_to_reference, warn_outside)
 from difftex.imaging import round_up
 from difftex.stage import Stage, StageContext
 
@@ -161,12 +163,20 @@ def reproject_opencl(ocl: opencl.OpenCLContext, image: np.ndarray, corners, size
     return texture, valid.view(bool)
 
 
+@dataclass(frozen=True)
+class OpenclConfig(WarpConfig):
+    """``reprojector.opencl``'s parameters besides the OpenCL device's, typed."""
+
+    footprint: str
+
+
 class OpenclReprojector(Stage):
     name = "reprojector.opencl"
     summary = "perspective-correct, anti-aliased warp of the fitted quad to a texture, " \
               "in one OpenCL kernel"
     inputs = {"capture": Capture, "diffuse": Image, "quad": Quad}
     outputs = {"texture": Image}
+    products = {"texture": "texture.png"}
     params = WarpReprojector.params + (
         Param("footprint", "str", "texture",
               "anti-aliasing grid: 'texture' = one supersampling factor for the whole texture "
@@ -175,34 +185,26 @@ class OpenclReprojector(Stage):
     ) + opencl.OPENCL_PARAMS
     version = "3"
 
+    check_params = staticmethod(check_texture_params)
+
     def run(self, ctx: StageContext, capture: Capture, diffuse: Image, quad: Quad):
         ocl = opencl.context_for_stage(ctx, capture.yaml_path)
         if ocl is None:
             return WarpReprojector().run(ctx, capture=capture, diffuse=diffuse, quad=quad)
-        corners = np.asarray(quad.corners, dtype=np.float64).reshape(4, 2)
-        aspect = float(quad.aspect)
-        if not np.all(np.isfinite(corners)) or not (np.isfinite(aspect) and aspect > 0):
-            raise StageError(f"{ctx.stage_id}: the fitted quad is degenerate (corners "
-                             f"{corners.tolist()}, aspect {aspect})", capture.yaml_path,
-                             fix="check the fitter's debug picture")
-        p = ctx.params
-        size = texture_size(corners, aspect, p["width"], p["height"])
+        config = OpenclConfig.from_params(ctx.params)
+        corners, aspect = checked_quad(ctx.stage_id, capture, quad)
+        size = checked_texture_size(ctx.stage_id, capture, corners, aspect, config)
         texture, coverage = reproject_opencl(ocl, diffuse.pixels, corners, size,
-                                             p["interpolation"], p["max_supersample"],
-                                             p["footprint"])
-        s = supersample_factor(corners, size, p["max_supersample"])
-        record = {"texture_size": list(size), "aspect": aspect, "supersample": s,
-                  "minification": round(minification(texture_to_reference(corners, size),
-                                                     size), 4),
-                  "outside_image_fraction": round(float(1.0 - coverage.mean()), 5),
-                  "footprint": p["footprint"], "kernel": f"{KERNEL_FILE}:reproject"}
-        if p["footprint"] == "texel":
-            record["texel_grid"] = list(texel_grid(corners, size, p["max_supersample"]))
+                                             config.interpolation, config.max_supersample,
+                                             config.footprint)
+        s = supersample_factor(corners, size, config.max_supersample)
+        record = texture_record(corners, aspect, size, s, coverage)
+        record.update(footprint=config.footprint, kernel=f"{KERNEL_FILE}:reproject")
+        if config.footprint == "texel":
+            record["texel_grid"] = list(texel_grid(corners, size, config.max_supersample))
         ctx.record.update(jsonable(record))
-        if not coverage.all():
-            ctx.warn(f"{1.0 - coverage.mean():.1%} of the texture lies outside the reference "
-                     "image (border pixels repeated there)")
+        warn_outside(ctx, coverage)
         ctx.debug("texture", np.clip(texture, 0.0, 1.0))
         return {"texture": Image(texture, valid=coverage,
                                  info={"texture_size": list(size), "supersample": s,
-                                       "footprint": p["footprint"]})}
+                                       "footprint": config.footprint})}
