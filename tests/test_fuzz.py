@@ -751,3 +751,145 @@ def test_contract_through_a_subprocess(sandbox):
     assert (out / "report.json").is_file() and (out / "diffuse.png").is_file()
     assert not (sandbox.root / "cwd" / "PWNED").exists()
     assert not list((sandbox.root / "cwd").iterdir())
+
+
+# --------------------------------------------------------------------------- stage parameters
+
+#: one stage of each kind after which a stage of the next kind has its inputs (the numpy chain);
+#: aligners refine the matcher's alignment
+CHAIN = [("select", "selector", "selector.hemisphere"), ("align", "matcher", "matcher.sift"),
+         ("refine", "aligner", None), ("score", "scorer", "scorer.ncc"),
+         ("composite", "compositor", "compositor.min"), ("segment", "segmenter",
+                                                           "segmenter.floodfill"),
+         ("fit", "fitter", "fitter.annealing"), ("reproject", "reprojector", "reprojector.warp")]
+#: hostile numbers (YAML text, the value it reads as) for every numeric parameter of every stage
+HOSTILE_NUMBERS = [("1.0e+308", 1e308), ("-1.0e+308", -1e308), (".nan", float("nan")),
+                   (".inf", float("inf")), ("9" * 400, int("9" * 400)),
+                   ("2147483647", 2**31 - 1), ("-2147483648", -2**31)]
+
+
+def numeric_params() -> list[tuple[str, object]]:
+    """(stage name, Param) for every int and float parameter of every installed stage."""
+    from difftex.registry import default_registry
+    return [(entry.name, p) for entry in default_registry().entries()
+            for p in entry.cls.params if p.type in ("int", "float")]
+
+
+def chain_pipeline(stage: str, with_text: str = "") -> tuple[str, str]:
+    """A pipeline running ``stage`` after the stages that give it its inputs, and the id of
+    ``stage`` in it; ``with_text`` is its ``with:`` mapping's body."""
+    kind = stage.split(".", 1)[0]
+    kinds = [k for _, k, _ in CHAIN]
+    assert kind in kinds, f"no chain for a stage of kind {kind!r}: add it to CHAIN"
+    lines = ["difftex_pipeline: 1", "name: sweep", "seed: 0", "stages:"]
+    for sid, k, default in CHAIN[:kinds.index(kind) + 1]:
+        use = stage if k == kind else default
+        if use is None:
+            continue
+        lines += [f"  - id: {sid}", f"    use: {use}"]
+        if k == kind and with_text:
+            lines.append(f"    with: {{{with_text}}}")
+        if k == kind:
+            return "\n".join(lines) + "\n", sid
+    raise AssertionError(stage)
+
+
+def declared_accepts(param, value) -> bool:
+    """Whether ``value`` is inside what ``param`` declares (type, finiteness, range, choices)."""
+    import math
+    from difftex.params import INT_LIMIT
+    if param.type == "int":
+        if not isinstance(value, int):
+            return False
+        low = -INT_LIMIT if param.minimum is None else param.minimum
+        high = INT_LIMIT if param.maximum is None else param.maximum
+    else:
+        try:
+            if not math.isfinite(float(value)):
+                return False
+        except OverflowError:
+            return False
+        low = -math.inf if param.minimum is None else param.minimum
+        high = math.inf if param.maximum is None else param.maximum
+    if param.choices is not None and value not in param.choices:
+        return False
+    return low <= value <= high
+
+
+def check_param_value(box: Sandbox, argv: list[str], kind: str, param, value, label: str):
+    """Exit 0 (or 2 from a cross-parameter check) for a value the parameter declares, exit 2
+    naming the parameter for any other; never 1 (check_contract)."""
+    before = box.snapshot()
+    rc, stdout, stderr = invoke(argv)
+    CASES[kind] += 1
+    detail = f"{label} = {str(value)[:40]}: exit {rc}\n{stderr[-1000:]}"
+    assert rc in (0, 2), detail
+    assert "Traceback" not in stderr and "internal error" not in stderr, detail
+    assert box.snapshot() == before, detail
+    errors = [line for line in stderr.splitlines() if line.startswith("difftex: error: ")]
+    if rc == 2:
+        assert len(errors) == 1 and errors[0] == stderr.strip().splitlines()[-1], detail
+    if not declared_accepts(param, value):
+        assert rc == 2 and param.name in errors[0], detail
+    return rc
+
+
+def test_every_numeric_stage_parameter_refuses_hostile_values(sandbox):
+    """Every int and float parameter of every installed stage, each hostile number in its
+    stage's ``with:``, through ``difftex validate``: exit 0 when the declared range holds the
+    value, else exit 2 naming the parameter (enumerated from the registry, 7 values each)."""
+    params = numeric_params()
+    assert len(params) >= 100
+    bases = {}
+    for stage, param in params:
+        if stage not in bases:
+            text, sid = chain_pipeline(stage)
+            path = sandbox.work_file("sweep.yaml", text)
+            assert invoke(["validate", str(path)])[0] == 0, text
+            bases[stage] = sid
+        for text_value, value in HOSTILE_NUMBERS:
+            text, _ = chain_pipeline(stage, f"{param.name}: {text_value}")
+            path = sandbox.work_file("sweep.yaml", text)
+            check_param_value(sandbox, ["validate", str(path)], "param-with", param, value,
+                              f"{stage}.{param.name}")
+
+
+def test_hostile_overrides_of_every_stage_parameter(sandbox):
+    """``--set ID.PARAM=VALUE`` for drawn numeric parameters of every stage and drawn hostile
+    numbers (the run stops at a missing capture when the override is accepted)."""
+    params = numeric_params()
+    numbers = st.one_of(
+        st.sampled_from([v for _, v in HOSTILE_NUMBERS]),
+        st.sampled_from([0, -1, 1, 2**31, 2**63 - 1, 2**63, 10**30, 5e-324, -0.0]),
+        st.integers(-2**70, 2**70), st.floats(allow_nan=True, allow_infinity=True))
+    missing = sandbox.root / "no-such-capture"
+
+    def as_text(value) -> str:
+        if isinstance(value, float):
+            return ".nan" if value != value else ".inf" if value == float("inf") else \
+                "-.inf" if value == float("-inf") else repr(value)
+        return str(value)
+
+    @fuzz(300)
+    @given(st.sampled_from(params), numbers)
+    def case(stage_param, value):
+        stage, param = stage_param
+        text, sid = chain_pipeline(stage)
+        path = sandbox.work_file("override.yaml", text)
+        rc = check_param_value(
+            sandbox, ["run", str(path), "--capture", str(missing), "--out",
+                      str(sandbox.fresh_out()), "--set", f"{sid}.{param.name}={as_text(value)}"],
+            "param-set", param, value, f"{stage}.{param.name}")
+        assert rc == 2  # refused, or stopped at the missing capture
+
+    case()
+
+
+def test_zz_summary_of_fuzz_and_corpus_cases(capsys):
+    """The summary line: every case replayed in this session, fixed (tests/corpus) and
+    generated (this file); at least 2,000 when both files run in full."""
+    fixed = sum(n for k, n in CASES.items() if k.startswith("corpus:"))
+    total = sum(CASES.values())
+    with capsys.disabled():
+        print(f"\nfuzz + corpus cases replayed: {total} ({fixed} fixed, {total - fixed} "
+              f"generated): {dict(sorted(CASES.items()))}")
