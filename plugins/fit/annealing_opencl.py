@@ -30,9 +30,9 @@ from __future__ import annotations
 import numpy as np
 
 from difftex import opencl
-from difftex.params import Param
+from difftex.params import Param, check_product
 
-from .stage import FITTER_PARAMS, AnnealingFitter, schedule_from
+from .stage import FITTER_PARAMS, AnnealingFitter, check_fitter_params, schedule_from
 from .rectangle import MIN_HALF_SIZE, ROTATION_SCALE, RectangleProblem
 from .annealing import POLISH_TURNS_DEG, _shrink_to_fit, start_candidates
 from .edges import refine_corners
@@ -57,6 +57,17 @@ def _kernels(program) -> dict:
 
 #: fewest chains per restart on a CPU device when ``population`` is null
 MIN_CPU_POPULATION = 4
+#: most chain steps of a run, restarts x population x iterations (a CPU device takes about a
+#: microsecond a chain step)
+MAX_CHAIN_STEPS = 1 << 24
+
+
+def check_opencl_fitter_params(params: dict) -> None:
+    """Load-time bounds: the reference's restarts x iterations, and the device's chain steps
+    restarts x population x iterations (population null: at most 32 chains a restart)."""
+    check_fitter_params(params)
+    check_product(params, ("restarts", "population", "iterations"), MAX_CHAIN_STEPS,
+                  "chain steps")
 
 
 def auto_population(ocl: opencl.OpenCLContext, restarts: int) -> int:
@@ -64,9 +75,7 @@ def auto_population(ocl: opencl.OpenCLContext, restarts: int) -> int:
     chains cost about as much as one there); on a CPU enough to give each compute unit a chain
     (a CPU runs chains side by side only as far as it has cores), and at least
     ``MIN_CPU_POPULATION``: one chain per restart is a lottery where the mask's outline has
-    bays (measured on featureless_plate's composite: 3 of 6 seeds ended 15 px short of the
-    sample's bottom edge with one chain, none of 6 with four, at 17 ms instead of 9 on two
-    cores)."""
+    bays (docs/plugins.md, fitter.annealing_opencl, has the measurement)."""
     if not ocl.is_cpu:
         return 32
     return max(MIN_CPU_POPULATION, int(ocl.device.max_compute_units) // max(int(restarts), 1))
@@ -247,6 +256,7 @@ class AnnealingOpenclFitter(AnnealingFitter):
               minimum=1, maximum=4096, nullable=True),
     ) + opencl.OPENCL_PARAMS
     version = "3"
+    check_params = staticmethod(check_opencl_fitter_params)
 
     def run(self, ctx, capture, diffuse, mask):
         self._ocl = opencl.context_for_stage(ctx, capture.yaml_path)

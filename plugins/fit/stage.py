@@ -35,6 +35,7 @@ image (:func:`.annealing.order_corners`). ``Quad.aspect`` is the metric width / 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,7 +43,7 @@ import numpy as np
 from difftex.artifacts import Image, Mask, Quad, jsonable
 from difftex.capture import Capture
 from difftex.errors import StageError
-from difftex.params import Param
+from difftex.params import Param, StageConfig, check_product
 from difftex.stage import Stage
 from difftex.geometry import camera_direction, camera_from_world, resize_transform
 
@@ -52,17 +53,25 @@ from .annealing import Schedule, anneal_chain, finish_annealing, initial_states,
 from .edges import refine_corners
 
 
+#: most annealing steps of a run, restarts x iterations (the reference takes a few hundred
+#: microseconds a step: 20000 steps are seconds)
+MAX_STEPS = 20_000
+#: most refinement search, px either side of an edge (profiles are sampled every 0.25 px)
+MAX_SEARCH_PX = 50.0
+
 FITTER_PARAMS = (
     Param("restarts", "int", 7, "independent annealing restarts (the paper: 7)", minimum=1,
           maximum=1000),
-    Param("iterations", "int", 200, "annealing steps per restart (the paper: 200)", minimum=1,
-          maximum=1_000_000),
+    Param("iterations", "int", 200, "annealing steps per restart (the paper: 200; restarts x "
+          f"iterations at most {MAX_STEPS})", minimum=1, maximum=MAX_STEPS),
     Param("amplitude_start", "float", 0.25,
-          "first step size, relative to the rectangle's size", minimum=1e-6),
-    Param("amplitude_end", "float", 0.002, "last step size, relative", minimum=1e-6),
+          "first step size, relative to the rectangle's size", minimum=1e-6, maximum=1.0),
+    Param("amplitude_end", "float", 0.002, "last step size, relative", minimum=1e-6,
+          maximum=1.0),
     Param("temperature_start", "float", 0.01,
-          "first temperature: relative area loss accepted with probability 1/e", minimum=1e-9),
-    Param("temperature_end", "float", 1e-4, "last temperature", minimum=1e-9),
+          "first temperature: relative area loss accepted with probability 1/e", minimum=1e-9,
+          maximum=1.0),
+    Param("temperature_end", "float", 1e-4, "last temperature", minimum=1e-9, maximum=1.0),
     Param("polish", "bool", True,
           "push each edge of the best rectangle out to the constraint (bisection)"),
     Param("use_orientation", "bool", True,
@@ -71,7 +80,7 @@ FITTER_PARAMS = (
     Param("refine_search_px", "float", 3.0,
           "how far (px, for a 1280-px image; scaled with the image size) refinement looks "
           "for an edge on either side of the fitted one",
-          minimum=0.5),
+          minimum=0.5, maximum=MAX_SEARCH_PX),
     Param("refine_image", "str", "diffuse",
           "image whose edges the refinement finds: diffuse (the composite) or reference (the "
           "reference frame itself, unresampled: a minimum over warped frames loses the "
@@ -84,6 +93,52 @@ FITTER_PARAMS = (
           "srgb, linear, or auto (sensor block, else linear for float frames)",
           choices=("auto", "srgb", "linear")),
 )
+
+
+@dataclass(frozen=True)
+class FitterConfig(StageConfig):
+    """``fitter.annealing``'s parameters, typed (see :data:`FITTER_PARAMS`)."""
+
+    restarts: int
+    iterations: int
+    amplitude_start: float
+    amplitude_end: float
+    temperature_start: float
+    temperature_end: float
+    polish: bool
+    use_orientation: bool
+    refine: bool
+    refine_search_px: float
+    refine_image: str
+    refine_method: str
+    tone_curve: str
+
+
+def check_fitter_params(params: dict) -> None:
+    """Load-time bound of the annealing's work: restarts x iterations steps."""
+    check_product(params, ("restarts", "iterations"), MAX_STEPS, "annealing steps")
+
+
+def rectangle_problem(stage_id: str, capture: Capture, mask: np.ndarray, K,
+                      R) -> RectangleProblem:
+    """:meth:`RectangleProblem.create`, with a :class:`StageError` naming the intrinsics when
+    the projection is not finite or singular (absurd fx, fy, cx, cy): no rectangle can be
+    mapped to the image then."""
+    H = None
+    with np.errstate(all="ignore"):
+        try:
+            problem = RectangleProblem.create(mask, K, R)
+            H = problem.H
+        except np.linalg.LinAlgError:
+            problem = None
+        ok = (problem is not None and np.all(np.isfinite(problem.H))
+              and np.all(np.isfinite(problem.H_inv)))
+    if not ok:
+        raise StageError(f"{stage_id}: the camera intrinsics give a singular plane-to-image "
+                         f"projection (K {np.asarray(K).tolist()}, H "
+                         f"{None if H is None else np.asarray(H).tolist()})", capture.yaml_path,
+                         fix="check camera fx, fy, cx and cy in capture.yaml")
+    return problem
 
 
 def refine_search_radius(search_px: float, shape) -> float:
@@ -137,9 +192,11 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
 
 
 def schedule_from(params) -> Schedule:
-    return Schedule(int(params["iterations"]), float(params["amplitude_start"]),
-                    float(params["amplitude_end"]), float(params["temperature_start"]),
-                    float(params["temperature_end"]))
+    """The annealing schedule of a stage's params (a dict or a :class:`FitterConfig`)."""
+    config = params if isinstance(params, FitterConfig) else FitterConfig.from_params(params)
+    return Schedule(int(config.iterations), float(config.amplitude_start),
+                    float(config.amplitude_end), float(config.temperature_start),
+                    float(config.temperature_end))
 
 
 def quad_picture(mask, corners, start_corners=()) -> np.ndarray:
@@ -165,8 +222,10 @@ class AnnealingFitter(Stage):
     summary = "largest projected rectangle inside the mask (simulated annealing), edges refined"
     inputs = {"capture": Capture, "diffuse": Image, "mask": Mask}
     outputs = {"quad": Quad}
+    products = {"quad": "corners"}
     params = FITTER_PARAMS
     version = "1"
+    check_params = staticmethod(check_fitter_params)
 
     def run(self, ctx, capture, diffuse, mask):
         m = np.asarray(mask.mask, dtype=bool)
@@ -177,7 +236,7 @@ class AnnealingFitter(Stage):
                              fix="give the fitter the segmenter's mask of this diffuse image")
         K, R, source = capture_geometry(ctx, capture, m.shape)
         ctx.record["projection"] = source
-        problem = RectangleProblem.create(m, K, R)
+        problem = rectangle_problem(ctx.stage_id, capture, m, K, R)
         starts = self.initial_states(ctx, problem)
         results = self.anneal(ctx, problem, starts)
         return {"quad": self.finish(ctx, capture, diffuse, problem, starts, results)}
@@ -219,21 +278,13 @@ class AnnealingFitter(Stage):
                                  "threshold")
         ctx.record["area_px"] = area
         ctx.record["annealed_corners"] = corners.tolist()
-        refine_info = None
-        if ctx.params["refine"]:
-            search = refine_search_radius(ctx.params["refine_search_px"], problem.mask.shape)
-            image, options, source = edge_source(ctx, capture, diffuse)
-            refined, refine_info = self.refine(image, problem, corners, search, **options)
-            refine_info["search_px"] = round(search, 3)
-            refine_info["image"] = source
-            refine_info["method"] = options["method"]
-            moved = float(np.abs(refined - corners).max())
-            ctx.record["refine"] = jsonable(refine_info | {"moved": moved > 1e-6,
-                                                          "max_move_px": round(moved, 4)})
-            corners, aspect = order_corners(refined, problem.H_inv)
+        config = FitterConfig.from_params(ctx.params)
+        if config.refine:
+            corners, aspect, refine_info = self.refine_edges(ctx, capture, diffuse, problem,
+                                                             corners, config)
         else:
             ctx.record["refine"] = {"moved": False, "skipped": "refine: false"}
-            aspect = info["aspect"]
+            aspect, refine_info = info["aspect"], None
         ctx.record["corners"] = corners.tolist()
         ctx.record["aspect"] = aspect
         if ctx.debug_enabled:
@@ -242,3 +293,18 @@ class AnnealingFitter(Stage):
         return Quad(corners=corners, aspect=aspect,
                     info=jsonable({"area_px": area, "projection": ctx.record["projection"],
                                    "refined": refine_info is not None}))
+
+    def refine_edges(self, ctx, capture, diffuse, problem, corners, config: FitterConfig):
+        """(corners, aspect, refinement info): the annealed corners moved onto the image's
+        edges (:meth:`refine`), ordered; what moved is recorded."""
+        search = refine_search_radius(config.refine_search_px, problem.mask.shape)
+        image, options, source = edge_source(ctx, capture, diffuse)
+        refined, refine_info = self.refine(image, problem, corners, search, **options)
+        refine_info["search_px"] = round(search, 3)
+        refine_info["image"] = source
+        refine_info["method"] = options["method"]
+        moved = float(np.abs(refined - corners).max())
+        ctx.record["refine"] = jsonable(refine_info | {"moved": moved > 1e-6,
+                                                      "max_move_px": round(moved, 4)})
+        corners, aspect = order_corners(refined, problem.H_inv)
+        return corners, aspect, refine_info
