@@ -208,17 +208,20 @@ class RobustMinCompositor(Stage):
     outputs = {"diffuse": Image, "confidence": Image, "diffuse_flat": Image}
     params = (
         Param("k", "float", 3.0, "agreement tolerance in noise sd: a frame agrees with the "
-              "value (confidence) within it; window/two_band also average within it",
-              minimum=0.5),
-        Param("iterations", "int", 2, "window/two_band: re-centring passes of the mean",
-              minimum=1),
+              "value (confidence) within it; window/two_band also average within it (beyond "
+              "100 sd every sample agrees)", minimum=0.5, maximum=100.0),
+        Param("iterations", "int", 2, "window/two_band: re-centring passes of the mean (the "
+              "window settles in a few; each pass costs a few passes over the whole stack, so "
+              "at most 20)", minimum=1, maximum=20),
         Param("min_support", "int", 2, "pixels where fewer frames agree are unconfirmed; "
-              "window/two_band: a lowest value needs this many frames to be trusted",
-              minimum=1),
+              "window/two_band: a lowest value needs this many frames to be trusted (at most "
+              "1000: more than a capture has frames)", minimum=1, maximum=1000),
         Param("noise", "str", "auto", "noise model: sensor (capture.yaml metadata.sensor), "
               "data (estimated from the frames' spread), auto (sensor when given, the larger "
               "of both for JPEG, data otherwise)", choices=("auto", "sensor", "data")),
-        Param("noise_scale", "float", 1.0, "multiply the noise sd by this", minimum=0.01),
+        Param("noise_scale", "float", 1.0, "multiply the noise sd by this (at most 100: "
+              "beyond, every sample lies within k sd of every other)", minimum=0.01,
+              maximum=100.0),
         Param("exposure", "bool", False, "estimate and divide out each frame's per-channel gain "
               "relative to the reference (for captures whose exposure was not locked)"),
         Param("gain_method", "str", "contrast", "how gains are measured: contrast (band-pass "
@@ -226,7 +229,7 @@ class RobustMinCompositor(Stage):
               choices=("contrast", "ratio")),
         Param("min_gain_correction", "float", 0.06, "gains closer to 1 than this in every "
               "channel are not applied (glare, blur and highlight edges bias the estimate by "
-              "up to ~5 percent)", minimum=0.0),
+              "up to ~5 percent; 1: only gains of 2 or more)", minimum=0.0, maximum=1.0),
         Param("vignetting", "bool", True, "undo the vignetting given in metadata.sensor"),
         Param("vignetting_output", "str", "reference", "diffuse with vignetting undone: "
               "reference (re-apply the reference frame's, as diffuse_reference records it) or "
@@ -237,40 +240,48 @@ class RobustMinCompositor(Stage):
               "frames, high band from the best-resolved clean ones; window: mean of the samples "
               "within k sd of the lowest cluster", choices=("emg", "two_band", "window")),
         Param("glare_multiplier", "float", 3.0, "emg: scale the glare estimated from the "
-              "low bands by this (larger: closer to the minimum)", minimum=0.01),
+              "low bands by this (larger: closer to the minimum; 100 is the minimum's "
+              "behaviour)", minimum=0.01, maximum=100.0),
         Param("lean_sigma_px", "float", 6.0, "emg: keep only the smooth part (Gaussian sd, "
               "reference pixels) of the glare_multiplier lean; the detail comes from the "
               "envelope with detail_glare_multiplier (less noise); 0 = the leaning envelope "
-              "alone", minimum=0.0),
+              "alone; at most 24: each band re-reads 4 sd of rows above and below it",
+              minimum=0.0, maximum=24.0),
         Param("detail_glare_multiplier", "float", 1.0, "emg with lean_sigma_px > 0: glare "
-              "multiplier of the envelope that gives the detail", minimum=0.01),
+              "multiplier of the envelope that gives the detail", minimum=0.01, maximum=100.0),
         Param("noise_excess_weight", "float", 1.0, "emg: how much of the spread that noise "
               "alone gives the low bands is taken off the glare estimate (0..1; below 1 the "
               "leftover noise reads as glare and the envelope leans further)", minimum=0.0,
               maximum=1.0),
         Param("glare_sigma_px", "float", 8.0, "emg: Gaussian sd of the bands the glare scale is "
               "measured on, reference pixels (coarse: an oblique frame's blur and residual "
-              "misalignment of fine texture must not read as glare)", minimum=0.3),
+              "misalignment of fine texture must not read as glare; at most 16: each band "
+              "re-reads 3 sd of rows above and below it)", minimum=0.3, maximum=16.0),
         Param("glare_fine_sigma_px", "float", 2.0, "emg: the glare scale is also measured on "
               "bands of this sd and the smaller taken per pixel (a wide band spreads compact "
-              "highlights); 0 = the wide band alone", minimum=0.0),
+              "highlights); 0 = the wide band alone; at most 16, as glare_sigma_px",
+              minimum=0.0, maximum=16.0),
         Param("outlier_sigma", "float", 4.0, "emg: samples this many sd below the estimate "
-              "count as outliers (seams, dead pixels)", minimum=1.0),
+              "count as outliers (seams, dead pixels); at most 100", minimum=1.0,
+              maximum=100.0),
         Param("low_sigma_px", "float", 2.0, "two_band: Gaussian sd of the low band, reference "
-              "pixels", minimum=0.3),
+              "pixels (at most 16, as glare_sigma_px)", minimum=0.3, maximum=16.0),
         Param("k_low", "float", 1.0, "low band: samples within k_low low-band noise sd of "
-              "the lowest are averaged (small: take the least-glare frame)", minimum=0.1),
+              "the lowest are averaged (small: take the least-glare frame)", minimum=0.1,
+              maximum=100.0),
         Param("glare_tolerance", "float", 0.1, "high band: frames whose low band is within "
-              "max(k sd, this fraction of the value) of the chosen low band contribute",
-              minimum=0.0),
+              "max(k sd, this fraction of the value) of the chosen low band contribute (10: "
+              "every frame)", minimum=0.0, maximum=10.0),
         Param("glare_extrapolation", "float", 0.0, "low band: subtract this times the gap "
               "between the two lowest frames (the glare left in the least-glare frame, "
               "extrapolated to none); 0 = off", minimum=0.0, maximum=2.0),
         Param("resolution_power", "float", 2.0, "high-band weight = resolution^power "
-              "(resolution: frame pixels per reference pixel, at most 1)", minimum=0.0),
+              "(resolution: frame pixels per reference pixel, at most 1; power at most 10)",
+              minimum=0.0, maximum=10.0),
         Param("tone_curve", "str", "auto", "frames' encoding: srgb, linear, or auto (sensor "
               "block, else linear for float frames)", choices=("auto", "srgb", "linear")),
-        Param("memory_mb", "float", 1024.0, "memory for the stacked band of frames", minimum=16),
+        Param("memory_mb", "float", 1024.0, "memory for the stacked band of frames (16 MB to "
+              "64 GB)", minimum=16, maximum=65536),
     )
     version = "3"
 
