@@ -51,7 +51,7 @@ and the mask reaches the edge.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -59,13 +59,16 @@ import numpy as np
 from difftex.artifacts import Image, Mask
 from difftex.capture import Capture
 from difftex.errors import StageError
-from difftex.params import Param
+from difftex.params import Param, StageConfig
 from difftex.stage import Stage, StageContext
 
 #: MAD -> standard deviation for normally distributed data
 MAD_TO_SIGMA = 1.4826
 #: least sample/background colour difference (BGR, [0, 1]) at which edges are refined
 EDGE_MIN_CONTRAST = 0.04
+#: largest opening/closing radius, px: a disk's morphology costs about its diameter per pixel
+#: (an opening of radius 64 of a 1600-px image takes about a second, 5000 hung)
+MAX_RADIUS = 64
 
 
 class SegmentationError(ValueError):
@@ -414,6 +417,68 @@ def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return tint
 
 
+@dataclass(frozen=True)
+class SegmenterConfig(StageConfig):
+    """``segmenter.floodfill``'s parameters, typed (see :attr:`FloodfillSegmenter.params`)."""
+
+    border_width: float
+    outlier_sigma: float
+    tolerance: float
+    noise_floor: float
+    median_ksize: int
+    shading_sigma: float
+    refine_passes: int
+    edge_refine: bool
+    open_radius: int
+    close_radius: int
+    sample_tolerance: float
+    min_area_fraction: float
+    working_size: int | None
+
+    def segment_options(self) -> dict:
+        """The keyword arguments of :func:`segment_floodfill`."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name not in ("min_area_fraction", "working_size")}
+
+
+def working_copy(pixels: np.ndarray, valid: np.ndarray | None, working_size: int | None):
+    """(pixels, valid, scale): the image reduced (INTER_AREA) to a long side of at most
+    ``working_size``; a reduced pixel is valid where all it covers is."""
+    h, w = pixels.shape[:2]
+    if not working_size or max(h, w) <= working_size:
+        return pixels, valid, 1.0
+    scale = working_size / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+    if valid is not None:
+        valid = cv2.resize(valid.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.999
+    return pixels, valid, scale
+
+
+def full_size_mask(mask: np.ndarray, shape, valid: np.ndarray | None) -> np.ndarray:
+    """A working-size mask scaled back to ``shape`` (bilinear, >= 0.5), within ``valid``."""
+    h, w = shape[:2]
+    mask = cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
+    if valid is not None:
+        mask &= valid
+    return mask
+
+
+def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
+                       config: SegmenterConfig) -> None:
+    """Refuse a sample below ``min_area_fraction`` (StageError); warn when the border or the
+    mask suggests the sample fills the frame."""
+    if record["area_fraction"] < config.min_area_fraction:
+        raise StageError(f"the sample found covers only {record['area_fraction']:.2%} of "
+                         f"the image", path=capture.yaml_path,
+                         fix="lower tolerance or min_area_fraction")
+    if record["border_inlier_fraction"] < 0.5:
+        ctx.warn(f"only {record['border_inlier_fraction']:.0%} of the border looks like "
+                 f"background: the sample may fill the frame (raise border_width?)")
+    if record["area_fraction"] > 0.95:
+        ctx.warn("the mask covers almost the whole image: little background was found")
+
+
 class FloodfillSegmenter(Stage):
     name = "segmenter.floodfill"
     summary = "sample mask by flood-filling the background from robust border colour samples"
@@ -421,83 +486,58 @@ class FloodfillSegmenter(Stage):
     outputs = {"mask": Mask}
     params = (
         Param("border_width", "float", 0.03, "band along the image edge sampled as background: "
-              "a fraction of the shorter side if < 1, else pixels", minimum=0.0),
+              "a fraction of the shorter side if < 1, else pixels", minimum=0.0, maximum=4096.0),
         Param("outlier_sigma", "float", 3.0, "border samples farther than this many robust "
-              "deviations (MAD) from the median background colour are ignored", minimum=0.5),
+              "deviations (MAD) from the median background colour are ignored", minimum=0.5,
+              maximum=100.0),
         Param("tolerance", "float", 4.0, "Mahalanobis distance (Lab) to the background model "
-              "under which a connected pixel is background", minimum=0.1),
-        Param("noise_floor", "float", 0.5, "smallest background spread per Lab channel",
-              minimum=0.01),
+              "under which a connected pixel is background", minimum=0.1, maximum=1000.0),
+        Param("noise_floor", "float", 0.5, "smallest background spread per Lab channel "
+              "(Lab channels span about 100 to 255)", minimum=0.01, maximum=100.0),
         Param("median_ksize", "int", 3, "median filter before segmenting (1 = none)",
               choices=(1, 3, 5)),
         Param("shading_sigma", "float", 0.05, "scale of the local background colour that follows "
               "slow shading of the table: a fraction of the shorter side if < 1, else pixels; "
-              "0 = one global colour model", minimum=0.0),
+              "0 = one global colour model", minimum=0.0, maximum=4096.0),
         Param("refine_passes", "int", 4, "at most this many flood fills repeated with the local "
               "background model, each reaching further into shading (0 = global model only)",
-              minimum=0),
+              minimum=0, maximum=100),
         Param("edge_refine", "bool", True, "move edge pixels to the side they are mostly on "
               "(removes the half-pixel growth of a threshold near the background colour)"),
         Param("open_radius", "int", 2, "opening radius in px (removes spurs and speckle)",
-              minimum=0),
+              minimum=0, maximum=MAX_RADIUS),
         Param("close_radius", "int", 4, "closing radius in px (fills notches at the edge)",
-              minimum=0),
+              minimum=0, maximum=MAX_RADIUS),
         Param("sample_tolerance", "float", 0.0, "if > 0, cut off parts of the mask farther than "
               "this Mahalanobis distance from the sample's own (single) colour model, e.g. dark "
               "marks of a printed base plate touching a plain sample; off by default: it cuts "
-              "into multi-coloured samples (tiles, grout)", minimum=0.0),
+              "into multi-coloured samples (tiles, grout)", minimum=0.0, maximum=1000.0),
         Param("min_area_fraction", "float", 0.01, "smallest acceptable sample area as a "
               "fraction of the image", minimum=0.0, maximum=1.0),
         Param("working_size", "int", 1600,
               "segment at most this long side (px) and scale the mask back up (null: full "
               "size); the fitter refines the edges against the full-size image anyway",
-              minimum=64, nullable=True),
+              minimum=64, maximum=65536, nullable=True),
     )
     version = "1"
 
     def run(self, ctx: StageContext, capture: Capture, diffuse: Image):
-        p = ctx.params
-        pixels, valid = diffuse.pixels, diffuse.valid
-        h, w = pixels.shape[:2]
-        scale = 1.0
-        if p["working_size"] and max(h, w) > p["working_size"]:
-            scale = p["working_size"] / max(h, w)
-            size = (max(1, round(w * scale)), max(1, round(h * scale)))
-            pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
-            if valid is not None:
-                valid = cv2.resize(valid.astype(np.float32), size,
-                                   interpolation=cv2.INTER_AREA) > 0.999
+        config = SegmenterConfig.from_params(ctx.params)
+        pixels, valid, scale = working_copy(diffuse.pixels, diffuse.valid, config.working_size)
         try:
-            seg = segment_floodfill(
-                pixels, valid, border_width=p["border_width"],
-                outlier_sigma=p["outlier_sigma"], tolerance=p["tolerance"],
-                noise_floor=p["noise_floor"], median_ksize=p["median_ksize"],
-                shading_sigma=p["shading_sigma"], refine_passes=p["refine_passes"],
-                open_radius=p["open_radius"], close_radius=p["close_radius"],
-                edge_refine=p["edge_refine"], sample_tolerance=p["sample_tolerance"])
+            seg = segment_floodfill(pixels, valid, **config.segment_options())
         except SegmentationError as exc:
             raise StageError(f"segmentation failed: {exc}", path=capture.yaml_path,
                              fix=exc.fix) from None
         mask, record = seg.mask, seg.record
         if scale != 1.0:
-            mask = cv2.resize(mask.astype(np.float32), (w, h),
-                              interpolation=cv2.INTER_LINEAR) >= 0.5
-            if diffuse.valid is not None:
-                mask &= diffuse.valid
+            mask = full_size_mask(mask, diffuse.pixels.shape, diffuse.valid)
             record["working_size"] = [int(pixels.shape[1]), int(pixels.shape[0])]
         ctx.record.update(record)
-        if record["area_fraction"] < p["min_area_fraction"]:
-            raise StageError(f"the sample found covers only {record['area_fraction']:.2%} of "
-                             f"the image", path=capture.yaml_path,
-                             fix="lower tolerance or min_area_fraction")
-        if record["border_inlier_fraction"] < 0.5:
-            ctx.warn(f"only {record['border_inlier_fraction']:.0%} of the border looks like "
-                     f"background: the sample may fill the frame (raise border_width?)")
-        if record["area_fraction"] > 0.95:
-            ctx.warn("the mask covers almost the whole image: little background was found")
+        check_segmentation(ctx, capture, record, config)
         if ctx.debug_enabled:
             ctx.debug("mask", mask_overlay(diffuse.pixels, mask))
-            ctx.debug("distance", np.clip(seg.distance / (2 * p["tolerance"]), 0, 1)
+            ctx.debug("distance", np.clip(seg.distance / (2 * config.tolerance), 0, 1)
                       .astype(np.float32)[..., None].repeat(3, axis=2))
         return {"mask": Mask(mask=mask, info={"area_fraction": record["area_fraction"],
                                               "touches_border": record["touches_border"]})}
