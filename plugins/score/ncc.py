@@ -17,6 +17,7 @@ Reference functions: :func:`masked_ncc`, :func:`score_frames`, :func:`choose_fra
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -24,7 +25,7 @@ import numpy as np
 from difftex.errors import StageError
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import Capture
-from difftex.params import Param
+from difftex.params import Param, StageConfig
 from difftex.stage import Stage
 
 from difftex.geometry import resize_transform, warp_to_reference
@@ -133,6 +134,56 @@ def _finite(value: float) -> float:
     return value if np.isfinite(value) else -np.inf
 
 
+@dataclass(frozen=True)
+class ScorerConfig(StageConfig):
+    """``scorer.ncc``'s parameters, typed (see :attr:`NccScorer.params`)."""
+
+    fraction: float
+    threshold: float
+    min_frames: int
+    working_size: int | None
+    min_overlap: float
+
+
+def score_aligned(capture: Capture, alignment: Alignment, frames, config: ScorerConfig):
+    """(ncc, overlap, dropped) of ``frames`` (aligned indices, the reference excluded) scored
+    against the reference: NCC where defined, the covered fraction of the reference, and the
+    reasons of frames that cannot be read, cover too little or have no defined NCC."""
+    ref = capture.reference
+    grid = ReferenceGrid(capture.load(ref), config.working_size)
+    ncc: dict[int, float] = {ref: 1.0}
+    overlap: dict[int, float] = {ref: 1.0}
+    dropped: dict[int, str] = {}
+    for i in frames:
+        image, why = capture.try_load(i)
+        if image is None:
+            dropped[i] = f"cannot load frame: {why}"
+            continue
+        value, cover = grid.score(image, alignment.homographies[i])
+        overlap[i] = round(cover, 4)
+        if cover < config.min_overlap:
+            dropped[i] = (f"overlap {cover:.2f} of the reference below min_overlap "
+                          f"{config.min_overlap:g}")
+        if np.isfinite(value):
+            ncc[i] = value
+        elif i not in dropped:
+            dropped[i] = "ncc undefined (no overlap or no contrast)"
+    return ncc, overlap, dropped
+
+
+def none_passed(stage_id: str, capture: Capture, judged: dict[int, float], candidates: int,
+                threshold: float) -> StageError:
+    """The error when every aligned frame fails the threshold: the best NCC and a threshold
+    that would let it pass."""
+    best = max((v for i, v in judged.items() if i != capture.reference), default=None)
+    best_text = f"best {best:.3f}" if best is not None else "none could be scored"
+    relaxed = max(-1.0, round((best if best is not None else threshold) - 0.05, 2))
+    return StageError(f"all {candidates} aligned frames were rejected: none has NCC above "
+                      f"{threshold:g} ({best_text})", path=capture.yaml_path,
+                      fix=f"relax the threshold, e.g. --set {stage_id}.threshold={relaxed:g}"
+                          f", or check the alignment")
+
+
 class NccScorer(Stage):
     """Warp each aligned frame onto the reference, score it by NCC, keep the best ones.
 
@@ -152,55 +203,32 @@ class NccScorer(Stage):
               minimum=-1.0, maximum=1.0),
         Param("min_frames", "int", 3,
               "keep at least this many passing frames when the fraction rounds to fewer",
-              minimum=0),
+              minimum=0, maximum=100_000),
         Param("working_size", "int", 640,
               "long side in pixels of the images NCC is computed on (null: full resolution)",
-              minimum=32, nullable=True),
+              minimum=32, maximum=65536, nullable=True),
         Param("min_overlap", "float", MIN_OVERLAP,
               "frames covering less than this fraction of the reference are dropped",
               minimum=0.0, maximum=1.0),
     )
 
     def run(self, ctx, capture: Capture, alignment: Alignment):
-        p = ctx.params
+        config = ScorerConfig.from_params(ctx.params)
         ref = capture.reference
-        grid = ReferenceGrid(capture.load(ref), p["working_size"])
-        ncc: dict[int, float] = {ref: 1.0}
-        overlap: dict[int, float] = {ref: 1.0}
-        dropped: dict[int, str] = {}
         todo = [i for i in alignment.aligned if i != ref]
-        for i in ctx.progress(todo, total=len(todo), desc=f"{ctx.stage_id}: scoring"):
-            image, why = capture.try_load(i)
-            if image is None:
-                dropped[i] = f"cannot load frame: {why}"
-                continue
-            value, cover = grid.score(image, alignment.homographies[i])
-            overlap[i] = round(cover, 4)
-            if cover < p["min_overlap"]:
-                dropped[i] = (f"overlap {cover:.2f} of the reference below min_overlap "
-                              f"{p['min_overlap']:g}")
-            if np.isfinite(value):
-                ncc[i] = value
-            elif i not in dropped:
-                dropped[i] = "ncc undefined (no overlap or no contrast)"
+        frames = ctx.progress(todo, total=len(todo), desc=f"{ctx.stage_id}: scoring")
+        ncc, overlap, dropped = score_aligned(capture, alignment, frames, config)
         judged = {i: v for i, v in ncc.items() if i not in dropped}
-        kept, reasons = choose_frames(judged, ref, p["fraction"], p["threshold"],
-                                      p["min_frames"])
+        kept, reasons = choose_frames(judged, ref, config.fraction, config.threshold,
+                                      config.min_frames)
         dropped.update(reasons)
-        passing = [i for i, v in judged.items() if i != ref and v > p["threshold"]]
+        passing = [i for i, v in judged.items() if i != ref and v > config.threshold]
         ctx.record.update(candidates=len(todo), passing=len(passing), kept=kept,
                           ncc={str(i): round(v, 4) for i, v in sorted(ncc.items())})
         if todo and not passing:
-            best = max((v for i, v in judged.items() if i != ref), default=None)
-            best_text = f"best {best:.3f}" if best is not None else "none could be scored"
-            raise StageError(
-                f"all {len(todo)} aligned frames were rejected: none has NCC above "
-                f"{p['threshold']:g} ({best_text})", path=capture.yaml_path,
-                fix=f"relax the threshold, e.g. --set {ctx.stage_id}.threshold="
-                    f"{max(-1.0, round((best if best is not None else p['threshold']) - 0.05, 2)):g}"
-                    f", or check the alignment")
+            raise none_passed(ctx.stage_id, capture, judged, len(todo), config.threshold)
         info = {"overlap": {str(k): v for k, v in sorted(overlap.items())},
-                "fraction": p["fraction"], "threshold": p["threshold"]}
+                "fraction": config.fraction, "threshold": config.threshold}
         scores = Scores(ncc={i: float(v) for i, v in ncc.items()}, kept=kept,
                         dropped=dropped, info=info)
         return {"scores": scores}

@@ -14,12 +14,13 @@ Reference function: :func:`select_by_direction`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from difftex.artifacts import Selection
 from difftex.capture import Capture
-from difftex.params import Param
+from difftex.params import Param, StageConfig
 from difftex.stage import Stage
 
 from difftex.geometry import angle_deg, camera_direction
@@ -129,6 +130,62 @@ def _spread(dirs: list[np.ndarray], axis: np.ndarray) -> dict:
             "mean_nearest_neighbour_deg": round(float(np.mean(nearest)), 2)}
 
 
+@dataclass(frozen=True)
+class SelectorConfig(StageConfig):
+    """``selector.hemisphere``'s parameters, typed (see :attr:`HemisphereSelector.params`)."""
+
+    count: int
+    sampling: str
+    axis: str
+
+
+def select_in_order(usable: list[int], ref: int, count: int, info: dict) -> list[int]:
+    """The fallback without orientations: ``count`` frames evenly spaced in capture order, the
+    reference among them; ``info`` gains why and the order."""
+    chosen = evenly_spaced(usable, count)
+    if ref not in chosen:
+        chosen = evenly_spaced([i for i in usable if i != ref], count - 1) + [ref]
+    info["fallback"] = ("evenly spaced in capture order: fewer than two usable frames "
+                        "carry an orientation")
+    info["order"] = sorted(chosen)
+    return chosen
+
+
+def select_oriented(oriented: dict[int, np.ndarray], unoriented: list[int], ref: int,
+                    config: SelectorConfig, rng, info: dict) -> list[int]:
+    """Frames by direction (:func:`select_by_direction` towards :func:`hemisphere_directions`
+    about the configured pole), the reference first, topped up with unoriented frames evenly
+    spaced in capture order; ``info`` gains the targets, the order, the fallback, the chosen
+    directions and their spread."""
+    count = config.count
+    axis = np.array([0.0, 0.0, 1.0])
+    if config.axis == "reference" and ref in oriented:
+        axis = oriented[ref]
+    n_targets = count if ref in oriented else count - 1
+    targets = hemisphere_directions(max(n_targets, 0), config.sampling, rng)
+    targets = targets @ rotation_to_axis(axis).T
+    chosen = select_by_direction(oriented, targets, count, ref)
+    info["order"] = list(chosen)
+    info["targets"] = np.round(targets, 4).tolist()
+    info["axis"] = np.round(axis, 4).tolist()
+    if ref not in chosen:
+        chosen = [ref] + chosen[:count - 1]
+    fill = count - len(chosen)
+    if fill > 0 and unoriented:
+        extra = evenly_spaced([i for i in unoriented if i not in chosen], fill)
+        chosen += extra
+        info["fallback"] = (f"{len(extra)} frames without orientation added, evenly "
+                            f"spaced in capture order, to reach count")
+    elif unoriented:
+        info["fallback"] = f"{len(unoriented)} frames without orientation ignored"
+    else:
+        info["fallback"] = None
+    info["directions"] = {str(i): np.round(oriented[i], 4).tolist()
+                          for i in sorted(chosen) if i in oriented}
+    info["spread"] = _spread([oriented[i] for i in chosen if i in oriented], axis)
+    return chosen
+
+
 class HemisphereSelector(Stage):
     """Frames whose camera directions cover the hemisphere evenly (the paper's selection).
 
@@ -159,8 +216,7 @@ class HemisphereSelector(Stage):
     )
 
     def run(self, ctx, capture: Capture):
-        p = ctx.params
-        count = p["count"]
+        config = SelectorConfig.from_params(ctx.params)
         ref = capture.reference
         usable = [i for i in capture.usable]
         if ref not in usable:
@@ -169,40 +225,11 @@ class HemisphereSelector(Stage):
                     if capture.frames[i].orientation is not None}
         unoriented = [i for i in usable if i not in oriented]
         info: dict = {"usable": len(usable), "without_orientation": len(unoriented),
-                      "count": count, "sampling": p["sampling"]}
+                      "count": config.count, "sampling": config.sampling}
         if len(oriented) < 2:
-            chosen = evenly_spaced(usable, count)
-            if ref not in chosen:
-                chosen = evenly_spaced([i for i in usable if i != ref], count - 1) + [ref]
-            info["fallback"] = ("evenly spaced in capture order: fewer than two usable frames "
-                                "carry an orientation")
-            info["order"] = sorted(chosen)
+            chosen = select_in_order(usable, ref, config.count, info)
         else:
-            axis = np.array([0.0, 0.0, 1.0])
-            if p["axis"] == "reference" and ref in oriented:
-                axis = oriented[ref]
-            n_targets = count if ref in oriented else count - 1
-            targets = hemisphere_directions(max(n_targets, 0), p["sampling"], ctx.rng)
-            targets = targets @ rotation_to_axis(axis).T
-            chosen = select_by_direction(oriented, targets, count, ref)
-            info["order"] = list(chosen)
-            info["targets"] = np.round(targets, 4).tolist()
-            info["axis"] = np.round(axis, 4).tolist()
-            if ref not in chosen:
-                chosen = [ref] + chosen[:count - 1]
-            fill = count - len(chosen)
-            if fill > 0 and unoriented:
-                extra = evenly_spaced([i for i in unoriented if i not in chosen], fill)
-                chosen += extra
-                info["fallback"] = (f"{len(extra)} frames without orientation added, evenly "
-                                    f"spaced in capture order, to reach count")
-            elif unoriented:
-                info["fallback"] = f"{len(unoriented)} frames without orientation ignored"
-            else:
-                info["fallback"] = None
-            info["directions"] = {str(i): np.round(oriented[i], 4).tolist()
-                                  for i in sorted(chosen) if i in oriented}
-            info["spread"] = _spread([oriented[i] for i in chosen if i in oriented], axis)
+            chosen = select_oriented(oriented, unoriented, ref, config, ctx.rng, info)
         indices = sorted(set(chosen))
         ctx.record.update({k: v for k, v in info.items() if k not in ("targets", "directions")})
         ctx.record["selected"] = indices
