@@ -54,8 +54,8 @@ from .edges import refine_corners
 
 
 #: most annealing steps of a run, restarts x iterations (the reference takes a few hundred
-#: microseconds a step: 20000 steps are seconds)
-MAX_STEPS = 20_000
+#: microseconds a step on a small mask: 10000 steps are seconds)
+MAX_STEPS = 10_000
 #: most refinement search, px either side of an edge (profiles are sampled every 0.25 px)
 MAX_SEARCH_PX = 50.0
 
