@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import reprlib
 import stat
 from pathlib import Path
@@ -122,6 +123,15 @@ class _MarkingLoader(yaml.SafeLoader):
 _MarkingLoader.add_constructor("tag:yaml.org,2002:map", _MarkingLoader.construct_yaml_map)
 _MarkingLoader.add_constructor("tag:yaml.org,2002:seq", _MarkingLoader.construct_yaml_seq)
 _MarkingLoader.add_constructor("tag:yaml.org,2002:int", _MarkingLoader.construct_yaml_int)
+# YAML 1.1 reads ``1e308`` and ``1.5e3`` (an exponent without a dot or a sign) as strings; users
+# write them as numbers (YAML 1.2 and JSON do), so they resolve as floats here too. The class gets
+# its own copy of the resolver table: SafeLoader's is shared by every PyYAML user in the process.
+_MarkingLoader.yaml_implicit_resolvers = {
+    first: list(resolvers) for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_MarkingLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
 
 
 def _expanded_size(root, limit: int) -> int:

@@ -66,10 +66,10 @@ def test_every_numeric_parameter_declares_both_bounds():
 @pytest.mark.parametrize("stage,param", NUMERIC, ids=[f"{s}.{p.name}" for s, p in NUMERIC])
 def test_absurd_values_are_refused_at_load_time(tmp_path, stage, param):
     path = pipeline_for(tmp_path, stage)
-    # YAML 1.1 reads a float only with a dot and a signed exponent: 1.0e+308, not 1e308
-    in_type = ["2147483647", "-2147483647"] + (["1.0e+308", "-1.0e+308"]
-                                               if param.type == "float" else [])
-    wrong_type = [] if param.type == "float" else ["1.0e+308", "-1.0e+308"]
+    # both spellings: the loader reads 1e308 as a float too (YAML 1.1 alone would give a string)
+    floats = ["1.0e+308", "-1.0e+308", "1e308", "-1e308"]
+    in_type = ["2147483647", "-2147483647"] + (floats if param.type == "float" else [])
+    wrong_type = [] if param.type == "float" else floats
     non_finite = list(NON_FINITE) if param.type == "float" else []
     for text in in_type + wrong_type + non_finite:
         with pytest.raises(PipelineError) as info:

@@ -174,6 +174,20 @@ def test_huge_overrides_are_refused_like_the_yaml(tmp_path, override):
     assert load_pipeline(path, overrides=["seed=9223372036854775807"]).seed == 2**63 - 1
 
 
+def test_exponents_without_a_dot_are_numbers(tmp_path):
+    """``1e308`` is a float (as in YAML 1.2 and JSON), so it is refused for its size, not for
+    being text; and an ordinary ``2e-1`` is accepted as the number it is."""
+    path = tmp_path / "p.yaml"
+    path.write_text(PIPELINE.replace("fraction: 0.2", "fraction: 2e-1"))
+    assert loads_yaml("a: [1e308, 1.5e3, -2E-3, 1_0e2, 12, 1e, e5]") == {
+        "a": [1e308, 1500.0, -0.002, 1000.0, 12, "1e", "e5"]}
+    load_pipeline(path)
+    with pytest.raises(PipelineError) as info:
+        load_pipeline(path, overrides=["align.ratio=1e308"])
+    assert "must be <=" in str(info.value) and "string" not in str(info.value), str(info.value)
+    assert yaml.safe_load("a: 1e3") == {"a": "1e3"}  # PyYAML's own loader is left as it is
+
+
 # --------------------------------------------------------------------------- environment
 
 @pytest.mark.parametrize("value", ["inf", "nan", "-1", "lots", "1e400"])
