@@ -893,3 +893,7 @@ def test_zz_summary_of_fuzz_and_corpus_cases(capsys):
     with capsys.disabled():
         print(f"\nfuzz + corpus cases replayed: {total} ({fixed} fixed, {total - fixed} "
               f"generated): {dict(sorted(CASES.items()))}")
+        peaks = getattr(sys.modules.get("test_corpus"), "PEAKS", None)
+        if peaks:
+            worst = max(peaks, key=peaks.get)
+            print(f"corpus subprocess peak RSS: worst {peaks[worst]:.0f} MB ({worst})")
