@@ -25,6 +25,7 @@ lengths, in reference pixels, go to ``Alignment.info[i]`` (``residual_px``,
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -38,6 +39,7 @@ from difftex.geometry import homography_defect, project_points, resize_transform
 from difftex.imaging import SATURATED, as_grey, high_pass
 
 from ..segment.floodfill import SegmentationError, segment_floodfill
+from .matcher import MAX_SCALE
 
 
 def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> int:
@@ -218,6 +220,75 @@ def region_shift(H_a: np.ndarray, H_b: np.ndarray, region: np.ndarray) -> float:
     return float(np.max(np.linalg.norm(project_points(H_b, frame_pts) - box, axis=1)))
 
 
+@dataclass(frozen=True)
+class EccConfig:
+    """The params of ``aligner.refine_ecc``: how :func:`refine_frame` refines and judges."""
+
+    levels: int = 3
+    iterations: int = 60
+    eps: float = 1e-6
+    hp_sigma: float = 3.0
+    region: str = "sample"
+    margin_px: int = 8
+    max_shift_px: float = 6.0
+    max_residual_px: float | None = 1.0
+    max_scale: float = 8.0
+
+    @classmethod
+    def from_params(cls, p: dict) -> "EccConfig":
+        return cls(**{f.name: p[f.name] for f in fields(cls)})
+
+    def region_of(self, reference: np.ndarray) -> tuple[np.ndarray, str]:
+        """The reference pixels aligned on, and how they were found."""
+        if self.region == "sample":
+            return sample_region(reference, self.margin_px)
+        return np.ones(reference.shape[:2], bool), "whole image"
+
+
+def refine_frame(image: np.ndarray, reference: np.ndarray, H0: np.ndarray, region: np.ndarray,
+                 width: int, height: int, config: EccConfig,
+                 entry: dict) -> tuple[str | None, np.ndarray | None]:
+    """One frame of ``aligner.refine_ecc``: ``(reason it is dropped or None, refined H or
+    None)``; the correlation, shift and residual go into ``entry``. A refinement that leaves
+    the plane, when ``H0`` was on it, or moves the sample beyond ``max_shift_px`` is refused
+    (no H); one whose residual exceeds ``max_residual_px`` keeps its H but is dropped."""
+    try:
+        H, corr = refine_ecc_pyramid(image, reference, H0, region, levels=config.levels,
+                                     iterations=config.iterations, eps=config.eps,
+                                     hp_sigma=config.hp_sigma)
+    except EccFailure as exc:
+        return f"ECC refinement failed: {exc}", None
+    entry["ecc_correlation"] = round(corr, 5)
+    defect = homography_defect(H, width, height, max_scale=config.max_scale)
+    if defect is not None and homography_defect(H0, width, height,
+                                                max_scale=config.max_scale) is None:
+        return f"ECC refinement left the plane: {defect}", None
+    shift = region_shift(H0, H, region)
+    entry["refine_shift_px"] = round(shift, 4)
+    if shift > config.max_shift_px:
+        return (f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
+                f"{config.max_shift_px:g}): it converged elsewhere"), None
+    entry.update(residual_misalignment(image, reference, H, region))
+    entry["refined"] = True
+    limit = config.max_residual_px
+    residual = entry.get("residual_px")
+    if limit is not None and residual is not None and residual > limit:
+        return (f"residual misalignment {residual:.2f} px after ECC above max_residual_px "
+                f"{limit:g}"), H
+    return None, H
+
+
+def ecc_record(region: np.ndarray, how: str, kept: list, todo: list, dropped: dict,
+               dropped_before: dict, residuals: dict) -> dict:
+    """The run record of ``aligner.refine_ecc``."""
+    measured = [v for v in residuals.values() if v is not None]
+    return dict(region=how, region_fraction=round(float(region.mean()), 4),
+                refined=len(kept),
+                dropped_here=len([i for i in todo if i in dropped and i not in dropped_before]),
+                residual_px={str(i): v for i, v in sorted(residuals.items())},
+                residual_px_median=float(np.median(measured)) if measured else None)
+
+
 class EccRefiner(Stage):
     """Refine every aligned frame's homography by pyramid ECC on the sample; drop failures."""
 
@@ -227,34 +298,33 @@ class EccRefiner(Stage):
     outputs = {"alignment": Alignment}
     params = (
         Param("levels", "int", 3, "pyramid levels (factor 2; fewer if the image is small)",
-              minimum=1),
-        Param("iterations", "int", 60, "ECC iterations per level", minimum=1),
+              minimum=1, maximum=10),
+        Param("iterations", "int", 60, "ECC iterations per level", minimum=1, maximum=500),
         Param("eps", "float", 1e-6, "ECC convergence threshold (correlation increment)",
-              minimum=0.0),
-        Param("hp_sigma", "float", 3.0, "high-pass Gaussian sd (px of each level)", minimum=0.5),
+              minimum=0.0, maximum=1.0),
+        Param("hp_sigma", "float", 3.0, "high-pass Gaussian sd (px of each level)", minimum=0.5,
+              maximum=32.0),
         Param("region", "str", "sample", "pixels aligned on: sample (flood fill of the "
               "reference, see margin_px) or all", choices=("sample", "all")),
         Param("margin_px", "int", 8, "grow (shrink if negative) the sample region by this (its "
               "outline then takes part: it fixes the position where the texture is weak)",
               minimum=-50, maximum=50),
         Param("max_shift_px", "float", 6.0, "drop a frame whose refinement moves the sample's "
-              "corners further than this (it converged elsewhere)", minimum=0.0),
+              "corners further than this (it converged elsewhere)", minimum=0.0,
+              maximum=1000.0),
         Param("max_residual_px", "float", 1.0, "drop a frame whose measured residual "
               "misalignment (median tile shift) exceeds this (null: keep)", minimum=0.0,
-              nullable=True),
+              maximum=100.0, nullable=True),
         Param("max_scale", "float", 8.0, "plane-plausibility limit of homography_defect",
-              minimum=1.0),
+              minimum=1.0, maximum=MAX_SCALE),
     )
     version = "1"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment):
-        p = ctx.params
+        config = EccConfig.from_params(ctx.params)
         ref_index = capture.reference
         reference = capture.load(ref_index)
-        if p["region"] == "sample":
-            region, how = sample_region(reference, p["margin_px"])
-        else:
-            region, how = np.ones(reference.shape[:2], bool), "whole image"
+        region, how = config.region_of(reference)
         homographies = dict(alignment.homographies)
         dropped = dict(alignment.dropped)
         info = {i: dict(v) for i, v in alignment.info.items()}
@@ -266,8 +336,8 @@ class EccRefiner(Stage):
                 dropped[i] = f"cannot load frame: {why}"
                 continue
             entry = info.setdefault(i, {})
-            H0 = homographies[i]
-            reason, H = self._refine_one(image, reference, H0, region, capture, p, entry)
+            reason, H = refine_frame(image, reference, homographies[i], region, capture.width,
+                                     capture.height, config, entry)
             if H is not None:
                 homographies[i] = H
             if reason is not None:
@@ -277,12 +347,8 @@ class EccRefiner(Stage):
                 residuals[i] = entry.get("residual_px")
         info.setdefault(ref_index, {}).update(residual_px=0.0)
         kept = [i for i in todo if i not in dropped]
-        measured = [v for v in residuals.values() if v is not None]
-        ctx.record.update(region=how, region_fraction=round(float(region.mean()), 4),
-                          refined=len(kept), dropped_here=len(
-                              [i for i in todo if i in dropped and i not in alignment.dropped]),
-                          residual_px={str(i): v for i, v in sorted(residuals.items())},
-                          residual_px_median=float(np.median(measured)) if measured else None)
+        ctx.record.update(ecc_record(region, how, kept, todo, dropped, alignment.dropped,
+                                     residuals))
         if todo and not kept:
             reasons = sorted({dropped[i] for i in todo})
             raise StageError(f"ECC refinement dropped all {len(todo)} aligned frames "
@@ -290,31 +356,3 @@ class EccRefiner(Stage):
                              fix=f"relax {ctx.stage_id}.max_residual_px or max_shift_px, or "
                                  f"use region: all")
         return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
-
-    @staticmethod
-    def _refine_one(image, reference, H0, region, capture, p, entry):
-        try:
-            H, corr = refine_ecc_pyramid(image, reference, H0, region, levels=p["levels"],
-                                         iterations=p["iterations"], eps=p["eps"],
-                                         hp_sigma=p["hp_sigma"])
-        except EccFailure as exc:
-            return f"ECC refinement failed: {exc}", None
-        entry["ecc_correlation"] = round(corr, 5)
-        defect = homography_defect(H, capture.width, capture.height,
-                                   max_scale=p["max_scale"])
-        if defect is not None and homography_defect(H0, capture.width, capture.height,
-                                                    max_scale=p["max_scale"]) is None:
-            return f"ECC refinement left the plane: {defect}", None
-        shift = region_shift(H0, H, region)
-        entry["refine_shift_px"] = round(shift, 4)
-        if shift > p["max_shift_px"]:
-            return (f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
-                    f"{p['max_shift_px']:g}): it converged elsewhere"), None
-        entry.update(residual_misalignment(image, reference, H, region))
-        entry["refined"] = True
-        limit = p["max_residual_px"]
-        residual = entry.get("residual_px")
-        if limit is not None and residual is not None and residual > limit:
-            return (f"residual misalignment {residual:.2f} px after ECC above max_residual_px "
-                    f"{limit:g}"), H
-        return None, H

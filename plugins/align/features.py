@@ -105,8 +105,7 @@ def detect_features(detector, grey: np.ndarray, to_work: np.ndarray,
 
     ``pyramid_scale``: for detectors that report a level-``L`` keypoint at ``u * scale**L``
     (ORB), the half-pixel shift of the pixel-centre convention, ``0.5 * (scale**L - 1)``, is
-    added back; left alone it biases coarse-level points towards the top-left and costs ORB
-    about half a pixel at the image corners.
+    added back; left alone it biases coarse-level points towards the top-left.
     """
     keypoints, descriptors = detector.detectAndCompute(grey, None)
     n = len(keypoints)
@@ -129,8 +128,8 @@ def find_features(detector, image: np.ndarray, working_size: int | None, contras
 
     ``contrast``: ``none`` or ``stretch`` (see :func:`working_grey`), or ``auto``: as is, and
     again stretched if that found fewer than ``stretch_below`` features. Stretching every image
-    would triple the features (and the time) on an already contrasty wood grain; not stretching
-    leaves a dim concrete with a dozen.
+    would multiply the features (and the time) on an already contrasty wood grain; not
+    stretching leaves a dim concrete with a handful.
     """
     first = "stretch" if contrast == "stretch" else "none"
     grey, to_work = working_grey(image, working_size, first)
@@ -281,15 +280,15 @@ def rematch(frame: Features, reference: Features, H: np.ndarray, inliers: np.nda
 
     Used for frames whose first fit has at least ``rematch_from`` but fewer than
     ``min_inliers`` inliers; frames that pass keep the plain result (on small, sharp frames the
-    extra, less distinctive guided matches were measured to cost precision).
+    extra, less distinctive guided matches cost precision).
 
     A feature-poor or repetitive frame gives a first RANSAC fit to a handful of distinctive
-    matches, often clustered, so the homography is loose away from them (tens of pixels on a
-    tiled sample). Matching again near where ``H`` sends every feature
-    (:func:`guided_matches`, radius ``rematch_radius`` of the image diagonal, then twice the
-    RANSAC threshold) finds the many features the global ratio test threw away as ambiguous;
-    RANSAC refits on them, and a final least-squares fit to all guided matches within the
-    threshold, repeated until that set is stable, removes the bias of RANSAC's minimal sample.
+    matches, often clustered, so the homography is loose away from them. Matching again near
+    where ``H`` sends every feature (:func:`guided_matches`, radius ``rematch_radius`` of the
+    image diagonal, then twice the RANSAC threshold) finds the many features the global ratio
+    test threw away as ambiguous; RANSAC refits on them, and a final least-squares fit to all
+    guided matches within the threshold, repeated until that set is stable, removes the bias of
+    RANSAC's minimal sample.
 
     A wrong first homography predicts unrelated places, where hardly any descriptor is close
     enough (``max_distance``: 1.25 x the largest descriptor distance among the first inliers),

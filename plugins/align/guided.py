@@ -12,6 +12,7 @@ image after refinement, and the better kept.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -113,6 +114,97 @@ def register_by_correlation(frame: np.ndarray, reference: np.ndarray, H_pred: np
     return best
 
 
+@dataclass(frozen=True)
+class GuideConfig:
+    """The guided matcher's own params (the SIFT ones go to :class:`.matcher.FeatureMatcher`)."""
+
+    max_disagreement: float = 0.05
+    always_challenge: bool = False
+    working_size: int = 320
+
+    @classmethod
+    def from_params(cls, p: dict) -> "GuideConfig":
+        return cls(p["max_disagreement"], p["always_challenge"], p["guide_working_size"])
+
+
+def best_candidate(image: np.ndarray, reference: np.ndarray, candidates: dict,
+                   width: int, height: int) -> tuple[str, np.ndarray, float] | None:
+    """The candidate homography (by name) with the highest ECC correlation over the whole
+    image once refined, as ``(name, refined H, correlation)``; None if none converges on the
+    plane."""
+    best = None
+    for name, H in candidates.items():
+        try:
+            H_ref, corr = refine_ecc_pyramid(image, reference, H, None, levels=3)
+        except EccFailure:
+            continue
+        if homography_defect(H_ref, width, height) is not None:
+            continue
+        if best is None or corr > best[2]:
+            best = (name, H_ref, corr)
+    return best
+
+
+class _Guidance:
+    """The SIFT alignment of one run being checked against the orientation prior, frame by
+    frame (:meth:`frame`); :meth:`alignment` is the result."""
+
+    def __init__(self, capture: Capture, reference: np.ndarray, ref_orientation,
+                 alignment: Alignment, config: GuideConfig):
+        self.capture, self.reference, self.ref_orientation = capture, reference, ref_orientation
+        self.config = config
+        self.K = capture.intrinsics().matrix()
+        self.diag = math.hypot(capture.width, capture.height)
+        self.homographies = dict(alignment.homographies)
+        self.dropped = dict(alignment.dropped)
+        self.info = {i: dict(v) for i, v in alignment.info.items()}
+
+    def alignment(self) -> Alignment:
+        return Alignment(homographies=self.homographies, dropped=self.dropped, info=self.info)
+
+    def frame(self, i: int) -> str | None:
+        """Check frame ``i`` and keep the better candidate; the decision, or None for a frame
+        without a usable orientation or image (it keeps its SIFT result)."""
+        capture = self.capture
+        q = capture.frames[i].orientation
+        if q is None:
+            return None
+        try:
+            H_pred = frame_homography_prior(self.K, q, self.ref_orientation)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        image, why = capture.try_load(i)
+        if image is None:
+            return None
+        entry = self.info.setdefault(i, {})
+        sift_ok = i in self.homographies and i not in self.dropped
+        disagreement = (prediction_disagreement(self.homographies[i], H_pred, capture.width,
+                                                capture.height) if sift_ok else None)
+        entry["prior_disagreement_px"] = (None if disagreement is None
+                                          else round(disagreement, 2))
+        doubtful = (not sift_ok or disagreement > self.config.max_disagreement * self.diag)
+        if not doubtful and not self.config.always_challenge:
+            return "sift (agrees with the prior)"
+        candidates = {}
+        if sift_ok:
+            candidates["sift"] = self.homographies[i]
+        H_corr, response = register_by_correlation(image, self.reference, H_pred,
+                                                   working_size=self.config.working_size)
+        entry["correlation_response"] = round(response, 4)
+        if H_corr is not None:
+            candidates["prior"] = H_corr
+        best = best_candidate(image, self.reference, candidates, capture.width, capture.height)
+        if best is None:
+            return "no candidate converged"
+        name, H, corr = best
+        self.homographies[i] = H
+        entry["guided_choice"] = name
+        entry["guided_ecc_correlation"] = round(corr, 5)
+        if name == "prior" and i in self.dropped:
+            del self.dropped[i]
+        return name
+
+
 class GuidedSiftMatcher(SiftMatcher):
     """SIFT + RANSAC verified by the orientation prior, with a correlation-seeded alternative.
 
@@ -130,93 +222,39 @@ class GuidedSiftMatcher(SiftMatcher):
     params = SiftMatcher.params + (
         Param("max_disagreement", "float", 0.05, "SIFT homographies farther than this "
               "fraction of the image diagonal from the prediction (up to a similarity) are "
-              "challenged by the correlation candidate", minimum=0.0),
+              "challenged by the correlation candidate", minimum=0.0, maximum=1.0),
         Param("always_challenge", "bool", False, "try the correlation candidate for every "
                                                  "frame, not only doubtful ones"),
-        Param("guide_working_size", "int", 320, "long side of the correlation search images",
-              minimum=64),
+        Param("guide_working_size", "int", 320, "long side of the correlation search images "
+              "(never above the frame's)", minimum=64, maximum=1024),
     )
 
     def run(self, ctx, capture: Capture, selection: Selection):
-        p = ctx.params
+        config = GuideConfig.from_params(ctx.params)
         try:
-            result = super().run(ctx, capture, selection)
-            alignment = result["alignment"]
+            alignment = super().run(ctx, capture, selection)["alignment"]
         except StageError:
             alignment = Alignment(homographies={capture.reference: np.eye(3)})
         ref_index = capture.reference
-        ref_frame = capture.frames[ref_index]
-        if ref_frame.orientation is None:
+        ref_orientation = capture.frames[ref_index].orientation
+        if ref_orientation is None:
             ctx.record["guided"] = "reference has no orientation: plain SIFT"
             return {"alignment": alignment}
-        K = capture.intrinsics().matrix()
-        reference = capture.load(ref_index)
-        diag = math.hypot(capture.width, capture.height)
-        homographies = dict(alignment.homographies)
-        dropped = dict(alignment.dropped)
-        info = {i: dict(v) for i, v in alignment.info.items()}
-        decisions = {}
+        guide = _Guidance(capture, capture.load(ref_index), ref_orientation, alignment, config)
         todo = [i for i in dict.fromkeys(int(i) for i in selection.indices)
                 if i != ref_index and 0 <= i < len(capture.frames)]
+        decisions = {}
         for i in ctx.progress(todo, len(todo), f"{ctx.stage_id}: guiding"):
-            q = capture.frames[i].orientation
-            if q is None:
-                continue
-            try:
-                H_pred = frame_homography_prior(K, q, ref_frame.orientation)
-            except (ValueError, np.linalg.LinAlgError):
-                continue
-            image, why = capture.try_load(i)
-            if image is None:
-                continue
-            entry = info.setdefault(i, {})
-            sift_ok = i in homographies and i not in dropped
-            disagreement = (prediction_disagreement(homographies[i], H_pred, capture.width,
-                                                    capture.height) if sift_ok else None)
-            entry["prior_disagreement_px"] = (None if disagreement is None
-                                              else round(disagreement, 2))
-            doubtful = (not sift_ok or disagreement > p["max_disagreement"] * diag)
-            if not doubtful and not p["always_challenge"]:
-                decisions[str(i)] = "sift (agrees with the prior)"
-                continue
-            candidates = {}
-            if sift_ok:
-                candidates["sift"] = homographies[i]
-            H_corr, response = register_by_correlation(image, reference, H_pred,
-                                                       working_size=p["guide_working_size"])
-            entry["correlation_response"] = round(response, 4)
-            if H_corr is not None:
-                candidates["prior"] = H_corr
-            best = self._best_candidate(image, reference, candidates, capture)
-            if best is None:
-                decisions[str(i)] = "no candidate converged"
-                continue
-            name, H, corr = best
-            homographies[i] = H
-            entry["guided_choice"] = name
-            entry["guided_ecc_correlation"] = round(corr, 5)
-            decisions[str(i)] = name
-            if name == "prior" and i in dropped:
-                del dropped[i]
+            decision = guide.frame(i)
+            if decision is not None:
+                decisions[str(i)] = decision
         ctx.record["guided"] = decisions
-        if todo and not [i for i in homographies if i not in dropped and i != ref_index]:
+        result = guide.alignment()
+        if todo and not [i for i in result.homographies
+                         if i not in result.dropped and i != ref_index]:
             raise StageError(f"none of the {len(todo)} selected frames could be aligned to the "
                              f"reference, with or without the orientation prior",
                              path=capture.yaml_path,
                              fix=f"relax {ctx.stage_id}.min_inliers or ratio with --set, or "
                                  f"check the frames' orientations")
-        return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
-
-    @staticmethod
-    def _best_candidate(image, reference, candidates, capture):
-        best = None
-        for name, H in candidates.items():
-            try:
-                H_ref, corr = refine_ecc_pyramid(image, reference, H, None, levels=3)
-            except EccFailure:
-                continue
-            if homography_defect(H_ref, capture.width, capture.height) is not None:
-                continue
-            if best is None or corr > best[2]:
-                best = (name, H_ref, corr)
-        return best
+        return {"alignment": result}

@@ -17,10 +17,9 @@ variants. This is the pipeline's hot path, so the work is arranged for speed:
   which recovers it, while a wrong first homography finds no support and stays dropped;
 - each accepted homography is then polished at full resolution by optical flow (``polish:
   flow``, :mod:`.polish`): Lucas-Kanade tracks of the reference's corners into the frame
-  warped by it, and a RANSAC refit. Features on a 640 px image and the polish cost less than
-  features on a 1024 px one (OpenCV's SIFT doubles its input, so its cost grows with the working
-  area) and land 4x closer to the truth (studio 1280 x 960: median 0.15 px over the sample
-  against 0.6 px at 1024 without it).
+  warped by it, and a RANSAC refit. Features on a small working image and the polish cost less
+  than features on a larger one (OpenCV's SIFT doubles its input, so its cost grows with the
+  working area) and land closer to the truth (docs/plugins.md, "align", has the figures).
 
 A frame that cannot be aligned is dropped with its reason (too few features, matches or inliers;
 a degenerate homography, see :func:`difftex.geometry.homography_defect`); every
@@ -40,7 +39,7 @@ import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -52,153 +51,10 @@ from difftex.params import Param
 from difftex.stage import Stage
 from difftex.imaging import as_grey
 
-from .polish import FlowConfig, flow_image, reference_corners, refine_homography_flow
+from .polish import (FlowConfig, FlowImage, flow_image, reference_corners,
+                     refine_homography_flow)
 from .features import (ESTIMATORS, DescriptorIndex, Features, FrameAlignment, MatchConfig,
                        _draw_matches, align_to_reference, find_features)
-
-
-class FeatureMatcher(Stage):
-    """Shared run loop of the matcher stages; subclasses say which detector to build."""
-
-    inputs = {"capture": Capture, "selection": Selection}
-    outputs = {"alignment": Alignment}
-    binary: bool = False
-    #: scale between pyramid levels for detectors whose positions need the half-pixel fix
-    pyramid_scale: float | None = None
-    version = "2"
-
-    def make_detector(self, params: dict):
-        raise NotImplementedError
-
-    def run(self, ctx, capture: Capture, selection: Selection):
-        p = ctx.params
-        detector = self.make_detector(p)
-        base_seed = ctx.stage_seed()
-        keep_images = ctx.debug_enabled
-        ref_index = capture.reference
-        reference_image = capture.load(ref_index)
-        work_long = working_size(p, capture.width, capture.height)
-        reference_grey = as_grey(reference_image)
-        reference, work_size, ref_stretched = find_features(
-            detector, reference_grey, work_long, p["contrast"], p["max_features"],
-            p["stretch_below"], keep_images, self.pyramid_scale)
-        if len(reference) < p["min_inliers"]:
-            raise StageError(f"the reference frame has only {len(reference)} {self.name} "
-                             f"features (need {p['min_inliers']})", path=capture.yaml_path,
-                             fix="use a more textured sample or view, raise working_size, or "
-                                 "lower min_inliers")
-        config = MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
-                             ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
-                             max_iters=p["max_iters"], confidence=p["confidence"],
-                             max_scale=p["max_scale"], rematch=p["rematch"],
-                             rematch_radius=p["rematch_radius"],
-                             rematch_from=p["rematch_from"],
-                             rematch_min_inliers=p["rematch_min_inliers"])
-        flow = None
-        if p["polish"] == "flow":
-            config_flow = flow_config(p, max(capture.width, capture.height), max(work_size))
-            reference_flow = flow_image(reference_grey, config_flow.size)
-            flow = (reference_flow, reference_corners(reference_flow), config_flow)
-        homographies = {ref_index: np.eye(3)}
-        dropped: dict[int, str] = {}
-        info: dict[int, dict] = {ref_index: {"reference": True, "n_features": len(reference),
-                                             "stretched": ref_stretched}}
-        kept_for_debug: dict[int, tuple[Features, np.ndarray]] = {}
-        seconds = []
-        todo = [i for i in dict.fromkeys(int(i) for i in selection.indices) if i != ref_index]
-        # Frames are matched concurrently (OpenCV releases the GIL); each worker thread has its
-        # own detector and reference index, built from the same seed, and each frame seeds
-        # OpenCV's (thread-local) RNG from its own index, so the result is the same for any
-        # number of threads.
-        local = threading.local()
-
-        def tools():
-            if not hasattr(local, "detector"):
-                local.detector = self.make_detector(p)
-                local.index = DescriptorIndex(reference.descriptors, self.binary, p["matcher"],
-                                              base_seed, p["flann_checks"])
-            return local.detector, local.index
-
-        def match(i):
-            if not 0 <= i < len(capture.frames):
-                return i, None, f"not a frame of this capture ({len(capture.frames)} frames)", \
-                    None, 0.0
-            start = time.perf_counter()
-            image, why = capture.try_load(i)
-            if image is None:
-                return i, None, f"cannot load frame: {why}", None, 0.0
-            det, idx = tools()
-            grey = as_grey(image)
-            frame, _, stretched = find_features(
-                det, grey, work_long, p["contrast"], p["max_features"],
-                p["stretch_below"], keep_images, self.pyramid_scale)
-            frame_config = replace(config, seed=(base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
-            result = align_to_reference(frame, reference, idx, frame_config, capture.width,
-                                        capture.height)
-            if result.reason is None and flow is not None:
-                result = self._polish(result, grey, frame, flow, frame_config.seed, p)
-            result.info["stretched"] = stretched
-            return i, result, None, frame, time.perf_counter() - start
-
-        workers = max(1, min(p["threads"] or os.cpu_count() or 1, len(todo) or 1))
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            for i, result, why, frame, elapsed in ctx.progress(
-                    pool.map(match, todo), total=len(todo), desc=f"{ctx.stage_id}: matching"):
-                if result is None:
-                    dropped[i] = why
-                    continue
-                if result.H is not None:
-                    homographies[i] = result.H
-                if result.reason is not None:
-                    dropped[i] = result.reason
-                elif keep_images:
-                    kept_for_debug[i] = (frame, result.inliers)
-                info[i] = result.info
-                seconds.append(elapsed)
-        self._write_debug(ctx, reference, kept_for_debug, info)
-        aligned = [i for i in homographies if i not in dropped]
-        ctx.record.update(
-            reference=ref_index, reference_features=len(reference),
-            working_size=list(work_size), estimator=p["estimator"],
-            aligned=len(aligned), dropped=len(dropped), polish=p["polish"],
-            polished=sum(1 for i in aligned if info[i].get("polished")),
-            inliers_median=float(np.median([info[i]["n_inliers"] for i in aligned
-                                            if i != ref_index] or [0])),
-            seconds_per_frame=round(float(np.mean(seconds)), 4) if seconds else None)
-        if len(aligned) == 1 and todo:
-            reasons = sorted(set(dropped.values()))
-            raise StageError(
-                f"none of the {len(todo)} selected frames could be aligned to the reference "
-                f"({'; '.join(reasons[:2])}{'; ...' if len(reasons) > 2 else ''})",
-                path=capture.yaml_path,
-                fix=f"relax {ctx.stage_id}.min_inliers (now {p['min_inliers']}) or "
-                    f"{ctx.stage_id}.ratio (now {p['ratio']:g}) with --set, or try another "
-                    f"matcher")
-        return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
-
-    @staticmethod
-    def _polish(result: FrameAlignment, image, frame: Features, flow, seed: int, p):
-        """Sub-pixel polish by sparse optical flow (:mod:`.flow_refine`) of ``image`` (BGR or
-        grey); a refused polish keeps the feature homography and records why."""
-        reference_flow, corners, config = flow
-        support = frame.points[result.inliers[:, 0]]
-        polished, info = refine_homography_flow(
-            flow_image(image, config.size), reference_flow, corners, result.H,
-            replace(config, seed=seed), support, p["max_scale"], (image.shape[1], image.shape[0]))
-        result.info.update(info)
-        result.info["polished"] = polished is not None
-        if polished is not None:
-            result.H = polished
-        return result
-
-    def _write_debug(self, ctx, reference: Features, kept: dict, info: dict) -> None:
-        if not ctx.debug_enabled or not kept:
-            return
-        by_inliers = sorted(kept, key=lambda i: (info[i]["n_inliers"], i))
-        chosen = by_inliers[len(by_inliers) // 2]
-        frame, inliers = kept[chosen]
-        ctx.debug("matches", _draw_matches(frame, reference, inliers, chosen))
-        ctx.record["debug_frame"] = chosen
 
 
 def flow_config(p: dict, full_long: int, work_long: int) -> FlowConfig:
@@ -222,6 +78,244 @@ def working_size(p: dict, width: int, height: int) -> int | None:
     return max(p["working_size"], math.ceil(max(width, height) / p["max_downscale"]))
 
 
+@dataclass(frozen=True)
+class DetectConfig:
+    """How the matcher finds a frame's features (:func:`.features.find_features`): the stage's
+    detection params, with the working size resolved for the capture's frames."""
+
+    working_size: int | None
+    contrast: str
+    max_features: int | None
+    stretch_below: int
+    keep_images: bool = False
+    pyramid_scale: float | None = None
+
+    @classmethod
+    def from_params(cls, p: dict, width: int, height: int, keep_images: bool = False,
+                    pyramid_scale: float | None = None) -> "DetectConfig":
+        return cls(working_size(p, width, height), p["contrast"], p["max_features"],
+                   p["stretch_below"], keep_images, pyramid_scale)
+
+    def find(self, detector, image: np.ndarray) -> tuple[Features, tuple[int, int], bool]:
+        """``(features, working (width, height), stretched)`` of one image."""
+        return find_features(detector, image, self.working_size, self.contrast,
+                             self.max_features, self.stretch_below, self.keep_images,
+                             self.pyramid_scale)
+
+
+@dataclass(frozen=True)
+class FlowReference:
+    """What the flow polish needs of the reference, computed once per run: its
+    :class:`.polish.FlowImage`, the corners tracked from it, and the settings."""
+
+    image: FlowImage
+    corners: np.ndarray
+    config: FlowConfig
+
+
+def match_config(p: dict, seed: int = 0) -> MatchConfig:
+    """The :class:`.features.MatchConfig` of the stage params ``p``."""
+    return MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
+                       ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
+                       max_iters=p["max_iters"], confidence=p["confidence"],
+                       max_scale=p["max_scale"], seed=seed, rematch=p["rematch"],
+                       rematch_radius=p["rematch_radius"], rematch_from=p["rematch_from"],
+                       rematch_min_inliers=p["rematch_min_inliers"])
+
+
+def flow_reference(p: dict, reference: np.ndarray, width: int, height: int,
+                   work_long: int) -> FlowReference | None:
+    """The polish's reference data for ``reference`` (BGR or grey, ``width`` x ``height``),
+    features found at ``work_long``; None when ``polish`` is ``none``."""
+    if p["polish"] != "flow":
+        return None
+    config = flow_config(p, max(width, height), work_long)
+    image = flow_image(reference, config.size)
+    return FlowReference(image, reference_corners(image), config)
+
+
+def polish_alignment(result: FrameAlignment, image: np.ndarray, frame: Features,
+                     flow: FlowReference, seed: int, max_scale: float) -> FrameAlignment:
+    """Sub-pixel polish by sparse optical flow (:mod:`.polish`) of ``image`` (BGR or grey); a
+    refused polish keeps the feature homography and records why."""
+    support = frame.points[result.inliers[:, 0]]
+    polished, info = refine_homography_flow(
+        flow_image(image, flow.config.size), flow.image, flow.corners, result.H,
+        replace(flow.config, seed=seed), support, max_scale, (image.shape[1], image.shape[0]))
+    result.info.update(info)
+    result.info["polished"] = polished is not None
+    if polished is not None:
+        result.H = polished
+    return result
+
+
+class _FrameJob:
+    """Aligns one frame (by index) to the reference; called from several threads at once.
+
+    Each worker thread has its own detector and reference index, built from the same seed,
+    and each frame seeds OpenCV's (thread-local) RNG from its own index, so the result is the
+    same for any number of threads.
+    """
+
+    def __init__(self, stage: "FeatureMatcher", p: dict, capture: Capture, reference: Features,
+                 detect: DetectConfig, config: MatchConfig, flow: FlowReference | None,
+                 base_seed: int):
+        self.stage, self.p, self.capture, self.reference = stage, p, capture, reference
+        self.detect, self.config, self.flow, self.base_seed = detect, config, flow, base_seed
+        self.local = threading.local()
+
+    def tools(self):
+        local = self.local
+        if not hasattr(local, "detector"):
+            local.detector = self.stage.make_detector(self.p)
+            local.index = DescriptorIndex(self.reference.descriptors, self.stage.binary,
+                                          self.p["matcher"], self.base_seed,
+                                          self.p["flann_checks"])
+        return local.detector, local.index
+
+    def __call__(self, i: int):
+        """``(i, FrameAlignment or None, reason it is None, features, seconds)``."""
+        capture = self.capture
+        if not 0 <= i < len(capture.frames):
+            return i, None, f"not a frame of this capture ({len(capture.frames)} frames)", \
+                None, 0.0
+        start = time.perf_counter()
+        image, why = capture.try_load(i)
+        if image is None:
+            return i, None, f"cannot load frame: {why}", None, 0.0
+        detector, index = self.tools()
+        grey = as_grey(image)
+        frame, _, stretched = self.detect.find(detector, grey)
+        frame_config = replace(self.config, seed=(self.base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
+        result = align_to_reference(frame, self.reference, index, frame_config, capture.width,
+                                    capture.height)
+        if result.reason is None and self.flow is not None:
+            result = polish_alignment(result, grey, frame, self.flow, frame_config.seed,
+                                      self.p["max_scale"])
+        result.info["stretched"] = stretched
+        return i, result, None, frame, time.perf_counter() - start
+
+
+def map_frames(job: _FrameJob, todo: list[int], threads: int | None):
+    """``job`` over the frames ``todo``, in order, on ``threads`` threads (None: one per CPU
+    core; OpenCV releases the GIL)."""
+    workers = max(1, min(threads or os.cpu_count() or 1, len(todo) or 1))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        yield from pool.map(job, todo)
+
+
+def collect(results, ref_index: int, reference_info: dict,
+            keep_images: bool) -> tuple[Alignment, dict, list[float]]:
+    """The :class:`Alignment` of the frame results (:class:`_FrameJob`), the features and
+    inliers of the aligned frames (``keep_images``: for the debug picture) and the seconds
+    each frame took."""
+    homographies = {ref_index: np.eye(3)}
+    dropped: dict[int, str] = {}
+    info: dict[int, dict] = {ref_index: reference_info}
+    kept: dict[int, tuple[Features, np.ndarray]] = {}
+    seconds = []
+    for i, result, why, frame, elapsed in results:
+        if result is None:
+            dropped[i] = why
+            continue
+        if result.H is not None:
+            homographies[i] = result.H
+        if result.reason is not None:
+            dropped[i] = result.reason
+        elif keep_images:
+            kept[i] = (frame, result.inliers)
+        info[i] = result.info
+        seconds.append(elapsed)
+    return Alignment(homographies=homographies, dropped=dropped, info=info), kept, seconds
+
+
+class FeatureMatcher(Stage):
+    """Shared run loop of the matcher stages; subclasses say which detector to build."""
+
+    inputs = {"capture": Capture, "selection": Selection}
+    outputs = {"alignment": Alignment}
+    binary: bool = False
+    #: scale between pyramid levels for detectors whose positions need the half-pixel fix
+    pyramid_scale: float | None = None
+    version = "2"
+
+    def make_detector(self, params: dict):
+        raise NotImplementedError
+
+    def run(self, ctx, capture: Capture, selection: Selection):
+        p = ctx.params
+        detect = DetectConfig.from_params(p, capture.width, capture.height, ctx.debug_enabled,
+                                          self.pyramid_scale)
+        ref_index = capture.reference
+        reference_grey = as_grey(capture.load(ref_index))
+        reference, work_size, ref_stretched = detect.find(self.make_detector(p), reference_grey)
+        self._require_features(reference, capture, p)
+        flow = flow_reference(p, reference_grey, capture.width, capture.height, max(work_size))
+        todo = [i for i in dict.fromkeys(int(i) for i in selection.indices) if i != ref_index]
+        job = _FrameJob(self, p, capture, reference, detect, match_config(p), flow,
+                        ctx.stage_seed())
+        results = ctx.progress(map_frames(job, todo, p["threads"]), total=len(todo),
+                               desc=f"{ctx.stage_id}: matching")
+        alignment, kept, seconds = collect(
+            results, ref_index, {"reference": True, "n_features": len(reference),
+                                 "stretched": ref_stretched}, ctx.debug_enabled)
+        self._write_debug(ctx, reference, kept, alignment.info)
+        ctx.record.update(self._record(alignment, ref_index, len(reference), work_size,
+                                       seconds, p))
+        if len(alignment.aligned) == 1 and todo:
+            raise self._none_aligned(alignment.dropped, len(todo), capture, ctx.stage_id, p)
+        return {"alignment": alignment}
+
+    def _require_features(self, reference: Features, capture: Capture, p: dict) -> None:
+        if len(reference) < p["min_inliers"]:
+            raise StageError(f"the reference frame has only {len(reference)} {self.name} "
+                             f"features (need {p['min_inliers']})", path=capture.yaml_path,
+                             fix="use a more textured sample or view, raise working_size, or "
+                                 "lower min_inliers")
+
+    @staticmethod
+    def _record(alignment: Alignment, ref_index: int, n_reference: int, work_size,
+                seconds: list[float], p: dict) -> dict:
+        info, dropped = alignment.info, alignment.dropped
+        aligned = [i for i in alignment.homographies if i not in dropped]
+        return dict(
+            reference=ref_index, reference_features=n_reference,
+            working_size=list(work_size), estimator=p["estimator"],
+            aligned=len(aligned), dropped=len(dropped), polish=p["polish"],
+            polished=sum(1 for i in aligned if info[i].get("polished")),
+            inliers_median=float(np.median([info[i]["n_inliers"] for i in aligned
+                                            if i != ref_index] or [0])),
+            seconds_per_frame=round(float(np.mean(seconds)), 4) if seconds else None)
+
+    @staticmethod
+    def _none_aligned(dropped: dict, n_todo: int, capture: Capture, stage_id: str,
+                      p: dict) -> StageError:
+        reasons = sorted(set(dropped.values()))
+        return StageError(
+            f"none of the {n_todo} selected frames could be aligned to the reference "
+            f"({'; '.join(reasons[:2])}{'; ...' if len(reasons) > 2 else ''})",
+            path=capture.yaml_path,
+            fix=f"relax {stage_id}.min_inliers (now {p['min_inliers']}) or "
+                f"{stage_id}.ratio (now {p['ratio']:g}) with --set, or try another matcher")
+
+    def _write_debug(self, ctx, reference: Features, kept: dict, info: dict) -> None:
+        if not ctx.debug_enabled or not kept:
+            return
+        by_inliers = sorted(kept, key=lambda i: (info[i]["n_inliers"], i))
+        chosen = by_inliers[len(by_inliers) // 2]
+        frame, inliers = kept[chosen]
+        ctx.debug("matches", _draw_matches(frame, reference, inliers, chosen))
+        ctx.record["debug_frame"] = chosen
+
+
+#: most features a frame keeps (``max_features``; ORB's "all"): brute-force matching is
+#: quadratic in it, and the feature counts (``min_inliers``, ...) mean nothing beyond it
+MAX_FEATURES = 100_000
+#: largest ``max_scale``: an area ratio of 10^4 between a frame and the reference is no
+#: plausible view of the same plane (and ``max_scale ** 2`` must stay a float)
+MAX_SCALE = 100.0
+
+
 def _common_params(working_size: int, ratio: float, max_features: int, matcher: str,
                    estimator: str = "ransac", polish: str = "flow"):
     return (
@@ -230,22 +324,24 @@ def _common_params(working_size: int, ratio: float, max_features: int, matcher: 
               minimum=64, maximum=65536, nullable=True),
         Param("max_downscale", "float", 4.0,
               "find features at no less than the frame's long side / max_downscale, whatever "
-              "working_size says (large frames)", minimum=1.0),
+              "working_size says (large frames)", minimum=1.0, maximum=64.0),
         Param("max_features", "int", max_features,
               "keep at most this many strongest features per frame (null: all)", minimum=4,
-              nullable=True),
+              maximum=MAX_FEATURES, nullable=True),
         Param("ratio", "float", ratio, "Lowe's ratio test: best / second-best distance below this",
               minimum=0.1, maximum=1.0),
         Param("matcher", "str", matcher, "descriptor search: flann (kd-tree / LSH) or brute_force",
               choices=("flann", "brute_force")),
         Param("flann_checks", "int", 32, "FLANN leaves searched per query (more: slower, exact)",
-              minimum=1),
+              minimum=1, maximum=100_000),
         Param("estimator", "str", estimator,
               "robust homography estimator (ransac as in the paper, or OpenCV USAC variants)",
               choices=tuple(ESTIMATORS)),
         Param("ransac_threshold", "float", 3.0,
-              "inlier reprojection threshold in full-resolution pixels", minimum=0.1),
-        Param("min_inliers", "int", 15, "frames with fewer inliers are dropped", minimum=4),
+              "inlier reprojection threshold in full-resolution pixels", minimum=0.1,
+              maximum=100.0),
+        Param("min_inliers", "int", 15, "frames with fewer inliers are dropped", minimum=4,
+              maximum=MAX_FEATURES),
         Param("rematch", "bool", True,
               "guided matching for frames short of min_inliers: match again near where the first "
               "homography sends each feature (ratio test among neighbours) and refit; recovers "
@@ -255,24 +351,24 @@ def _common_params(working_size: int, ratio: float, max_features: int, matcher: 
               minimum=0.0, maximum=0.2),
         Param("rematch_from", "int", 6,
               "guided matching starts from a first homography with at least this many inliers "
-              "(the result must still reach min_inliers)", minimum=4),
+              "(the result must still reach min_inliers)", minimum=4, maximum=MAX_FEATURES),
         Param("rematch_min_inliers", "int", 30,
               "inliers a guided re-match must reach (its matches are less distinctive than the "
-              "ratio test's: on a small repetitive frame it can lock one period off with 25)",
-              minimum=4),
+              "ratio test's: on a small repetitive frame a low count can lock one period off)",
+              minimum=4, maximum=MAX_FEATURES),
         Param("max_iters", "int", 2000, "maximum robust-estimator iterations", minimum=10,
-              maximum=1_000_000),
+              maximum=100_000),
         Param("confidence", "float", 0.995, "robust-estimator confidence", minimum=0.5,
               maximum=0.999999),
         Param("max_scale", "float", 8.0,
               "drop homographies that scale areas (at the inliers) beyond max_scale^2 or below "
-              "its inverse", minimum=1.0),
+              "its inverse", minimum=1.0, maximum=MAX_SCALE),
         Param("contrast", "str", "auto",
               "grey normalisation before detection: stretch (1st..99th percentile to full "
               "range), none, or auto (stretch frames that have fewer than stretch_below "
               "features as they are)", choices=("auto", "stretch", "none")),
         Param("stretch_below", "int", 100, "feature count below which auto stretches",
-              minimum=0),
+              minimum=0, maximum=MAX_FEATURES),
         Param("polish", "str", polish,
               "sub-pixel polish of each homography at full resolution: flow (Lucas-Kanade "
               "tracks of the reference's corners into the warped frame, RANSAC refit; a few ms "
@@ -287,13 +383,13 @@ def _common_params(working_size: int, ratio: float, max_features: int, matcher: 
         Param("flow_size", "int", 2048,
               "long side of the images the flow runs on (polish: flow; larger frames are "
               "downscaled: their pixels are softer than a 25 px window needs; null: full)",
-              minimum=64, nullable=True),
+              minimum=64, maximum=65536, nullable=True),
         Param("flow_max_shift_px", "float", 3.0,
               "a polish that moves the feature inliers further than this many working-"
-              "resolution pixels is refused (polish: flow)", minimum=0.1),
+              "resolution pixels is refused (polish: flow)", minimum=0.1, maximum=100.0),
         Param("threads", "int", None,
               "frames matched at once (null: one per CPU core); results do not depend on it",
-              minimum=1, nullable=True),
+              minimum=1, maximum=256, nullable=True),
     )
 
 
@@ -303,12 +399,13 @@ class SiftMatcher(FeatureMatcher):
     name = "matcher.sift"
     summary = "SIFT features, ratio test, robust homography to the reference (the paper's)"
     params = _common_params(640, 0.75, 4000, "flann") + (
-        Param("contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0),
+        Param("contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0,
+              maximum=1.0),
     )
 
     def make_detector(self, p):
         # precise upscale: OpenCV's default doubling of the first octave shifts every
-        # keypoint by a quarter pixel; this costs a factor ~3 in corner error at scale changes
+        # keypoint by a quarter pixel, which shows as corner error at scale changes
         return cv2.SIFT_create(nfeatures=p["max_features"] or 0,
                                contrastThreshold=p["contrast_threshold"],
                                enable_precise_upscale=True)
@@ -331,12 +428,14 @@ class OrbMatcher(FeatureMatcher):
     binary = True
     pyramid_scale = 1.2
     params = _common_params(1280, 0.8, 3000, "brute_force", "usac_accurate") + (
-        Param("fast_threshold", "int", 12, "FAST corner threshold (grey levels)", minimum=1),
-        Param("levels", "int", 5, "pyramid levels (scale factor 1.2 each)", minimum=1),
+        Param("fast_threshold", "int", 12, "FAST corner threshold (grey levels)", minimum=1,
+              maximum=255),
+        Param("levels", "int", 5, "pyramid levels (scale factor 1.2 each)", minimum=1,
+              maximum=32),
     )
 
     def make_detector(self, p):
-        n = p["max_features"] or 100000
+        n = p["max_features"] or MAX_FEATURES
         return cv2.ORB_create(nfeatures=n, scaleFactor=self.pyramid_scale,
                               fastThreshold=p["fast_threshold"], nlevels=p["levels"])
 
@@ -349,7 +448,8 @@ class AkazeMatcher(FeatureMatcher):
     summary = "AKAZE binary features, ratio test, robust homography to the reference"
     binary = True
     params = _common_params(800, 0.8, 5000, "brute_force", "usac_accurate") + (
-        Param("threshold", "float", 0.0003, "AKAZE detector response threshold", minimum=0.0),
+        Param("threshold", "float", 0.0003, "AKAZE detector response threshold", minimum=0.0,
+              maximum=1.0),
     )
 
     def make_detector(self, p):
@@ -363,27 +463,17 @@ def match_pair(image: np.ndarray, reference: np.ndarray, method: str = "sift",
     cls = {"sift": SiftMatcher, "orb": OrbMatcher, "akaze": AkazeMatcher}[method]
     p = cls.defaults() | params
     detector = cls().make_detector(p)
-    work_long = working_size(p, reference.shape[1], reference.shape[0])
-    ref, ref_size, _ = find_features(detector, reference, work_long, p["contrast"],
-                                     p["max_features"], p["stretch_below"],
-                                     pyramid_scale=cls.pyramid_scale)
+    detect = DetectConfig.from_params(p, reference.shape[1], reference.shape[0],
+                                      pyramid_scale=cls.pyramid_scale)
+    ref, ref_size, _ = detect.find(detector, reference)
     if len(ref) < 2:
         return FrameAlignment(None, f"reference has only {len(ref)} features", {})
     index = DescriptorIndex(ref.descriptors, cls.binary, p["matcher"], seed, p["flann_checks"])
-    frame, _, _ = find_features(detector, image, work_long, p["contrast"],
-                                p["max_features"], p["stretch_below"],
-                                pyramid_scale=cls.pyramid_scale)
-    config = MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
-                         ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
-                         max_iters=p["max_iters"], confidence=p["confidence"],
-                         max_scale=p["max_scale"], seed=seed, rematch=p["rematch"],
-                         rematch_radius=p["rematch_radius"], rematch_from=p["rematch_from"],
-                         rematch_min_inliers=p["rematch_min_inliers"])
+    frame, _, _ = detect.find(detector, image)
     height, width = image.shape[:2]
-    result = align_to_reference(frame, ref, index, config, width, height)
-    if result.reason is None and p["polish"] == "flow":
-        config_flow = flow_config(p, max(width, height), max(ref_size))
-        reference_flow = flow_image(reference, config_flow.size)
-        flow = (reference_flow, reference_corners(reference_flow), config_flow)
-        result = FeatureMatcher._polish(result, image, frame, flow, seed, p)
+    result = align_to_reference(frame, ref, index, match_config(p, seed), width, height)
+    if result.reason is None:
+        flow = flow_reference(p, reference, width, height, max(ref_size))
+        if flow is not None:
+            result = polish_alignment(result, image, frame, flow, seed, p["max_scale"])
     return result

@@ -1,10 +1,10 @@
 """Sub-pixel polish of a feature homography by sparse optical flow (coarse to fine alignment).
 
 Why: SIFT's cost is its scale-space pyramid, and OpenCV's SIFT doubles the image before building
-it, so detection time grows with the working image's area (about 4x from 640 to 1024 px on a
-1280 x 960 frame). Features found on a small working image locate the homography to a pixel or
-a few at the sample's corners (positions quantised by the working scale, extrapolated by the
-fit). Here the homography from a small working size is polished at full resolution instead:
+it, so detection time grows with the working image's area. Features found on a small working
+image locate the homography to a pixel or a few at the sample's corners (positions quantised by
+the working scale, extrapolated by the fit). Here the homography from a small working size is
+polished at full resolution instead:
 
 1. the reference's corners (Shi-Tomasi, :func:`reference_corners`, 400 spread over the image,
    none near clipped highlights) are found once per run, on :func:`flow_image`: high-passed
@@ -18,15 +18,14 @@ fit). Here the homography from a small working size is polished at full resoluti
 4. the tracked points, mapped back into frame pixels by the inverse homography, and their
    reference corners give a new homography by RANSAC with a one-pixel threshold (OpenCV refines
    the winner on its inliers by Levenberg-Marquardt). ``passes`` > 1 tracks again from it; one
-   pass is the default (a second moved the 90th percentile of the error from 0.48 to 0.43 px on
-   the studio capture, for twice the time).
+   pass is the default (a second gains little precision for twice the time).
 
-LK with a 25 px window is precise to a tenth of a pixel on textured patches and takes about
-10 ms for 400 points on a 1280 x 960 frame, against ~90 ms more for SIFT at 1024 instead of
-640 px. The polish is refused (the feature homography kept, with the reason) when too few
-tracks survive, when it leaves the plane (:func:`~.geometry.homography_defect`) or when it
-would move the inliers further than ``max_shift_px``: a polish only ever corrects a homography
-that was already right.
+LK with a 25 px window is precise to a fraction of a pixel on textured patches and costs far
+less than SIFT at a larger working size (docs/plugins.md, "align", has the figures). The polish
+is refused (the feature homography kept, with the reason) when too few tracks survive, when it
+leaves the plane (:func:`~.geometry.homography_defect`) or when it would move the inliers
+further than ``max_shift_px``: a polish only ever corrects a homography that was already
+right.
 
 Reference implementation; its result is tested against the simulator's true homographies.
 """
@@ -80,15 +79,13 @@ def flow_image(image: np.ndarray, size: int | None = None) -> FlowImage:
 
     Downscaled (``INTER_AREA``) so its long side is at most ``size``: a phone's 12 Mpx frame is
     softer per pixel than its texture, and a 25 px window there sees too little structure to
-    lock onto (measured: a third of the tracks agreed within a pixel at 4032 x 3024, against
-    nine in ten at half that size).
+    lock onto.
 
     High-passed (grey minus its Gaussian blur of ``HIGH_PASS_SIGMA``), then scaled so the
     99th percentile of the texture's magnitude reaches +-120 levels: LK assumes the same
     brightness in both windows, and a highlight's smooth rise across a window (or an exposure
     change) breaks that and biases the track by a fraction of a pixel even where nothing is
-    clipped (measured on a synthetic pair: 0.12 px over the frame from one broad highlight,
-    0.003 px without it). A linear ramp has no high-pass part, and a dim, flat sample gets
+    clipped. A linear ramp has no high-pass part, and a dim, flat sample gets
     the same number of grey levels as a contrasty one."""
     grey = as_grey(image)
     height, width = grey.shape
@@ -112,12 +109,12 @@ def reference_corners(reference: FlowImage, max_corners: int = 400,
     move between views) nor within a window of the border.
 
     Spread out (``min_distance`` defaults to a 53rd of the image diagonal, 30 px at 1280 x 960):
-    a homography is pinned down by points far apart, and tracking costs per point, so 400
-    spread corners locate it as well as 1500 clustered ones (measured: 0.24 px median over the
-    sample either way) in half the time. ``quality`` is low (a thousandth of the strongest
-    corner's response): the strongest corners sit on the sample's outline or a highlight's rim,
-    and a hundredth of theirs leaves a smooth texture with a few dozen; weak corners that cannot
-    be tracked fail the forward-backward check."""
+    a homography is pinned down by points far apart, and tracking costs per point, so a few
+    hundred spread corners locate it as well as several times as many clustered ones, for less
+    time. ``quality`` is low (a thousandth of the strongest corner's response): the strongest
+    corners sit on the sample's outline or a highlight's rim, and a hundredth of theirs leaves a
+    smooth texture with a few dozen; weak corners that cannot be tracked fail the
+    forward-backward check."""
     texture = reference.texture
     if min_distance is None:
         min_distance = max(8.0, float(np.hypot(*texture.shape)) / 53.0)
