@@ -422,13 +422,50 @@ def from_float(image: np.ndarray, dtype) -> np.ndarray:
     return image.astype(np.float32)
 
 
+def _umask_at_import() -> int:
+    # os.umask can only be read by setting it: done once, before any thread of ours writes
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_IMPORT_UMASK = _umask_at_import()
+
+
+def current_umask() -> int:
+    """The process's umask: Linux's ``/proc/self/status`` (reading it changes nothing, so a
+    later ``os.umask`` is seen), else the umask when this module was imported."""
+    try:
+        with open("/proc/self/status", "rb") as fh:
+            for line in fh:
+                if line.startswith(b"Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return _IMPORT_UMASK
+
+
+def file_mode() -> int:
+    """The mode ``open()`` would give a new file: 0o666 less the umask (0644 by default)."""
+    return 0o666 & ~current_umask()
+
+
+def dir_mode() -> int:
+    """The mode ``mkdir`` would give a new folder: 0o777 less the umask (0755 by default)."""
+    return 0o777 & ~current_umask()
+
+
 def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    The file gets the umask's mode, as any tool's output would: ``mkstemp`` makes 0600, which
+    would hide run outputs and captures from other users and tools."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), file_mode())
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())

@@ -57,6 +57,7 @@ import numpy as np
 from .cache import default_cache_dir
 from .errors import StageError
 from .params import Param
+from .thirdparty import import_pyopencl, pyopencl_cache_dir
 
 log = logging.getLogger("difftex")
 ENV_DEVICE = "DIFFTEX_OPENCL_DEVICE"
@@ -160,7 +161,7 @@ def _load_platforms() -> list:
     if _state.platforms is not None or _state.platform_error is not None:
         return _state.platforms or []
     try:
-        import pyopencl as cl
+        cl = import_pyopencl()  # pytools' cache under difftex's (difftex.thirdparty)
     except ImportError as exc:  # pragma: no cover - pyopencl is a dependency
         _state.platform_error = f"pyopencl is not importable ({exc})"
         return []
@@ -327,7 +328,8 @@ def build_program(ocl: OpenCLContext, source: str | Path, options: Sequence[str]
     program = _state.programs.get(key)
     if program is None:
         start = time.perf_counter()
-        program = cl.Program(ocl.context, text).build(options=list(opts))
+        program = cl.Program(ocl.context, text).build(options=list(opts),
+                                                      cache_dir=pyopencl_cache_dir())
         _state.build_seconds[key] = time.perf_counter() - start
         _state.programs[key] = program
     return program

@@ -6,6 +6,10 @@ lazily, on the first render.
 """
 SIMULATOR_VERSION = "1"
 
+from difftex.thirdparty import redirect_drjit  # noqa: E402
+
+redirect_drjit()  # Dr.Jit's kernel cache under difftex's, not ~/.drjit: before any Mitsuba import
+
 from .scene import Scene, load_scene  # noqa: E402,F401
 
 

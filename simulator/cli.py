@@ -13,6 +13,7 @@ import tempfile
 from pathlib import Path
 
 from difftex.errors import OutputError, YamlError
+from difftex.imageio import dir_mode
 
 from .cache import cache_root, cached_capture, capture_key
 from .scene import builtin_scene_path, load_scene
@@ -80,7 +81,10 @@ def _publish(source: Path, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        shutil.copytree(source, tmp, dirs_exist_ok=True)
+        # copyfile, not copy2: files and folders get the umask's modes, not the cache's
+        shutil.copytree(source, tmp, dirs_exist_ok=True, copy_function=shutil.copyfile)
+        for folder in [tmp, *(p for p in tmp.rglob("*") if p.is_dir() and not p.is_symlink())]:
+            os.chmod(folder, dir_mode())
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.rename(out, old)

@@ -40,3 +40,42 @@ def line_of(text: str, needle: str) -> int:
         if needle in line:
             return n
     raise AssertionError(f"{needle!r} not in text")
+
+
+def textured_images(n: int, size=(96, 72), seed: int = 0) -> list:
+    """``n`` distinct 8-bit BGR pictures with structure (blurred noise), for photo and video
+    sources: pure noise would not survive a video codec."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    out = []
+    for _ in range(n):
+        noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        out.append(cv2.GaussianBlur(noise, (0, 0), 1.5))
+    return out
+
+
+def save_photo(path: Path, bgr, exif_tags: dict | None = None, ifd_tags: dict | None = None):
+    """Write ``bgr`` as a photo (format by suffix, through Pillow) with EXIF: ``exif_tags`` in
+    IFD0, ``ifd_tags`` in the Exif sub-IFD (where phones put FocalLength and friends); keys
+    are numeric tags (difftex.importer.exif.TAG_*)."""
+    from PIL import Image
+    ex = Image.Exif()
+    for tag, value in (exif_tags or {}).items():
+        ex[tag] = value
+    if ifd_tags:
+        from difftex.importer import exif as exif_mod
+        sub = ex.get_ifd(exif_mod.TAG_EXIF_IFD)
+        for tag, value in ifd_tags.items():
+            sub[tag] = value
+    Image.fromarray(np.ascontiguousarray(bgr[:, :, ::-1])).save(path, exif=ex)
+
+
+def write_video(path: Path, frames, fourcc: str = "MJPG", fps: float = 10.0) -> Path:
+    """A video of ``frames`` (BGR uint8) through OpenCV; MJPG in .avi works in opencv-headless."""
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
+    assert writer.isOpened(), fourcc
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    return Path(path)

@@ -14,6 +14,8 @@ DPI = 100
 
 
 def _figure(width: float, height: float):
+    from difftex.thirdparty import redirect_matplotlib
+    redirect_matplotlib()  # its font cache under difftex's, not ~/.cache/matplotlib
     from matplotlib.figure import Figure
     fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     return fig

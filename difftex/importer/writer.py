@@ -20,7 +20,7 @@ import yaml
 from .. import __version__
 from ..capture import CAPTURE_FILE
 from ..errors import OutputError
-from ..imageio import encode_image, write_atomic
+from ..imageio import dir_mode, encode_image, write_atomic
 
 #: version of what the importer writes (bump when frames or metadata change meaning)
 IMPORT_FORMAT = 1
@@ -74,9 +74,7 @@ class CaptureWriter:
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.importing-",
                                            dir=self.out.parent))
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.chmod(self.stage, 0o777 & ~umask)  # mkdtemp's 0700 would hide the capture
+        os.chmod(self.stage, dir_mode())  # mkdtemp's 0700 would hide the capture
         (self.stage / "frames").mkdir()
         self.scratch = self.stage / ".scratch"
         self.link_fallbacks = 0
