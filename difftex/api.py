@@ -9,7 +9,8 @@ from .capture import Capture, open_capture
 from .errors import CaptureError
 from .pipeline import load_pipeline
 from .registry import Registry
-from .runner import Progress, default_out_dir, run_pipeline
+from .hooks import Progress
+from .runner import default_out_dir, run_pipeline
 
 log = logging.getLogger("difftex")
 CAPTURES_GROUP = "difftex.captures"
@@ -45,12 +46,16 @@ def resolve_capture(capture: str | Path | None) -> Capture:
 
 def run(pipeline, capture=None, out=None, overrides=(), *, registry: Registry | None = None,
         use_cache: bool = True, cache_dir=None, overwrite: bool = False, debug: bool = True,
-        progress: Progress | None = None) -> dict:
-    """Run a pipeline file on a capture directory; returns the report (also in OUT)."""
+        progress: Progress | None = None, hooks=()) -> dict:
+    """Run a pipeline file on a capture directory; returns the report (also in OUT).
+
+    ``progress``: the progress hook (default: bars on a terminal, else log lines); ``hooks``:
+    more :mod:`difftex.hooks` hooks, called after it."""
     spec = load_pipeline(pipeline, registry=registry, overrides=list(overrides))
     cap = resolve_capture(capture)
     out_path = Path(out) if out is not None else default_out_dir(spec)
     report = run_pipeline(spec, cap, out_path, use_cache=use_cache, cache_dir=cache_dir,
-                          overwrite=overwrite, debug=debug, progress=progress)
+                          overwrite=overwrite, debug=debug, progress=progress or Progress(),
+                          hooks=list(hooks))
     report["out"] = str(out_path)
     return report

@@ -24,8 +24,12 @@ log = logging.getLogger("difftex")
 
 def _cmd_run(args) -> int:
     from .api import run
+    from .hooks import StopPoints
+    # the test stop points (tests/test_interrupted_runs.py): a hook only when the variable is set
+    stops = StopPoints.from_env()
     report = run(args.pipeline, capture=args.capture, out=args.out, overrides=args.set or [],
-                 use_cache=not args.no_cache, overwrite=args.overwrite, debug=not args.no_debug)
+                 use_cache=not args.no_cache, overwrite=args.overwrite, debug=not args.no_debug,
+                 hooks=[stops] if stops else [])
     out = report["out"]
     metrics = report.get("metrics", {})
     summary = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()

@@ -33,9 +33,7 @@ import logging
 import os
 import re
 import shutil
-import signal
 import socket
-import sys
 from pathlib import Path
 
 try:
@@ -55,20 +53,6 @@ MANIFEST_KEY = "outputs"  # report.json: relative path -> {"size", "sha256"} of 
 RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "report.json")
 RUN_DIRS = ("debug",)
 
-
-#: test hook (tests/test_interrupted_runs.py): a run whose environment names one of its stop
-#: points here ("stage:ID" after each stage, "commit" before the outputs move into OUT,
-#: "commit:report" just before report.json does) says so on stderr and stops itself with
-#: SIGSTOP, so a test can kill or resume it at exactly that point. Unset: no effect.
-STOP_ENV = "DIFFTEX_TEST_STOP_AT"
-
-
-def stop_point(name: str) -> None:
-    """Stop this process at ``name`` if ``$DIFFTEX_TEST_STOP_AT`` says so (POSIX only)."""
-    if os.environ.get(STOP_ENV) == name and hasattr(signal, "SIGSTOP"):
-        sys.stderr.write(f"difftex: stopped at {name} ({STOP_ENV})\n")
-        sys.stderr.flush()
-        os.kill(os.getpid(), signal.SIGSTOP)
 
 
 def _alive(pid: int) -> bool:
@@ -338,14 +322,16 @@ class OutputDir:
                                 for rel, (size, digest) in sorted(self._written.items())}
         return self.write_bytes("report.json", json.dumps(report, indent=2).encode() + b"\n")
 
-    def commit(self) -> None:
-        """Replace the previous run's recorded files with the staged run; report.json last."""
+    def commit(self, before_report=None) -> None:
+        """Replace the previous run's recorded files with the staged run; report.json last.
+
+        ``before_report``: called with the pictures in OUT, report.json not yet (a hook)."""
         with self._os_errors("cannot move the new run into the output directory",
                              "free some space or fix the permissions, then run again with "
                              "--overwrite"):
-            self._commit()
+            self._commit(before_report)
 
-    def _commit(self) -> None:
+    def _commit(self, before_report=None) -> None:
         out = self.path
         old = self._survey(check_staging=False)  # refused here if OUT changed during the run
         new = dict(self._written)
@@ -374,7 +360,8 @@ class OutputDir:
                 os.rmdir(out / rel)  # only folders whose files difftex just removed
             except OSError:
                 pass
-        stop_point("commit:report")
+        if before_report is not None:
+            before_report()
         if (self.staging / "report.json").exists():
             os.replace(self.staging / "report.json", out / "report.json")
             _fsync_dir(out)

@@ -1,73 +1,36 @@
 """Runs a pipeline on a capture and writes the run directory.
 
-The runner is the only place that knows about caching, timing, progress and output files; stages
-only see their inputs and a :class:`~difftex.stage.StageContext`.
+The runner is the only place that knows about caching, timing and output files; stages only see
+their inputs and a :class:`~difftex.stage.StageContext`. It knows no slot name: what becomes a
+run file or feeds the metrics is what the stages declare (``Stage.products``, see
+:mod:`difftex.products`), what goes into report.json what they contribute
+(``Stage.report_fragment``), and progress and test stop points are hooks
+(:mod:`difftex.hooks`), none by default.
 """
 from __future__ import annotations
 
 import hashlib
 import logging
 import platform
-import sys
 import time
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
 from . import __version__
-from .artifacts import (Alignment, Artifact, Image, Quad, Scores, Selection, jsonable,
-                        register_artifact_type)
+from . import products as run_products
+from .artifacts import Artifact, jsonable, register_artifact_type
 from .cache import StageCache, code_digest, stage_key
 from .capture import Capture
-from .imageio import from_float
 from .errors import StageError
-from .outdir import OutputDir, stop_point
+from .hooks import HookManager, Progress, as_hooks  # noqa: F401 - Progress: the old import path
+from .imageio import from_float
+from .outdir import OutputDir
 from .pipeline import SOURCE, Pipeline, StageSpec
-from .stage import StageContext
+from .stage import StageContext, merge_fragment
 
 log = logging.getLogger("difftex")
-
-
-class Progress:
-    """Per-stage and per-frame progress: tqdm bars on a terminal, plain log lines otherwise."""
-
-    def __init__(self, enabled: bool | None = None, stream=None):
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty() if enabled is None else enabled
-        self._bar = None
-
-    def start(self, total: int) -> None:
-        if self.tty:
-            from tqdm import tqdm
-            self._bar = tqdm(total=total, desc="difftex", unit="stage", file=self.stream,
-                             position=0, leave=True)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
-
-    def frames(self, items: Iterable, total: int | None, desc: str):
-        if self.tty:
-            from tqdm import tqdm
-            yield from tqdm(items, total=total, desc=f"  {desc}", leave=False, unit="frame",
-                            file=self.stream, position=1)
-            return
-        count = 0
-        for item in items:
-            count += 1
-            yield item
-        log.debug("%s: %d items", desc, count)
-
-    def stage(self, index: int, total: int, spec: StageSpec, seconds: float, cached: bool):
-        note = "cached" if cached else f"{seconds:.2f} s"
-        if self._bar is not None:
-            self._bar.set_postfix_str(f"{spec.id} ({spec.use}) {note}")
-            self._bar.update(1)
-            log.debug("[%d/%d] %s (%s): %s", index, total, spec.id, spec.use, note)
-        else:
-            log.info("[%d/%d] %s (%s): %s", index, total, spec.id, spec.use, note)
 
 
 class DebugPictures(Artifact):
@@ -102,33 +65,41 @@ class InternalError(RuntimeError):
 
 def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
                  use_cache: bool = True, cache_dir: Path | None = None, overwrite: bool = False,
-                 debug: bool = True, progress: Progress | None = None,
+                 debug: bool = True, progress: Any = None, hooks: Any = None,
                  capture_label: str | None = None) -> dict:
-    """Run ``pipeline`` on ``capture`` into ``out``; returns the report dict (also written)."""
-    progress = progress or Progress()
+    """Run ``pipeline`` on ``capture`` into ``out``; returns the report dict (also written).
+
+    ``hooks``: a hook or a list of hooks (:mod:`difftex.hooks`) told of the run's progress;
+    ``progress``: one more hook, called first (kept for callers that pass a ``Progress``).
+    Without either, nothing is shown."""
+    hooks = as_hooks([progress, *as_hooks(hooks).hooks])
     outdir = OutputDir(out, overwrite=overwrite, forbidden_inside=capture.root)
     outdir.claim()
-    progress.start(len(pipeline.stages))
     try:
-        report = _execute(pipeline, capture, outdir, use_cache, cache_dir, debug, progress,
+        hooks.before_run(pipeline, len(pipeline.stages))
+        report = _execute(pipeline, capture, outdir, use_cache, cache_dir, debug, hooks,
                           capture_label)
         outdir.write_report(report)
-        stop_point("commit")
-        outdir.commit()
+        hooks.before_commit()
+        outdir.commit(before_report=hooks.before_report)
         return report
     finally:
-        progress.close()
-        outdir.release()
+        try:
+            hooks.after_run()
+        finally:
+            outdir.release()
 
 
 def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache: bool,
-             cache_dir, debug: bool, progress: Progress, capture_label) -> dict:
+             cache_dir, debug: bool, hooks: HookManager, capture_label) -> dict:
     started = time.perf_counter()
     cache = StageCache(cache_dir) if use_cache else None
     capture_digest = capture.digest()
     values: dict[tuple[str, str], Any] = {(SOURCE, SOURCE): capture}
     digests: dict[tuple[str, str], str] = {(SOURCE, SOURCE): capture_digest}
     stage_reports = []
+    fragments: dict[str, Any] = {}  # the stages' report fragments, merged in stage order
+    chosen: dict[str, Artifact] = {}  # product name -> the last artifact declared for it
     warnings_all: list[str] = []
     order = pipeline.order()
 
@@ -166,7 +137,7 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         else:
             pictures.clear()
             ctx = StageContext(spec.id, spec.params, pipeline.seed,
-                               progress=progress.frames,
+                               progress=hooks.frames,
                                debug_writer=debug_writer if debug else None)
             try:
                 outputs = spec.cls().run(ctx, **inputs)
@@ -182,28 +153,23 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
                                            "seconds": seconds})
                 if debug:
                     cache.store(_debug_key(key), {"pictures": DebugPictures(dict(pictures))}, {})
-        progress.stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
-        stop_point(f"stage:{spec.id}")
+        hooks.after_stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
         warnings_all.extend(f"{spec.id}: {w}" for w in stage_warnings)
         for slot, artifact in outputs.items():
             values[(spec.id, slot)] = artifact
             digests[(spec.id, slot)] = hashlib.sha256(f"{key}:{slot}".encode()).hexdigest()
+        for slot, name in spec.cls.products.items():
+            chosen[name] = outputs[slot]
+        merge_fragment(fragments, jsonable(spec.cls().report_fragment(outputs)))
         stage_reports.append({"id": spec.id, "plugin": spec.use, "params": jsonable(spec.params),
                               "seconds": round(float(seconds), 4), "cached": cached is not None,
                               "record": record})
 
-    finals = _final_outputs(order, values)
-    report = _report(pipeline, capture, finals, stage_reports, warnings_all, capture_label)
-    diffuse, texture = finals.get("diffuse"), finals.get("texture")
-    if diffuse is not None:
-        outdir.write_image("diffuse.png", _encode_for(capture, diffuse.pixels))
-    if texture is not None:
-        outdir.write_image("texture.png", _encode_for(capture, texture.pixels))
-    confidence = finals.get("confidence")
-    if confidence is not None:
-        outdir.write_image("confidence.png", from_float(confidence.pixels, np.uint8))
+    report = _report(pipeline, capture, fragments, stage_reports, warnings_all, capture_label)
+    for name, picture in run_products.pictures(capture, chosen).items():
+        outdir.write_image(name, picture)
     details: dict = {}
-    report["metrics"] = _metrics(capture, finals, details)
+    report["metrics"] = _metrics(capture, chosen, details)
     if not report["metrics"]:
         del report["metrics"]
     elif details:
@@ -225,47 +191,20 @@ def _check_outputs(spec: StageSpec, outputs) -> None:
             raise InternalError(f"stage {spec.use} output {slot!r} is not an Artifact")
 
 
-def _final_outputs(order: list[StageSpec], values: dict) -> dict[str, Artifact]:
-    """The last artifact produced for each slot name."""
-    finals: dict[str, Artifact] = {}
-    for spec in order:
-        for slot in spec.cls.outputs:
-            finals[slot] = values[(spec.id, slot)]
-    return finals
-
-
-def _encode_for(capture: Capture, pixels: np.ndarray) -> np.ndarray:
-    """Same encoding as the frames: 8-bit stays 8-bit, 16-bit and float become 16-bit PNG."""
-    dtype = np.uint8 if capture.bit_depth == 8 else np.uint16
-    return from_float(np.clip(pixels, 0.0, 1.0), dtype)
-
-
-def _frames_section(capture: Capture, finals: dict) -> dict:
-    total = len(capture.frames)
-    selection = finals.get("selection")
-    alignment = finals.get("alignment")
-    scores = finals.get("scores")
-    selected = list(selection.indices) if isinstance(selection, Selection) else capture.usable
-    if isinstance(scores, Scores):
-        used = list(scores.kept)
-    elif isinstance(alignment, Alignment):
-        used = alignment.aligned
-    else:
-        used = list(selected)
-    diffuse = finals.get("diffuse")
-    if isinstance(diffuse, Image) and "frames_used" in diffuse.info:
-        used = [int(i) for i in diffuse.info["frames_used"]]  # what the compositor really used
+def _frames_section(capture: Capture, fragment: dict) -> dict:
+    """The report's ``frames`` from the stages' merged ``frames`` fragments: each frame not used
+    gets the reason a stage gave, else why the framework left it out."""
+    selected = list(fragment.get("selected", capture.usable))
+    used = list(fragment.get("used", selected))
+    reasons = fragment.get("dropped", {})
     dropped: dict[str, str] = {}
     selected_set, used_set = set(selected), set(used)
     for frame in capture.frames:
         i = frame.index
         if i in used_set:
             continue
-        reason = None
-        if isinstance(scores, Scores) and i in scores.dropped:
-            reason = scores.dropped[i]
-        elif isinstance(alignment, Alignment) and i in alignment.dropped:
-            reason = alignment.dropped[i]
+        if str(i) in reasons:
+            reason = reasons[str(i)]
         elif i in capture.unusable:
             reason = f"unusable frame: {capture.unusable[i]}"
         elif i not in selected_set:
@@ -273,17 +212,13 @@ def _frames_section(capture: Capture, finals: dict) -> dict:
         else:
             reason = "not used by the compositor"
         dropped[str(i)] = reason
-    section = {"total": total, "selected": selected, "used": used, "ncc": {},
-               "homographies": {}, "dropped": dropped}
-    if isinstance(scores, Scores):
-        section["ncc"] = {str(k): round(float(v), 5) for k, v in sorted(scores.ncc.items())}
-    if isinstance(alignment, Alignment):
-        section["homographies"] = {str(k): np.asarray(h).tolist()
-                                   for k, h in sorted(alignment.homographies.items())}
-    return section
+    section = {"total": len(capture.frames), "selected": selected, "used": used,
+               "ncc": fragment.get("ncc", {}), "homographies": fragment.get("homographies", {}),
+               "dropped": dropped}
+    return {**section, **{k: v for k, v in fragment.items() if k not in section}}
 
 
-def _report(pipeline: Pipeline, capture: Capture, finals: dict, stages: list, warnings_all,
+def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list, warnings_all,
             capture_label) -> dict:
     import cv2
 
@@ -294,14 +229,11 @@ def _report(pipeline: Pipeline, capture: Capture, finals: dict, stages: list, wa
         "capture": capture_label or str(capture.root),
         "seed": pipeline.seed,
         "stages": stages,
-        "frames": _frames_section(capture, finals),
+        "frames": _frames_section(capture, fragments.get("frames", {})),
     }
-    quad = finals.get("quad")
-    if isinstance(quad, Quad):
-        report["corners"] = np.asarray(quad.corners, dtype=float).round(4).tolist()
-    texture = finals.get("texture")
-    if isinstance(texture, Image):
-        report["texture_size"] = [int(texture.pixels.shape[1]), int(texture.pixels.shape[0])]
+    for key, value in fragments.items():
+        if key not in report:  # a stage may add keys, never replace the framework's
+            report[key] = value
     device = next((s["record"].get("opencl_device") for s in stages
                    if isinstance(s.get("record"), dict) and s["record"].get("opencl_device")),
                   None)
@@ -313,29 +245,20 @@ def _report(pipeline: Pipeline, capture: Capture, finals: dict, stages: list, wa
     return report
 
 
-def _metrics(capture: Capture, finals: dict, details: dict) -> dict:
+def _metrics(capture: Capture, chosen: dict, details: dict) -> dict:
     """DESIGN.md section 4 metrics against the capture's ground truth, when it has one.
 
-    Computed on the outputs as written (quantised like the frames), not on the float arrays."""
+    Computed on the products as written (quantised like the frames), not on the float arrays."""
     if capture.truth is None:
         return {}
     from . import metrics
 
-    diffuse, texture, quad = finals.get("diffuse"), finals.get("texture"), finals.get("quad")
-    values = metrics.compute_metrics(
-        truth=capture.truth,
-        diffuse=_roundtrip(capture, diffuse.pixels) if isinstance(diffuse, Image) else None,
-        texture=_roundtrip(capture, texture.pixels) if isinstance(texture, Image) else None,
-        corners=np.asarray(quad.corners) if isinstance(quad, Quad) else None,
-        reference_frame=capture.load(capture.reference), details=details)
+    values = metrics.compute_metrics(truth=capture.truth,
+                                     reference_frame=capture.load(capture.reference),
+                                     details=details,
+                                     **run_products.metric_inputs(capture, chosen))
     return {k: (v if isinstance(v, int) or v is None else round(float(v), 6))
             for k, v in values.items()}
-
-
-def _roundtrip(capture: Capture, pixels: np.ndarray) -> np.ndarray:
-    encoded = _encode_for(capture, pixels)
-    scale = 255.0 if encoded.dtype == np.uint8 else 65535.0
-    return encoded.astype(np.float32) / np.float32(scale)
 
 
 def default_out_dir(pipeline: Pipeline, base: Path | None = None) -> Path:

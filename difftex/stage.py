@@ -6,6 +6,10 @@ A stage is a class with a name ``kind.name`` (``matcher.sift``), a one-line ``su
 runner validates its parameters, wires its inputs, times it, caches its outputs and writes what it
 asks for through its :class:`StageContext`.
 
+The runner knows no slot name either: a stage says which outputs become run products
+(``products``: slot -> a name of :data:`difftex.products.PRODUCTS`, e.g. ``"diffuse.png"``) and
+what it adds to ``report.json`` (:meth:`Stage.report_fragment`).
+
 Example::
 
     class HemisphereSelector(Stage):
@@ -24,11 +28,12 @@ from __future__ import annotations
 
 import logging
 import zlib
-from pathlib import Path
 from typing import Any, Callable, ClassVar, Iterable, Iterator, TypeVar
 
 import numpy as np
 
+from . import products as run_products
+from .artifacts import Alignment, Artifact, Scores, Selection
 from .params import Param
 
 T = TypeVar("T")
@@ -45,9 +50,30 @@ class Stage:
     params: ClassVar[tuple[Param, ...]] = ()
     #: bump when the stage's results change for the same inputs (part of the cache key)
     version: ClassVar[str] = "1"
+    #: outputs that become run products: slot -> product name (difftex.products.PRODUCTS);
+    #: the last stage to declare a product provides it
+    products: ClassVar[dict[str, str]] = {}
 
     def run(self, ctx: "StageContext", **inputs: Any) -> dict[str, Any]:
         raise NotImplementedError
+
+    def report_fragment(self, outputs: dict[str, Artifact]) -> dict[str, Any]:
+        """What this stage adds to ``report.json``, from its outputs alone (so a stage reused
+        from the cache adds the same); JSON-able.
+
+        The runner merges the fragments in stage order: dicts key by key, any other value
+        replaced by a later stage's. By default, from the artifacts' types (a Selection gives
+        ``frames.selected``, an Alignment ``frames.homographies``, a Scores ``frames.ncc``; both
+        ``frames.used`` and reasons in ``frames.dropped``) and from the declared ``products``
+        (the diffuse image's ``frames_used``, the texture's size, the quad's corners), so a
+        third-party stage that returns these artifacts reports like a built-in one. Override
+        to add keys (call ``super()``); return ``{}`` to contribute nothing."""
+        fragment: dict[str, Any] = {}
+        for slot, artifact in outputs.items():
+            merge_fragment(fragment, _artifact_fragment(artifact))
+            if slot in self.products:
+                merge_fragment(fragment, run_products.fragment(self.products[slot], artifact))
+        return fragment
 
     @classmethod
     def kind(cls) -> str:
@@ -87,8 +113,7 @@ class StageContext:
     """
 
     def __init__(self, stage_id: str = "stage", params: dict | None = None, seed: int = 0,
-                 progress: Callable | None = None, debug_writer: Callable | None = None,
-                 workdir: Path | None = None):
+                 progress: Callable | None = None, debug_writer: Callable | None = None):
         self.stage_id = stage_id
         self.params = dict(params or {})
         self.seed = int(seed)
@@ -97,7 +122,6 @@ class StageContext:
         self.warnings: list[str] = []
         self._progress = progress
         self._debug_writer = debug_writer
-        self.workdir = workdir
 
     def stage_seed(self) -> int:
         """A 32-bit seed derived from the pipeline seed and the stage id (for OpenCL/OpenCV)."""
@@ -121,3 +145,32 @@ class StageContext:
     def warn(self, message: str) -> None:
         self.warnings.append(message)
         log.warning("%s: %s", self.stage_id, message)
+
+
+def merge_fragment(into: dict, fragment: dict) -> dict:
+    """Merge a report fragment into ``into`` (in place, returned): dicts key by key, recursively;
+    any other value replaced."""
+    for key, value in fragment.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            merge_fragment(into[key], value)
+        else:
+            into[key] = value
+    return into
+
+
+def _artifact_fragment(artifact: Artifact) -> dict:
+    """The ``frames`` information a framework artifact carries (DESIGN.md section 3)."""
+    if isinstance(artifact, Selection):
+        return {"frames": {"selected": list(artifact.indices)}}
+    if isinstance(artifact, Alignment):
+        return {"frames": {
+            "used": artifact.aligned,
+            "homographies": {str(k): np.asarray(h).tolist()
+                             for k, h in sorted(artifact.homographies.items())},
+            "dropped": {str(k): v for k, v in artifact.dropped.items()}}}
+    if isinstance(artifact, Scores):
+        return {"frames": {
+            "used": list(artifact.kept),
+            "ncc": {str(k): round(float(v), 5) for k, v in sorted(artifact.ncc.items())},
+            "dropped": {str(k): v for k, v in artifact.dropped.items()}}}
+    return {}

@@ -34,6 +34,7 @@ class MeanImage(Stage):
     summary = "mean of the selected frames"
     inputs = {"capture": Capture, "selection": Selection}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
     params = (Param("gain", "float", 1.0, "multiply the mean", minimum=0.0),)
 
     def run(self, ctx, capture, selection):
@@ -49,6 +50,7 @@ class MinImage(Stage):
     summary = "minimum of the selected frames"
     inputs = {"capture": Capture, "selection": Selection}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
 
     def run(self, ctx, capture, selection):
         _count(self.name)
@@ -60,6 +62,7 @@ class NoiseImage(Stage):
     summary = "noise from the stage RNG"
     inputs = {"diffuse": Image}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
     params = (Param("sigma", "float", 0.01, "noise level"),)
 
     def run(self, ctx, diffuse):

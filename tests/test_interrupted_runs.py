@@ -1,8 +1,9 @@
 """Runs killed with SIGKILL at chosen points leave no partial output, and the next run finishes
 from the stage cache with outputs byte-identical to an uninterrupted run.
 
-Runs stop themselves at a named point through the ``DIFFTEX_TEST_STOP_AT`` hook
-(:func:`difftex.outdir.stop_point`: "stage:ID" after a stage is computed and cached, "commit"
+Runs stop themselves at a named point through the ``DIFFTEX_TEST_STOP_AT`` variable, which the
+CLI turns into a :class:`difftex.hooks.StopPoints` hook ("stage:ID" after a stage is computed
+and cached, "commit"
 with everything staged, "commit:report" with the pictures moved into OUT but not report.json);
 one more is killed as soon as it logs the end of its second stage, i.e. somewhere inside the
 third stage's computation.
@@ -23,7 +24,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from difftex.outdir import LOCK, STAGING, STOP_ENV
+from difftex.hooks import STOP_ENV
+from difftex.outdir import LOCK, STAGING
 
 REPO = Path(__file__).resolve().parent.parent
 PIPELINE = REPO / "pipelines" / "default.yaml"

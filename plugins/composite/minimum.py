@@ -261,6 +261,7 @@ class _FrameCompositor(Stage):
 
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
 
     def combine(self, ctx: StageContext, frames: Frames) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -346,6 +347,7 @@ class ReferenceCompositor(Stage):
     summary = "the reference frame alone, no compositing (baseline)"
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
     version = "1"
 
     def run(self, ctx, capture, alignment, scores):

@@ -175,6 +175,7 @@ class MinOpenclCompositor(Stage):
     summary = "per-pixel minimum over the aligned frames, fused warp+min OpenCL kernel"
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image}
+    products = {"diffuse": "diffuse.png"}
     params = opencl.OPENCL_PARAMS
     version = "1"
 

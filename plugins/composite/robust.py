@@ -206,6 +206,7 @@ class RobustMinCompositor(Stage):
                "resolution-aware two-band), with a confidence map")
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image, "confidence": Image, "diffuse_flat": Image}
+    products = {"diffuse": "diffuse.png", "confidence": "confidence.png"}
     params = (
         Param("k", "float", 3.0, "agreement tolerance in noise sd: a frame agrees with the "
               "value (confidence) within it; window/two_band also average within it (beyond "
