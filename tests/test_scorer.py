@@ -14,7 +14,8 @@ import yaml
 from difftex.artifacts import Alignment
 from difftex.capture import open_capture
 from difftex.geometry import warp_to_reference
-from difftex.plugins.score.ncc import NccScorer, choose_frames, masked_ncc, score_frames
+from difftex.plugins.score.ncc import (GlareRule, NccScorer, choose_frames, masked_ncc,
+                                      score_frames)
 from difftex.stage import StageContext
 
 W, H = 320, 240
@@ -138,7 +139,8 @@ def test_working_size_changes_ncc_little(scene):
     small, _ = run_scorer(capture, alignment, working_size=160)
     for k in range(1, 5):
         assert abs(full.ncc[k] - small.ncc[k]) < 0.05
-    direct = score_frames(capture.load(0), {1: capture.load(1)}, alignment.homographies)
+    direct = score_frames(capture.load(0), {1: capture.load(1)}, alignment.homographies,
+                          glare=GlareRule())
     assert direct[1][0] == pytest.approx(full.ncc[1], abs=1e-9)
 
 

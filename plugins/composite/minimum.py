@@ -32,11 +32,15 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
+from dataclasses import dataclass
+
 from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
 from difftex.geometry import warp_to_reference
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
+
+from .exposure import estimate_gain, linear_to_srgb, srgb_to_linear
 
 #: Rec.709 luma weights in BGR order, applied to the encoded values as stored
 LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], dtype=np.float32)
@@ -173,6 +177,88 @@ def composite_luma_min(frames: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return out, source >= 0, source
 
 
+# --------------------------------------------------------------------------- seams
+
+#: the seam parameters of compositor.min and compositor.min_opencl (issue 17): both default to
+#: the paper's plain minimum
+SEAM_PARAMS = (
+    Param("exposure", "bool", False, "scale each frame to the reference's exposure first (a "
+          "per-channel gain found on the overlap, glare excluded)"),
+    Param("feather_px", "int", 0, "fade each frame in over this many px from the edge of its "
+          "coverage, so no seam shows where it ends (0: hard edge)", minimum=0, maximum=512),
+)
+
+
+@dataclass(frozen=True)
+class SeamConfig:
+    """``exposure`` and ``feather_px`` of the min compositors (see :data:`SEAM_PARAMS`)."""
+
+    exposure: bool = False
+    feather_px: int = 0
+
+    @classmethod
+    def from_params(cls, params: dict) -> "SeamConfig":
+        return cls(bool(params.get("exposure", False)), int(params.get("feather_px", 0)))
+
+    @property
+    def active(self) -> bool:
+        return self.exposure or self.feather_px > 0
+
+
+def feather_weights(valid: np.ndarray, band_px: int) -> np.ndarray:
+    """How much a frame counts at each pixel: distance (px) to the nearest pixel it does not
+    cover, over ``band_px``, clipped to [0, 1]; 0 outside its coverage. The image border is not
+    a coverage edge (the reference ends there too)."""
+    if band_px <= 0:
+        return valid.astype(np.float32)
+    distance = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 5)
+    return np.clip(distance / np.float32(band_px), 0.0, 1.0).astype(np.float32)
+
+
+def seamless_frames(frames: Frames, config: SeamConfig) -> tuple[list[tuple[np.ndarray,
+                                                                               np.ndarray]],
+                                                                   list[list[float]]]:
+    """Reference function: the pre-pass that hides seams, on the stack of ``frames`` (the
+    reference first); returns the adjusted ``(warped, valid)`` pairs and each frame's BGR gain.
+
+    Exposure: each frame is divided, in linear sRGB, by its per-channel gain against the
+    reference (:func:`~difftex.plugins.composite.exposure.estimate_gain`: a trimmed median of
+    the log ratio, so glare in either does not count); otherwise the minimum lets the darkest
+    exposure win everywhere and steps where that frame ends.
+
+    Feathering: within ``feather_px`` of a frame's coverage edge the result blends, by the
+    distance weight ``w`` (:func:`feather_weights`), between the minimum without that frame and
+    the minimum with it. ``M`` is the minimum of the frames at full weight (the reference always
+    is); the frame's value becomes ``max(v, w v + (1 - w) M)``, whose minimum with ``M`` is
+    exactly ``M + w (min(v, M) - M)``. So :func:`composite_min` of the result is the feathered
+    minimum, and the fused OpenCL kernel reproduces it from the same pairs.
+    """
+    stack = [(np.asarray(w, np.float32), np.asarray(v, bool)) for w, v in frames]
+    if not stack:
+        raise ValueError("a compositor needs at least one frame")
+    gains = [[1.0, 1.0, 1.0]]
+    if config.exposure:
+        ref_linear = srgb_to_linear(stack[0][0])
+        for k in range(1, len(stack)):
+            warped, valid = stack[k]
+            linear = srgb_to_linear(warped)
+            gain = estimate_gain(linear, ref_linear, valid).gain
+            matched = linear_to_srgb(linear / gain.astype(np.float32))
+            stack[k] = (np.where(valid[..., None], matched, 0.0).astype(np.float32), valid)
+            gains.append([round(float(g), 5) for g in gain])
+    else:
+        gains += [[1.0, 1.0, 1.0]] * (len(stack) - 1)
+    if config.feather_px > 0:
+        weights = [feather_weights(valid, config.feather_px) for _, valid in stack]
+        full, _ = composite_min((w, v & (wt >= 1.0)) for (w, v), wt in zip(stack, weights))
+        for k, ((warped, valid), wt) in enumerate(zip(stack, weights)):
+            if k == 0 or wt[valid].min(initial=1.0) >= 1.0:
+                continue
+            w = wt[..., None]
+            stack[k] = (np.maximum(warped, w * warped + (1.0 - w) * full), valid)
+    return stack, gains
+
+
 # --------------------------------------------------------------------------- stage plumbing
 
 def frames_to_use(capture: Capture, alignment: Alignment,
@@ -301,10 +387,16 @@ def composite_record(image: np.ndarray, valid: np.ndarray, reference: np.ndarray
 class MinCompositor(_FrameCompositor):
     name = "compositor.min"
     summary = "per-pixel minimum over the aligned frames (removes moving highlights)"
+    params = SEAM_PARAMS
     version = "1"
 
     def combine(self, ctx, frames):
-        return composite_min(frames)
+        seam = SeamConfig.from_params(ctx.params)
+        if not seam.active:
+            return composite_min(frames)
+        prepared, gains = seamless_frames(frames, seam)
+        ctx.record["gains_bgr"] = {str(i): g for i, g in zip(frames.used, gains)}
+        return composite_min(prepared)
 
 
 class MedianCompositor(_FrameCompositor):
@@ -361,7 +453,8 @@ class ReferenceCompositor(Stage):
         return {"diffuse": Image(pixels=image, valid=valid, info=info)}
 
 
-__all__ = ["MinCompositor", "MedianCompositor", "PercentileCompositor", "LumaMinCompositor",
+__all__ = ["SEAM_PARAMS", "SeamConfig", "feather_weights", "seamless_frames", "MinCompositor",
+           "MedianCompositor", "PercentileCompositor", "LumaMinCompositor",
            "ReferenceCompositor", "composite_min", "min_over_frames", "composite_percentile",
            "composite_median", "composite_luma_min", "luminance", "frames_to_use",
            "contact_sheet", "composite_record", "warp_to_reference"]

@@ -24,8 +24,9 @@ from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
 from difftex.errors import FrameError
 from difftex.imageio import to_float
-from difftex.plugins.composite.minimum import (MinCompositor, composite_record, contact_sheet,
-                                        frames_to_use)
+from difftex.plugins.composite.minimum import (SEAM_PARAMS, MinCompositor, SeamConfig,
+                                               _AlignedFrames, composite_record, contact_sheet,
+                                               frames_to_use, seamless_frames)
 from difftex.geometry import resize_transform, warp_to_reference
 from difftex.imaging import round_up
 from difftex.stage import Stage, StageContext
@@ -176,13 +177,16 @@ class MinOpenclCompositor(Stage):
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image}
     products = {"diffuse": "diffuse.png"}
-    params = opencl.OPENCL_PARAMS
+    params = opencl.OPENCL_PARAMS + SEAM_PARAMS
     version = "1"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
         ocl = opencl.context_for_stage(ctx, capture.yaml_path)
         if ocl is None:
             return MinCompositor().run(ctx, capture=capture, alignment=alignment, scores=scores)
+        seam = SeamConfig.from_params(ctx.params)
+        if seam.active:
+            return self._run_prepared(ctx, ocl, capture, alignment, scores, seam)
         order, skipped = frames_to_use(capture, alignment, scores)
         size = (capture.width, capture.height)
         acc = FusedMinimum(ocl, *size)
@@ -204,6 +208,25 @@ class MinOpenclCompositor(Stage):
             if ctx.debug_enabled:
                 thumbs.append((i, warped_thumbnail(to_float(raw), H, size)))
         image, valid = acc.result()
+        return self._finish(ctx, image, valid, reference, used, order, skipped, thumbs)
+
+    def _run_prepared(self, ctx, ocl, capture, alignment, scores, seam: SeamConfig):
+        """With exposure matching or feathering: the frames are warped on the host and
+        adjusted by :func:`seamless_frames` (the pre-pass ``compositor.min`` uses), then lowered
+        into the device minimum at the identity, where bilinear sampling returns each pixel
+        exactly. Uncovered pixels carry the reference's value, which cannot lower the minimum."""
+        frames = _AlignedFrames(ctx, capture, alignment, scores)
+        prepared, gains = seamless_frames(frames, seam)
+        acc = FusedMinimum(ocl, capture.width, capture.height)
+        base = prepared[0][0]
+        for warped, valid in prepared:
+            acc.add(np.where(valid[..., None], warped, base).astype(np.float32), np.eye(3))
+        image, valid = acc.result()
+        ctx.record["gains_bgr"] = {str(i): g for i, g in zip(frames.used, gains)}
+        return self._finish(ctx, image, valid, frames.reference, frames.used, frames.order,
+                            frames.skipped, frames.thumbs)
+
+    def _finish(self, ctx, image, valid, reference, used, order, skipped, thumbs):
         for i, reason in sorted(skipped.items()):
             ctx.warn(f"frame {i} not composited: {reason}")
         if len(used) == 1 and len(order) > 1:

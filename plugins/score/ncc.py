@@ -11,8 +11,21 @@ black outside a frame never counts as disagreement. Grey rather than per-channel
 colour of highlights changes between views while the structure that alignment errors disturb
 is the same in every channel; a third of the work too.
 
-Reference functions: :func:`masked_ncc`, :func:`score_frames`, :func:`choose_frames`;
-:func:`difftex.plugins.geometry.warp_to_reference` does the warping.
+Glare (``glare_mask``, issue 17): a flash glare is an additive, smooth, often saturating blob
+that sits at a different place in every frame. It dominates the grey variance of a glossy
+sample, so two perfectly aligned frames with their glare in different places correlate poorly
+(a synthetic glossy book: NCC 0.47-0.50 for frames aligned to 0.1 px), and the frame that would
+remove the reference's glare -- typically one from the side that sees the cover only partly --
+is the one dropped. With ``glare_mask`` NCC skips the pixels where either image shows glare:
+near saturation in either, or where the low-passed log ratio of the two departs from its robust
+centre by more than ``glare_k`` robust sd (:func:`glare_free`). Exposure is a constant log ratio
+and texture cancels in it once both are aligned; a misalignment makes the ratio noisy
+everywhere, which widens the robust sd, so it masks little and the frame is still refused (an
+8 px shift: 0.57 with the mask, 0.27 without; aligned frames 0.99). NCC stays a statistic of
+the overlap only, so a frame seeing 60 % of the reference is judged on that 60 %.
+
+Reference functions: :func:`masked_ncc`, :func:`glare_free`, :func:`score_frames`,
+:func:`choose_frames`; :func:`difftex.plugins.geometry.warp_to_reference` does the warping.
 """
 from __future__ import annotations
 
@@ -33,6 +46,8 @@ from difftex.imaging import as_grey
 
 #: fewer valid pixels than this fraction of the reference: the overlap is too small to judge
 MIN_OVERLAP = 0.05
+#: whether NCC leaves glare out by default (measured on the quick suite, docs/plugins.md)
+GLARE_MASK_DEFAULT = True
 
 
 def masked_ncc(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -59,11 +74,58 @@ def masked_ncc(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) ->
     return float(np.clip(np.dot(x, y) / denom, -1.0, 1.0))
 
 
+@dataclass(frozen=True)
+class GlareRule:
+    """How :func:`glare_free` finds glare: ``saturation`` (grey, encoded [0, 1]) and above is
+    glare in either image; ``k`` robust sd and at least ``floor`` of low-passed (``sigma`` px)
+    log ratio away from its median is glare in one of them; the mask grows by ``grow`` px; if
+    less than ``min_kept`` of the overlap is left, NCC is taken unmasked."""
+
+    saturation: float = 0.92
+    k: float = 3.0
+    floor: float = 0.05
+    sigma: float = 3.0
+    grow: int = 3
+    min_kept: float = 0.25
+
+
+def _normalised_blur(image: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    blurred = cv2.GaussianBlur(np.where(valid, image, 0).astype(np.float32), (0, 0), sigma)
+    weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    return blurred / np.maximum(weight, 1e-6)
+
+
+def glare_free(a: np.ndarray, b: np.ndarray, valid: np.ndarray, rule: GlareRule) -> np.ndarray:
+    """Reference function: the pixels of ``valid`` where neither grey image ``a`` nor ``b``
+    (aligned, encoded [0, 1]) shows glare under ``rule`` (see the module docstring).
+
+    Log ratio of the low-passed images rather than a difference: an exposure change is then a
+    constant, not a texture-shaped residual. The +0.02 keeps dark pixels from dominating it.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    if valid.sum() < 2:
+        return valid
+    ratio = (np.log(_normalised_blur(a, valid, rule.sigma) + 0.02)
+             - np.log(_normalised_blur(b, valid, rule.sigma) + 0.02))
+    centre = float(np.median(ratio[valid]))
+    spread = 1.4826 * float(np.median(np.abs(ratio[valid] - centre)))
+    glare = (np.abs(ratio - centre) > max(rule.k * spread, rule.floor)) \
+        | (a >= rule.saturation) | (b >= rule.saturation)
+    if rule.grow > 0:
+        kernel = np.ones((2 * rule.grow + 1, 2 * rule.grow + 1), np.uint8)
+        glare = cv2.dilate(glare.astype(np.uint8), kernel).astype(bool)
+    return valid & ~glare
+
+
 class ReferenceGrid:
     """The reference prepared once for scoring: its grey image at the working size, and the map
     from full-resolution reference pixels to working pixels."""
 
-    def __init__(self, reference: np.ndarray, working_size: int | None = None):
+    def __init__(self, reference: np.ndarray, working_size: int | None = None,
+                 glare: GlareRule | None = None):
+        self.glare = glare
+        #: per scored frame, the fraction of its overlap left out as glare (with ``glare``)
+        self.masked: list[float] = []
         grey = as_grey(reference)
         height, width = grey.shape
         size = (width, height)
@@ -86,20 +148,27 @@ class ReferenceGrid:
             frame_to_work = np.eye(3)
         Hw = self.to_work @ np.asarray(H, dtype=np.float64) @ np.linalg.inv(frame_to_work)
         warped, valid = warp_to_reference(grey, Hw, self.size)
-        return masked_ncc(warped, self.grey, valid), float(valid.mean())
+        judged = valid
+        if self.glare is not None:
+            free = glare_free(warped, self.grey, valid, self.glare)
+            enough = free.sum() >= self.glare.min_kept * max(1, valid.sum())
+            judged = free if enough else valid
+            self.masked.append(1.0 - float(judged.sum()) / max(1, int(valid.sum())))
+        return masked_ncc(warped, self.grey, judged), float(valid.mean())
 
 
 def score_frames(reference: np.ndarray, frames: dict[int, np.ndarray],
-                 homographies: dict[int, np.ndarray], working_size: int | None = None
-                 ) -> dict[int, tuple[float, float]]:
+                 homographies: dict[int, np.ndarray], working_size: int | None = None,
+                 glare: GlareRule | None = None) -> dict[int, tuple[float, float]]:
     """Reference function: ``{index: (ncc, overlap)}`` for frames (BGR float) warped onto
     ``reference`` by their homographies; ``overlap`` is the valid fraction of the reference.
 
     With ``working_size`` the images are first reduced (``INTER_AREA``) so their long side is at
     most that, and each homography conjugated to match: NCC is a statistic over many pixels and
-    changes little, while the warp becomes several times cheaper.
+    changes little, while the warp becomes several times cheaper. With ``glare`` NCC skips the
+    pixels :func:`glare_free` marks as glare (the overlap is still the whole covered fraction).
     """
-    grid = ReferenceGrid(reference, working_size)
+    grid = ReferenceGrid(reference, working_size, glare)
     return {i: grid.score(image, homographies[i]) for i, image in frames.items()}
 
 
@@ -143,16 +212,25 @@ class ScorerConfig(StageConfig):
     min_frames: int
     working_size: int | None
     min_overlap: float
+    glare_mask: bool
+    glare_k: float
+    saturation: float
+
+    def glare_rule(self) -> GlareRule | None:
+        """The glare rule NCC uses, None without ``glare_mask``."""
+        return GlareRule(saturation=self.saturation, k=self.glare_k) if self.glare_mask else None
 
 
 def score_aligned(capture: Capture, alignment: Alignment, frames, config: ScorerConfig):
-    """(ncc, overlap, dropped) of ``frames`` (aligned indices, the reference excluded) scored
-    against the reference: NCC where defined, the covered fraction of the reference, and the
-    reasons of frames that cannot be read, cover too little or have no defined NCC."""
+    """(ncc, overlap, dropped, glare-masked fraction) of ``frames`` (aligned indices, the
+    reference excluded) scored against the reference: NCC where defined, the covered fraction
+    of the reference, the reasons of frames that cannot be read, cover too little or have no
+    defined NCC, and (with ``glare_mask``) the fraction of each overlap left out as glare."""
     ref = capture.reference
-    grid = ReferenceGrid(capture.load(ref), config.working_size)
+    grid = ReferenceGrid(capture.load(ref), config.working_size, config.glare_rule())
     ncc: dict[int, float] = {ref: 1.0}
     overlap: dict[int, float] = {ref: 1.0}
+    masked: dict[int, float] = {}
     dropped: dict[int, str] = {}
     for i in frames:
         image, why = capture.try_load(i)
@@ -161,6 +239,8 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
             continue
         value, cover = grid.score(image, alignment.homographies[i])
         overlap[i] = round(cover, 4)
+        if grid.masked:
+            masked[i] = round(grid.masked[-1], 4)
         if cover < config.min_overlap:
             dropped[i] = (f"overlap {cover:.2f} of the reference below min_overlap "
                           f"{config.min_overlap:g}")
@@ -168,7 +248,7 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
             ncc[i] = value
         elif i not in dropped:
             dropped[i] = "ncc undefined (no overlap or no contrast)"
-    return ncc, overlap, dropped
+    return ncc, overlap, dropped, masked
 
 
 def none_passed(stage_id: str, capture: Capture, judged: dict[int, float], candidates: int,
@@ -210,6 +290,12 @@ class NccScorer(Stage):
         Param("min_overlap", "float", MIN_OVERLAP,
               "frames covering less than this fraction of the reference are dropped",
               minimum=0.0, maximum=1.0),
+        Param("glare_mask", "bool", GLARE_MASK_DEFAULT,
+              "leave glare (near saturation, or far brighter than the other image) out of NCC"),
+        Param("glare_k", "float", 3.0, "glare: low-passed log ratio this many robust sd from "
+              "its median", minimum=1.0, maximum=100.0),
+        Param("saturation", "float", 0.92, "glare: grey values (0..1) at or above this",
+              minimum=0.5, maximum=1.0),
     )
 
     def run(self, ctx, capture: Capture, alignment: Alignment):
@@ -217,7 +303,7 @@ class NccScorer(Stage):
         ref = capture.reference
         todo = [i for i in alignment.aligned if i != ref]
         frames = ctx.progress(todo, total=len(todo), desc=f"{ctx.stage_id}: scoring")
-        ncc, overlap, dropped = score_aligned(capture, alignment, frames, config)
+        ncc, overlap, dropped, masked = score_aligned(capture, alignment, frames, config)
         judged = {i: v for i, v in ncc.items() if i not in dropped}
         kept, reasons = choose_frames(judged, ref, config.fraction, config.threshold,
                                       config.min_frames)
@@ -225,6 +311,8 @@ class NccScorer(Stage):
         passing = [i for i, v in judged.items() if i != ref and v > config.threshold]
         ctx.record.update(candidates=len(todo), passing=len(passing), kept=kept,
                           ncc={str(i): round(v, 4) for i, v in sorted(ncc.items())})
+        if config.glare_mask:
+            ctx.record["glare_masked"] = {str(i): v for i, v in sorted(masked.items())}
         if todo and not passing:
             raise none_passed(ctx.stage_id, capture, judged, len(todo), config.threshold)
         info = {"overlap": {str(k): v for k, v in sorted(overlap.items())},
