@@ -2,8 +2,9 @@
 
 ``import_source`` takes a folder of photos or a video, and optionally an orientation log
 (Android rotation vector or iOS CoreMotion CSV), and writes a capture directory.
-``folder_has_images`` / ``import_folder`` let ``difftex run --capture FOLDER`` import a plain
-photo folder implicitly into the cache. Framework code: imports no plugin and no Mitsuba.
+``capture_source`` (with ``folder_has_images`` / ``import_folder`` / ``import_video_cached``)
+lets ``difftex run --capture PATH`` import a plain photo folder or a video implicitly into the
+cache. Framework code: imports no plugin and no Mitsuba.
 """
 from __future__ import annotations
 
@@ -11,13 +12,15 @@ from pathlib import Path
 
 from ..errors import CaptureError
 from .assemble import ImportResult
-from .implicit import folder_digest, folder_has_images, import_folder
+from .implicit import (capture_source, folder_digest, folder_has_images, import_folder,
+                       import_video_cached)
 from .orientation_logs import OrientationLog, read_log, synchronise
 from .photos import PHOTO_SUFFIXES, import_photos
 from .video import VIDEO_SUFFIXES, import_video
 
 __all__ = ["ImportResult", "OrientationLog", "PHOTO_SUFFIXES", "VIDEO_SUFFIXES",
-           "folder_digest", "folder_has_images", "import_folder", "import_photos",
+           "capture_source", "folder_digest", "folder_has_images", "import_folder",
+           "import_photos", "import_video_cached",
            "import_source", "import_video", "read_log", "synchronise"]
 
 
@@ -25,6 +28,7 @@ def import_source(source, out, *, log=None, log_format: str = "auto", time_offse
                   sync: str = "auto", reference=None, link: bool = False,
                   fps: float | None = None, count: int | None = None,
                   hfov: float | None = None, sensor_width_mm: float | None = None,
+                  focal_35mm: float | None = None,
                   blur_ratio: float | None = None, overwrite: bool = False) -> ImportResult:
     """Import a photo folder or a video at ``source`` into capture directory ``out``.
 
@@ -44,6 +48,7 @@ def import_source(source, out, *, log=None, log_format: str = "auto", time_offse
         return import_photos(source, out, orientation_log=orientation_log,
                              time_offset=time_offset, sync=sync, reference=reference,
                              link=link, hfov=hfov, sensor_width_mm=sensor_width_mm,
+                             focal_35mm=focal_35mm,
                              overwrite=overwrite)
     if not source.exists():
         raise CaptureError("source not found", source,
@@ -58,4 +63,5 @@ def import_source(source, out, *, log=None, log_format: str = "auto", time_offse
     extra = {} if blur_ratio is None else {"blur_ratio": blur_ratio}
     return import_video(source, out, orientation_log=orientation_log, time_offset=time_offset,
                         sync=sync, reference=reference, fps=fps, count=count, hfov=hfov,
+                        focal_35mm=focal_35mm,
                         overwrite=overwrite, **extra)

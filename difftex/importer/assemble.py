@@ -11,6 +11,7 @@ import numpy as np
 from ..capture import FOCAL_RANGE, Camera
 from ..errors import CaptureError
 from .. import geometry as quat
+from .exif import FULL_FRAME_DIAGONAL_MM
 from .orientation_logs import OrientationLog, synchronise
 
 log = logging.getLogger("difftex.importer")
@@ -35,8 +36,10 @@ class ImportResult:
     metadata: dict = field(default_factory=dict)
 
     def summary(self) -> str:
+        hint = self.metadata.get("camera_hint")
         cam = (f"fx {self.camera['fx']:.1f} px from {self.metadata.get('camera_from')}"
-               if self.camera else "no intrinsics (default field of view)")
+               if self.camera else "no intrinsics (default field of view"
+               + (f"; {hint}" if hint else "") + ")")
         skipped = f", {len(self.skipped)} skipped" if self.skipped else ""
         what = "a photo folder" if self.kind == "photos" else "a video"
         return (f"imported {self.frames} frames from {what} into {self.out} "
@@ -122,9 +125,35 @@ def focal_from_hfov(width: int, hfov_deg: float) -> float:
     return Camera.default(width, 1, hfov_deg).fx
 
 
+def focal_from_35mm(width: int, height: int, focal_35mm: float) -> float:
+    """fx in pixels from a 35 mm equivalent focal length. By the diagonal (43.27 mm to the
+    image's diagonal), as the equivalence is defined (CIPA DC-004); by the width (36 mm) it
+    would be off by the aspect ratio's crop: 4:3 photos cover less than 3:2 film's width."""
+    return focal_35mm * math.hypot(width, height) / FULL_FRAME_DIAGONAL_MM
+
+
+def intrinsics_hint(focal_mm: float | None = None) -> str:
+    """What to pass when an import finds no intrinsics (then the default field of view, whose
+    error bends the fitted rectangle, is used)."""
+    if focal_mm:
+        return (f"EXIF gives FocalLength {focal_mm:g} mm but not the sensor size: pass "
+                f"--sensor-width-mm W (the sensor's long side), --focal-35mm F (the 35 mm "
+                f"equivalent) or --hfov DEG")
+    return ("pass --focal-35mm F (the 35 mm equivalent focal length from the phone's "
+            "specifications) or --hfov DEG")
+
+
 def check_options(time_offset: float, hfov: float | None, source: Path, *,
-                  sensor_width_mm: float | None = None, blur_ratio: float | None = None) -> None:
+                  sensor_width_mm: float | None = None, blur_ratio: float | None = None,
+                  focal_35mm: float | None = None) -> None:
     """Refuse command-line numbers that no capture can use (nan, inf, out of range)."""
+    if focal_35mm is not None and not 2.0 <= focal_35mm <= 2000.0:
+        raise CaptureError(f"--focal-35mm {focal_35mm:g} is not a focal length", source,
+                           fix="pass the 35 mm equivalent focal length in millimetres "
+                               "(2 to 2000, e.g. 26 for a phone's main camera)")
+    if hfov is not None and focal_35mm is not None:
+        raise CaptureError("--hfov and --focal-35mm both given", source,
+                           fix="pass only one of them")
     if sensor_width_mm is not None and not 0.5 <= sensor_width_mm <= 100.0:
         raise CaptureError(f"--sensor-width-mm {sensor_width_mm:g} is not a sensor width", source,
                            fix="pass the sensor's long side in millimetres (0.5 to 100)")

@@ -21,7 +21,8 @@ def _run(args) -> int:
         args.source, args.out, log=args.log, log_format=args.log_format,
         time_offset=args.time_offset, sync=args.sync, reference=args.reference,
         link=args.frames == "link", fps=args.fps, count=args.count, hfov=args.hfov,
-        sensor_width_mm=args.sensor_width_mm, blur_ratio=args.blur_ratio,
+        sensor_width_mm=args.sensor_width_mm, focal_35mm=args.focal_35mm,
+        blur_ratio=args.blur_ratio,
         overwrite=args.overwrite)
     print(f"difftex: {result.summary()}")
     return 0
@@ -63,7 +64,11 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--hfov", type=float, metavar="DEG",
                    help="horizontal field of view, overriding EXIF (videos have none)")
     p.add_argument("--sensor-width-mm", type=float, metavar="MM",
-                   help="sensor width, with EXIF FocalLength, for the intrinsics")
+                   help="sensor width (its long side), with EXIF FocalLength, for the "
+                        "intrinsics")
+    p.add_argument("--focal-35mm", type=float, metavar="MM",
+                   help="35 mm equivalent focal length (a phone's specifications give it, "
+                        "e.g. 26), overriding EXIF; works for videos too")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous difftex import in CAPTURE_DIR (anything else is "
                         "refused)")

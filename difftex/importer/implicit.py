@@ -8,6 +8,11 @@ once and a changed one again. Beside each import, ``<digest>.json`` records the 
 file in it, and a cached import is verified against it before it is reused: an edited or damaged
 import is a miss with a warning and is imported again. The user's folder is only read. Frames are
 hard links where the file system allows (no second copy of the photos), else copies.
+
+``--capture VIDEO`` is imported the same way, keyed by the video's content (with the
+importer's defaults: 60 sampled windows, no log). :func:`capture_source` decides what a
+``--capture`` path is, and names the suffixes it found and the ones it takes when a folder is
+neither a capture nor a photo folder.
 """
 from __future__ import annotations
 
@@ -21,9 +26,10 @@ from pathlib import Path
 
 from ..cache import default_cache_dir
 from ..capture import CAPTURE_FILE
-from ..errors import OutputError
+from ..errors import CaptureError, OutputError
 from ..safeio import UnsafeFileError, open_regular, read_regular
-from .photos import PHOTO_SUFFIXES, import_photos, list_photo_files
+from .photos import PHOTO_SUFFIXES, import_photos, list_photo_files, suffixes_found
+from .video import VIDEO_SUFFIXES, import_video
 from .writer import IMPORT_FORMAT
 
 log = logging.getLogger("difftex.importer")
@@ -153,6 +159,51 @@ def import_folder(path, out=None) -> Path:
     photos = _photo_digests(folder)
     key = _listing_digest(photos)
     known = {inode: digest for _, digest, inode in photos}
+    return _cached_import(folder, key, known,
+                          lambda target: import_photos(folder, target, link=True))
+
+
+def video_digest(video: Path) -> str:
+    """SHA-256 over the import format and the video's content digest (not its name)."""
+    digest, _ = file_digest(Path(video), "video")
+    return hashlib.sha256(f"difftex-import-{IMPORT_FORMAT}-video\n{digest}\n".encode()).hexdigest()
+
+
+def import_video_cached(path) -> Path:
+    """Import video ``path`` with the importer's defaults into the cache (reused when the
+    video's content is unchanged and the import verifies) and return the capture directory."""
+    video = Path(path)
+    return _cached_import(video, video_digest(video), {},
+                          lambda target: import_video(video, target))
+
+
+def capture_source(path) -> Path:
+    """The capture directory for ``run --capture PATH``: a video file or a plain photo folder
+    is imported into the cache first; a capture directory (or a missing path) is returned as
+    it is, for :func:`difftex.capture.open_capture` to check. A folder that is neither a capture
+    nor holds any photo is refused here, naming what it holds and what is taken."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+        return import_video_cached(path)
+    if path.is_file():
+        raise CaptureError(f"--capture takes a capture directory, a photo folder or a video "
+                           f"({', '.join(VIDEO_SUFFIXES)}), not a {path.suffix or 'suffix-less'} "
+                           f"file", path, fix="pass the folder that holds capture.yaml or the "
+                                              "photos, or a video file")
+    if folder_has_images(path):
+        return import_folder(path)
+    if path.is_dir() and not (path / CAPTURE_FILE).exists():
+        found = suffixes_found(path)
+        held = (f"it holds {', '.join(found)} files" if found else "it holds no files")
+        raise CaptureError(f"neither a capture (no {CAPTURE_FILE}) nor a photo folder: {held}",
+                           path, fix=f"pass a folder of {', '.join(PHOTO_SUFFIXES)} photos, a "
+                                     f"video, or a capture directory")
+    return path
+
+
+def _cached_import(source: Path, key: str, known: dict, run_import) -> Path:
+    """The verified cache entry ``imports/<key>``, made by ``run_import(target)`` if absent or
+    stale; ``known`` maps (device, inode) of already hashed source files to their digests."""
     imports = default_cache_dir() / IMPORTS_DIR
     target = imports / key[:24]
     try:
@@ -160,17 +211,17 @@ def import_folder(path, out=None) -> Path:
     except OSError as exc:
         raise OutputError(f"cannot create the import cache: {exc.strerror or exc}", imports,
                           fix="set DIFFTEX_CACHE_DIR to a writable folder, or run "
-                          "'difftex import FOLDER OUT' and pass --capture OUT") from None
+                          "'difftex import SOURCE --out OUT' and pass --capture OUT") from None
     if target.exists() or target.is_symlink():
         reason = _verify(target, key, known)
         if reason is None:
-            log.info("using the import of %s cached at %s", folder, target)
+            log.info("using the import of %s cached at %s", source, target)
             return target
         log.warning("the cached import %s is stale or damaged (%s); importing again",
                     target, reason)
         _discard(target)
     try:
-        result = import_photos(folder, target, link=True)
+        result = run_import(target)
     except OutputError:
         if (target / CAPTURE_FILE).is_file():  # another run imported it meanwhile
             _write_manifest(target, key, _import_files(target, known))

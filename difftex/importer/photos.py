@@ -22,14 +22,16 @@ from ..errors import CaptureError, FrameError
 from ..imageio import IMAGE_SUFFIXES, read_image
 from . import exif
 from .assemble import (ImportResult, camera_block, check_options, choose_reference,
-                       focal_from_hfov, orientations_from_log)
+                       focal_from_35mm, focal_from_hfov, intrinsics_hint, orientations_from_log)
 from .orientation_logs import OrientationLog
 from .writer import CaptureWriter, capture_document
 
 log = logging.getLogger("difftex.importer")
 
-PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff") + exif.HEIF_SUFFIXES + (".webp",
-                                                                                   ".bmp")
+#: what OpenCV decodes (HEIC through pillow-heif); Netpbm (.ppm/.pgm/.pnm/.pbm) is what
+#: camera tools and ImageMagick often export
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff") + exif.HEIF_SUFFIXES + (
+    ".webp", ".bmp", ".ppm", ".pgm", ".pnm", ".pbm")
 #: formats OpenCV reads but capture frames may not be: re-encoded as PNG
 _CONVERTED_FORMATS = tuple(s for s in PHOTO_SUFFIXES if s not in IMAGE_SUFFIXES)
 
@@ -60,6 +62,21 @@ def list_photo_files(folder: Path) -> list[Path]:
     files = [p for p in folder.iterdir()
              if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES]
     return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def suffixes_found(folder: Path, limit: int = 6) -> list[str]:
+    """The file suffixes directly in ``folder`` (hidden files left out), most frequent first,
+    for a message that says why nothing there was taken."""
+    counts: dict[str, int] = {}
+    try:
+        for p in folder.iterdir():
+            if p.is_file() and not p.name.startswith("."):
+                suffix = p.suffix.lower() or "(no suffix)"
+                counts[suffix] = counts.get(suffix, 0) + 1
+    except OSError:
+        return []
+    ranked = sorted(counts, key=lambda k: (-counts[k], k))
+    return ranked[:limit] + ([f"{len(ranked) - limit} more"] if len(ranked) > limit else [])
 
 
 def decode_photo(path: Path) -> np.ndarray:
@@ -118,9 +135,10 @@ def probe_folder(folder: Path) -> tuple[list[Photo], dict[str, str]]:
     """Readable photos of one size and bit depth, in capture order; skipped name -> reason."""
     files = list_photo_files(folder)
     if not files:
-        others = sum(1 for p in folder.iterdir() if p.is_file())
-        raise CaptureError(f"no photos in the folder ({others} other files)", folder,
-                           fix="pass a folder of JPEG, PNG, TIFF or HEIC photos, or a video")
+        found = suffixes_found(folder)
+        held = f"it holds {', '.join(found)} files" if found else "it holds no files"
+        raise CaptureError(f"no photos in the folder ({held})", folder,
+                           fix=f"pass a folder of {', '.join(PHOTO_SUFFIXES)} photos, or a video")
     photos, skipped = [], {}
     for path in files:
         try:
@@ -149,32 +167,44 @@ def probe_folder(folder: Path) -> tuple[list[Photo], dict[str, str]]:
     return kept, skipped
 
 
-def _focal(photos: list[Photo], hfov: float | None, sensor_width_mm: float | None):
-    width = photos[0].width
+def _focal(photos: list[Photo], hfov: float | None, sensor_width_mm: float | None,
+           focal_35mm: float | None = None):
+    """(fx in pixels or None, where it came from, the hint when None)."""
+    width, height = photos[0].width, photos[0].height
     if hfov is not None:
-        return focal_from_hfov(width, hfov), f"--hfov {hfov:g} deg"
+        return focal_from_hfov(width, hfov), f"--hfov {hfov:g} deg", None
+    if focal_35mm is not None:
+        return focal_from_35mm(width, height, focal_35mm), f"--focal-35mm {focal_35mm:g} mm", None
     found = [exif.focal_length_px(p.info, p.width, p.height, p.stored_width, sensor_width_mm)
              for p in photos]
     values = [f for f, _ in found if f]
     if not values:
-        return None, None
+        focal_mm = next((p.info.focal_mm for p in photos if p.info.focal_mm), None)
+        if focal_mm:
+            log.warning("%s", intrinsics_hint(focal_mm))
+        return None, None, intrinsics_hint(focal_mm)
     focal = statistics.median(values)
     if (max(values) - min(values)) > 0.02 * focal:
         log.warning("the photos' focal lengths differ (%.0f to %.0f px; zoom?): using the "
                     "median %.0f px", min(values), max(values), focal)
     how = next(h for f, h in found if f)
-    return focal, f"EXIF {how}"
+    return focal, f"EXIF {how}", None
 
 
 def import_photos(folder: str | Path, out: str | Path, *, orientation_log: OrientationLog | None
                   = None, time_offset: float = 0.0, sync: str = "auto", reference=None,
                   link: bool = False, hfov: float | None = None,
-                  sensor_width_mm: float | None = None, overwrite: bool = False) -> ImportResult:
-    """Import a photo folder into capture directory ``out`` (refused unless absent or empty)."""
+                  sensor_width_mm: float | None = None, focal_35mm: float | None = None,
+                  overwrite: bool = False) -> ImportResult:
+    """Import a photo folder into capture directory ``out`` (refused unless absent or empty).
+
+    Intrinsics, first found: ``hfov``; ``focal_35mm``; EXIF (:func:`exif.focal_length_px`);
+    else none (the default field of view), with a hint in the metadata and the summary."""
     folder = Path(folder)
     if not folder.is_dir():
         raise CaptureError("photo folder not found", folder, fix="pass an existing folder")
-    check_options(time_offset, hfov, folder, sensor_width_mm=sensor_width_mm)
+    check_options(time_offset, hfov, folder, sensor_width_mm=sensor_width_mm,
+                  focal_35mm=focal_35mm)
     photos, skipped = probe_folder(folder)
     first = next((p.time_abs for p in photos if p.time_abs is not None), None)
     times_rel = [None if p.time_abs is None else p.time_abs - first for p in photos]
@@ -183,8 +213,10 @@ def import_photos(folder: str | Path, out: str | Path, *, orientation_log: Orien
                                                     time_offset, sync)
     names = [p.path.name for p in photos]
     ref, ref_rule = choose_reference(reference, names, orientations, folder)
-    focal, camera_from = _focal(photos, hfov, sensor_width_mm)
+    focal, camera_from, camera_hint = _focal(photos, hfov, sensor_width_mm, focal_35mm)
     camera = camera_block(photos[0].width, photos[0].height, focal)
+    if camera is None and focal is not None:  # refused as no lens: say so, and what to pass
+        camera_from, camera_hint = None, f"{camera_from} gives no lens; pass --hfov DEG"
 
     with CaptureWriter(out, overwrite=overwrite, source=folder) as writer:
         frames = []
@@ -206,6 +238,7 @@ def import_photos(folder: str | Path, out: str | Path, *, orientation_log: Orien
             "converted": {p.path.name: p.convert for p in photos if p.convert},
             "skipped": skipped,
             "camera_from": camera_from,
+            "camera_hint": camera_hint,
             "reference_rule": ref_rule,
             "orientation": sync_info,
             "time_zone": ("EXIF OffsetTimeOriginal" if any(p.zone_known for p in photos)

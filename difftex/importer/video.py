@@ -27,7 +27,8 @@ import numpy as np
 from ..errors import CaptureError
 from ..imageio import write_image_atomic
 from .assemble import (ImportResult, camera_block, check_options, choose_reference,
-                       focal_from_hfov, orientations_from_log)
+                       focal_from_35mm, focal_from_hfov, intrinsics_hint,
+                       orientations_from_log)
 from .orientation_logs import OrientationLog
 from .writer import CaptureWriter, capture_document
 
@@ -172,14 +173,14 @@ def sample_video(path: Path, scratch: Path, *, fps: float | None = None,
 def import_video(video: str | Path, out: str | Path, *, orientation_log: OrientationLog | None
                  = None, time_offset: float = 0.0, sync: str = "auto", reference=None,
                  fps: float | None = None, count: int | None = None, hfov: float | None = None,
-                 blur_ratio: float = DEFAULT_BLUR_RATIO,
+                 focal_35mm: float | None = None, blur_ratio: float = DEFAULT_BLUR_RATIO,
                  duplicate_level: float = DEFAULT_DUPLICATE_LEVEL,
                  overwrite: bool = False) -> ImportResult:
     """Sample ``video`` into capture directory ``out`` (refused unless absent or empty)."""
     video = Path(video)
     if not video.is_file():
         raise CaptureError("video file not found", video, fix="check the path")
-    check_options(time_offset, hfov, video, blur_ratio=blur_ratio)
+    check_options(time_offset, hfov, video, blur_ratio=blur_ratio, focal_35mm=focal_35mm)
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise CaptureError(f"--fps {fps:g} must be positive", video, fix="pass e.g. --fps 3")
     if count is not None and count < 1:
@@ -212,11 +213,18 @@ def import_video(video: str | Path, out: str | Path, *, orientation_log: Orienta
             frames.append({"image": rel, "time": c.time, "orientation": q})
         height, width = cv2.imread(str(writer.stage / frames[0]["image"]),
                                    cv2.IMREAD_UNCHANGED).shape[:2]
-        camera = camera_block(width, height,
-                              focal_from_hfov(width, hfov) if hfov is not None else None)
+        if hfov is not None:
+            focal, camera_from = focal_from_hfov(width, hfov), f"--hfov {hfov:g} deg"
+        elif focal_35mm is not None:
+            focal = focal_from_35mm(width, height, focal_35mm)
+            camera_from = f"--focal-35mm {focal_35mm:g} mm"
+        else:
+            focal = camera_from = None
+        camera = camera_block(width, height, focal)
         metadata = {"source": str(video.resolve()), "source_kind": "video",
                     "sources": [c.index for c in kept], "video": summary, "skipped": dropped,
-                    "camera_from": f"--hfov {hfov:g} deg" if hfov is not None else None,
+                    "camera_from": camera_from if camera else None,
+                    "camera_hint": None if camera else intrinsics_hint(),
                     "reference_rule": ref_rule, "orientation": sync_info}
         doc = capture_document(frames, ref, camera, {k: v for k, v in metadata.items()
                                                      if v not in (None, {}, [])})
