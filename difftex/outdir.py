@@ -50,7 +50,7 @@ LOCK = ".difftex-lock"
 STAGING = ".difftex-staging"
 JOURNAL = ".difftex-commit.json"
 MANIFEST_KEY = "outputs"  # report.json: relative path -> {"size", "sha256"} of every file written
-RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "report.json")
+RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "report.html", "report.json")
 RUN_DIRS = ("debug",)
 
 
@@ -315,6 +315,10 @@ class OutputDir:
         if name != "report.json":
             self._written[name] = (len(data), hashlib.sha256(data).hexdigest())
         return path
+
+    def staged_files(self) -> list[str]:
+        """The run files staged so far (relative paths, sorted), report.json aside."""
+        return sorted(self._written)
 
     def write_report(self, report: dict) -> Path:
         """Stage report.json with the record (``outputs``) of every file staged before it."""
