@@ -14,15 +14,16 @@ is the same in every channel; a third of the work too.
 Glare (``glare_mask``, issue 17): a flash glare is an additive, smooth, often saturating blob
 that sits at a different place in every frame. It dominates the grey variance of a glossy
 sample, so two perfectly aligned frames with their glare in different places correlate poorly
-(a synthetic glossy book: NCC 0.47-0.50 for frames aligned to 0.1 px), and the frame that would
-remove the reference's glare -- typically one from the side that sees the cover only partly --
-is the one dropped. With ``glare_mask`` NCC skips the pixels where either image shows glare:
+(the synthetic glossy book of tests/glare_book.py: NCC 0.66 and 0.55 for frames with their true
+homographies), and the frame that would remove the reference's glare -- typically one from the
+side that sees the cover only partly -- is the one dropped. With ``glare_mask`` NCC skips the pixels where either image shows glare:
 near saturation in either, or where the low-passed log ratio of the two departs from its robust
 centre by more than ``glare_k`` robust sd (:func:`glare_free`). Exposure is a constant log ratio
 and texture cancels in it once both are aligned; a misalignment makes the ratio noisy
-everywhere, which widens the robust sd, so it masks little and the frame is still refused (an
-8 px shift: 0.57 with the mask, 0.27 without; aligned frames 0.99). NCC stays a statistic of
-the overlap only, so a frame seeing 60 % of the reference is judged on that 60 %.
+everywhere, which widens the robust sd, so it masks little and the frame is still refused (the
+book shifted 8 px across its print: 0.43 with the mask, 0.23 without; along the print 0.75,
+borderline; aligned frames 0.993). NCC stays a statistic of the overlap only, so a frame
+seeing 60 % of the reference is judged on that 60 %.
 
 Reference functions: :func:`masked_ncc`, :func:`glare_free`, :func:`score_frames`,
 :func:`choose_frames`; :func:`difftex.plugins.geometry.warp_to_reference` does the warping.
