@@ -35,12 +35,16 @@ def resolve_capture(capture: str | Path | None) -> Capture:
     if capture is None:
         path = builtin_capture()
         log.info("using the built-in sample capture at %s", path)
+        from .cache_cli import hold_entry
+        hold_entry(path)
         return open_capture(path)
-    path = Path(capture)
-    from .importer import folder_has_images, import_folder
-    if folder_has_images(path):  # a plain folder of photos: an implicit `difftex import`
-        path = import_folder(path)
-        log.info("imported the photo folder %s as %s", capture, path)
+    from .cache_cli import hold_entry, in_cache
+    from .importer import capture_source
+    path = capture_source(capture)  # a photo folder or a video: an implicit `difftex import`
+    if path != Path(capture):
+        log.info("imported %s as %s", capture, path)
+    if in_cache(path):
+        hold_entry(path)  # `difftex cache clean` leaves it alone while this process reads it
     return open_capture(path)
 
 

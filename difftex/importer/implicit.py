@@ -183,7 +183,9 @@ def capture_source(path) -> Path:
     it is, for :func:`difftex.capture.open_capture` to check. A folder that is neither a capture
     nor holds any photo is refused here, naming what it holds and what is taken."""
     path = Path(path)
-    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+    if path.suffix.lower() in VIDEO_SUFFIXES and not path.is_dir():
+        if not path.exists():
+            raise CaptureError("video file not found", path, fix="check the path")
         return import_video_cached(path)
     if path.is_file():
         raise CaptureError(f"--capture takes a capture directory, a photo folder or a video "
