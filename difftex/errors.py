@@ -5,7 +5,27 @@ what to do, and the CLI turns it into one line and exit code 2. Anything else is
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from pathlib import Path
+
+#: who words the errors being raised: "api" (keyword arguments, the default) or "cli" (flags)
+_WORDING = contextvars.ContextVar("difftex_error_wording", default="api")
+
+
+def wording() -> str:
+    """The wording in force: ``"cli"`` inside :func:`cli_wording`, else ``"api"``."""
+    return _WORDING.get()
+
+
+@contextlib.contextmanager
+def cli_wording():
+    """While the CLI runs a command: API functions leave errors naming flags as they are."""
+    token = _WORDING.set("cli")
+    try:
+        yield
+    finally:
+        _WORDING.reset(token)
 
 
 class DifftexError(Exception):
@@ -32,6 +52,18 @@ class DifftexError(Exception):
             if self.column is not None:
                 loc += f":{self.column}"
         return loc
+
+    def reword(self, replace) -> "DifftexError":
+        """Apply ``replace`` (str -> str) to the message, the fix and a ``path`` that names an
+        option rather than a file (``--set x=1``); returns self. The API uses it to name its
+        keyword arguments where the CLI names flags (:func:`difftex.api.api_wording`)."""
+        self.message = replace(self.message)
+        if self.fix:
+            self.fix = replace(self.fix)
+        if self.path and self.path.startswith("--"):
+            self.path = replace(self.path)
+        self.args = (self.message,)
+        return self
 
     def __str__(self) -> str:
         text = self.message

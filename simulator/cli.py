@@ -12,6 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from difftex.console import note, quiet
 from difftex.errors import OutputError, YamlError
 from difftex.imageio import dir_mode
 
@@ -47,6 +48,9 @@ def resolve_scene_path(text: str) -> Path:
 
 
 def _progress():
+    """Per-frame progress: a bar on a terminal, lines otherwise, none under -q."""
+    if quiet():
+        return None
     if sys.stderr.isatty():
         from tqdm import tqdm
         bar = {}
@@ -107,14 +111,14 @@ def run(args) -> int:
             from .rig import simulate
             result = simulate(scene, Path(tmp) / "capture", progress)
             _publish(result.directory, out)
-        print(f"wrote {out} ({result.frames} frames, {result.variant}, "
-              f"{result.seconds_per_frame:.2f} s/frame)")
+        note(f"wrote {out} ({result.frames} frames, {result.variant}, "
+             f"{result.seconds_per_frame:.2f} s/frame)")
         return 0
     hit = (cache_root(args.sim_cache_dir) / "captures" / capture_key(scene)
            / "capture.yaml").is_file()
     source = cached_capture(scene, args.sim_cache_dir, progress)
     _publish(source, out)
-    print(f"wrote {out}" + (f" (cached render {source})" if hit else ""))
+    note(f"wrote {out}" + (f" (cached render {source})" if hit else ""))
     return 0
 
 

@@ -94,6 +94,8 @@ def run_command(args) -> int:
 
 
 def _run(args) -> tuple[dict, int]:
+    from difftex.console import note, progress_enabled
+
     from .execute import run_suite
     from .suite import load_suite
 
@@ -101,14 +103,16 @@ def _run(args) -> tuple[dict, int]:
     results = run_suite(suite, args.bench_out, workers=args.bench_workers,
                         scheduler=args.bench_scheduler,
                         cache=False if args.bench_no_cache else None,
-                        cache_dir=args.bench_cache_dir, overwrite=args.bench_overwrite)
+                        cache_dir=args.bench_cache_dir, overwrite=args.bench_overwrite,
+                        progress=progress_enabled())
     runs = results["runs"]
     ok = sum(r["status"] == "ok" for r in runs)
     checks = results["checks"]
     met = sum(c["ok"] for c in checks)
     tail = f"; expectations {met} of {len(checks)} met" if checks else ""
-    print(f"difftex: bench {results['name']}: {len(runs)} runs ({ok} ok) in "
-          f"{results['seconds']:.0f} s; wrote {results['out']}/summary.md and report.html{tail}")
+    note(f"bench {results['name']}: {len(runs)} runs ({ok} ok) in "
+         f"{results['seconds']:.0f} s; wrote {results['out']}/summary.md and report.html{tail}")
+    # an unmet expectation is why the exit status is 3: said even under -q, like an error
     for c in checks:
         if not c["ok"]:
             print(f"difftex: expectation not met: {c['id']}: {c['metric']} {c['bound']} "

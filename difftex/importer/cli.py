@@ -24,7 +24,8 @@ def _run(args) -> int:
         sensor_width_mm=args.sensor_width_mm, focal_35mm=args.focal_35mm,
         blur_ratio=args.blur_ratio,
         overwrite=args.overwrite)
-    print(f"difftex: {result.summary()}")
+    from ..console import note
+    note(result.summary())
     return 0
 
 
