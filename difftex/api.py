@@ -50,12 +50,15 @@ def resolve_capture(capture: str | Path | None) -> Capture:
 
 def run(pipeline, capture=None, out=None, overrides=(), *, registry: Registry | None = None,
         use_cache: bool = True, cache_dir=None, overwrite: bool = False, debug: bool = True,
-        progress: Progress | None = None, hooks=()) -> dict:
+        progress: Progress | None = None, hooks=(), corners=None) -> dict:
     """Run a pipeline file on a capture directory; returns the report (also in OUT).
 
     ``progress``: the progress hook (default: bars on a terminal, else log lines); ``hooks``:
-    more :mod:`difftex.hooks` hooks, called after it."""
-    spec = load_pipeline(pipeline, registry=registry, overrides=list(overrides))
+    more :mod:`difftex.hooks` hooks, called after it; ``corners``: the texture's corners (8
+    numbers, or ``--corners`` text or file) in place of the segment and fit stages
+    (:func:`difftex.pipeline.use_corners`)."""
+    spec = load_pipeline(pipeline, registry=registry, overrides=list(overrides),
+                         corners=corners)
     cap = resolve_capture(capture)
     out_path = Path(out) if out is not None else default_out_dir(spec)
     report = run_pipeline(spec, cap, out_path, use_cache=use_cache, cache_dir=cache_dir,

@@ -28,6 +28,7 @@ def _cmd_run(args) -> int:
     # the test stop points (tests/test_interrupted_runs.py): a hook only when the variable is set
     stops = StopPoints.from_env()
     report = run(args.pipeline, capture=args.capture, out=args.out, overrides=args.set or [],
+                 corners=args.corners,
                  use_cache=not args.no_cache, overwrite=args.overwrite, debug=not args.no_debug,
                  hooks=[stops] if stops else [])
     out = report["out"]
@@ -82,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output directory (default: runs/<pipeline>-<time>)")
     p.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE",
                    help="override a stage parameter (repeatable); also seed=N")
+    p.add_argument("--corners", metavar="X1,Y1,...,X4,Y4|FILE",
+                   help="the texture's corners in reference-image pixels (top-left, top-right, "
+                        "bottom-right, bottom-left; write --corners=-0.5,... for a leading "
+                        "minus) or a .yaml/.json file holding them (a report.json too): "
+                        "replaces the segment and fit stages")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous run in OUT (otherwise refused)")
     p.add_argument("--no-cache", action="store_true", help="recompute every stage")

@@ -28,13 +28,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import PipelineError
+from .artifacts import Quad
+from .errors import DifftexError, PipelineError
 from .params import ParamConflict
 from .registry import Registry, default_registry
 from .stage import Stage
 from .yamlio import INT64_MAX as SEED_MAX, Node, did_you_mean, load_yaml, loads_yaml
 
 SOURCE = "capture"  # the pseudo-stage that provides the Capture
+#: the stage ``--corners`` puts in place of the fitter (its ``corners`` param takes the quad)
+MANUAL_FITTER = "fitter.manual"
+CORNERS_FLAG = "--corners"
 _ID_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
 # a pipeline name becomes a folder name: no slash, no NUL, not '.' or '..', within NAME_MAX
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -77,8 +81,10 @@ class Pipeline:
 
 
 def load_pipeline(path: str | Path, registry: Registry | None = None,
-                  overrides: list[str] | tuple[str, ...] = ()) -> Pipeline:
-    """Load, validate and wire a pipeline file; apply ``--set`` overrides."""
+                  overrides: list[str] | tuple[str, ...] = (), corners=None) -> Pipeline:
+    """Load, validate and wire a pipeline file; with ``corners`` (``--corners``: text, a file
+    or 8 numbers) replace its segment and fit stages (:func:`use_corners`); then apply the
+    ``--set`` overrides (so ``--set fit.aspect=1.5`` reaches the manual fitter)."""
     registry = registry or default_registry()
     path = Path(path)
     data = load_yaml(path)
@@ -140,6 +146,8 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
         specs.append(StageSpec(stage_id, use, cls, params, {}, explicit, snode.mark))
     pipeline = Pipeline(path, name, seed, specs, description)
     _wire(pipeline)
+    if corners is not None:
+        use_corners(pipeline, parse_corners(corners), registry)
     if overrides:
         apply_overrides(pipeline, overrides)
     for spec in pipeline.stages:
@@ -301,3 +309,126 @@ def apply_overrides(pipeline: Pipeline, overrides) -> None:
                                 fix=("parameters: " + ", ".join(known)) if known
                                 else "this stage takes no parameters")
         spec.params[param] = spec.cls.param(param).parse_text(value, key, where)
+
+
+# ---------------------------------------------------------------------------- --corners
+
+def _produces(cls: type[Stage], kind: type) -> list[str]:
+    """The output slots of a stage class whose artifact type is ``kind`` (or a subclass)."""
+    return [slot for slot, have in cls.outputs.items()
+            if isinstance(have, type) and issubclass(have, kind)]
+
+
+def parse_corners(value) -> list[float]:
+    """The eight numbers of a ``--corners`` value: ``"x1,y1,...,x4,y4"``, a YAML or JSON file
+    holding them (8 numbers, 4 ``[x, y]`` pairs, or a mapping with a ``corners`` key, such as a
+    run's report.json), or already a sequence. Shape and types only; the quad's geometry is
+    the manual fitter's ``check_params``. Raises :class:`PipelineError` naming the flag."""
+    where = CORNERS_FLAG
+    fix = ("give --corners=x1,y1,x2,y2,x3,y3,x4,y4 (reference-image pixels: the texture's "
+           "top-left, top-right, bottom-right, bottom-left) or a .yaml/.json file holding them")
+    data = value
+    if isinstance(value, (str, Path)):
+        text = str(value).strip()
+        candidate = Path(text)
+        if candidate.suffix.lower() in (".yaml", ".yml", ".json"):
+            where = f"{CORNERS_FLAG} {text}"
+            try:
+                data = load_yaml(candidate)
+            except DifftexError as exc:
+                raise PipelineError(f"cannot read the {CORNERS_FLAG} file ({exc.message})",
+                                    text, fix=exc.fix or fix) from None
+            if isinstance(data, dict):
+                if "corners" not in data:
+                    raise PipelineError(f"the {CORNERS_FLAG} file has no 'corners' key", text,
+                                        fix=fix)
+                data = data["corners"]
+        else:
+            try:
+                data = [float(part) for part in text.split(",")]
+            except ValueError:
+                raise PipelineError(f"{text[:60]!r} is not 8 comma-separated numbers", where,
+                                    fix=fix) from None
+    if isinstance(data, (list, tuple)) and all(isinstance(p, (list, tuple)) for p in data):
+        data = [v for pair in data for v in (pair if len(pair) == 2 else [None] * 3)]
+    numbers = []
+    for v in data if isinstance(data, (list, tuple)) else [None] * 9:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise PipelineError(f"the corners must be 8 numbers, not {str(data)[:80]}", where,
+                                fix=fix)
+        numbers.append(float(v))
+    if len(numbers) != 8:
+        raise PipelineError(f"the corners must be 8 numbers (4 x, y pairs), not {len(numbers)}",
+                            where, fix=fix)
+    return numbers
+
+
+def use_corners(pipeline: Pipeline, corners, registry: Registry | None = None) -> Pipeline:
+    """Replace the pipeline's fitting by given corners (``difftex run --corners``), in place.
+
+    The stages are found by what they make, not by id or plugin name: every stage that outputs
+    a :class:`~.artifacts.Quad` becomes :data:`MANUAL_FITTER` (same id, so ``--set`` and the
+    report name it as before) with ``corners``; then every stage that only fed the replaced
+    ones and makes no run product (the segmenter's :class:`~.artifacts.Mask`) is dropped, until
+    none is left. Raises :class:`PipelineError` naming ``--corners`` for bad corners or a
+    pipeline without a fitter."""
+    registry = registry or default_registry()
+    fitters = [spec for spec in pipeline.stages if _produces(spec.cls, Quad)]
+    if not fitters:
+        raise PipelineError(f"{CORNERS_FLAG}: no stage of {pipeline.path.name} outputs a quad "
+                            f"(the fitter that --corners replaces)", pipeline.path,
+                            fix="use a pipeline with a fit stage, e.g. pipelines/default.yaml")
+    if MANUAL_FITTER not in registry:
+        raise PipelineError(f"{CORNERS_FLAG} needs the stage plugin {MANUAL_FITTER!r}, which is "
+                            f"not installed", CORNERS_FLAG, fix="reinstall difftex")
+    cls = registry.get(MANUAL_FITTER)
+    params = cls.defaults()
+    params["corners"] = cls.param("corners").check(list(corners), CORNERS_FLAG, CORNERS_FLAG,
+                                                   None)
+    try:
+        getattr(cls, "check_params", lambda p: None)(params)
+    except ParamConflict as exc:
+        raise PipelineError(str(exc), CORNERS_FLAG, fix=exc.fix) from None
+    old_consumers = _consumers(pipeline)
+    replaced = {spec.id for spec in fitters}
+    new_slot = _produces(cls, Quad)[0]
+    for i, spec in enumerate(pipeline.stages):
+        if spec.id in replaced:
+            # keep explicit wiring of the inputs the manual fitter shares (e.g. which diffuse)
+            explicit = {k: v for k, v in spec.explicit_inputs.items() if k in cls.inputs}
+            pipeline.stages[i] = StageSpec(spec.id, MANUAL_FITTER, cls, dict(params), {},
+                                           explicit, spec.mark)
+    for spec in pipeline.stages:  # consumers of a quad slot of another name follow the new one
+        for slot, (producer, out_slot) in spec.inputs.items():
+            if producer in replaced and out_slot != new_slot:
+                spec.explicit_inputs[slot] = f"{producer}.{new_slot}"
+    _rewire(pipeline)
+    while True:
+        now = _consumers(pipeline)
+        dead = [spec for spec in pipeline.stages
+                if spec.id not in replaced and old_consumers.get(spec.id)
+                and not now.get(spec.id) and not getattr(spec.cls, "products", None)]
+        if not dead:
+            break
+        gone = {spec.id for spec in dead}
+        pipeline.stages = [spec for spec in pipeline.stages if spec.id not in gone]
+    _wire(pipeline)
+    _topological(pipeline)
+    return pipeline
+
+
+def _consumers(pipeline: Pipeline) -> dict[str, set[str]]:
+    """Stage id -> ids of the stages that take one of its outputs."""
+    users: dict[str, set[str]] = {}
+    for spec in pipeline.stages:
+        for producer, _ in spec.inputs.values():
+            users.setdefault(producer, set()).add(spec.id)
+    return users
+
+
+def _rewire(pipeline: Pipeline) -> None:
+    """Wire again after a replacement: every stage's inputs resolved afresh (explicit wiring
+    kept), so the dead-stage search sees who feeds the new stages."""
+    for spec in pipeline.stages:
+        spec.inputs = {}
+    _wire(pipeline)

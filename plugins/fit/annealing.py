@@ -334,10 +334,16 @@ def order_corners(corners, H_inv) -> tuple[np.ndarray, float]:
         score = up / norm - 1e-6 * (s[0, 0] + s[0, 1]) / (1.0 + np.abs(c).max())
         if score > best_score:
             best, best_score = s, score
-    plane = project_with_depth(H_inv, best)[0]
+    return best, plane_aspect(best, H_inv)
+
+
+def plane_aspect(corners, H_inv) -> float:
+    """Metric width / height on the plane of a quad in texture order (``H_inv``: image ->
+    plane): the mean of its top and bottom edges over the mean of its sides."""
+    plane = project_with_depth(H_inv, np.asarray(corners, dtype=np.float64).reshape(4, 2))[0]
     width = 0.5 * (np.linalg.norm(plane[1] - plane[0]) + np.linalg.norm(plane[2] - plane[3]))
     height = 0.5 * (np.linalg.norm(plane[3] - plane[0]) + np.linalg.norm(plane[2] - plane[1]))
-    return best, float(width / height)
+    return float(width / height)
 
 
 # ---------------------------------------------------------------------------- reference

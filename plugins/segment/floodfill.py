@@ -60,6 +60,7 @@ from difftex.artifacts import Image, Mask
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.params import Param, StageConfig
+from difftex import run_warnings
 from difftex.stage import Stage, StageContext
 
 #: MAD -> standard deviation for normally distributed data
@@ -69,6 +70,17 @@ EDGE_MIN_CONTRAST = 0.04
 #: largest opening/closing radius, px: a disk's morphology costs about its diameter per pixel
 #: (an opening of radius 64 of a 1600-px image takes about a second, 5000 hung)
 MAX_RADIUS = 64
+#: a mask under this share of the frame is warned about (run_warnings.MASK_TINY)
+MASK_TINY_FRACTION = 0.02
+#: "the sample fills the frame" (:func:`check_segmentation`): more than this share of the mask's
+#: outline on the image border, or a mask under FILL_TINY_AREA of the image cut out of a
+#: border whose lightness spread (Lab L sd) exceeds FILL_TEXTURED_L_SD (plain tables: 0.5-2;
+#: the Oxford wall's brick: 11-22, where the fill leaves blobs of 0.03-1 %)
+FILL_OUTLINE_SHARE = 0.5
+FILL_TINY_AREA = 0.05
+FILL_TEXTURED_L_SD = 4.0
+FILL_ADVICE = ("the sample seems to fill the frame: use pipelines/wall.yaml (segmenter.full_frame) "
+               "or give --corners")
 
 
 class SegmentationError(ValueError):
@@ -354,7 +366,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if n < 2:
         raise SegmentationError("everything matched the background colour: no sample found",
-                                fix="lower tolerance")
+                                fix=f"lower tolerance; or, {FILL_ADVICE}")
     areas = stats[1:, cv2.CC_STAT_AREA]
     largest = 1 + int(np.argmax(areas))
     mask = labels == largest
@@ -376,6 +388,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         raise SegmentationError("no sample left after clean-up", fix="lower open_radius")
 
     ys, xs = np.nonzero(mask)
+    outline_border = outline_border_share(mask)
     touches = [side for side, hit in (("top", ys.min() == 0), ("bottom", ys.max() == h - 1),
                                       ("left", xs.min() == 0), ("right", xs.max() == w - 1))
                if hit]
@@ -396,6 +409,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         "bbox_xywh": [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
                       int(ys.max() - ys.min() + 1)],
         "touches_border": touches,
+        "outline_border_fraction": round(outline_border, 4),
         "components_dropped": int(n - 2),
         "area_dropped_px": int(areas.sum() - areas.max()),
         "holes_filled_px": int(holes.sum()),
@@ -404,6 +418,22 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         "unknown_px": int((~valid).sum()),
     }
     return Segmentation(mask, distance, record)
+
+
+def outline_border_share(mask: np.ndarray) -> float:
+    """The share of the mask's outline pixels (mask pixels with a 4-neighbour outside the mask
+    or the image) that lie on the image border: 0 for a sample inside the view, 1 for a mask
+    that is the whole image."""
+    m8 = np.ascontiguousarray(mask, dtype=np.uint8)
+    inner = cv2.erode(m8, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)),
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    outline = mask & ~inner.astype(bool)
+    total = int(outline.sum())
+    if total == 0:
+        return 0.0
+    on_edge = (int(outline[0].sum()) + int(outline[-1].sum()) + int(outline[1:-1, 0].sum())
+               + int(outline[1:-1, -1].sum()))
+    return on_edge / total
 
 
 def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -434,11 +464,12 @@ class SegmenterConfig(StageConfig):
     sample_tolerance: float
     min_area_fraction: float
     working_size: int | None
+    fill_check: bool
 
     def segment_options(self) -> dict:
         """The keyword arguments of :func:`segment_floodfill`."""
         return {f.name: getattr(self, f.name) for f in fields(self)
-                if f.name not in ("min_area_fraction", "working_size")}
+                if f.name not in ("min_area_fraction", "working_size", "fill_check")}
 
 
 def working_copy(pixels: np.ndarray, valid: np.ndarray | None, working_size: int | None):
@@ -466,8 +497,22 @@ def full_size_mask(mask: np.ndarray, shape, valid: np.ndarray | None) -> np.ndar
 
 def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
                        config: SegmenterConfig) -> None:
-    """Refuse a sample below ``min_area_fraction`` (StageError); warn when the border or the
-    mask suggests the sample fills the frame."""
+    """Refuse a mask that looks cut out of a surface filling the frame (``fill_check``: most
+    of its outline on the image border, or a tiny mask inside a textured border), then a
+    sample below ``min_area_fraction`` (StageError); warn when the border or the mask suggests
+    the sample fills the frame."""
+    if config.fill_check:
+        share, area = record["outline_border_fraction"], record["area_fraction"]
+        textured = record["background_lab_sd"][0]
+        if share > FILL_OUTLINE_SHARE:
+            raise StageError(f"{share:.0%} of the sample mask's outline lies on the image border "
+                             f"(the mask covers {area:.1%} of the image)", path=capture.yaml_path,
+                             fix=f"{FILL_ADVICE} (or set fill_check: false)")
+        if area < FILL_TINY_AREA and textured > FILL_TEXTURED_L_SD:
+            raise StageError(f"the sample found covers only {area:.2%} of the image and the "
+                             f"border is textured (lightness sd {textured:.1f}, a plain table "
+                             f"under {FILL_TEXTURED_L_SD:g})", path=capture.yaml_path,
+                             fix=f"{FILL_ADVICE} (or set fill_check: false)")
     if record["area_fraction"] < config.min_area_fraction:
         raise StageError(f"the sample found covers only {record['area_fraction']:.2%} of "
                          f"the image", path=capture.yaml_path,
@@ -477,6 +522,14 @@ def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
                  f"background: the sample may fill the frame (raise border_width?)")
     if record["area_fraction"] > 0.95:
         ctx.warn("the mask covers almost the whole image: little background was found")
+    if record["area_fraction"] < MASK_TINY_FRACTION:  # a sliver, though above the minimum
+        ctx.warn(f"the sample mask covers only {record['area_fraction']:.1%} of the frame "
+                 f"(under {MASK_TINY_FRACTION:.0%}): the texture will be small and may be the "
+                 f"wrong region (see debug/{ctx.stage_id}-mask.png)", code=run_warnings.MASK_TINY)
+    if record["touches_border"]:
+        ctx.warn(f"the sample mask touches the {', '.join(record['touches_border'])} edge of "
+                 f"the frame: the sample may be cut off (see debug/{ctx.stage_id}-mask.png)",
+                 code=run_warnings.MASK_BORDER)
 
 
 class FloodfillSegmenter(Stage):
@@ -518,6 +571,9 @@ class FloodfillSegmenter(Stage):
               "segment at most this long side (px) and scale the mask back up (null: full "
               "size); the fitter refines the edges against the full-size image anyway",
               minimum=64, maximum=65536, nullable=True),
+        Param("fill_check", "bool", True, "refuse a mask that looks cut out of a surface "
+              "filling the frame (most of its outline on the image border, or a tiny mask in "
+              "a textured border) with advice: pipelines/wall.yaml or --corners"),
     )
     version = "1"
 
