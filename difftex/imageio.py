@@ -345,6 +345,30 @@ def _decode_exr(data: bytes, path: Path) -> np.ndarray:
     return _exr_planes_as_bgr(channels, path)
 
 
+def encode_exr(image: np.ndarray) -> bytes:
+    """A BGR (or grey) float image as OpenEXR bytes: 32-bit float ``RGB`` (or ``Y``), ZIP.
+
+    Through the ``OpenEXR`` package, as :func:`_decode_exr` reads it (the OpenCV wheels have no
+    EXR codec). Nothing is clipped or rescaled: the values are stored as given, so the file
+    holds exactly what the caller computed (e.g. linear light for texture.exr). The bytes are
+    a function of the pixels alone (no timestamp in the header), so runs stay reproducible."""
+    import OpenEXR
+    pixels = np.asarray(image, dtype=np.float32)
+    if pixels.ndim == 3 and pixels.shape[2] == 1:
+        pixels = pixels[..., 0]
+    if pixels.ndim == 2:
+        channels = {"Y": np.ascontiguousarray(pixels)}
+    elif pixels.ndim == 3 and pixels.shape[2] in (3, 4):
+        order = [2, 1, 0, 3][:pixels.shape[2]]  # OpenCV's BGR(A) -> EXR's RGB(A)
+        channels = {"RGBA"[:pixels.shape[2]]: np.ascontiguousarray(pixels[..., order])}
+    else:
+        raise ValueError(f"cannot write an EXR of shape {pixels.shape}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    buf = io.BytesIO()
+    OpenEXR.File(header, channels).write(buf)
+    return buf.getvalue()
+
+
 def _exr_planes_as_bgr(channels: dict, path: Path) -> np.ndarray:
     """OpenEXR's channels (interleaved ``RGB``/``RGBA``, separate ``R``, ``G``, ``B``(, ``A``) or
     ``Y``) in OpenCV's channel order."""
@@ -479,6 +503,8 @@ def write_atomic(path: str | Path, data: bytes) -> None:
 
 
 def encode_image(image: np.ndarray, suffix: str = ".png") -> bytes:
+    if suffix.lower() == ".exr":
+        return encode_exr(image)
     ok, buf = cv2.imencode(suffix, image)
     if not ok:
         raise RuntimeError(f"OpenCV could not encode a {image.dtype} image as {suffix}")

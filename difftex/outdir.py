@@ -50,7 +50,11 @@ LOCK = ".difftex-lock"
 STAGING = ".difftex-staging"
 JOURNAL = ".difftex-commit.json"
 MANIFEST_KEY = "outputs"  # report.json: relative path -> {"size", "sha256"} of every file written
-RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "report.html", "report.json")
+#: every file a run may write in OUT itself (report.json last): the products
+#: (difftex.products: pictures, texture.exr, material.gltf, preview.png) and report.html
+RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "texture.exr", "material.gltf",
+             "texture_tileable.png", "roughness.png", "preview.png", "report.html",
+             "report.json")
 RUN_DIRS = ("debug",)
 
 

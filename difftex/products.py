@@ -4,15 +4,35 @@ inputs of the metrics (section 4).
 A stage declares which of its outputs become a run product (``Stage.products``: output slot ->
 product name), so the runner needs no slot name: it keeps the last artifact declared for each
 product, writes the pictures and hands the metrics what they compare.
+
+Besides the pictures, the texture product becomes the files a texture artist takes away
+(:func:`run_files`): ``texture.exr`` (the texture as written, in linear light), ``material.gltf``
+(a glTF 2.0 quad showing texture.png) and, when a previewer is given, ``preview.png`` (the
+material rendered by an installed previewer: the ``difftex.previewers`` entry point group, which
+the simulator fills; the framework never renders itself). An ``Image`` product with no pixels
+(:func:`not_produced`) is a product its stage was not asked for: no file.
 """
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import dataclass
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from .artifacts import Artifact, Image, Quad
-from .imageio import from_float
+from .errors import DifftexError
+from .gltf import encode_gltf, quad_gltf, quad_size
+from .imageio import encode_exr, encode_image, from_float
+from .transfer import capture_transfer, to_linear
+
+log = logging.getLogger("difftex")
+
+#: entry point group of the previewers (``name = "module:function"``, see :func:`load_previewer`)
+PREVIEWERS_GROUP = "difftex.previewers"
 
 
 @dataclass(frozen=True)
@@ -33,13 +53,31 @@ DIFFUSE = "diffuse.png"
 TEXTURE = "texture.png"
 CONFIDENCE = "confidence.png"
 CORNERS = "corners"
+TILEABLE = "texture_tileable.png"
+ROUGHNESS = "roughness.png"
+#: files made from the texture product, not declared by any stage
+TEXTURE_EXR = "texture.exr"
+MATERIAL = "material.gltf"
+PREVIEW = "preview.png"
 
 PRODUCTS: dict[str, Product] = {
     DIFFUSE: Product(Image, DIFFUSE, metric="diffuse"),
     TEXTURE: Product(Image, TEXTURE, metric="texture"),
     CONFIDENCE: Product(Image, CONFIDENCE, frames_encoding=False),
     CORNERS: Product(Quad, metric="corners"),
+    TILEABLE: Product(Image, TILEABLE),
+    ROUGHNESS: Product(Image, ROUGHNESS, frames_encoding=False),
 }
+
+
+def not_produced() -> Image:
+    """The value of an optional product's slot when its stage was not asked for it (e.g. the
+    tileable texture with ``tileable: false``): an empty Image, which writes no file."""
+    return Image(np.zeros((0, 0, 3), np.float32), info={"produced": False})
+
+
+def _produced(artifact) -> bool:
+    return isinstance(artifact, Image) and artifact.pixels.size > 0
 
 
 def encode_for(capture, pixels: np.ndarray) -> np.ndarray:
@@ -59,11 +97,73 @@ def pictures(capture, chosen: dict[str, Artifact]) -> dict[str, np.ndarray]:
     out = {}
     for name, product in PRODUCTS.items():
         artifact = chosen.get(name)
-        if product.file is None or not isinstance(artifact, Image):
+        if product.file is None or not _produced(artifact):
             continue
         out[product.file] = encode_for(capture, artifact.pixels) if product.frames_encoding \
             else from_float(artifact.pixels, np.uint8)
     return out
+
+
+def linear_texture(capture, texture: Image) -> np.ndarray:
+    """The texture as texture.png holds it (quantised like the frames), in linear light: what
+    texture.exr stores, so the EXR is exactly the PNG decoded with the capture's transfer
+    function (:func:`difftex.transfer.capture_transfer`)."""
+    return to_linear(_roundtrip(capture, texture.pixels),
+                     capture_transfer(capture.metadata, capture.bit_depth))
+
+
+def physical_size(capture) -> list | None:
+    """The sample's (width, height) in metres when the capture says (ground truth's
+    ``material_size_m``, or ``metadata.material_size_m``), else None."""
+    for source in (getattr(capture.truth, "raw", None), capture.metadata):
+        if isinstance(source, dict) and source.get("material_size_m") is not None:
+            return source["material_size_m"]
+    return None
+
+
+def load_previewer() -> Callable:
+    """The installed previewer (the first of the ``difftex.previewers`` entry points by name):
+    ``render(linear_bgr, size_m) -> BGR picture``. A :class:`DifftexError` (exit 2) when none
+    is installed or it fails to load, so a ``--preview`` run is refused before it starts."""
+    entries = sorted(importlib_metadata.entry_points(group=PREVIEWERS_GROUP),
+                     key=lambda ep: ep.name)
+    if not entries:
+        raise DifftexError("no previewer is installed (entry point group "
+                           f"{PREVIEWERS_GROUP})", "--preview",
+                           fix="install difftex with its simulator, or run without --preview")
+    try:
+        return entries[0].load()
+    except Exception as exc:
+        raise DifftexError(f"the previewer {entries[0].name!r} cannot be loaded ({exc})",
+                           "--preview", fix="reinstall difftex, or run without --preview") \
+            from None
+
+
+def run_files(capture, chosen: dict[str, Artifact],
+              previewer: Callable | None = None) -> dict[str, bytes]:
+    """Run file name -> bytes: the :func:`pictures` as PNG and, from the texture product,
+    texture.exr, material.gltf and (with ``previewer``) preview.png. Deterministic."""
+    files = {name: encode_image(picture, Path(name).suffix)
+             for name, picture in pictures(capture, chosen).items()}
+    texture = chosen.get(TEXTURE)
+    if not _produced(texture):
+        return files
+    linear = linear_texture(capture, texture)
+    files[TEXTURE_EXR] = encode_exr(linear)
+    height, width = texture.pixels.shape[:2]
+    aspect = float(texture.info.get("aspect", width / height))  # the material's, if pixels differ
+    size_m = quad_size(physical_size(capture), aspect)
+    roughness = chosen.get(ROUGHNESS)
+    factor = roughness.info.get("roughness_factor", 1.0) if _produced(roughness) else 1.0
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor)):
+        factor = 1.0
+    files[MATERIAL] = encode_gltf(quad_gltf(TEXTURE, size_m, roughness=float(factor)))
+    if previewer is not None:
+        picture = np.asarray(previewer(linear, size_m))
+        if picture.dtype != np.uint8:
+            picture = from_float(np.clip(picture, 0.0, 1.0), np.uint8)
+        files[PREVIEW] = encode_image(picture, ".png")
+    return files
 
 
 def metric_inputs(capture, chosen: dict[str, Artifact]) -> dict[str, np.ndarray | None]:
@@ -74,7 +174,7 @@ def metric_inputs(capture, chosen: dict[str, Artifact]) -> dict[str, np.ndarray 
         if product.metric is None:
             continue
         artifact = chosen.get(name)
-        if isinstance(artifact, Image):
+        if _produced(artifact):
             inputs[product.metric] = _roundtrip(capture, artifact.pixels)
         elif isinstance(artifact, Quad):
             inputs[product.metric] = np.asarray(artifact.corners)
@@ -88,7 +188,7 @@ def fragment(name: str, artifact: Artifact) -> dict:
     if name == DIFFUSE and isinstance(artifact, Image) and "frames_used" in artifact.info:
         # what the compositor really used
         return {"frames": {"used": [int(i) for i in artifact.info["frames_used"]]}}
-    if name == TEXTURE and isinstance(artifact, Image):
+    if name == TEXTURE and _produced(artifact):
         return {"texture_size": [int(artifact.pixels.shape[1]), int(artifact.pixels.shape[0])]}
     if name == CORNERS and isinstance(artifact, Quad):
         return {"corners": np.asarray(artifact.corners, dtype=float).round(4).tolist()}

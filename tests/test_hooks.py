@@ -101,7 +101,9 @@ def test_other_slot_names_still_make_products_and_report(other):
     pipeline, cap, tmp = other
     report = run_pipeline(pipeline, cap, tmp / "out", use_cache=False, debug=False)
     out = tmp / "out"
-    assert sorted(p.name for p in out.iterdir()) == ["diffuse.png", "report.json",
+    # the texture product also makes texture.exr and material.gltf (difftex.products.run_files)
+    assert sorted(p.name for p in out.iterdir()) == ["diffuse.png", "material.gltf",
+                                                      "report.json", "texture.exr",
                                                       "texture.png"]
     diffuse = cv2.imread(str(out / "diffuse.png")).astype(float) / 255
     mean = np.mean([cap.load(i) for i in (0, 1)], axis=0)

@@ -35,6 +35,8 @@ from difftex.errors import StageError
 from difftex.params import Param, StageConfig, check_product
 from difftex.stage import Stage
 
+from . import finish
+
 #: sampling filters; bicubic reproduces a smooth texture from a near 1:1 view with about a third
 #: of bilinear's error (bilinear blurs), Lanczos a little better still but rings at sharp edges
 INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
@@ -181,6 +183,7 @@ class WarpConfig(StageConfig):
     height: int | None
     interpolation: str
     max_supersample: int
+    power_of_two: bool
 
 
 def check_texture_params(params: dict) -> None:
@@ -201,9 +204,11 @@ def checked_quad(stage_id: str, capture: Capture, quad: Quad) -> tuple[np.ndarra
 
 def checked_texture_size(stage_id: str, capture: Capture, corners, aspect: float,
                          config: WarpConfig) -> tuple[int, int]:
-    """:func:`texture_size`, refused (StageError) when the side derived from the aspect takes
-    the texture past MAX_SIDE or MAX_TEXELS (the load-time check only sees given sides)."""
+    """:func:`texture_size` (sides rounded to powers of two with ``power_of_two``), refused
+    (StageError) when the side derived from the aspect takes the texture past MAX_SIDE or
+    MAX_TEXELS (the load-time check only sees given sides)."""
     size = texture_size(corners, aspect, config.width, config.height)
+    size = finish.finished_size(size, config.power_of_two, MAX_SIDE)
     if max(size) > MAX_SIDE or size[0] * size[1] > MAX_TEXELS:
         raise StageError(f"{stage_id}: a {size[0]}x{size[1]} texture (aspect {aspect:.3g}) is "
                          f"beyond {MAX_SIDE} px a side or {MAX_TEXELS} texels",
@@ -232,8 +237,8 @@ class WarpReprojector(Stage):
     name = "reprojector.warp"
     summary = "perspective-correct, anti-aliased warp of the fitted quad to a rectangular texture"
     inputs = {"capture": Capture, "diffuse": Image, "quad": Quad}
-    outputs = {"texture": Image}
-    products = {"texture": "texture.png"}
+    outputs = {"texture": Image, "tileable": Image}
+    products = {"texture": "texture.png", "tileable": "texture_tileable.png"}
     params = (
         Param("width", "int", None, "texture width in pixels; null = from height and the "
               "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
@@ -245,7 +250,7 @@ class WarpReprojector(Stage):
         Param("max_supersample", "int", DEFAULT_MAX_SUPERSAMPLE,
               "largest supersampling factor against aliasing where the texture minifies",
               minimum=1, maximum=32),
-    )
+    ) + finish.PARAMS
     version = "1"
 
     check_params = staticmethod(check_texture_params)
@@ -261,5 +266,6 @@ class WarpReprojector(Stage):
         ctx.record.update(jsonable(texture_record(corners, aspect, size, s, coverage)))
         warn_outside(ctx, coverage)
         ctx.debug("texture", np.clip(texture, 0.0, 1.0))
-        return {"texture": Image(texture.astype(np.float32), valid=coverage,
-                                 info={"texture_size": list(size), "supersample": s})}
+        return finish.finish(Image(texture.astype(np.float32), valid=coverage,
+                                   info={"texture_size": list(size), "supersample": s}),
+                             ctx.params, aspect)

@@ -38,6 +38,8 @@ from difftex.plugins.reproject.warp import (DEFAULT_MAX_SUPERSAMPLE, WarpConfig,
 from difftex.imaging import round_up
 from difftex.stage import Stage, StageContext
 
+from . import finish
+
 KERNEL_FILE = "reproject.cl"
 #: kernel INTERP code of each ``interpolation`` choice of reprojector.warp
 INTERP_CODES = {"linear": 0, "cubic": 1, "lanczos": 2}
@@ -175,8 +177,8 @@ class OpenclReprojector(Stage):
     summary = "perspective-correct, anti-aliased warp of the fitted quad to a texture, " \
               "in one OpenCL kernel"
     inputs = {"capture": Capture, "diffuse": Image, "quad": Quad}
-    outputs = {"texture": Image}
-    products = {"texture": "texture.png"}
+    outputs = {"texture": Image, "tileable": Image}
+    products = {"texture": "texture.png", "tileable": "texture_tileable.png"}
     params = WarpReprojector.params + (
         Param("footprint", "str", "texture",
               "anti-aliasing grid: 'texture' = one supersampling factor for the whole texture "
@@ -205,6 +207,6 @@ class OpenclReprojector(Stage):
         ctx.record.update(jsonable(record))
         warn_outside(ctx, coverage)
         ctx.debug("texture", np.clip(texture, 0.0, 1.0))
-        return {"texture": Image(texture, valid=coverage,
-                                 info={"texture_size": list(size), "supersample": s,
-                                       "footprint": config.footprint})}
+        return finish.finish(Image(texture, valid=coverage,
+                                   info={"texture_size": list(size), "supersample": s,
+                                         "footprint": config.footprint}), ctx.params, aspect)
