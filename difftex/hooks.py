@@ -10,6 +10,10 @@ Points, in order::
     before_run(pipeline, total)        the output directory is claimed
     frames(items, total, desc)         wraps a stage's per-frame loop (ctx.progress)
     after_stage(index, total, spec, seconds, cached)   a stage is computed (and cached) or reused
+    reporting(report, outdir, capture)  every picture is staged, report.json not yet: a hook may
+                                       read the report (warnings included) and stage more files
+                                       through ``outdir.write_bytes`` (recorded in ``outputs``;
+                                       difftex.report_html writes report.html here)
     before_commit()                    every file is staged, none moved into OUT
     before_report()                    the pictures are in OUT, report.json is not
     after_run()                        always, last (success or not)
@@ -27,7 +31,8 @@ log = logging.getLogger("difftex")
 #: environment variable read by :meth:`StopPoints.from_env` (installed by the CLI only)
 STOP_ENV = "DIFFTEX_TEST_STOP_AT"
 
-POINTS = ("before_run", "frames", "after_stage", "before_commit", "before_report", "after_run")
+POINTS = ("before_run", "frames", "after_stage", "reporting", "before_commit", "before_report",
+          "after_run")
 
 
 class RunHooks(Protocol):
@@ -39,6 +44,8 @@ class RunHooks(Protocol):
 
     def after_stage(self, index: int, total: int, spec: Any, seconds: float,
                     cached: bool) -> None: ...
+
+    def reporting(self, report: dict, outdir: Any, capture: Any) -> None: ...
 
     def before_commit(self) -> None: ...
 
@@ -57,6 +64,9 @@ class NullHooks:
         yield from items
 
     def after_stage(self, index, total, spec, seconds, cached):
+        pass
+
+    def reporting(self, report, outdir, capture):
         pass
 
     def before_commit(self):
@@ -96,6 +106,9 @@ class HookManager(NullHooks):
 
     def after_stage(self, index, total, spec, seconds, cached):
         self._each("after_stage", index, total, spec, seconds, cached)
+
+    def reporting(self, report, outdir, capture):
+        self._each("reporting", report, outdir, capture)
 
     def before_commit(self):
         self._each("before_commit")

@@ -33,6 +33,8 @@ from typing import Any, Callable, ClassVar, Iterable, Iterator, TypeVar
 import numpy as np
 
 from . import products as run_products
+from . import run_warnings
+from .run_warnings import RunWarning
 from .artifacts import Alignment, Artifact, Scores, Selection
 from .params import Param
 
@@ -109,7 +111,8 @@ class StageContext:
     - ``record``: a JSON-able dict the stage fills with what it decided and why (report.json)
     - ``progress(items, total, desc)``: wrap a per-frame loop for the progress bar
     - ``debug(name, image)``: save a debug picture (BGR float [0,1] or uint8) if enabled
-    - ``warn(msg)``: a warning shown to the user and kept in the report
+    - ``warn(msg, code=..., picture=...)``: a warning shown to the user and kept in the report
+      (:mod:`difftex.run_warnings`)
     """
 
     def __init__(self, stage_id: str = "stage", params: dict | None = None, seed: int = 0,
@@ -119,7 +122,7 @@ class StageContext:
         self.seed = int(seed)
         self.rng = np.random.default_rng([self.seed, zlib.crc32(stage_id.encode())])
         self.record: dict[str, Any] = {}
-        self.warnings: list[str] = []
+        self.run_warnings: list[RunWarning] = []
         self._progress = progress
         self._debug_writer = debug_writer
 
@@ -142,9 +145,23 @@ class StageContext:
         if self._debug_writer is not None:
             self._debug_writer(f"{self.stage_id}-{name}", image)
 
-    def warn(self, message: str) -> None:
-        self.warnings.append(message)
-        log.warning("%s: %s", self.stage_id, message)
+    @property
+    def warnings(self) -> list[str]:
+        """The messages of the warnings so far."""
+        return [w.message for w in self.run_warnings]
+
+    def warn(self, message: str, code: str = run_warnings.STAGE,
+             picture: tuple[str, np.ndarray] | None = None) -> None:
+        """Warn the user: printed once by the runner (also when the stage is reused from the
+        cache) and listed in report.json. ``code``: what kind of warning (a constant of
+        :mod:`difftex.run_warnings`, or the stage's own); ``picture``: (name, image) that
+        shows it, saved like a debug picture (so only when debug pictures are on)."""
+        name = None
+        if picture is not None and self.debug_enabled:
+            self.debug(picture[0], picture[1])
+            name = f"debug/{self.stage_id}-{picture[0]}.png"
+        self.run_warnings.append(RunWarning(code, message, self.stage_id, name))
+        log.debug("%s: warning: %s", self.stage_id, message)
 
 
 def merge_fragment(into: dict, fragment: dict) -> dict:

@@ -56,14 +56,22 @@ def data_uri(image: np.ndarray, kind: str = "jpeg") -> str:
     return f"data:image/{kind};base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def to_display(image: np.ndarray, width: int = THUMB_WIDTH) -> np.ndarray:
-    """Float [0,1] or integer image -> uint8 BGR, resized to ``width``."""
+def to_display(image: np.ndarray, width: int = THUMB_WIDTH, *,
+               enlarge: bool = True) -> np.ndarray:
+    """Float [0,1] or integer image -> uint8 BGR, resized to ``width`` (``enlarge`` False:
+    only made smaller, to at most ``width`` on its longer side)."""
     from difftex.metrics import to_levels
     levels = to_levels(image)
     img = np.clip(levels + 0.5, 0, 255).astype(np.uint8)
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = img[..., :3]
     h, w = img.shape[:2]
+    if not enlarge:
+        if max(h, w) <= width:
+            return np.ascontiguousarray(img)
+        width = max(1, round(w * width / max(h, w)))
     if w != width:
         interp = cv2.INTER_AREA if w > width else cv2.INTER_NEAREST
         img = cv2.resize(img, (width, max(1, round(h * width / w))), interpolation=interp)
@@ -95,7 +103,8 @@ def heat_map(diffuse: np.ndarray, truth: np.ndarray, corners,
     return heat
 
 
-def _read(path: Path) -> np.ndarray | None:
+def read_picture(path: Path) -> np.ndarray | None:
+    """A picture as float [0, 1], or None when it is missing or cannot be read."""
     from difftex.imageio import read_image, to_float
     if not path.is_file():
         return None
@@ -105,9 +114,23 @@ def _read(path: Path) -> np.ndarray | None:
         return None
 
 
-def _figure(uri: str, caption: str) -> str:
-    return (f'<figure><img class="thumb" src="{uri}" alt="{html.escape(caption)}">'
+_read = read_picture
+
+
+def figure(uri: str, caption: str, css_class: str = "thumb") -> str:
+    """An embedded picture with its caption (the text escaped)."""
+    return (f'<figure><img class="{css_class}" src="{uri}" alt="{html.escape(caption)}">'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+_figure = figure
+
+
+def page(title: str, body: list[str], css: str = "") -> str:
+    """A whole self-contained page: the bench's style (plus ``css``) and ``body``."""
+    return "\n".join(["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+                      f"<title>{html.escape(title)}</title>",
+                      f"<style>{CSS}{css}</style></head><body>", *body, "</body></html>"])
 
 
 class SceneImages:
@@ -252,10 +275,7 @@ def scene_sections(results: dict, out: Path) -> list[str]:
 
 
 def render_report(results: dict, out: Path, plots: dict[str, Path] | None = None) -> str:
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-             f"<title>difftex bench: {html.escape(results['name'])}</title>",
-             f"<style>{CSS}</style></head><body>"]
-    parts.append(markdown_to_html(summary_lines(results)))
+    parts = [markdown_to_html(summary_lines(results))]
     if plots:
         parts.append('<h2>Plots</h2><div class="figs">')
         for name, path in plots.items():
@@ -264,8 +284,7 @@ def render_report(results: dict, out: Path, plots: dict[str, Path] | None = None
                          f"<figcaption>{html.escape(name)}</figcaption></figure>")
         parts.append("</div>")
     parts += scene_sections(results, Path(out))
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    return page(f"difftex bench: {results['name']}", parts)
 
 
 def write_report(results: dict, path: Path, plots: dict[str, Path] | None = None) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
+from difftex import run_warnings
 from difftex.params import Param
 from difftex.geometry import (camera_from_world, homography_defect, project_points,
                               resize_transform, warp_to_reference)
@@ -239,6 +240,8 @@ class GuidedSiftMatcher(SiftMatcher):
         ref_orientation = capture.frames[ref_index].orientation
         if ref_orientation is None:
             ctx.record["guided"] = "reference has no orientation: plain SIFT"
+            ctx.warn("the reference frame has no IMU orientation: plain SIFT, not checked "
+                     "against the orientation prior", code=run_warnings.NO_IMU)
             return {"alignment": alignment}
         guide = _Guidance(capture, capture.load(ref_index), ref_orientation, alignment, config)
         todo = [i for i in dict.fromkeys(int(i) for i in selection.indices)

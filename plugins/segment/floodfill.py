@@ -60,6 +60,7 @@ from difftex.artifacts import Image, Mask
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.params import Param, StageConfig
+from difftex import run_warnings
 from difftex.stage import Stage, StageContext
 
 #: MAD -> standard deviation for normally distributed data
@@ -69,6 +70,8 @@ EDGE_MIN_CONTRAST = 0.04
 #: largest opening/closing radius, px: a disk's morphology costs about its diameter per pixel
 #: (an opening of radius 64 of a 1600-px image takes about a second, 5000 hung)
 MAX_RADIUS = 64
+#: a mask under this share of the frame is warned about (run_warnings.MASK_TINY)
+MASK_TINY_FRACTION = 0.02
 #: "the sample fills the frame" (:func:`check_segmentation`): more than this share of the mask's
 #: outline on the image border, or a mask under FILL_TINY_AREA of the image cut out of a
 #: border whose lightness spread (Lab L sd) exceeds FILL_TEXTURED_L_SD (plain tables: 0.5-2;
@@ -519,6 +522,14 @@ def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
                  f"background: the sample may fill the frame (raise border_width?)")
     if record["area_fraction"] > 0.95:
         ctx.warn("the mask covers almost the whole image: little background was found")
+    if record["area_fraction"] < MASK_TINY_FRACTION:  # a sliver, though above the minimum
+        ctx.warn(f"the sample mask covers only {record['area_fraction']:.1%} of the frame "
+                 f"(under {MASK_TINY_FRACTION:.0%}): the texture will be small and may be the "
+                 f"wrong region (see debug/{ctx.stage_id}-mask.png)", code=run_warnings.MASK_TINY)
+    if record["touches_border"]:
+        ctx.warn(f"the sample mask touches the {', '.join(record['touches_border'])} edge of "
+                 f"the frame: the sample may be cut off (see debug/{ctx.stage_id}-mask.png)",
+                 code=run_warnings.MASK_BORDER)
 
 
 class FloodfillSegmenter(Stage):

@@ -21,6 +21,7 @@ import numpy as np
 from difftex.artifacts import Selection
 from difftex.capture import Capture
 from difftex.params import Param, StageConfig
+from difftex import run_warnings
 from difftex.stage import Stage
 
 from difftex.geometry import angle_deg, camera_direction
@@ -228,6 +229,9 @@ class HemisphereSelector(Stage):
                       "count": config.count, "sampling": config.sampling}
         if len(oriented) < 2:
             chosen = select_in_order(usable, ref, config.count, info)
+            ctx.warn(f"{len(oriented)} of {len(usable)} usable frames carry an IMU orientation: "
+                     f"frames chosen evenly spaced in capture order, not by direction",
+                     code=run_warnings.NO_IMU)
         else:
             chosen = select_oriented(oriented, unoriented, ref, config, ctx.rng, info)
         indices = sorted(set(chosen))
