@@ -10,6 +10,8 @@ import pytest
 from difftex.errors import DifftexError
 from difftex.safeio import UnsafeFileError, open_regular, read_regular
 
+from helpers import DOUBLE
+
 
 # ---------------------------------------------------------------- safeio
 
@@ -427,9 +429,10 @@ def test_pocl_cache_in_a_writable_folder_is_used(pocl_env):
     assert "POCL_KERNEL_CACHE" not in os.environ
 
 
+@pytest.mark.opencl
 def test_a_fresh_process_with_an_unusable_cache_builds_kernels(tmp_path):
     """With the cache dir under a file, a kernel still builds and runs (no SIGABRT)."""
-    from test_opencl import DOUBLE
+    pytest.importorskip("pyopencl")
     script = (
         "import os, pyopencl as cl\nfrom difftex import opencl\n"
         "ocl = opencl.get_context()\nassert ocl is not None, opencl.no_device_reason()\n"

@@ -23,8 +23,9 @@ from difftex.cache import StageCache
 from difftex.cli import main
 from difftex.outdir import LOCK, OutputDir
 
-from test_interrupted_runs import PIPELINE, Run, without_timings
-from test_interrupted_runs import pytestmark  # noqa: F401  (the same POSIX and /proc needs)
+from helpers import PIPELINE, Run, needs_posix_proc, without_timings
+
+pytestmark = needs_posix_proc  # the same POSIX and /proc needs as test_interrupted_runs.py
 
 
 def cli(argv: list[str]) -> tuple[int, str]:

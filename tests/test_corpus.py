@@ -1,13 +1,13 @@
 """Replays the fixed fuzz corpus, ``tests/corpus/*.yaml`` (issue 16, "Reliability, round two").
 
-Each case (format: tests/corpus/README.md) runs in a fresh sandbox (``test_fuzz.Sandbox``),
+Each case (format: tests/corpus/README.md) runs in a fresh sandbox (``fuzz_support.Sandbox``),
 in-process through :func:`difftex.cli.main` or, where it could hang or blow up memory, in a
 fresh process with a 30 s timeout whose peak RSS is read from ``wait4``. Checked: the exit code
 (0 or 2, never 1), for 2 one ``difftex: error:`` line (the last) holding the case's message,
 no traceback, every file that was in the sandbox still there byte-identical (nothing of the
 user's deleted or changed), nothing new outside OUT and, for a refusal, no new file in OUT;
 a refusal within 10 s and, in a subprocess, under 1 GB peak RSS. Counts go into
-``test_fuzz.CASES`` (families ``corpus:<family>``) for the summary line.
+``fuzz_support.CASES`` (families ``corpus:<family>``) for the summary line.
 """
 from __future__ import annotations
 
@@ -27,8 +27,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-import test_fuzz as fz
 from difftex.cli import main
+
+import fuzz_support as fz
 
 CORPUS = Path(__file__).resolve().parent / "corpus"
 REPO = fz.REPO
@@ -37,7 +38,7 @@ TIMEOUT_S = 30.0        # a subprocess is killed after this
 MAX_RSS_MB = 1024.0     # peak RSS of a refusing (or cache-missing) subprocess
 KILL_RSS_MB = 3072.0    # a subprocess past this is killed at once (the shared machine)
 MARKERS = {"@HUGE@": "9" * 400, "@A300@": "a" * 300, "@NUL@": "\0", "@FIELD@": "2" * 200_000}
-PEAKS: dict[str, float] = {}   # case id -> peak RSS (MB) of the subprocess cases
+PEAKS = fz.PEAKS   # case id -> peak RSS (MB) of the subprocess cases
 
 
 def load_corpus() -> list[tuple[str, dict]]:
@@ -286,8 +287,10 @@ def _sim_capture(request):
     return request.getfixturevalue("sim_capture")
 
 
-@pytest.mark.parametrize("family, case", CASES_FIXED,
-                         ids=[f"{fam}/{case['id']}" for fam, case in CASES_FIXED])
+@pytest.mark.parametrize("family, case", [
+    pytest.param(fam, case, id=f"{fam}/{case['id']}",   # a "sim" case renders the studio capture
+                 marks=[pytest.mark.render] if case.get("capture") == "sim" else [])
+    for fam, case in CASES_FIXED])
 def test_corpus_case(family, case, tmp_path, request):
     steps = case.get("setup", [])
     cache = request.getfixturevalue("populated_cache") if any("cache" in s for s in steps) \

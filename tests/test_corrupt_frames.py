@@ -28,7 +28,7 @@ from difftex.errors import CaptureError
 from difftex.cli import main
 from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr
 
-from helpers import write_capture
+from helpers import entropy_span, flip_run, write_capture
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -39,20 +39,6 @@ def jpeg_bytes(image: np.ndarray, quality: int = 95) -> bytes:
 
 def png_bytes(image: np.ndarray) -> bytes:
     return cv2.imencode(".png", image)[1].tobytes()
-
-
-def entropy_span(jpeg: bytes) -> tuple[int, int]:
-    """Byte range of the (first) scan's entropy-coded data."""
-    sos = jpeg.index(b"\xff\xda")
-    start = sos + 2 + int.from_bytes(jpeg[sos + 2:sos + 4], "big")
-    return start, len(jpeg) - 2
-
-
-def flip_run(data: bytes, position: int, length: int = 16) -> bytes:
-    damaged = bytearray(data)
-    for k in range(position, position + length):
-        damaged[k] ^= 0xFF
-    return bytes(damaged)
 
 
 def flip_jpeg_entropy(jpeg: bytes, fraction: float) -> bytes:

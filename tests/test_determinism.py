@@ -15,7 +15,7 @@ import pytest
 
 from difftex.cli import build_parser
 
-from test_interrupted_runs import without_timings
+from helpers import without_timings
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -38,7 +38,7 @@ def test_same_inputs_same_bytes(sim_capture, tmp_path, pipeline):
     assert sorted(first) == sorted(second)
     assert {"texture.png", "diffuse.png", "report.json"} <= set(first)
     for name in first:
-        if name != "report.json":
+        if name not in ("report.json", "report.html"):  # both show the durations
             assert first[name] == second[name], name   # debug pictures included
     reports = [without_timings(json.loads(files["report.json"])) for files in (first, second)]
     assert reports[0] == reports[1]

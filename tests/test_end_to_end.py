@@ -54,6 +54,7 @@ def test_the_minimum_removes_highlights(suite, scene):
     assert m["highlight_residual"] * 5 <= m["highlight_residual_reference"]
 
 
+@pytest.mark.opencl
 def test_default_pipeline_numbers_on_the_studio_scene(suite):
     """Measured 6.4 / 4.7 / 0.40 at 320x240 with 13 frames; margins catch a broken stage."""
     m = suite["studio"]["default"]["metrics"]

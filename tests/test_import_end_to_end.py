@@ -12,9 +12,9 @@ import difftex
 from difftex import metrics
 from difftex.capture import open_capture
 from difftex.importer import import_source
-from test_importer import (exif_for, log_samples, save_photo, write_android_log,
-                           write_video)
 from difftex import geometry as quat
+
+from helpers import exif_for, log_samples, save_exif_photo, write_android_log, write_video
 
 PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
 # Keep every frame that passes the NCC threshold: with 13 frames, the best-20 % rule keeps 3,
@@ -70,8 +70,8 @@ def test_jpeg_folder_with_exif_and_sensor_log(original, tmp_path):
     folder.mkdir()
     for i, (img, t) in enumerate(zip(original["frames"], original["times"])):
         # high quality, no chroma subsampling: this checks the import, not JPEG's losses
-        save_photo(folder / f"DSC_{i:03d}.jpg", img, exif_for(t, f35=26), quality=98,
-                   subsampling=0)
+        save_exif_photo(folder / f"DSC_{i:03d}.jpg", img, exif_for(t, f35=26), quality=98,
+                        subsampling=0)
     log, offset = android_log(tmp_path, original, original["times"])
     import_source(folder, tmp_path / "cap", log=log, time_offset=offset, reference=0)
     check(original, tmp_path / "cap", tmp_path)

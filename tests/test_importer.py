@@ -12,7 +12,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import timedelta, timezone
 from pathlib import Path
 
 import cv2
@@ -32,9 +32,10 @@ from difftex.importer.assemble import view_direction
 from difftex.importer.orientation_logs import IOS_TO_ENU
 from difftex.importer.video import sharpness
 
+from helpers import (NOISE_DEG, T0, exif_for, log_samples, save_exif_photo, write_android_log,
+                     write_video)
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "docs" / "examples"
-NOISE_DEG = 0.3
-T0 = datetime(2024, 5, 1, 10, 0, 0)
 
 
 @dataclass
@@ -70,53 +71,6 @@ def angle_deg(a, b) -> float:
     return math.degrees(quat.angle_between(a, b))
 
 
-def noisy(q, rng, sigma_deg=NOISE_DEG):
-    axis = rng.normal(size=3)
-    return quat.multiply(quat.about_axis(axis, math.radians(rng.normal(0, sigma_deg))), q)
-
-
-def log_samples(times, orientations, rng, rate=50.0, pad=1.0, noise_deg=NOISE_DEG):
-    """A sensor log along the frames' true orientations (slerp between them), plus noise."""
-    t = np.arange(times[0] - pad, times[-1] + pad, 1.0 / rate)
-    qs = []
-    for ti in t:
-        k = int(np.clip(np.searchsorted(times, ti, side="right") - 1, 0, len(times) - 2))
-        frac = float(np.clip((ti - times[k]) / (times[k + 1] - times[k]), 0, 1))
-        qs.append(noisy(quat.slerp(orientations[k], orientations[k + 1], frac), rng, noise_deg))
-    return t, np.array(qs)
-
-
-def write_android_log(path, t_seconds, qs, clock_start_ns=7_200_000_000_000):
-    lines = ["timestamp_ns,x,y,z,w"]
-    for t, (w, x, y, z) in zip(t_seconds, qs):
-        lines.append(f"{clock_start_ns + int(round(t * 1e9))},{x:.8f},{y:.8f},{z:.8f},{w:.8f}")
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
-def exif_for(seconds: float | None = None, orientation: int | None = None, f35=None,
-             offset: str | None = None, **tags):
-    ex = Image.Exif()
-    if orientation is not None:
-        ex[exif_mod.TAG_ORIENTATION] = orientation
-    sub = ex.get_ifd(exif_mod.TAG_EXIF_IFD)
-    if seconds is not None:
-        when = T0 + timedelta(seconds=seconds)
-        sub[exif_mod.TAG_DATETIME_ORIGINAL] = when.strftime("%Y:%m:%d %H:%M:%S")
-        sub[exif_mod.TAG_SUBSEC_TIME_ORIGINAL] = f"{when.microsecond // 1000:03d}"
-    if offset is not None:
-        sub[exif_mod.TAG_OFFSET_TIME_ORIGINAL] = offset
-    if f35 is not None:
-        sub[exif_mod.TAG_FOCAL_LENGTH_35MM] = f35
-    for tag, value in tags.items():
-        sub[getattr(exif_mod, tag)] = value
-    return ex
-
-
-def save_photo(path, bgr, ex=None, **kwargs):
-    img = Image.fromarray(np.ascontiguousarray(bgr[:, :, ::-1]))
-    img.save(path, exif=ex if ex is not None else Image.Exif(), **kwargs)
-
-
 def capture_yaml(out) -> dict:
     return yaml.safe_load((Path(out) / "capture.yaml").read_text())
 
@@ -125,7 +79,7 @@ def photo_folder(tmp_path, source, names, **exif_kwargs) -> Path:
     folder = tmp_path / "photos"
     folder.mkdir()
     for name, img, t in zip(names, source.images, source.times):
-        save_photo(folder / name, img, exif_for(t, **exif_kwargs), quality=95)
+        save_exif_photo(folder / name, img, exif_for(t, **exif_kwargs), quality=95)
     return folder
 
 
@@ -283,7 +237,7 @@ def test_exif_orientation_is_applied_like_pillow(tmp_path, source):
     folder.mkdir()
     img = source.images[0][:64, :96]
     for o in range(1, 9):
-        save_photo(folder / f"o{o}.png", img, exif_for(o, orientation=o))
+        save_exif_photo(folder / f"o{o}.png", img, exif_for(o, orientation=o))
     # orientations 5-8 are portrait, 1-4 landscape: import each group separately
     for group, size in (((1, 2, 3, 4), (96, 64)), ((5, 6, 7, 8), (64, 96))):
         sub = tmp_path / f"g{group[0]}"
@@ -359,8 +313,8 @@ def test_heic_photos_when_pillow_heif_is_installed(tmp_path, source):
     folder = tmp_path / "heic"
     folder.mkdir()
     for i in range(2):
-        save_photo(folder / f"h{i}.heic", source.images[i], exif_for(i * 0.5, f35=24),
-                   quality=95)
+        save_exif_photo(folder / f"h{i}.heic", source.images[i], exif_for(i * 0.5, f35=24),
+                        quality=95)
     result = import_source(folder, tmp_path / "cap")
     cap = open_capture(tmp_path / "cap")
     assert result.frames == 2 and cap.frames[0].path.suffix == ".png"
@@ -369,15 +323,6 @@ def test_heic_photos_when_pillow_heif_is_installed(tmp_path, source):
 
 
 # ---------------------------------------------------------------- videos
-def write_video(path, frames, fourcc, fps=10.0):
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
-    assert writer.isOpened(), fourcc
-    for f in frames:
-        writer.write(f)
-    writer.release()
-
-
 def test_video_keeps_the_sharpest_frame_per_window_and_skips_blurred_and_duplicates(tmp_path,
                                                                                    source):
     rng = np.random.default_rng(4)

@@ -11,100 +11,18 @@ third stage's computation.
 from __future__ import annotations
 
 import json
-import os
-import queue
 import re
-import signal
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 import cv2
 import pytest
 
-from difftex.hooks import STOP_ENV
 from difftex.outdir import LOCK, STAGING
 
-REPO = Path(__file__).resolve().parent.parent
-PIPELINE = REPO / "pipelines" / "default.yaml"
+from helpers import Run, needs_posix_proc, without_timings
+
 STAGES = ["select", "align", "score", "composite", "segment", "fit", "reproject"]
-pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP") or
-                                not Path("/proc/self/stat").exists(),
-                                reason="needs POSIX signals and /proc (Linux)")
-
-
-class Run:
-    """``python -m difftex run`` in a subprocess whose stderr is read line by line."""
-
-    def __init__(self, capture: Path, out: Path, cache: Path, *extra: str,
-                 stop_at: str | None = None):
-        env = {**os.environ, "DIFFTEX_CACHE_DIR": str(cache)}
-        env.pop(STOP_ENV, None)
-        if stop_at:
-            env[STOP_ENV] = stop_at
-        self.started = time.perf_counter()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "difftex", "run", str(PIPELINE), "--capture", str(capture),
-             "--out", str(out), "--no-debug", *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-        self.lines: queue.Queue = queue.Queue()
-        self.seen: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.proc.stderr:
-            self.lines.put(line)
-        self.lines.put(None)
-
-    def wait_for(self, pattern: str, timeout: float = 120) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                line = self.lines.get(timeout=max(0.1, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            if line is None:
-                break
-            self.seen.append(line)
-            if re.search(pattern, line):
-                return
-        self.proc.kill()
-        raise AssertionError(f"run never logged {pattern!r}: {''.join(self.seen)}")
-
-    def stopped(self, timeout: float = 30) -> bool:
-        """True once the process is in the stopped state (SIGSTOP taken)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            state = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-            if state in ("T", "t"):
-                return True
-            time.sleep(0.02)
-        return False
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=60)
-
-    def finish(self, timeout: float = 300) -> tuple[int, str, float]:
-        """Exit status, all of stderr, seconds from start to exit."""
-        self.proc.stdout.read()
-        rc = self.proc.wait(timeout=timeout)
-        seconds = time.perf_counter() - self.started
-        while (line := self.lines.get(timeout=timeout)) is not None:
-            self.seen.append(line)
-        return rc, "".join(self.seen), seconds
-
-
-def without_timings(value):
-    """The report minus what differs between identical runs: durations and cache flags."""
-    if isinstance(value, dict):
-        return {k: without_timings(v) for k, v in value.items()
-                if k != "cached" and "seconds" not in k}
-    if isinstance(value, list):
-        return [without_timings(v) for v in value]
-    return value
+pytestmark = needs_posix_proc
 
 
 def assert_no_partial_outputs(out: Path, reference: Path) -> None:
@@ -151,7 +69,7 @@ def test_killed_at_a_stop_point_then_resumed(sim_capture, tmp_path, reference_ru
         resumed = Run(sim_capture, out, cache)
     rc, err, seconds = resumed.finish()
     assert rc == 0, err
-    assert sorted(p.name for p in out.iterdir()) == ["diffuse.png", "report.json", "texture.png"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in reference.iterdir())
     for name in ("texture.png", "diffuse.png"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     report = json.loads((out / "report.json").read_text())

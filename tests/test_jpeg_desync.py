@@ -13,7 +13,7 @@ from difftex.errors import FrameError
 from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr, read_image
 from difftex.jpegdesync import find_dc_desync, mcu_size
 
-from test_corrupt_frames import entropy_span, flip_run
+from helpers import entropy_span, flip_run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -14,9 +14,10 @@ from difftex import opencl
 from difftex.errors import StageError
 from difftex.stage import StageContext
 
+from helpers import DOUBLE
+
 cl = pytest.importorskip("pyopencl")
 
-DOUBLE = "__kernel void twice(__global float *a) { a[get_global_id(0)] *= 2.0f; }"
 COPY_TWICE = ("__kernel void copy_twice(__global const float *a, __global float *b) "
               "{ b[get_global_id(0)] = 2.0f * a[get_global_id(0)]; }")
 

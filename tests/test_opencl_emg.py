@@ -37,6 +37,7 @@ FLOAT_TOLERANCE = 5e-4    # linear, float kernel: worst element
 FLOAT_CLOSE = 1e-5        # linear, float kernel: all but FLOAT_OUTLIERS of the elements
 FLOAT_OUTLIERS = 0.002
 LEVEL = 1 / 255
+RENDER_FIXTURES = {"simulated"}   # a Mitsuba capture (tests/conftest.py marks its users)
 
 
 def synthetic_stack(n=13, h=23, w=29, c=3, *, glare_to_noise=1.0, seed=0, weighted=True,

@@ -15,7 +15,8 @@ from difftex.geometry import camera_from_world
 from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter, DeviceProblem, device_starts
 from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext
-from test_fitter import corner_distances, fit, make_view, reference_frame_refinement
+
+from fitter_views import corner_distances, fit, make_view, reference_frame_refinement
 
 needs_device = pytest.mark.skipif(opencl.get_context() is None,
                                   reason=f"no OpenCL device: {opencl.no_device_reason()}")

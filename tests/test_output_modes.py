@@ -94,6 +94,8 @@ def test_run_simulate_and_import_outputs_follow_the_umask(shared, umask):
     assert len(list((work / "from_video" / "frames").iterdir())) >= 2
 
 
+@pytest.mark.render
+@pytest.mark.opencl
 def test_nothing_is_written_under_home(tmp_path):
     """simulate (a fresh render: Dr.Jit compiles), an OpenCL run (pyopencl, pytools, PoCL) and
     a bench figure (matplotlib) with HOME an empty folder: HOME stays empty, and the libraries'

@@ -22,6 +22,10 @@ from difftex.simulator.trajectory import ImuModel
 from difftex.simulator.testing import make_capture
 
 
+#: the Mitsuba variant: its users render (tests/conftest.py marks them ``render``)
+RENDER_FIXTURES = {"variant"}
+
+
 @pytest.fixture(scope="module")
 def variant():
     return mr.choose_variant("auto")
@@ -281,6 +285,7 @@ def test_sun_highlight_where_the_mirror_reflection_predicts(variant, tmp_path):
     assert np.linalg.norm(centre - np.array(hl["reference_pixel"])) < 2.0
 
 
+@pytest.mark.render
 def test_same_seed_same_bytes_and_seed_matters(tmp_path):
     small = dict(camera__width=96, camera__height=72, trajectory__frames=2, render__spp=2)
     a = make_capture(tmp_path / "a", "studio", **small)
@@ -293,6 +298,7 @@ def test_same_seed_same_bytes_and_seed_matters(tmp_path):
     assert (a / "frames/0001.png").read_bytes() != (c / "frames/0001.png").read_bytes()
 
 
+@pytest.mark.render
 def test_exposure_jitter_scales_frames_and_keeps_the_truth(tmp_path):
     """camera.exposure_jitter / white_balance_jitter: frame i is frame i of the locked capture
     times its recorded gain (linear, per channel); the reference and the diffuse truth are

@@ -43,6 +43,7 @@ def test_at_least_eight_scenes_validate():
         assert scene.name == path.stem
 
 
+@pytest.mark.render
 @pytest.mark.parametrize("name", sorted(p.stem for p in SCENES.glob("*.yaml")))
 def test_every_scene_renders_a_loadable_capture(name, tmp_path):
     out = make_capture(tmp_path / name, name, sets=TINY)
@@ -109,6 +110,7 @@ def _cli(argv):
     return args.func(args)
 
 
+@pytest.mark.render
 def test_simulate_command_caches_and_guards_output(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     sets = [f"--set={k}={v}" for k, v in TINY.items()]
@@ -178,6 +180,7 @@ def _tiny_sample(tmp_path) -> Path:
     return tiny
 
 
+@pytest.mark.render
 def test_sample_capture_builds_once_and_reuses(tmp_path, monkeypatch):
     monkeypatch.setattr(sample_mod, "SAMPLE_SCENE", _tiny_sample(tmp_path))
     results = []
@@ -196,6 +199,7 @@ def test_sample_capture_builds_once_and_reuses(tmp_path, monkeypatch):
     assert [p.name for p in (tmp_path / "cache" / "captures").iterdir()] == [results[0].name]
 
 
+@pytest.mark.render
 def test_concurrent_first_use_from_two_processes(tmp_path):
     code = ("import sys; from difftex.simulator.cache import cached_capture; "
             "from difftex.simulator.scene import load_scene; "
@@ -210,6 +214,7 @@ def test_concurrent_first_use_from_two_processes(tmp_path):
     assert len(open_capture(outs[0]).frames) == 3
 
 
+@pytest.mark.render
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("DIFFTEX_SLOW"), reason="set DIFFTEX_SLOW=1 (~1 minute)")
 def test_builtin_sample_capture(tmp_path):
