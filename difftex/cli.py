@@ -1,6 +1,7 @@
 """The ``difftex`` command line (docs/DESIGN.md section 5).
 
-Exit codes: 0 success, 2 bad input (one line naming the file and what to do), 1 internal error.
+Exit codes: 0 success, 2 bad input (one line naming the file and what to do), 1 internal error,
+3 ``run --strict`` whose run warned (its outputs complete).
 Subcommands beyond run/validate/plugins come from the ``difftex.commands`` entry-point group
 (the simulator contributes ``simulate``), so the framework never imports the simulator.
 """
@@ -16,36 +17,46 @@ import warnings
 from importlib import metadata
 
 from . import __version__
-from .errors import DifftexError
+from .console import note, prefixed, progress_enabled, quiet, set_quiet
+from .errors import DifftexError, cli_wording
 
 COMMANDS_GROUP = "difftex.commands"
+#: `run --strict`: the run is complete but warned (report.json's warnings)
+EXIT_WARNINGS = 3
 log = logging.getLogger("difftex")
 
 
 def _cmd_run(args) -> int:
     from .api import run
-    from .hooks import StopPoints
+    from .hooks import Progress, StopPoints
     # the test stop points (tests/test_interrupted_runs.py): a hook only when the variable is set
     stops = StopPoints.from_env()
     report = run(args.pipeline, capture=args.capture, out=args.out, overrides=args.set or [],
-                 corners=args.corners,
+                 corners=args.corners, preview=args.preview, report=not args.no_report,
                  use_cache=not args.no_cache, overwrite=args.overwrite, debug=not args.no_debug,
-                 hooks=[stops] if stops else [])
+                 hooks=[stops] if stops else [], progress=Progress(enabled=progress_enabled()))
     out = report["out"]
     metrics = report.get("metrics", {})
     summary = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()
                         if v is not None and k in ("diffuse_mse", "texture_mse",
                                                    "texture_mse_aligned", "corner_error_px"))
     frames = report["frames"]
-    print(f"difftex: wrote {out} ({len(frames['used'])} of {frames['total']} frames used, "
-          f"{report['seconds_total']:.1f} s{'; ' + summary if summary else ''})")
+    note(f"wrote {out} ({len(frames['used'])} of {frames['total']} frames used, "
+         f"{report['seconds_total']:.1f} s{'; ' + summary if summary else ''})")
+    found = report.get("warnings", [])
+    if found and args.strict:  # the outputs are complete: only the status says "do not trust"
+        print(f"difftex: strict: {len(found)} warning{'s' if len(found) > 1 else ''} "
+              f"({', '.join(dict.fromkeys(w['code'] for w in found))}): exit 3",
+              file=sys.stderr)
+        return EXIT_WARNINGS
     return 0
 
 
 def _cmd_validate(args) -> int:
     from .validate import validate_file
     kind = validate_file(args.file)
-    print(f"{args.file}: valid {kind}")
+    if not quiet():  # a confirmation, not data: the exit status carries the answer
+        print(f"{args.file}: valid {kind}")
     return 0
 
 
@@ -70,8 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="difftex", description="Extract the specular-free diffuse texture of a flat "
                                     "material from many photos.")
     parser.add_argument("--version", action="version", version=f"difftex {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug log lines")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    _add_global_flags(parser, default=False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("run", help="run a pipeline on a capture",
@@ -92,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace a previous run in OUT (otherwise refused)")
     p.add_argument("--no-cache", action="store_true", help="recompute every stage")
     p.add_argument("--no-debug", action="store_true", help="skip OUT/debug pictures")
+    p.add_argument("--no-report", action="store_true", help="skip OUT/report.html")
+    p.add_argument("--strict", action="store_true",
+                   help=f"exit {EXIT_WARNINGS} when the run warned (its outputs are written "
+                        f"all the same)")
+    p.add_argument("--preview", action="store_true",
+                   help="also write preview.png: the material rendered under a studio light "
+                        "by the installed previewer (the simulator's Mitsuba; slower)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("validate", help="check a pipeline, scene, suite or capture file",
@@ -110,7 +127,35 @@ def build_parser() -> argparse.ArgumentParser:
             dist = getattr(ep.dist, "name", "an unknown distribution")
             warnings.warn(f"difftex: command {ep.name!r} from {dist} failed to load: {exc}",
                           RuntimeWarning, stacklevel=2)
+    _flags_after_subcommands(parser)
     return parser
+
+
+#: the global flags (--version stays before the subcommand only): option strings, help
+GLOBAL_FLAGS = {"verbose": (("-v", "--verbose"), "debug log lines"),
+                "quiet": (("-q", "--quiet"), "errors only: no progress, info or warnings (a "
+                                             "command's own data, e.g. plugins' list, still)")}
+
+
+def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:
+    """Add -v/-q to ``parser``, leaving out an option string it already defines (a
+    contributed subcommand may have its own -v)."""
+    for dest, (strings, help_text) in GLOBAL_FLAGS.items():
+        free = [s for s in strings if s not in parser._option_string_actions]
+        if free:
+            parser.add_argument(*free, dest=dest, action="store_true", default=default,
+                                help=help_text)
+
+
+def _flags_after_subcommands(parser: argparse.ArgumentParser) -> None:
+    """Accept the global flags after any subcommand too (built-in, contributed, nested like
+    ``cache clean``): the default SUPPRESS keeps a flag given before the subcommand from being
+    reset by the subparser's own default."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in {id(p): p for p in action.choices.values()}.values():  # aliases once
+                _add_global_flags(sub, default=argparse.SUPPRESS)
+                _flags_after_subcommands(sub)
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -121,23 +166,45 @@ class _StderrHandler(logging.StreamHandler):
         super().emit(record)
 
 
+class _OnePrefixFormatter(logging.Formatter):
+    """Prefixes ``difftex:`` once: a message that already starts with it (the importer's
+    summary, a contributed command's text) is not printed as ``difftex: difftex: ...``."""
+
+    def format(self, record):
+        return prefixed(super().format(record))
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """A Python warning as one log line (not logging.captureWarnings' two, with the source
+    line): difftex's own as they are, a library's with its category and place."""
+    text = " ".join(str(message).split())
+    if not text.startswith("difftex: "):
+        text = f"{category.__name__}: {text} ({os.path.basename(filename)}:{lineno})"
+    logging.getLogger("py.warnings").warning("%s", text)
+
+
 def _setup_logging(verbose: bool, quiet: bool):
-    """Route difftex's log lines to stderr for one CLI call; returns a function that undoes it,
-    so in-process callers (tests, notebooks) get their logging back unchanged."""
-    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    """Route difftex's log lines and Python warnings to stderr for one CLI call, one line each
+    with one ``difftex:`` prefix; ``quiet`` (the switch in :mod:`difftex.console`) keeps errors
+    only. Returns a function that undoes it, so in-process callers (tests, notebooks) get their
+    logging back unchanged."""
+    level = logging.DEBUG if verbose else logging.ERROR if quiet else logging.INFO
     handler = _StderrHandler()
-    handler.setFormatter(logging.Formatter("difftex: %(message)s"))
+    handler.setFormatter(_OnePrefixFormatter("%(message)s"))
     saved = []
     for name in ("difftex", "py.warnings"):
         logger = logging.getLogger(name)
         saved.append((logger, logger.handlers[:], logger.level, logger.propagate))
         logger.handlers[:] = [handler]
         logger.propagate = False
-    logging.getLogger("difftex").setLevel(level)
-    logging.captureWarnings(True)
+        logger.setLevel(level)
+    was_quiet = set_quiet(quiet and not verbose)
+    showwarning = warnings.showwarning
+    warnings.showwarning = _show_warning
 
     def restore():
-        logging.captureWarnings(False)
+        warnings.showwarning = showwarning
+        set_quiet(was_quiet)
         for logger, handlers, lvl, propagate in saved:
             logger.handlers[:] = handlers
             logger.setLevel(lvl)
@@ -202,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     if stdout is not None:
         sys.stdout = _GuardedStdout(stdout)
     try:
-        status = int(args.func(args) or 0)
+        with cli_wording():  # errors name the flags, not the API's keywords
+            status = int(args.func(args) or 0)
         if sys.stdout is not None:
             sys.stdout.flush()  # here, not at exit, so that a failure is reported
         return status
