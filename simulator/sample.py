@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from difftex.console import note
+
 from .cache import cache_root, cached_capture, capture_key
 from .scene import ASSETS, load_scene
 
@@ -20,6 +22,5 @@ def sample_capture(cache_dir: Path | None = None) -> Path:
     scene = load_scene(SAMPLE_SCENE)
     final = cache_root(cache_dir) / "captures" / capture_key(scene)
     if not (final / "capture.yaml").is_file():
-        print(f"difftex: simulating the built-in sample capture into {final} (once)",
-              file=sys.stderr, flush=True)
+        note(f"simulating the built-in sample capture into {final} (once)", file=sys.stderr)
     return cached_capture(scene, cache_dir)
