@@ -38,6 +38,8 @@ GLARE_LEFT_SHARE = 0.01
 #: the min compositors have no confidence map: a sample pixel whose minimum is still at or
 #: above this (any channel, [0, 1]) was clipped in every frame kept, so glare is left there
 SATURATED = 0.98
+#: glare-left regions thinner than this share of the image's shorter side are left out
+GLARE_MIN_WIDTH = 0.01
 #: where the glare-left picture goes in OUT (a debug picture, like the stages')
 GLARE_PICTURE = "debug/glare_left.png"
 
@@ -115,7 +117,10 @@ def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.n
     value, so it may never have been seen without a highlight (the compositor's
     ``unconfirmed``). Without one (the min compositors), an estimate: the pixel's result is
     still near saturation (:data:`SATURATED`), so every frame kept recorded a clipped highlight
-    there. Warned at :data:`GLARE_LEFT_SHARE` of the sample or more."""
+    there. Either mask is opened by a square of :data:`GLARE_MIN_WIDTH` of the image's shorter
+    side first: lines of disagreement that thin are edges the alignment did not match to the
+    pixel, not glare (on the sample without IMU: 5.1 % of the quad before, 0 after; the glare a
+    minimum leaves is a blob). Warned at :data:`GLARE_LEFT_SHARE` of the sample or more."""
     from .artifacts import Image, Quad
     from .metrics import quad_mask
 
@@ -143,6 +148,7 @@ def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.n
         peak = pixels.max(axis=2) if pixels.ndim == 3 else pixels
         glare = sample & (peak >= SATURATED)
         method = f"estimate: the result is still at {SATURATED:g} of full scale or above"
+    glare = _without_thin_lines(glare)
     share = float(glare.sum()) / float(sample.sum())
     figures = {"share": round(share, 5), "method": method}
     if share < GLARE_LEFT_SHARE:
@@ -151,6 +157,14 @@ def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.n
                          f"without a highlight ({method}); take more photos from other angles",
                          picture=GLARE_PICTURE)
     return warning, glare_picture(pixels, sample, glare), figures
+
+
+def _without_thin_lines(mask: np.ndarray) -> np.ndarray:
+    """``mask`` opened by a square of :data:`GLARE_MIN_WIDTH` of the shorter side (odd, >= 3)."""
+    import cv2
+    side = max(3, int(round(min(mask.shape[:2]) * GLARE_MIN_WIDTH)) | 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (side, side))
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
 
 
 def glare_picture(pixels: np.ndarray, sample: np.ndarray, glare: np.ndarray) -> np.ndarray:

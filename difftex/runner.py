@@ -20,6 +20,7 @@ import numpy as np
 
 from . import __version__
 from . import products as run_products
+from . import run_warnings
 from .artifacts import Artifact, jsonable, register_artifact_type
 from .cache import StageCache, code_digest, stage_key
 from .capture import Capture
@@ -66,7 +67,7 @@ class InternalError(RuntimeError):
 def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
                  use_cache: bool = True, cache_dir: Path | None = None, overwrite: bool = False,
                  debug: bool = True, progress: Any = None, hooks: Any = None,
-                 capture_label: str | None = None) -> dict:
+                 capture_label: str | None = None, previewer: Any = None) -> dict:
     """Run ``pipeline`` on ``capture`` into ``out``; returns the report dict (also written).
 
     ``hooks``: a hook or a list of hooks (:mod:`difftex.hooks`) told of the run's progress;
@@ -78,7 +79,8 @@ def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
     try:
         hooks.before_run(pipeline, len(pipeline.stages))
         report = _execute(pipeline, capture, outdir, use_cache, cache_dir, debug, hooks,
-                          capture_label)
+                          capture_label, previewer)
+        hooks.reporting(report, outdir, capture)  # e.g. report.html, staged and recorded
         outdir.write_report(report)
         hooks.before_commit()
         outdir.commit(before_report=hooks.before_report)
@@ -91,7 +93,8 @@ def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
 
 
 def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache: bool,
-             cache_dir, debug: bool, hooks: HookManager, capture_label) -> dict:
+             cache_dir, debug: bool, hooks: HookManager, capture_label,
+             previewer=None) -> dict:
     started = time.perf_counter()
     cache = StageCache(cache_dir) if use_cache else None
     capture_digest = capture.digest()
@@ -100,7 +103,7 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
     stage_reports = []
     fragments: dict[str, Any] = {}  # the stages' report fragments, merged in stage order
     chosen: dict[str, Artifact] = {}  # product name -> the last artifact declared for it
-    warnings_all: list[str] = []
+    warnings_all: list[run_warnings.RunWarning] = []
     order = pipeline.order()
 
     pictures: dict[str, np.ndarray] = {}  # the current stage's debug pictures, for the cache
@@ -130,10 +133,9 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
                     debug_writer(name, image)
         if cached is not None:
             outputs, saved = cached
-            record, stage_warnings = saved.get("record", {}), saved.get("warnings", [])
-            seconds = saved.get("seconds", 0.0)
-            for w in stage_warnings:
-                log.warning("%s: %s (cached)", spec.id, w)
+            record, seconds = saved.get("record", {}), saved.get("seconds", 0.0)
+            stage_warnings = [run_warnings.RunWarning.from_json(w, spec.id)
+                              for w in saved.get("warnings", [])]
         else:
             pictures.clear()
             ctx = StageContext(spec.id, spec.params, pipeline.seed,
@@ -147,14 +149,14 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
                                  "plugins' lists them) or use smaller frames") from None
             seconds = time.perf_counter() - t0
             _check_outputs(spec, outputs)
-            record, stage_warnings = jsonable(ctx.record), list(ctx.warnings)
+            record, stage_warnings = jsonable(ctx.record), list(ctx.run_warnings)
             if cache:
-                cache.store(key, outputs, {"record": record, "warnings": stage_warnings,
-                                           "seconds": seconds})
+                cache.store(key, outputs, {"record": record, "seconds": seconds,
+                                           "warnings": [w.to_json() for w in stage_warnings]})
                 if debug:
                     cache.store(_debug_key(key), {"pictures": DebugPictures(dict(pictures))}, {})
         hooks.after_stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
-        warnings_all.extend(f"{spec.id}: {w}" for w in stage_warnings)
+        _announce(stage_warnings, warnings_all)
         for slot, artifact in outputs.items():
             values[(spec.id, slot)] = artifact
             digests[(spec.id, slot)] = hashlib.sha256(f"{key}:{slot}".encode()).hexdigest()
@@ -165,9 +167,22 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
                               "seconds": round(float(seconds), 4), "cached": cached is not None,
                               "record": record})
 
-    report = _report(pipeline, capture, fragments, stage_reports, warnings_all, capture_label)
-    for name, picture in run_products.pictures(capture, chosen).items():
-        outdir.write_image(name, picture)
+    report = _report(pipeline, capture, fragments, stage_reports, capture_label)
+    for name, data in run_products.run_files(capture, chosen, previewer).items():
+        outdir.write_bytes(name, data)  # previewer: renders preview.png (None: no preview)
+    _announce(run_warnings.run_level(report, capture, getattr(
+        pipeline, "min_frames", run_warnings.DEFAULT_MIN_FRAMES)), warnings_all)
+    glare, glare_picture, glare_figures = run_warnings.glare_left(capture, chosen, run_products)
+    if glare_figures:
+        report["glare_left"] = glare_figures
+    if glare is not None:
+        if debug:
+            outdir.write_image(run_warnings.GLARE_PICTURE, glare_picture)
+        else:
+            glare = run_warnings.RunWarning(glare.code, glare.message)
+        _announce([glare], warnings_all)
+    if warnings_all:
+        report["warnings"] = [w.to_json() for w in warnings_all]
     details: dict = {}
     report["metrics"] = _metrics(capture, chosen, details)
     if not report["metrics"]:
@@ -176,6 +191,15 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         report["metrics_details"] = jsonable(details)
     report["seconds_total"] = round(time.perf_counter() - started, 4)
     return report
+
+
+def _announce(new: list, into: list) -> None:
+    """Log each warning of ``new`` not yet in ``into`` once (the CLI shows it as
+    ``difftex: warning: ...``) and keep it."""
+    for w in run_warnings.unique(new):
+        if all((w.code, w.message, w.stage) != (o.code, o.message, o.stage) for o in into):
+            log.warning("warning: %s", w.line())
+            into.append(w)
 
 
 def _check_outputs(spec: StageSpec, outputs) -> None:
@@ -218,7 +242,7 @@ def _frames_section(capture: Capture, fragment: dict) -> dict:
     return {**section, **{k: v for k, v in fragment.items() if k not in section}}
 
 
-def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list, warnings_all,
+def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list,
             capture_label) -> dict:
     import cv2
 
@@ -240,8 +264,6 @@ def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list,
     report["versions"] = {"difftex": __version__, "opencv": cv2.__version__,
                           "numpy": np.__version__, "python": platform.python_version(),
                           "opencl_device": device or "none (no OpenCL stage ran)"}
-    if warnings_all:
-        report["warnings"] = warnings_all
     return report
 
 
