@@ -19,6 +19,7 @@ from difftex.bench.results import COMPARABLE_FIELDS, check_row, comparable, load
 from difftex.bench.suite import SuiteError, load_suite
 from difftex.errors import DifftexError, OutputError, PluginError
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 ROOT = Path(__file__).resolve().parent.parent
 QUICK = ROOT / "suites" / "quick.yaml"
 ADAPTER = "difftex.simulator.bench_adapter:capture_for_scene"

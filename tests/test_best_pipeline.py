@@ -11,6 +11,7 @@ import pytest
 
 import difftex
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 CHECKER = {"material.albedo.generator": "checker", "material.albedo.scale_m": 0.02}
 

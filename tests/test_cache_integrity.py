@@ -268,6 +268,7 @@ def _cli(argv, env):
 NUMPY = str(REPO / "pipelines" / "numpy.yaml")
 
 
+@pytest.mark.slow
 def test_a_tampered_quad_entry_is_recomputed_in_a_run(sim_capture, tmp_path):
     """The issue's reproduction: aspect * 1.5 in the fit stage's entry changed texture_size."""
     env = {"DIFFTEX_CACHE_DIR": str(tmp_path / "cache")}
@@ -295,6 +296,7 @@ def test_a_tampered_quad_entry_is_recomputed_in_a_run(sim_capture, tmp_path):
         (tmp_path / "a" / "texture.png").read_bytes()
 
 
+@pytest.mark.slow
 def test_a_run_with_an_unusable_cache_dir_goes_on_without_it(sim_capture, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")

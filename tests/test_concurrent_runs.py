@@ -25,7 +25,8 @@ from difftex.outdir import LOCK, OutputDir
 
 from helpers import PIPELINE, Run, needs_posix_proc, without_timings
 
-pytestmark = needs_posix_proc  # the same POSIX and /proc needs as test_interrupted_runs.py
+# the same POSIX and /proc needs as test_interrupted_runs.py; full runs at the same time
+pytestmark = [needs_posix_proc, pytest.mark.slow]
 
 
 def cli(argv: list[str]) -> tuple[int, str]:

@@ -177,6 +177,7 @@ def without_frames(src: Path, dst: Path, drop: list[int]) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_path,
                                                              isolated_cache):
     """The frames a clean run uses (besides the reference) are the ones damaged: each is
@@ -285,6 +286,7 @@ def silent_desync(root: Path, doc: dict, index: int, monkeypatch) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache, monkeypatch):
     """Frames the clean run used, damaged so that libjpeg says nothing: none is used again,
     each is dropped as desynchronised, and the run still makes its texture."""

@@ -17,6 +17,7 @@ from difftex.cli import build_parser
 
 from helpers import without_timings
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 REPO = Path(__file__).resolve().parent.parent
 
 

@@ -12,6 +12,7 @@ import yaml
 
 import difftex
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 SCENES = ("studio", "sun_clipped", "two_materials")
 

@@ -16,6 +16,7 @@ from difftex.registry import Registry
 from difftex.runner import run_pipeline
 from helpers import write_capture
 
+pytestmark = pytest.mark.slow   # installs the example package: not in the quick run (-m "not slow")
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "difftex-plugin-example"
 
 

@@ -19,6 +19,7 @@ from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 #: the jittered studio capture: 8 % exposure drift (all channels) plus 2 % white balance drift
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 JITTER = {"camera__exposure_jitter": 0.08, "camera__white_balance_jitter": 0.02}
 
 

@@ -128,6 +128,7 @@ def test_anneal_rectangle_finds_the_rectangle_without_refinement():
     assert not (quad_mask(view.mask.shape, corners) & ~view.mask).any()
 
 
+@pytest.mark.slow
 def test_same_seed_same_result():
     view = make_view(tilt=20, angle=0.4)
     R = camera_from_world(view.q)
@@ -152,6 +153,7 @@ def test_stage_corners_within_a_pixel(tmp_path, tilt, yaw, angle):
     assert ctx.record["projection"] == "reference frame orientation"
 
 
+@pytest.mark.slow
 def test_refinement_improves_the_corners_and_is_recorded(tmp_path):
     view = make_view(tilt=40, yaw=25, angle=-0.2)
     refined, ctx = fit(tmp_path, view)

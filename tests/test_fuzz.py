@@ -38,6 +38,7 @@ from difftex.validate import VALIDATORS_GROUP
 from fuzz_support import CASES, PEAKS, REPO, TINY_PIPELINE, Sandbox, invoke, tiny_truth
 
 set_hypothesis_home_dir(str(Path(tempfile.gettempdir()) / "difftex-hypothesis"))  # not the repo
+pytestmark = pytest.mark.slow   # ~500 generated cases, about 2 minutes: not in the quick run (-m "not slow")
 EXAMPLES = int(os.environ.get("DIFFTEX_FUZZ_EXAMPLES", "0") or 0)
 #: validators the simulator and the bench provide (entry points they are to declare)
 VALIDATOR_ENTRY_POINTS = {"difftex_scene": "difftex.simulator.scene:validate_scene_file",

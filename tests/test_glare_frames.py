@@ -63,6 +63,7 @@ def test_glare_masked_ncc_keeps_the_side_view_and_refuses_misalignment(book):
 
 
 @pytest.mark.parametrize("pipeline", ["default", "best"])
+@pytest.mark.slow
 def test_three_book_photos_lose_their_glare(book, tmp_path, pipeline):
     out = tmp_path / pipeline
     subprocess.run(["difftex", "-q", "run", str(ROOT / "pipelines" / f"{pipeline}.yaml"),

@@ -97,6 +97,7 @@ def other(tmp_path):
     return load_pipeline(pipe, registry), cap, tmp_path
 
 
+@pytest.mark.slow
 def test_other_slot_names_still_make_products_and_report(other):
     pipeline, cap, tmp = other
     report = run_pipeline(pipeline, cap, tmp / "out", use_cache=False, debug=False)

@@ -16,6 +16,7 @@ from difftex import geometry as quat
 
 from helpers import exif_for, log_samples, save_exif_photo, write_android_log, write_video
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
 # Keep every frame that passes the NCC threshold: with 13 frames, the best-20 % rule keeps 3,
 # and which 3 can flip on a JPEG rounding, which would test the ranking, not the import.

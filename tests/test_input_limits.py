@@ -241,6 +241,7 @@ def peak_rss_mb(argv: list[str]) -> tuple[int, float, str]:
     return rc, kb / 1024, err
 
 
+@pytest.mark.slow
 def test_a_six_megabyte_document_of_three_million_values_is_refused_in_bounded_memory(cap):
     text = (cap / "capture.yaml").read_text() + "metadata:\n  x: [" + ",".join(
         ["1"] * 3_000_000) + "]\n"

@@ -22,7 +22,7 @@ from difftex.outdir import LOCK, STAGING
 from helpers import Run, needs_posix_proc, without_timings
 
 STAGES = ["select", "align", "score", "composite", "segment", "fit", "reproject"]
-pytestmark = needs_posix_proc
+pytestmark = [needs_posix_proc, pytest.mark.slow]   # full runs killed and resumed
 
 
 def assert_no_partial_outputs(out: Path, reference: Path) -> None:

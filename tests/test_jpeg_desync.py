@@ -48,6 +48,7 @@ def frames(sim_capture_factory):
     return out
 
 
+@pytest.mark.slow
 def test_damage_libjpeg_misses_is_found_and_clean_frames_are_not_flagged(frames):
     """Random flipped runs (1, 4 or 16 bytes) in the entropy data of each frame: of the damaged
     pictures libjpeg returns without a warning that differ from the clean one by more than 2
@@ -172,6 +173,7 @@ def clean_picture(kind: str, rng: np.random.Generator, size=(240, 320)) -> np.nd
     return np.clip(base, 0, 255).round().astype(np.uint8)
 
 
+@pytest.mark.slow
 def test_fifty_seeded_clean_pictures_are_never_flagged():
     """False positives: 50 seeded synthetic pictures (smooth texture, gradients, grid-aligned
     tiles, free rectangles, stripes, noise), each encoded at two qualities from 95 to 40 and in

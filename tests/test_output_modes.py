@@ -18,6 +18,7 @@ import pytest
 
 from helpers import save_photo, textured_images, write_video
 
+pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
 REPO = Path(__file__).resolve().parent.parent
 SIM = ["--set", "camera.width=160", "--set", "camera.height=120", "--set",
        "trajectory.frames=8", "--set", "render.spp=4"]

@@ -406,6 +406,7 @@ def test_a_cache_filled_without_debug_still_gives_debug_pictures(env):
         (tmp / "B" / "debug" / "mean-first.png").read_bytes()
 
 
+@pytest.mark.slow
 def test_default_pipeline_cached_rerun_keeps_its_debug_pictures(sim_capture, tmp_path):
     """The issue's case on the real stages: every stage from the cache, same debug/."""
     env = {**os.environ, "DIFFTEX_CACHE_DIR": str(tmp_path / "cache")}

@@ -198,6 +198,7 @@ def peak_rss_mb(argv: list[str], env: dict) -> tuple[int, float, str]:
     return rc, kb / 1024, err
 
 
+@pytest.mark.slow
 def test_memory_stays_bounded_with_200_frames(sim_capture, tmp_path):
     small = small_capture(sim_capture, tmp_path / "cap13")[0]
     large = many_frames(sim_capture, tmp_path / "cap200", 200)

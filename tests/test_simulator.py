@@ -247,6 +247,7 @@ def test_sensor_noise_statistics():
         assert np.mean(lin) == pytest.approx(level, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_specular_pass_nonnegative_and_sun_clips(variant, tmp_path):
     setup = _tiny_setup("sun_clipped", **{"camera.width": 96, "camera.height": 72})
     from difftex.simulator.rig import specular_renderer

@@ -200,6 +200,7 @@ def test_sample_capture_builds_once_and_reuses(tmp_path, monkeypatch):
 
 
 @pytest.mark.render
+@pytest.mark.slow
 def test_concurrent_first_use_from_two_processes(tmp_path):
     code = ("import sys; from difftex.simulator.cache import cached_capture; "
             "from difftex.simulator.scene import load_scene; "

@@ -125,6 +125,7 @@ def _problem():
     return RectangleProblem.create(mask, K, None)
 
 
+@pytest.mark.slow
 def test_fitter_maxima_finish():
     problem = _problem()
     rng = np.random.default_rng(0)
