@@ -216,6 +216,7 @@ def exif_for(seconds: float | None = None, orientation: int | None = None, f35=N
     """A Pillow ``Image.Exif``: the time ``seconds`` after :data:`T0`, the orientation, the
     35 mm focal length, the UTC offset and any other tags named as in difftex.importer.exif."""
     from PIL import Image
+
     from difftex.importer import exif as exif_mod
     ex = Image.Exif()
     if orientation is not None:

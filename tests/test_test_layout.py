@@ -4,13 +4,11 @@ with ``test_``), and the markers the suite uses are registered."""
 from __future__ import annotations
 
 import ast
-import tomllib
 from pathlib import Path
 
 import pytest
 
 TESTS = Path(__file__).resolve().parent
-REPO = TESTS.parent
 TEST_MODULES = sorted(TESTS.glob("test_*.py"))
 
 
@@ -49,7 +47,7 @@ def test_no_test_module_imports_another(path):
                        "tests/helpers.py, tests/conftest.py or a helper module not named test_*")
 
 
-def test_the_markers_are_registered():
-    doc = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
-    markers = doc["tool"]["pytest"]["ini_options"]["markers"]
+def test_the_markers_are_registered(pytestconfig):
+    """slow, render and opencl are declared (pyproject.toml [tool.pytest.ini_options])."""
+    markers = pytestconfig.getini("markers")
     assert {line.split(":", 1)[0].strip() for line in markers} >= {"slow", "render", "opencl"}
