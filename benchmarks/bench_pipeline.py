@@ -1,44 +1,52 @@
-"""Speed of the default pipeline against the straightforward OpenCV script a user would write.
+"""Speed and peak memory of difftex's pipelines against the straightforward OpenCV script.
 
-Not a test: it prints figures. For each capture (a simulated 30-frame 1280x960 studio capture and
-6 frames of 4032x3024; rendered once and cached), it runs
+Not a test: it prints figures (issue 15's table). For each capture (simulated once and cached:
+40 frames of 960x720 PNG and 30 frames of 2592x1944 JPEG q92, the studio scene's glazed tiles)
+it runs, each in its own subprocess so that wall time and peak RSS are per process:
 
-- **difftex**: ``pipelines/default.yaml`` through the runner, cache off;
-- **baseline**: full-resolution SIFT on every frame, brute-force kNN matching with the ratio
-  test, RANSAC, ``cv2.warpPerspective`` to the reference, full-resolution NCC, a numpy minimum,
-  then difftex's numpy reference stages for segmentation, fitting and reprojection (what the
-  user would otherwise write by hand),
+- **decode floor**: every frame decoded (``cv2.imread``) on a 2-thread pool, nothing else;
+- **naive**: the script a user would write: full-resolution SIFT on every frame, brute-force
+  kNN matching with the ratio test, RANSAC, ``cv2.warpPerspective`` to the reference,
+  full-resolution NCC, a numpy minimum, then difftex's numpy reference stages for segmentation,
+  fitting and reprojection;
+- **default** and **best**: ``difftex run pipelines/<name>.yaml --no-cache --no-debug``,
 
-in the same process, and prints seconds per stage, the ratio baseline / difftex, and both
-``texture_mse`` values against the ground truth.
+and prints per row the median wall seconds over ``--repeat`` runs, the ratio to the naive
+script and to the decode floor (both measured in the same run: the machine is shared and noisy,
+so only ratios compare between runs), the peak RSS, the slowest stages and ``texture_mse``.
+Peak RSS is the child's own ``ru_maxrss`` (``os.wait4``).
 
-    python benchmarks/bench_pipeline.py            # both sizes
-    python benchmarks/bench_pipeline.py --quick    # 640x480, 12 frames (a smoke run)
-    python benchmarks/bench_pipeline.py --only 4032x3024x6 --repeat 2
+    python benchmarks/bench_pipeline.py                       # both captures, every row
+    python benchmarks/bench_pipeline.py --quick               # 640x480, 12 frames (smoke run)
+    python benchmarks/bench_pipeline.py --only 960x720x40 --rows floor,naive,default --repeat 3
+    python benchmarks/bench_pipeline.py --only 2592x1944x60 --rows floor,default  # memory growth
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
-import difftex
-from difftex import metrics
-from difftex.artifacts import Image
-from difftex.capture import open_capture
-from difftex.plugins.fit.stage import AnnealingFitter
-from difftex.plugins.reproject.warp import WarpReprojector
-from difftex.plugins.segment.floodfill import FloodfillSegmenter
-from difftex.stage import StageContext
-
 ROOT = Path(__file__).resolve().parents[1]
-SIZES = {"1280x960x30": {"camera.width": 1280, "camera.height": 960, "trajectory.frames": 30},
-         "4032x3024x6": {"camera.width": 4032, "camera.height": 3024, "trajectory.frames": 5},
-         "640x480x12": {"camera.width": 640, "camera.height": 480, "trajectory.frames": 11}}
+#: the issue's captures: scene overrides (frames besides the reference); 5 MP at 4 spp, which
+#: renders in minutes rather than half an hour and changes no timing
+CAPTURES = {
+    "960x720x40": {"camera.width": 960, "camera.height": 720, "trajectory.frames": 39},
+    "2592x1944x30": {"camera.width": 2592, "camera.height": 1944, "trajectory.frames": 29,
+                     "camera.jpeg_quality": 92, "render.spp": 4},
+    "2592x1944x60": {"camera.width": 2592, "camera.height": 1944, "trajectory.frames": 59,
+                     "camera.jpeg_quality": 92, "render.spp": 4},
+    "640x480x12": {"camera.width": 640, "camera.height": 480, "trajectory.frames": 11},
+}
+DEFAULT_CAPTURES = ["960x720x40", "2592x1944x30"]
+ROWS = ("floor", "naive", "default", "best")
+DECODE_THREADS = 2
 
 
 def make_capture(values: dict) -> Path:
@@ -47,8 +55,45 @@ def make_capture(values: dict) -> Path:
                     cache=True)
 
 
-def baseline(capture_dir: Path) -> tuple[dict, np.ndarray]:
+# --- the rows, each run as `bench_pipeline.py --child ROW CAPTURE OUT` -----------------------
+
+def child_floor(capture_dir: Path, out: Path) -> dict:
+    """Decode every frame on a 2-thread pool (OpenCV releases the GIL): the least any
+    pipeline that reads the frames can take."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+    # the frame files as listed, without parsing capture.yaml and the truth (not decoding)
+    paths = sorted(str(p) for p in (capture_dir / "frames").iterdir()
+                   if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff"))
+    with ThreadPoolExecutor(DECODE_THREADS) as pool:
+        pixels = sum(im.shape[0] * im.shape[1] for im in
+                     pool.map(lambda p: cv2.imread(p, cv2.IMREAD_UNCHANGED), paths))
+    return {"frames": len(paths), "pixels": pixels}
+
+
+def child_naive(capture_dir: Path, out: Path) -> dict:
+    """The naive script; its texture_mse against the truth."""
+    import numpy as np
+    from difftex import metrics
+    from difftex.capture import open_capture
+    seconds, texture = baseline(capture_dir)
+    truth = open_capture(capture_dir).truth.load("diffuse_texture")
+    return {"stages": seconds,
+            "metrics": {"texture_mse": metrics.texture_mse(texture.astype(np.float32), truth)}}
+
+
+def baseline(capture_dir: Path):
     """The naive script. Returns seconds per stage and the texture."""
+    import cv2
+    import numpy as np
+    from difftex.artifacts import Image
+    from difftex.capture import open_capture
+    from difftex.plugins.fit.stage import AnnealingFitter
+    from difftex.plugins.reproject.warp import WarpReprojector
+    from difftex.plugins.segment.floodfill import FloodfillSegmenter
+    from difftex.stage import StageContext
+
     cap = open_capture(capture_dir)
     t = {}
     start = time.perf_counter()
@@ -118,51 +163,123 @@ def baseline(capture_dir: Path) -> tuple[dict, np.ndarray]:
     return t, np.clip(np.rint(texture.pixels * 255), 0, 255) / 255.0
 
 
-def measure(name: str, values: dict) -> None:
+CHILDREN = {"floor": child_floor, "naive": child_naive}
+
+
+def child_main(row: str, capture_dir: str, out: str) -> None:
+    result = CHILDREN[row](Path(capture_dir), Path(out))
+    Path(out).write_text(json.dumps(result))
+
+
+# --- the parent: one subprocess per row and repeat --------------------------------------------
+
+def command(row: str, capture_dir: Path, out: Path) -> list[str]:
+    if row in CHILDREN:
+        return [sys.executable, __file__, "--child", row, str(capture_dir), str(out)]
+    return [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / f"{row}.yaml"),
+            "--capture", str(capture_dir), "--out", str(out), "--no-cache", "--no-debug",
+            "-q"]
+
+
+def run_row(row: str, capture_dir: Path, tmp: Path) -> dict:
+    """One subprocess: wall seconds, its own peak RSS (MB), and what it reported."""
+    out = tmp / f"{row}-{time.monotonic_ns()}"
+    if row in CHILDREN:
+        out = out.with_suffix(".json")
+    start = time.perf_counter()
+    proc = subprocess.Popen(command(row, capture_dir, out), cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - start
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        return {"wall": wall, "rss_mb": usage.ru_maxrss / 1024, "failed": proc.returncode}
+    if row in CHILDREN:
+        info = json.loads(out.read_text())
+    else:
+        report = json.loads((out / "report.json").read_text())
+        info = {"stages": {s["id"]: s["seconds"] for s in report["stages"]},
+                "metrics": report.get("metrics", {}),
+                "kept": len(report.get("frames", {}).get("used", []))}
+    return {"wall": wall, "rss_mb": usage.ru_maxrss / 1024, **info}
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Median wall and peak RSS over the repeats, stages of the median run."""
+    ok = [r for r in runs if "failed" not in r]
+    if not ok:
+        return runs[0]
+    ok.sort(key=lambda r: r["wall"])
+    mid = ok[(len(ok) - 1) // 2]
+    return {**mid, "wall": statistics.median(r["wall"] for r in ok),
+            "rss_mb": statistics.median(r["rss_mb"] for r in ok),
+            "walls": [round(r["wall"], 2) for r in runs]}
+
+
+def measure(name: str, rows: list[str], repeat: int) -> dict:
     print(f"\n== {name}: rendering/caching the capture ...", flush=True)
-    capture_dir = make_capture(values)
+    capture_dir = make_capture(CAPTURES[name])
+    from difftex.capture import open_capture
     cap = open_capture(capture_dir)
-    truth_texture = cap.truth.load("diffuse_texture")
-    print(f"   {len(cap.frames)} frames of {cap.width}x{cap.height} at {capture_dir}")
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        report = difftex.run(ROOT / "pipelines" / "default.yaml", capture=capture_dir,
-                             out=Path(tmp) / "out", use_cache=False, debug=False)
-        ours_total = time.perf_counter() - start
-    ours = {s["id"]: s["seconds"] for s in report["stages"]}
-    base, base_texture = baseline(capture_dir)
-    base_mse = metrics.texture_mse(base_texture.astype(np.float32), truth_texture)
-    print(f"   {'stage':<10} {'difftex s':>10} {'baseline s':>11} {'ratio':>7}")
-    for stage in ("select", "align", "score", "composite", "segment", "fit", "reproject"):
-        a, b = ours.get(stage, 0.0), base.get(stage, 0.0)
-        ratio = f"{b / a:6.1f}x" if a > 0 and b > 0 else "      -"
-        print(f"   {stage:<10} {a:10.2f} {b:11.2f} {ratio}")
-    ours_sum, base_sum = sum(ours.values()), sum(base.values())
-    print(f"   {'stages':<10} {ours_sum:10.2f} {base_sum:11.2f} {base_sum / ours_sum:6.1f}x")
-    print(f"   (difftex's whole run, with metrics, report and output files: {ours_total:.2f} s)")
-    print(f"   frames kept: difftex {len(report['frames']['used'])}")
-    print(f"   texture_mse: difftex {report['metrics']['texture_mse']:.2f}  "
-          f"baseline {base_mse:.2f}")
+    print(f"   {len(cap.frames)} frames of {cap.width}x{cap.height} "
+          f"({cap.frames[0].path.suffix[1:]}) at {capture_dir}", flush=True)
+    runs: dict[str, list[dict]] = {row: [] for row in rows}
+    with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
+        for _ in range(repeat):  # interleaved, so a busy spell hits every row alike
+            for row in rows:
+                runs[row].append(run_row(row, capture_dir, Path(tmp)))
+    results = {row: summarise(r) for row, r in runs.items()}
+    print_table(results)
+    return results
+
+
+def print_table(results: dict) -> None:
+    naive = results.get("naive", {}).get("wall")
+    floor = results.get("floor", {}).get("wall")
+    print(f"   {'row':<8} {'wall s':>7} {'/naive':>7} {'/floor':>7} {'peak MB':>8} "
+          f"{'texture_mse':>11}  slowest stages (s)   [walls]")
+    for row, r in results.items():
+        if "failed" in r:
+            print(f"   {row:<8} failed (exit {r['failed']})")
+            continue
+        ratio = lambda base: f"{r['wall'] / base:6.2f}x" if base else "      -"  # noqa: E731
+        mse = r.get("metrics", {}).get("texture_mse")
+        mse_text = f"{mse:11.2f}" if mse is not None else f"{'-':>11}"
+        stages = sorted(r.get("stages", {}).items(), key=lambda kv: -kv[1])[:3]
+        stage_text = ", ".join(f"{k} {v:.2f}" for k, v in stages)
+        print(f"   {row:<8} {r['wall']:7.2f} {ratio(naive)} {ratio(floor)} "
+              f"{r['rss_mb']:8.0f} {mse_text}  {stage_text}   {r.get('walls')}", flush=True)
 
 
 def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--child":
+        child_main(*sys.argv[2:])
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one small capture only")
-    parser.add_argument("--only", choices=sorted(SIZES), action="append",
+    parser.add_argument("--only", choices=sorted(CAPTURES), action="append",
                         help="measure only this capture (repeatable)")
+    parser.add_argument("--rows", default=",".join(ROWS),
+                        help=f"comma-separated rows to run (default {','.join(ROWS)})")
     parser.add_argument("--repeat", type=int, default=1,
-                        help="measure each capture this many times (timings are noisy)")
+                        help="run each row this many times and report the median")
+    parser.add_argument("--json", type=Path, help="also write the figures to this file")
     args = parser.parse_args()
-    names = args.only or (["640x480x12"] if args.quick else ["1280x960x30", "4032x3024x6"])
-    # Build the OpenCL programs once (first-call build time is reported by bench_kernels.py).
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = sorted(set(rows) - set(ROWS))
+    if unknown:
+        parser.error(f"unknown rows {unknown} (choose from {', '.join(ROWS)})")
+    names = args.only or (["640x480x12"] if args.quick else DEFAULT_CAPTURES)
+    # Build the OpenCL programs once (their first build is cached on disk, not timed here).
+    warm = [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / "default.yaml"),
+            "--capture", str(make_capture(CAPTURES["640x480x12"])), "--no-cache",
+            "--no-debug", "-q"]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        difftex.run(ROOT / "pipelines" / "default.yaml", capture=make_capture(SIZES["640x480x12"]),
-                    out=Path(tmp) / "warm", use_cache=False, debug=False)
+        subprocess.run(warm + ["--out", str(Path(tmp) / "warm")], check=False, cwd=ROOT)
         print(f"warm-up run (builds the OpenCL programs): {time.perf_counter() - start:.1f} s")
-    for _ in range(max(1, args.repeat)):
-        for name in names:
-            measure(name, SIZES[name])
+    figures = {name: measure(name, rows, max(1, args.repeat)) for name in names}
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1))
 
 
 if __name__ == "__main__":

@@ -27,7 +27,12 @@ from .yamlio import Node, _short_number, load_yaml
 CAPTURE_FILE = "capture.yaml"
 TRUTH_FILE = "ground_truth/truth.yaml"
 FRAME_CACHE_ENV = "DIFFTEX_FRAME_CACHE_MB"
-DEFAULT_FRAME_CACHE_MB = 512
+#: default frame cache: every frame of a 40 x 960x720 capture fits; at 5 MP it holds ten
+#: frames, so memory stays bounded however many frames there are (issue 15)
+DEFAULT_FRAME_CACHE_MB = 160
+#: long side of the grey thumbnails kept per frame (:meth:`Capture.grey_thumbnail`): the
+#: scorer's working size, so scoring reads them instead of decoding every frame again
+THUMBNAIL_LONG_SIDE = 640
 #: the largest frame cache accepted (1 TiB): a larger figure is a typo
 FRAME_CACHE_MAX_MB = 2**20
 #: the largest image side a capture's camera block may give (the pixel budget bounds the area)
@@ -136,6 +141,7 @@ class Capture(Artifact):
     _decoded: OrderedDict = field(default_factory=OrderedDict, repr=False, compare=False)
     _decoded_lock: threading.Lock = field(default_factory=threading.Lock, repr=False,
                                           compare=False)
+    _thumbs: dict = field(default_factory=dict, repr=False, compare=False)
     pixel_budget: int = DEFAULT_PIXEL_BUDGET
 
     @property
@@ -157,8 +163,9 @@ class Capture(Artifact):
     def load_raw(self, index: int) -> np.ndarray:
         """The frame as stored; raises :class:`FrameError` if it cannot be used.
 
-        Decoded frames are kept in a small LRU cache (``DIFFTEX_FRAME_CACHE_MB``, default 512)
-        because several stages read the same frames in turn; callers get their own copy."""
+        Decoded frames are kept in a small LRU cache (``DIFFTEX_FRAME_CACHE_MB``, default 160)
+        because several stages read the same frames in turn; callers get their own copy. The
+        reference, which every stage reads, is never evicted for another frame."""
         frame = self.frames[index]
         if index in self.unusable:
             raise FrameError(self.unusable[index], frame.path)
@@ -174,7 +181,11 @@ class Capture(Artifact):
         with self._decoded_lock:  # stages may load frames from several threads
             self._decoded[index] = image
             while sum(a.nbytes for a in self._decoded.values()) > budget:
-                self._decoded.popitem(last=False)
+                oldest = next(iter(self._decoded))
+                if oldest == self.reference and len(self._decoded) > 1:
+                    self._decoded.move_to_end(oldest)
+                    oldest = next(iter(self._decoded))
+                del self._decoded[oldest]
         return image.copy()
 
     def _decode(self, index: int) -> np.ndarray:
@@ -193,6 +204,37 @@ class Capture(Artifact):
     def load(self, index: int) -> np.ndarray:
         """The frame as float32 BGR in [0, 1]; raises :class:`FrameError`."""
         return to_float(self.load_raw(index))
+
+    def thumbnail_size(self, long_side: int = THUMBNAIL_LONG_SIDE) -> tuple[int, int]:
+        """(width, height) of a frame reduced so its long side is at most ``long_side``."""
+        width, height = self.width, self.height
+        if max(width, height) <= long_side:
+            return width, height
+        s = long_side / max(width, height)
+        return max(1, round(width * s)), max(1, round(height * s))
+
+    def grey_thumbnail(self, index: int, size: tuple[int, int],
+                       grey: np.ndarray | None = None) -> np.ndarray:
+        """Frame ``index`` as float32 grey reduced (``INTER_AREA``) to ``size`` (width, height),
+        from its full-resolution grey ``grey`` if the caller has it (the matcher does), else
+        loaded. Those of :meth:`thumbnail_size` are kept (a megabyte a frame), so a later stage
+        gets the same array without decoding the frame again; raises :class:`FrameError`."""
+        key = (index, tuple(size))
+        cached = self._thumbs.get(key)
+        if cached is not None:
+            return cached
+        import cv2
+
+        from .imaging import as_grey
+        if grey is None:
+            grey = as_grey(self.load(index))
+        small = grey if grey.shape[1::-1] == tuple(size) else cv2.resize(
+            grey, tuple(size), interpolation=cv2.INTER_AREA)
+        if tuple(size) == self.thumbnail_size():
+            small = small.copy() if small is grey else small  # the caller's array stays its own
+            small.setflags(write=False)  # shared between stages
+            self._thumbs[key] = small
+        return small
 
     def try_load(self, index: int) -> tuple[np.ndarray | None, str | None]:
         """(image, None), or (None, reason) after marking the frame unusable."""

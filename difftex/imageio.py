@@ -23,7 +23,6 @@ import tempfile
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .errors import FrameError
@@ -50,6 +49,15 @@ UNPARSED_BYTES_CAP = 256 * 2**20
 HEADER_BYTES = 2**20
 #: the values a float (linear radiance) frame may hold; 65504 is the largest half float
 FLOAT_RANGE = (-1.0, 65504.0)
+
+
+def __getattr__(name: str):
+    """``imageio.cv2`` on first use: OpenCV is imported lazily (a fifth of a second that the
+    CLI's start and ``difftex --version`` do not need)."""
+    if name == "cv2":
+        import cv2
+        return cv2
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def configured_pixel_budget(default: int = DEFAULT_PIXEL_BUDGET) -> int:
@@ -285,6 +293,8 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
         image = _decode_exr(data, path)
         _check_radiometric(image, path)
         return image
+    import cv2  # here, not at import: `difftex --version` and the CLI's start skip it
+
     if is_jpeg:  # libjpeg's damage warnings are needed on every decode
         image, messages = _decode_watching_stderr(data)
     else:  # other codecs fail outright; their message is fetched only then
@@ -331,6 +341,8 @@ def _decode_exr(data: bytes, path: Path) -> np.ndarray:
     """An OpenEXR frame as float32 (BGR, BGRA or grey, like OpenCV's reader): through OpenCV
     where it was built with OpenEXR, else through the ``OpenEXR`` package (a dependency: the
     OpenCV wheels on PyPI ship without the codec)."""
+    import cv2
+
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is not None and image.size:
         return image.astype(np.float32, copy=False)
@@ -406,6 +418,8 @@ def _decode_watching_stderr(data: bytes) -> tuple[np.ndarray | None, str]:
     warnings (which OpenCV neither raises nor returns) come back as text. Other text written
     meanwhile comes back too (:func:`read_image` passes it on). Watched decodes take turns, as
     fd 2 is process-wide (so JPEG frames decode one at a time; each is decoded once per run)."""
+    import cv2
+
     buf = np.frombuffer(data, np.uint8)
     with _STDERR_LOCK:
         try:
@@ -429,10 +443,10 @@ def _decode_watching_stderr(data: bytes) -> tuple[np.ndarray | None, str]:
 
 def to_float(image: np.ndarray) -> np.ndarray:
     """Stored pixels -> float32 in [0, 1] (float images are passed through)."""
-    if image.dtype == np.uint8:
-        return image.astype(np.float32) * np.float32(1 / 255)
-    if image.dtype == np.uint16:
-        return image.astype(np.float32) * np.float32(1 / 65535)
+    if image.dtype in (np.uint8, np.uint16):  # scaled in place: one float copy, not two
+        out = image.astype(np.float32)
+        out *= np.float32(1 / 255) if image.dtype == np.uint8 else np.float32(1 / 65535)
+        return out
     return image.astype(np.float32, copy=False)
 
 
@@ -505,6 +519,8 @@ def write_atomic(path: str | Path, data: bytes) -> None:
 def encode_image(image: np.ndarray, suffix: str = ".png") -> bytes:
     if suffix.lower() == ".exr":
         return encode_exr(image)
+    import cv2
+
     ok, buf = cv2.imencode(suffix, image)
     if not ok:
         raise RuntimeError(f"OpenCV could not encode a {image.dtype} image as {suffix}")

@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from difftex.imaging import as_grey
 from difftex.geometry import homography_defect, project_points, resize_transform
@@ -342,6 +341,8 @@ def guided_matches(frame: Features, reference: Features, H: np.ndarray, radius: 
         return np.zeros((0, 3))
     pred = project_points(H, frame.points)
     finite = np.nonzero(np.all(np.isfinite(pred), axis=1))[0]
+    from scipy.spatial import cKDTree  # imported when needed: scipy.spatial costs 0.3 s to load
+
     near = cKDTree(reference.points).query_ball_point(pred[finite], radius)
     counts = np.fromiter((len(n) for n in near), np.int64, len(near))
     if counts.sum() == 0:

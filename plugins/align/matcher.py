@@ -192,6 +192,8 @@ class _FrameJob:
         if result.reason is None and self.flow is not None:
             result = polish_alignment(result, grey, frame, self.flow, frame_config.seed,
                                       self.p["max_scale"])
+        if result.reason is None:  # the scorer's input, while the grey is at hand
+            capture.grey_thumbnail(i, capture.thumbnail_size(), grey)
         result.info["stretched"] = stretched
         return i, result, None, frame, time.perf_counter() - start
 

@@ -31,12 +31,14 @@ Reference functions: :func:`masked_ncc`, :func:`glare_free`, :func:`score_frames
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from difftex.errors import StageError
+from difftex.errors import FrameError, StageError
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import Capture
 from difftex.params import Param, StageConfig
@@ -58,13 +60,12 @@ def masked_ncc(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) ->
     ``valid``: bool H x W (None: every pixel). Returns a value in [-1, 1], or NaN when fewer than
     two pixels are valid or either image is constant there (NCC is undefined).
     """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    if valid is None:
-        x, y = a.ravel(), b.ravel()
-    else:
+    a, b = np.asarray(a), np.asarray(b)
+    if valid is not None:  # select first, then widen: the same float64 values, less to convert
         valid = np.asarray(valid, dtype=bool)
-        x, y = a[valid].ravel(), b[valid].ravel()
+        a, b = a[valid], b[valid]
+    x = a.astype(np.float64, copy=False).ravel()
+    y = b.astype(np.float64, copy=False).ravel()
     if x.size < 2:
         return float("nan")
     x = x - x.mean()
@@ -140,22 +141,37 @@ class ReferenceGrid:
 
     def score(self, image: np.ndarray, H) -> tuple[float, float]:
         """(ncc, overlap) of ``image`` (BGR float, full resolution) warped by ``H``."""
+        value, cover, masked = self.score_one(image, H)
+        if masked is not None:
+            self.masked.append(masked)
+        return value, cover
+
+    def score_one(self, image: np.ndarray, H) -> tuple[float, float, float | None]:
+        """(ncc, overlap, glare-masked fraction or None) of ``image`` warped by ``H``; keeps
+        no state, so frames can be scored from several threads at once."""
         grey = as_grey(image)
         frame_size = grey.shape[1::-1]
         if frame_size != self.size:
-            frame_to_work = resize_transform(frame_size, self.size)
             grey = cv2.resize(grey, self.size, interpolation=cv2.INTER_AREA)
+        return self.score_grey(grey, frame_size, H)
+
+    def score_grey(self, grey: np.ndarray, frame_size: tuple[int, int],
+                   H) -> tuple[float, float, float | None]:
+        """:meth:`score_one` of a frame of ``frame_size`` (width, height) already reduced to
+        this grid's size (``grey``: float32, as :meth:`Capture.grey_thumbnail` gives it)."""
+        if tuple(frame_size) != self.size:
+            frame_to_work = resize_transform(tuple(frame_size), self.size)
         else:
             frame_to_work = np.eye(3)
         Hw = self.to_work @ np.asarray(H, dtype=np.float64) @ np.linalg.inv(frame_to_work)
         warped, valid = warp_to_reference(grey, Hw, self.size)
-        judged = valid
+        judged, masked = valid, None
         if self.glare is not None:
             free = glare_free(warped, self.grey, valid, self.glare)
             enough = free.sum() >= self.glare.min_kept * max(1, valid.sum())
             judged = free if enough else valid
-            self.masked.append(1.0 - float(judged.sum()) / max(1, int(valid.sum())))
-        return masked_ncc(warped, self.grey, judged), float(valid.mean())
+            masked = 1.0 - float(judged.sum()) / max(1, int(valid.sum()))
+        return masked_ncc(warped, self.grey, judged), float(valid.mean()), masked
 
 
 def score_frames(reference: np.ndarray, frames: dict[int, np.ndarray],
@@ -222,9 +238,11 @@ class ScorerConfig(StageConfig):
         return GlareRule(saturation=self.saturation, k=self.glare_k) if self.glare_mask else None
 
 
-def score_aligned(capture: Capture, alignment: Alignment, frames, config: ScorerConfig):
+def score_aligned(capture: Capture, alignment: Alignment, frames, config: ScorerConfig,
+                  threads: int | None = None, progress=iter):
     """(ncc, overlap, dropped, glare-masked fraction) of ``frames`` (aligned indices, the
-    reference excluded) scored against the reference: NCC where defined, the covered fraction
+    reference excluded) scored against the reference on ``threads`` threads (None: one per CPU
+    core; ``progress`` wraps the iterator of results): NCC where defined, the covered fraction
     of the reference, the reasons of frames that cannot be read, cover too little or have no
     defined NCC, and (with ``glare_mask``) the fraction of each overlap left out as glare."""
     ref = capture.reference
@@ -233,15 +251,28 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
     overlap: dict[int, float] = {ref: 1.0}
     masked: dict[int, float] = {}
     dropped: dict[int, str] = {}
-    for i in frames:
-        image, why = capture.try_load(i)
-        if image is None:
+
+    def one(i: int):
+        try:  # the thumbnail the matcher kept, if it is the grid's size (else decoded here)
+            grey = capture.grey_thumbnail(i, grid.size)
+        except FrameError as exc:
+            capture.unusable[i] = exc.message
+            return i, exc.message, None
+        return i, None, grid.score_grey(grey, (capture.width, capture.height),
+                                        alignment.homographies[i])
+
+    # frames decoded and scored on a thread pool (OpenCV and numpy release the GIL); results
+    # come back in order, each computed from its own frame only, so threads change nothing
+    with ThreadPoolExecutor(max_workers=max(1, min(threads or os.cpu_count() or 1, 8))) as pool:
+        results = list(progress(pool.map(one, frames)))
+    for i, why, result in results:
+        if result is None:
             dropped[i] = f"cannot load frame: {why}"
             continue
-        value, cover = grid.score(image, alignment.homographies[i])
+        value, cover, glare = result
         overlap[i] = round(cover, 4)
-        if grid.masked:
-            masked[i] = round(grid.masked[-1], 4)
+        if glare is not None:
+            masked[i] = round(glare, 4)
         if cover < config.min_overlap:
             dropped[i] = (f"overlap {cover:.2f} of the reference below min_overlap "
                           f"{config.min_overlap:g}")
@@ -303,8 +334,9 @@ class NccScorer(Stage):
         config = ScorerConfig.from_params(ctx.params)
         ref = capture.reference
         todo = [i for i in alignment.aligned if i != ref]
-        frames = ctx.progress(todo, total=len(todo), desc=f"{ctx.stage_id}: scoring")
-        ncc, overlap, dropped, masked = score_aligned(capture, alignment, frames, config)
+        ncc, overlap, dropped, masked = score_aligned(
+            capture, alignment, todo, config, progress=lambda results: ctx.progress(
+                results, total=len(todo), desc=f"{ctx.stage_id}: scoring"))
         judged = {i: v for i, v in ncc.items() if i not in dropped}
         kept, reasons = choose_frames(judged, ref, config.fraction, config.threshold,
                                       config.min_frames)

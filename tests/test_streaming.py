@@ -1,0 +1,61 @@
+"""Frames are decoded once and streamed (issue 15): the grey thumbnails the matcher keeps are
+exactly what the scorer would compute, threads change no score, and the bounded frame cache
+keeps the reference."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from difftex.artifacts import Alignment
+from difftex.capture import open_capture
+from difftex.imaging import as_grey
+from difftex.plugins.score.ncc import ReferenceGrid, ScorerConfig, NccScorer, score_aligned
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory):
+    from difftex.simulator.testing import make_capture
+    return make_capture(None, "studio", cache=True, camera__width=800, camera__height=600,
+                        trajectory__frames=5)
+
+
+def test_grey_thumbnail_is_the_scorers_reduction(capture_dir):
+    cap = open_capture(capture_dir)
+    size = cap.thumbnail_size()
+    assert max(size) == 640
+    expected = cv2.resize(as_grey(cap.load(2)), size, interpolation=cv2.INTER_AREA)
+    primed = cap.grey_thumbnail(2, size, as_grey(cap.load(2)))
+    assert np.array_equal(primed, expected)
+    assert cap.grey_thumbnail(2, size) is primed  # kept: no second decode
+    assert np.array_equal(open_capture(capture_dir).grey_thumbnail(2, size), expected)
+    assert not primed.flags.writeable
+    other = cap.grey_thumbnail(2, (200, 150))  # another size: computed, not kept
+    assert other.shape == (150, 200) and (2, (200, 150)) not in cap._thumbs
+
+
+def test_scores_do_not_depend_on_threads_or_thumbnails(capture_dir):
+    cap = open_capture(capture_dir)
+    truth = {i: np.asarray(H) for i, H in enumerate(cap.truth.homographies) if H is not None}
+    alignment = Alignment(homographies=truth, dropped={}, info={})
+    config = ScorerConfig.from_params(NccScorer.defaults())
+    frames = [i for i in truth if i != cap.reference]
+    one = score_aligned(open_capture(capture_dir), alignment, frames, config, threads=1)
+    two = score_aligned(cap, alignment, frames, config, threads=2)
+    assert one == two
+    grid = ReferenceGrid(cap.load(cap.reference), config.working_size, config.glare_rule())
+    for i in frames:  # the full-resolution path of the reference function agrees exactly
+        value, cover = grid.score(cap.load(i), truth[i])
+        assert value == one[0][i] and round(cover, 4) == one[1][i]
+
+
+def test_frame_cache_keeps_the_reference(capture_dir, monkeypatch):
+    cap = open_capture(capture_dir)
+    frame_mb = cap.width * cap.height * 3 / 2**20
+    monkeypatch.setenv("DIFFTEX_FRAME_CACHE_MB", str(2.5 * frame_mb))
+    cap.load(cap.reference)
+    others = [i for i in range(len(cap.frames)) if i != cap.reference]
+    for i in others:
+        cap.load(i)
+    assert cap.reference in cap._decoded and len(cap._decoded) == 2
+    assert others[-1] in cap._decoded
