@@ -25,6 +25,8 @@ lengths, in reference pixels, go to ``Alignment.info[i]`` (``residual_px``,
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 
 import cv2
@@ -68,6 +70,12 @@ def sample_region(reference: np.ndarray, margin_px: int = 8) -> tuple[np.ndarray
         op = cv2.dilate if margin_px > 0 else cv2.erode
         mask = op(mask.astype(np.uint8), kernel).astype(bool)
     return mask, "sample (flood fill of the reference)"
+
+
+def ecc_threads(frames: int) -> int:
+    """Threads that refine frames at once: one per CPU core (``os.cpu_count``), at most
+    ``frames``, at least 1."""
+    return max(1, min(frames, os.cpu_count() or 1))
 
 
 # --------------------------------------------------------------------------- ECC
@@ -330,21 +338,26 @@ class EccRefiner(Stage):
         info = {i: dict(v) for i, v in alignment.info.items()}
         todo = [i for i in alignment.aligned if i != ref_index]
         residuals = {}
-        for i in ctx.progress(todo, len(todo), f"{ctx.stage_id}: ECC"):
+
+        def refine(i):
             image, why = capture.try_load(i)
             if image is None:
-                dropped[i] = f"cannot load frame: {why}"
-                continue
-            entry = info.setdefault(i, {})
-            reason, H = refine_frame(image, reference, homographies[i], region, capture.width,
-                                     capture.height, config, entry)
-            if H is not None:
-                homographies[i] = H
-            if reason is not None:
-                dropped[i] = reason
-                entry["refined"] = False
-            else:
-                residuals[i] = entry.get("residual_px")
+                return f"cannot load frame: {why}", None, None
+            entry = dict(info.get(i, {}))
+            return refine_frame(image, reference, homographies[i], region, capture.width,
+                                capture.height, config, entry) + (entry,)
+
+        # frames are independent and OpenCV releases the GIL: refined in threads, results
+        # taken in frame order (the same as one after another)
+        with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
+            results = pool.map(refine, todo)
+            for i, (reason, H, entry) in zip(todo, ctx.progress(results, len(todo),
+                                                                f"{ctx.stage_id}: ECC")):
+                if entry is None:
+                    dropped[i] = reason
+                    continue
+                info[i] = entry
+                self.keep_result(i, reason, H, entry, homographies, dropped, residuals)
         info.setdefault(ref_index, {}).update(residual_px=0.0)
         kept = [i for i in todo if i not in dropped]
         ctx.record.update(ecc_record(region, how, kept, todo, dropped, alignment.dropped,
@@ -356,3 +369,14 @@ class EccRefiner(Stage):
                              fix=f"relax {ctx.stage_id}.max_residual_px or max_shift_px, or "
                                  f"use region: all")
         return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
+
+    @staticmethod
+    def keep_result(i, reason, H, entry, homographies, dropped, residuals) -> None:
+        """Record frame ``i``'s refinement: its H when there is one, dropped or measured."""
+        if H is not None:
+            homographies[i] = H
+        if reason is not None:
+            dropped[i] = reason
+            entry["refined"] = False
+        else:
+            residuals[i] = entry.get("residual_px")

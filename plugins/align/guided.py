@@ -12,6 +12,7 @@ image after refinement, and the better kept.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -27,7 +28,7 @@ from difftex.geometry import (camera_from_world, homography_defect, project_poin
 from difftex.imaging import as_grey, high_pass
 
 from .matcher import SiftMatcher
-from .ecc import EccFailure, refine_ecc_pyramid
+from .ecc import EccFailure, ecc_threads, refine_ecc_pyramid
 
 
 def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
@@ -166,26 +167,38 @@ class _Guidance:
     def frame(self, i: int) -> str | None:
         """Check frame ``i`` and keep the better candidate; the decision, or None for a frame
         without a usable orientation or image (it keeps its SIFT result)."""
+        return self.apply(i, self.check(i))
+
+    def check(self, i: int) -> tuple:
+        """Frame ``i``'s check without changing the alignment (so frames can be checked in
+        threads): ``(decision, entry updates or None, chosen H or None)``."""
         capture = self.capture
         q = capture.frames[i].orientation
         if q is None:
-            return None
+            return None, None, None
         try:
             H_pred = frame_homography_prior(self.K, q, self.ref_orientation)
         except (ValueError, np.linalg.LinAlgError):
-            return None
-        image, why = capture.try_load(i)
-        if image is None:
-            return None
-        entry = self.info.setdefault(i, {})
+            return None, None, None
         sift_ok = i in self.homographies and i not in self.dropped
+        # a frame SIFT aligned has decoded; any other is decoded only when it is challenged
+        image = None
+        if not sift_ok:
+            image, why = capture.try_load(i)
+            if image is None:
+                return None, None, None
+        entry = {}
         disagreement = (prediction_disagreement(self.homographies[i], H_pred, capture.width,
                                                 capture.height) if sift_ok else None)
         entry["prior_disagreement_px"] = (None if disagreement is None
                                           else round(disagreement, 2))
         doubtful = (not sift_ok or disagreement > self.config.max_disagreement * self.diag)
         if not doubtful and not self.config.always_challenge:
-            return "sift (agrees with the prior)"
+            return "sift (agrees with the prior)", entry, None
+        if image is None:
+            image, why = capture.try_load(i)
+            if image is None:
+                return None, entry, None
         candidates = {}
         if sift_ok:
             candidates["sift"] = self.homographies[i]
@@ -196,14 +209,22 @@ class _Guidance:
             candidates["prior"] = H_corr
         best = best_candidate(image, self.reference, candidates, capture.width, capture.height)
         if best is None:
-            return "no candidate converged"
+            return "no candidate converged", entry, None
         name, H, corr = best
-        self.homographies[i] = H
         entry["guided_choice"] = name
         entry["guided_ecc_correlation"] = round(corr, 5)
-        if name == "prior" and i in self.dropped:
-            del self.dropped[i]
-        return name
+        return name, entry, H
+
+    def apply(self, i: int, checked: tuple) -> str | None:
+        """Keep what :meth:`check` found for frame ``i``; its decision."""
+        decision, updates, H = checked
+        if updates is not None:
+            self.info.setdefault(i, {}).update(updates)
+        if H is not None:
+            self.homographies[i] = H
+            if decision == "prior" and i in self.dropped:
+                del self.dropped[i]
+        return decision
 
 
 class GuidedSiftMatcher(SiftMatcher):
@@ -247,10 +268,14 @@ class GuidedSiftMatcher(SiftMatcher):
         todo = [i for i in dict.fromkeys(int(i) for i in selection.indices)
                 if i != ref_index and 0 <= i < len(capture.frames)]
         decisions = {}
-        for i in ctx.progress(todo, len(todo), f"{ctx.stage_id}: guiding"):
-            decision = guide.frame(i)
-            if decision is not None:
-                decisions[str(i)] = decision
+        # frames are checked in threads (OpenCV releases the GIL) and kept in frame order
+        with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
+            checks = pool.map(guide.check, todo)
+            for i, checked in zip(todo, ctx.progress(checks, len(todo),
+                                                     f"{ctx.stage_id}: guiding")):
+                decision = guide.apply(i, checked)
+                if decision is not None:
+                    decisions[str(i)] = decision
         ctx.record["guided"] = decisions
         result = guide.alignment()
         if todo and not [i for i in result.homographies

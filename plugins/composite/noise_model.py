@@ -155,7 +155,14 @@ class FrameNoise:
         self.gains = np.asarray(gains, np.float32).reshape(-1, 1, 1, 3)
 
     def __call__(self, mu: np.ndarray) -> np.ndarray:
-        """(N, h, w, 3) variances of each frame's sample at the value ``mu`` (h, w, 3)."""
+        """(N, h, w, 3) variances of each frame's sample at the value ``mu`` (h, w, 3).
+
+        Where every gain is 1 (exposure locked, or no gain applied) every frame's variance is
+        the same: computed once and broadcast (read-only), N times less work, same values
+        (``1 * mu`` and ``/ 1`` are exact)."""
+        if np.all(self.gains == 1.0):
+            return np.broadcast_to(self.model.variance(mu[None]),
+                                   (self.gains.shape[0],) + np.shape(mu))
         return self.model.variance(self.gains * mu[None]) / (self.gains * self.gains)
 
 

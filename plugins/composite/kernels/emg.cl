@@ -280,7 +280,11 @@ __kernel void emg_envelope(__global const float *stack, __global const uchar *va
             curv += w * rho * (-h * (z + h)) / (sig * sig);
         }
         const realv step = -grad / fmin(curv, (realv)-1e-30);
-        D += clamp(step, -max_step, max_step);
+        const realv next = D + clamp(step, -max_step, max_step);
+        /* every lane at a fixed point: the next iterations would repeat this one exactly */
+        if (all(next == D))
+            break;
+        D = next;
     }
     if (full) {
         VSTORE(TO_FLOATV(D), 0, out + base);
