@@ -149,7 +149,8 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
                   glare_sigma=8.0, glare_fine_sigma=2.0, resolution_power=2.0,
                   glare_multiplier=1.0,
                   outlier_sigma=4.0, noise_excess_weight=1.0, detail_glare_multiplier=None,
-                  lean_sigma=0.0, envelope: Callable = emg_envelope) -> Combined:
+                  lean_sigma=0.0, envelope: Callable = emg_envelope,
+                  keep: tuple[int, int] | None = None) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
     from the frames' low bands (Gaussian ``glare_sigma``; :func:`glare_scale_map` x
     ``glare_multiplier``), each sample
@@ -186,6 +187,13 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     if glare_fine_sigma > 0:
         fine, _ = band_glare(stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight)
         glare = np.where(defined[..., None], np.minimum(glare, fine), fine)
+    height = stack.shape[1]
+    # the envelope is per pixel: solved only on the rows kept and the split lean's reach
+    # around them (the glare bands above needed the whole band)
+    e0, e1 = envelope_rows(height, keep, lean_sigma)
+    part = slice(e0, e1)
+    stack, valid, sigma, res = stack[:, part], valid[:, part], sigma[:, part], res[:, part]
+    glare, seed = glare[part], seed[part]
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
     value = envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
@@ -198,7 +206,25 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
     agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)
              ).sum(axis=0)
-    return Combined(value, agree, covered)
+    if (e0, e1) == (0, height):
+        return Combined(value, agree, covered)
+    # back to the band's rows; rows outside [e0, e1) are not kept by the caller
+    whole = Combined(np.zeros((height,) + value.shape[1:], np.float32),
+                     np.zeros((height,) + agree.shape[1:], agree.dtype),
+                     np.zeros((height,) + covered.shape[1:], bool))
+    whole.value[part], whole.agree[part], whole.covered[part] = value, agree, covered
+    return whole
+
+
+def envelope_rows(height: int, keep: tuple[int, int] | None, lean_sigma: float
+                  ) -> tuple[int, int]:
+    """The rows of a band the envelope is solved on: ``keep`` (None: all) and, with a split
+    lean, its Gaussian's reach around them (OpenCV's kernel radius for that sd is at most
+    ``ceil(4 sd)``; one row more), so the rows kept are exactly those of the whole band."""
+    if keep is None:
+        return 0, height
+    margin = int(math.ceil(4 * lean_sigma)) + 1 if lean_sigma > 0 else 0
+    return max(0, keep[0] - margin), min(height, keep[1] + margin)
 
 
 def split_lean(detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray,
@@ -217,4 +243,4 @@ def split_lean(detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray,
 
 
 __all__ = ["emg_envelope", "emg_composite", "glare_scale_map", "sorted_median_excess",
-           "noise_excess_factor", "band_glare", "split_lean", "MAX_NOISE_TO_GLARE"]
+           "noise_excess_factor", "band_glare", "split_lean", "envelope_rows", "MAX_NOISE_TO_GLARE"]

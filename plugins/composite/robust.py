@@ -108,8 +108,10 @@ class RobustConfig:
 
 def combine_band(stack: np.ndarray, valid: np.ndarray, resolution: np.ndarray,
                  noise: FrameNoise, config: RobustConfig,
-                 envelope: Callable | None) -> Combined:
-    """One band's stack combined by ``config.method``; ``envelope`` solves ``emg``'s."""
+                 envelope: Callable | None, keep: tuple[int, int] | None = None) -> Combined:
+    """One band's stack combined by ``config.method``; ``envelope`` solves ``emg``'s.
+    ``keep``: the band's rows the caller keeps (``emg`` solves its envelope only there and
+    where the split lean needs it; other rows may be left 0); None: all."""
     if config.method == "emg":
         return emg_composite(stack, valid, resolution, noise, k=config.k,
                              min_support=config.min_support,
@@ -120,7 +122,8 @@ def combine_band(stack: np.ndarray, valid: np.ndarray, resolution: np.ndarray,
                              outlier_sigma=config.outlier_sigma,
                              noise_excess_weight=config.noise_excess_weight,
                              detail_glare_multiplier=config.detail_glare_multiplier,
-                             lean_sigma=config.lean_sigma_px, envelope=envelope)
+                             lean_sigma=config.lean_sigma_px, envelope=envelope,
+                             keep=keep)
     if config.method == "two_band":
         return two_band_composite(stack, valid, resolution, noise, k=config.k,
                                   iterations=config.iterations,
@@ -149,8 +152,9 @@ def composite_bands(ctx: StageContext, loader: BandLoader, noise: FrameNoise,
     for r0 in ctx.progress(bands, len(bands), f"{ctx.stage_id}: bands"):
         r1 = min(height, r0 + rows)
         a0, a1 = max(0, r0 - halo), min(height, r1 + halo)
-        result = combine_band(*loader.band(a0, a1), noise, config, envelope)
         inner = slice(r0 - a0, r0 - a0 + (r1 - r0))
+        result = combine_band(*loader.band(a0, a1), noise, config, envelope,
+                              keep=(inner.start, inner.stop))
         whole.value[r0:r1] = result.value[inner]
         whole.agree[r0:r1] = result.agree[inner]
         whole.covered[r0:r1] = result.covered[inner]
