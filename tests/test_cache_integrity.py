@@ -398,8 +398,11 @@ from difftex import opencl  # noqa: E402
 
 @pytest.fixture
 def pocl_env(monkeypatch, tmp_path):
-    monkeypatch.delenv("POCL_CACHE_DIR", raising=False)
-    monkeypatch.delenv("POCL_KERNEL_CACHE", raising=False)
+    # configure_pocl_cache writes these into os.environ: set then delete through monkeypatch so
+    # teardown restores them (a bare delenv of an absent variable records nothing to undo)
+    for name in ("POCL_CACHE_DIR", "POCL_KERNEL_CACHE"):
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     return tmp_path
 

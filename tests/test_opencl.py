@@ -144,7 +144,9 @@ def test_empty_platform_list_is_no_platform(monkeypatch):
 
 
 def test_pocl_cache_goes_into_difftex_cache_dir_unless_set(monkeypatch, tmp_path):
-    monkeypatch.delenv("POCL_CACHE_DIR", raising=False)
+    for name in ("POCL_CACHE_DIR", "POCL_KERNEL_CACHE"):  # restored at teardown (set, then deleted)
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     assert opencl.configure_pocl_cache() == str(tmp_path / "cache" / "pocl")
     assert os.environ["POCL_CACHE_DIR"] == str(tmp_path / "cache" / "pocl")

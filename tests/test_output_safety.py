@@ -37,7 +37,7 @@ stages:
   - id: mean
     use: test.mean
 """
-RUN_OUTPUTS = ["debug/mean-first.png", "diffuse.png", "report.json"]
+RUN_OUTPUTS = ["debug/mean-first.png", "diffuse.png", "report.html", "report.json"]
 
 
 @pytest.fixture
@@ -221,7 +221,8 @@ def test_overwrite_replaces_exactly_the_recorded_files(env):
     # without debug pictures the previous run's (recorded, unchanged) debug/ goes, folder too
     rc, err = cli(out, "--overwrite", "--no-debug")
     assert rc == 0, err
-    assert files(out) == ["diffuse.png", "report.json"] and not (out / "debug").exists()
+    assert files(out) == ["diffuse.png", "report.html", "report.json"]
+    assert not (out / "debug").exists()
 
 
 # ------------------------------------------------------------------ pipeline names
