@@ -72,12 +72,15 @@ def test_sub_pixel_corners(studio, sim_capture, cache_dir, tmp_path):
 
 def test_repetitive_checker(sim_capture_factory, cache_dir, tmp_path):
     """A checker (2 cm cells): SIFT + RANSAC mostly fails or locks a period off, and the
-    minimum keeps the seams (default diffuse_mse ~95); the IMU-guided matcher, ECC refinement
-    and robust envelope bring it to ~11."""
+    minimum keeps the seams; the IMU-guided matcher, ECC refinement and robust envelope bring
+    it far lower. The scorer's glare mask already drops most of default's misaligned frames
+    (default 95 -> 23, docs/plugins.md), so best.yaml is held to half of default and to an
+    absolute bound just above what it measured before (11) and measures now (9.1)."""
     capture = sim_capture_factory("studio", sets=CHECKER)
     best = run("best", capture, tmp_path / "best", cache_dir)["metrics"]
     default = run("default", capture, tmp_path / "default", cache_dir)["metrics"]
-    assert best["diffuse_mse"] < default["diffuse_mse"] / 3
+    assert best["diffuse_mse"] < default["diffuse_mse"] / 2
+    assert best["diffuse_mse"] < 12
     assert best["corner_error_px"] <= 0.5
 
 

@@ -33,6 +33,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 
+from difftex.outdir import RUN_DIRS, RUN_FILES
 from difftex.validate import VALIDATORS_GROUP
 
 from fuzz_support import CASES, PEAKS, REPO, TINY_PIPELINE, Sandbox, invoke, tiny_truth
@@ -102,9 +103,8 @@ def check_contract(box: Sandbox, argv: list[str], kind: str, out: Path | None = 
     elif out is not None:
         report = json.loads((out / "report.json").read_text())
         assert report["difftex_report"] == 1, detail
-        assert set(p.name for p in out.iterdir()) <= {"texture.png", "diffuse.png",
-                                                       "confidence.png", "report.json",
-                                                       "debug"}, detail
+        # only the run files difftex declares (and its debug folder), nothing else
+        assert set(p.name for p in out.iterdir()) <= {*RUN_FILES, *RUN_DIRS}, detail
     return rc
 
 
@@ -636,7 +636,8 @@ CHAIN = [("select", "selector", "selector.hemisphere"), ("align", "matcher", "ma
          ("refine", "aligner", None), ("score", "scorer", "scorer.ncc"),
          ("composite", "compositor", "compositor.min"), ("segment", "segmenter",
                                                            "segmenter.floodfill"),
-         ("fit", "fitter", "fitter.annealing"), ("reproject", "reprojector", "reprojector.warp")]
+         ("fit", "fitter", "fitter.annealing"), ("reproject", "reprojector", "reprojector.warp"),
+         ("roughness", "estimator", "estimator.roughness")]
 #: hostile numbers (YAML text, the value it reads as) for every numeric parameter of every stage
 HOSTILE_NUMBERS = [("1.0e+308", 1e308), ("-1.0e+308", -1e308), (".nan", float("nan")),
                    (".inf", float("inf")), ("9" * 400, int("9" * 400)),
