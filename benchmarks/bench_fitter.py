@@ -20,6 +20,7 @@ the true rectangle, or for the notched view the rectangle with the notch trimmed
 Figures are for this machine and its OpenCL device (printed first); on a CPU device chains run
 only as far as there are cores, on a GPU all chains of a population run side by side.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,17 +33,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
+from test_fitter import corner_distances, make_view, perturbed, write_view_capture  # noqa: E402
+
 from difftex import opencl  # noqa: E402
 from difftex.artifacts import Image, Mask  # noqa: E402
-from difftex.plugins.fit.stage import AnnealingFitter  # noqa: E402
-from difftex.plugins.fit.rectangle import quad_area  # noqa: E402
 from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter  # noqa: E402
+from difftex.plugins.fit.rectangle import quad_area  # noqa: E402
+from difftex.plugins.fit.stage import AnnealingFitter  # noqa: E402
 from difftex.stage import StageContext  # noqa: E402
-from test_fitter import corner_distances, make_view, perturbed, write_view_capture  # noqa: E402
 
 
 def timed(cls):
     """``cls`` with its annealing and polish timed into ``ctx.record['timing']``."""
+
     class Timed(cls):
         def anneal(self, ctx, problem, starts):
             t0 = time.perf_counter()
@@ -55,6 +58,7 @@ def timed(cls):
             out = super().polish(ctx, problem, state)
             ctx.record.setdefault("timing", {})["polish_s"] = time.perf_counter() - t0
             return out
+
     Timed.__name__ = cls.__name__
     return Timed
 
@@ -70,16 +74,20 @@ def run(cls, capture, view, **params):
 def cases(quick: bool):
     small = dict(size=(640, 480), f=600.0)
     big = dict(size=(1280, 960), f=1200.0)
-    out = [("640 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **small), None),
-           ("640 fronto", dict(tilt=0, angle=0.3, **small), None),
-           ("640 notched", dict(tilt=30, angle=0.1, notch=(-0.02, 0.01, 0.02), **small), None),
-           ("640 imu 2deg off", dict(tilt=40, yaw=10, angle=0.2, **small), 2.0)]
+    out = [
+        ("640 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **small), None),
+        ("640 fronto", dict(tilt=0, angle=0.3, **small), None),
+        ("640 notched", dict(tilt=30, angle=0.1, notch=(-0.02, 0.01, 0.02), **small), None),
+        ("640 imu 2deg off", dict(tilt=40, yaw=10, angle=0.2, **small), 2.0),
+    ]
     if not quick:
         huge = dict(size=(4032, 3024), f=3780.0)
-        out += [("1280 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **big), None),
-                ("1280 tilted 55", dict(tilt=55, yaw=-60, angle=0.6, **big), None),
-                ("4032 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **huge), None),
-                ("4032 fronto", dict(tilt=0, angle=0.3, **huge), None)]
+        out += [
+            ("1280 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **big), None),
+            ("1280 tilted 55", dict(tilt=55, yaw=-60, angle=0.6, **big), None),
+            ("4032 tilted 40", dict(tilt=40, yaw=25, angle=-0.2, **huge), None),
+            ("4032 fronto", dict(tilt=0, angle=0.3, **huge), None),
+        ]
     return out
 
 
@@ -94,17 +102,20 @@ def main(argv=None) -> int:
     device = ocl.description if ocl else f"none: {opencl.no_device_reason()}"
     print(f"OpenCL device: {device}")
     Ref, Dev = timed(AnnealingFitter), timed(AnnealingOpenclFitter)
-    variants = [("reference", Ref, {}), ("reference, no refine", Ref, {"refine": False}),
-                ("opencl default", Dev, {}),
-                ("opencl pop 1", Dev, {"population": 1}),
-                ("opencl pop 32", Dev, {"population": 32})]
+    variants = [
+        ("reference", Ref, {}),
+        ("reference, no refine", Ref, {"refine": False}),
+        ("opencl default", Dev, {}),
+        ("opencl pop 1", Dev, {"population": 1}),
+        ("opencl pop 32", Dev, {"population": 32}),
+    ]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, (label, kw, imu_error) in enumerate(cases(args.quick)):
             view = make_view(**kw)
             orientation = True if imu_error is None else perturbed(view.q, imu_error)
             capture = write_view_capture(Path(tmp) / f"c{i}", view, orientation)
-            run(Dev, capture, view, population=1)            # warm-up: program build, JIT
+            run(Dev, capture, view, population=1)  # warm-up: program build, JIT
             best: dict[str, dict] = {}
             for _ in range(repeats):
                 for name, cls, params in variants:
@@ -114,30 +125,46 @@ def main(argv=None) -> int:
                     timing = dict(rec["timing"])
                     if prev is not None:
                         timing = {k: min(v, prev["timing"].get(k, v)) for k, v in timing.items()}
-                    best[name] = {"corners": quad.corners, "area": rec["area_px"],
-                                  "err_mean": float(d.mean()), "err_max": float(d.max()),
-                                  "timing": timing}
+                    best[name] = {
+                        "corners": quad.corners,
+                        "area": rec["area_px"],
+                        "err_mean": float(d.mean()),
+                        "err_max": float(d.max()),
+                        "timing": timing,
+                    }
             ref = best["reference"]
             row = {"case": label, "size": list(kw["size"])}
-            print(f"\n{label}: {kw['size'][0]}x{kw['size'][1]}, largest rectangle inside the mask "
-                  f"{quad_area(view.expected):.0f} px (corner errors against it)")
-            print(f"  {'variant':22s} {'err mean':>8s} {'err max':>8s} {'area':>9s} {'d(ref)':>7s}"
-                  f" {'anneal s':>9s} {'polish s':>9s} {'total s':>8s} {'speedup':>8s}")
+            print(
+                f"\n{label}: {kw['size'][0]}x{kw['size'][1]}, largest rectangle inside the mask "
+                f"{quad_area(view.expected):.0f} px (corner errors against it)"
+            )
+            print(
+                f"  {'variant':22s} {'err mean':>8s} {'err max':>8s} {'area':>9s} {'d(ref)':>7s}"
+                f" {'anneal s':>9s} {'polish s':>9s} {'total s':>8s} {'speedup':>8s}"
+            )
             for name, _, _ in variants:
                 b = best[name]
                 dref, _ = corner_distances(b["corners"], ref["corners"])
                 t = b["timing"]
                 speed = ref["timing"]["total_s"] / t["total_s"]
-                print(f"  {name:22s} {b['err_mean']:8.3f} {b['err_max']:8.3f} {b['area']:9.0f}"
-                      f" {dref.max():7.3f} {t['anneal_s']:9.4f} {t.get('polish_s', 0):9.4f}"
-                      f" {t['total_s']:8.4f} {speed:7.1f}x")
+                print(
+                    f"  {name:22s} {b['err_mean']:8.3f} {b['err_max']:8.3f} {b['area']:9.0f}"
+                    f" {dref.max():7.3f} {t['anneal_s']:9.4f} {t.get('polish_s', 0):9.4f}"
+                    f" {t['total_s']:8.4f} {speed:7.1f}x"
+                )
                 row[name] = {k: v for k, v in b.items() if k != "corners"} | {
-                    "dist_to_reference_max": float(dref.max()), "speedup_total": speed,
-                    "speedup_anneal": ref["timing"]["anneal_s"] / t["anneal_s"]}
+                    "dist_to_reference_max": float(dref.max()),
+                    "speedup_total": speed,
+                    "speedup_anneal": ref["timing"]["anneal_s"] / t["anneal_s"],
+                }
             results.append(row)
     if args.json:
-        args.json.write_text(json.dumps({"device": ocl.description if ocl else None,
-                                         "repeats": repeats, "cases": results}, indent=1))
+        args.json.write_text(
+            json.dumps(
+                {"device": ocl.description if ocl else None, "repeats": repeats, "cases": results},
+                indent=1,
+            )
+        )
     return 0
 
 

@@ -23,6 +23,7 @@ ratio = kernel / reference, below 1 means the kernel is faster):
   short cases repeat until each side ran a second, and ``--runs N`` repeats the section and
   lists every run's ratio with the load average (the machine is shared).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,7 @@ import numpy as np
 
 SIZES = {"1280x960": (1280, 960), "4032x3024": (4032, 3024)}
 FRAME_COUNTS = (6, 30)
-DISTINCT_FRAMES = 6   # frames held in memory; more frames reuse them with other homographies
+DISTINCT_FRAMES = 6  # frames held in memory; more frames reuse them with other homographies
 
 
 def rss_bytes() -> int:
@@ -86,23 +87,27 @@ def best_of(fn, repeats: int) -> tuple[float, object]:
 
 # ------------------------------------------------------------------------------ workloads
 
+
 def synthetic_frames(width: int, height: int, count: int, seed: int = 0):
     """``DISTINCT_FRAMES`` uint8 frames of a smooth texture and ``count`` homographies
     (frame -> reference: shifts of ~1 %, small rotation, scale and perspective)."""
     rng = np.random.default_rng(seed)
     small = rng.random((height // 8, width // 8, 3)).astype(np.float32)
-    base = cv2.resize(cv2.GaussianBlur(small, (0, 0), 1.0), (width, height),
-                      interpolation=cv2.INTER_CUBIC)
+    base = cv2.resize(
+        cv2.GaussianBlur(small, (0, 0), 1.0), (width, height), interpolation=cv2.INTER_CUBIC
+    )
     base = np.clip((base - base.min()) / (base.max() - base.min()), 0, 1)
     frames = []
-    for k in range(DISTINCT_FRAMES):
+    for _ in range(DISTINCT_FRAMES):
         A = np.eye(3)
         A[:2, 2] = rng.normal(0, 0.01 * width, 2)
-        frames.append(np.rint(255 * cv2.warpPerspective(base, A, (width, height),
-                                                        borderMode=cv2.BORDER_REFLECT))
-                      .astype(np.uint8))
+        frames.append(
+            np.rint(
+                255 * cv2.warpPerspective(base, A, (width, height), borderMode=cv2.BORDER_REFLECT)
+            ).astype(np.uint8)
+        )
     homographies = []
-    for k in range(count):
+    for _ in range(count):
         A = np.eye(3)
         A[:2, :2] += rng.normal(0, 0.02, (2, 2))
         A[:2, 2] = rng.normal(0, 0.01 * width, 2)
@@ -112,15 +117,19 @@ def synthetic_frames(width: int, height: int, count: int, seed: int = 0):
 
 
 def composite_reference(frames, homographies, size):
+    from difftex.geometry import warp_to_reference
     from difftex.imageio import to_float
     from difftex.plugins.composite.minimum import composite_min
-    from difftex.geometry import warp_to_reference
-    return composite_min(warp_to_reference(to_float(frames[k % len(frames)]), H, size)
-                         for k, H in enumerate(homographies))
+
+    return composite_min(
+        warp_to_reference(to_float(frames[k % len(frames)]), H, size)
+        for k, H in enumerate(homographies)
+    )
 
 
 def composite_kernel(ocl, frames, homographies, size):
     from difftex.plugins.composite.minimum_opencl import FusedMinimum
+
     acc = FusedMinimum(ocl, *size)
     for k, H in enumerate(homographies):
         acc.add(frames[k % len(frames)], H)
@@ -130,26 +139,29 @@ def composite_kernel(ocl, frames, homographies, size):
 def compositor_worker(args) -> dict:
     """Peak memory of one side for one size and frame count, in a process of its own."""
     from difftex import opencl
+
     size = SIZES[args.size]
     frames, homographies = synthetic_frames(*size, args.frames)
     ocl = opencl.get_context()
     if args.side == "kernel":
-        composite_kernel(ocl, frames[:1], homographies[:1], (64, 48))   # build + first launch
+        composite_kernel(ocl, frames[:1], homographies[:1], (64, 48))  # build + first launch
         run = lambda: composite_kernel(ocl, frames, homographies, size)  # noqa: E731
     else:
         run = lambda: composite_reference(frames, homographies, size)  # noqa: E731
     reset_peak_rss()
     before = rss_bytes()
     run()
-    return {"peak_extra_mb": (peak_rss_bytes() - before) / 2 ** 20,
-            "device": ocl.description if ocl else None}
+    return {
+        "peak_extra_mb": (peak_rss_bytes() - before) / 2**20,
+        "device": ocl.description if ocl else None,
+    }
 
 
 def compositor_timing(ocl, size, count: int, repeats: int) -> tuple[float, float]:
     """Best-of-``repeats`` seconds (reference, kernel), the two runs interleaved so that the
     load of a shared machine affects both alike."""
     frames, homographies = synthetic_frames(*size, count)
-    composite_kernel(ocl, frames[:1], homographies[:1], (64, 48))   # build + first launch
+    composite_kernel(ocl, frames[:1], homographies[:1], (64, 48))  # build + first launch
     ref = ker = float("inf")
     for _ in range(repeats):
         ref = min(ref, best_of(lambda: composite_reference(frames, homographies, size), 1)[0])
@@ -164,6 +176,7 @@ def compositor_parity(size, count=6) -> tuple[float, float]:
     frame counts there."""
     from difftex import opencl
     from difftex.geometry import warp_to_reference
+
     frames, homographies = synthetic_frames(*size, count, seed=1)
     ocl = opencl.get_context()
     a, _ = composite_kernel(ocl, frames, homographies, size)
@@ -171,8 +184,7 @@ def compositor_parity(size, count=6) -> tuple[float, float]:
     square = np.ones((3, 3), np.uint8)
     rim = np.zeros(vb.shape, dtype=bool)
     for k, H in enumerate(homographies):
-        _, v = warp_to_reference(np.zeros(frames[k % len(frames)].shape[:2], np.float32), H,
-                                 size)
+        _, v = warp_to_reference(np.zeros(frames[k % len(frames)].shape[:2], np.float32), H, size)
         v = v.astype(np.uint8)
         rim |= cv2.dilate(v, square).astype(bool) & ~cv2.erode(v, square).astype(bool)
     inner = cv2.erode(vb.astype(np.uint8), square).astype(bool)
@@ -217,22 +229,34 @@ def build_section() -> None:
     with tempfile.TemporaryDirectory(prefix="difftex-pocl-") as cache:
         env = dict(os.environ, POCL_CACHE_DIR=cache)
         for label in ("empty PoCL cache", "second process, warm cache"):
-            done = subprocess.run([sys.executable, "-c", BUILD_SCRIPT], env=env, text=True,
-                                  capture_output=True, timeout=600)
+            done = subprocess.run(
+                [sys.executable, "-c", BUILD_SCRIPT],
+                env=env,
+                text=True,
+                capture_output=True,
+                timeout=600,
+            )
             if done.returncode:
                 print(done.stderr)
                 return
             r = json.loads(done.stdout.strip().splitlines()[-1])
-            print(f"{label:28s} context {r['context']:.2f} s  build both programs "
-                  f"{r['build']:.2f} s  first launches {r['first_launch']:.2f} s  "
-                  f"warm launches {r['warm_launch']:.3f} s   [{r['device']}]")
+            print(
+                f"{label:28s} context {r['context']:.2f} s  build both programs "
+                f"{r['build']:.2f} s  first launches {r['first_launch']:.2f} s  "
+                f"warm launches {r['warm_launch']:.3f} s   [{r['device']}]"
+            )
 
 
 # ------------------------------------------------------------------------------ sections
 
+
 def run_worker(side: str, size: str, frames: int, repeats: int) -> dict:
-    done = subprocess.run([sys.executable, __file__, "--worker", side, size, str(frames),
-                           str(repeats)], text=True, capture_output=True, timeout=1800)
+    done = subprocess.run(
+        [sys.executable, __file__, "--worker", side, size, str(frames), str(repeats)],
+        text=True,
+        capture_output=True,
+        timeout=1800,
+    )
     if done.returncode:
         raise RuntimeError(done.stderr)
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -240,25 +264,34 @@ def run_worker(side: str, size: str, frames: int, repeats: int) -> dict:
 
 def compositor_section(sizes, repeats: int) -> None:
     from difftex import opencl
+
     ocl = opencl.get_context()
     print("\n== compositor: fused warp+min kernel vs warp_to_reference + running minimum ==")
-    print(f"{'size':>10s} {'frames':>6s} {'reference s':>12s} {'kernel s':>9s} {'ratio':>6s} "
-          f"{'ref peak MB':>12s} {'kernel peak MB':>15s}")
+    print(
+        f"{'size':>10s} {'frames':>6s} {'reference s':>12s} {'kernel s':>9s} {'ratio':>6s} "
+        f"{'ref peak MB':>12s} {'kernel peak MB':>15s}"
+    )
     for size in sizes:
         for count in FRAME_COUNTS:
             t_ref, t_ker = compositor_timing(ocl, SIZES[size], count, repeats)
             ref = run_worker("reference", size, count, 1)
             ker = run_worker("kernel", size, count, 1)
-            print(f"{size:>10s} {count:6d} {t_ref:12.3f} {t_ker:9.3f} {t_ker / t_ref:6.2f} "
-                  f"{ref['peak_extra_mb']:12.0f} {ker['peak_extra_mb']:15.0f}")
-    print(f"(device: {ocl.description}; frames already decoded, {DISTINCT_FRAMES} of them shared "
-          f"by all homographies; peak = extra resident memory during one call, measured in a "
-          f"process of its own, the frames excluded)")
+            print(
+                f"{size:>10s} {count:6d} {t_ref:12.3f} {t_ker:9.3f} {t_ker / t_ref:6.2f} "
+                f"{ref['peak_extra_mb']:12.0f} {ker['peak_extra_mb']:15.0f}"
+            )
+    print(
+        f"(device: {ocl.description}; frames already decoded, {DISTINCT_FRAMES} of them shared "
+        f"by all homographies; peak = extra resident memory during one call, measured in a "
+        f"process of its own, the frames excluded)"
+    )
     for name in sizes:
         worst, rim_off = compositor_parity(SIZES[name])
-        print(f"parity {name}: largest difference to the reference {worst:.4f} levels (8-bit) "
-              f"away from the 1-px rims of the frames' coverage; on the rims "
-              f"{100 * rim_off:.3f} % of pixels differ by more than 1 level")
+        print(
+            f"parity {name}: largest difference to the reference {worst:.4f} levels (8-bit) "
+            f"away from the 1-px rims of the frames' coverage; on the rims "
+            f"{100 * rim_off:.3f} % of pixels differ by more than 1 level"
+        )
 
 
 def stripes(width: int, height: int) -> np.ndarray:
@@ -280,12 +313,19 @@ def reprojector_cases(sizes):
     smooth image at the default texture size (supersampled 2x by the reference) and fine stripes
     at a quarter of it (5x)."""
     from difftex.plugins.reproject import warp as ref
+
     for name in sizes:
         width, height = SIZES[name]
         rng = np.random.default_rng(2)
         image = cv2.GaussianBlur(rng.random((height, width, 3)).astype(np.float32), (0, 0), 2)
-        corners = np.array([[0.12 * width, 0.10 * height], [0.88 * width, 0.16 * height],
-                            [0.82 * width, 0.90 * height], [0.15 * width, 0.85 * height]])
+        corners = np.array(
+            [
+                [0.12 * width, 0.10 * height],
+                [0.88 * width, 0.16 * height],
+                [0.82 * width, 0.90 * height],
+                [0.15 * width, 0.85 * height],
+            ]
+        )
         size = ref.texture_size(corners, 4 / 3)
         small = (max(1, size[0] // 4), max(1, size[1] // 4))
         yield name, "default size", image, corners, size, False
@@ -296,18 +336,23 @@ def reprojector_timing(ocl, pattern, corners, tex_size, interp, repeats: int):
     """Best seconds of (reference, kernel, texel-footprint kernel) and their outputs, the three
     interleaved round by round so that the load of a shared machine hits all alike; at least
     ``repeats`` rounds and until each side ran :data:`REPROJECT_MIN_SECONDS`."""
-    from difftex.plugins.reproject import warp_opencl as rp
     from difftex.plugins.reproject import warp as ref
-    sides = {"reference": lambda: ref.reproject(pattern, corners, tex_size, interp),
-             "kernel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)[0],
-             "texel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp,
-                                                  footprint="texel")[0]}
+    from difftex.plugins.reproject import warp_opencl as rp
+
+    sides = {
+        "reference": lambda: ref.reproject(pattern, corners, tex_size, interp),
+        "kernel": lambda: rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)[0],
+        "texel": lambda: rp.reproject_opencl(
+            ocl, pattern, corners, tex_size, interp, footprint="texel"
+        )[0],
+    }
     best = dict.fromkeys(sides, float("inf"))
     spent = dict.fromkeys(sides, 0.0)
     outputs = {}
     rounds = 0
-    while rounds < repeats or (min(spent.values()) < REPROJECT_MIN_SECONDS
-                               and rounds < REPROJECT_MAX_ROUNDS):
+    while rounds < repeats or (
+        min(spent.values()) < REPROJECT_MIN_SECONDS and rounds < REPROJECT_MAX_ROUNDS
+    ):
         for key, fn in sides.items():
             t, outputs[key] = best_of(fn, 1)
             best[key] = min(best[key], t)
@@ -318,12 +363,13 @@ def reprojector_timing(ocl, pattern, corners, tex_size, interp, repeats: int):
 
 def reprojector_section(sizes, repeats: int, runs: int = 1) -> None:
     from difftex import opencl
-    from difftex.plugins.reproject import warp_opencl as rp
     from difftex.plugins.reproject import warp as ref
+    from difftex.plugins.reproject import warp_opencl as rp
+
     print("\n== reprojector: kernel vs reprojector.warp (cv2 supersampled warp + INTER_AREA) ==")
     ocl = opencl.get_context()
     cases = list(reprojector_cases(sizes))
-    for interp in ("linear", "cubic", "lanczos"):   # build + first launches outside the timings
+    for interp in ("linear", "cubic", "lanczos"):  # build + first launches outside the timings
         for _, _, pattern, corners, tex_size, _ in cases:
             rp.reproject_opencl(ocl, pattern, corners, tex_size, interp)
             rp.reproject_opencl(ocl, pattern, corners, tex_size, interp, footprint="texel")
@@ -333,35 +379,47 @@ def reprojector_section(sizes, repeats: int, runs: int = 1) -> None:
             print(f"-- run {run + 1} of {runs}")
         for name, label, pattern, corners, tex_size, striped in cases:
             s = ref.supersample_factor(corners, tex_size)
-            print(f"{name:>10s} {label}: texture {tex_size[0]}x{tex_size[1]}, reference "
-                  f"supersample {s}, load average {os.getloadavg()[0]:.2f}")
+            print(
+                f"{name:>10s} {label}: texture {tex_size[0]}x{tex_size[1]}, reference "
+                f"supersample {s}, load average {os.getloadavg()[0]:.2f}"
+            )
             for interp in ("linear", "cubic", "lanczos"):
-                best, out, rounds = reprojector_timing(ocl, pattern, corners, tex_size, interp,
-                                                       repeats)
+                best, out, rounds = reprojector_timing(
+                    ocl, pattern, corners, tex_size, interp, repeats
+                )
                 t_ref, t_k, t_t = best["reference"], best["kernel"], best["texel"]
                 summary.setdefault((name, label, interp), []).append(
-                    (t_k / t_ref, os.getloadavg()[0]))
+                    (t_k / t_ref, os.getloadavg()[0])
+                )
                 inner_diff = np.abs(out["kernel"] - out["reference"])[1:-1, 1:-1].max(axis=2)
                 inner_diff = inner_diff * 255
-                line = (f"{'':>12s}{interp:>7s}: reference {t_ref:.3f} s, kernel {t_k:.3f} s "
-                        f"(ratio {t_k / t_ref:.2f}, max diff {float(inner_diff.max()):.3f} "
-                        f"levels, {100 * float((inner_diff < 1).mean()):.3f} % within 1), "
-                        f"texel footprint {t_t:.3f} s (ratio {t_t / t_ref:.2f}), "
-                        f"best of {rounds}")
+                line = (
+                    f"{'':>12s}{interp:>7s}: reference {t_ref:.3f} s, kernel {t_k:.3f} s "
+                    f"(ratio {t_k / t_ref:.2f}, max diff {float(inner_diff.max()):.3f} "
+                    f"levels, {100 * float((inner_diff < 1).mean()):.3f} % within 1), "
+                    f"texel footprint {t_t:.3f} s (ratio {t_t / t_ref:.2f}), "
+                    f"best of {rounds}"
+                )
                 if striped:
+
                     def rms(x):
                         return float(np.sqrt(np.mean((x[2:-2, 2:-2] - 0.5) ** 2)) * 255)
+
                     plain = ref.reproject(pattern, corners, tex_size, interp, max_supersample=1)
-                    line += (f"; aliasing RMS levels: no filter {rms(plain):.1f}, reference "
-                             f"{rms(out['reference']):.1f}, kernel {rms(out['kernel']):.1f}, "
-                             f"texel {rms(out['texel']):.1f}")
+                    line += (
+                        f"; aliasing RMS levels: no filter {rms(plain):.1f}, reference "
+                        f"{rms(out['reference']):.1f}, kernel {rms(out['kernel']):.1f}, "
+                        f"texel {rms(out['texel']):.1f}"
+                    )
                 print(line)
     if runs > 1:
         print("kernel / reference time ratio per run (load average after each):")
         for (name, label, interp), values in summary.items():
             figures = "  ".join(f"{r:.2f} ({load:.1f})" for r, load in values)
-            print(f"  {name:>10s} {label:18s} {interp:>7s}: {figures}   "
-                  f"worst {max(r for r, _ in values):.2f}")
+            print(
+                f"  {name:>10s} {label:18s} {interp:>7s}: {figures}   "
+                f"worst {max(r for r, _ in values):.2f}"
+            )
     print(f"(device: {ocl.description})")
 
 
@@ -369,20 +427,31 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="1280x960 only, 2 repeats")
     parser.add_argument("--only", choices=["build", "compositor", "reprojector"])
-    parser.add_argument("--runs", type=int, default=1,
-                        help="repeat the reprojector section this often and sum up the ratios")
-    parser.add_argument("--worker", nargs=4, metavar=("SIDE", "SIZE", "FRAMES", "REPEATS"),
-                        help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--runs",
+        type=int,
+        default=1,
+        help="repeat the reprojector section this often and sum up the ratios",
+    )
+    parser.add_argument(
+        "--worker", nargs=4, metavar=("SIDE", "SIZE", "FRAMES", "REPEATS"), help=argparse.SUPPRESS
+    )
     args = parser.parse_args(argv)
     if args.worker:
         side, size, frames, repeats = args.worker
-        print(json.dumps(compositor_worker(argparse.Namespace(
-            side=side, size=size, frames=int(frames), repeats=int(repeats)))))
+        print(
+            json.dumps(
+                compositor_worker(
+                    argparse.Namespace(
+                        side=side, size=size, frames=int(frames), repeats=int(repeats)
+                    )
+                )
+            )
+        )
         return
     sizes = ["1280x960"] if args.quick else list(SIZES)
     repeats = 2 if args.quick else 5
-    print(f"opencv {cv2.__version__}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f}")
+    print(f"opencv {cv2.__version__}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     if args.only in (None, "build"):
         build_section()
     if args.only in (None, "compositor"):

@@ -4,6 +4,7 @@ The framework (this package) knows the capture format, the stage plugin registry
 runner, metrics and the CLI; the stages themselves are plugins (``difftex.plugins`` and any
 package that registers in the ``difftex.stages`` entry-point group).
 """
+
 __version__ = "0.1.0"
 __import__("os").environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # before any cv2 import
 
@@ -17,4 +18,5 @@ def run(pipeline, capture=None, out=None, overrides=(), **options):
     the runner's keyword options (``use_cache``, ``overwrite``, ``debug``, ``cache_dir``).
     """
     from .api import run as _run
+
     return _run(pipeline, capture=capture, out=out, overrides=overrides, **options)

@@ -5,6 +5,7 @@ the modules below word their errors for the CLI, and :func:`api_wording` rewrite
 knows (:data:`API_ARGUMENTS`) as the error leaves an API function, unless the CLI is calling
 (:func:`difftex.errors.cli_wording`). One message, two wordings, no copies.
 """
+
 from __future__ import annotations
 
 import functools
@@ -15,9 +16,9 @@ from pathlib import Path
 
 from .capture import Capture, open_capture
 from .errors import CaptureError, DifftexError, wording
+from .hooks import Progress
 from .pipeline import load_pipeline
 from .registry import Registry
-from .hooks import Progress
 from .report_html import HtmlReport
 from .runner import default_out_dir, run_pipeline
 
@@ -26,13 +27,20 @@ CAPTURES_GROUP = "difftex.captures"
 
 #: CLI flag -> the API's keyword: a switch's text as it is, a valued flag's name (gets =VALUE)
 API_ARGUMENTS = {
-    "--overwrite": "overwrite=True", "--no-cache": "use_cache=False", "--no-debug": "debug=False",
-    "--capture": "capture", "--out": "out", "--set": "overrides", "--corners": "corners",
+    "--overwrite": "overwrite=True",
+    "--no-cache": "use_cache=False",
+    "--no-debug": "debug=False",
+    "--capture": "capture",
+    "--out": "out",
+    "--set": "overrides",
+    "--corners": "corners",
 }
 # a known flag (not inside a longer one), then a metavar (DIR) or, for --set, a KEY=VALUE
-_FLAG = re.compile(r"(?<![\w-])(" + "|".join(sorted(map(re.escape, API_ARGUMENTS), key=len,
-                                                        reverse=True))
-                   + r")(?![\w-])(?:[ =]([^\s'\",;()]+=[^\s'\",;()]*|[A-Z][A-Z0-9_]*\b))?")
+_FLAG = re.compile(
+    r"(?<![\w-])("
+    + "|".join(sorted(map(re.escape, API_ARGUMENTS), key=len, reverse=True))
+    + r")(?![\w-])(?:[ =]([^\s'\",;()]+=[^\s'\",;()]*|[A-Z][A-Z0-9_]*\b))?"
+)
 # a whole CLI command quoted in a message ('difftex import SOURCE --out OUT') stays as it is
 _QUOTED_COMMAND = re.compile(r"('difftex [^']*')")
 
@@ -61,6 +69,7 @@ def api_wording(text: str) -> str:
 def _api_errors(func):
     """Decorate an API function: a :class:`DifftexError` leaving it names API arguments,
     except under the CLI, which keeps its flags."""
+
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         try:
@@ -69,6 +78,7 @@ def _api_errors(func):
             if wording() == "api":
                 exc.reword(api_wording)
             raise
+
     return wrapper
 
 
@@ -80,11 +90,12 @@ def builtin_capture(name: str = "sample") -> Path:
             try:
                 make = ep.load()
             except Exception as exc:
-                raise CaptureError(f"the built-in capture {name!r} cannot be loaded ({exc})",
-                                   fix="reinstall difftex, or pass --capture DIR") from None
+                raise CaptureError(
+                    f"the built-in capture {name!r} cannot be loaded ({exc})",
+                    fix="reinstall difftex, or pass --capture DIR",
+                ) from None
             return Path(make())
-    raise CaptureError(f"no built-in capture named {name!r} is installed",
-                       fix="pass --capture DIR")
+    raise CaptureError(f"no built-in capture named {name!r} is installed", fix="pass --capture DIR")
 
 
 @_api_errors
@@ -94,10 +105,12 @@ def resolve_capture(capture: str | Path | None) -> Capture:
         path = builtin_capture()
         log.info("using the built-in sample capture at %s", path)
         from .cache_cli import hold_entry
+
         hold_entry(path)
         return open_capture(path)
     from .cache_cli import hold_entry, in_cache
     from .importer import capture_source
+
     path = capture_source(capture)  # a photo folder or a video: an implicit `difftex import`
     if path != Path(capture):
         log.info("imported %s as %s", capture, path)
@@ -107,10 +120,23 @@ def resolve_capture(capture: str | Path | None) -> Capture:
 
 
 @_api_errors
-def run(pipeline, capture=None, out=None, overrides=(), *, registry: Registry | None = None,
-        use_cache: bool = True, cache_dir=None, overwrite: bool = False, debug: bool = True,
-        progress: Progress | None = None, hooks=(), corners=None, preview: bool = False,
-        report: bool = True) -> dict:
+def run(
+    pipeline,
+    capture=None,
+    out=None,
+    overrides=(),
+    *,
+    registry: Registry | None = None,
+    use_cache: bool = True,
+    cache_dir=None,
+    overwrite: bool = False,
+    debug: bool = True,
+    progress: Progress | None = None,
+    hooks=(),
+    corners=None,
+    preview: bool = False,
+    report: bool = True,
+) -> dict:
     """Run a pipeline file on a capture directory; returns the report (also in OUT).
 
     ``progress``: the progress hook (default: bars on a terminal, else log lines); ``hooks``:
@@ -121,14 +147,22 @@ def run(pipeline, capture=None, out=None, overrides=(), *, registry: Registry | 
     OUT/report.html (:mod:`difftex.report_html`). The report's ``warnings`` list what the run
     warned about (:mod:`difftex.run_warnings`)."""
     from .products import load_previewer
+
     previewer = load_previewer() if preview else None
-    spec = load_pipeline(pipeline, registry=registry, overrides=list(overrides),
-                         corners=corners)
+    spec = load_pipeline(pipeline, registry=registry, overrides=list(overrides), corners=corners)
     cap = resolve_capture(capture)
     out_path = Path(out) if out is not None else default_out_dir(spec)
-    result = run_pipeline(spec, cap, out_path, use_cache=use_cache, cache_dir=cache_dir,
-                          overwrite=overwrite, debug=debug, progress=progress or Progress(),
-                          hooks=[*hooks, *([HtmlReport()] if report else [])],
-                          previewer=previewer)
+    result = run_pipeline(
+        spec,
+        cap,
+        out_path,
+        use_cache=use_cache,
+        cache_dir=cache_dir,
+        overwrite=overwrite,
+        debug=debug,
+        progress=progress or Progress(),
+        hooks=[*hooks, *([HtmlReport()] if report else [])],
+        previewer=previewer,
+    )
     result["out"] = str(out_path)
     return result

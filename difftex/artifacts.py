@@ -9,6 +9,7 @@ Images everywhere are float32 arrays, H x W x 3, channel order BGR (OpenCV's), h
 *encoded* pixel values of the frames scaled to [0, 1] (an 8-bit 255 is 1.0). Masks are bool H x W.
 Homographies are float64 3 x 3 mapping frame pixels to reference pixels (OpenCV coordinates).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ class Artifact:
         raise NotImplementedError
 
     @classmethod
-    def from_state(cls, meta: dict, arrays: dict[str, np.ndarray]) -> "Artifact":
+    def from_state(cls, meta: dict, arrays: dict[str, np.ndarray]) -> Artifact:
         raise NotImplementedError
 
 
@@ -72,15 +73,21 @@ class Alignment(Artifact):
     def to_state(self):
         keys = sorted(self.homographies)
         stack = np.array([self.homographies[k] for k in keys], dtype=np.float64).reshape(-1, 3, 3)
-        meta = {"keys": keys, "dropped": {str(k): v for k, v in self.dropped.items()},
-                "info": {str(k): v for k, v in self.info.items()}}
+        meta = {
+            "keys": keys,
+            "dropped": {str(k): v for k, v in self.dropped.items()},
+            "info": {str(k): v for k, v in self.info.items()},
+        }
         return meta, {"homographies": stack}
 
     @classmethod
     def from_state(cls, meta, arrays):
         stack = arrays["homographies"]
-        return cls(homographies={int(k): stack[i] for i, k in enumerate(meta["keys"])},
-                   dropped=_int_keys(meta["dropped"]), info=_int_keys(meta["info"]))
+        return cls(
+            homographies={int(k): stack[i] for i, k in enumerate(meta["keys"])},
+            dropped=_int_keys(meta["dropped"]),
+            info=_int_keys(meta["info"]),
+        )
 
 
 @dataclass
@@ -94,14 +101,21 @@ class Scores(Artifact):
     info: dict = field(default_factory=dict)
 
     def to_state(self):
-        return {"ncc": {str(k): float(v) for k, v in self.ncc.items()},
-                "kept": [int(i) for i in self.kept],
-                "dropped": {str(k): v for k, v in self.dropped.items()}, "info": self.info}, {}
+        return {
+            "ncc": {str(k): float(v) for k, v in self.ncc.items()},
+            "kept": [int(i) for i in self.kept],
+            "dropped": {str(k): v for k, v in self.dropped.items()},
+            "info": self.info,
+        }, {}
 
     @classmethod
     def from_state(cls, meta, arrays):
-        return cls(ncc=_int_keys(meta["ncc"]), kept=list(meta["kept"]),
-                   dropped=_int_keys(meta["dropped"]), info=meta.get("info", {}))
+        return cls(
+            ncc=_int_keys(meta["ncc"]),
+            kept=list(meta["kept"]),
+            dropped=_int_keys(meta["dropped"]),
+            info=meta.get("info", {}),
+        )
 
 
 @dataclass
@@ -151,8 +165,9 @@ class Quad(Artifact):
     info: dict = field(default_factory=dict)
 
     def to_state(self):
-        return {"aspect": float(self.aspect), "info": self.info}, \
-            {"corners": np.asarray(self.corners, dtype=np.float64).reshape(4, 2)}
+        return {"aspect": float(self.aspect), "info": self.info}, {
+            "corners": np.asarray(self.corners, dtype=np.float64).reshape(4, 2)
+        }
 
     @classmethod
     def from_state(cls, meta, arrays):

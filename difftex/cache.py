@@ -14,6 +14,7 @@ entry is a miss with a warning and is recomputed, never trusted. Files are read 
 an entry cannot hang a run or exhaust memory. Entries are built in a temporary folder and renamed
 into place, so concurrent runs sharing a cache are safe.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -93,8 +94,11 @@ def code_digest(cls: type) -> str:
         module, path = pending.pop()
         if path in files:
             continue
-        group = [path] if path.parent in shared_roots else (
-            sorted(path.parent.glob("*.py")) + sorted((path.parent / "kernels").glob("*.cl")))
+        group = (
+            [path]
+            if path.parent in shared_roots
+            else (sorted(path.parent.glob("*.py")) + sorted((path.parent / "kernels").glob("*.cl")))
+        )
         for src in group:
             files[src] = None
             if src.suffix != ".py":
@@ -110,15 +114,17 @@ def code_digest(cls: type) -> str:
                 elif isinstance(node, ast.ImportFrom):
                     base = node.module or ""
                     if node.level:
-                        base = ".".join(package.split(".")[:len(package.split(".")) - node.level + 1]
-                                        + ([base] if base else []))
+                        base = ".".join(
+                            package.split(".")[: len(package.split(".")) - node.level + 1]
+                            + ([base] if base else [])
+                        )
                     names = [base] + [f"{base}.{a.name}" for a in node.names]
                 else:
                     continue
                 for name in names:
-                    followed = (name.startswith(("difftex.plugins.", "difftex.geometry",
-                                                 "difftex.imaging"))
-                                or (own_top != "difftex" and name.partition(".")[0] == own_top))
+                    followed = name.startswith(
+                        ("difftex.plugins.", "difftex.geometry", "difftex.imaging")
+                    ) or (own_top != "difftex" and name.partition(".")[0] == own_top)
                     if not followed:
                         continue
                     try:
@@ -127,6 +133,7 @@ def code_digest(cls: type) -> str:
                         continue
                     if spec is not None and spec.origin and spec.origin.endswith(".py"):
                         pending.append((name, Path(spec.origin).resolve()))
+
     def label(src: Path) -> str:
         # "difftex.plugins:fit/kernels/anneal.cl": the same for an editable and an installed copy
         for root in sorted(shared_roots, key=lambda p: -len(p.parts)):
@@ -144,13 +151,30 @@ def code_digest(cls: type) -> str:
     return _SOURCE_DIGESTS[key]
 
 
-def stage_key(*, plugin: str, version: str, code: str, params: dict, seed: int, stage_id: str,
-              inputs: dict[str, str], context: dict | None = None) -> str:
+def stage_key(
+    *,
+    plugin: str,
+    version: str,
+    code: str,
+    params: dict,
+    seed: int,
+    stage_id: str,
+    inputs: dict[str, str],
+    context: dict | None = None,
+) -> str:
     """The cache key of one stage execution; ``context``: what else the results depend on
     (:meth:`difftex.stage.Stage.cache_context`, e.g. the OpenCL device)."""
-    fields = {"format": FORMAT, "difftex": __version__, "plugin": plugin,
-              "version": version, "code": code, "params": jsonable(params),
-              "seed": seed, "stage_id": stage_id, "inputs": inputs}
+    fields = {
+        "format": FORMAT,
+        "difftex": __version__,
+        "plugin": plugin,
+        "version": version,
+        "code": code,
+        "params": jsonable(params),
+        "seed": seed,
+        "stage_id": stage_id,
+        "inputs": inputs,
+    }
     if context:
         fields["context"] = jsonable(context)
     blob = json.dumps(fields, sort_keys=True, separators=(",", ":"))
@@ -183,9 +207,12 @@ class StageCache:
             return None
         except OSError as exc:  # e.g. no permission on the folder: warned about once
             if not self._unreadable:
-                log.warning("cannot read the stage cache at %s (%s); running without it; set "
-                            "DIFFTEX_CACHE_DIR to a readable folder or pass --no-cache",
-                            self.root, exc.strerror or exc)
+                log.warning(
+                    "cannot read the stage cache at %s (%s); running without it; set "
+                    "DIFFTEX_CACHE_DIR to a readable folder or pass --no-cache",
+                    self.root,
+                    exc.strerror or exc,
+                )
             self._unreadable = True
             return None
         try:
@@ -200,17 +227,21 @@ class StageCache:
                 artifacts[slot] = cls.from_state(info["meta"], arrays)
             return artifacts, meta.get("record", {})
         except Exception as exc:  # damaged or tampered entries are recomputed, never trusted
-            log.warning("cache entry %s is damaged (%s); recomputing",
-                        key[:12], " ".join(str(exc).split()))
+            log.warning(
+                "cache entry %s is damaged (%s); recomputing", key[:12], " ".join(str(exc).split())
+            )
             _discard(entry)
             return None
 
     def _cannot_write(self, exc: BaseException) -> None:
         if not self._unwritable:
             reason = getattr(exc, "strerror", None) or exc
-            log.warning("cannot write the stage cache at %s (%s); running without caching; "
-                        "set DIFFTEX_CACHE_DIR to a writable folder or pass --no-cache",
-                        self.root, reason)
+            log.warning(
+                "cannot write the stage cache at %s (%s); running without caching; "
+                "set DIFFTEX_CACHE_DIR to a writable folder or pass --no-cache",
+                self.root,
+                reason,
+            )
         self._unwritable = True
 
     def store(self, key: str, artifacts: dict[str, Artifact], record: dict) -> None:
@@ -228,21 +259,24 @@ class StageCache:
             outputs = {}
             for slot, artifact in artifacts.items():
                 meta, arrays = artifact.to_state()
-                info = {"kind": artifact.kind, "meta": jsonable(meta), "arrays": None,
-                        "sha256": None, "size": None}
+                info = {
+                    "kind": artifact.kind,
+                    "meta": jsonable(meta),
+                    "arrays": None,
+                    "sha256": None,
+                    "size": None,
+                }
                 if arrays:
                     buf = io.BytesIO()
                     np.savez(buf, **arrays)
                     raw = buf.getvalue()
                     if len(raw) > MAX_ARRAYS_BYTES:  # load() would refuse it: do not store
-                        log.info("stage output %s is too large to cache (%d bytes)", slot,
-                                 len(raw))
+                        log.info("stage output %s is too large to cache (%d bytes)", slot, len(raw))
                         shutil.rmtree(tmp, ignore_errors=True)
                         return
                     name = f"{len(outputs)}.npz"  # not the slot name: slots may be any string
                     _write_file(tmp / name, raw)
-                    info.update(arrays=name, sha256=hashlib.sha256(raw).hexdigest(),
-                                size=len(raw))
+                    info.update(arrays=name, sha256=hashlib.sha256(raw).hexdigest(), size=len(raw))
                 outputs[slot] = info
             body = {"format": FORMAT, "key": key, "outputs": outputs, "record": jsonable(record)}
             body["digest"] = _body_digest(body)

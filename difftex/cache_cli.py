@@ -27,6 +27,7 @@ to create an entry in), and is safe beside running processes:
   folder that is a link is skipped, and a root holding anything but the kind folders is refused
   (exit 2), so a ``DIFFTEX_CACHE_DIR`` pointed at a home or project folder deletes nothing.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,8 +70,8 @@ class Entry:
     kind: str
     size: int
     mtime: float
-    building: bool = False          # a hidden temporary folder
-    companions: list[Path] = field(default_factory=list)   # removed with it (imports' .json)
+    building: bool = False  # a hidden temporary folder
+    companions: list[Path] = field(default_factory=list)  # removed with it (imports' .json)
 
 
 def hold_entry(path: str | Path) -> None:
@@ -128,20 +129,29 @@ def check_root(root: Path) -> None:
     except FileNotFoundError:
         return
     except OSError as exc:
-        raise CacheError(f"cannot read the cache folder ({exc.strerror})", root,
-                         fix="set DIFFTEX_CACHE_DIR to difftex's cache folder") from None
+        raise CacheError(
+            f"cannot read the cache folder ({exc.strerror})",
+            root,
+            fix="set DIFFTEX_CACHE_DIR to difftex's cache folder",
+        ) from None
     if not stat.S_ISDIR(st.st_mode):
-        raise CacheError("the cache folder is not a folder", root,
-                         fix="set DIFFTEX_CACHE_DIR to difftex's cache folder")
+        raise CacheError(
+            "the cache folder is not a folder",
+            root,
+            fix="set DIFFTEX_CACHE_DIR to difftex's cache folder",
+        )
     known = {folder for folder, _ in KINDS.values()}
     foreign = sorted(name for name in os.listdir(root) if name not in known)
     if foreign:
-        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3
-                                          else "")
-        raise CacheError(f"this does not look like a difftex cache (it holds {shown}); "
-                         f"nothing was removed", root,
-                         fix="set DIFFTEX_CACHE_DIR to difftex's own cache folder, which holds "
-                             "only " + ", ".join(sorted(known)))
+        shown = ", ".join(foreign[:3]) + (
+            f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        )
+        raise CacheError(
+            f"this does not look like a difftex cache (it holds {shown}); nothing was removed",
+            root,
+            fix="set DIFFTEX_CACHE_DIR to difftex's own cache folder, which holds "
+            "only " + ", ".join(sorted(known)),
+        )
 
 
 def _children(folder: Path) -> list[os.DirEntry]:
@@ -262,8 +272,10 @@ def _cmd_info(args) -> int:
     for kind, found in entries.items():
         building = sum(e.building for e in found)
         extra = f", {building} being built or left by a killed run" if building else ""
-        print(f"  {kind:<11}{human(sum(e.size for e in found)):>10}  {len(found):>6} entries  "
-              f"{KINDS[kind][1]}{extra}")
+        print(
+            f"  {kind:<11}{human(sum(e.size for e in found)):>10}  {len(found):>6} entries  "
+            f"{KINDS[kind][1]}{extra}"
+        )
     for note in notes:
         print(f"  note: {note}")
     print("clean it with 'difftex cache clean' (--dry-run to see what would go)")
@@ -303,8 +315,10 @@ def _cmd_clean(args) -> int:
     if not getattr(args, "quiet", False):
         verb = "would remove" if args.cache_dry_run else "removed"
         busy = f"; {skipped} in use or not removable, kept" if skipped else ""
-        print(f"difftex: {verb} {removed} entries ({human(freed)}) from {root} "
-              f"[{', '.join(kinds)}]{busy}")
+        print(
+            f"difftex: {verb} {removed} entries ({human(freed)}) from {root} "
+            f"[{', '.join(kinds)}]{busy}"
+        )
         for note in notes:
             print(f"difftex: note: {note}")
     return 0
@@ -314,19 +328,35 @@ def register(subparsers) -> argparse.ArgumentParser:
     """Add ``cache`` (``info``, ``clean``) to difftex's subcommands (entry point
     ``difftex.commands``)."""
     p = subparsers.add_parser(
-        "cache", help="show or empty difftex's cache folder",
+        "cache",
+        help="show or empty difftex's cache folder",
         description="Show the size of difftex's cache ($DIFFTEX_CACHE_DIR, else "
-                    "$XDG_CACHE_HOME/difftex, else ~/.cache/difftex) per kind, or remove its "
-                    "entries. Safe while runs use the cache: entries in use are kept.")
+        "$XDG_CACHE_HOME/difftex, else ~/.cache/difftex) per kind, or remove its "
+        "entries. Safe while runs use the cache: entries in use are kept.",
+    )
     sub = p.add_subparsers(dest="cache_command", metavar="ACTION", required=True)
     info = sub.add_parser("info", help="the cache's folder, size and entries per kind")
     info.set_defaults(func=_cmd_info)
     clean = sub.add_parser("clean", help="remove cache entries (all by default)")
-    clean.add_argument("--kind", dest="cache_kind", action="append", choices=list(KINDS),
-                       help="only this kind (repeatable; default: every kind)")
-    clean.add_argument("--older-than", dest="cache_older_than", type=_days, metavar="DAYS",
-                       help="only entries written more than DAYS days ago (may be fractional)")
-    clean.add_argument("--dry-run", dest="cache_dry_run", action="store_true",
-                       help="list what would be removed, remove nothing")
+    clean.add_argument(
+        "--kind",
+        dest="cache_kind",
+        action="append",
+        choices=list(KINDS),
+        help="only this kind (repeatable; default: every kind)",
+    )
+    clean.add_argument(
+        "--older-than",
+        dest="cache_older_than",
+        type=_days,
+        metavar="DAYS",
+        help="only entries written more than DAYS days ago (may be fractional)",
+    )
+    clean.add_argument(
+        "--dry-run",
+        dest="cache_dry_run",
+        action="store_true",
+        help="list what would be removed, remove nothing",
+    )
     clean.set_defaults(func=_cmd_clean)
     return p

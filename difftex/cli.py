@@ -5,6 +5,7 @@ Exit codes: 0 success, 2 bad input (one line naming the file and what to do), 1 
 Subcommands beyond run/validate/plugins come from the ``difftex.commands`` entry-point group
 (the simulator contributes ``simulate``), so the framework never imports the simulator.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,31 +30,50 @@ log = logging.getLogger("difftex")
 def _cmd_run(args) -> int:
     from .api import run
     from .hooks import Progress, StopPoints
+
     # the test stop points (tests/test_interrupted_runs.py): a hook only when the variable is set
     stops = StopPoints.from_env()
-    report = run(args.pipeline, capture=args.capture, out=args.out, overrides=args.set or [],
-                 corners=args.corners, preview=args.preview, report=not args.no_report,
-                 use_cache=not args.no_cache, overwrite=args.overwrite, debug=not args.no_debug,
-                 hooks=[stops] if stops else [], progress=Progress(enabled=progress_enabled()))
+    report = run(
+        args.pipeline,
+        capture=args.capture,
+        out=args.out,
+        overrides=args.set or [],
+        corners=args.corners,
+        preview=args.preview,
+        report=not args.no_report,
+        use_cache=not args.no_cache,
+        overwrite=args.overwrite,
+        debug=not args.no_debug,
+        hooks=[stops] if stops else [],
+        progress=Progress(enabled=progress_enabled()),
+    )
     out = report["out"]
     metrics = report.get("metrics", {})
-    summary = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()
-                        if v is not None and k in ("diffuse_mse", "texture_mse",
-                                                   "texture_mse_aligned", "corner_error_px"))
+    summary = ", ".join(
+        f"{k} {v:.3f}"
+        for k, v in metrics.items()
+        if v is not None
+        and k in ("diffuse_mse", "texture_mse", "texture_mse_aligned", "corner_error_px")
+    )
     frames = report["frames"]
-    note(f"wrote {out} ({len(frames['used'])} of {frames['total']} frames used, "
-         f"{report['seconds_total']:.1f} s{'; ' + summary if summary else ''})")
+    note(
+        f"wrote {out} ({len(frames['used'])} of {frames['total']} frames used, "
+        f"{report['seconds_total']:.1f} s{'; ' + summary if summary else ''})"
+    )
     found = report.get("warnings", [])
     if found and args.strict:  # the outputs are complete: only the status says "do not trust"
-        print(f"difftex: strict: {len(found)} warning{'s' if len(found) > 1 else ''} "
-              f"({', '.join(dict.fromkeys(w['code'] for w in found))}): exit 3",
-              file=sys.stderr)
+        print(
+            f"difftex: strict: {len(found)} warning{'s' if len(found) > 1 else ''} "
+            f"({', '.join(dict.fromkeys(w['code'] for w in found))}): exit 3",
+            file=sys.stderr,
+        )
         return EXIT_WARNINGS
     return 0
 
 
 def _cmd_validate(args) -> int:
     from .validate import validate_file
+
     kind = validate_file(args.file)
     if not quiet():  # a confirmation, not data: the exit status carries the answer
         print(f"{args.file}: valid {kind}")
@@ -62,6 +82,7 @@ def _cmd_validate(args) -> int:
 
 def _cmd_plugins(args) -> int:
     from .registry import default_registry
+
     registry = default_registry()
     for entry in registry.entries():
         cls = entry.cls
@@ -78,41 +99,62 @@ def _cmd_plugins(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="difftex", description="Extract the specular-free diffuse texture of a flat "
-                                    "material from many photos.")
+        prog="difftex",
+        description="Extract the specular-free diffuse texture of a flat "
+        "material from many photos.",
+    )
     parser.add_argument("--version", action="version", version=f"difftex {__version__}")
     _add_global_flags(parser, default=False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run a pipeline on a capture",
-                       description="Run PIPELINE on a capture directory (default: the built-in "
-                                   "sample capture) and write texture.png, diffuse.png and "
-                                   "report.json into OUT.")
+    p = sub.add_parser(
+        "run",
+        help="run a pipeline on a capture",
+        description="Run PIPELINE on a capture directory (default: the built-in "
+        "sample capture) and write texture.png, diffuse.png and "
+        "report.json into OUT.",
+    )
     p.add_argument("pipeline", help="pipeline YAML file, e.g. pipelines/default.yaml")
     p.add_argument("--capture", help="capture directory (capture.yaml), or a folder of photos")
     p.add_argument("--out", help="output directory (default: runs/<pipeline>-<time>)")
-    p.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE",
-                   help="override a stage parameter (repeatable); also seed=N")
-    p.add_argument("--corners", metavar="X1,Y1,...,X4,Y4|FILE",
-                   help="the texture's corners in reference-image pixels (top-left, top-right, "
-                        "bottom-right, bottom-left; write --corners=-0.5,... for a leading "
-                        "minus) or a .yaml/.json file holding them (a report.json too): "
-                        "replaces the segment and fit stages")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace a previous run in OUT (otherwise refused)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="STAGE.PARAM=VALUE",
+        help="override a stage parameter (repeatable); also seed=N",
+    )
+    p.add_argument(
+        "--corners",
+        metavar="X1,Y1,...,X4,Y4|FILE",
+        help="the texture's corners in reference-image pixels (top-left, top-right, "
+        "bottom-right, bottom-left; write --corners=-0.5,... for a leading "
+        "minus) or a .yaml/.json file holding them (a report.json too): "
+        "replaces the segment and fit stages",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a previous run in OUT (otherwise refused)"
+    )
     p.add_argument("--no-cache", action="store_true", help="recompute every stage")
     p.add_argument("--no-debug", action="store_true", help="skip OUT/debug pictures")
     p.add_argument("--no-report", action="store_true", help="skip OUT/report.html")
-    p.add_argument("--strict", action="store_true",
-                   help=f"exit {EXIT_WARNINGS} when the run warned (its outputs are written "
-                        f"all the same)")
-    p.add_argument("--preview", action="store_true",
-                   help="also write preview.png: the material rendered under a studio light "
-                        "by the installed previewer (the simulator's Mitsuba; slower)")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help=f"exit {EXIT_WARNINGS} when the run warned (its outputs are written all the same)",
+    )
+    p.add_argument(
+        "--preview",
+        action="store_true",
+        help="also write preview.png: the material rendered under a studio light "
+        "by the installed previewer (the simulator's Mitsuba; slower)",
+    )
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("validate", help="check a pipeline, scene, suite or capture file",
-                       description="Check FILE and report errors with line numbers.")
+    p = sub.add_parser(
+        "validate",
+        help="check a pipeline, scene, suite or capture file",
+        description="Check FILE and report errors with line numbers.",
+    )
     p.add_argument("file")
     p.set_defaults(func=_cmd_validate)
 
@@ -125,16 +167,24 @@ def build_parser() -> argparse.ArgumentParser:
             register(sub)
         except Exception as exc:
             dist = getattr(ep.dist, "name", "an unknown distribution")
-            warnings.warn(f"difftex: command {ep.name!r} from {dist} failed to load: {exc}",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"difftex: command {ep.name!r} from {dist} failed to load: {exc}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
     _flags_after_subcommands(parser)
     return parser
 
 
 #: the global flags (--version stays before the subcommand only): option strings, help
-GLOBAL_FLAGS = {"verbose": (("-v", "--verbose"), "debug log lines"),
-                "quiet": (("-q", "--quiet"), "errors only: no progress, info or warnings (a "
-                                             "command's own data, e.g. plugins' list, still)")}
+GLOBAL_FLAGS = {
+    "verbose": (("-v", "--verbose"), "debug log lines"),
+    "quiet": (
+        ("-q", "--quiet"),
+        "errors only: no progress, info or warnings (a "
+        "command's own data, e.g. plugins' list, still)",
+    ),
+}
 
 
 def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:
@@ -143,8 +193,9 @@ def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:
     for dest, (strings, help_text) in GLOBAL_FLAGS.items():
         free = [s for s in strings if s not in parser._option_string_actions]
         if free:
-            parser.add_argument(*free, dest=dest, action="store_true", default=default,
-                                help=help_text)
+            parser.add_argument(
+                *free, dest=dest, action="store_true", default=default, help=help_text
+            )
 
 
 def _flags_after_subcommands(parser: argparse.ArgumentParser) -> None:
@@ -263,8 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    restore_logging = _setup_logging(getattr(args, "verbose", False),
-                                     getattr(args, "quiet", False))
+    restore_logging = _setup_logging(getattr(args, "verbose", False), getattr(args, "quiet", False))
     stdout = sys.stdout
     if stdout is not None:
         sys.stdout = _GuardedStdout(stdout)
@@ -278,8 +328,11 @@ def main(argv: list[str] | None = None) -> int:
         _drop_stdout(stdout)
         if exc.errno == errno.EPIPE:  # the reader stopped reading (`difftex plugins | head`)
             return 0
-        print(f"difftex: error: <stdout>: cannot write to the standard output ({exc}); free "
-              f"some space or send the output elsewhere", file=sys.stderr)
+        print(
+            f"difftex: error: <stdout>: cannot write to the standard output ({exc}); free "
+            f"some space or send the output elsewhere",
+            file=sys.stderr,
+        )
         return 2
     except DifftexError as exc:
         print(f"difftex: error: {exc}", file=sys.stderr)
@@ -294,8 +347,10 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "verbose", False):
             traceback.print_exc()
         else:
-            print("difftex: run again with -v for the traceback, and please report it",
-                  file=sys.stderr)
+            print(
+                "difftex: run again with -v for the traceback, and please report it",
+                file=sys.stderr,
+            )
         return 1
     finally:
         if isinstance(sys.stdout, _GuardedStdout):

@@ -12,6 +12,7 @@ Every console line difftex writes carries exactly one ``difftex:`` prefix: :func
 used by both :func:`note` and the CLI's log formatter, so a message that already names difftex
 is not prefixed twice.
 """
+
 from __future__ import annotations
 
 import sys
@@ -35,7 +36,7 @@ def set_quiet(value: bool) -> bool:
 def prefixed(text: str) -> str:
     """``text`` with exactly one leading ``difftex: `` (a message may already carry one)."""
     while text.startswith(PREFIX):
-        text = text[len(PREFIX):]
+        text = text[len(PREFIX) :]
     return PREFIX + text
 
 

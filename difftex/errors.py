@@ -3,6 +3,7 @@
 Every error a user can cause is a :class:`DifftexError`: it carries the file it is about and
 what to do, and the CLI turns it into one line and exit code 2. Anything else is a bug (exit 1).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -34,8 +35,14 @@ class DifftexError(Exception):
     ``path`` names the file, ``line``/``column`` (1-based) the place in it, ``fix`` what to do.
     """
 
-    def __init__(self, message: str, path: str | Path | None = None, line: int | None = None,
-                 column: int | None = None, fix: str | None = None):
+    def __init__(
+        self,
+        message: str,
+        path: str | Path | None = None,
+        line: int | None = None,
+        column: int | None = None,
+        fix: str | None = None,
+    ):
         super().__init__(message)
         self.message = message
         self.path = str(path) if path is not None else None
@@ -53,7 +60,7 @@ class DifftexError(Exception):
                 loc += f":{self.column}"
         return loc
 
-    def reword(self, replace) -> "DifftexError":
+    def reword(self, replace) -> DifftexError:
         """Apply ``replace`` (str -> str) to the message, the fix and a ``path`` that names an
         option rather than a file (``--set x=1``); returns self. The API uses it to name its
         keyword arguments where the CLI names flags (:func:`difftex.api.api_wording`)."""

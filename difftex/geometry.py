@@ -27,6 +27,7 @@ plane homographies and projections: ``plane_homography(K, R)``, ``project_with_d
 ``homography_defect(H, width, height, points=None, max_scale=8.0)``,
 ``warp_to_reference(image, H, size)``.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,6 +44,7 @@ DEVICE_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 # ---------------------------------------------------------------------------- quaternions
 
+
 def normalize(q) -> np.ndarray:
     """``q`` (or each row of an N x 4 array) scaled to unit length."""
     q = np.asarray(q, dtype=np.float64)
@@ -53,10 +55,15 @@ def multiply(a, b) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``)."""
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
     bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def conjugate(q) -> np.ndarray:
@@ -132,11 +139,13 @@ def quaternion_to_rotation(q) -> np.ndarray:
     Applied to device-axis vectors it gives world-axis vectors (device -> world).
     """
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def camera_direction(q) -> np.ndarray:
@@ -149,6 +158,7 @@ def camera_direction(q) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- cameras
+
 
 def camera_from_world(q) -> np.ndarray:
     """Rotation world -> OpenCV camera for the device -> world quaternion ``q = [w, x, y, z]``."""
@@ -163,6 +173,7 @@ def angle_deg(u, v) -> float:
 
 
 # ---------------------------------------------------------------------------- plane homographies
+
 
 def plane_homography(K, R_cam_from_world=None) -> np.ndarray:
     """Homography plane (X, Y) -> image pixels, the camera ``K[0, 0]`` units above the origin.
@@ -194,11 +205,13 @@ def project_with_depth(H, points) -> tuple[np.ndarray, np.ndarray]:
 
 # ---------------------------------------------------------------------------- projections
 
+
 def image_corners(width: int, height: int) -> np.ndarray:
     """The four outer pixel centres of a ``width`` x ``height`` image, clockwise from top-left,
     as a (4, 2) float64 array: (0, 0), (W-1, 0), (W-1, H-1), (0, H-1)."""
-    return np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]],
-                    dtype=np.float64)
+    return np.array(
+        [[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], dtype=np.float64
+    )
 
 
 def project_points(H, points) -> np.ndarray:
@@ -241,8 +254,9 @@ def scale_homography(H_work, frame_to_work, ref_to_work) -> np.ndarray:
     return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
 
 
-def homography_defect(H, width: int, height: int, points=None,
-                      max_scale: float = 8.0) -> str | None:
+def homography_defect(
+    H, width: int, height: int, points=None, max_scale: float = 8.0
+) -> str | None:
     """Why homography ``H`` (frame -> reference) cannot be a view of a plane, or None if it can.
 
     A homography fitted to a few bad matches may be finite and still absurd. Where two cameras
@@ -268,23 +282,29 @@ def homography_defect(H, width: int, height: int, points=None,
     singular = np.linalg.svd(Hn, compute_uv=False)
     if singular[-1] < 1e-9 * singular[0]:
         return "near-singular homography"
-    pts = image_corners(width, height) if points is None else \
-        np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    pts = (
+        image_corners(width, height)
+        if points is None
+        else np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    )
     if len(pts) == 0:
         return None
     w = np.column_stack([pts, np.ones(len(pts))]) @ Hn[2]
     if not (np.all(w > 0) or np.all(w < 0)):
-        return ("horizon crosses the frame (corners map behind the camera)" if points is None
-                else "support points lie on both sides of the horizon")
+        return (
+            "horizon crosses the frame (corners map behind the camera)"
+            if points is None
+            else "support points lie on both sides of the horizon"
+        )
     if w[0] < 0:
         Hn, w = -Hn, -w
     det = float(np.linalg.det(Hn))
     if det <= 0:
         return "flips orientation (mirror-image mapping)"
-    area = det / w ** 3
+    area = det / w**3
     lo, hi = float(area.min()), float(area.max())
-    if lo < 1.0 / max_scale ** 2 or hi > max_scale ** 2:
-        bad = lo if lo < 1.0 / max_scale ** 2 else hi
+    if lo < 1.0 / max_scale**2 or hi > max_scale**2:
+        bad = lo if lo < 1.0 / max_scale**2 else hi
         return f"absurd scale (local area x {bad:.3g})"
     return None
 
@@ -300,10 +320,22 @@ def warp_to_reference(image: np.ndarray, H, size: tuple[int, int]) -> tuple[np.n
     """
     H = np.asarray(H, dtype=np.float64)
     width, height = int(size[0]), int(size[1])
-    warped = cv2.warpPerspective(image, H, (width, height), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    warped = cv2.warpPerspective(
+        image,
+        H,
+        (width, height),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     ones = np.ones(image.shape[:2], dtype=np.float32)
-    coverage = cv2.warpPerspective(ones, H, (width, height), flags=cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    coverage = cv2.warpPerspective(
+        ones,
+        H,
+        (width, height),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     valid = coverage >= 1.0 - 1e-4
     return warped, valid

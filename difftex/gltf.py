@@ -10,6 +10,7 @@ rough, what a diffuse texture is without an estimate). The binary buffer is embe
 base64 ``data:`` URI, so the asset is one JSON file plus its texture. Plain ``json`` and
 ``struct``: the bytes depend only on the arguments.
 """
+
 from __future__ import annotations
 
 import base64
@@ -37,8 +38,14 @@ def quad_size(physical_m=None, aspect: float = 1.0) -> tuple[float, float]:
     return (1.0, 1.0 / aspect) if aspect >= 1 else (aspect, 1.0)
 
 
-def quad_gltf(texture_uri: str, size_m: tuple[float, float], *, roughness: float = 1.0,
-              repeat: bool = False, name: str = "difftex material") -> dict:
+def quad_gltf(
+    texture_uri: str,
+    size_m: tuple[float, float],
+    *,
+    roughness: float = 1.0,
+    repeat: bool = False,
+    name: str = "difftex material",
+) -> dict:
     """The glTF document (a dict) of a ``size_m`` quad showing ``texture_uri``.
 
     UV (0, 0) is the texture's top-left corner (glTF's convention: v grows down the image),
@@ -50,14 +57,15 @@ def quad_gltf(texture_uri: str, size_m: tuple[float, float], *, roughness: float
     normals = [(0.0, 0.0, 1.0)] * 4
     uvs = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
     indices = [0, 3, 2, 0, 2, 1]
-    blobs = [b"".join(struct.pack("<3f", *p) for p in positions),
-             b"".join(struct.pack("<3f", *n) for n in normals),
-             b"".join(struct.pack("<2f", *t) for t in uvs),
-             struct.pack("<6H", *indices)]
+    blobs = [
+        b"".join(struct.pack("<3f", *p) for p in positions),
+        b"".join(struct.pack("<3f", *n) for n in normals),
+        b"".join(struct.pack("<2f", *t) for t in uvs),
+        struct.pack("<6H", *indices),
+    ]
     views, offset = [], 0
     for blob, target in zip(blobs, (ARRAY_BUFFER,) * 3 + (ELEMENT_ARRAY_BUFFER,)):
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(blob),
-                      "target": target})
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(blob), "target": target})
         offset += len(blob)  # every blob is a multiple of 4 bytes: the views stay aligned
     data = b"".join(blobs)
     wrap = REPEAT if repeat else CLAMP_TO_EDGE
@@ -66,22 +74,52 @@ def quad_gltf(texture_uri: str, size_m: tuple[float, float], *, roughness: float
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": [{"mesh": 0, "name": name}],
-        "meshes": [{"name": name, "primitives": [{
-            "attributes": {"POSITION": 0, "NORMAL": 1, "TEXCOORD_0": 2},
-            "indices": 3, "material": 0, "mode": 4}]}],
-        "materials": [{"name": name, "doubleSided": True, "pbrMetallicRoughness": {
-            "baseColorTexture": {"index": 0, "texCoord": 0},
-            "metallicFactor": 0.0, "roughnessFactor": float(min(max(roughness, 0.0), 1.0))}}],
+        "meshes": [
+            {
+                "name": name,
+                "primitives": [
+                    {
+                        "attributes": {"POSITION": 0, "NORMAL": 1, "TEXCOORD_0": 2},
+                        "indices": 3,
+                        "material": 0,
+                        "mode": 4,
+                    }
+                ],
+            }
+        ],
+        "materials": [
+            {
+                "name": name,
+                "doubleSided": True,
+                "pbrMetallicRoughness": {
+                    "baseColorTexture": {"index": 0, "texCoord": 0},
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": float(min(max(roughness, 0.0), 1.0)),
+                },
+            }
+        ],
         "textures": [{"source": 0, "sampler": 0}],
-        "samplers": [{"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR,
-                      "wrapS": wrap, "wrapT": wrap}],
+        "samplers": [
+            {"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR, "wrapS": wrap, "wrapT": wrap}
+        ],
         "images": [{"uri": texture_uri}],
-        "buffers": [{"byteLength": len(data), "uri": "data:application/octet-stream;base64,"
-                     + base64.b64encode(data).decode("ascii")}],
+        "buffers": [
+            {
+                "byteLength": len(data),
+                "uri": "data:application/octet-stream;base64,"
+                + base64.b64encode(data).decode("ascii"),
+            }
+        ],
         "bufferViews": views,
         "accessors": [
-            {"bufferView": 0, "componentType": FLOAT, "count": 4, "type": "VEC3",
-             "min": [-w, -h, 0.0], "max": [w, h, 0.0]},
+            {
+                "bufferView": 0,
+                "componentType": FLOAT,
+                "count": 4,
+                "type": "VEC3",
+                "min": [-w, -h, 0.0],
+                "max": [w, h, 0.0],
+            },
             {"bufferView": 1, "componentType": FLOAT, "count": 4, "type": "VEC3"},
             {"bufferView": 2, "componentType": FLOAT, "count": 4, "type": "VEC2"},
             {"bufferView": 3, "componentType": UNSIGNED_SHORT, "count": 6, "type": "SCALAR"},

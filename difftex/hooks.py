@@ -18,21 +18,30 @@ Points, in order::
     before_report()                    the pictures are in OUT, report.json is not
     after_run()                        always, last (success or not)
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import signal
 import sys
-from typing import Any, Iterable, Iterator, Protocol
+from collections.abc import Iterable, Iterator
+from typing import Any, Protocol
 
 log = logging.getLogger("difftex")
 
 #: environment variable read by :meth:`StopPoints.from_env` (installed by the CLI only)
 STOP_ENV = "DIFFTEX_TEST_STOP_AT"
 
-POINTS = ("before_run", "frames", "after_stage", "reporting", "before_commit", "before_report",
-          "after_run")
+POINTS = (
+    "before_run",
+    "frames",
+    "after_stage",
+    "reporting",
+    "before_commit",
+    "before_report",
+    "after_run",
+)
 
 
 class RunHooks(Protocol):
@@ -42,8 +51,9 @@ class RunHooks(Protocol):
 
     def frames(self, items: Iterable, total: int | None, desc: str) -> Iterator: ...
 
-    def after_stage(self, index: int, total: int, spec: Any, seconds: float,
-                    cached: bool) -> None: ...
+    def after_stage(
+        self, index: int, total: int, spec: Any, seconds: float, cached: bool
+    ) -> None: ...
 
     def reporting(self, report: dict, outdir: Any, capture: Any) -> None: ...
 
@@ -151,8 +161,10 @@ class Progress(NullHooks):
     def before_run(self, pipeline, total: int) -> None:
         if self.tty:
             from tqdm import tqdm
-            self._bar = tqdm(total=total, desc="difftex", unit="stage", file=self.stream,
-                             position=0, leave=True)
+
+            self._bar = tqdm(
+                total=total, desc="difftex", unit="stage", file=self.stream, position=0, leave=True
+            )
 
     def after_run(self) -> None:
         if self._bar is not None:
@@ -162,8 +174,16 @@ class Progress(NullHooks):
     def frames(self, items: Iterable, total: int | None, desc: str):
         if self.tty:
             from tqdm import tqdm
-            yield from tqdm(items, total=total, desc=f"  {desc}", leave=False, unit="frame",
-                            file=self.stream, position=1)
+
+            yield from tqdm(
+                items,
+                total=total,
+                desc=f"  {desc}",
+                leave=False,
+                unit="frame",
+                file=self.stream,
+                position=1,
+            )
             return
         count = 0
         for item in items:
@@ -191,7 +211,7 @@ class StopPoints(NullHooks):
         self.at = at
 
     @classmethod
-    def from_env(cls) -> "StopPoints | None":
+    def from_env(cls) -> StopPoints | None:
         """The hook ``$DIFFTEX_TEST_STOP_AT`` asks for, or None when it is unset."""
         at = os.environ.get(STOP_ENV)
         return cls(at) if at else None

@@ -5,6 +5,7 @@ Plain numpy/OpenCV, so every stage reads a grey image, a clipped highlight and a
 texture the same way. The framework never imports this module at start-up (``difftex
 --version`` stays fast); stages import it when they load.
 """
+
 from __future__ import annotations
 
 import cv2

@@ -21,6 +21,7 @@ the same measurement gives between rows that are not on the MCU grid. :func:`mcu
 the MCU from the frame header. Damage shorter than one MCU row (with restart markers closer than
 that) makes no staircase and is not found here.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -50,7 +51,6 @@ MAX_FLAT_STRONG = 0.2
 CONTROL_OFFSETS = (3, 5)
 
 
-
 @dataclass(frozen=True)
 class Desync:
     """A DC desynchronisation: the picture is offset by ``offset`` (Y, Cb, Cr levels) from MCU
@@ -63,9 +63,11 @@ class Desync:
 
     def describe(self) -> str:
         y, cb, cr = self.offset
-        return (f"colours offset by (Y {y:+.0f}, Cb {cb:+.0f}, Cr {cr:+.0f}) levels from pixel "
-                f"row {self.row}, column {self.column} to the end, the mark of desynchronised "
-                f"entropy-coded data that libjpeg does not report")
+        return (
+            f"colours offset by (Y {y:+.0f}, Cb {cb:+.0f}, Cr {cr:+.0f}) levels from pixel "
+            f"row {self.row}, column {self.column} to the end, the mark of desynchronised "
+            f"entropy-coded data that libjpeg does not report"
+        )
 
 
 def mcu_size(data: bytes) -> tuple[int, int] | None:
@@ -76,7 +78,7 @@ def mcu_size(data: bytes) -> tuple[int, int] | None:
     if i is None:
         return None
     count = data[i + 9] if i + 9 < len(data) else 0
-    factors = data[i + 10:i + 10 + 3 * count]
+    factors = data[i + 10 : i + 10 + 3 * count]
     if count == 0 or len(factors) < 3 * count:
         return None
     h = max(factors[3 * c + 1] >> 4 for c in range(count))
@@ -91,20 +93,23 @@ def _masked_median(values: np.ndarray, drop: np.ndarray) -> np.ndarray:
     (L x J x M); NaN where fewer than half of the M remain. (``np.nanmedian`` is ~50x slower.)"""
     filled = np.where(drop[..., None], np.inf, values)
     ordered = np.sort(filled, axis=2)
-    count = (~drop).sum(axis=2)                                       # L x J
+    count = (~drop).sum(axis=2)  # L x J
     lo = np.clip((count - 1) // 2, 0, values.shape[2] - 1)[:, :, None, None]
     hi = np.clip(count // 2, 0, values.shape[2] - 1)[:, :, None, None]
-    lo = np.take_along_axis(ordered, np.broadcast_to(lo, ordered.shape[:2] + (1,) +
-                                                     ordered.shape[3:]), axis=2)[:, :, 0]
-    hi = np.take_along_axis(ordered, np.broadcast_to(hi, ordered.shape[:2] + (1,) +
-                                                     ordered.shape[3:]), axis=2)[:, :, 0]
+    lo = np.take_along_axis(
+        ordered, np.broadcast_to(lo, ordered.shape[:2] + (1,) + ordered.shape[3:]), axis=2
+    )[:, :, 0]
+    hi = np.take_along_axis(
+        ordered, np.broadcast_to(hi, ordered.shape[:2] + (1,) + ordered.shape[3:]), axis=2
+    )[:, :, 0]
     median = (lo + hi) * 0.5
     median[count * 2 < values.shape[2]] = np.nan
     return median
 
 
-def boundary_steps(image: np.ndarray, mcu: tuple[int, int], offset: int = 0,
-                   skip_clipped: bool = False) -> np.ndarray:
+def boundary_steps(
+    image: np.ndarray, mcu: tuple[int, int], offset: int = 0, skip_clipped: bool = False
+) -> np.ndarray:
     """Per-column steps of an 8-bit BGR picture across the rows ``k * mcu_height + offset``
     (k >= 1), in Y, Cb, Cr.
 
@@ -126,20 +131,21 @@ def boundary_steps(image: np.ndarray, mcu: tuple[int, int], offset: int = 0,
     rows, index = rows[keep], np.arange(1, bands)[keep]
     if len(rows) == 0 or columns == 0:
         return steps
-    picked = np.ascontiguousarray(image[np.concatenate([rows - 2, rows - 1, rows, rows + 1]),
-                                        :columns * mw])
+    picked = np.ascontiguousarray(
+        image[np.concatenate([rows - 2, rows - 1, rows, rows + 1]), : columns * mw]
+    )
     ycc = cv2.cvtColor(picked, cv2.COLOR_BGR2YCrCb)[..., [0, 2, 1]].astype(np.float32)
     n = len(rows)
-    above = (ycc[:n] + ycc[n:2 * n]) * 0.5
-    below = (ycc[2 * n:3 * n] + ycc[3 * n:]) * 0.5
+    above = (ycc[:n] + ycc[n : 2 * n]) * 0.5
+    below = (ycc[2 * n : 3 * n] + ycc[3 * n :]) * 0.5
     diff = (below - above).reshape(n, columns, mw, 3)
     if not skip_clipped:
         steps[index] = np.median(diff, axis=2)
         return steps
     b, g, r = cv2.split(picked)
     clipped = (cv2.min(cv2.min(b, g), r) == 0) | (cv2.max(cv2.max(b, g), r) == 255)
-    side_above = clipped[:n] | clipped[n:2 * n]
-    side_below = clipped[2 * n:3 * n] | clipped[3 * n:]
+    side_above = clipped[:n] | clipped[n : 2 * n]
+    side_below = clipped[2 * n : 3 * n] | clipped[3 * n :]
     steps[index] = _masked_median(diff, (side_above != side_below).reshape(n, columns, mw))
     return steps
 
@@ -167,7 +173,7 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
     finite = np.isfinite(steps)
     counted = np.concatenate([np.zeros((rows, 1, channels)), np.cumsum(finite, axis=1)], 1)
     # number of measurable steps in each window: boundary k+1 left of j, boundary k from j
-    n = counted[1:, :, :] + (counted[:-1, -1:, :] - counted[:-1, :, :])    # K x (J+1) x C
+    n = counted[1:, :, :] + (counted[:-1, -1:, :] - counted[:-1, :, :])  # K x (J+1) x C
     best, best_value = None, 0.0
     for sign in (1.0, -1.0):
         with np.errstate(invalid="ignore"):
@@ -184,7 +190,7 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
                 continue
             tolerance = max(1.0, 2.0 * spread[ch], 0.35 * abs(median))
             with np.errstate(invalid="ignore"):
-                agree = np.abs(values - median) <= tolerance      # False where not measured
+                agree = np.abs(values - median) <= tolerance  # False where not measured
             coherence = float(np.mean(agree[ok]))
             one_sided = not (np.isfinite(values[:j]).any() and np.isfinite(values[j:]).any())
             if one_sided:  # damage from MCU row 0 offsets boundary 1 from its first column
@@ -195,10 +201,13 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
                 # a large offset that both parts show, the other steps hidden by edges
                 # (flat columns, steps near 0, are no edge and count against it)
                 flat = float(np.mean(np.abs(values[ok]) <= tolerance))
-                if not (abs(median) >= STRONG_OFFSET and coherence >= MIN_COHERENCE_STRONG
-                        and flat <= MAX_FLAT_STRONG
-                        and agree[:j].sum() >= MIN_PART_AGREEING
-                        and agree[j:].sum() >= MIN_PART_AGREEING):
+                if not (
+                    abs(median) >= STRONG_OFFSET
+                    and coherence >= MIN_COHERENCE_STRONG
+                    and flat <= MAX_FLAT_STRONG
+                    and agree[:j].sum() >= MIN_PART_AGREEING
+                    and agree[j:].sum() >= MIN_PART_AGREEING
+                ):
                     continue
             parts_ok = True
             if coherence >= MIN_COHERENCE or one_sided:  # each part's median agrees on its own
@@ -206,13 +215,18 @@ def _best_staircase(steps: np.ndarray, min_offset: np.ndarray, spread: np.ndarra
                     part = part[np.isfinite(part)]
                     if len(part) >= 3:
                         m = float(np.median(part))
-                        parts_ok &= bool(np.sign(m) == np.sign(median)
-                                         and abs(m) >= 0.5 * abs(median))
+                        parts_ok &= bool(
+                            np.sign(m) == np.sign(median) and abs(m) >= 0.5 * abs(median)
+                        )
             if parts_ok:
                 best_value = abs(median)
                 with np.errstate(all="ignore"):
-                    offset = np.array([float(np.median(w[np.isfinite(w)])) if np.isfinite(w).any()
-                                       else 0.0 for w in window.T])
+                    offset = np.array(
+                        [
+                            float(np.median(w[np.isfinite(w)])) if np.isfinite(w).any() else 0.0
+                            for w in window.T
+                        ]
+                    )
                 best = (int(k), int(j), offset, coherence, int(ch))
     return best
 
@@ -250,14 +264,21 @@ def find_dc_desync(image: np.ndarray, mcu: tuple[int, int]) -> Desync | None:
         k, j, offset, coherence, channel = found
         floor = np.full(3, np.inf)
         floor[channel] = abs(offset[channel]) / CONTROL_MARGIN
-        if any(_best_staircase(control, floor, _spread(control)) is not None
-               for control in (boundary_steps(image, mcu, shift, skip_clipped)
-                               for shift in CONTROL_OFFSETS)):
+        if any(
+            _best_staircase(control, floor, _spread(control)) is not None
+            for control in (
+                boundary_steps(image, mcu, shift, skip_clipped) for shift in CONTROL_OFFSETS
+            )
+        ):
             continue  # as strong a staircase off the grid: the picture's own structure
         others = grid.copy()
-        others[k:k + 2] = np.nan
+        others[k : k + 2] = np.nan
         if _best_staircase(others, floor, _spread(grid)) is not None:
             continue  # a second one on the grid: edges on the MCU grid (tiles, stripes)
-        return Desync(row=k * mcu[1], column=j * mcu[0],
-                      offset=tuple(round(float(v), 2) for v in offset), coherence=coherence)
+        return Desync(
+            row=k * mcu[1],
+            column=j * mcu[0],
+            offset=tuple(round(float(v), 2) for v in offset),
+            coherence=coherence,
+        )
     return None

@@ -27,6 +27,7 @@ Conventions
 :func:`compute_metrics` is the entry point for reports; the other functions are pure, take
 numpy arrays and return plain Python floats.
 """
+
 from __future__ import annotations
 
 import math
@@ -53,16 +54,29 @@ ECC_MIN_SIDE = 96
 ECC_MAX_DISPLACEMENT_FRAC = 0.1
 PSNR_CAP_DB = 100.0
 SSIM_SIGMA = 1.5
-SSIM_RADIUS = 5                     # 11 x 11 window
+SSIM_RADIUS = 5  # 11 x 11 window
 SSIM_K1, SSIM_K2 = 0.01, 0.03
 
-METRIC_KEYS = ("diffuse_mse", "texture_mse", "texture_mse_aligned", "corner_error_px",
-               "diffuse_psnr", "texture_psnr", "texture_ssim", "diffuse_ssim",
-               "highlight_residual", "highlight_residual_reference", "highlight_pixels",
-               "floor_mse", "diffuse_mse_floor", "texture_floor_mse")
+METRIC_KEYS = (
+    "diffuse_mse",
+    "texture_mse",
+    "texture_mse_aligned",
+    "corner_error_px",
+    "diffuse_psnr",
+    "texture_psnr",
+    "texture_ssim",
+    "diffuse_ssim",
+    "highlight_residual",
+    "highlight_residual_reference",
+    "highlight_pixels",
+    "floor_mse",
+    "diffuse_mse_floor",
+    "texture_floor_mse",
+)
 
 
 # ---------------------------------------------------------------------------- basics
+
 
 def to_levels(image: np.ndarray) -> np.ndarray:
     """``image`` as float64 on the 8-bit scale 0..255 (see the module's conventions)."""
@@ -109,6 +123,7 @@ def psnr(mse_value: float, peak: float = 255.0) -> float:
 
 # ---------------------------------------------------------------------------- quad region
 
+
 def _as_corners(corners) -> np.ndarray:
     c = np.asarray(corners, dtype=np.float64)
     if c.shape != (4, 2) or not np.all(np.isfinite(c)):
@@ -145,15 +160,19 @@ def quad_mask(shape: tuple[int, ...], corners, erode_px: float = 0.0) -> np.ndar
         inside ^= crosses & (px < x_at)
         ex, ey = bx - ax, by - ay
         length2 = ex * ex + ey * ey
-        t = np.zeros(1) if length2 == 0 else np.clip(((px - ax) * ex + (py - ay) * ey) / length2,
-                                                     0.0, 1.0)
+        t = (
+            np.zeros(1)
+            if length2 == 0
+            else np.clip(((px - ax) * ex + (py - ay) * ey) / length2, 0.0, 1.0)
+        )
         dx, dy = px - (ax + t * ex), py - (ay + t * ey)
         dist2 = np.minimum(dist2, dx * dx + dy * dy)
-    mask[y0:y1 + 1, x0:x1 + 1] = inside & (dist2 > max(float(erode_px), 0.0) ** 2)
+    mask[y0 : y1 + 1, x0 : x1 + 1] = inside & (dist2 > max(float(erode_px), 0.0) ** 2)
     return mask
 
 
 # ---------------------------------------------------------------------------- SSIM
+
 
 def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Per-pixel SSIM averaged over channels (levels in, H x W out)."""
@@ -191,7 +210,7 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     if min(h, w) <= 2 * SSIM_RADIUS:
         raise ValueError(f"ssim: image of {w}x{h} is smaller than the 11x11 window")
     valid = np.zeros((h, w), dtype=bool)
-    valid[SSIM_RADIUS:h - SSIM_RADIUS, SSIM_RADIUS:w - SSIM_RADIUS] = True
+    valid[SSIM_RADIUS : h - SSIM_RADIUS, SSIM_RADIUS : w - SSIM_RADIUS] = True
     if mask is not None:
         if mask.shape != (h, w):
             raise ValueError(f"ssim: mask is {mask.shape}, images are {(h, w)}")
@@ -207,22 +226,29 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 # ---------------------------------------------------------------------------- image space
 
-def diffuse_mse(diffuse: np.ndarray, truth: np.ndarray, corners,
-                erode_px: float = DEFAULT_ERODE_PX) -> float:
+
+def diffuse_mse(
+    diffuse: np.ndarray, truth: np.ndarray, corners, erode_px: float = DEFAULT_ERODE_PX
+) -> float:
     """MSE of the diffuse image against ``diffuse_reference`` inside the true quad, eroded."""
     return mse(diffuse, truth, quad_mask(np.shape(truth), corners, erode_px))
 
 
-def diffuse_ssim(diffuse: np.ndarray, truth: np.ndarray, corners,
-                 erode_px: float = DEFAULT_ERODE_PX) -> float:
+def diffuse_ssim(
+    diffuse: np.ndarray, truth: np.ndarray, corners, erode_px: float = DEFAULT_ERODE_PX
+) -> float:
     """SSIM inside the true quad eroded by ``erode_px`` plus the window radius, so that no
     window reaches the background."""
     return ssim(diffuse, truth, quad_mask(np.shape(truth), corners, erode_px + SSIM_RADIUS))
 
 
-def highlight_mask(truth: np.ndarray, reference_frame: np.ndarray, corners,
-                   threshold: float = DEFAULT_HIGHLIGHT_LEVELS,
-                   erode_px: float = DEFAULT_ERODE_PX) -> np.ndarray:
+def highlight_mask(
+    truth: np.ndarray,
+    reference_frame: np.ndarray,
+    corners,
+    threshold: float = DEFAULT_HIGHLIGHT_LEVELS,
+    erode_px: float = DEFAULT_ERODE_PX,
+) -> np.ndarray:
     """Pixels inside the eroded true quad where the reference frame exceeds the diffuse truth
     by more than ``threshold`` levels (mean over channels): the highlights a method must remove."""
     t, r = to_levels(truth), to_levels(reference_frame)
@@ -231,9 +257,14 @@ def highlight_mask(truth: np.ndarray, reference_frame: np.ndarray, corners,
     return quad_mask(t.shape, corners, erode_px) & (excess > threshold)
 
 
-def highlight_residual(diffuse: np.ndarray, truth: np.ndarray, reference_frame: np.ndarray,
-                       corners, threshold: float = DEFAULT_HIGHLIGHT_LEVELS,
-                       erode_px: float = DEFAULT_ERODE_PX) -> float:
+def highlight_residual(
+    diffuse: np.ndarray,
+    truth: np.ndarray,
+    reference_frame: np.ndarray,
+    corners,
+    threshold: float = DEFAULT_HIGHLIGHT_LEVELS,
+    erode_px: float = DEFAULT_ERODE_PX,
+) -> float:
     """Mean of ``max(diffuse - truth, 0)`` (levels, per channel) over the highlight pixels.
 
     What is left of the specular highlights; 0 when there are none. Passing the reference frame
@@ -248,6 +279,7 @@ def highlight_residual(diffuse: np.ndarray, truth: np.ndarray, reference_frame: 
 
 
 # ---------------------------------------------------------------------------- corners
+
 
 def best_corner_shift(corners, true_corners) -> tuple[int, float]:
     """(s, mean distance) for the cyclic shift s minimising the mean of
@@ -264,6 +296,7 @@ def corner_error(corners, true_corners) -> float:
 
 
 # ---------------------------------------------------------------------------- texture space
+
 
 def _resize(image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
     """Resample (pixel-edge to pixel-edge, as cv2.resize does): area when shrinking."""
@@ -306,8 +339,9 @@ def texture_mse(texture: np.ndarray, truth_texture: np.ndarray) -> float:
     return best_texture_rotation(texture, truth_texture)[1]
 
 
-def texture_ssim(texture: np.ndarray, truth_texture: np.ndarray,
-                 rotation: int | None = None) -> float:
+def texture_ssim(
+    texture: np.ndarray, truth_texture: np.ndarray, rotation: int | None = None
+) -> float:
     """SSIM against the truth in its best orientation (or quarter turn ``rotation``),
     resampled, not aligned: the companion of :func:`texture_mse`."""
     if rotation is None:
@@ -322,7 +356,7 @@ def interior_mask(shape: tuple[int, ...], border_frac: float = DEFAULT_BORDER_FR
     h, w = int(shape[0]), int(shape[1])
     bx, by = int(round(border_frac * w)), int(round(border_frac * h))
     mask = np.zeros((h, w), dtype=bool)
-    mask[by:h - by, bx:w - bx] = True
+    mask[by : h - by, bx : w - bx] = True
     return mask
 
 
@@ -336,19 +370,23 @@ class TextureAlignment:
     """
 
     rotation: int
-    aligned: np.ndarray                       # levels, float64, texture size
+    aligned: np.ndarray  # levels, float64, texture size
     homography: np.ndarray = field(default_factory=lambda: np.eye(3))
     converged: bool = False
     correlation: float | None = None
     reason: str | None = None
-    ecc_size: tuple[int, int] | None = None   # (w, h) of the finest ECC level
+    ecc_size: tuple[int, int] | None = None  # (w, h) of the finest ECC level
 
     def info(self) -> dict:
         """JSON-able summary for reports."""
-        return {"rotation_deg": 90 * self.rotation, "converged": self.converged,
-                "correlation": self.correlation, "reason": self.reason,
-                "ecc_size": list(self.ecc_size) if self.ecc_size else None,
-                "homography": [[float(v) for v in row] for row in self.homography]}
+        return {
+            "rotation_deg": 90 * self.rotation,
+            "converged": self.converged,
+            "correlation": self.correlation,
+            "reason": self.reason,
+            "ecc_size": list(self.ecc_size) if self.ecc_size else None,
+            "homography": [[float(v) for v in row] for row in self.homography],
+        }
 
 
 def _grey(levels: np.ndarray) -> np.ndarray:
@@ -361,9 +399,13 @@ def _level_transform(sx: float, sy: float) -> np.ndarray:
     return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
-def ecc_homography(template_grey: np.ndarray, input_grey: np.ndarray,
-                   max_side: int = DEFAULT_ECC_MAX_SIDE,
-                   iterations: int = 100, eps: float = 1e-6) -> tuple[np.ndarray, float, tuple]:
+def ecc_homography(
+    template_grey: np.ndarray,
+    input_grey: np.ndarray,
+    max_side: int = DEFAULT_ECC_MAX_SIDE,
+    iterations: int = 100,
+    eps: float = 1e-6,
+) -> tuple[np.ndarray, float, tuple]:
     """Coarse-to-fine ``cv2.findTransformECC`` (MOTION_HOMOGRAPHY) from identity.
 
     Returns (H at full resolution, final correlation, (w, h) of the finest level). Raises
@@ -393,9 +435,12 @@ def ecc_homography(template_grey: np.ndarray, input_grey: np.ndarray,
     return full / full[2, 2], float(corr), prev
 
 
-def align_truth_to_texture(texture: np.ndarray, truth_texture: np.ndarray,
-                           max_side: int = DEFAULT_ECC_MAX_SIDE,
-                           rotation: int | None = None) -> TextureAlignment:
+def align_truth_to_texture(
+    texture: np.ndarray,
+    truth_texture: np.ndarray,
+    max_side: int = DEFAULT_ECC_MAX_SIDE,
+    rotation: int | None = None,
+) -> TextureAlignment:
     """Best quarter turn of the truth (unless ``rotation`` is given), then an ECC homography
     warping it onto ``texture``. Only the best unaligned turn is refined.
 
@@ -425,17 +470,24 @@ def align_truth_to_texture(texture: np.ndarray, truth_texture: np.ndarray,
     if not np.isfinite(displacement) or displacement > ECC_MAX_DISPLACEMENT_FRAC * math.hypot(w, h):
         result.reason = f"ECC diverged (a corner moved {displacement:.1f} px)"
         return result
-    result.aligned = cv2.warpPerspective(truth_k, hom, (w, h),
-                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_REPLICATE)
+    result.aligned = cv2.warpPerspective(
+        truth_k,
+        hom,
+        (w, h),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     result.aligned = result.aligned.reshape(tex.shape[:2] + truth_k.shape[2:])
     result.homography, result.converged = hom, True
     return result
 
 
-def texture_mse_aligned(texture: np.ndarray, truth_texture: np.ndarray,
-                        border_frac: float = DEFAULT_BORDER_FRAC,
-                        alignment: TextureAlignment | None = None) -> float:
+def texture_mse_aligned(
+    texture: np.ndarray,
+    truth_texture: np.ndarray,
+    border_frac: float = DEFAULT_BORDER_FRAC,
+    alignment: TextureAlignment | None = None,
+) -> float:
     """MSE on the interior after ECC alignment of the truth (radiometric error only; the figure
     comparable with the paper's hand-aligned MSE of 1.83). Where ECC failed, the unwarped truth
     is scored on the same interior; ``alignment.converged`` tells which."""
@@ -447,14 +499,17 @@ def texture_mse_aligned(texture: np.ndarray, truth_texture: np.ndarray,
 
 # ---------------------------------------------------------------------------- entry point
 
-def floor_metrics(out: dict, skip, load, truth_ref: np.ndarray, diffuse: np.ndarray | None,
-                  true_corners) -> None:
+
+def floor_metrics(
+    out: dict, skip, load, truth_ref: np.ndarray, diffuse: np.ndarray | None, true_corners
+) -> None:
     """``floor_mse`` and ``diffuse_mse_floor``, where the truth has ``diffuse_floor_reference``.
 
     The floor reference is the diffuse truth plus, per pixel, the least specular light any frame
     of the capture recorded there: that part is in every frame, so no per-pixel lower envelope
     can take it off, and its constant part no method working from the frames alone can tell
-    from albedo (docs/best.md, "The specular floor, measured"). ``floor_mse`` is what it alone costs against ``diffuse_reference`` (a property of
+    from albedo (docs/best.md, "The specular floor, measured"). ``floor_mse`` is what it alone
+    costs against ``diffuse_reference`` (a property of
     the capture, the same for every pipeline); ``diffuse_mse_floor`` is the diffuse image's MSE
     against it: the error the method leaves that the capture did not force. Both inside the true
     quad, eroded like ``diffuse_mse``.
@@ -473,14 +528,19 @@ def floor_metrics(out: dict, skip, load, truth_ref: np.ndarray, diffuse: np.ndar
             out["diffuse_mse_floor"] = diffuse_mse(diffuse, floor_ref, true_corners)
         else:
             skip(["diffuse_mse_floor"], "no diffuse image")
-    except ValueError as exc:            # quad (nearly) outside the image
+    except ValueError as exc:  # quad (nearly) outside the image
         skip(keys, str(exc))
 
 
-def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
-                    texture: np.ndarray | None = None, corners=None,
-                    reference_frame: np.ndarray | None = None,
-                    details: dict | None = None) -> dict:
+def compute_metrics(
+    *,
+    truth,
+    diffuse: np.ndarray | None = None,
+    texture: np.ndarray | None = None,
+    corners=None,
+    reference_frame: np.ndarray | None = None,
+    details: dict | None = None,
+) -> dict:
     """Every metric that the given outputs and ``truth`` (a :class:`difftex.capture.Truth`,
     or None) allow, as plain Python numbers keyed as in :data:`METRIC_KEYS`.
 
@@ -535,15 +595,17 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
                 skip(image_keys, f"diffuse is {np.shape(diffuse)}, truth is {truth_ref.shape}")
                 diffuse = None
             if reference_frame is not None and np.shape(reference_frame) != truth_ref.shape:
-                skip(reference_keys + ["highlight_residual"],
-                     f"reference frame is {np.shape(reference_frame)}, truth is {truth_ref.shape}")
+                skip(
+                    reference_keys + ["highlight_residual"],
+                    f"reference frame is {np.shape(reference_frame)}, truth is {truth_ref.shape}",
+                )
                 reference_frame = None
             if diffuse is not None:
                 try:
                     out["diffuse_mse"] = diffuse_mse(diffuse, truth_ref, true_corners)
                     out["diffuse_psnr"] = psnr(out["diffuse_mse"])
                     out["diffuse_ssim"] = diffuse_ssim(diffuse, truth_ref, true_corners)
-                except ValueError as exc:        # quad (nearly) outside the image
+                except ValueError as exc:  # quad (nearly) outside the image
                     skip(["diffuse_mse", "diffuse_psnr", "diffuse_ssim"], str(exc))
             else:
                 skip(image_keys, "no diffuse image")
@@ -551,16 +613,23 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
                 mask = highlight_mask(truth_ref, reference_frame, true_corners)
                 out["highlight_pixels"] = int(mask.sum())
                 out["highlight_residual_reference"] = highlight_residual(
-                    reference_frame, truth_ref, reference_frame, true_corners)
+                    reference_frame, truth_ref, reference_frame, true_corners
+                )
                 if diffuse is not None:
                     out["highlight_residual"] = highlight_residual(
-                        diffuse, truth_ref, reference_frame, true_corners)
+                        diffuse, truth_ref, reference_frame, true_corners
+                    )
             else:
                 skip(reference_keys + ["highlight_residual"], "no reference frame")
             floor_metrics(out, skip, load, truth_ref, diffuse, true_corners)
 
-    texture_keys = ["texture_mse", "texture_mse_aligned", "texture_psnr", "texture_ssim",
-                    "texture_floor_mse"]
+    texture_keys = [
+        "texture_mse",
+        "texture_mse_aligned",
+        "texture_psnr",
+        "texture_ssim",
+        "texture_floor_mse",
+    ]
     if texture is None:
         skip(texture_keys, "no texture")
     else:
@@ -573,18 +642,22 @@ def compute_metrics(*, truth, diffuse: np.ndarray | None = None,
             out["texture_psnr"] = psnr(value)
             out["texture_ssim"] = texture_ssim(texture, truth_tex, rotation=k)
             alignment = align_truth_to_texture(texture, truth_tex, rotation=k)
-            out["texture_mse_aligned"] = texture_mse_aligned(texture, truth_tex,
-                                                             alignment=alignment)
+            out["texture_mse_aligned"] = texture_mse_aligned(
+                texture, truth_tex, alignment=alignment
+            )
             notes["texture_alignment"] = alignment.info()
             floor_tex, why = load("diffuse_floor_texture")
             if floor_tex is None:
                 skip(["texture_floor_mse"], why)
             elif floor_tex.shape != truth_tex.shape:
-                skip(["texture_floor_mse"], f"diffuse_floor_texture is {floor_tex.shape}, "
-                                            f"truth is {truth_tex.shape}")
-            else:   # the floor alone, on the interior texture_mse_aligned scores
+                skip(
+                    ["texture_floor_mse"],
+                    f"diffuse_floor_texture is {floor_tex.shape}, truth is {truth_tex.shape}",
+                )
+            else:  # the floor alone, on the interior texture_mse_aligned scores
                 out["texture_floor_mse"] = _mse_levels(
-                    to_levels(floor_tex), to_levels(truth_tex), interior_mask(truth_tex.shape))
+                    to_levels(floor_tex), to_levels(truth_tex), interior_mask(truth_tex.shape)
+                )
     if not skipped:
         notes.pop("skipped")
     return {key: out[key] for key in METRIC_KEYS if key in out}

@@ -40,6 +40,7 @@ listed the platforms earlier in the same process, PoCL has already chosen its di
 setting has no effect (nothing breaks). PoCL also compiles a kernel again for each new work-group
 size at its first launch; that is cached the same way.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -48,9 +49,10 @@ import logging
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -66,13 +68,20 @@ DISABLED_SPECS = ("none", "off", "disabled")
 BASE_OPTIONS = ("-cl-std=CL1.2",)
 
 DEVICE_PARAM = Param(
-    "device", "str", None,
+    "device",
+    "str",
+    None,
     "OpenCL device: 'platform:device' indices, gpu/cpu, a name substring or 'none'; "
-    "null = $DIFFTEX_OPENCL_DEVICE, else the first GPU, else the first device", nullable=True)
+    "null = $DIFFTEX_OPENCL_DEVICE, else the first GPU, else the first device",
+    nullable=True,
+)
 STRICT_PARAM = Param(
-    "strict", "bool", False,
+    "strict",
+    "bool",
+    False,
     "fail (exit 2) when no OpenCL device is available instead of falling back to the "
-    "reference implementation")
+    "reference implementation",
+)
 OPENCL_PARAMS = (DEVICE_PARAM, STRICT_PARAM)
 
 
@@ -80,15 +89,16 @@ OPENCL_PARAMS = (DEVICE_PARAM, STRICT_PARAM)
 class OpenCLContext:
     """A device with its context and in-order queue; ``description`` names it for reports."""
 
-    context: Any        # pyopencl.Context
-    queue: Any          # pyopencl.CommandQueue
-    device: Any         # pyopencl.Device
+    context: Any  # pyopencl.Context
+    queue: Any  # pyopencl.CommandQueue
+    device: Any  # pyopencl.Device
     description: str
     index: tuple[int, int]
 
     @property
     def is_cpu(self) -> bool:
         import pyopencl as cl
+
         return bool(self.device.type & cl.device_type.CPU)
 
 
@@ -96,7 +106,7 @@ class _State:
     """Per-process caches (one object so :func:`reset` can drop them in tests)."""
 
     def __init__(self):
-        self.platforms: list | None = None        # [(platform, [device, ...]), ...]
+        self.platforms: list | None = None  # [(platform, [device, ...]), ...]
         self.platform_error: str | None = None
         self.contexts: dict[tuple[int, int], OpenCLContext] = {}
         self.context_errors: dict[tuple[int, int], str] = {}
@@ -131,8 +141,11 @@ def configure_pocl_cache() -> str | None:
     reason = _unusable_cache_dir(target)
     if reason is not None:
         os.environ["POCL_KERNEL_CACHE"] = "0"
-        log.warning("PoCL's kernel cache at %s is off (%s); kernels are compiled on every run",
-                    target, reason)
+        log.warning(
+            "PoCL's kernel cache at %s is off (%s); kernels are compiled on every run",
+            target,
+            reason,
+        )
         return None
     os.environ["POCL_CACHE_DIR"] = str(target)
     return str(target)
@@ -188,6 +201,7 @@ def _devices(platform) -> list:
 
 def _kind(device) -> str:
     import pyopencl as cl
+
     for name in ("gpu", "cpu", "accelerator"):
         if device.type & getattr(cl.device_type, name.upper()):
             return name
@@ -195,8 +209,10 @@ def _kind(device) -> str:
 
 
 def _describe(platform, device) -> str:
-    return (f"{platform.name.strip()} / {device.name.strip()} "
-            f"({_kind(device)}, driver {device.driver_version.strip()})")
+    return (
+        f"{platform.name.strip()} / {device.name.strip()} "
+        f"({_kind(device)}, driver {device.driver_version.strip()})"
+    )
 
 
 def _match_text(platform, device) -> str:
@@ -205,12 +221,16 @@ def _match_text(platform, device) -> str:
 
 def list_devices() -> list[str]:
     """``"P:D  description"`` for every device, in the numbering that device specs use."""
-    return [f"{p}:{d}  {_describe(plat, dev)}"
-            for p, (plat, devs) in enumerate(_load_platforms()) for d, dev in enumerate(devs)]
+    return [
+        f"{p}:{d}  {_describe(plat, dev)}"
+        for p, (plat, devs) in enumerate(_load_platforms())
+        for d, dev in enumerate(devs)
+    ]
 
 
 def _preferred(devices: list[tuple[int, int, Any]]) -> tuple[int, int] | None:
     import pyopencl as cl
+
     for wanted in (cl.device_type.GPU, cl.device_type.ACCELERATOR, None):
         for p, d, dev in devices:
             if wanted is None or dev.type & wanted:
@@ -246,12 +266,12 @@ def _resolve(spec: str | None) -> tuple[int, int]:
         if wanted in ("gpu", "cpu", "accelerator"):
             chosen = [x for x in flat if _kind(x[2]) == wanted]
         else:
-            chosen = [(p, d, dev) for p, d, dev in flat
-                      if wanted in _match_text(listing[p][0], dev)]
+            chosen = [
+                (p, d, dev) for p, d, dev in flat if wanted in _match_text(listing[p][0], dev)
+            ]
         if chosen:
             return _preferred(chosen)
-    raise _NoDevice(f"no OpenCL device matches {spec!r} (available: "
-                    f"{'; '.join(list_devices())})")
+    raise _NoDevice(f"no OpenCL device matches {spec!r} (available: {'; '.join(list_devices())})")
 
 
 def get_context(device: str | None = None) -> OpenCLContext | None:
@@ -264,14 +284,16 @@ def get_context(device: str | None = None) -> OpenCLContext | None:
     found = _state.contexts.get(index)
     if found is None and index not in _state.context_errors:
         import pyopencl as cl
+
         plat, devs = _state.platforms[index[0]]
         dev = devs[index[1]]
         try:
             context = cl.Context([dev])
             queue = cl.CommandQueue(context)
-        except cl.Error as exc:   # a driver that lists a device it cannot open
-            _state.context_errors[index] = (f"cannot open {_describe(plat, dev)} "
-                                            f"({' '.join(str(exc).split())})")
+        except cl.Error as exc:  # a driver that lists a device it cannot open
+            _state.context_errors[index] = (
+                f"cannot open {_describe(plat, dev)} ({' '.join(str(exc).split())})"
+            )
             return None
         found = OpenCLContext(context, queue, dev, _describe(plat, dev), index)
         _state.contexts[index] = found
@@ -322,14 +344,16 @@ def build_program(ocl: OpenCLContext, source: str | Path, options: Sequence[str]
     A compile error is a bug in the kernel and raises pyopencl's RuntimeError with the log.
     """
     import pyopencl as cl
+
     text = Path(source).read_text(encoding="utf-8") if isinstance(source, Path) else source
     opts = tuple(BASE_OPTIONS) + tuple(str(o) for o in options)
     key = (ocl.index, hashlib.sha256(text.encode()).hexdigest(), opts)
     program = _state.programs.get(key)
     if program is None:
         start = time.perf_counter()
-        program = cl.Program(ocl.context, text).build(options=list(opts),
-                                                      cache_dir=pyopencl_cache_dir())
+        program = cl.Program(ocl.context, text).build(
+            options=list(opts), cache_dir=pyopencl_cache_dir()
+        )
         _state.build_seconds[key] = time.perf_counter() - start
         _state.programs[key] = program
     return program
@@ -339,6 +363,7 @@ def get_kernel(program, name: str):
     """``cl.Kernel(program, name)``, created once per program (``program.name`` makes a new
     kernel object on every access, which pyopencl warns is expensive)."""
     import pyopencl as cl
+
     key = (id(program), name)
     kernel = _state.kernels.get(key)
     if kernel is None:
@@ -354,6 +379,7 @@ def input_buffer(ocl: OpenCLContext, array):
     a copy.
     """
     import pyopencl as cl
+
     flags = cl.mem_flags.READ_ONLY
     flags |= cl.mem_flags.USE_HOST_PTR if ocl.is_cpu else cl.mem_flags.COPY_HOST_PTR
     return cl.Buffer(ocl.context, flags, hostbuf=np.ascontiguousarray(array))
@@ -363,9 +389,11 @@ def output_buffer(ocl: OpenCLContext, array):
     """A write-only buffer for a result that :func:`fetch` then puts into ``array`` (on a CPU
     device the array's own memory, so fetching copies nothing)."""
     import pyopencl as cl
+
     if ocl.is_cpu and array.flags.c_contiguous:
-        return cl.Buffer(ocl.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR,
-                         hostbuf=array)
+        return cl.Buffer(
+            ocl.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=array
+        )
     return cl.Buffer(ocl.context, cl.mem_flags.WRITE_ONLY, array.nbytes)
 
 
@@ -373,11 +401,16 @@ def fetch(ocl: OpenCLContext, buffer, array) -> None:
     """Wait for the queue and make ``array`` hold ``buffer``'s contents (made by
     :func:`output_buffer` for that array, or any buffer of its size)."""
     import pyopencl as cl
-    if buffer.flags & cl.mem_flags.USE_HOST_PTR and buffer.hostbuf is not None \
-            and np.asarray(buffer.hostbuf).ctypes.data == array.ctypes.data:
-        mapped, _ = cl.enqueue_map_buffer(ocl.queue, buffer, cl.map_flags.READ, 0,
-                                          array.shape, array.dtype, is_blocking=True)
-        mapped.base.release()   # a map of host memory is that memory: nothing to copy
+
+    if (
+        buffer.flags & cl.mem_flags.USE_HOST_PTR
+        and buffer.hostbuf is not None
+        and np.asarray(buffer.hostbuf).ctypes.data == array.ctypes.data
+    ):
+        mapped, _ = cl.enqueue_map_buffer(
+            ocl.queue, buffer, cl.map_flags.READ, 0, array.shape, array.dtype, is_blocking=True
+        )
+        mapped.base.release()  # a map of host memory is that memory: nothing to copy
         ocl.queue.finish()
     else:
         cl.enqueue_copy(ocl.queue, array, buffer)
@@ -385,8 +418,7 @@ def fetch(ocl: OpenCLContext, buffer, array) -> None:
 
 def build_seconds() -> dict[str, float]:
     """Seconds each program build took in this process, keyed by a short source hash."""
-    return {f"{k[1][:12]}{' '.join(k[2][1:])}".strip(): v
-            for k, v in _state.build_seconds.items()}
+    return {f"{k[1][:12]}{' '.join(k[2][1:])}".strip(): v for k, v in _state.build_seconds.items()}
 
 
 def cache_context(stage_cls, params: dict) -> dict:
@@ -414,10 +446,13 @@ def context_for_stage(ctx, path: str | Path | None = None) -> OpenCLContext | No
         return ocl
     reason = no_device_reason(spec)
     if ctx.params.get("strict", False):
-        raise StageError(f"{ctx.stage_id}: no OpenCL device: {reason}", path,
-                         fix="install pyopencl[pocl] or a GPU driver, choose another device with "
-                             f"the 'device' parameter or {ENV_DEVICE}, or set strict: false "
-                             "to use the reference implementation")
+        raise StageError(
+            f"{ctx.stage_id}: no OpenCL device: {reason}",
+            path,
+            fix="install pyopencl[pocl] or a GPU driver, choose another device with "
+            f"the 'device' parameter or {ENV_DEVICE}, or set strict: false "
+            "to use the reference implementation",
+        )
     ctx.record["opencl_device"] = None
     ctx.record["opencl_fallback"] = reason
     ctx.warn(f"no OpenCL device ({reason}); using the reference implementation")

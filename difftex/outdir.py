@@ -23,6 +23,7 @@ Policy:
 - Any OSError while claiming, staging or committing is an :class:`OutputError` (exit 2) that
   names the path; before the commit starts, the previous run is untouched.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -52,11 +53,19 @@ JOURNAL = ".difftex-commit.json"
 MANIFEST_KEY = "outputs"  # report.json: relative path -> {"size", "sha256"} of every file written
 #: every file a run may write in OUT itself (report.json last): the products
 #: (difftex.products: pictures, texture.exr, material.gltf, preview.png) and report.html
-RUN_FILES = ("texture.png", "diffuse.png", "confidence.png", "texture.exr", "material.gltf",
-             "texture_tileable.png", "roughness.png", "preview.png", "report.html",
-             "report.json")
+RUN_FILES = (
+    "texture.png",
+    "diffuse.png",
+    "confidence.png",
+    "texture.exr",
+    "material.gltf",
+    "texture_tileable.png",
+    "roughness.png",
+    "preview.png",
+    "report.html",
+    "report.json",
+)
 RUN_DIRS = ("debug",)
-
 
 
 def _alive(pid: int) -> bool:
@@ -72,8 +81,9 @@ def _alive(pid: int) -> bool:
 class OutputDir:
     """Claim, stage and commit one run's outputs."""
 
-    def __init__(self, out: str | Path, *, overwrite: bool = False,
-                 forbidden_inside: Path | None = None):
+    def __init__(
+        self, out: str | Path, *, overwrite: bool = False, forbidden_inside: Path | None = None
+    ):
         self.path = Path(out)
         self.overwrite = overwrite
         self._claimed = False
@@ -85,11 +95,17 @@ class OutputDir:
                 inner = self.path.resolve()
                 outer = Path(forbidden_inside).resolve()
             if inner == outer or outer in inner.parents:
-                raise OutputError("the output directory is inside the capture", self.path,
-                                  fix="choose an --out outside the capture directory")
+                raise OutputError(
+                    "the output directory is inside the capture",
+                    self.path,
+                    fix="choose an --out outside the capture directory",
+                )
             if inner in outer.parents:
-                raise OutputError("the output directory contains the capture", self.path,
-                                  fix="choose an --out that does not hold the capture")
+                raise OutputError(
+                    "the output directory contains the capture",
+                    self.path,
+                    fix="choose an --out that does not hold the capture",
+                )
 
     @property
     def staging(self) -> Path:
@@ -102,8 +118,9 @@ class OutputDir:
         try:
             yield
         except OSError as exc:
-            where = exc.filename if isinstance(exc.filename, (str, bytes, os.PathLike)) \
-                else self.path
+            where = (
+                exc.filename if isinstance(exc.filename, (str, bytes, os.PathLike)) else self.path
+            )
             where = os.fsdecode(where)
             raise OutputError(f"{doing} ({exc.strerror or exc})", where, fix=fix) from None
 
@@ -114,8 +131,9 @@ class OutputDir:
     def _claim(self) -> None:
         out = self.path
         if out.exists() and not out.is_dir():
-            raise OutputError("output path exists and is not a directory", out,
-                              fix="choose another --out")
+            raise OutputError(
+                "output path exists and is not a directory", out, fix="choose another --out"
+            )
         if out.is_dir():
             self._survey()  # refuse someone's folder before writing a lock file in it
         with self._os_errors("cannot create the output directory", "choose a writable --out"):
@@ -152,21 +170,31 @@ class OutputDir:
                         pass
                     continue
                 if pid < 0:  # being written right now by another run, or unreadable
-                    raise OutputError("another difftex run is starting in this output "
-                                      "directory", self.path,
-                                      fix=f"wait for it, or remove {LOCK} if no run is active")
-                raise OutputError(f"another difftex run (pid {pid}) is writing to this output "
-                                  f"directory", self.path,
-                                  fix="wait for it to finish or choose another --out")
+                    raise OutputError(
+                        "another difftex run is starting in this output directory",
+                        self.path,
+                        fix=f"wait for it, or remove {LOCK} if no run is active",
+                    ) from None
+                raise OutputError(
+                    f"another difftex run (pid {pid}) is writing to this output directory",
+                    self.path,
+                    fix="wait for it to finish or choose another --out",
+                ) from None
             except OSError as exc:
-                raise OutputError(f"cannot write to the output directory ({exc.strerror})",
-                                  self.path, fix="choose a writable --out") from None
+                raise OutputError(
+                    f"cannot write to the output directory ({exc.strerror})",
+                    self.path,
+                    fix="choose a writable --out",
+                ) from None
             with os.fdopen(fd, "wb") as fh:
                 fh.write(me)
             self._claimed = True
             return
-        raise OutputError("could not lock the output directory", self.path,
-                          fix=f"remove {LOCK} if no run is active")
+        raise OutputError(
+            "could not lock the output directory",
+            self.path,
+            fix=f"remove {LOCK} if no run is active",
+        )
 
     def _take_flock(self) -> None:
         """Hold an exclusive ``flock`` on OUT/.difftex-lock for the run. The kernel drops it
@@ -178,8 +206,11 @@ class OutputDir:
             try:
                 fd = os.open(lock, os.O_CREAT | os.O_RDWR | getattr(os, "O_NOFOLLOW", 0), 0o644)
             except OSError as exc:
-                raise OutputError(f"cannot write to the output directory ({exc.strerror})",
-                                  self.path, fix="choose a writable --out") from None
+                raise OutputError(
+                    f"cannot write to the output directory ({exc.strerror})",
+                    self.path,
+                    fix="choose a writable --out",
+                ) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -187,9 +218,11 @@ class OutputDir:
                 os.close(fd)
                 pid = text.split(" ")[0].strip()
                 who = f" (pid {pid})" if pid.isdigit() else ""
-                raise OutputError(f"another difftex run{who} is writing to this output "
-                                  f"directory", self.path,
-                                  fix="wait for it to finish or choose another --out") from None
+                raise OutputError(
+                    f"another difftex run{who} is writing to this output directory",
+                    self.path,
+                    fix="wait for it to finish or choose another --out",
+                ) from None
             try:
                 same = os.stat(lock).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:
@@ -198,22 +231,28 @@ class OutputDir:
                 os.close(fd)
                 continue
             pid_text, _, host = os.read(fd, 200).decode(errors="replace").partition(" ")
-            if pid_text.strip().isdigit() and int(pid_text) != os.getpid() and \
-                    host.strip() == socket.gethostname() and _alive(int(pid_text)):
+            if (
+                pid_text.strip().isdigit()
+                and int(pid_text) != os.getpid()
+                and host.strip() == socket.gethostname()
+                and _alive(int(pid_text))
+            ):
                 os.close(fd)  # a live run that locks by pid file only (older difftex)
-                raise OutputError(f"another difftex run (pid {int(pid_text)}) is writing to "
-                                  f"this output directory", self.path,
-                                  fix="wait for it to finish or choose another --out")
+                raise OutputError(
+                    f"another difftex run (pid {int(pid_text)}) is writing to "
+                    f"this output directory",
+                    self.path,
+                    fix="wait for it to finish or choose another --out",
+                )
             os.ftruncate(fd, 0)
             os.lseek(fd, 0, os.SEEK_SET)
             os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
             self._lock_fd = fd
             self._claimed = True
             return
-        raise OutputError("could not lock the output directory", self.path,
-                          fix="try again")
+        raise OutputError("could not lock the output directory", self.path, fix="try again")
 
-    def _survey(self, check_staging: bool = True) -> "_Survey":
+    def _survey(self, check_staging: bool = True) -> _Survey:
         """What OUT holds, refused (OutputError) unless every file in it is one a difftex run's
         record lists, unchanged, and --overwrite allows replacing it. Reads only."""
         out = self.path
@@ -225,42 +264,60 @@ class OutputDir:
             name, path = entry.name, out / entry.name
             if name in (LOCK, JOURNAL, STAGING):
                 want_dir = name == STAGING
-                kind_ok = entry.is_dir(follow_symlinks=False) if want_dir else \
-                    entry.is_file(follow_symlinks=False)
+                kind_ok = (
+                    entry.is_dir(follow_symlinks=False)
+                    if want_dir
+                    else entry.is_file(follow_symlinks=False)
+                )
                 if entry.is_symlink() or not kind_ok:
-                    raise OutputError(f"{name} in the output directory is not difftex's (a link "
-                                      f"or an unexpected kind of file)", out,
-                                      fix=f"remove {name}, or choose another --out")
+                    raise OutputError(
+                        f"{name} in the output directory is not difftex's (a link "
+                        f"or an unexpected kind of file)",
+                        out,
+                        fix=f"remove {name}, or choose another --out",
+                    )
                 if want_dir and check_staging:
                     staging = _walk(path, "")
-                    odd = [rel for rel in staging[0] if not _staged_name(rel)] + \
-                          [rel + "/" for rel in staging[1] if rel.split("/")[0] not in RUN_DIRS]
+                    odd = [rel for rel in staging[0] if not _staged_name(rel)] + [
+                        rel + "/" for rel in staging[1] if rel.split("/")[0] not in RUN_DIRS
+                    ]
                     if odd:
-                        raise OutputError(f"{STAGING} in the output directory holds files "
-                                          f"difftex did not put there ({_some(odd)})", path,
-                                          fix=f"move them out and remove {STAGING}, or choose "
-                                              f"another --out")
+                        raise OutputError(
+                            f"{STAGING} in the output directory holds files "
+                            f"difftex did not put there ({_some(odd)})",
+                            path,
+                            fix=f"move them out and remove {STAGING}, or choose another --out",
+                        )
             elif name.startswith(".") and name.endswith(".tmp"):
                 continue  # never difftex's in OUT itself, and never touched
             elif name in RUN_DIRS:
                 if entry.is_symlink() or not entry.is_dir(follow_symlinks=False):
-                    raise OutputError(f"{name} in the output directory is not a folder (a file "
-                                      f"or a link), so not difftex's", path,
-                                      fix="move it out of OUT, or choose another --out")
+                    raise OutputError(
+                        f"{name} in the output directory is not a folder (a file "
+                        f"or a link), so not difftex's",
+                        path,
+                        fix="move it out of OUT, or choose another --out",
+                    )
                 files, subdirs = _walk(path, name)
                 found += files
                 dirs += subdirs + [name]
             elif name in RUN_FILES:
                 if entry.is_symlink() or not entry.is_file(follow_symlinks=False):
-                    raise OutputError(f"{name} in the output directory is not a file (a folder "
-                                      f"or a link), so not difftex's", path,
-                                      fix="move it out of OUT, or choose another --out")
+                    raise OutputError(
+                        f"{name} in the output directory is not a file (a folder "
+                        f"or a link), so not difftex's",
+                        path,
+                        fix="move it out of OUT, or choose another --out",
+                    )
                 found.append(name)
             else:
                 foreign.append(name)
         if foreign:
-            raise OutputError(f"the output directory holds files difftex did not write "
-                              f"({_some(foreign)})", out, fix="choose an empty or new --out")
+            raise OutputError(
+                f"the output directory holds files difftex did not write ({_some(foreign)})",
+                out,
+                fix="choose an empty or new --out",
+            )
         record, complete = None, False
         if "report.json" in found:
             found.remove("report.json")
@@ -268,41 +325,59 @@ class OutputDir:
             if isinstance(data, dict) and data.get("difftex_report") == 1:
                 record = _parse_record(data.get(MANIFEST_KEY))
             if record is None:
-                raise OutputError("report.json in the output directory has no valid record of "
-                                  f"the files its run wrote ('{MANIFEST_KEY}'), so nothing in "
-                                  "OUT is known to be difftex's (hand-written, or an older "
-                                  "difftex's)", out / "report.json",
-                                  fix="move OUT's files elsewhere yourself, or choose another "
-                                      "--out")
+                raise OutputError(
+                    "report.json in the output directory has no valid record of "
+                    f"the files its run wrote ('{MANIFEST_KEY}'), so nothing in "
+                    "OUT is known to be difftex's (hand-written, or an older "
+                    "difftex's)",
+                    out / "report.json",
+                    fix="move OUT's files elsewhere yourself, or choose another --out",
+                )
             complete = True
         elif (out / JOURNAL).exists():
             data = _read_json(out / JOURNAL)
             if isinstance(data, dict) and data.get("difftex_commit") == 1:
                 record = _parse_record(data.get("files"))
             if record is None:
-                raise OutputError(f"{JOURNAL} in the output directory is not difftex's",
-                                  out / JOURNAL, fix=f"remove {JOURNAL}, or choose another --out")
+                raise OutputError(
+                    f"{JOURNAL} in the output directory is not difftex's",
+                    out / JOURNAL,
+                    fix=f"remove {JOURNAL}, or choose another --out",
+                )
         if record is None and found:
-            raise OutputError(f"the output directory holds {_some(found)} but no record of a "
-                              f"difftex run that wrote them (report.json or {JOURNAL})", out,
-                              fix="move them out of OUT, or choose an empty or new --out")
+            raise OutputError(
+                f"the output directory holds {_some(found)} but no record of a "
+                f"difftex run that wrote them (report.json or {JOURNAL})",
+                out,
+                fix="move them out of OUT, or choose an empty or new --out",
+            )
         if record is not None and not self.overwrite:
             if complete:
-                raise OutputError("the output directory holds a previous run", out,
-                                  fix="pass --overwrite to replace it, or choose another --out")
-            raise OutputError("the output directory holds an incomplete run (no valid "
-                              "report.json)", out,
-                              fix="pass --overwrite to replace it, or choose another --out")
+                raise OutputError(
+                    "the output directory holds a previous run",
+                    out,
+                    fix="pass --overwrite to replace it, or choose another --out",
+                )
+            raise OutputError(
+                "the output directory holds an incomplete run (no valid report.json)",
+                out,
+                fix="pass --overwrite to replace it, or choose another --out",
+            )
         for rel in found:
             if rel not in record:
-                raise OutputError(f"{rel} in the output directory was not written by difftex "
-                                  f"(its run's record does not list it)", out / rel,
-                                  fix="move it out of OUT (difftex removes only what it wrote), "
-                                      "or choose another --out")
+                raise OutputError(
+                    f"{rel} in the output directory was not written by difftex "
+                    f"(its run's record does not list it)",
+                    out / rel,
+                    fix="move it out of OUT (difftex removes only what it wrote), "
+                    "or choose another --out",
+                )
             if _file_digest(out / rel) not in record[rel]:
-                raise OutputError(f"{rel} in the output directory was changed since difftex "
-                                  f"wrote it", out / rel,
-                                  fix="move it out of OUT to keep it, or choose another --out")
+                raise OutputError(
+                    f"{rel} in the output directory was changed since difftex wrote it",
+                    out / rel,
+                    fix="move it out of OUT to keep it, or choose another --out",
+                )
         return _Survey(found, dirs, complete, record or {}, staging)
 
     def write_image(self, name: str, image) -> Path:
@@ -312,9 +387,10 @@ class OutputDir:
         if not _run_path(name):  # a stage's debug name with '..' or a slash at the wrong place
             raise ValueError(f"{name!r} is not a path difftex writes in a run directory")
         path = self.staging / name
-        with self._os_errors(f"cannot write {name}",
-                             "free some space or choose another --out (a previous run in it is "
-                             "kept as it was)"):
+        with self._os_errors(
+            f"cannot write {name}",
+            "free some space or choose another --out (a previous run in it is kept as it was)",
+        ):
             write_atomic(path, data)
         if name != "report.json":
             self._written[name] = (len(data), hashlib.sha256(data).hexdigest())
@@ -326,17 +402,20 @@ class OutputDir:
 
     def write_report(self, report: dict) -> Path:
         """Stage report.json with the record (``outputs``) of every file staged before it."""
-        report[MANIFEST_KEY] = {rel: {"size": size, "sha256": digest}
-                                for rel, (size, digest) in sorted(self._written.items())}
+        report[MANIFEST_KEY] = {
+            rel: {"size": size, "sha256": digest}
+            for rel, (size, digest) in sorted(self._written.items())
+        }
         return self.write_bytes("report.json", json.dumps(report, indent=2).encode() + b"\n")
 
     def commit(self, before_report=None) -> None:
         """Replace the previous run's recorded files with the staged run; report.json last.
 
         ``before_report``: called with the pictures in OUT, report.json not yet (a hook)."""
-        with self._os_errors("cannot move the new run into the output directory",
-                             "free some space or fix the permissions, then run again with "
-                             "--overwrite"):
+        with self._os_errors(
+            "cannot move the new run into the output directory",
+            "free some space or fix the permissions, then run again with --overwrite",
+        ):
             self._commit(before_report)
 
     def _commit(self, before_report=None) -> None:
@@ -349,8 +428,10 @@ class OutputDir:
             if rel in new:
                 entries.append(new[rel])
             journal[rel] = [{"size": size, "sha256": digest} for size, digest in entries]
-        write_atomic(out / JOURNAL, json.dumps({"difftex_commit": 1, "files": journal},
-                                               indent=1).encode() + b"\n")
+        write_atomic(
+            out / JOURNAL,
+            json.dumps({"difftex_commit": 1, "files": journal}, indent=1).encode() + b"\n",
+        )
         _fsync_dir(out)
         if old.complete:
             os.unlink(out / "report.json")
@@ -415,8 +496,13 @@ def _run_path(rel: str) -> bool:
     if rel in RUN_FILES:
         return True
     parts = rel.split("/")
-    return (len(parts) >= 2 and parts[0] in RUN_DIRS and "\\" not in rel and "\0" not in rel
-            and all(part not in ("", ".", "..") for part in parts))
+    return (
+        len(parts) >= 2
+        and parts[0] in RUN_DIRS
+        and "\\" not in rel
+        and "\0" not in rel
+        and all(part not in ("", ".", "..") for part in parts)
+    )
 
 
 def _staged_name(rel: str) -> bool:
@@ -435,11 +521,14 @@ def _walk(path: Path, rel: str) -> tuple[list[str], list[str]]:
     dirs: list[str] = []
     for entry in sorted(os.scandir(path), key=lambda e: e.name):
         sub = f"{rel}/{entry.name}" if rel else entry.name
-        if entry.is_symlink() or not (entry.is_file(follow_symlinks=False) or
-                                      entry.is_dir(follow_symlinks=False)):
-            raise OutputError("a link or special file where difftex writes only files and "
-                              "folders", Path(path) / entry.name,
-                              fix="move it out of the output directory, or choose another --out")
+        if entry.is_symlink() or not (
+            entry.is_file(follow_symlinks=False) or entry.is_dir(follow_symlinks=False)
+        ):
+            raise OutputError(
+                "a link or special file where difftex writes only files and folders",
+                Path(path) / entry.name,
+                fix="move it out of the output directory, or choose another --out",
+            )
         if entry.is_dir(follow_symlinks=False):
             more_files, more_dirs = _walk(Path(path) / entry.name, sub)
             files += more_files
@@ -489,17 +578,22 @@ def _parse_record(files) -> dict[str, set[tuple[int, str]]] | None:
         if not isinstance(rel, str) or rel == "report.json" or not _run_path(rel):
             return None
         entries = set()
-        for item in (value if isinstance(value, list) else [value]):
+        for item in value if isinstance(value, list) else [value]:
             size = item.get("size") if isinstance(item, dict) else None
             digest = item.get("sha256") if isinstance(item, dict) else None
-            if type(size) is not int or size < 0 or not isinstance(digest, str) or \
-                    not _HEX64.fullmatch(digest):
+            if (
+                type(size) is not int
+                or size < 0
+                or not isinstance(digest, str)
+                or not _HEX64.fullmatch(digest)
+            ):
                 return None
             entries.add((size, digest))
         if not entries:
             return None
         record[rel] = entries
     return record
+
 
 def _fsync_dir(path: Path) -> None:
     try:

@@ -4,13 +4,14 @@ A stage declares its parameters as :class:`Param` objects; the pipeline loader v
 ``with:`` value and every ``--set`` override against them, so a typo or a wrong type is an error
 at load time with the file position, never a surprise inside a stage.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from .yamlio import check_value, loads_yaml
 from .errors import PipelineError
+from .yamlio import check_value, loads_yaml
 
 _TYPES = {"int": int, "float": float, "bool": bool, "str": str, "list": list, "dict": dict}
 #: bound of int parameters that declare none: stages hand them to numpy and OpenCV as C ints,
@@ -52,12 +53,14 @@ def check_product(params: dict, names: tuple[str, ...], maximum: float, what: st
     for value in values:
         product *= value
     if product > maximum:
-        shown = " x ".join(f"{name} {params[name]:g}" for name in names
-                           if params.get(name) is not None)
-        raise ParamConflict(f"{shown} = {product:g} {what}, more than the {maximum:g} the "
-                            f"stage can do in reasonable time and memory",
-                            fix=f"lower {' or '.join(names)} so that the product is at most "
-                                f"{maximum:g}")
+        shown = " x ".join(
+            f"{name} {params[name]:g}" for name in names if params.get(name) is not None
+        )
+        raise ParamConflict(
+            f"{shown} = {product:g} {what}, more than the {maximum:g} the "
+            f"stage can do in reasonable time and memory",
+            fix=f"lower {' or '.join(names)} so that the product is at most {maximum:g}",
+        )
 
 
 @dataclass(frozen=True)
@@ -92,12 +95,23 @@ class Param:
         if self.type == "int":
             minimum = -INT_LIMIT if minimum is None else minimum
             maximum = INT_LIMIT if maximum is None else maximum
-        value = check_value(value, self.kinds(), name, path, mark, minimum=minimum,
-                            maximum=maximum, choices=self.choices, error=PipelineError)
+        value = check_value(
+            value,
+            self.kinds(),
+            name,
+            path,
+            mark,
+            minimum=minimum,
+            maximum=maximum,
+            choices=self.choices,
+            error=PipelineError,
+        )
         if self.type == "list" and value is not None and self.items:
             kind = _TYPES[self.items]
-            value = [check_value(v, kind, f"{name}[{i}]", path, mark, error=PipelineError)
-                     for i, v in enumerate(value)]
+            value = [
+                check_value(v, kind, f"{name}[{i}]", path, mark, error=PipelineError)
+                for i, v in enumerate(value)
+            ]
         return value
 
     def parse_text(self, text: str, name: str, path: str) -> Any:
@@ -113,8 +127,9 @@ class Param:
             try:
                 value = loads_yaml(text, path)
             except Exception:
-                raise PipelineError(f"cannot parse {name}={text!r}", path,
-                                    fix=f"give {name} as {self.type}") from None
+                raise PipelineError(
+                    f"cannot parse {name}={text!r}", path, fix=f"give {name} as {self.type}"
+                ) from None
         return self.check(value, name, path, None)
 
     def describe(self) -> str:

@@ -21,6 +21,7 @@ plugins (with "did you mean"), parameter types and ranges, wiring, cycles. ``--s
 (:func:`apply_overrides`) go through the same checks; then a stage's optional classmethod
 ``check_params(params)`` checks values that are bounded together (:class:`~.params.ParamConflict`).
 """
+
 from __future__ import annotations
 
 import re
@@ -33,7 +34,8 @@ from .errors import DifftexError, PipelineError
 from .params import ParamConflict
 from .registry import Registry, default_registry
 from .stage import Stage
-from .yamlio import INT64_MAX as SEED_MAX, Node, did_you_mean, load_yaml, loads_yaml
+from .yamlio import INT64_MAX as SEED_MAX
+from .yamlio import Node, did_you_mean, load_yaml, loads_yaml
 
 SOURCE = "capture"  # the pseudo-stage that provides the Capture
 #: the stage ``--corners`` puts in place of the fitter (its ``corners`` param takes the quad)
@@ -56,7 +58,7 @@ class StageSpec:
     use: str
     cls: type[Stage]
     params: dict[str, Any]
-    inputs: dict[str, tuple[str, str]]        # slot -> (stage id or "capture", output slot)
+    inputs: dict[str, tuple[str, str]]  # slot -> (stage id or "capture", output slot)
     explicit_inputs: dict[str, str] = field(default_factory=dict)
     mark: tuple[int | None, int | None] = (None, None)
 
@@ -80,8 +82,12 @@ class Pipeline:
         return _topological(self)
 
 
-def load_pipeline(path: str | Path, registry: Registry | None = None,
-                  overrides: list[str] | tuple[str, ...] = (), corners=None) -> Pipeline:
+def load_pipeline(
+    path: str | Path,
+    registry: Registry | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    corners=None,
+) -> Pipeline:
     """Load, validate and wire a pipeline file; with ``corners`` (``--corners``: text, a file
     or 8 numbers) replace its segment and fit stages (:func:`use_corners`); then apply the
     ``--set`` overrides (so ``--set fit.aspect=1.5`` reaches the manual fitter)."""
@@ -90,20 +96,30 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
     data = load_yaml(path)
     node = Node(data, path, error=PipelineError)
     if "difftex_pipeline" not in node.data:
-        node.fail("not a difftex pipeline: 'difftex_pipeline: 1' is missing",
-                  fix="start the file with 'difftex_pipeline: 1'")
-    node.check_keys(["difftex_pipeline", "name", "description", "seed", "stages"],
-                    required=["difftex_pipeline", "stages"])
+        node.fail(
+            "not a difftex pipeline: 'difftex_pipeline: 1' is missing",
+            fix="start the file with 'difftex_pipeline: 1'",
+        )
+    node.check_keys(
+        ["difftex_pipeline", "name", "description", "seed", "stages"],
+        required=["difftex_pipeline", "stages"],
+    )
     version = node.get("difftex_pipeline", int)
     if version != 1:
-        node.fail(f"unsupported pipeline version {version}", "difftex_pipeline",
-                  fix="this difftex reads difftex_pipeline: 1")
+        node.fail(
+            f"unsupported pipeline version {version}",
+            "difftex_pipeline",
+            fix="this difftex reads difftex_pipeline: 1",
+        )
     name = node.get("name", str, _label(path.stem))
     if not _NAME_RE.fullmatch(name):
-        node.fail(f"pipeline name {name[:40]!r}{'...' if len(name) > 40 else ''} is not a plain "
-                  f"label (it names the run folder runs/<name>-<time>)", "name",
-                  fix="use 1 to 64 letters, digits, '.', '_' or '-', starting with a letter or "
-                      "digit, e.g. 'name: my-pipeline'")
+        node.fail(
+            f"pipeline name {name[:40]!r}{'...' if len(name) > 40 else ''} is not a plain "
+            f"label (it names the run folder runs/<name>-<time>)",
+            "name",
+            fix="use 1 to 64 letters, digits, '.', '_' or '-', starting with a letter or "
+            "digit, e.g. 'name: my-pipeline'",
+        )
     seed = node.get("seed", int, 0, minimum=0, maximum=SEED_MAX)
     description = node.get("description", str, "")
     items = node.items_of("stages")
@@ -117,20 +133,31 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
         use = snode.get("use", str)
         stage_id = snode.get("id", str, use.split(".")[0])
         if not _ID_RE.match(stage_id) or stage_id == SOURCE:
-            snode.fail(f"stage id {stage_id!r} is not a valid id", "id",
-                       fix="use letters, digits, '_' or '-' (and not 'capture')")
+            snode.fail(
+                f"stage id {stage_id!r} is not a valid id",
+                "id",
+                fix="use letters, digits, '_' or '-' (and not 'capture')",
+            )
         if stage_id in ids:
-            snode.fail(f"stage id {stage_id!r} is used twice (first at line {ids[stage_id][0]})",
-                       "id" if snode.has("id") else "use",
-                       fix="give each stage a unique 'id:'")
+            snode.fail(
+                f"stage id {stage_id!r} is used twice (first at line {ids[stage_id][0]})",
+                "id" if snode.has("id") else "use",
+                fix="give each stage a unique 'id:'",
+            )
         ids[stage_id] = snode.key_mark("id" if snode.has("id") else "use")
         if use not in registry:
             broken = registry.broken.get(use)
             if broken:
-                snode.fail(f"stage plugin {use!r} is installed but failed to load ({broken})",
-                           "use", fix="reinstall the plugin's distribution")
-            snode.fail(registry.unknown(use), "use",
-                       fix="run 'difftex plugins' to list the installed stages")
+                snode.fail(
+                    f"stage plugin {use!r} is installed but failed to load ({broken})",
+                    "use",
+                    fix="reinstall the plugin's distribution",
+                )
+            snode.fail(
+                registry.unknown(use),
+                "use",
+                fix="run 'difftex plugins' to list the installed stages",
+            )
         cls = registry.get(use)
         params = _check_params(cls, snode, path, f"{stage_id}")
         explicit: dict[str, str] = {}
@@ -138,10 +165,14 @@ def load_pipeline(path: str | Path, registry: Registry | None = None,
         if wiring is not None:
             for slot in wiring.data:
                 if slot not in cls.inputs:
-                    wiring.fail(f"{use} has no input {slot!r}{did_you_mean(slot, cls.inputs)}",
-                                slot, at_value=False,
-                                fix="inputs: " + ", ".join(cls.inputs) if cls.inputs
-                                else "this stage takes no inputs")
+                    wiring.fail(
+                        f"{use} has no input {slot!r}{did_you_mean(slot, cls.inputs)}",
+                        slot,
+                        at_value=False,
+                        fix="inputs: " + ", ".join(cls.inputs)
+                        if cls.inputs
+                        else "this stage takes no inputs",
+                    )
                 explicit[slot] = wiring.get(slot, str)
         specs.append(StageSpec(stage_id, use, cls, params, {}, explicit, snode.mark))
     pipeline = Pipeline(path, name, seed, specs, description)
@@ -165,8 +196,9 @@ def _check_together(spec: StageSpec, path: Path) -> None:
     try:
         check(spec.params)
     except ParamConflict as exc:
-        raise PipelineError(f"stage {spec.id!r} ({spec.use}): {exc}", path, *spec.mark,
-                            fix=exc.fix) from None
+        raise PipelineError(
+            f"stage {spec.id!r} ({spec.use}): {exc}", path, *spec.mark, fix=exc.fix
+        ) from None
 
 
 def _check_params(cls: type[Stage], snode: Node, path: Path, stage_id: str) -> dict[str, Any]:
@@ -177,13 +209,18 @@ def _check_params(cls: type[Stage], snode: Node, path: Path, stage_id: str) -> d
     known = [p.name for p in cls.params]
     for key in with_node.data:
         if key not in known:
-            with_node.fail(f"{cls.name} has no parameter {key!r}{did_you_mean(key, known)}", key,
-                           at_value=False,
-                           fix=("parameters: " + ", ".join(known)) if known
-                           else "this stage takes no parameters")
+            with_node.fail(
+                f"{cls.name} has no parameter {key!r}{did_you_mean(key, known)}",
+                key,
+                at_value=False,
+                fix=("parameters: " + ", ".join(known))
+                if known
+                else "this stage takes no parameters",
+            )
         param = cls.param(key)
-        params[key] = param.check(with_node.data[key], f"{stage_id}.{key}", str(path),
-                                  with_node.value_mark(key))
+        params[key] = param.check(
+            with_node.data[key], f"{stage_id}.{key}", str(path), with_node.value_mark(key)
+        )
     return params
 
 
@@ -202,24 +239,43 @@ def _wire(pipeline: Pipeline) -> None:
                 out_slot = out_slot or slot
                 if producer == SOURCE:
                     if not (isinstance(want, type) and issubclass(Capture, want)):
-                        raise PipelineError(f"stage {spec.id!r} input {slot!r} needs "
-                                            f"{want.__name__}, the capture is not one", path,
-                                            line, col, fix="wire it to a stage that produces it")
+                        raise PipelineError(
+                            f"stage {spec.id!r} input {slot!r} needs "
+                            f"{want.__name__}, the capture is not one",
+                            path,
+                            line,
+                            col,
+                            fix="wire it to a stage that produces it",
+                        )
                     spec.inputs[slot] = (SOURCE, SOURCE)
                     continue
                 if producer not in by_id:
-                    raise PipelineError(f"stage {spec.id!r} input {slot!r} is wired to unknown "
-                                        f"stage {producer!r}{did_you_mean(producer, by_id)}",
-                                        path, line, col, fix="name an existing stage id")
+                    raise PipelineError(
+                        f"stage {spec.id!r} input {slot!r} is wired to unknown "
+                        f"stage {producer!r}{did_you_mean(producer, by_id)}",
+                        path,
+                        line,
+                        col,
+                        fix="name an existing stage id",
+                    )
                 if producer == spec.id:
-                    raise PipelineError(f"stage {spec.id!r} input {slot!r} is wired to itself",
-                                        path, line, col, fix="wire it to another stage")
+                    raise PipelineError(
+                        f"stage {spec.id!r} input {slot!r} is wired to itself",
+                        path,
+                        line,
+                        col,
+                        fix="wire it to another stage",
+                    )
                 outputs = by_id[producer].cls.outputs
                 if out_slot not in outputs:
-                    raise PipelineError(f"stage {producer!r} ({by_id[producer].use}) has no "
-                                        f"output {out_slot!r}{did_you_mean(out_slot, outputs)}",
-                                        path, line, col,
-                                        fix="outputs: " + ", ".join(outputs))
+                    raise PipelineError(
+                        f"stage {producer!r} ({by_id[producer].use}) has no "
+                        f"output {out_slot!r}{did_you_mean(out_slot, outputs)}",
+                        path,
+                        line,
+                        col,
+                        fix="outputs: " + ", ".join(outputs),
+                    )
                 _check_type(outputs[out_slot], want, spec, slot, producer, path)
                 spec.inputs[slot] = (producer, out_slot)
                 continue
@@ -232,11 +288,16 @@ def _wire(pipeline: Pipeline) -> None:
                     found = earlier
                     break
             if found is None:
-                raise PipelineError(f"stage {spec.id!r} ({spec.use}) needs input {slot!r} "
-                                    f"({getattr(want, '__name__', want)}) but no earlier stage "
-                                    f"produces it", path, line, col,
-                                    fix=f"add a stage that outputs {slot!r} before it, or wire "
-                                        f"it with 'inputs: {{{slot}: STAGE_ID}}'")
+                raise PipelineError(
+                    f"stage {spec.id!r} ({spec.use}) needs input {slot!r} "
+                    f"({getattr(want, '__name__', want)}) but no earlier stage "
+                    f"produces it",
+                    path,
+                    line,
+                    col,
+                    fix=f"add a stage that outputs {slot!r} before it, or wire "
+                    f"it with 'inputs: {{{slot}: STAGE_ID}}'",
+                )
             _check_type(found.cls.outputs[slot], want, spec, slot, found.id, path)
             spec.inputs[slot] = (found.id, slot)
 
@@ -244,9 +305,14 @@ def _wire(pipeline: Pipeline) -> None:
 def _check_type(have, want, spec: StageSpec, slot: str, producer: str, path: str) -> None:
     if isinstance(have, type) and isinstance(want, type) and not issubclass(have, want):
         line, col = spec.mark
-        raise PipelineError(f"stage {spec.id!r} input {slot!r} needs {want.__name__} but stage "
-                            f"{producer!r} gives {have.__name__}", path, line, col,
-                            fix="wire it to a stage that produces the right artifact")
+        raise PipelineError(
+            f"stage {spec.id!r} input {slot!r} needs {want.__name__} but stage "
+            f"{producer!r} gives {have.__name__}",
+            path,
+            line,
+            col,
+            fix="wire it to a stage that produces the right artifact",
+        )
 
 
 def _topological(pipeline: Pipeline) -> list[StageSpec]:
@@ -258,9 +324,13 @@ def _topological(pipeline: Pipeline) -> list[StageSpec]:
         if state.get(spec.id) == 2:
             return
         if state.get(spec.id) == 1:
-            cycle = " -> ".join(chain[chain.index(spec.id):] + [spec.id])
-            raise PipelineError(f"the stage wiring has a cycle: {cycle}", pipeline.path,
-                                *spec.mark, fix="remove one of the explicit inputs")
+            cycle = " -> ".join(chain[chain.index(spec.id) :] + [spec.id])
+            raise PipelineError(
+                f"the stage wiring has a cycle: {cycle}",
+                pipeline.path,
+                *spec.mark,
+                fix="remove one of the explicit inputs",
+            )
         state[spec.id] = 1
         for producer, _ in spec.inputs.values():
             if producer != SOURCE:
@@ -280,43 +350,60 @@ def apply_overrides(pipeline: Pipeline, overrides) -> None:
         key, sep, value = text.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise PipelineError(f"override {text!r} is not KEY=VALUE", where,
-                                fix="write --set STAGE_ID.PARAM=VALUE")
+            raise PipelineError(
+                f"override {text!r} is not KEY=VALUE", where, fix="write --set STAGE_ID.PARAM=VALUE"
+            )
         if key == "seed":
             try:
                 seed = loads_yaml(value, where)
             except Exception:
                 seed = None
             if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= SEED_MAX:
-                raise PipelineError(f"seed must be a non-negative integer of at most {SEED_MAX}, "
-                                    f"not {value[:40]!r}", where, fix="write --set seed=N")
+                raise PipelineError(
+                    f"seed must be a non-negative integer of at most {SEED_MAX}, "
+                    f"not {value[:40]!r}",
+                    where,
+                    fix="write --set seed=N",
+                )
             pipeline.seed = seed
             continue
         stage_id, dot, param = key.partition(".")
         ids = [s.id for s in pipeline.stages]
         if not dot or not param:
-            raise PipelineError(f"override key {key!r} must be STAGE_ID.PARAM", where,
-                                fix=f"stage ids in {pipeline.path.name}: {', '.join(ids)}")
+            raise PipelineError(
+                f"override key {key!r} must be STAGE_ID.PARAM",
+                where,
+                fix=f"stage ids in {pipeline.path.name}: {', '.join(ids)}",
+            )
         if stage_id not in ids:
-            raise PipelineError(f"no stage with id {stage_id!r} in {pipeline.path}"
-                                f"{did_you_mean(stage_id, ids)}", where,
-                                fix=f"stage ids: {', '.join(ids)}")
+            raise PipelineError(
+                f"no stage with id {stage_id!r} in {pipeline.path}{did_you_mean(stage_id, ids)}",
+                where,
+                fix=f"stage ids: {', '.join(ids)}",
+            )
         spec = pipeline.stage(stage_id)
         known = [p.name for p in spec.cls.params]
         if param not in known:
-            raise PipelineError(f"{spec.use} has no parameter {param!r}"
-                                f"{did_you_mean(param, known)}", where,
-                                fix=("parameters: " + ", ".join(known)) if known
-                                else "this stage takes no parameters")
+            raise PipelineError(
+                f"{spec.use} has no parameter {param!r}{did_you_mean(param, known)}",
+                where,
+                fix=("parameters: " + ", ".join(known))
+                if known
+                else "this stage takes no parameters",
+            )
         spec.params[param] = spec.cls.param(param).parse_text(value, key, where)
 
 
 # ---------------------------------------------------------------------------- --corners
 
+
 def _produces(cls: type[Stage], kind: type) -> list[str]:
     """The output slots of a stage class whose artifact type is ``kind`` (or a subclass)."""
-    return [slot for slot, have in cls.outputs.items()
-            if isinstance(have, type) and issubclass(have, kind)]
+    return [
+        slot
+        for slot, have in cls.outputs.items()
+        if isinstance(have, type) and issubclass(have, kind)
+    ]
 
 
 def parse_corners(value) -> list[float]:
@@ -325,8 +412,10 @@ def parse_corners(value) -> list[float]:
     run's report.json), or already a sequence. Shape and types only; the quad's geometry is
     the manual fitter's ``check_params``. Raises :class:`PipelineError` naming the flag."""
     where = CORNERS_FLAG
-    fix = ("give --corners=x1,y1,x2,y2,x3,y3,x4,y4 (reference-image pixels: the texture's "
-           "top-left, top-right, bottom-right, bottom-left) or a .yaml/.json file holding them")
+    fix = (
+        "give --corners=x1,y1,x2,y2,x3,y3,x4,y4 (reference-image pixels: the texture's "
+        "top-left, top-right, bottom-right, bottom-left) or a .yaml/.json file holding them"
+    )
     data = value
     if isinstance(value, (str, Path)):
         text = str(value).strip()
@@ -336,30 +425,35 @@ def parse_corners(value) -> list[float]:
             try:
                 data = load_yaml(candidate)
             except DifftexError as exc:
-                raise PipelineError(f"cannot read the {CORNERS_FLAG} file ({exc.message})",
-                                    text, fix=exc.fix or fix) from None
+                raise PipelineError(
+                    f"cannot read the {CORNERS_FLAG} file ({exc.message})", text, fix=exc.fix or fix
+                ) from None
             if isinstance(data, dict):
                 if "corners" not in data:
-                    raise PipelineError(f"the {CORNERS_FLAG} file has no 'corners' key", text,
-                                        fix=fix)
+                    raise PipelineError(
+                        f"the {CORNERS_FLAG} file has no 'corners' key", text, fix=fix
+                    )
                 data = data["corners"]
         else:
             try:
                 data = [float(part) for part in text.split(",")]
             except ValueError:
-                raise PipelineError(f"{text[:60]!r} is not 8 comma-separated numbers", where,
-                                    fix=fix) from None
+                raise PipelineError(
+                    f"{text[:60]!r} is not 8 comma-separated numbers", where, fix=fix
+                ) from None
     if isinstance(data, (list, tuple)) and all(isinstance(p, (list, tuple)) for p in data):
         data = [v for pair in data for v in (pair if len(pair) == 2 else [None] * 3)]
     numbers = []
     for v in data if isinstance(data, (list, tuple)) else [None] * 9:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise PipelineError(f"the corners must be 8 numbers, not {str(data)[:80]}", where,
-                                fix=fix)
+            raise PipelineError(
+                f"the corners must be 8 numbers, not {str(data)[:80]}", where, fix=fix
+            )
         numbers.append(float(v))
     if len(numbers) != 8:
-        raise PipelineError(f"the corners must be 8 numbers (4 x, y pairs), not {len(numbers)}",
-                            where, fix=fix)
+        raise PipelineError(
+            f"the corners must be 8 numbers (4 x, y pairs), not {len(numbers)}", where, fix=fix
+        )
     return numbers
 
 
@@ -375,16 +469,21 @@ def use_corners(pipeline: Pipeline, corners, registry: Registry | None = None) -
     registry = registry or default_registry()
     fitters = [spec for spec in pipeline.stages if _produces(spec.cls, Quad)]
     if not fitters:
-        raise PipelineError(f"{CORNERS_FLAG}: no stage of {pipeline.path.name} outputs a quad "
-                            f"(the fitter that --corners replaces)", pipeline.path,
-                            fix="use a pipeline with a fit stage, e.g. pipelines/default.yaml")
+        raise PipelineError(
+            f"{CORNERS_FLAG}: no stage of {pipeline.path.name} outputs a quad "
+            f"(the fitter that --corners replaces)",
+            pipeline.path,
+            fix="use a pipeline with a fit stage, e.g. pipelines/default.yaml",
+        )
     if MANUAL_FITTER not in registry:
-        raise PipelineError(f"{CORNERS_FLAG} needs the stage plugin {MANUAL_FITTER!r}, which is "
-                            f"not installed", CORNERS_FLAG, fix="reinstall difftex")
+        raise PipelineError(
+            f"{CORNERS_FLAG} needs the stage plugin {MANUAL_FITTER!r}, which is not installed",
+            CORNERS_FLAG,
+            fix="reinstall difftex",
+        )
     cls = registry.get(MANUAL_FITTER)
     params = cls.defaults()
-    params["corners"] = cls.param("corners").check(list(corners), CORNERS_FLAG, CORNERS_FLAG,
-                                                   None)
+    params["corners"] = cls.param("corners").check(list(corners), CORNERS_FLAG, CORNERS_FLAG, None)
     try:
         getattr(cls, "check_params", lambda p: None)(params)
     except ParamConflict as exc:
@@ -396,8 +495,9 @@ def use_corners(pipeline: Pipeline, corners, registry: Registry | None = None) -
         if spec.id in replaced:
             # keep explicit wiring of the inputs the manual fitter shares (e.g. which diffuse)
             explicit = {k: v for k, v in spec.explicit_inputs.items() if k in cls.inputs}
-            pipeline.stages[i] = StageSpec(spec.id, MANUAL_FITTER, cls, dict(params), {},
-                                           explicit, spec.mark)
+            pipeline.stages[i] = StageSpec(
+                spec.id, MANUAL_FITTER, cls, dict(params), {}, explicit, spec.mark
+            )
     for spec in pipeline.stages:  # consumers of a quad slot of another name follow the new one
         for slot, (producer, out_slot) in spec.inputs.items():
             if producer in replaced and out_slot != new_slot:
@@ -405,9 +505,14 @@ def use_corners(pipeline: Pipeline, corners, registry: Registry | None = None) -
     _rewire(pipeline)
     while True:
         now = _consumers(pipeline)
-        dead = [spec for spec in pipeline.stages
-                if spec.id not in replaced and old_consumers.get(spec.id)
-                and not now.get(spec.id) and not getattr(spec.cls, "products", None)]
+        dead = [
+            spec
+            for spec in pipeline.stages
+            if spec.id not in replaced
+            and old_consumers.get(spec.id)
+            and not now.get(spec.id)
+            and not getattr(spec.cls, "products", None)
+        ]
         if not dead:
             break
         gone = {spec.id for spec in dead}

@@ -12,14 +12,15 @@ material rendered by an installed previewer: the ``difftex.previewers`` entry po
 the simulator fills; the framework never renders itself). An ``Image`` product with no pixels
 (:func:`not_produced`) is a product its stage was not asked for: no file.
 """
+
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -99,8 +100,11 @@ def pictures(capture, chosen: dict[str, Artifact]) -> dict[str, np.ndarray]:
         artifact = chosen.get(name)
         if product.file is None or not _produced(artifact):
             continue
-        out[product.file] = encode_for(capture, artifact.pixels) if product.frames_encoding \
+        out[product.file] = (
+            encode_for(capture, artifact.pixels)
+            if product.frames_encoding
             else from_float(artifact.pixels, np.uint8)
+        )
     return out
 
 
@@ -108,8 +112,9 @@ def linear_texture(capture, texture: Image) -> np.ndarray:
     """The texture as texture.png holds it (quantised like the frames), in linear light: what
     texture.exr stores, so the EXR is exactly the PNG decoded with the capture's transfer
     function (:func:`difftex.transfer.capture_transfer`)."""
-    return to_linear(_roundtrip(capture, texture.pixels),
-                     capture_transfer(capture.metadata, capture.bit_depth))
+    return to_linear(
+        _roundtrip(capture, texture.pixels), capture_transfer(capture.metadata, capture.bit_depth)
+    )
 
 
 def physical_size(capture) -> list | None:
@@ -125,26 +130,34 @@ def load_previewer() -> Callable:
     """The installed previewer (the first of the ``difftex.previewers`` entry points by name):
     ``render(linear_bgr, size_m) -> BGR picture``. A :class:`DifftexError` (exit 2) when none
     is installed or it fails to load, so a ``--preview`` run is refused before it starts."""
-    entries = sorted(importlib_metadata.entry_points(group=PREVIEWERS_GROUP),
-                     key=lambda ep: ep.name)
+    entries = sorted(
+        importlib_metadata.entry_points(group=PREVIEWERS_GROUP), key=lambda ep: ep.name
+    )
     if not entries:
-        raise DifftexError("no previewer is installed (entry point group "
-                           f"{PREVIEWERS_GROUP})", "--preview",
-                           fix="install difftex with its simulator, or run without --preview")
+        raise DifftexError(
+            f"no previewer is installed (entry point group {PREVIEWERS_GROUP})",
+            "--preview",
+            fix="install difftex with its simulator, or run without --preview",
+        )
     try:
         return entries[0].load()
     except Exception as exc:
-        raise DifftexError(f"the previewer {entries[0].name!r} cannot be loaded ({exc})",
-                           "--preview", fix="reinstall difftex, or run without --preview") \
-            from None
+        raise DifftexError(
+            f"the previewer {entries[0].name!r} cannot be loaded ({exc})",
+            "--preview",
+            fix="reinstall difftex, or run without --preview",
+        ) from None
 
 
-def run_files(capture, chosen: dict[str, Artifact],
-              previewer: Callable | None = None) -> dict[str, bytes]:
+def run_files(
+    capture, chosen: dict[str, Artifact], previewer: Callable | None = None
+) -> dict[str, bytes]:
     """Run file name -> bytes: the :func:`pictures` as PNG and, from the texture product,
     texture.exr, material.gltf and (with ``previewer``) preview.png. Deterministic."""
-    files = {name: encode_image(picture, Path(name).suffix)
-             for name, picture in pictures(capture, chosen).items()}
+    files = {
+        name: encode_image(picture, Path(name).suffix)
+        for name, picture in pictures(capture, chosen).items()
+    }
     texture = chosen.get(TEXTURE)
     if not _produced(texture):
         return files

@@ -5,6 +5,7 @@ A plugin that fails to import is skipped with one warning naming its distributio
 package never takes difftex down; two stages claiming one name is an error naming both, since
 silently picking one would make a pipeline's meaning depend on install order.
 """
+
 from __future__ import annotations
 
 import logging
@@ -36,18 +37,24 @@ class Registry:
 
     def add(self, cls: type[Stage], source: str = "python") -> None:
         if not (isinstance(cls, type) and issubclass(cls, Stage)):
-            raise PluginError(f"{cls!r} from {source} is not a difftex Stage class",
-                              fix="derive it from difftex.stage.Stage")
+            raise PluginError(
+                f"{cls!r} from {source} is not a difftex Stage class",
+                fix="derive it from difftex.stage.Stage",
+            )
         name = cls.name
         if not name or "." not in name:
-            raise PluginError(f"stage class {cls.__qualname__} from {source} has no 'kind.name' "
-                              f"name", fix="set name = 'kind.name' on the class")
+            raise PluginError(
+                f"stage class {cls.__qualname__} from {source} has no 'kind.name' name",
+                fix="set name = 'kind.name' on the class",
+            )
         existing = self._entries.get(name)
         if existing is not None and existing.cls is not cls:
-            raise PluginError(f"two stages are named {name!r}: {existing.cls.__module__}."
-                              f"{existing.cls.__qualname__} from {existing.source} and "
-                              f"{cls.__module__}.{cls.__qualname__} from {source}",
-                              fix="uninstall one of the two distributions or rename a stage")
+            raise PluginError(
+                f"two stages are named {name!r}: {existing.cls.__module__}."
+                f"{existing.cls.__qualname__} from {existing.source} and "
+                f"{cls.__module__}.{cls.__qualname__} from {source}",
+                fix="uninstall one of the two distributions or rename a stage",
+            )
         self._entries[name] = StageEntry(name, cls, source)
 
     def get(self, name: str) -> type[Stage]:
@@ -77,8 +84,10 @@ class Registry:
         for ep in eps:
             dist = getattr(ep.dist, "name", None) or "an unknown distribution"
             if ep.name in seen and seen[ep.name] != dist:
-                raise PluginError(f"two distributions register stage {ep.name!r}: {seen[ep.name]} "
-                                  f"and {dist}", fix="uninstall one of them")
+                raise PluginError(
+                    f"two distributions register stage {ep.name!r}: {seen[ep.name]} and {dist}",
+                    fix="uninstall one of them",
+                )
             seen[ep.name] = dist
             try:
                 cls = ep.load()
@@ -92,9 +101,12 @@ class Registry:
                 continue
             self.add(cls, dist)
         for dist, problems in failed.items():
-            warnings.warn(f"difftex: skipping {len(problems)} stage(s) of distribution {dist} "
-                          f"that failed to load: " + "; ".join(problems), RuntimeWarning,
-                          stacklevel=3)
+            warnings.warn(
+                f"difftex: skipping {len(problems)} stage(s) of distribution {dist} "
+                f"that failed to load: " + "; ".join(problems),
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
 
 _DEFAULT: Registry | None = None

@@ -13,6 +13,7 @@ Sizes are capped so a 120-frame run stays a few MB: the texture at most
 thumbnails :data:`FRAME_SIDE` (JPEG). The rendering helpers are the bench report's
 (:mod:`difftex.bench.html`).
 """
+
 from __future__ import annotations
 
 import html
@@ -51,11 +52,13 @@ def render(report: dict, root: Path, files: list[str], capture=None) -> str:
     frames = report.get("frames", {})
     title = f"difftex run: {report.get('pipeline_name', '')}"
     used = frames.get("used", [])
-    body = [f"<h1>{html.escape(title)}</h1>",
-            f"<p class=\"metrics\">pipeline <code>{html.escape(str(report.get('pipeline')))}"
-            f"</code> &middot; capture <code>{html.escape(str(report.get('capture')))}</code>"
-            f" &middot; {len(used)} of {frames.get('total', '?')} frames used &middot; "
-            f"{report.get('seconds_total', 0):.1f} s &middot; seed {report.get('seed')}</p>"]
+    body = [
+        f"<h1>{html.escape(title)}</h1>",
+        f'<p class="metrics">pipeline <code>{html.escape(str(report.get("pipeline")))}'
+        f"</code> &middot; capture <code>{html.escape(str(report.get('capture')))}</code>"
+        f" &middot; {len(used)} of {frames.get('total', '?')} frames used &middot; "
+        f"{report.get('seconds_total', 0):.1f} s &middot; seed {report.get('seed')}</p>",
+    ]
     body += warnings_section(report.get("warnings", []), root, files)
     body += pictures_section(root, files)
     if capture is not None:
@@ -78,8 +81,10 @@ def warnings_section(warnings: list, root: Path, files: list[str]) -> list[str]:
     items, figs = [], []
     for w in warnings:
         where = f"{w.get('stage')}: " if w.get("stage") else ""
-        items.append(f'<li class="warn"><code>{html.escape(str(w.get("code")))}</code> '
-                     f'{html.escape(where + str(w.get("message")))}</li>')
+        items.append(
+            f'<li class="warn"><code>{html.escape(str(w.get("code")))}</code> '
+            f"{html.escape(where + str(w.get('message')))}</li>"
+        )
         picture = w.get("picture")
         if picture and picture in files:
             uri = _picture_uri(root, picture, PICTURE_SIDE)
@@ -129,7 +134,7 @@ def frames_section(frames: dict, capture) -> list[str]:
     out = ["<h2>Frames</h2>", '<div class="figs">']
     for frame in capture.frames:
         used, caption = frame_caption(frame.index, frames, capture.reference)
-        image, why = capture.try_load(frame.index)
+        image, why = capture.try_preview(frame.index)  # kept at decode: no second decode
         if image is None:  # an unreadable frame still gets its place (a grey square)
             image = np.full((FRAME_SIDE // 2, FRAME_SIDE // 2, 3), 128, np.uint8)
             caption += f" (cannot be shown: {why})"
@@ -141,20 +146,29 @@ def frames_section(frames: dict, capture) -> list[str]:
 
 
 def stages_section(stages: list) -> list[str]:
-    rows = "".join(f"<tr><td>{html.escape(str(s.get('id')))}</td>"
-                   f"<td><code>{html.escape(str(s.get('plugin')))}</code></td>"
-                   f"<td class=\"num\">{float(s.get('seconds', 0)):.2f}</td>"
-                   f"<td>{'cached' if s.get('cached') else ''}</td></tr>" for s in stages)
-    return ["<h2>Stages</h2>", "<table><tr><th>stage</th><th>plugin</th><th>seconds</th>"
-            f"<th></th></tr>{rows}</table>"]
+    rows = "".join(
+        f"<tr><td>{html.escape(str(s.get('id')))}</td>"
+        f"<td><code>{html.escape(str(s.get('plugin')))}</code></td>"
+        f'<td class="num">{float(s.get("seconds", 0)):.2f}</td>'
+        f"<td>{'cached' if s.get('cached') else ''}</td></tr>"
+        for s in stages
+    )
+    return [
+        "<h2>Stages</h2>",
+        f"<table><tr><th>stage</th><th>plugin</th><th>seconds</th><th></th></tr>{rows}</table>",
+    ]
 
 
 def metrics_section(metrics: dict) -> list[str]:
     """Against the ground truth, when the capture has one (else nothing)."""
     if not metrics:
         return []
-    rows = "".join(f"<tr><td>{html.escape(k)}</td><td class=\"num\">"
-                   f"{'-' if v is None else html.escape(f'{v:.4g}')}</td></tr>"
-                   for k, v in metrics.items())
-    return ["<h2>Metrics (ground truth)</h2>",
-            f"<table><tr><th>metric</th><th>value</th></tr>{rows}</table>"]
+    rows = "".join(
+        f'<tr><td>{html.escape(k)}</td><td class="num">'
+        f"{'-' if v is None else html.escape(f'{v:.4g}')}</td></tr>"
+        for k, v in metrics.items()
+    )
+    return [
+        "<h2>Metrics (ground truth)</h2>",
+        f"<table><tr><th>metric</th><th>value</th></tr>{rows}</table>",
+    ]

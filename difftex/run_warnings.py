@@ -13,6 +13,7 @@ alone (:func:`run_level`, :func:`glare_left`). report.json lists them under ``wa
 CLI prints each once (``difftex: warning: ...``) and ``--strict`` turns a run with any into
 exit 3, after its outputs are complete.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,13 +23,13 @@ import numpy as np
 
 #: a stage's warning without a more specific code
 STAGE = "stage"
-ONLY_REFERENCE = "only_reference"     # the result is the reference frame: highlights kept
-FEW_FRAMES = "few_frames"             # fewer than min_frames frames composited
-MASK_TINY = "mask_tiny"               # the sample mask is a sliver of the frame
-MASK_BORDER = "mask_touches_border"   # the sample mask runs off the frame
-NO_IMU = "no_imu"                     # a stage fell back for want of IMU orientations
-NO_INTRINSICS = "no_intrinsics"       # orientations used with an assumed field of view
-GLARE_LEFT = "glare_left"             # part of the sample may never have been seen glare-free
+ONLY_REFERENCE = "only_reference"  # the result is the reference frame: highlights kept
+FEW_FRAMES = "few_frames"  # fewer than min_frames frames composited
+MASK_TINY = "mask_tiny"  # the sample mask is a sliver of the frame
+MASK_BORDER = "mask_touches_border"  # the sample mask runs off the frame
+NO_IMU = "no_imu"  # a stage fell back for want of IMU orientations
+NO_INTRINSICS = "no_intrinsics"  # orientations used with an assumed field of view
+GLARE_LEFT = "glare_left"  # part of the sample may never have been seen glare-free
 
 #: fewer frames than this composited is worth a warning (Pipeline ``min_frames`` overrides):
 #: with two frames a highlight that overlaps in both stays, with three a minimum starts to work
@@ -64,12 +65,16 @@ class RunWarning:
         return data
 
     @classmethod
-    def from_json(cls, data: Any, stage: str | None = None) -> "RunWarning":
+    def from_json(cls, data: Any, stage: str | None = None) -> RunWarning:
         """From :meth:`to_json`, or from a plain message (a cache entry of an older difftex)."""
         if isinstance(data, str):
             return cls(STAGE, data, stage)
-        return cls(str(data.get("code") or STAGE), str(data.get("message", "")),
-                   data.get("stage", stage), data.get("picture") or None)
+        return cls(
+            str(data.get("code") or STAGE),
+            str(data.get("message", "")),
+            data.get("stage", stage),
+            data.get("picture") or None,
+        )
 
 
 def unique(warnings: list[RunWarning]) -> list[RunWarning]:
@@ -92,21 +97,37 @@ def run_level(report: dict, capture, min_frames: int = DEFAULT_MIN_FRAMES) -> li
     total = frames.get("total", len(used))
     if len(used) <= 1:
         which = f"frame {used[0]}" if used else "no frame"
-        out.append(RunWarning(ONLY_REFERENCE, f"only {which} of {total} used: the result is a "
-                              f"single photo and keeps its highlights (see frames.dropped for "
-                              f"why the others were left out)"))
+        out.append(
+            RunWarning(
+                ONLY_REFERENCE,
+                f"only {which} of {total} used: the result is a "
+                f"single photo and keeps its highlights (see frames.dropped for "
+                f"why the others were left out)",
+            )
+        )
     elif len(used) < min_frames:
-        out.append(RunWarning(FEW_FRAMES, f"only {len(used)} of {total} frames used (fewer than "
-                              f"{min_frames}): highlights seen in all of them stay"))
+        out.append(
+            RunWarning(
+                FEW_FRAMES,
+                f"only {len(used)} of {total} frames used (fewer than "
+                f"{min_frames}): highlights seen in all of them stay",
+            )
+        )
     oriented = any(f.orientation is not None for f in capture.frames)
     if oriented and getattr(capture, "camera", None) is None:
-        out.append(RunWarning(NO_INTRINSICS, "the capture gives no camera intrinsics: the "
-                              "orientation-based steps assumed a default field of view"))
+        out.append(
+            RunWarning(
+                NO_INTRINSICS,
+                "the capture gives no camera intrinsics: the "
+                "orientation-based steps assumed a default field of view",
+            )
+        )
     return out
 
 
-def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.ndarray | None,
-                                                          dict]:
+def glare_left(
+    capture, chosen: dict, products
+) -> tuple[RunWarning | None, np.ndarray | None, dict]:
     """Whether glare is left on the sample, from the run products; (warning or None, picture
     (uint8 BGR, reference space) or None, figures for report.json).
 
@@ -130,8 +151,9 @@ def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.n
     pixels = np.asarray(diffuse.pixels, dtype=np.float32)
     shape = pixels.shape[:2]
     quad = chosen.get(products.CORNERS)
-    sample = (quad_mask(shape, quad.corners) if isinstance(quad, Quad)
-              else np.ones(shape, dtype=bool))
+    sample = (
+        quad_mask(shape, quad.corners) if isinstance(quad, Quad) else np.ones(shape, dtype=bool)
+    )
     if diffuse.valid is not None and np.shape(diffuse.valid) == shape:
         sample &= np.asarray(diffuse.valid, dtype=bool)
     if not sample.any():
@@ -153,15 +175,19 @@ def glare_left(capture, chosen: dict, products) -> tuple[RunWarning | None, np.n
     figures = {"share": round(share, 5), "method": method}
     if share < GLARE_LEFT_SHARE:
         return None, None, figures
-    warning = RunWarning(GLARE_LEFT, f"{share:.1%} of the sample may never have been seen "
-                         f"without a highlight ({method}); take more photos from other angles",
-                         picture=GLARE_PICTURE)
+    warning = RunWarning(
+        GLARE_LEFT,
+        f"{share:.1%} of the sample may never have been seen "
+        f"without a highlight ({method}); take more photos from other angles",
+        picture=GLARE_PICTURE,
+    )
     return warning, glare_picture(pixels, sample, glare), figures
 
 
 def _without_thin_lines(mask: np.ndarray) -> np.ndarray:
     """``mask`` opened by a square of :data:`GLARE_MIN_WIDTH` of the shorter side (odd, >= 3)."""
     import cv2
+
     side = max(3, int(round(min(mask.shape[:2]) * GLARE_MIN_WIDTH)) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (side, side))
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
@@ -170,6 +196,7 @@ def _without_thin_lines(mask: np.ndarray) -> np.ndarray:
 def glare_picture(pixels: np.ndarray, sample: np.ndarray, glare: np.ndarray) -> np.ndarray:
     """The diffuse image dimmed outside the sample, glare-left pixels in red (uint8 BGR)."""
     from .imageio import from_float
+
     img = np.clip(pixels, 0.0, 1.0)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)

@@ -19,6 +19,7 @@ Usage::
     with open_regular(path, limit_bytes) as f:   # a binary file object
         header = f.read(16)
 """
+
 from __future__ import annotations
 
 import errno
@@ -29,9 +30,14 @@ from typing import BinaryIO
 
 from .errors import DifftexError
 
-_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
-          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-          (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link"))
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISLNK, "a symbolic link"),
+)
 
 
 class UnsafeFileError(DifftexError):
@@ -40,10 +46,12 @@ class UnsafeFileError(DifftexError):
     ``reason`` is the short cause ("is a FIFO (named pipe)", "is too large ...") without the path,
     for callers that re-raise it as their own error class."""
 
-    def __init__(self, reason: str, path: str | Path, what: str = "file",
-                 fix: str | None = None):
-        super().__init__(f"cannot read this {what}: {reason}", path,
-                         fix=fix or f"replace it with a regular {what}")
+    def __init__(self, reason: str, path: str | Path, what: str = "file", fix: str | None = None):
+        super().__init__(
+            f"cannot read this {what}: {reason}",
+            path,
+            fix=fix or f"replace it with a regular {what}",
+        )
         self.reason = reason
         self.what = what
 
@@ -60,12 +68,17 @@ def _check(info: os.stat_result, path: Path, limit_bytes: int, what: str) -> Non
     if not stat.S_ISREG(info.st_mode):
         raise UnsafeFileError(f"is {_kind(info.st_mode)}, not a regular file", path, what)
     if info.st_size > limit_bytes:
-        raise UnsafeFileError(f"is too large ({info.st_size} bytes, the limit is {limit_bytes})",
-                              path, what, fix=f"keep it under {limit_bytes} bytes")
+        raise UnsafeFileError(
+            f"is too large ({info.st_size} bytes, the limit is {limit_bytes})",
+            path,
+            what,
+            fix=f"keep it under {limit_bytes} bytes",
+        )
 
 
-def open_regular(path: str | Path, limit_bytes: int, what: str = "file", *,
-                 follow_symlinks: bool = True) -> BinaryIO:
+def open_regular(
+    path: str | Path, limit_bytes: int, what: str = "file", *, follow_symlinks: bool = True
+) -> BinaryIO:
     """Open ``path`` for binary reading if it is a regular file of at most ``limit_bytes``.
 
     A symbolic link is followed (and its target checked) unless ``follow_symlinks`` is False,
@@ -85,12 +98,15 @@ def open_regular(path: str | Path, limit_bytes: int, what: str = "file", *,
     except FileNotFoundError:
         raise UnsafeFileError("does not exist", path, what, fix="check the path") from None
     except PermissionError:
-        raise UnsafeFileError("permission denied", path, what,
-                              fix="check the file's permissions") from None
+        raise UnsafeFileError(
+            "permission denied", path, what, fix="check the file's permissions"
+        ) from None
     except OSError as exc:
-        reason = {errno.ELOOP: "is a symbolic link", errno.ENXIO: "is a socket",
-                  errno.ENOTDIR: "a parent of it is not a directory"}.get(
-                      exc.errno, exc.strerror or str(exc))
+        reason = {
+            errno.ELOOP: "is a symbolic link",
+            errno.ENXIO: "is a socket",
+            errno.ENOTDIR: "a parent of it is not a directory",
+        }.get(exc.errno, exc.strerror or str(exc))
         raise UnsafeFileError(reason, path, what, fix="check the path") from None
     except ValueError as exc:  # a NUL byte in the path
         raise UnsafeFileError(str(exc), path, what, fix="check the path") from None
@@ -104,8 +120,9 @@ def open_regular(path: str | Path, limit_bytes: int, what: str = "file", *,
         raise
 
 
-def read_regular(path: str | Path, limit_bytes: int, what: str = "file", *,
-                 follow_symlinks: bool = True) -> bytes:
+def read_regular(
+    path: str | Path, limit_bytes: int, what: str = "file", *, follow_symlinks: bool = True
+) -> bytes:
     """The bytes of ``path``, a regular file of at most ``limit_bytes``; never reads more than
     ``limit_bytes + 1`` bytes, even from a file that grows meanwhile. Raises
     :class:`UnsafeFileError`."""
@@ -115,6 +132,10 @@ def read_regular(path: str | Path, limit_bytes: int, what: str = "file", *,
         except OSError as exc:
             raise UnsafeFileError(f"read failed: {exc.strerror or exc}", path, what) from None
     if len(raw) > limit_bytes:
-        raise UnsafeFileError(f"grew past the limit of {limit_bytes} bytes while being read",
-                              path, what, fix=f"keep it under {limit_bytes} bytes")
+        raise UnsafeFileError(
+            f"grew past the limit of {limit_bytes} bytes while being read",
+            path,
+            what,
+            fix=f"keep it under {limit_bytes} bytes",
+        )
     return raw

@@ -24,19 +24,21 @@ Example::
             ctx.record["directions"] = "fibonacci"
             return {"selection": Selection(indices)}
 """
+
 from __future__ import annotations
 
 import logging
 import zlib
-from typing import Any, Callable, ClassVar, Iterable, Iterator, TypeVar
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
 from . import products as run_products
 from . import run_warnings
-from .run_warnings import RunWarning
 from .artifacts import Alignment, Artifact, Scores, Selection
 from .params import Param
+from .run_warnings import RunWarning
 
 T = TypeVar("T")
 log = logging.getLogger("difftex")
@@ -56,7 +58,7 @@ class Stage:
     #: the last stage to declare a product provides it
     products: ClassVar[dict[str, str]] = {}
 
-    def run(self, ctx: "StageContext", **inputs: Any) -> dict[str, Any]:
+    def run(self, ctx: StageContext, **inputs: Any) -> dict[str, Any]:
         raise NotImplementedError
 
     def report_fragment(self, outputs: dict[str, Artifact]) -> dict[str, Any]:
@@ -99,6 +101,7 @@ class Stage:
         :mod:`difftex.opencl`'s ``device`` parameter would run on, so that results computed on
         one device (or on the reference path) are not reused on another."""
         from . import opencl
+
         return opencl.cache_context(cls, params)
 
 
@@ -115,8 +118,14 @@ class StageContext:
       (:mod:`difftex.run_warnings`)
     """
 
-    def __init__(self, stage_id: str = "stage", params: dict | None = None, seed: int = 0,
-                 progress: Callable | None = None, debug_writer: Callable | None = None):
+    def __init__(
+        self,
+        stage_id: str = "stage",
+        params: dict | None = None,
+        seed: int = 0,
+        progress: Callable | None = None,
+        debug_writer: Callable | None = None,
+    ):
         self.stage_id = stage_id
         self.params = dict(params or {})
         self.seed = int(seed)
@@ -130,8 +139,9 @@ class StageContext:
         """A 32-bit seed derived from the pipeline seed and the stage id (for OpenCL/OpenCV)."""
         return (self.seed * 1000003 + zlib.crc32(self.stage_id.encode())) & 0x7FFFFFFF
 
-    def progress(self, items: Iterable[T], total: int | None = None,
-                 desc: str | None = None) -> Iterator[T]:
+    def progress(
+        self, items: Iterable[T], total: int | None = None, desc: str | None = None
+    ) -> Iterator[T]:
         if self._progress is None:
             yield from items
         else:
@@ -150,8 +160,12 @@ class StageContext:
         """The messages of the warnings so far."""
         return [w.message for w in self.run_warnings]
 
-    def warn(self, message: str, code: str = run_warnings.STAGE,
-             picture: tuple[str, np.ndarray] | None = None) -> None:
+    def warn(
+        self,
+        message: str,
+        code: str = run_warnings.STAGE,
+        picture: tuple[str, np.ndarray] | None = None,
+    ) -> None:
         """Warn the user: printed once by the runner (also when the stage is reused from the
         cache) and listed in report.json. ``code``: what kind of warning (a constant of
         :mod:`difftex.run_warnings`, or the stage's own); ``picture``: (name, image) that
@@ -180,14 +194,21 @@ def _artifact_fragment(artifact: Artifact) -> dict:
     if isinstance(artifact, Selection):
         return {"frames": {"selected": list(artifact.indices)}}
     if isinstance(artifact, Alignment):
-        return {"frames": {
-            "used": artifact.aligned,
-            "homographies": {str(k): np.asarray(h).tolist()
-                             for k, h in sorted(artifact.homographies.items())},
-            "dropped": {str(k): v for k, v in artifact.dropped.items()}}}
+        return {
+            "frames": {
+                "used": artifact.aligned,
+                "homographies": {
+                    str(k): np.asarray(h).tolist() for k, h in sorted(artifact.homographies.items())
+                },
+                "dropped": {str(k): v for k, v in artifact.dropped.items()},
+            }
+        }
     if isinstance(artifact, Scores):
-        return {"frames": {
-            "used": list(artifact.kept),
-            "ncc": {str(k): round(float(v), 5) for k, v in sorted(artifact.ncc.items())},
-            "dropped": {str(k): v for k, v in artifact.dropped.items()}}}
+        return {
+            "frames": {
+                "used": list(artifact.kept),
+                "ncc": {str(k): round(float(v), 5) for k, v in sorted(artifact.ncc.items())},
+                "dropped": {str(k): v for k, v in artifact.dropped.items()},
+            }
+        }
     return {}

@@ -25,6 +25,7 @@ matplotlib ``MPLCONFIGDIR``      before ``difftex bench`` imports matplotlib (al
 A folder that cannot be made leaves the library's default in place (nothing fails).
 PoCL's kernel cache is handled by :func:`difftex.opencl.configure_pocl_cache` (``<cache>/pocl``).
 """
+
 from __future__ import annotations
 
 import os
@@ -90,10 +91,12 @@ def import_pyopencl():
         if "pyopencl.invoker" in sys.modules or os.environ.get("XDG_CACHE_HOME"):
             import pyopencl
             import pyopencl.invoker  # noqa: F401
+
             return pyopencl
         root = default_cache_dir() / THIRD_PARTY_DIR
         if not _made(root):
             import pyopencl
+
             return pyopencl
         os.environ["XDG_CACHE_HOME"] = str(root)
         try:

@@ -5,6 +5,7 @@ What a capture says (docs/DESIGN.md section 1): ``metadata.sensor.tone_curve`` w
 ``srgb`` or ``linear``; otherwise 8/16-bit frames are sRGB (phone PNG/JPEG/TIFF) and float
 frames (EXR) linear. The same rule as the compositors' ``tone_curve: auto``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,9 +26,11 @@ def capture_transfer(metadata: dict | None, bit_depth: int) -> str:
 def srgb_to_linear(encoded: np.ndarray) -> np.ndarray:
     """IEC 61966-2-1 sRGB decoding of values in [0, 1] (float32 out, clipped to [0, 1])."""
     e = np.clip(np.asarray(encoded, dtype=np.float32), 0.0, 1.0)
-    return np.where(e <= 0.04045, e * np.float32(1 / 12.92),
-                    ((e + np.float32(0.055)) * np.float32(1 / 1.055)) ** np.float32(2.4)
-                    ).astype(np.float32)
+    return np.where(
+        e <= 0.04045,
+        e * np.float32(1 / 12.92),
+        ((e + np.float32(0.055)) * np.float32(1 / 1.055)) ** np.float32(2.4),
+    ).astype(np.float32)
 
 
 def to_linear(encoded: np.ndarray, transfer: str) -> np.ndarray:

@@ -5,6 +5,7 @@ at ``file:line:column``. :func:`load_yaml` uses PyYAML's safe loader (no python 
 duplicate keys (PyYAML silently keeps the last), and returns plain dicts/lists whose containers
 remember the position of each key and item. :class:`Node` helpers then validate against that.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -12,8 +13,9 @@ import math
 import re
 import reprlib
 import stat
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import yaml
 
@@ -71,13 +73,23 @@ class _MarkingLoader(yaml.SafeLoader):
                 hash(key)
             except TypeError:
                 line, col = _pos(key_node)
-                raise YamlError("a mapping key must be a plain value", self._filename, line, col,
-                                fix="use a string key")
+                raise YamlError(
+                    "a mapping key must be a plain value",
+                    self._filename,
+                    line,
+                    col,
+                    fix="use a string key",
+                ) from None
             if key in data:
                 line, col = _pos(key_node)
                 first = data.key_marks[key]
-                raise YamlError(f"duplicate key {key!r} (first at line {first[0]})",
-                                self._filename, line, col, fix="keep only one of them")
+                raise YamlError(
+                    f"duplicate key {key!r} (first at line {first[0]})",
+                    self._filename,
+                    line,
+                    col,
+                    fix="keep only one of them",
+                )
             data[key] = self.construct_object(value_node, deep=True)
             data.key_marks[key] = _pos(key_node)
             data.value_marks[key] = _pos(value_node)
@@ -92,8 +104,11 @@ class _MarkingLoader(yaml.SafeLoader):
         merged, explicit = node.value[:split], node.value[split:]
 
         def ident(key_node):
-            return (key_node.tag, key_node.value) if isinstance(key_node, yaml.ScalarNode) \
+            return (
+                (key_node.tag, key_node.value)
+                if isinstance(key_node, yaml.ScalarNode)
                 else id(key_node)
+            )
 
         taken = {ident(k) for k, _ in explicit}
         kept = []
@@ -108,8 +123,13 @@ class _MarkingLoader(yaml.SafeLoader):
             return super().construct_yaml_int(node)
         except ValueError:  # more digits than Python converts (sys.get_int_max_str_digits)
             line, col = _pos(node)
-            raise YamlError(f"integer of {len(node.value)} characters is too long", self._filename,
-                            line, col, fix="write a number that fits in 64 bits") from None
+            raise YamlError(
+                f"integer of {len(node.value)} characters is too long",
+                self._filename,
+                line,
+                col,
+                fix="write a number that fits in 64 bits",
+            ) from None
 
     def construct_yaml_seq(self, node):
         data = MarkedList()
@@ -127,11 +147,13 @@ _MarkingLoader.add_constructor("tag:yaml.org,2002:int", _MarkingLoader.construct
 # write them as numbers (YAML 1.2 and JSON do), so they resolve as floats here too. The class gets
 # its own copy of the resolver table: SafeLoader's is shared by every PyYAML user in the process.
 _MarkingLoader.yaml_implicit_resolvers = {
-    first: list(resolvers) for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    first: list(resolvers) for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
 _MarkingLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."))
+    list("-+0123456789."),
+)
 
 
 def _expanded_size(root, limit: int) -> int:
@@ -144,9 +166,15 @@ def _expanded_size(root, limit: int) -> int:
         node, done = stack.pop()
         if id(node) in sizes or (not done and id(node) in open_):
             continue
-        children = [] if isinstance(node, yaml.ScalarNode) else (
-            [n for pair in node.value for n in pair] if isinstance(node, yaml.MappingNode)
-            else list(node.value))
+        children = (
+            []
+            if isinstance(node, yaml.ScalarNode)
+            else (
+                [n for pair in node.value for n in pair]
+                if isinstance(node, yaml.MappingNode)
+                else list(node.value)
+            )
+        )
         if done:
             open_.discard(id(node))
             sizes[id(node)] = min(limit + 1, 1 + sum(sizes.get(id(c), 0) for c in children))
@@ -167,7 +195,7 @@ def _count_values(text: str, limit: int) -> tuple[int, int] | None:
     parser = yaml.cyaml.CParser(text) if yaml.__with_libyaml__ else yaml.SafeLoader(text)
     total = 0
     starts: list[tuple[int, str | None]] = []  # per open collection: total at its start, anchor
-    sizes: dict[str, int] = {}                  # anchor -> expanded size of its node
+    sizes: dict[str, int] = {}  # anchor -> expanded size of its node
     try:
         while True:
             event = parser.get_event()
@@ -201,22 +229,32 @@ def loads_yaml(text: str, filename: str = "<string>") -> Any:
     loader = None
     try:
         # every value takes at least one character: only aliases let a shorter text hold more
-        where = _count_values(text, MAX_YAML_VALUES) \
-            if "*" in text or len(text) > MAX_YAML_VALUES else None
+        where = (
+            _count_values(text, MAX_YAML_VALUES)
+            if "*" in text or len(text) > MAX_YAML_VALUES
+            else None
+        )
         if where is not None:
-            raise YamlError(f"the document holds or expands to more than {MAX_YAML_VALUES} "
-                            "values", filename, *where,
-                            fix="split the data, or write aliases ('*') out instead of nesting "
-                                "them")
+            raise YamlError(
+                f"the document holds or expands to more than {MAX_YAML_VALUES} values",
+                filename,
+                *where,
+                fix="split the data, or write aliases ('*') out instead of nesting them",
+            )
         loader = _MarkingLoader(text, filename)  # the reader checks the characters here
         node = loader.get_single_node()
         if node is None:
             return None
         if _expanded_size(node, MAX_YAML_VALUES) > MAX_YAML_VALUES:
             line, col = _pos(node)
-            raise YamlError(f"the document expands to more than {MAX_YAML_VALUES} values "
-                            "(aliases that repeat aliases)", filename, line, col,
-                            fix="write the values out instead of nesting '*' aliases")
+            raise YamlError(
+                f"the document expands to more than {MAX_YAML_VALUES} values "
+                "(aliases that repeat aliases)",
+                filename,
+                line,
+                col,
+                fix="write the values out instead of nesting '*' aliases",
+            )
         return loader.construct_document(node)
     except YamlError:
         raise
@@ -227,13 +265,18 @@ def loads_yaml(text: str, filename: str = "<string>") -> Any:
         problem = exc.problem or exc.context or "invalid YAML"
         if "could not determine a constructor" in str(exc):
             problem = "tags such as !!python/... are not allowed"
-        raise YamlError(f"not valid YAML: {problem}", filename, line, col,
-                        fix="fix the YAML syntax") from None
+        raise YamlError(
+            f"not valid YAML: {problem}", filename, line, col, fix="fix the YAML syntax"
+        ) from None
     except yaml.reader.ReaderError as exc:
         line = text.count("\n", 0, max(exc.position, 0)) + 1 if isinstance(text, str) else None
         code = exc.character if isinstance(exc.character, int) else ord(exc.character)
-        raise YamlError(f"not valid YAML: {exc.reason} (character U+{code:04X})",
-                        filename, line, fix="remove that character") from None
+        raise YamlError(
+            f"not valid YAML: {exc.reason} (character U+{code:04X})",
+            filename,
+            line,
+            fix="remove that character",
+        ) from None
     except yaml.YAMLError as exc:
         raise YamlError(f"not valid YAML: {exc}", filename, fix="fix the YAML syntax") from None
     except RecursionError:
@@ -253,16 +296,24 @@ def load_yaml(path: str | Path) -> Any:
         if not stat.S_ISREG(info.st_mode):  # a FIFO or device would block or never end
             raise YamlError("is not a regular file", path, fix="name a .yaml file")
         if info.st_size > MAX_YAML_BYTES:
-            raise YamlError(f"file is too large for a difftex YAML file ({info.st_size} bytes)",
-                            path, fix=f"keep it under {MAX_YAML_BYTES // 2**20} MB")
+            raise YamlError(
+                f"file is too large for a difftex YAML file ({info.st_size} bytes)",
+                path,
+                fix=f"keep it under {MAX_YAML_BYTES // 2**20} MB",
+            )
         raw = path.read_bytes()
     except FileNotFoundError:
         raise YamlError("file not found", path, fix="check the path") from None
     except IsADirectoryError:
-        raise YamlError("is a directory, not a YAML file", path, fix="name the .yaml file") from None
+        raise YamlError(
+            "is a directory, not a YAML file", path, fix="name the .yaml file"
+        ) from None
     except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
-        raise YamlError(f"cannot read file: {getattr(exc, 'strerror', None) or exc}", path,
-                        fix="check the path and permissions") from None
+        raise YamlError(
+            f"cannot read file: {getattr(exc, 'strerror', None) or exc}",
+            path,
+            fix="check the path and permissions",
+        ) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -283,16 +334,27 @@ class Node:
     messages ("stages[2].with").
     """
 
-    def __init__(self, data: Any, path: str | Path, context: str = "",
-                 mark: tuple[int, int] | None = None, error: type[YamlError] = YamlError):
+    def __init__(
+        self,
+        data: Any,
+        path: str | Path,
+        context: str = "",
+        mark: tuple[int, int] | None = None,
+        error: type[YamlError] = YamlError,
+    ):
         self.path = str(path)
         self.context = context
         self.error = error
         if not isinstance(data, dict):
             line, col = mark or getattr(data, "mark", (None, None))
             what = context or "the document"
-            raise error(f"{what} must be a mapping, not {type_name(data)}", self.path, line, col,
-                        fix="write key: value pairs")
+            raise error(
+                f"{what} must be a mapping, not {type_name(data)}",
+                self.path,
+                line,
+                col,
+                fix="write key: value pairs",
+            )
         self.data = data
         self.mark = getattr(data, "mark", mark or (None, None))
 
@@ -305,8 +367,11 @@ class Node:
         return marks.get(key, self.key_mark(key))
 
     def fail(self, message: str, key=None, fix: str | None = None, at_value: bool = True):
-        line, col = (self.value_mark(key) if at_value else self.key_mark(key)) if key is not None \
+        line, col = (
+            (self.value_mark(key) if at_value else self.key_mark(key))
+            if key is not None
             else self.mark
+        )
         raise self.error(message, self.path, line, col, fix=fix)
 
     def _name(self, key) -> str:
@@ -316,13 +381,19 @@ class Node:
         allowed = list(allowed)
         for key in self.data:
             if key not in allowed:
-                self.fail(f"unknown key {key!r} in {self.context or 'the document'}"
-                          f"{did_you_mean(key, allowed)}", key, at_value=False,
-                          fix="allowed keys: " + ", ".join(allowed))
+                self.fail(
+                    f"unknown key {key!r} in {self.context or 'the document'}"
+                    f"{did_you_mean(key, allowed)}",
+                    key,
+                    at_value=False,
+                    fix="allowed keys: " + ", ".join(allowed),
+                )
         for key in required:
             if key not in self.data:
-                self.fail(f"missing required key {key!r} in {self.context or 'the document'}",
-                          fix=f"add '{key}:'")
+                self.fail(
+                    f"missing required key {key!r} in {self.context or 'the document'}",
+                    fix=f"add '{key}:'",
+                )
 
     def has(self, key) -> bool:
         return key in self.data
@@ -331,14 +402,25 @@ class Node:
         """The value at ``key`` checked against ``kind`` (a type, tuple of types, or 'number')."""
         if key not in self.data:
             if default is ...:
-                self.fail(f"missing required key {key!r} in {self.context or 'the document'}",
-                          fix=f"add '{key}:'")
+                self.fail(
+                    f"missing required key {key!r} in {self.context or 'the document'}",
+                    fix=f"add '{key}:'",
+                )
             return default
         value = self.data[key]
-        return check_value(value, kind, self._name(key), self.path, self.value_mark(key),
-                           minimum=minimum, maximum=maximum, choices=choices, error=self.error)
+        return check_value(
+            value,
+            kind,
+            self._name(key),
+            self.path,
+            self.value_mark(key),
+            minimum=minimum,
+            maximum=maximum,
+            choices=choices,
+            error=self.error,
+        )
 
-    def child(self, key, default=...) -> "Node | None":
+    def child(self, key, default=...) -> Node | None:
         if key not in self.data:
             if default is ...:
                 self.fail(f"missing required section {key!r}", fix=f"add '{key}:'")
@@ -387,12 +469,29 @@ def _short_number(value) -> str:
     return _short_repr(value)
 
 
-_KIND_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
-               list: "a list", dict: "a mapping", "number": "a number"}
+_KIND_NAMES = {
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    bool: "true or false",
+    list: "a list",
+    dict: "a mapping",
+    "number": "a number",
+}
 
 
-def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximum=None,
-                choices=None, error: type[YamlError] = YamlError):
+def check_value(
+    value,
+    kind,
+    name: str,
+    path: str,
+    mark,
+    *,
+    minimum=None,
+    maximum=None,
+    choices=None,
+    error: type[YamlError] = YamlError,
+):
     """Check one value; ints are accepted where numbers are, bools never are."""
     line, col = mark if mark else (None, None)
 
@@ -409,8 +508,10 @@ def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximu
                 except OverflowError:  # an integer beyond the float range
                     number = math.inf
                 if not math.isfinite(number):
-                    fail(f"{name} must be a finite number, not {_short_number(value)}",
-                         fix=f"give {name} a finite value")
+                    fail(
+                        f"{name} must be a finite number, not {_short_number(value)}",
+                        fix=f"give {name} a finite value",
+                    )
                 value = number
                 ok = True
                 break
@@ -418,8 +519,11 @@ def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximu
             if isinstance(value, int) and not isinstance(value, bool):
                 # numpy and OpenCV take at most 64-bit integers: larger is an OverflowError there
                 if abs(value) > INT64_MAX:
-                    fail(f"{name} must be an integer of at most {INT64_MAX}, not "
-                         f"{_short_number(value)}", fix=f"give {name} a smaller value")
+                    fail(
+                        f"{name} must be an integer of at most {INT64_MAX}, not "
+                        f"{_short_number(value)}",
+                        fix=f"give {name} a smaller value",
+                    )
                 ok = True
                 break
         elif k is None or k is type(None):
@@ -431,11 +535,15 @@ def check_value(value, kind, name: str, path: str, mark, *, minimum=None, maximu
             break
     if not ok:
         want = " or ".join(_KIND_NAMES.get(k, getattr(k, "__name__", str(k))) for k in kinds)
-        fail(f"{name} must be {want}, not {type_name(value)} ({_short_repr(value)})",
-             fix=f"write {name} as {want}")
+        fail(
+            f"{name} must be {want}, not {type_name(value)} ({_short_repr(value)})",
+            fix=f"write {name} as {want}",
+        )
     if choices is not None and value not in choices:
-        fail(f"{name} must be one of {', '.join(map(str, choices))}, not {value!r}"
-             f"{did_you_mean(value, choices)}")
+        fail(
+            f"{name} must be one of {', '.join(map(str, choices))}, not {value!r}"
+            f"{did_you_mean(value, choices)}"
+        )
     if minimum is not None and isinstance(value, (int, float)) and value < minimum:
         fail(f"{name} must be >= {minimum}, not {_short_number(value)}")
     if maximum is not None and isinstance(value, (int, float)) and value > maximum:

@@ -4,6 +4,7 @@
 capture directory with ground truth; :func:`load_scene` reads a scene file. Mitsuba is imported
 lazily, on the first render.
 """
+
 SIMULATOR_VERSION = "1"
 
 from difftex.thirdparty import redirect_drjit  # noqa: E402
@@ -16,6 +17,7 @@ from .scene import Scene, load_scene  # noqa: E402,F401
 def simulate(scene, out_dir, progress=None):
     """Render ``scene`` (a :class:`Scene` or a scene file path) into ``out_dir``."""
     from .rig import simulate as _simulate
+
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
     return _simulate(scene, out_dir, progress)

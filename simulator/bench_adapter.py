@@ -3,6 +3,7 @@
 The framework never imports the simulator; benchmark suites that name scene files find this
 function through the entry point ``scene = "difftex.simulator.bench_adapter:capture_for_scene"``.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -4,13 +4,14 @@ A capture is built in a temporary folder beside its final place and renamed into
 reader never sees half a capture and two processes simulating the same scene at once both end up
 with one complete copy (the loser of the rename throws its copy away).
 """
+
 from __future__ import annotations
 
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from difftex.cache import default_cache_dir
 
@@ -25,6 +26,7 @@ def cache_root(cache_dir: str | Path | None = None) -> Path:
 
 def capture_key(scene: Scene) -> str:
     from .rig import code_version
+
     return f"{scene.name}-{scene.digest(code_version())[:20]}"
 
 
@@ -50,5 +52,6 @@ def build_atomically(final: Path, build: Callable[[Path], None]) -> Path:
 def cached_capture(scene: Scene, cache_dir: str | Path | None = None, progress=None) -> Path:
     """The capture directory of ``scene`` in the cache, simulated first if absent."""
     from .rig import simulate
+
     final = cache_root(cache_dir) / "captures" / capture_key(scene)
     return build_atomically(final, lambda tmp: simulate(scene, tmp, progress))

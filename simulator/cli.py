@@ -4,6 +4,7 @@ Renders go through the cache (:mod:`.cache`), then the capture is copied to ``--
 temporary sibling folder and a rename. Bad input raises :class:`difftex.errors.DifftexError`
 subclasses; the difftex CLI turns them into one line and exit code 2.
 """
+
 from __future__ import annotations
 
 import os
@@ -22,19 +23,39 @@ from .scene import builtin_scene_path, load_scene
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "simulate", help="render a simulated capture (frames + ground truth) from a scene file",
+        "simulate",
+        help="render a simulated capture (frames + ground truth) from a scene file",
         description="Render a scene file (docs/simulator.md) into a capture directory with "
-                    "ground truth. Renders are cached by content digest.")
+        "ground truth. Renders are cached by content digest.",
+    )
     p.add_argument("scene", help="scene YAML file, or the name of a scene in scenes/")
     p.add_argument("--out", required=True, help="capture directory to write (new or empty)")
-    p.add_argument("--set", dest="sim_overrides", action="append", default=[],
-                   metavar="KEY=VALUE", help="override a scene value, e.g. camera.width=320")
-    p.add_argument("--no-cache", dest="sim_no_cache", action="store_true",
-                   help="render afresh and do not store the result in the cache")
-    p.add_argument("--cache-dir", dest="sim_cache_dir", default=None,
-                   help="cache folder (default $DIFFTEX_CACHE_DIR or ~/.cache/difftex)")
-    p.add_argument("--force", dest="sim_force", action="store_true",
-                   help="replace an existing capture in --out")
+    p.add_argument(
+        "--set",
+        dest="sim_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene value, e.g. camera.width=320",
+    )
+    p.add_argument(
+        "--no-cache",
+        dest="sim_no_cache",
+        action="store_true",
+        help="render afresh and do not store the result in the cache",
+    )
+    p.add_argument(
+        "--cache-dir",
+        dest="sim_cache_dir",
+        default=None,
+        help="cache folder (default $DIFFTEX_CACHE_DIR or ~/.cache/difftex)",
+    )
+    p.add_argument(
+        "--force",
+        dest="sim_force",
+        action="store_true",
+        help="replace an existing capture in --out",
+    )
     p.set_defaults(func=run)
 
 
@@ -53,6 +74,7 @@ def _progress():
         return None
     if sys.stderr.isatty():
         from tqdm import tqdm
+
         bar = {}
 
         def update(i, n, name):
@@ -61,10 +83,12 @@ def _progress():
             bar["bar"].update(1)
             if i == n:
                 bar["bar"].close()
+
         return update
 
     def log(i, n, name):
         print(f"simulate: frame {i}/{n} {name}", file=sys.stderr, flush=True)
+
     return log
 
 
@@ -73,11 +97,17 @@ def _check_out(out: Path, force: bool) -> None:
         raise OutputError("--out exists and is not a directory", out, fix="choose another --out")
     if out.is_dir() and any(out.iterdir()):
         if not force:
-            raise OutputError("--out is not empty", out,
-                              fix="choose a new directory or pass --force to replace a capture")
+            raise OutputError(
+                "--out is not empty",
+                out,
+                fix="choose a new directory or pass --force to replace a capture",
+            )
         if not (out / "capture.yaml").is_file():
-            raise OutputError("--out is not empty and holds no capture; refusing to replace it",
-                              out, fix="choose a new directory")
+            raise OutputError(
+                "--out is not empty and holds no capture; refusing to replace it",
+                out,
+                fix="choose a new directory",
+            )
 
 
 def _publish(source: Path, out: Path) -> None:
@@ -109,13 +139,17 @@ def run(args) -> int:
     if args.sim_no_cache:
         with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
             from .rig import simulate
+
             result = simulate(scene, Path(tmp) / "capture", progress)
             _publish(result.directory, out)
-        note(f"wrote {out} ({result.frames} frames, {result.variant}, "
-             f"{result.seconds_per_frame:.2f} s/frame)")
+        note(
+            f"wrote {out} ({result.frames} frames, {result.variant}, "
+            f"{result.seconds_per_frame:.2f} s/frame)"
+        )
         return 0
-    hit = (cache_root(args.sim_cache_dir) / "captures" / capture_key(scene)
-           / "capture.yaml").is_file()
+    hit = (
+        cache_root(args.sim_cache_dir) / "captures" / capture_key(scene) / "capture.yaml"
+    ).is_file()
     source = cached_capture(scene, args.sim_cache_dir, progress)
     _publish(source, out)
     note(f"wrote {out}" + (f" (cached render {source})" if hit else ""))
@@ -125,7 +159,9 @@ def run(args) -> int:
 def main(argv=None) -> int:
     """Stand-alone use: ``python -m difftex.simulator.cli SCENE --out DIR``."""
     import argparse
+
     from difftex.errors import DifftexError
+
     parser = argparse.ArgumentParser(prog="difftex")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["simulate", *(sys.argv[1:] if argv is None else argv)])

@@ -1,4 +1,5 @@
 """The sRGB transfer curve (IEC 61966-2-1), used for albedo files and the camera's tone curve."""
+
 from __future__ import annotations
 
 import numpy as np

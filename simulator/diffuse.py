@@ -8,6 +8,7 @@ filter over the pixel, like Mitsuba's ``box`` film); each ray hits the material 
 base plane z = -thickness, or nothing (sky: 0 here, the environment shows in the specular pass).
 Textures are sampled bilinearly (texel centres at (i + 0.5) / W, like Mitsuba's bitmap).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,10 +26,10 @@ class FlatScene:
 
     size_m: tuple[float, float]
     thickness_m: float
-    albedo: np.ndarray               # Ht x Wt x 3 linear RGB, row 0 = north edge
-    base_albedo: np.ndarray          # (3,) linear RGB
+    albedo: np.ndarray  # Ht x Wt x 3 linear RGB, row 0 = north edge
+    base_albedo: np.ndarray  # (3,) linear RGB
     base_size_m: float
-    irradiance: np.ndarray           # (3,) E, linear RGB
+    irradiance: np.ndarray  # (3,) E, linear RGB
     plate: np.ndarray | None = None  # base plate print, linear RGB, centred
     plate_m: tuple[float, float] = (0.4, 0.3)
 
@@ -36,10 +37,21 @@ class FlatScene:
 def _sample(texture: np.ndarray, tx: np.ndarray, ty: np.ndarray, border) -> np.ndarray:
     """Bilinear lookup at texture pixel coordinates (OpenCV convention)."""
     if border is None:
-        return cv2.remap(texture, tx.astype(np.float32), ty.astype(np.float32), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
-    return cv2.remap(texture, tx.astype(np.float32), ty.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(b) for b in border))
+        return cv2.remap(
+            texture,
+            tx.astype(np.float32),
+            ty.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    return cv2.remap(
+        texture,
+        tx.astype(np.float32),
+        ty.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=tuple(float(b) for b in border),
+    )
 
 
 def _plane_uv(x, y, size_m, shape):
@@ -50,8 +62,9 @@ def _plane_uv(x, y, size_m, shape):
     return tx, ty
 
 
-def diffuse_pass(scene: FlatScene, intr: Intrinsics, pose: Pose, ss: int = 3,
-                 rows_per_chunk: int = 48) -> tuple[np.ndarray, np.ndarray]:
+def diffuse_pass(
+    scene: FlatScene, intr: Intrinsics, pose: Pose, ss: int = 3, rows_per_chunk: int = 48
+) -> tuple[np.ndarray, np.ndarray]:
     """(diffuse radiance H x W x 3 float32, material coverage H x W float32 in [0, 1])."""
     out = np.zeros((intr.height, intr.width, 3), np.float32)
     cover = np.zeros((intr.height, intr.width), np.float32)
@@ -85,8 +98,9 @@ def diffuse_pass(scene: FlatScene, intr: Intrinsics, pose: Pose, ss: int = 3,
         n = r1 - r0
         # INTER_AREA with an integer factor is the exact box average of ss x ss sub-pixels
         out[r0:r1] = cv2.resize(rho, (intr.width, n), interpolation=cv2.INTER_AREA) * scale
-        cover[r0:r1] = cv2.resize(on_mat.astype(np.float32), (intr.width, n),
-                                  interpolation=cv2.INTER_AREA)
+        cover[r0:r1] = cv2.resize(
+            on_mat.astype(np.float32), (intr.width, n), interpolation=cv2.INTER_AREA
+        )
     return out.astype(np.float32), cover
 
 

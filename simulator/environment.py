@@ -8,6 +8,7 @@ looks along world ``(sin phi sin theta, cos phi sin theta, cos theta)``: phi is 
 bearing (0 north, 90 east), theta the angle from the zenith. ``rotation_deg`` then turns the whole
 environment clockwise seen from above (a bearing b becomes b + rotation).
 """
+
 from __future__ import annotations
 
 import math
@@ -36,12 +37,12 @@ class EnvironmentSpec:
     file: Path | None = None
     rotation_deg: float = 0.0
     intensity: float = 1.0
-    resolution: int = 1024                # procedural map width (height = width / 2)
+    resolution: int = 1024  # procedural map width (height = width / 2)
     ambient: list = field(default_factory=lambda: [0.04, 0.04, 0.045])
     ground: list = field(default_factory=lambda: [0.03, 0.03, 0.03])
     softboxes: list = field(default_factory=list)
-    zenith_radiance: float = 1.0          # overcast
-    sky: list = field(default_factory=lambda: [0.35, 0.5, 0.8])   # sun: sky radiance at zenith
+    zenith_radiance: float = 1.0  # overcast
+    sky: list = field(default_factory=lambda: [0.35, 0.5, 0.8])  # sun: sky radiance at zenith
     sun_azimuth_deg: float = 135.0
     sun_elevation_deg: float = 45.0
     sun_radius_deg: float = 0.6
@@ -75,15 +76,19 @@ def _studio(spec: EnvironmentSpec) -> np.ndarray:
     h = w // 2
     theta, phi = map_directions(h, w)
     up = np.cos(theta)
-    env = np.where(up[..., None] > 0, np.asarray(spec.ambient) * (0.6 + 0.4 * up[..., None]),
-                   np.asarray(spec.ground))
+    env = np.where(
+        up[..., None] > 0,
+        np.asarray(spec.ambient) * (0.6 + 0.4 * up[..., None]),
+        np.asarray(spec.ground),
+    )
     soft = math.radians(1.0)
     elev = math.pi / 2 - theta
     for box in spec.softboxes or DEFAULT_SOFTBOXES:
         el0 = math.radians(box.elevation_deg)
         d_az = _angle_diff(phi, math.radians(box.azimuth_deg)) * np.cos(elev)
-        m = (_smooth_box(d_az, math.radians(box.width_deg) / 2, soft)
-             * _smooth_box(elev - el0, math.radians(box.height_deg) / 2, soft))
+        m = _smooth_box(d_az, math.radians(box.width_deg) / 2, soft) * _smooth_box(
+            elev - el0, math.radians(box.height_deg) / 2, soft
+        )
         env = env + m[..., None] * np.asarray(box.radiance, float)
     return env
 
@@ -94,8 +99,9 @@ def _overcast(spec: EnvironmentSpec) -> np.ndarray:
     theta, _ = map_directions(w // 2, w)
     up = np.cos(theta)
     sky = spec.zenith_radiance * (1 + 2 * np.clip(up, 0, 1)) / 3
-    env = np.where(up[..., None] > 0, sky[..., None] * np.array([0.97, 1.0, 1.04]),
-                   np.asarray(spec.ground))
+    env = np.where(
+        up[..., None] > 0, sky[..., None] * np.array([0.97, 1.0, 1.04]), np.asarray(spec.ground)
+    )
     return env
 
 
@@ -113,7 +119,7 @@ def _sun(spec: EnvironmentSpec) -> np.ndarray:
     radius = math.radians(spec.sun_radius_deg)
     pixel = math.pi / h
     coverage = np.clip((radius - dist) / pixel + 0.5, 0, 1)
-    solid = math.pi * radius ** 2
+    solid = math.pi * radius**2
     env = env + coverage[..., None] * (np.asarray(spec.sun_irradiance, float) / solid)
     return env
 
@@ -164,5 +170,6 @@ def brightest_direction(env: np.ndarray, rotation_deg: float) -> np.ndarray:
     i, j = np.unravel_index(int(np.argmax(lum)), lum.shape)
     theta = (i + 0.5) / h * math.pi
     phi = (j + 0.5) / w * 2 * math.pi + math.radians(rotation_deg)
-    return np.array([math.sin(phi) * math.sin(theta), math.cos(phi) * math.sin(theta),
-                     math.cos(theta)])
+    return np.array(
+        [math.sin(phi) * math.sin(theta), math.cos(phi) * math.sin(theta), math.cos(theta)]
+    )

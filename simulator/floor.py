@@ -5,6 +5,7 @@ floor, measured"), written to the ground truth as ``diffuse_floor_reference`` (a
 ``diffuse_floor_texture``) so that benchmarks can tell the error a method leaves from the error
 the capture leaves (``floor_mse``, ``texture_floor_mse``, ``diffuse_mse_floor``).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -38,13 +39,28 @@ class SpecularFloor:
         flags = cv2.INTER_LINEAR
         specular = specular.astype(np.float32)
         if self.denoise_px > 0:
-            specular = cv2.GaussianBlur(specular, (0, 0), self.denoise_px,
-                                        borderType=cv2.BORDER_REPLICATE)
-        warped = cv2.warpPerspective(specular, homography, self.size,
-                                     flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        inside = cv2.warpPerspective(np.ones(specular.shape[:2], np.float32), homography,
-                                     self.size, flags=flags, borderMode=cv2.BORDER_CONSTANT,
-                                     borderValue=0) >= 0.999
+            specular = cv2.GaussianBlur(
+                specular, (0, 0), self.denoise_px, borderType=cv2.BORDER_REPLICATE
+            )
+        warped = cv2.warpPerspective(
+            specular,
+            homography,
+            self.size,
+            flags=flags,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        inside = (
+            cv2.warpPerspective(
+                np.ones(specular.shape[:2], np.float32),
+                homography,
+                self.size,
+                flags=flags,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
+            >= 0.999
+        )
         np.minimum(self.value, np.where(inside[..., None], warped, np.inf), out=self.value)
 
     def result(self) -> np.ndarray:

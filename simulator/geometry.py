@@ -11,6 +11,7 @@ The simulator keeps this geometry of its own on purpose, rather than importing
 independent of the code it is used to check, so a convention error in one shows up as a test
 failure instead of agreeing with itself.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,7 +29,7 @@ class Intrinsics(Camera):
     """The framework's pinhole camera (OpenCV conventions), with the simulator's helpers."""
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Intrinsics":
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> Intrinsics:
         return cls.default(width, height, hfov_deg)
 
     def hfov_deg(self) -> float:
@@ -123,11 +124,13 @@ def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
 
 def quaternion_to_matrix(q) -> np.ndarray:
     w, x, y, z = normalize(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def plane_homography(intr: Intrinsics, pose: Pose, z: float = 0.0) -> np.ndarray:
@@ -145,9 +148,13 @@ def texture_to_plane(size_m, texture_px) -> np.ndarray:
     """
     w, h = size_m
     tw, th = texture_px
-    return np.array([[w / tw, 0.0, -w / 2 + 0.5 * w / tw],
-                     [0.0, -h / th, h / 2 - 0.5 * h / th],
-                     [0.0, 0.0, 1.0]])
+    return np.array(
+        [
+            [w / tw, 0.0, -w / 2 + 0.5 * w / tw],
+            [0.0, -h / th, h / 2 - 0.5 * h / th],
+            [0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def material_corners_world(size_m) -> np.ndarray:

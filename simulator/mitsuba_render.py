@@ -10,13 +10,14 @@ roughness map need no BSDF blending. Mitsuba has no additive BSDF, hence separat
 The llvm variant needs libLLVM >= 16; with only 14/15 the first kernel aborts the *process*
 ("LLVM ERROR: Cannot select"), so it is probed in a subprocess once per process.
 """
+
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
 import threading
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -42,12 +43,13 @@ print('ok', float(img.numpy().mean()) >= 0)
 LOCK = threading.RLock()
 
 
-@lru_cache(maxsize=None)
+@cache
 def llvm_works() -> bool:
     """True if Mitsuba's llvm_ad_rgb variant renders in a child process."""
     try:
-        res = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True,
-                             timeout=180)
+        res = subprocess.run(
+            [sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=180
+        )
     except (subprocess.TimeoutExpired, OSError):
         return False
     return res.returncode == 0 and "ok True" in res.stdout
@@ -57,20 +59,27 @@ def choose_variant(requested: str = "auto") -> str:
     """``llvm_ad_rgb`` when it works, else ``scalar_rgb``; DIFFTEX_MITSUBA_VARIANT overrides."""
     requested = os.environ.get("DIFFTEX_MITSUBA_VARIANT", requested) or "auto"
     if requested not in ("auto", "scalar_rgb", "llvm_ad_rgb"):
-        raise DifftexError(f"unknown Mitsuba variant {requested!r}", "DIFFTEX_MITSUBA_VARIANT",
-                           fix="use auto, scalar_rgb or llvm_ad_rgb")
+        raise DifftexError(
+            f"unknown Mitsuba variant {requested!r}",
+            "DIFFTEX_MITSUBA_VARIANT",
+            fix="use auto, scalar_rgb or llvm_ad_rgb",
+        )
     if requested == "scalar_rgb":
         return requested
     if llvm_works():
         return "llvm_ad_rgb"
     if requested == "llvm_ad_rgb":
-        raise DifftexError("Mitsuba's llvm_ad_rgb variant does not run here (needs libLLVM >= 16)",
-                           "render.variant", fix="install libllvm16+ or use variant: auto")
+        raise DifftexError(
+            "Mitsuba's llvm_ad_rgb variant does not run here (needs libLLVM >= 16)",
+            "render.variant",
+            fix="install libllvm16+ or use variant: auto",
+        )
     return "scalar_rgb"
 
 
 def mitsuba(variant: str):
     import mitsuba as mi
+
     if mi.variant() != variant:
         mi.set_variant(variant)
     return mi
@@ -78,6 +87,7 @@ def mitsuba(variant: str):
 
 def version() -> str:
     import mitsuba as mi
+
     return mi.__version__
 
 
@@ -92,8 +102,9 @@ def _scale_translate(sx, sy, z) -> np.ndarray:
 def env_to_world(rotation_deg: float) -> np.ndarray:
     """Mitsuba envmap frame (Y up) -> world (Z up), then ``rotation_deg`` clockwise from above."""
     a = np.radians(-rotation_deg)
-    rz = np.array([[np.cos(a), -np.sin(a), 0, 0], [np.sin(a), np.cos(a), 0, 0],
-                   [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    rz = np.array(
+        [[np.cos(a), -np.sin(a), 0, 0], [np.sin(a), np.cos(a), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]
+    )
     rx = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]])
     return rz @ rx
 
@@ -102,8 +113,13 @@ def _bitmap_texture(mi, image: np.ndarray, filter_type="bilinear"):
     """A texture whose image row 0 is the material's north edge (Mitsuba puts row 0 at v = 0,
     the rectangle's local -y edge, so the image is flipped)."""
     data = np.ascontiguousarray(np.flipud(image).astype(np.float32))
-    return {"type": "bitmap", "bitmap": mi.Bitmap(data), "raw": True,
-            "filter_type": filter_type, "wrap_mode": "clamp"}
+    return {
+        "type": "bitmap",
+        "bitmap": mi.Bitmap(data),
+        "raw": True,
+        "filter_type": filter_type,
+        "wrap_mode": "clamp",
+    }
 
 
 def specular_bsdf(mi, spec: SpecularSpec, roughness=None, strength=None) -> dict:
@@ -111,8 +127,10 @@ def specular_bsdf(mi, spec: SpecularSpec, roughness=None, strength=None) -> dict
     bsdf = {"type": "roughconductor", "distribution": "ggx"}
     bsdf["alpha"] = spec.roughness if roughness is None else _bitmap_texture(mi, roughness)
     bsdf["specular_reflectance"] = (
-        {"type": "rgb", "value": [spec.strength] * 3} if strength is None
-        else _bitmap_texture(mi, np.repeat(strength[..., None], 3, axis=2)))
+        {"type": "rgb", "value": [spec.strength] * 3}
+        if strength is None
+        else _bitmap_texture(mi, np.repeat(strength[..., None], 3, axis=2))
+    )
     if spec.type == "dielectric":
         bsdf["eta"] = spec.ior
         bsdf["k"] = 0.0
@@ -121,19 +139,37 @@ def specular_bsdf(mi, spec: SpecularSpec, roughness=None, strength=None) -> dict
     return bsdf
 
 
-def scene_dict(mi, env_map: np.ndarray, rotation_deg: float, size_m, thickness_m: float,
-               base_size_m: float, material_bsdf: dict, base_bsdf: dict, max_depth: int = 2):
+def scene_dict(
+    mi,
+    env_map: np.ndarray,
+    rotation_deg: float,
+    size_m,
+    thickness_m: float,
+    base_size_m: float,
+    material_bsdf: dict,
+    base_bsdf: dict,
+    max_depth: int = 2,
+):
     return {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": False},
-        "environment": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env_map)),
-                        "to_world": _transform(mi, env_to_world(rotation_deg))},
-        "material": {"type": "rectangle", "bsdf": material_bsdf,
-                     "to_world": _transform(mi, _scale_translate(size_m[0] / 2, size_m[1] / 2,
-                                                                 0.0))},
-        "base": {"type": "rectangle", "bsdf": base_bsdf,
-                 "to_world": _transform(mi, _scale_translate(base_size_m / 2, base_size_m / 2,
-                                                             -thickness_m))},
+        "environment": {
+            "type": "envmap",
+            "bitmap": mi.Bitmap(np.ascontiguousarray(env_map)),
+            "to_world": _transform(mi, env_to_world(rotation_deg)),
+        },
+        "material": {
+            "type": "rectangle",
+            "bsdf": material_bsdf,
+            "to_world": _transform(mi, _scale_translate(size_m[0] / 2, size_m[1] / 2, 0.0)),
+        },
+        "base": {
+            "type": "rectangle",
+            "bsdf": base_bsdf,
+            "to_world": _transform(
+                mi, _scale_translate(base_size_m / 2, base_size_m / 2, -thickness_m)
+            ),
+        },
     }
 
 
@@ -145,18 +181,29 @@ def sensor_dict(mi, intr: Intrinsics, pose: Pose, spp: int) -> dict:
     film widths/heights from the film centre, positive towards the left/top.
     """
     if abs(intr.fx - intr.fy) > 1e-6 * intr.fx:
-        raise DifftexError("Mitsuba's pinhole needs square pixels (fx == fy)", "camera.fx",
-                           fix="use one focal length")
+        raise DifftexError(
+            "Mitsuba's pinhole needs square pixels (fx == fy)",
+            "camera.fx",
+            fix="use one focal length",
+        )
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
     return {
         "type": "perspective",
-        "fov": intr.hfov_deg(), "fov_axis": "x",
+        "fov": intr.hfov_deg(),
+        "fov_axis": "x",
         "principal_point_offset_x": (intr.width / 2 - 0.5 - intr.cx) / intr.width,
         "principal_point_offset_y": (intr.height / 2 - 0.5 - intr.cy) / intr.height,
-        "near_clip": 1e-3, "far_clip": 1e4,
+        "near_clip": 1e-3,
+        "far_clip": 1e4,
         "to_world": _transform(mi, pose.camera_to_world() @ flip),
-        "film": {"type": "hdrfilm", "width": intr.width, "height": intr.height,
-                 "pixel_format": "rgb", "rfilter": {"type": "box"}, "sample_border": False},
+        "film": {
+            "type": "hdrfilm",
+            "width": intr.width,
+            "height": intr.height,
+            "pixel_format": "rgb",
+            "rfilter": {"type": "box"},
+            "sample_border": False,
+        },
         "sampler": {"type": "independent", "sample_count": spp},
     }
 
@@ -192,5 +239,7 @@ def diffuse_bsdf(mi, albedo: np.ndarray | None = None, constant=None) -> dict:
     diffuse pass against a Mitsuba render."""
     if albedo is not None:
         return {"type": "diffuse", "reflectance": _bitmap_texture(mi, albedo)}
-    return {"type": "diffuse",
-            "reflectance": {"type": "rgb", "value": [float(c) for c in constant]}}
+    return {
+        "type": "diffuse",
+        "reflectance": {"type": "rgb", "value": [float(c) for c in constant]},
+    }

@@ -5,13 +5,14 @@ Order of work: plan the trajectory, build textures and the environment, render t
 disk. Randomness comes only from ``scene.seed`` through independent named streams, so the same
 scene gives the same bytes (on the same Mitsuba variant).
 """
+
 from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -24,8 +25,15 @@ from .colour import linear_to_srgb, srgb_to_linear
 from .diffuse import FlatScene, diffuse_pass, texture_radiance
 from .environment import brightest_direction, irradiance, radiance_map, sun_direction
 from .floor import SpecularFloor
-from .geometry import (Intrinsics, apply_homography, material_corners_world, matrix_to_quaternion,
-                       plane_homography, project, texture_to_plane)
+from .geometry import (
+    Intrinsics,
+    apply_homography,
+    material_corners_world,
+    matrix_to_quaternion,
+    plane_homography,
+    project,
+    texture_to_plane,
+)
 from .scene import Scene
 from .sensor import Sensor, exposure_gains
 from .textures import TextureSpec, albedo, grey_map
@@ -40,6 +48,7 @@ _STREAMS = {"trajectory": 1, "imu": 2, "noise": 3, "render": 4, "drift": 5, "exp
 def code_version() -> str:
     """Simulator version string: the package version plus a digest of its source files."""
     from . import SIMULATOR_VERSION
+
     h = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
         h.update(path.name.encode())
@@ -58,8 +67,14 @@ def intrinsics(scene: Scene) -> Intrinsics:
     else:
         intr = Intrinsics(c.width, c.height, c.fx, c.fx, c.width / 2 - 0.5, c.height / 2 - 0.5)
     if c.cx is not None or c.cy is not None:
-        intr = Intrinsics(intr.width, intr.height, intr.fx, intr.fy,
-                          intr.cx if c.cx is None else c.cx, intr.cy if c.cy is None else c.cy)
+        intr = Intrinsics(
+            intr.width,
+            intr.height,
+            intr.fx,
+            intr.fy,
+            intr.cx if c.cx is None else c.cx,
+            intr.cy if c.cy is None else c.cy,
+        )
     return intr
 
 
@@ -74,11 +89,11 @@ def texture_size(scene: Scene, intr: Intrinsics) -> tuple[int, int]:
 
 @dataclass
 class Textures:
-    albedo_srgb: np.ndarray          # uint8 RGB, texture space
-    albedo: np.ndarray               # linear float32
-    roughness: np.ndarray | None     # per-texel maps for the Mitsuba BSDF, or None
+    albedo_srgb: np.ndarray  # uint8 RGB, texture space
+    albedo: np.ndarray  # linear float32
+    roughness: np.ndarray | None  # per-texel maps for the Mitsuba BSDF, or None
     strength: np.ndarray | None
-    plate: np.ndarray | None         # linear base plate print
+    plate: np.ndarray | None  # linear base plate print
 
 
 def build_textures(scene: Scene, shape_wh) -> Textures:
@@ -101,8 +116,13 @@ def build_textures(scene: Scene, shape_wh) -> Textures:
         strength = np.empty(shape, np.float32)
         for k, (spec, cols) in enumerate(parts):
             if spec.roughness_map is not None:
-                full = grey_map(spec.roughness_map, shape, m.size_m, scene.seed + 31 * (k + 1),
-                                *spec.roughness_range)
+                full = grey_map(
+                    spec.roughness_map,
+                    shape,
+                    m.size_m,
+                    scene.seed + 31 * (k + 1),
+                    *spec.roughness_range,
+                )
                 roughness[:, cols] = full[:, cols]
             else:
                 roughness[:, cols] = spec.roughness
@@ -171,21 +191,38 @@ def prepare(scene: Scene) -> Setup:
     tex = build_textures(scene, tex_wh)
     env = radiance_map(scene.environment)
     e_rgb = irradiance(env)
-    flat = FlatScene(m.size_m, m.thickness_m, tex.albedo,
-                     srgb_to_linear(np.asarray(scene.base.albedo)).astype(np.float32),
-                     scene.base.size_m, e_rgb, tex.plate, scene.base.plate_m)
+    flat = FlatScene(
+        m.size_m,
+        m.thickness_m,
+        tex.albedo,
+        srgb_to_linear(np.asarray(scene.base.albedo)).astype(np.float32),
+        scene.base.size_m,
+        e_rgb,
+        tex.plate,
+        scene.base.plate_m,
+    )
     return Setup(scene, intr, planned, tex_wh, tex, env, e_rgb, flat)
 
 
 def specular_renderer(setup: Setup, variant: str) -> mitsuba_render.Renderer:
     scene, m = setup.scene, setup.scene.material
     mi = mitsuba_render.mitsuba(variant)
-    return mitsuba_render.Renderer(variant, mitsuba_render.scene_dict(
-        mi, setup.env, scene.environment.rotation_deg, m.size_m, m.thickness_m,
-        scene.base.size_m,
-        mitsuba_render.specular_bsdf(mi, m.specular, setup.textures.roughness,
-                                     setup.textures.strength),
-        mitsuba_render.specular_bsdf(mi, scene.base.specular), scene.render.max_depth))
+    return mitsuba_render.Renderer(
+        variant,
+        mitsuba_render.scene_dict(
+            mi,
+            setup.env,
+            scene.environment.rotation_deg,
+            m.size_m,
+            m.thickness_m,
+            scene.base.size_m,
+            mitsuba_render.specular_bsdf(
+                mi, m.specular, setup.textures.roughness, setup.textures.strength
+            ),
+            mitsuba_render.specular_bsdf(mi, scene.base.specular),
+            scene.render.max_depth,
+        ),
+    )
 
 
 def _highlight(setup: Setup, light: np.ndarray) -> dict:
@@ -201,9 +238,17 @@ def _highlight(setup: Setup, light: np.ndarray) -> dict:
     return info
 
 
-def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.ndarray,
-                       ref_cover: np.ndarray, light: np.ndarray, imu: ImuModel,
-                       truth_frames: list, floor: np.ndarray) -> None:
+def write_ground_truth(
+    gt: Path,
+    setup: Setup,
+    sensor: Sensor,
+    ref_diffuse: np.ndarray,
+    ref_cover: np.ndarray,
+    light: np.ndarray,
+    imu: ImuModel,
+    truth_frames: list,
+    floor: np.ndarray,
+) -> None:
     """ground_truth/: truth.yaml and its images (docs/DESIGN.md section 2). ``floor``: the
     specular floor in reference pixels, linear radiance (:class:`SpecularFloor`)."""
     intr, planned, tex, flat = setup.intr, setup.planned, setup.textures, setup.flat
@@ -211,8 +256,7 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
     h_ref = plane_homography(intr, planned[0].pose)
     ref_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse), 0, 1)))
     write_atomic(gt / "diffuse_reference.png", sensor.encode(ref_truth, lossy=False))
-    floor_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse + floor),
-                                                         0, 1)))
+    floor_truth = sensor.quantise(linear_to_srgb(np.clip(sensor.signal(ref_diffuse + floor), 0, 1)))
     write_atomic(gt / "diffuse_floor_reference.png", sensor.encode(floor_truth, lossy=False))
     tex_sensor = Sensor(sensor.exposure, 0, 0, sensor.bit_depth)
     tex_radiance = texture_radiance(flat)
@@ -223,25 +267,35 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
     mask = np.where(ref_cover >= 0.5, 255, 0).astype(np.uint8)
     write_atomic(gt / "material_mask.png", cv2.imencode(".png", mask)[1].tobytes())
     if tex.roughness is not None:
-        write_atomic(gt / "roughness.png", cv2.imencode(
-            ".png", np.clip(np.rint(tex.roughness * 65535), 0, 65535).astype(np.uint16))[1]
-            .tobytes())
+        write_atomic(
+            gt / "roughness.png",
+            cv2.imencode(
+                ".png", np.clip(np.rint(tex.roughness * 65535), 0, 65535).astype(np.uint16)
+            )[1].tobytes(),
+        )
 
     corners_world = np.concatenate([material_corners_world(m.size_m), np.zeros((4, 1))], axis=1)
     corners_ref, _ = project(intr, planned[0].pose, corners_world)
     tw, th = tex_wh
-    tex_corner_px = np.array([[-0.5, -0.5], [tw - 0.5, -0.5], [tw - 0.5, th - 0.5],
-                              [-0.5, th - 0.5]])
+    tex_corner_px = np.array(
+        [[-0.5, -0.5], [tw - 0.5, -0.5], [tw - 0.5, th - 0.5], [-0.5, th - 0.5]]
+    )
     tex_to_ref = h_ref @ texture_to_plane(m.size_m, tex_wh)
     tex_to_ref /= tex_to_ref[2, 2]
     assert np.allclose(apply_homography(tex_to_ref, tex_corner_px), corners_ref, atol=1e-6)
     # the floor in texture space: reference radiance sampled at each texel's centre
-    floor_tex = cv2.warpPerspective(floor, tex_to_ref, (int(tw), int(th)),
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_REPLICATE)
+    floor_tex = cv2.warpPerspective(
+        floor,
+        tex_to_ref,
+        (int(tw), int(th)),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     floor_signal = np.clip((tex_radiance + floor_tex) * sensor.exposure, 0, 1)
-    write_atomic(gt / "diffuse_floor_texture.png", sensor.encode(
-        tex_sensor.quantise(linear_to_srgb(floor_signal)), lossy=False))
+    write_atomic(
+        gt / "diffuse_floor_texture.png",
+        sensor.encode(tex_sensor.quantise(linear_to_srgb(floor_signal)), lossy=False),
+    )
     truth = {
         "difftex_truth": 1,
         "diffuse_reference": "diffuse_reference.png",
@@ -257,20 +311,21 @@ def write_ground_truth(gt: Path, setup: Setup, sensor: Sensor, ref_diffuse: np.n
         "texture_size_px": [int(tw), int(th)],
         "texture_to_reference": _matrix(tex_to_ref, 12),
         "texture_convention": "texel (i, j) centre at OpenCV (i, j); texture corner (0, 0) is "
-                              "pixel coordinate (-0.5, -0.5)",
+        "pixel coordinate (-0.5, -0.5)",
         "irradiance": _floats(e_rgb, 8),
         "exposure": sensor.exposure,
         "highlight": _highlight(setup, light),
         "imu": imu.record(),
         "camera_to_world_convention": "OpenCV camera axes (x right, y down, z forward) -> world "
-                                      "(x east, y north, z up), metres",
+        "(x east, y north, z up), metres",
         "frames": truth_frames,
     }
     write_atomic(gt / "truth.yaml", _yaml_bytes(truth))
 
 
-def simulate(scene: Scene, out_dir: str | Path,
-             progress: Callable[[int, int, str], None] | None = None) -> SimulationResult:
+def simulate(
+    scene: Scene, out_dir: str | Path, progress: Callable[[int, int, str], None] | None = None
+) -> SimulationResult:
     """Render ``scene`` into ``out_dir`` (created; should be empty). Returns timings.
 
     Thread-safe: simulations in one process take turns (Mitsuba's state is process-global).
@@ -298,21 +353,27 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
         t0 = time.perf_counter()
         diffuse, cover = diffuse_pass(flat, intr, planned[i].pose, scene.render.supersample)
         t1 = time.perf_counter()
-        seed = int(rng_for(scene, "render", i).integers(0, 2 ** 31 - 1))
+        seed = int(rng_for(scene, "render", i).integers(0, 2**31 - 1))
         specular = renderer.render(intr, planned[i].pose, scene.render.spp, seed)
         timings["diffuse_s"] += t1 - t0
         timings["specular_s"] += time.perf_counter() - t1
         return diffuse, np.clip(specular, 0, None), cover
 
     ref_diffuse, ref_specular, ref_cover = render_linear(0)
-    sensor = Sensor.locked(scene.camera, ref_diffuse + ref_specular, ref_diffuse,
-                           ref_cover >= 0.5)
+    sensor = Sensor.locked(scene.camera, ref_diffuse + ref_specular, ref_diffuse, ref_cover >= 0.5)
     frames_yaml, truth_frames = [], []
     h_ref = plane_homography(intr, planned[0].pose)
-    light = (sun_direction(scene.environment) if scene.environment.type == "sun"
-             else brightest_direction(env, scene.environment.rotation_deg))
-    gains = exposure_gains(n, scene.camera.exposure_jitter, scene.camera.white_balance_jitter,
-                           rng_for(scene, "exposure"))
+    light = (
+        sun_direction(scene.environment)
+        if scene.environment.type == "sun"
+        else brightest_direction(env, scene.environment.rotation_deg)
+    )
+    gains = exposure_gains(
+        n,
+        scene.camera.exposure_jitter,
+        scene.camera.white_balance_jitter,
+        rng_for(scene, "exposure"),
+    )
 
     floor = SpecularFloor(intr.height, intr.width)
     for i in range(n):
@@ -332,30 +393,56 @@ def _simulate(scene: Scene, out_dir: str | Path, progress) -> SimulationResult:
         homography /= homography[2, 2]
         floor.add(specular, homography)
         spec_signal = specular * sensor.exposure * (1.0 if jittered is None else jittered)
-        frames_yaml.append({"image": name, "time": round(planned[i].time, 6),
-                            "orientation": _floats(reported[i], 10)})
-        truth_frames.append({
-            "homography": _matrix(homography, 12),
-            "orientation_true": _floats(matrix_to_quaternion(pose.device_rotation()), 12),
-            "camera_to_world": _matrix(pose.camera_to_world(), 12),
-            "azimuth_deg": round(planned[i].azimuth_deg, 6),
-            "elevation_deg": round(planned[i].elevation_deg, 6),
-            "distance_m": round(planned[i].distance_m, 6),
-            "specular_max": round(float(spec_signal.max()), 6),
-            "clipped_fraction": round(float(np.mean(np.any(
-                sensor.signal(diffuse + specular, jittered) >= 1.0, axis=2))), 6),
-            "exposure_gain_rgb": _floats(gains[i], 8),
-        })
+        frames_yaml.append(
+            {
+                "image": name,
+                "time": round(planned[i].time, 6),
+                "orientation": _floats(reported[i], 10),
+            }
+        )
+        truth_frames.append(
+            {
+                "homography": _matrix(homography, 12),
+                "orientation_true": _floats(matrix_to_quaternion(pose.device_rotation()), 12),
+                "camera_to_world": _matrix(pose.camera_to_world(), 12),
+                "azimuth_deg": round(planned[i].azimuth_deg, 6),
+                "elevation_deg": round(planned[i].elevation_deg, 6),
+                "distance_m": round(planned[i].distance_m, 6),
+                "specular_max": round(float(spec_signal.max()), 6),
+                "clipped_fraction": round(
+                    float(
+                        np.mean(np.any(sensor.signal(diffuse + specular, jittered) >= 1.0, axis=2))
+                    ),
+                    6,
+                ),
+                "exposure_gain_rgb": _floats(gains[i], 8),
+            }
+        )
         if progress is not None:
             progress(i + 1, n, name)
 
-    write_ground_truth(out / "ground_truth", setup, sensor, ref_diffuse, ref_cover, light, imu,
-                       truth_frames, floor.result())
+    write_ground_truth(
+        out / "ground_truth",
+        setup,
+        sensor,
+        ref_diffuse,
+        ref_cover,
+        light,
+        imu,
+        truth_frames,
+        floor.result(),
+    )
 
     capture = {
         "difftex_capture": 1,
-        "camera": {"width": intr.width, "height": intr.height, "fx": float(intr.fx),
-                   "fy": float(intr.fy), "cx": float(intr.cx), "cy": float(intr.cy)},
+        "camera": {
+            "width": intr.width,
+            "height": intr.height,
+            "fx": float(intr.fx),
+            "fy": float(intr.fy),
+            "cx": float(intr.cx),
+            "cy": float(intr.cy),
+        },
         "reference": 0,
         "frames": frames_yaml,
         "metadata": {

@@ -4,6 +4,7 @@
 the cache (about a minute on Mitsuba's scalar variant, seconds on llvm), reused afterwards.
 Concurrent first uses are safe: each builds in its own temporary folder and renames it into place.
 """
+
 from __future__ import annotations
 
 import sys

@@ -16,6 +16,7 @@ so a frame may carry a per-channel ``gain`` on top of the locked exposure
 ``white_balance_jitter`` per channel; the reference frame's gain is 1, so the truth is
 unchanged). The gain scales the signal before the noise, as a longer exposure would.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,8 +40,13 @@ class Sensor:
     white_balance_jitter: float = 0.0
 
     @classmethod
-    def locked(cls, spec: CameraSpec, reference_linear: np.ndarray,
-               reference_diffuse: np.ndarray, material: np.ndarray) -> "Sensor":
+    def locked(
+        cls,
+        spec: CameraSpec,
+        reference_linear: np.ndarray,
+        reference_diffuse: np.ndarray,
+        material: np.ndarray,
+    ) -> Sensor:
         """Exposure fixed from the reference frame (or the scene's value); ``material`` is the
         boolean mask of sample pixels in the reference."""
         exposure = spec.exposure
@@ -48,11 +54,20 @@ class Sensor:
             region = material if material.any() else np.ones(material.shape, bool)
             median = float(np.median(luminance(reference_linear[region])))
             brightest = float(np.percentile(reference_diffuse[region].max(axis=-1), 99.9))
-            exposure = min(spec.exposure_target / max(median, 1e-12),
-                           spec.diffuse_headroom / max(brightest, 1e-12))
-        return cls(float(exposure), spec.read_noise, spec.shot_noise, spec.bit_depth,
-                   spec.jpeg_quality, spec.vignetting, spec.exposure_jitter,
-                   spec.white_balance_jitter)
+            exposure = min(
+                spec.exposure_target / max(median, 1e-12),
+                spec.diffuse_headroom / max(brightest, 1e-12),
+            )
+        return cls(
+            float(exposure),
+            spec.read_noise,
+            spec.shot_noise,
+            spec.bit_depth,
+            spec.jpeg_quality,
+            spec.vignetting,
+            spec.exposure_jitter,
+            spec.white_balance_jitter,
+        )
 
     @property
     def dtype(self):
@@ -67,7 +82,7 @@ class Sensor:
         if self.vignetting == 0:
             return np.ones((height, width), np.float32)
         y, x = np.mgrid[0:height, 0:width].astype(np.float64)
-        r2 = ((x - (width - 1) / 2) ** 2 + (y - (height - 1) / 2) ** 2)
+        r2 = (x - (width - 1) / 2) ** 2 + (y - (height - 1) / 2) ** 2
         return (1 - self.vignetting * r2 / r2.max()).astype(np.float32)
 
     def signal(self, linear: np.ndarray, gain=None) -> np.ndarray:
@@ -77,12 +92,11 @@ class Sensor:
             x = x * np.asarray(gain, np.float32)
         return x
 
-    def record(self, linear: np.ndarray, rng: np.random.Generator | None,
-               gain=None) -> np.ndarray:
+    def record(self, linear: np.ndarray, rng: np.random.Generator | None, gain=None) -> np.ndarray:
         """Linear radiance (RGB) -> stored pixel values (RGB, uint8/uint16), noisy if ``rng``."""
         x = self.signal(linear, gain).astype(np.float64)
         if rng is not None and (self.read_noise > 0 or self.shot_noise > 0):
-            sigma = np.sqrt(self.shot_noise * np.clip(x, 0, None) + self.read_noise ** 2)
+            sigma = np.sqrt(self.shot_noise * np.clip(x, 0, None) + self.read_noise**2)
             x = x + sigma * rng.standard_normal(x.shape)
         return self.quantise(linear_to_srgb(np.clip(x, 0.0, 1.0)))
 
@@ -105,7 +119,7 @@ class Sensor:
         """The noise model, for noise-aware consumers (capture.yaml ``metadata.sensor``)."""
         return {
             "model": "x = exposure * frame_gain * vignette * radiance; x += N(0, shot_noise * x"
-                     " + read_noise^2); clip to [0, 1]; tone curve; quantise",
+            " + read_noise^2); clip to [0, 1]; tone curve; quantise",
             "exposure": self.exposure,
             "read_noise": self.read_noise,
             "shot_noise": self.shot_noise,
@@ -122,8 +136,9 @@ class Sensor:
         }
 
 
-def exposure_gains(frames: int, exposure_jitter: float, white_balance_jitter: float,
-                   rng: np.random.Generator) -> np.ndarray:
+def exposure_gains(
+    frames: int, exposure_jitter: float, white_balance_jitter: float, rng: np.random.Generator
+) -> np.ndarray:
     """(frames, 3) RGB gains: frame 0 (the reference, where the exposure was locked) 1, every
     other ``exp(exposure_jitter * z + white_balance_jitter * z_c)`` with ``z`` one standard
     normal per frame (exposure: all channels) and ``z_c`` one per channel (white balance).

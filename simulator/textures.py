@@ -8,6 +8,7 @@ a bilinear function; a band-limited albedo keeps the reference image and the res
 within a fraction of a level of each other, so resampling the truth (as metrics do) costs little.
 All arrays are RGB (channels last); BGR only appears where OpenCV reads or writes files.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -27,11 +28,11 @@ class TextureSpec:
 
     generator: str | None = None
     image: Path | None = None
-    colors: list = field(default_factory=list)   # sRGB triples in [0, 1]
-    scale_m: float | None = None                 # feature size
+    colors: list = field(default_factory=list)  # sRGB triples in [0, 1]
+    scale_m: float | None = None  # feature size
     contrast: float = 1.0
     seed: int = 0
-    blur_texels: float = 1.0                     # band limit (Gaussian sigma, texels)
+    blur_texels: float = 1.0  # band limit (Gaussian sigma, texels)
 
 
 def _value_noise(rng, shape, cells, octaves=4, persistence=0.5) -> np.ndarray:
@@ -40,13 +41,14 @@ def _value_noise(rng, shape, cells, octaves=4, persistence=0.5) -> np.ndarray:
     total = np.zeros(shape, np.float64)
     amp, norm = 1.0, 0.0
     for o in range(octaves):
-        cx = max(2, int(round(cells * 2 ** o)))
-        cy = max(2, int(round(cells * 2 ** o * h / w)))
+        cx = max(2, int(round(cells * 2**o)))
+        cy = max(2, int(round(cells * 2**o * h / w)))
         grid = rng.random((cy + 3, cx + 3))
-        up = cv2.resize(grid, (w + int(3 * w / cx), h + int(3 * h / cy)),
-                        interpolation=cv2.INTER_CUBIC)
+        up = cv2.resize(
+            grid, (w + int(3 * w / cx), h + int(3 * h / cy)), interpolation=cv2.INTER_CUBIC
+        )
         oy, ox = int(1.5 * h / cy), int(1.5 * w / cx)
-        total += amp * up[oy:oy + h, ox:ox + w]
+        total += amp * up[oy : oy + h, ox : ox + w]
         norm += amp
         amp *= persistence
     total /= norm
@@ -108,9 +110,12 @@ def _wood(spec, shape, size_m, rng):
     phase = (y + 0.6 * period * 3 * warp + 0.02 * x) / period
     rings = 0.5 + 0.5 * np.sin(2 * np.pi * phase)
     streak_cells = max(4, int(size_m[1] / period * 6))
-    streaks = cv2.resize(rng.random((streak_cells, max(2, streak_cells // 12))), (w, h),
-                         interpolation=cv2.INTER_CUBIC)
-    t = np.clip(spec.contrast * (rings ** 2.5 * 0.75 + 0.25 * streaks), 0, 1)
+    streaks = cv2.resize(
+        rng.random((streak_cells, max(2, streak_cells // 12))),
+        (w, h),
+        interpolation=cv2.INTER_CUBIC,
+    )
+    t = np.clip(spec.contrast * (rings**2.5 * 0.75 + 0.25 * streaks), 0, 1)
     return _mix(c[0], c[1], t)
 
 
@@ -190,13 +195,20 @@ def _marks(spec, shape, size_m, rng):
             cv2.circle(ink, (int(x), int(y)), int(s / 2), 255, thick, cv2.LINE_AA)
         elif kind == 2:
             for dx, dy in ((s / 2, 0), (0, s / 2)):
-                cv2.line(ink, (int(x - dx), int(y - dy)), (int(x + dx), int(y + dy)), 255, thick,
-                         cv2.LINE_AA)
+                cv2.line(
+                    ink,
+                    (int(x - dx), int(y - dy)),
+                    (int(x + dx), int(y + dy)),
+                    255,
+                    thick,
+                    cv2.LINE_AA,
+                )
         else:
             a = rng.random() * np.pi
             dx, dy = np.cos(a) * s, np.sin(a) * s
-            cv2.line(ink, (int(x - dx), int(y - dy)), (int(x + dx), int(y + dy)), 255, thick,
-                     cv2.LINE_AA)
+            cv2.line(
+                ink, (int(x - dx), int(y - dy)), (int(x + dx), int(y + dy)), 255, thick, cv2.LINE_AA
+            )
     t = cv2.resize(ink.astype(np.float32) / 255, (w, h), interpolation=cv2.INTER_AREA)
     return _mix(c[0], c[1], np.clip(t * spec.contrast, 0, 1))
 
@@ -206,8 +218,16 @@ def _constant(spec, shape, size_m, rng):
     return np.broadcast_to(np.asarray(c[0], float), shape + (3,)).copy()
 
 
-_FUNCS = {"constant": _constant, "checker": _checker, "tiles": _tiles, "wood": _wood,
-          "page": _page, "stone": _stone, "noise": _noise, "marks": _marks}
+_FUNCS = {
+    "constant": _constant,
+    "checker": _checker,
+    "tiles": _tiles,
+    "wood": _wood,
+    "page": _page,
+    "stone": _stone,
+    "noise": _noise,
+    "marks": _marks,
+}
 
 
 def load_image_rgb(path: Path) -> np.ndarray:
@@ -229,13 +249,14 @@ def _fit_image(img: np.ndarray, shape, size_m) -> np.ndarray:
     aspect = size_m[0] / size_m[1]
     if w / h > aspect:
         nw = int(round(h * aspect))
-        img = img[:, (w - nw) // 2:(w - nw) // 2 + nw]
+        img = img[:, (w - nw) // 2 : (w - nw) // 2 + nw]
     else:
         nh = int(round(w / aspect))
-        img = img[(h - nh) // 2:(h - nh) // 2 + nh]
+        img = img[(h - nh) // 2 : (h - nh) // 2 + nh]
     down = img.shape[1] > shape[1]
-    return cv2.resize(img, (shape[1], shape[0]),
-                      interpolation=cv2.INTER_AREA if down else cv2.INTER_CUBIC)
+    return cv2.resize(
+        img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA if down else cv2.INTER_CUBIC
+    )
 
 
 def srgb_texture(spec: TextureSpec, shape: tuple[int, int], size_m, seed: int) -> np.ndarray:

@@ -7,6 +7,7 @@ stratified in a shuffled order, and each camera's image-up points away from the 
 random roll. A frame that would cut the sample off backs away along its viewing ray until the
 sample's corners sit ``margin_px`` inside the image.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,8 +17,16 @@ import numpy as np
 
 from difftex.errors import DifftexError
 
-from .geometry import (Intrinsics, Pose, look_at, material_corners_world, matrix_to_quaternion,
-                       project, rotation_about, rotvec_to_matrix)
+from .geometry import (
+    Intrinsics,
+    Pose,
+    look_at,
+    material_corners_world,
+    matrix_to_quaternion,
+    project,
+    rotation_about,
+    rotvec_to_matrix,
+)
 from .scene import ImuSpec, TrajectorySpec
 
 NORTH = np.array([0.0, 1.0, 0.0])
@@ -49,8 +58,9 @@ def in_view(intr: Intrinsics, pose: Pose, size_m, margin_px: float) -> bool:
 def _direction(azimuth_rad: float, elevation_rad: float) -> np.ndarray:
     """Unit vector from the sample towards a camera at compass bearing / elevation."""
     ce = math.cos(elevation_rad)
-    return np.array([math.sin(azimuth_rad) * ce, math.cos(azimuth_rad) * ce,
-                     math.sin(elevation_rad)])
+    return np.array(
+        [math.sin(azimuth_rad) * ce, math.cos(azimuth_rad) * ce, math.sin(elevation_rad)]
+    )
 
 
 def _posed(intr, size_m, margin, target, direction, distance, up_hint, roll) -> tuple[Pose, float]:
@@ -59,8 +69,11 @@ def _posed(intr, size_m, margin, target, direction, distance, up_hint, roll) -> 
         if in_view(intr, pose, size_m, margin):
             return pose, distance
         distance *= 1.05
-    raise DifftexError("cannot fit the sample into the image", "trajectory",
-                       fix="lower trajectory.reference_fill or trajectory.margin_px")
+    raise DifftexError(
+        "cannot fit the sample into the image",
+        "trajectory",
+        fix="lower trajectory.reference_fill or trajectory.margin_px",
+    )
 
 
 def plan_trajectory(spec: TrajectorySpec, intr: Intrinsics, size_m, rng) -> list[PlannedFrame]:
@@ -71,8 +84,16 @@ def plan_trajectory(spec: TrajectorySpec, intr: Intrinsics, size_m, rng) -> list
     tilt_az = rng.uniform(0, 2 * math.pi)
     roll = math.radians(spec.reference_roll_deg) * rng.uniform(-1, 1)
     # image-up towards north, tilted slightly: the photographer stands south of the table
-    pose, dist = _posed(intr, size_m, spec.margin_px, np.zeros(3),
-                        _direction(tilt_az, math.pi / 2 - tilt), d_ref, NORTH, roll)
+    pose, dist = _posed(
+        intr,
+        size_m,
+        spec.margin_px,
+        np.zeros(3),
+        _direction(tilt_az, math.pi / 2 - tilt),
+        d_ref,
+        NORTH,
+        roll,
+    )
     frames.append(PlannedFrame(pose, 0.0, math.degrees(tilt_az), 90 - math.degrees(tilt), dist))
     n = spec.frames
     if n == 0:
@@ -110,27 +131,37 @@ class ImuModel:
     drift_rate_rad_s: float
 
     @classmethod
-    def from_spec(cls, spec: ImuSpec, rng) -> "ImuModel":
+    def from_spec(cls, spec: ImuSpec, rng) -> ImuModel:
         axis = rng.normal(size=3)
-        return cls(math.radians(spec.noise_deg), math.radians(spec.yaw_bias_deg),
-                   axis / np.linalg.norm(axis), math.radians(spec.drift_deg_per_min) / 60.0)
+        return cls(
+            math.radians(spec.noise_deg),
+            math.radians(spec.yaw_bias_deg),
+            axis / np.linalg.norm(axis),
+            math.radians(spec.drift_deg_per_min) / 60.0,
+        )
 
     def reported(self, r_true: np.ndarray, time: float, rng) -> np.ndarray:
-        noise = rotvec_to_matrix(rng.normal(0.0, self.noise_rad, size=3)) \
-            if self.noise_rad > 0 else np.eye(3)
+        noise = (
+            rotvec_to_matrix(rng.normal(0.0, self.noise_rad, size=3))
+            if self.noise_rad > 0
+            else np.eye(3)
+        )
         drift = rotation_about(self.drift_axis, self.drift_rate_rad_s * time)
         bias = rotation_about([0, 0, 1], self.yaw_bias_rad)
         return bias @ drift @ noise @ r_true
 
     def record(self) -> dict:
-        return {"noise_deg": math.degrees(self.noise_rad),
-                "yaw_bias_deg": math.degrees(self.yaw_bias_rad),
-                "drift_axis": [float(v) for v in self.drift_axis],
-                "drift_deg_per_s": math.degrees(self.drift_rate_rad_s),
-                "model": "R_reported = Rz(yaw_bias) @ exp(drift_axis*rate*t) @ exp(noise) @ R_true"}
+        return {
+            "noise_deg": math.degrees(self.noise_rad),
+            "yaw_bias_deg": math.degrees(self.yaw_bias_rad),
+            "drift_axis": [float(v) for v in self.drift_axis],
+            "drift_deg_per_s": math.degrees(self.drift_rate_rad_s),
+            "model": "R_reported = Rz(yaw_bias) @ exp(drift_axis*rate*t) @ exp(noise) @ R_true",
+        }
 
 
 def imu_orientations(model: ImuModel, planned: list[PlannedFrame], rng) -> list[np.ndarray]:
     """Reported device->world quaternions [w, x, y, z], one per frame."""
-    return [matrix_to_quaternion(model.reported(f.pose.device_rotation(), f.time, rng))
-            for f in planned]
+    return [
+        matrix_to_quaternion(model.reported(f.pose.device_rotation(), f.time, rng)) for f in planned
+    ]

@@ -13,6 +13,7 @@ render fixture (``sim_capture``, ``sim_capture_factory``, or one a module names 
 (or one a module names in its ``OPENCL_FIXTURES``); ``slow`` is set by the modules themselves.
 ``python -m pytest -m "not slow"`` is the quick run.
 """
+
 from __future__ import annotations
 
 import pytest
@@ -29,14 +30,16 @@ def pytest_collection_modifyitems(config, items):
         module = getattr(item, "module", None)
         if names & (RENDER_FIXTURES | set(getattr(module, "RENDER_FIXTURES", ()))):
             item.add_marker(pytest.mark.render)
-        if (item.path.name.startswith("test_opencl")
-                or names & (OPENCL_FIXTURES | set(getattr(module, "OPENCL_FIXTURES", ())))):
+        if item.path.name.startswith("test_opencl") or names & (
+            OPENCL_FIXTURES | set(getattr(module, "OPENCL_FIXTURES", ()))
+        ):
             item.add_marker(pytest.mark.opencl)
 
 
 @pytest.fixture(scope="session")
 def sim_capture_factory(tmp_path_factory):
     from difftex.simulator.testing import make_capture
+
     made = {}
 
     def make(scene_name: str = "studio", **overrides):
@@ -58,6 +61,7 @@ def sim_capture(sim_capture_factory):
 def ocl():
     """The OpenCL context the kernel tests run on; skips where no device exists."""
     from difftex import opencl
+
     context = opencl.get_context()
     if context is None:
         pytest.skip(opencl.no_device_reason())

@@ -6,6 +6,7 @@ orientation (Android convention); the mask holds the pixels whose centres lie in
 rectangle (minus an optional notch), the diffuse image is the material's texture over a
 background, anti-aliased by 4 x 4 supersampling.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,8 +32,14 @@ BACKGROUND = (0.15, 0.2, 0.25)
 def quat_mul(a, b):
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def view_quaternion(tilt_deg=0.0, yaw_deg=0.0):
@@ -52,12 +59,12 @@ def perturbed(q, degrees, seed=0):
 class View:
     K: np.ndarray
     q: np.ndarray
-    corners: np.ndarray          # true material corners, clockwise on screen
+    corners: np.ndarray  # true material corners, clockwise on screen
     image: np.ndarray
     mask: np.ndarray
     rect_m: tuple
-    project: object              # world (N, 2) plane points -> image (N, 2)
-    expected: np.ndarray         # the largest rectangle inside the mask (the notch trimmed off)
+    project: object  # world (N, 2) plane points -> image (N, 2)
+    expected: np.ndarray  # the largest rectangle inside the mask (the notch trimmed off)
 
 
 def _coverage(shape, polygon, ss=4):
@@ -66,8 +73,18 @@ def _coverage(shape, polygon, ss=4):
     return big
 
 
-def make_view(tilt=0.0, yaw=0.0, angle=0.0, centre=(0.0, 0.0), rect=(0.2, 0.15),
-              distance=0.5, f=300.0, size=SIZE, notch=None, seed=0) -> View:
+def make_view(
+    tilt=0.0,
+    yaw=0.0,
+    angle=0.0,
+    centre=(0.0, 0.0),
+    rect=(0.2, 0.15),
+    distance=0.5,
+    f=300.0,
+    size=SIZE,
+    notch=None,
+    seed=0,
+) -> View:
     """``notch = (x0, x1, depth)``: background cut into the rectangle's +y side between plane
     offsets x0..x1 (metres, along the side) to ``depth`` metres."""
     w, h = size
@@ -78,8 +95,12 @@ def make_view(tilt=0.0, yaw=0.0, angle=0.0, centre=(0.0, 0.0), rect=(0.2, 0.15),
 
     def to_world(local):
         local = np.asarray(local, np.float64)
-        return np.column_stack([centre[0] + ca * local[:, 0] - sa * local[:, 1],
-                                centre[1] + sa * local[:, 0] + ca * local[:, 1]])
+        return np.column_stack(
+            [
+                centre[0] + ca * local[:, 0] - sa * local[:, 1],
+                centre[1] + sa * local[:, 0] + ca * local[:, 1],
+            ]
+        )
 
     def project(world):
         pts = np.column_stack([world, np.zeros(len(world))])
@@ -100,8 +121,9 @@ def make_view(tilt=0.0, yaw=0.0, angle=0.0, centre=(0.0, 0.0), rect=(0.2, 0.15),
         big &= ~_coverage((h, w), cut)
         mask &= ~quad_mask((h, w), cut)
         # a notch wide enough that trimming the side beats going round it
-        expected = clockwise(project(to_world([[-a, b - depth], [a, b - depth], [a, -b],
-                                               [-a, -b]])))
+        expected = clockwise(
+            project(to_world([[-a, b - depth], [a, b - depth], [a, -b], [-a, -b]]))
+        )
     cov = cv2.resize(big.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)[..., None]
     rng = np.random.default_rng(seed)
     tex = cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 2.0)
@@ -114,8 +136,9 @@ def srgb_view(view: View, material=0.6, background=0.02) -> np.ndarray:
     """The view's rectangle as a phone stores it: a plain ``material`` sample on a
     ``background`` table (linear), blended by coverage in linear radiance, sRGB-encoded."""
     h, w = view.mask.shape
-    cov = cv2.resize(_coverage((h, w), view.corners).astype(np.float32), (w, h),
-                     interpolation=cv2.INTER_AREA)[..., None]
+    cov = cv2.resize(
+        _coverage((h, w), view.corners).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA
+    )[..., None]
     colour = np.full(3, material, np.float32)
     return linear_to_srgb(np.float32(background) * (1 - cov) + colour * cov)
 
@@ -123,24 +146,34 @@ def srgb_view(view: View, material=0.6, background=0.02) -> np.ndarray:
 def write_view_capture(root, view: View, orientation=True):
     root.mkdir(parents=True, exist_ok=True)
     (root / "frames").mkdir(exist_ok=True)
-    cv2.imwrite(str(root / "frames/0000.png"),
-                np.clip(np.rint(view.image * 255), 0, 255).astype(np.uint8))
+    cv2.imwrite(
+        str(root / "frames/0000.png"), np.clip(np.rint(view.image * 255), 0, 255).astype(np.uint8)
+    )
     h, w = view.mask.shape
     frame = {"image": "frames/0000.png"}
     if orientation is True:
         frame["orientation"] = [float(v) for v in view.q]
     elif orientation is not None and orientation is not False:
         frame["orientation"] = [float(v) for v in orientation]
-    doc = {"difftex_capture": 1, "frames": [frame],
-           "camera": {"width": w, "height": h, "fx": float(view.K[0, 0]),
-                      "fy": float(view.K[1, 1]), "cx": float(view.K[0, 2]),
-                      "cy": float(view.K[1, 2])}}
+    doc = {
+        "difftex_capture": 1,
+        "frames": [frame],
+        "camera": {
+            "width": w,
+            "height": h,
+            "fx": float(view.K[0, 0]),
+            "fy": float(view.K[1, 1]),
+            "cx": float(view.K[0, 2]),
+            "cy": float(view.K[1, 2]),
+        },
+    }
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     return open_capture(root)
 
 
-def fit(tmp_path, view: View, stage_cls=AnnealingFitter, orientation=True, seed=0,
-        debug=None, **params):
+def fit(
+    tmp_path, view: View, stage_cls=AnnealingFitter, orientation=True, seed=0, debug=None, **params
+):
     capture = write_view_capture(tmp_path / "cap", view, orientation)
     ctx = StageContext("fit", stage_cls.defaults() | params, seed=seed, debug_writer=debug)
     out = stage_cls().run(ctx, capture=capture, diffuse=Image(view.image), mask=Mask(view.mask))
@@ -167,8 +200,10 @@ def reference_frame_refinement(tmp_path, stage_cls, **extra):
     capture = write_view_capture(tmp_path / "cap", View(**{**view.__dict__, "image": sharp}))
     diffuse = Image(eroded_minimum(sharp))
     results = {}
-    for key, params in (("default", {}),
-                        ("reference", {"refine_image": "reference", "refine_method": "coverage"})):
+    for key, params in (
+        ("default", {}),
+        ("reference", {"refine_image": "reference", "refine_method": "coverage"}),
+    ):
         ctx = StageContext("fit", stage_cls.defaults() | extra | params, seed=0)
         quad = stage_cls().run(ctx, capture=capture, diffuse=diffuse, mask=Mask(view.mask))["quad"]
         results[key] = (corner_distances(quad.corners, view.corners)[0], ctx.record["refine"])

@@ -1,4 +1,5 @@
 """Small stages used only by the framework tests (no OpenCV features, no Mitsuba)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,8 +42,12 @@ class MeanImage(Stage):
         _count(self.name)
         frames = [capture.load(i) for i in ctx.progress(selection.indices, desc="mean")]
         ctx.debug("first", frames[0])
-        return {"diffuse": Image(np.mean(frames, axis=0) * ctx.params["gain"],
-                                 info={"frames_used": list(selection.indices)})}
+        return {
+            "diffuse": Image(
+                np.mean(frames, axis=0) * ctx.params["gain"],
+                info={"frames_used": list(selection.indices)},
+            )
+        }
 
 
 class MinImage(Stage):
@@ -76,14 +81,19 @@ class Threshold(Stage):
     summary = "mask of bright pixels"
     inputs = {"diffuse": Image}
     outputs = {"mask": Mask}
-    params = (Param("level", "float", 0.5, "threshold", minimum=0.0, maximum=1.0),
-              Param("mode", "str", "above", "which side", choices=("above", "below")))
+    params = (
+        Param("level", "float", 0.5, "threshold", minimum=0.0, maximum=1.0),
+        Param("mode", "str", "above", "which side", choices=("above", "below")),
+    )
 
     def run(self, ctx, diffuse):
         _count(self.name)
         grey = diffuse.pixels.mean(axis=2)
-        mask = grey > ctx.params["level"] if ctx.params["mode"] == "above" \
+        mask = (
+            grey > ctx.params["level"]
+            if ctx.params["mode"] == "above"
             else grey < ctx.params["level"]
+        )
         ctx.record["fraction"] = float(mask.mean())
         return {"mask": Mask(mask)}
 

@@ -2,6 +2,7 @@
 fixed corpus): a folder holding a tiny capture, pipelines, scenes and suites, with everything
 outside OUT watched; the in-process ``difftex`` call; the case counters for the summary line.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -51,17 +52,32 @@ def write_tiny_capture(root: Path, n: int = 5, size=(96, 72), seed: int = 0) -> 
     for i in range(n):
         dx, dy = rng.uniform(-3, 3, 2)
         shift = np.array([[1, 0, w / 2 + dx], [0, 1, h / 2 + dy], [0, 0, 1.0]])
-        image = cv2.warpPerspective(texture, shift, (w, h),
-                                    flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+        image = cv2.warpPerspective(
+            texture, shift, (w, h), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR
+        )
         name = f"frames/{i:04d}.png"
         cv2.imwrite(str(root / name), image)
         half = 0.1 * i
-        frames.append({"image": name, "time": 0.5 * i,
-                       "orientation": [float(np.cos(half)), float(np.sin(half)), 0.0, 0.0]})
-    doc = {"difftex_capture": 1,
-           "camera": {"width": w, "height": h, "fx": 80.0, "fy": 80.0, "cx": w / 2 - 0.5,
-                      "cy": h / 2 - 0.5},
-           "reference": 0, "frames": frames}
+        frames.append(
+            {
+                "image": name,
+                "time": 0.5 * i,
+                "orientation": [float(np.cos(half)), float(np.sin(half)), 0.0, 0.0],
+            }
+        )
+    doc = {
+        "difftex_capture": 1,
+        "camera": {
+            "width": w,
+            "height": h,
+            "fx": 80.0,
+            "fy": 80.0,
+            "cx": w / 2 - 0.5,
+            "cy": h / 2 - 0.5,
+        },
+        "reference": 0,
+        "frames": frames,
+    }
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     return root
 
@@ -87,7 +103,7 @@ class Sandbox:
         (root / "outside" / "victim.txt").write_text("not difftex's\n")
         shutil.copy(self.cap / "frames" / "0001.png", root / "outside" / "secret.png")
         (root / "cwd").mkdir()
-        (root / "work").mkdir()       # generated files live here
+        (root / "work").mkdir()  # generated files live here
         self.outs = root / "outs"
         self.outs.mkdir()
         self.cache = root / "cache"
@@ -134,9 +150,15 @@ def invoke(argv: list[str]) -> tuple[int, str, str]:
 def tiny_truth(box: Sandbox) -> dict:
     """A ground truth for the tiny capture (the reference frame as its own diffuse truth)."""
     doc = yaml.safe_load(box.capture_text)
-    return {"difftex_truth": 1, "diffuse_reference": "diffuse_reference.png",
-            "diffuse_texture": "diffuse_texture.png", "albedo_encoding": "srgb",
-            "material_size_m": [0.2, 0.15],
-            "material_corners": [[20.0, 15.0], [75.0, 15.0], [75.0, 55.0], [20.0, 55.0]],
-            "frames": [{"homography": np.eye(3).tolist(), "orientation_true": f["orientation"]}
-                       for f in doc["frames"]]}
+    return {
+        "difftex_truth": 1,
+        "diffuse_reference": "diffuse_reference.png",
+        "diffuse_texture": "diffuse_texture.png",
+        "albedo_encoding": "srgb",
+        "material_size_m": [0.2, 0.15],
+        "material_corners": [[20.0, 15.0], [75.0, 15.0], [75.0, 55.0], [20.0, 55.0]],
+        "frames": [
+            {"homography": np.eye(3).tolist(), "orientation_true": f["orientation"]}
+            for f in doc["frames"]
+        ],
+    }

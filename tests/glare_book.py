@@ -6,6 +6,7 @@ about 60 % of it, without glare over the reference's glare spot. Frames differ i
 (gains 0.9..1.1), carry sensor noise and are stored as JPEG. No IMU orientation: the capture
 format allows frames without one.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,7 +36,7 @@ def cover_texture(seed: int = 7, size=(W, H)) -> np.ndarray:
     img = 0.4 + img * (0.12 / img.std()) * tint
     for k in range(6):  # printed title bars
         y = 30 + 35 * k
-        img[y:y + 8, 40 + 10 * k:200 + 12 * k] *= 0.5
+        img[y : y + 8, 40 + 10 * k : 200 + 12 * k] *= 0.5
     img = np.clip(img, 0.1, 0.7)
     x0, y0, x1, y1 = COVER
     table = np.full_like(img, TABLE)  # a plain table around the cover, for the segmenter
@@ -57,9 +58,9 @@ CENTRES = (GLARE[0], (70.0, 170.0), (290.0, 60.0))
 
 def glare(centre, radius=GLARE[1], peak=GLARE[2], size=(W, H)) -> np.ndarray:
     """An additive Gaussian flash glare (linear units), H x W x 1."""
-    ys, xs = np.mgrid[0:size[1], 0:size[0]].astype(np.float32)
+    ys, xs = np.mgrid[0 : size[1], 0 : size[0]].astype(np.float32)
     r2 = (xs - centre[0]) ** 2 + (ys - centre[1]) ** 2
-    return (peak * np.exp(-r2 / (2 * radius ** 2)))[..., None].astype(np.float32)
+    return (peak * np.exp(-r2 / (2 * radius**2)))[..., None].astype(np.float32)
 
 
 def to_linear(e):
@@ -79,10 +80,14 @@ def render_frames(seed: int = 3) -> list[np.ndarray]:
     for Hk, gain, centre in zip(homographies(), GAINS, CENTRES):
         lit = albedo * gain + glare(centre)  # in reference coordinates
         # frame(x) = reference(Hk x); beyond the reference's view the table goes on
-        img = cv2.warpPerspective(lit.astype(np.float32), Hk, (W, H),
-                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=(float(to_linear(TABLE)),) * 3)
+        img = cv2.warpPerspective(
+            lit.astype(np.float32),
+            Hk,
+            (W, H),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(float(to_linear(TABLE)),) * 3,
+        )
         img = img + rng.normal(0, 0.004, img.shape)
         frames.append(to_srgb(img).astype(np.float32))
     return frames
@@ -95,8 +100,11 @@ def write_book_capture(root: Path, quality: int = 92) -> Path:
     entries = []
     for k, img in enumerate(render_frames()):
         name = f"frames/{k:04d}.jpg"
-        cv2.imwrite(str(root / name), np.clip(np.rint(img * 255), 0, 255).astype(np.uint8),
-                    [cv2.IMWRITE_JPEG_QUALITY, quality])
+        cv2.imwrite(
+            str(root / name),
+            np.clip(np.rint(img * 255), 0, 255).astype(np.uint8),
+            [cv2.IMWRITE_JPEG_QUALITY, quality],
+        )
         entries.append({"image": name})
     doc = {"difftex_capture": 1, "reference": 0, "frames": entries}
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))

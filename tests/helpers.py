@@ -1,4 +1,5 @@
 """Helpers for tests: tiny capture directories written with numpy and OpenCV."""
+
 from __future__ import annotations
 
 import math
@@ -22,8 +23,15 @@ from difftex import geometry as quat
 from difftex.hooks import STOP_ENV
 
 
-def write_capture(root: Path, n_frames: int = 4, size=(64, 48), seed: int = 0,
-                  orientations: bool = True, camera: bool = True, extra_frames=None) -> Path:
+def write_capture(
+    root: Path,
+    n_frames: int = 4,
+    size=(64, 48),
+    seed: int = 0,
+    orientations: bool = True,
+    camera: bool = True,
+    extra_frames=None,
+) -> Path:
     """A capture of ``n_frames`` random 8-bit PNG frames; returns its directory."""
     rng = np.random.default_rng(seed)
     root = Path(root)
@@ -42,8 +50,14 @@ def write_capture(root: Path, n_frames: int = 4, size=(64, 48), seed: int = 0,
         frames.append(entry)
     doc = {"difftex_capture": 1, "reference": 0, "frames": frames}
     if camera:
-        doc["camera"] = {"width": w, "height": h, "fx": 60.0, "fy": 60.0,
-                         "cx": w / 2 - 0.5, "cy": h / 2 - 0.5}
+        doc["camera"] = {
+            "width": w,
+            "height": h,
+            "fx": 60.0,
+            "fy": 60.0,
+            "cx": w / 2 - 0.5,
+            "cy": h / 2 - 0.5,
+        }
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     return root
 
@@ -73,11 +87,13 @@ def save_photo(path: Path, bgr, exif_tags: dict | None = None, ifd_tags: dict | 
     IFD0, ``ifd_tags`` in the Exif sub-IFD (where phones put FocalLength and friends); keys
     are numeric tags (difftex.importer.exif.TAG_*)."""
     from PIL import Image
+
     ex = Image.Exif()
     for tag, value in (exif_tags or {}).items():
         ex[tag] = value
     if ifd_tags:
         from difftex.importer import exif as exif_mod
+
         sub = ex.get_ifd(exif_mod.TAG_EXIF_IFD)
         for tag, value in ifd_tags.items():
             sub[tag] = value
@@ -101,25 +117,42 @@ def write_video(path: Path, frames, fourcc: str = "MJPG", fps: float = 10.0) -> 
 REPO = Path(__file__).resolve().parent.parent
 PIPELINE = REPO / "pipelines" / "default.yaml"
 #: the mark of tests that stop and kill runs and read their state from /proc
-needs_posix_proc = pytest.mark.skipif(not hasattr(signal, "SIGSTOP") or
-                                      not Path("/proc/self/stat").exists(),
-                                      reason="needs POSIX signals and /proc (Linux)")
+needs_posix_proc = pytest.mark.skipif(
+    not hasattr(signal, "SIGSTOP") or not Path("/proc/self/stat").exists(),
+    reason="needs POSIX signals and /proc (Linux)",
+)
 
 
 class Run:
     """``python -m difftex run`` in a subprocess whose stderr is read line by line."""
 
-    def __init__(self, capture: Path, out: Path, cache: Path, *extra: str,
-                 stop_at: str | None = None):
+    def __init__(
+        self, capture: Path, out: Path, cache: Path, *extra: str, stop_at: str | None = None
+    ):
         env = {**os.environ, "DIFFTEX_CACHE_DIR": str(cache)}
         env.pop(STOP_ENV, None)
         if stop_at:
             env[STOP_ENV] = stop_at
         self.started = time.perf_counter()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "difftex", "run", str(PIPELINE), "--capture", str(capture),
-             "--out", str(out), "--no-debug", *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            [
+                sys.executable,
+                "-m",
+                "difftex",
+                "run",
+                str(PIPELINE),
+                "--capture",
+                str(capture),
+                "--out",
+                str(out),
+                "--no-debug",
+                *extra,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         self.lines: queue.Queue = queue.Queue()
         self.seen: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -172,8 +205,11 @@ def without_timings(value):
     """The report minus what differs between identical runs: durations and cache flags (and
     the record of report.html, which shows the durations)."""
     if isinstance(value, dict):
-        return {k: without_timings(v) for k, v in value.items()
-                if k not in ("cached", "report.html") and "seconds" not in k}
+        return {
+            k: without_timings(v)
+            for k, v in value.items()
+            if k not in ("cached", "report.html") and "seconds" not in k
+        }
     if isinstance(value, list):
         return [without_timings(v) for v in value]
     return value
@@ -211,13 +247,19 @@ def write_android_log(path, t_seconds, qs, clock_start_ns=7_200_000_000_000):
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def exif_for(seconds: float | None = None, orientation: int | None = None, f35=None,
-             offset: str | None = None, **tags):
+def exif_for(
+    seconds: float | None = None,
+    orientation: int | None = None,
+    f35=None,
+    offset: str | None = None,
+    **tags,
+):
     """A Pillow ``Image.Exif``: the time ``seconds`` after :data:`T0`, the orientation, the
     35 mm focal length, the UTC offset and any other tags named as in difftex.importer.exif."""
     from PIL import Image
 
     from difftex.importer import exif as exif_mod
+
     ex = Image.Exif()
     if orientation is not None:
         ex[exif_mod.TAG_ORIENTATION] = orientation
@@ -239,6 +281,7 @@ def save_exif_photo(path, bgr, ex=None, **kwargs):
     """Write ``bgr`` through Pillow with the ``Image.Exif`` ``ex`` (see :func:`exif_for`);
     ``kwargs`` go to ``Image.save`` (``quality=95``)."""
     from PIL import Image
+
     img = Image.fromarray(np.ascontiguousarray(bgr[:, :, ::-1]))
     img.save(path, exif=ex if ex is not None else Image.Exif(), **kwargs)
 
@@ -246,10 +289,11 @@ def save_exif_photo(path, bgr, ex=None, **kwargs):
 # ------------------------------------------------- damaged picture files (test_corrupt_frames.py,
 # test_jpeg_desync.py)
 
+
 def entropy_span(jpeg: bytes) -> tuple[int, int]:
     """Byte range of the (first) scan's entropy-coded data."""
     sos = jpeg.index(b"\xff\xda")
-    start = sos + 2 + int.from_bytes(jpeg[sos + 2:sos + 4], "big")
+    start = sos + 2 + int.from_bytes(jpeg[sos + 2 : sos + 4], "big")
     return start, len(jpeg) - 2
 
 

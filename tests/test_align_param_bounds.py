@@ -4,6 +4,7 @@ An absurd value (1e308, -1e308, 2**31 - 1, -2**31, 10**400) is refused by the pi
 with exit 2 and one line naming the parameter; each declared maximum itself finishes in bounded
 time and memory on a small synthetic image, so the bound is one the stage can honour.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,12 +20,16 @@ import yaml
 from difftex.cli import main
 from difftex.errors import PipelineError
 from difftex.pipeline import load_pipeline
-from difftex.registry import default_registry
-from difftex.plugins.align.ecc import (EccConfig, EccRefiner, refine_ecc_pyramid,
-                                       residual_misalignment)
+from difftex.plugins.align.ecc import (
+    EccConfig,
+    EccRefiner,
+    refine_ecc_pyramid,
+    residual_misalignment,
+)
 from difftex.plugins.align.features import ESTIMATORS, MatchConfig, _robust_homography
 from difftex.plugins.align.guided import GuidedSiftMatcher, register_by_correlation
 from difftex.plugins.align.matcher import map_frames, match_pair
+from difftex.registry import default_registry
 
 ROOT = Path(__file__).resolve().parents[1]
 #: seconds one call at a maximum may take on the small image (shared, slow CI cores; at the
@@ -33,17 +38,33 @@ TIME_LIMIT_S = 20.0
 #: growth of the process's peak resident memory one call at a maximum may cause
 MEMORY_LIMIT_MB = 1024
 #: the stage of each alignment family, the pipeline that uses it and the stage id there
-PIPELINES = {"matcher.sift": ("default.yaml", "align"), "matcher.orb": ("fast.yaml", "align"),
-             "matcher.akaze": ("default.yaml", "align"),
-             "matcher.guided": ("best.yaml", "align"),
-             "aligner.refine_ecc": ("best.yaml", "refine")}
-ABSURD = ("1.0e+308", "-1.0e+308", "1e308", "2147483647", "-2147483648", "1" + "0" * 400,
-          "-1" + "0" * 400, ".nan", ".inf")
+PIPELINES = {
+    "matcher.sift": ("default.yaml", "align"),
+    "matcher.orb": ("fast.yaml", "align"),
+    "matcher.akaze": ("default.yaml", "align"),
+    "matcher.guided": ("best.yaml", "align"),
+    "aligner.refine_ecc": ("best.yaml", "refine"),
+}
+ABSURD = (
+    "1.0e+308",
+    "-1.0e+308",
+    "1e308",
+    "2147483647",
+    "-2147483648",
+    "1" + "0" * 400,
+    "-1" + "0" * 400,
+    ".nan",
+    ".inf",
+)
 
 REGISTRY = default_registry()
 STAGES = {name: REGISTRY.get(name) for name in PIPELINES}
-NUMERIC = [(name, param) for name, cls in STAGES.items() for param in cls.params
-           if param.type in ("int", "float")]
+NUMERIC = [
+    (name, param)
+    for name, cls in STAGES.items()
+    for param in cls.params
+    if param.type in ("int", "float")
+]
 
 
 def pipeline_for(tmp_path, stage: str) -> tuple[Path, str]:
@@ -64,8 +85,9 @@ def test_every_numeric_parameter_declares_both_bounds():
     for stage, param in NUMERIC:
         assert param.minimum is not None and param.maximum is not None, (stage, param.name)
         assert math.isfinite(param.minimum) and math.isfinite(param.maximum)
-        assert param.minimum <= param.default <= param.maximum if param.default is not None \
-            else True, (stage, param.name)
+        assert (
+            param.minimum <= param.default <= param.maximum if param.default is not None else True
+        ), (stage, param.name)
 
 
 @pytest.mark.parametrize("stage,param", NUMERIC, ids=[f"{s}.{p.name}" for s, p in NUMERIC])
@@ -78,15 +100,35 @@ def test_absurd_values_are_refused_at_load_time(tmp_path, stage, param):
         assert f"{stage_id}.{param.name}" in message and "\n" not in message, (text, message)
 
 
-@pytest.mark.parametrize("override", [
-    "align.max_scale=1.0e+308", "align.max_scale=1e308", "align.ratio=" + "9" * 400,
-    "refine.max_scale=1.0e+308", "refine.hp_sigma=1.0e+308", "refine.iterations=2147483647",
-    "refine.levels=2147483647", "align.guide_working_size=2147483647",
-    "align.max_iters=2147483647", "align.flow_levels=2147483647"])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "align.max_scale=1.0e+308",
+        "align.max_scale=1e308",
+        "align.ratio=" + "9" * 400,
+        "refine.max_scale=1.0e+308",
+        "refine.hp_sigma=1.0e+308",
+        "refine.iterations=2147483647",
+        "refine.levels=2147483647",
+        "align.guide_working_size=2147483647",
+        "align.max_iters=2147483647",
+        "align.flow_levels=2147483647",
+    ],
+)
 def test_reported_cases_exit_2_from_the_command_line(tmp_path, capsys, override):
     """The cases of issue 16 (exit 1 or a hang before): exit 2 before any capture is read."""
-    status = main(["run", str(ROOT / "pipelines" / "best.yaml"), "--capture",
-                   str(tmp_path / "missing"), "--set", override, "--out", str(tmp_path / "out")])
+    status = main(
+        [
+            "run",
+            str(ROOT / "pipelines" / "best.yaml"),
+            "--capture",
+            str(tmp_path / "missing"),
+            "--set",
+            override,
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert status == 2
     err = capsys.readouterr().err.strip()
     assert override.split("=")[0] in err and len(err.splitlines()) == 1, err
@@ -95,6 +137,7 @@ def test_reported_cases_exit_2_from_the_command_line(tmp_path, capsys, override)
 
 # --------------------------------------------------------------------------- the maxima run
 
+
 def texture(size=(200, 150), seed=1) -> np.ndarray:
     """A small procedural material (BGR float in [0, 1]): blurred noise at three scales."""
     rng = np.random.default_rng(seed)
@@ -102,7 +145,7 @@ def texture(size=(200, 150), seed=1) -> np.ndarray:
     img = np.zeros((h, w), np.float32)
     for sigma in (1.5, 4.0, 10.0):
         noise = rng.random((h, w)).astype(np.float32)
-        img += (cv2.GaussianBlur(noise, (0, 0), sigma) - 0.5) * sigma ** 0.5
+        img += (cv2.GaussianBlur(noise, (0, 0), sigma) - 0.5) * sigma**0.5
     grey = np.clip(0.5 + img, 0, 1)
     return np.repeat(grey[..., None], 3, axis=2)
 
@@ -128,13 +171,17 @@ def bounded(call):
     assert seconds < TIME_LIMIT_S and grown_mb < MEMORY_LIMIT_MB, (seconds, grown_mb)
 
 
-MATCHER_MAXIMA = [(method, param) for method in ("sift", "orb", "akaze")
-                  for param in STAGES[f"matcher.{method}"].params
-                  if param.type in ("int", "float")]
+MATCHER_MAXIMA = [
+    (method, param)
+    for method in ("sift", "orb", "akaze")
+    for param in STAGES[f"matcher.{method}"].params
+    if param.type in ("int", "float")
+]
 
 
-@pytest.mark.parametrize("method,param", MATCHER_MAXIMA,
-                         ids=[f"{m}.{p.name}" for m, p in MATCHER_MAXIMA])
+@pytest.mark.parametrize(
+    "method,param", MATCHER_MAXIMA, ids=[f"{m}.{p.name}" for m, p in MATCHER_MAXIMA]
+)
 def test_matcher_maximum_runs_in_bounded_time(pair, method, param):
     frame, reference, _ = pair
     if param.name == "threads":
@@ -153,9 +200,12 @@ def test_robust_estimator_at_its_maxima_on_outliers(estimator):
     rng = np.random.default_rng(0)
     src = rng.uniform(0, 200, (400, 2)).astype(np.float32)
     dst = rng.uniform(0, 200, (400, 2)).astype(np.float32)
-    config = MatchConfig(estimator=estimator, ransac_threshold=p["ransac_threshold"],
-                         max_iters=int(params["max_iters"].maximum),
-                         confidence=params["confidence"].maximum)
+    config = MatchConfig(
+        estimator=estimator,
+        ransac_threshold=p["ransac_threshold"],
+        max_iters=int(params["max_iters"].maximum),
+        confidence=params["confidence"].maximum,
+    )
     bounded(lambda: _robust_homography(src, dst, config))
 
 
@@ -175,18 +225,25 @@ def test_ecc_maximum_runs_in_bounded_time(pair, param):
     config = EccConfig.from_params(EccRefiner.defaults())
     value = int(param.maximum) if param.type == "int" else param.maximum
     if param.name == "iterations":
-        kwargs = dict(iterations=value, eps=0.0)        # eps 0: every iteration runs
+        kwargs = dict(iterations=value, eps=0.0)  # eps 0: every iteration runs
     elif param.name in ("levels", "eps", "hp_sigma"):
         kwargs = {param.name: value}
     else:
-        kwargs = {}                  # thresholds: they do not change the work
-    settings = dict(levels=config.levels, iterations=config.iterations, eps=config.eps,
-                    hp_sigma=config.hp_sigma) | kwargs
+        kwargs = {}  # thresholds: they do not change the work
+    settings = (
+        dict(
+            levels=config.levels,
+            iterations=config.iterations,
+            eps=config.eps,
+            hp_sigma=config.hp_sigma,
+        )
+        | kwargs
+    )
 
     def refine():
         try:
             H, _ = refine_ecc_pyramid(frame, reference, true, None, **settings)
-        except Exception as exc:     # a refusal is fine, a hang or a crash is not
+        except Exception as exc:  # a refusal is fine, a hang or a crash is not
             assert type(exc).__name__ == "EccFailure", exc
             H = true
         residual_misalignment(frame, reference, H)
@@ -201,5 +258,4 @@ def test_guided_maxima_run_in_bounded_time(pair):
     bounded(lambda: register_by_correlation(frame, reference, true, working_size=size))
     # the correlation search at that size on a frame that large (it never enlarges)
     big = cv2.resize(reference, (size, size * 3 // 4), interpolation=cv2.INTER_LINEAR)
-    bounded(lambda: register_by_correlation(big, big, np.eye(3), scales=[1.0],
-                                            working_size=size))
+    bounded(lambda: register_by_correlation(big, big, np.eye(3), scales=[1.0], working_size=size))

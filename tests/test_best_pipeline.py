@@ -1,6 +1,7 @@
 """pipelines/best.yaml against the paper's default.yaml, end to end on small simulated captures
 (320 x 240, 13 frames). Measured figures are in docs/best.md; the margins here catch a broken
 stage, not a noisy run."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +12,7 @@ import pytest
 
 import difftex
 
-pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
+pytestmark = pytest.mark.slow  # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 CHECKER = {"material.albedo.generator": "checker", "material.albedo.scale_m": 0.02}
 
@@ -22,8 +23,13 @@ def cache_dir(tmp_path_factory):
 
 
 def run(name, capture, out, cache_dir, *overrides):
-    return difftex.run(PIPELINES / f"{name}.yaml", capture=capture, out=out,
-                       overrides=list(overrides), cache_dir=cache_dir)
+    return difftex.run(
+        PIPELINES / f"{name}.yaml",
+        capture=capture,
+        out=out,
+        overrides=list(overrides),
+        cache_dir=cache_dir,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +94,7 @@ def test_texture_reprojected_from_the_flat_diffuse():
     """diffuse.png keeps the reference's vignetting (as diffuse_reference), texture.png must be
     flat (as diffuse_texture): best.yaml reprojects the compositor's diffuse_flat."""
     from difftex.pipeline import load_pipeline
+
     pipeline = load_pipeline(PIPELINES / "best.yaml")
     stages = {spec.id: spec for spec in pipeline.stages}
     assert stages["reproject"].inputs["diffuse"] == ("composite", "diffuse_flat")

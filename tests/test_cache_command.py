@@ -3,6 +3,7 @@
 Never anything outside the cache root, never through a symbolic link, never a root that holds
 anything but difftex's kind folders, never an entry a running process holds or is building.
 """
+
 from __future__ import annotations
 
 import os
@@ -12,9 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import save_photo, textured_images
 
 from difftex.cli import main
-from helpers import save_photo, textured_images
 
 DAY = 86400
 
@@ -80,8 +81,17 @@ def test_clean_removes_entries_keeps_kind_folders_and_never_follows_links(cache,
     root, outside = cache
     rc, out, _ = cli(capsys, "cache", "clean")
     assert rc == 0 and "removed 9 entries" in out
-    assert entries(root) == ["captures", "imports", "pocl", "stages", "stages/ab", "stages/cd",
-                             "thirdparty", "thirdparty/drjit", "thirdparty/pytools"]
+    assert entries(root) == [
+        "captures",
+        "imports",
+        "pocl",
+        "stages",
+        "stages/ab",
+        "stages/cd",
+        "thirdparty",
+        "thirdparty/drjit",
+        "thirdparty/pytools",
+    ]
     assert (outside / "keep.txt").read_bytes() == b"x" * 10  # the link went, not its target
 
 
@@ -148,10 +158,18 @@ def test_an_import_in_use_by_a_run_is_kept(tmp_path, monkeypatch, capsys):
     for i, img in enumerate(textured_images(3)):
         save_photo(folder / f"IMG_{i}.png", img)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from difftex.api import resolve_capture; "
-         "cap = resolve_capture(sys.argv[1]); print(cap.root, flush=True); sys.stdin.read()",
-         str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        env={**os.environ, "DIFFTEX_CACHE_DIR": str(root)})
+        [
+            sys.executable,
+            "-c",
+            "import sys; from difftex.api import resolve_capture; "
+            "cap = resolve_capture(sys.argv[1]); print(cap.root, flush=True); sys.stdin.read()",
+            str(folder),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "DIFFTEX_CACHE_DIR": str(root)},
+    )
     try:
         held = Path(holder.stdout.readline().strip())
         assert held.parent == root / "imports" and (held / "capture.yaml").is_file()

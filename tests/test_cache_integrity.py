@@ -1,19 +1,19 @@
 """The stage cache and the implicit import never trust a stale or tampered entry, and the files
 they read (and :mod:`difftex.safeio` in general) can never hang, exhaust memory or crash a run."""
+
 from __future__ import annotations
 
 import os
 import threading
 
 import pytest
+from helpers import DOUBLE
 
 from difftex.errors import DifftexError
 from difftex.safeio import UnsafeFileError, open_regular, read_regular
 
-from helpers import DOUBLE
-
-
 # ---------------------------------------------------------------- safeio
+
 
 def _in_thread(fn, timeout=20.0):
     """Run ``fn`` in a daemon thread and return (finished, result-or-exception), so a test of
@@ -25,6 +25,7 @@ def _in_thread(fn, timeout=20.0):
             box["value"] = fn()
         except BaseException as exc:  # noqa: BLE001 - reported to the test
             box["value"] = exc
+
     t = threading.Thread(target=target, daemon=True)
     t.start()
     t.join(timeout)
@@ -89,7 +90,6 @@ def test_read_regular_missing_file(tmp_path):
 
 # ---------------------------------------------------------------- the stage cache
 
-import contextlib  # noqa: E402
 import errno  # noqa: E402
 import hashlib  # noqa: E402
 import io  # noqa: E402
@@ -181,7 +181,7 @@ def test_a_fifo_in_place_of_an_entry_file_does_not_hang(tmp_path, caplog):
         cache, entry = _stored(tmp_path / victim, {"diffuse": _image()})
         (entry / victim).unlink()
         os.mkfifo(entry / victim)
-        finished, value = _in_thread(lambda: _load(cache, caplog, {"diffuse": Image}))
+        finished, value = _in_thread(lambda cache=cache: _load(cache, caplog, {"diffuse": Image}))
         assert finished, f"a FIFO as {victim} hung the load"
         assert value is None
         assert any("FIFO" in r.getMessage() for r in caplog.records)
@@ -197,9 +197,14 @@ def test_a_payload_linked_to_dev_zero_is_refused_without_reading(tmp_path):
         "from difftex.cache import StageCache\nfrom difftex.artifacts import Image\n"
         f"got = StageCache(sys.argv[1]).load({KEY!r}, {{'diffuse': Image}})\n"
         "peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
-        "print(got is None, peak)\n")
-    done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "cache")],
-                          capture_output=True, text=True, timeout=120)
+        "print(got is None, peak)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "cache")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     missed, peak = done.stdout.split()
     assert missed == "True" and int(peak) < 2**30
@@ -209,6 +214,7 @@ def test_a_payload_linked_to_dev_zero_is_refused_without_reading(tmp_path):
 def test_a_payload_that_expands_beyond_its_size_is_refused(tmp_path, caplog):
     """A deflated member would make np.load allocate far more than the file's size."""
     import zipfile
+
     cache, entry = _stored(tmp_path, {"diffuse": _image()})
     buf = io.BytesIO()
     big = np.zeros((4096, 1024), dtype=np.float32)
@@ -231,6 +237,7 @@ def test_disk_full_while_storing_warns_once_and_never_fails(tmp_path, caplog, mo
     def full(path, raw):
         calls.append(path)
         raise OSError(errno.ENOSPC, "No space left on device")
+
     monkeypatch.setattr(cache_mod, "_write_file", full)
     cache = StageCache(tmp_path / "cache")
     with caplog.at_level(logging.WARNING, logger="difftex"):
@@ -240,8 +247,7 @@ def test_disk_full_while_storing_warns_once_and_never_fails(tmp_path, caplog, mo
     assert len(warnings) == 1 and "No space left" in warnings[0]
     assert "DIFFTEX_CACHE_DIR" in warnings[0]
     assert len(calls) == 1  # the second store was skipped
-    assert not [p for p in (tmp_path / "cache").rglob("*") if p.is_file() or
-                p.name.startswith(".")]
+    assert not [p for p in (tmp_path / "cache").rglob("*") if p.is_file() or p.name.startswith(".")]
     assert cache.load(KEY, {"diffuse": Image}) is None
 
 
@@ -258,10 +264,16 @@ def test_a_cache_root_under_a_regular_file_is_no_cache(tmp_path, caplog):
 
 # ---------------------------------------------------------------- whole runs
 
+
 def _cli(argv, env):
     """``python -m difftex`` in a subprocess (its own environment); (rc, stderr)."""
-    done = subprocess.run([sys.executable, "-m", "difftex", *argv], capture_output=True,
-                          text=True, timeout=600, env={**os.environ, **env})
+    done = subprocess.run(
+        [sys.executable, "-m", "difftex", *argv],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, **env},
+    )
     return done.returncode, done.stderr
 
 
@@ -292,16 +304,19 @@ def test_a_tampered_quad_entry_is_recomputed_in_a_run(sim_capture, tmp_path):
     assert second["texture_size"] == first["texture_size"]
     cached = {s["id"]: s["cached"] for s in second["stages"]}
     assert cached["fit"] is False and cached["select"] is True
-    assert (tmp_path / "b" / "texture.png").read_bytes() == \
-        (tmp_path / "a" / "texture.png").read_bytes()
+    assert (tmp_path / "b" / "texture.png").read_bytes() == (
+        tmp_path / "a" / "texture.png"
+    ).read_bytes()
 
 
 @pytest.mark.slow
 def test_a_run_with_an_unusable_cache_dir_goes_on_without_it(sim_capture, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    rc, err = _cli(["run", NUMPY, "--capture", str(sim_capture), "--no-debug",
-                    "--out", str(tmp_path / "out")], {"DIFFTEX_CACHE_DIR": str(blocker / "c")})
+    rc, err = _cli(
+        ["run", NUMPY, "--capture", str(sim_capture), "--no-debug", "--out", str(tmp_path / "out")],
+        {"DIFFTEX_CACHE_DIR": str(blocker / "c")},
+    )
     assert rc == 0, err
     assert "cannot write the stage cache" in err and (tmp_path / "out" / "texture.png").is_file()
 
@@ -322,8 +337,7 @@ def _bmp_folder(folder: Path, seed: int, n: int = 3) -> list[np.ndarray]:
     return images
 
 
-def test_photos_rewritten_with_the_same_size_and_mtime_are_imported_again(tmp_path,
-                                                                           monkeypatch):
+def test_photos_rewritten_with_the_same_size_and_mtime_are_imported_again(tmp_path, monkeypatch):
     """The issue's stale import: same names, sizes and mtimes, new pixels."""
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     folder = tmp_path / "photos"
@@ -350,8 +364,9 @@ def test_an_edited_import_is_imported_again(tmp_path, monkeypatch, caplog, edit)
     target = import_folder(folder)
     yaml_before = (target / "capture.yaml").read_bytes()
     if edit == "capture.yaml":
-        (target / "capture.yaml").write_text(yaml_before.decode().replace("reference: 0",
-                                                                          "reference: 2"))
+        (target / "capture.yaml").write_text(
+            yaml_before.decode().replace("reference: 0", "reference: 2")
+        )
     elif edit == "frame":
         frame = next(p for p in target.rglob("*.png"))
         frame.unlink()  # a new file, not the photo's inode
@@ -373,6 +388,7 @@ def test_an_edited_import_is_imported_again(tmp_path, monkeypatch, caplog, edit)
 
 def test_a_fifo_among_the_photos_does_not_hang_the_import_digest(tmp_path, monkeypatch):
     from difftex.importer.implicit import file_digest
+
     os.mkfifo(tmp_path / "x.jpg")
     finished, value = _in_thread(lambda: file_digest(tmp_path / "x.jpg"))
     assert finished and isinstance(value, UnsafeFileError)
@@ -383,8 +399,10 @@ def test_a_photo_folder_with_an_unusable_cache_dir_is_exit_2(tmp_path):
     _bmp_folder(folder, seed=0)
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    rc, err = _cli(["run", NUMPY, "--capture", str(folder), "--out", str(tmp_path / "out")],
-                   {"DIFFTEX_CACHE_DIR": str(blocker / "cache")})
+    rc, err = _cli(
+        ["run", NUMPY, "--capture", str(folder), "--out", str(tmp_path / "out")],
+        {"DIFFTEX_CACHE_DIR": str(blocker / "cache")},
+    )
     assert rc == 2, err
     line = err.strip().splitlines()[-1]
     assert str(blocker / "cache" / "imports") in line and "DIFFTEX_CACHE_DIR" in line
@@ -412,8 +430,21 @@ def test_pocl_cache_on_a_full_file_system_is_switched_off(pocl_env, monkeypatch)
 
     def full(path):
         st = real(path)
-        return os.statvfs_result((st.f_bsize, st.f_frsize, st.f_blocks, 0, 0, st.f_files,
-                                  st.f_ffree, st.f_favail, st.f_flag, st.f_namemax))
+        return os.statvfs_result(
+            (
+                st.f_bsize,
+                st.f_frsize,
+                st.f_blocks,
+                0,
+                0,
+                st.f_files,
+                st.f_ffree,
+                st.f_favail,
+                st.f_flag,
+                st.f_namemax,
+            )
+        )
+
     monkeypatch.setattr(os, "statvfs", full)
     assert opencl.configure_pocl_cache() is None
     assert os.environ["POCL_KERNEL_CACHE"] == "0" and "POCL_CACHE_DIR" not in os.environ
@@ -444,13 +475,18 @@ def test_a_fresh_process_with_an_unusable_cache_builds_kernels(tmp_path):
         "buf = cl.Buffer(ocl.context, cl.mem_flags.READ_WRITE, 256)\n"
         f"k = opencl.get_kernel(opencl.build_program(ocl, {DOUBLE!r}), 'twice')\n"
         "k(ocl.queue, (64,), None, buf)\nocl.queue.finish()\n"
-        "print(os.environ.get('POCL_KERNEL_CACHE'))\n")
+        "print(os.environ.get('POCL_KERNEL_CACHE'))\n"
+    )
     (tmp_path / "file").write_text("x")
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("POCL_CACHE_DIR", "POCL_KERNEL_CACHE", opencl.ENV_DEVICE)}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("POCL_CACHE_DIR", "POCL_KERNEL_CACHE", opencl.ENV_DEVICE)
+    }
     env["DIFFTEX_CACHE_DIR"] = str(tmp_path / "file" / "cache")
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+    )
     if "no OpenCL" in done.stderr:
         pytest.skip("no OpenCL device")
     assert done.returncode == 0, done.stderr

@@ -1,4 +1,5 @@
 """Capture loading (DESIGN.md section 2): paths, quaternions, corrupt frames, truth."""
+
 from __future__ import annotations
 
 import math
@@ -7,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from helpers import line_of, write_capture
 
 from difftex.capture import open_capture
 from difftex.errors import CaptureError
-from helpers import line_of, write_capture
 
 
 def rewrite(root, edit):
@@ -59,9 +60,14 @@ def test_symlink_leaving_the_capture_is_refused(tmp_path):
         open_capture(root)
 
 
-@pytest.mark.parametrize("q, needle", [([0, 0, 0, 0], "zero quaternion"),
-                                       ([1, float("nan"), 0, 0], "non-finite"),
-                                       ([1, 0, 0], "four numbers")])
+@pytest.mark.parametrize(
+    "q, needle",
+    [
+        ([0, 0, 0, 0], "zero quaternion"),
+        ([1, float("nan"), 0, 0], "non-finite"),
+        ([1, 0, 0], "four numbers"),
+    ],
+)
 def test_bad_quaternions_name_the_frame(tmp_path, q, needle):
     root = write_capture(tmp_path / "c")
     rewrite(root, lambda d: d["frames"][2].update(orientation=q))
@@ -121,9 +127,12 @@ def test_truth_is_parsed(tmp_path):
     gt = root / "ground_truth"
     gt.mkdir()
     cv2.imwrite(str(gt / "diffuse_reference.png"), np.full((48, 64, 3), 77, np.uint8))
-    truth = {"difftex_truth": 1, "diffuse_reference": "diffuse_reference.png",
-             "material_corners": [[1, 2], [30, 2], [30, 20], [1, 20]],
-             "frames": [{"homography": np.eye(3).tolist()}, {"homography": np.eye(3).tolist()}]}
+    truth = {
+        "difftex_truth": 1,
+        "diffuse_reference": "diffuse_reference.png",
+        "material_corners": [[1, 2], [30, 2], [30, 20], [1, 20]],
+        "frames": [{"homography": np.eye(3).tolist()}, {"homography": np.eye(3).tolist()}],
+    }
     (gt / "truth.yaml").write_text(yaml.safe_dump(truth))
     cap = open_capture(root)
     assert cap.truth.material_corners.shape == (4, 2)

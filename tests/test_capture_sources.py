@@ -1,5 +1,6 @@
 """``run --capture`` takes a video as it takes a photo folder; a folder of no known photos is
 refused with what it holds and what is taken (issue 17)."""
+
 from __future__ import annotations
 
 import shutil
@@ -8,11 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import textured_images, write_video
 
 from difftex.api import resolve_capture
 from difftex.cli import main
 from difftex.importer import PHOTO_SUFFIXES
-from helpers import textured_images, write_video
 
 REPO = Path(__file__).resolve().parent.parent
 PIPELINE = str(REPO / "pipelines" / "fast.yaml")
@@ -67,8 +68,9 @@ def test_a_folder_of_netpbm_bmp_or_webp_photos_is_a_capture(tmp_path, cache, suf
     assert cap.root.parent == cache / "imports" and len(cap.frames) == 3
     assert all(f.path.suffix == ".png" for f in cap.frames)  # converted to a frame format
     if suffix in (".ppm", ".pnm", ".bmp"):  # lossless: pixel-identical
-        assert np.array_equal(cv2.imread(str(cap.frames[0].path)),
-                              cv2.imread(str(folder / f"p0{suffix}")))
+        assert np.array_equal(
+            cv2.imread(str(cap.frames[0].path)), cv2.imread(str(folder / f"p0{suffix}"))
+        )
 
 
 def test_run_on_a_folder_of_unknown_files_names_them_and_what_is_taken(tmp_path, cache, capsys):
@@ -88,13 +90,19 @@ def test_run_on_a_folder_of_unknown_files_names_them_and_what_is_taken(tmp_path,
 
 def test_run_on_a_file_that_is_no_video_is_one_line(tmp_path, cache, capsys):
     (tmp_path / "a.txt").write_text("x")
-    assert main(["run", PIPELINE, "--capture", str(tmp_path / "a.txt"),
-                 "--out", str(tmp_path / "o")]) == 2
+    assert (
+        main(["run", PIPELINE, "--capture", str(tmp_path / "a.txt"), "--out", str(tmp_path / "o")])
+        == 2
+    )
     line = one_line_error(capsys)
     assert "not a .txt file" in line and ".mp4" in line
 
 
 def test_a_missing_capture_still_says_not_found(tmp_path, cache, capsys):
-    assert main(["run", PIPELINE, "--capture", str(tmp_path / "nope.mp4"),
-                 "--out", str(tmp_path / "o")]) == 2
+    assert (
+        main(
+            ["run", PIPELINE, "--capture", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")]
+        )
+        == 2
+    )
     assert "video file not found" in one_line_error(capsys)

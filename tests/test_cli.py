@@ -1,16 +1,17 @@
 """The command line: exit codes, one-line errors, validate, plugins."""
+
 from __future__ import annotations
 
 import subprocess
 import sys
 
+import framework_stages as fs
 import pytest
+from helpers import write_capture
 
 import difftex.registry as registry_module
-import framework_stages as fs
 from difftex.cli import main
 from difftex.registry import Registry
-from helpers import write_capture
 
 PIPE = """\
 difftex_pipeline: 1
@@ -43,10 +44,23 @@ def test_run_validate_and_errors_in_process(tmp_path, capsys, test_registry, mon
     assert (tmp_path / "o" / "report.json").exists()
     # the same OUT again: refused, exit 2, one line naming OUT and the fix
     assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o")]) == 2
-    err = [l for l in capsys.readouterr().err.splitlines() if "error" in l]
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
     assert len(err) == 1 and str(tmp_path / "o") in err[0] and "--overwrite" in err[0]
-    assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o"),
-                 "--set", "pick.count=x"]) == 2
+    assert (
+        main(
+            [
+                "run",
+                str(pipe),
+                "--capture",
+                str(cap),
+                "--out",
+                str(tmp_path / "o"),
+                "--set",
+                "pick.count=x",
+            ]
+        )
+        == 2
+    )
     assert "pick.count must be an integer" in capsys.readouterr().err
     assert main(["run", str(pipe), "--capture", str(tmp_path / "nope")]) == 2
     assert "capture directory not found" in capsys.readouterr().err
@@ -75,12 +89,15 @@ def test_validate_refuses_unknown_documents(tmp_path, capsys):
 
 
 def test_console_script_help_and_plugins():
-    out = subprocess.run([sys.executable, "-m", "difftex", "--help"], capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "difftex", "--help"], capture_output=True, text=True
+    )
     assert out.returncode == 0 and "run" in out.stdout and "validate" in out.stdout
-    out = subprocess.run([sys.executable, "-m", "difftex", "run", "--help"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "difftex", "run", "--help"], capture_output=True, text=True
+    )
     assert out.returncode == 0 and "--overwrite" in out.stdout
-    out = subprocess.run([sys.executable, "-m", "difftex", "plugins"], capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "difftex", "plugins"], capture_output=True, text=True
+    )
     assert out.returncode == 0

@@ -1,5 +1,6 @@
 """CLI/API hygiene (issue 17): global flags after the subcommand, -q silences every subcommand,
 one ``difftex:`` prefix per line, API errors name API arguments and CLI errors name flags."""
+
 from __future__ import annotations
 
 import argparse
@@ -10,17 +11,17 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
+import framework_stages as fs
 import pytest
+from helpers import textured_images, write_capture
 
 import difftex
 import difftex.cli as cli
 import difftex.registry as registry_module
-import framework_stages as fs
 from difftex.api import api_wording
 from difftex.cli import build_parser, main
 from difftex.errors import OutputError, PipelineError
 from difftex.registry import Registry
-from helpers import textured_images, write_capture
 
 PIPE = """\
 difftex_pipeline: 1
@@ -31,8 +32,18 @@ stages:
   - id: mean
     use: test.mean
 """
-TINY_SCENE = ["--set", "camera.width=64", "--set", "camera.height=48", "--set",
-              "trajectory.frames=2", "--set", "render.spp=1", "--set", "render.supersample=1"]
+TINY_SCENE = [
+    "--set",
+    "camera.width=64",
+    "--set",
+    "camera.height=48",
+    "--set",
+    "trajectory.frames=2",
+    "--set",
+    "render.spp=1",
+    "--set",
+    "render.supersample=1",
+]
 
 
 @pytest.fixture
@@ -70,6 +81,7 @@ def photo_folder(root: Path, n: int = 3) -> Path:
 
 # ------------------------------------------------------------------------- flags after
 
+
 def _subparsers(parser):
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
@@ -81,6 +93,7 @@ def _subparsers(parser):
 def test_every_subcommand_takes_the_global_flags_after_it(monkeypatch):
     """Built-in, contributed and nested subcommands (a fake entry point with its own
     subcommands stands in for any third-party one) accept -q/-v after their name."""
+
     def register(sub):
         p = sub.add_parser("fake", help="a contributed command")
         inner = p.add_subparsers(dest="fake_cmd")
@@ -97,8 +110,16 @@ def test_every_subcommand_takes_the_global_flags_after_it(monkeypatch):
     monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
     parser = build_parser()
     names = dict(_subparsers(parser))
-    assert {"run", "validate", "plugins", "simulate", "import", "bench", "fake",
-            "fake deep"} <= set(names)
+    assert {
+        "run",
+        "validate",
+        "plugins",
+        "simulate",
+        "import",
+        "bench",
+        "fake",
+        "fake deep",
+    } <= set(names)
     for name, sub in names.items():
         strings = sub._option_string_actions
         assert {"-q", "--quiet", "-v", "--verbose"} <= set(strings), name
@@ -116,13 +137,17 @@ def test_every_subcommand_takes_the_global_flags_after_it(monkeypatch):
 
 # ------------------------------------------------------------------------- -q everywhere
 
+
 def test_run_and_validate_quiet_before_and_after(work, tmp_path, capfd):
     pipe, cap = work
     assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o")]) == 0
     out, err = capfd.readouterr()
     assert out.startswith("difftex: wrote ") and "[2/2] mean" in err  # not quiet: both said
-    for i, argv in enumerate(quiet_variants(lambda i: ["run", str(pipe), "--capture", str(cap),
-                                             "--out", str(tmp_path / f"q{i}")])):
+    for i, argv in enumerate(
+        quiet_variants(
+            lambda i: ["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / f"q{i}")]
+        )
+    ):
         assert main(argv) == 0, argv
         assert capfd.readouterr() == ("", ""), argv
         assert (tmp_path / f"q{i}" / "report.json").is_file()
@@ -130,8 +155,7 @@ def test_run_and_validate_quiet_before_and_after(work, tmp_path, capfd):
         assert main(argv) == 0
         assert capfd.readouterr() == ("", ""), argv
     # errors are always said, one line
-    assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o"),
-                 "-q"]) == 2
+    assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o"), "-q"]) == 2
     out, err = capfd.readouterr()
     assert out == "" and len(err.splitlines()) == 1 and "--overwrite" in err
 
@@ -151,10 +175,11 @@ def test_import_quiet_and_one_prefix(tmp_path, capfd):
     assert main(["import", str(photos), "--out", str(tmp_path / "loud")]) == 0
     out, err = capfd.readouterr()
     lines = (out + err).splitlines()
-    assert any(l.startswith("difftex: imported 3 frames") for l in lines), lines
-    assert not any(l.startswith("difftex: difftex:") for l in lines), lines
-    for i, argv in enumerate(quiet_variants(lambda i: ["import", str(photos),
-                                             "--out", str(tmp_path / f"q{i}")])):
+    assert any(line.startswith("difftex: imported 3 frames") for line in lines), lines
+    assert not any(line.startswith("difftex: difftex:") for line in lines), lines
+    for i, argv in enumerate(
+        quiet_variants(lambda i: ["import", str(photos), "--out", str(tmp_path / f"q{i}")])
+    ):
         assert main(argv) == 0
         assert capfd.readouterr() == ("", ""), argv
         assert (tmp_path / f"q{i}" / "capture.yaml").is_file()
@@ -163,8 +188,11 @@ def test_import_quiet_and_one_prefix(tmp_path, capfd):
 def test_simulate_quiet(tmp_path, monkeypatch, capfd):
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     # the first renders (its progress lines silenced too), the others reuse the render
-    for i, argv in enumerate(quiet_variants(lambda i: ["simulate", "studio", "--out",
-                                             str(tmp_path / f"q{i}"), *TINY_SCENE])):
+    for i, argv in enumerate(
+        quiet_variants(
+            lambda i: ["simulate", "studio", "--out", str(tmp_path / f"q{i}"), *TINY_SCENE]
+        )
+    ):
         assert main(argv) == 0, argv
         assert capfd.readouterr() == ("", ""), argv
         assert (tmp_path / f"q{i}" / "capture.yaml").is_file()
@@ -184,8 +212,9 @@ scenes: [{root}/scenes/studio.yaml]
 pipelines: [{root}/pipelines/fast.yaml]
 workers: 1
 """)
-    for i, argv in enumerate(quiet_variants(lambda i: ["bench", str(suite), "--out",
-                                             str(tmp_path / f"b{i}")])[:2]):
+    for i, argv in enumerate(
+        quiet_variants(lambda i: ["bench", str(suite), "--out", str(tmp_path / f"b{i}")])[:2]
+    ):
         assert main(argv) == 0, argv
         assert capfd.readouterr() == ("", ""), argv
         assert (tmp_path / f"b{i}" / "results.json").is_file()
@@ -209,13 +238,18 @@ def test_console_script_quiet_after_the_subcommand(tmp_path):
     """The issue's own case, through a real process: `difftex validate X -q`."""
     pipe = tmp_path / "p.yaml"
     pipe.write_text(PIPE.replace("test.", "nope."))
-    proc = subprocess.run([sys.executable, "-m", "difftex", "validate", str(pipe), "-q"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "difftex", "validate", str(pipe), "-q"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and proc.stdout == ""
     assert len(proc.stderr.splitlines()) == 1 and proc.stderr.startswith("difftex: error: ")
 
 
 # ------------------------------------------------------------------------- one prefix
+
 
 def test_implicit_import_lines_have_one_prefix(work, tmp_path, capfd):
     """`difftex run ... --capture PHOTO_FOLDER`: the importer's summary already names difftex;
@@ -224,19 +258,19 @@ def test_implicit_import_lines_have_one_prefix(work, tmp_path, capfd):
     photos = photo_folder(tmp_path / "photos")
     assert main(["run", str(pipe), "--capture", str(photos), "--out", str(tmp_path / "o")]) == 0
     out, err = capfd.readouterr()
-    lines = [l for l in (out + err).splitlines() if l.strip()]
-    assert any(l.startswith("difftex: imported 3 frames") for l in lines), lines
-    assert any(l.startswith("difftex: imported ") and " as " in l for l in lines), lines
-    assert not any("difftex: difftex:" in l for l in lines), lines
-    assert all(l.startswith("difftex: ") for l in lines), lines
+    lines = [line for line in (out + err).splitlines() if line.strip()]
+    assert any(line.startswith("difftex: imported 3 frames") for line in lines), lines
+    assert any(line.startswith("difftex: imported ") and " as " in line for line in lines), lines
+    assert not any("difftex: difftex:" in line for line in lines), lines
+    assert all(line.startswith("difftex: ") for line in lines), lines
 
 
 def test_warnings_are_one_line_with_one_prefix(work, monkeypatch, capfd):
     import warnings
 
     def warn_twice(args):
-        warnings.warn("difftex: our own warning", RuntimeWarning)
-        warnings.warn("a library's warning", UserWarning)
+        warnings.warn("difftex: our own warning", RuntimeWarning, stacklevel=2)
+        warnings.warn("a library's warning", UserWarning, stacklevel=2)
         return 0
 
     monkeypatch.setattr(cli, "_cmd_plugins", warn_twice)
@@ -249,6 +283,7 @@ def test_warnings_are_one_line_with_one_prefix(work, monkeypatch, capfd):
 
 
 # ------------------------------------------------------------------------- API wording
+
 
 def test_api_errors_name_keywords_and_the_cli_names_flags(work, tmp_path, capfd):
     pipe, cap = work
@@ -268,8 +303,21 @@ def test_api_errors_name_keywords_and_the_cli_names_flags(work, tmp_path, capfd)
     assert main(["run", str(pipe), "--capture", str(cap), "--out", str(out)]) == 2
     err = capfd.readouterr().err
     assert "pass --overwrite" in err and "overwrite=True" not in err
-    assert main(["run", str(pipe), "--capture", str(cap), "--out", str(tmp_path / "o3"),
-                 "--set", "seed"]) == 2
+    assert (
+        main(
+            [
+                "run",
+                str(pipe),
+                "--capture",
+                str(cap),
+                "--out",
+                str(tmp_path / "o3"),
+                "--set",
+                "seed",
+            ]
+        )
+        == 2
+    )
     err = capfd.readouterr().err
     assert "--set seed: override" in err and "write --set STAGE_ID.PARAM=VALUE" in err
     # and the API is back to its own wording after a CLI call

@@ -4,6 +4,7 @@ An absurd value (1e308, 2**31 - 1, -1e308, nan, inf) is refused by the pipeline 
 exit 2 and a message naming the parameter and the bound; the declared maximum itself runs in
 bounded time on a tiny synthetic capture.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,13 +35,15 @@ TIME_LIMIT_S = 20.0
 
 def composite_stages():
     registry = default_registry()
-    return registry, sorted((e.name, e.cls) for e in registry.entries()
-                            if e.name.startswith("compositor."))
+    return registry, sorted(
+        (e.name, e.cls) for e in registry.entries() if e.name.startswith("compositor.")
+    )
 
 
 REGISTRY, STAGES = composite_stages()
-NUMERIC = [(name, param) for name, cls in STAGES for param in cls.params
-           if param.type in ("int", "float")]
+NUMERIC = [
+    (name, param) for name, cls in STAGES for param in cls.params if param.type in ("int", "float")
+]
 
 
 def pipeline_for(tmp_path, stage: str, params: dict | None = None):
@@ -88,19 +91,32 @@ def test_absurd_values_are_refused_at_load_time(tmp_path, stage, param):
 @pytest.mark.parametrize("stage,param", NUMERIC, ids=[f"{s}.{p.name}" for s, p in NUMERIC])
 def test_absurd_values_in_the_yaml_are_refused(tmp_path, stage, param):
     for value in (1.0e308, -1.0e308):
-        path = pipeline_for(tmp_path, stage, {param.name: value if param.type == "float"
-                                              else int(math.copysign(2147483647, value))})
+        path = pipeline_for(
+            tmp_path,
+            stage,
+            {param.name: value if param.type == "float" else int(math.copysign(2147483647, value))},
+        )
         with pytest.raises(PipelineError) as info:
             load_pipeline(path, REGISTRY)
         assert param.name in str(info.value)
 
 
-@pytest.mark.parametrize("override", [
-    "composite.noise_scale=1.0e+308", "composite.glare_sigma_px=1.0e+308",
-    "composite.glare_fine_sigma_px=1.0e+308", "composite.lean_sigma_px=1.0e+308",
-    "composite.low_sigma_px=1.0e+308", "composite.memory_mb=1.0e+308",
-    "composite.iterations=2147483647", "composite.k=.nan", "composite.memory_mb=.inf",
-    "composite.noise_scale=1e308", "composite.memory_mb=1e308"])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "composite.noise_scale=1.0e+308",
+        "composite.glare_sigma_px=1.0e+308",
+        "composite.glare_fine_sigma_px=1.0e+308",
+        "composite.lean_sigma_px=1.0e+308",
+        "composite.low_sigma_px=1.0e+308",
+        "composite.memory_mb=1.0e+308",
+        "composite.iterations=2147483647",
+        "composite.k=.nan",
+        "composite.memory_mb=.inf",
+        "composite.noise_scale=1e308",
+        "composite.memory_mb=1e308",
+    ],
+)
 def test_reported_cases_exit_2_from_the_command_line(tmp_path, capsys, override):
     """The cases of issue 16 (exit 1 or a hang before): exit 2 before any capture is read.
     ``1e308`` as typed is a YAML string, refused as not a number."""
@@ -114,6 +130,7 @@ def test_reported_cases_exit_2_from_the_command_line(tmp_path, capsys, override)
 
 # --------------------------------------------------------------------------- the maxima run
 
+
 def tiny_capture(root, frames=5, size=16):
     """``frames`` noisy 8-bit frames of a textured patch with a highlight in a different place
     in each, shifted by a pixel or two, with a sensor block (noise and vignetting)."""
@@ -125,15 +142,18 @@ def tiny_capture(root, frames=5, size=16):
     for k in range(frames):
         glare = 0.4 * np.exp(-((xs - 3 * k) ** 2 + (ys - 2 * k) ** 2) / 8.0)[..., None]
         linear = np.clip(base + glare + 0.01 * rng.standard_normal(base.shape), 0, 1)
-        encoded = np.where(linear <= 0.0031308, 12.92 * linear,
-                           1.055 * linear ** (1 / 2.4) - 0.055)
-        cv2.imwrite(str(root / "frames" / f"{k:04d}.png"),
-                    np.rint(encoded * 255).astype(np.uint8))
+        encoded = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+        cv2.imwrite(str(root / "frames" / f"{k:04d}.png"), np.rint(encoded * 255).astype(np.uint8))
         entries.append({"image": f"frames/{k:04d}.png"})
-    sensor = {"read_noise": 0.004, "shot_noise": 0.0004, "white_level": 1.0, "bit_depth": 8,
-              "tone_curve": "srgb", "vignetting": 0.1}
-    doc = {"difftex_capture": 1, "reference": 0, "frames": entries,
-           "metadata": {"sensor": sensor}}
+    sensor = {
+        "read_noise": 0.004,
+        "shot_noise": 0.0004,
+        "white_level": 1.0,
+        "bit_depth": 8,
+        "tone_curve": "srgb",
+        "vignetting": 0.1,
+    }
+    doc = {"difftex_capture": 1, "reference": 0, "frames": entries, "metadata": {"sensor": sensor}}
     (root / "capture.yaml").write_text(yaml.safe_dump(doc))
     return open_capture(root)
 
@@ -145,8 +165,7 @@ def capture(tmp_path_factory):
 
 def run_stage(cls, capture, params: dict):
     n = len(capture.frames)
-    homographies = {i: np.array([[1.0, 0, i % 2], [0, 1.0, -(i % 3)], [0, 0, 1]])
-                    for i in range(n)}
+    homographies = {i: np.array([[1.0, 0, i % 2], [0, 1.0, -(i % 3)], [0, 0, 1]]) for i in range(n)}
     alignment = Alignment(homographies=homographies)
     scores = Scores(ncc={i: 1.0 for i in range(n)}, kept=list(range(n)))
     ctx = StageContext("composite", cls.defaults() | params, seed=0)
@@ -175,12 +194,14 @@ def maxima_cases():
 MAXIMA = maxima_cases()
 
 
-@pytest.mark.parametrize("stage,params", MAXIMA,
-                         ids=[f"{s}-{'-'.join(f'{k}' for k in p)}"[:90] for s, p in MAXIMA])
+@pytest.mark.parametrize(
+    "stage,params", MAXIMA, ids=[f"{s}-{'-'.join(f'{k}' for k in p)}"[:90] for s, p in MAXIMA]
+)
 def test_the_declared_maximum_runs_in_bounded_time(capture, stage, params):
     cls = dict(STAGES)[stage]
-    params = dict(params, exposure=True) if any(p.name == "exposure" for p in cls.params) \
-        else params
+    params = (
+        dict(params, exposure=True) if any(p.name == "exposure" for p in cls.params) else params
+    )
     out, seconds = run_stage(cls, capture, params)
     assert seconds < TIME_LIMIT_S, (stage, params, seconds)
     diffuse = out["diffuse"].pixels

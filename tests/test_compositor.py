@@ -1,5 +1,6 @@
 """Compositor stages on synthetic captures: a smooth texture seen through known homographies,
 each frame carrying a bright highlight at a different place."""
+
 from __future__ import annotations
 
 import warnings
@@ -11,11 +12,20 @@ import yaml
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.composite.minimum import (LumaMinCompositor, MedianCompositor, MinCompositor,
-                                        PercentileCompositor, ReferenceCompositor,
-                                        composite_luma_min, composite_median, composite_min,
-                                        composite_percentile, luminance, min_over_frames)
 from difftex.geometry import warp_to_reference
+from difftex.plugins.composite.minimum import (
+    LumaMinCompositor,
+    MedianCompositor,
+    MinCompositor,
+    PercentileCompositor,
+    ReferenceCompositor,
+    composite_luma_min,
+    composite_median,
+    composite_min,
+    composite_percentile,
+    luminance,
+    min_over_frames,
+)
 from difftex.stage import StageContext
 
 W, H = 200, 150
@@ -54,14 +64,20 @@ CENTRES = [(60, 75), (80, 75), (100, 75), (120, 75), (140, 75), (70, 95)]
 
 def frame_from_reference(truth_with_light: np.ndarray, H_frame_to_ref: np.ndarray) -> np.ndarray:
     """What a camera with that homography sees: frame(x) = reference(H x)."""
-    return cv2.warpPerspective(truth_with_light, H_frame_to_ref, (W, H),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpPerspective(
+        truth_with_light,
+        H_frame_to_ref,
+        (W, H),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def make_frames(truth: np.ndarray) -> list[np.ndarray]:
-    return [np.clip(frame_from_reference(truth + highlight(*c), Hm), 0, 1)
-            for c, Hm in zip(CENTRES, HOMOGRAPHIES)]
+    return [
+        np.clip(frame_from_reference(truth + highlight(*c), Hm), 0, 1)
+        for c, Hm in zip(CENTRES, HOMOGRAPHIES)
+    ]
 
 
 def mse8(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
@@ -77,8 +93,9 @@ def write_capture(root, frames: list[np.ndarray], reference: int = 0):
         name = f"frames/{i:04d}.png"
         cv2.imwrite(str(root / name), np.clip(np.rint(f * 255), 0, 255).astype(np.uint8))
         entries.append({"image": name, "time": float(i)})
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "reference": reference, "frames": entries}))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": reference, "frames": entries})
+    )
     return open_capture(root)
 
 
@@ -91,7 +108,7 @@ def scene():
 def interior() -> np.ndarray:
     """Reference pixels that every frame covers (away from the warped borders)."""
     m = np.zeros((H, W), dtype=bool)
-    m[12:H - 12, 12:W - 12] = True
+    m[12 : H - 12, 12 : W - 12] = True
     return m
 
 
@@ -146,8 +163,9 @@ def test_stage_skips_frames_without_homography_or_unreadable(scene, tmp_path):
     truth, frames = scene
     capture = write_capture(tmp_path / "cap", frames)
     (tmp_path / "cap" / "frames" / "0003.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
-    alignment = Alignment(homographies={i: HOMOGRAPHIES[i] for i in (0, 1, 2, 3, 4)},
-                          dropped={4: "too few inliers"})
+    alignment = Alignment(
+        homographies={i: HOMOGRAPHIES[i] for i in (0, 1, 2, 3, 4)}, dropped={4: "too few inliers"}
+    )
     scores = Scores(ncc={}, kept=[1, 2, 3, 4, 5])  # reference missing from kept: added anyway
     ctx = StageContext("composite", MinCompositor.defaults(), seed=0)
     out = MinCompositor().run(ctx, capture=capture, alignment=alignment, scores=scores)["diffuse"]
@@ -188,8 +206,9 @@ def test_warped_frame_border_respected_through_the_stage(scene, tmp_path):
     capture = write_capture(tmp_path / "cap", frames)
     alignment = Alignment(homographies={0: np.eye(3), 1: shift})
     ctx = StageContext("composite", {}, seed=0)
-    out = MinCompositor().run(ctx, capture=capture, alignment=alignment,
-                              scores=Scores(ncc={1: 0.9}, kept=[0, 1]))["diffuse"]
+    out = MinCompositor().run(
+        ctx, capture=capture, alignment=alignment, scores=Scores(ncc={1: 0.9}, kept=[0, 1])
+    )["diffuse"]
     left = out.pixels[:, :38]  # frame 1 does not reach x < 40
     assert left.min() > 0.1
     assert mse8(left, truth[:, :38]) < 0.5
@@ -199,8 +218,9 @@ def test_warped_frame_border_respected_through_the_stage(scene, tmp_path):
 
 def test_percentile_q0_is_the_minimum_and_matches_numpy():
     rng = np.random.default_rng(2)
-    frames = [(rng.random((17, 23, 3)).astype(np.float32), rng.random((17, 23)) > 0.3)
-              for _ in range(7)]
+    frames = [
+        (rng.random((17, 23, 3)).astype(np.float32), rng.random((17, 23)) > 0.3) for _ in range(7)
+    ]
     lo, valid_lo = composite_percentile(frames, 0.0, rows_per_band=5)
     mn, valid_mn = composite_min(frames)
     np.testing.assert_array_equal(lo, mn)
@@ -221,14 +241,20 @@ def test_percentile_stage_between_min_and_median(scene, tmp_path):
     alignment = Alignment(homographies=dict(enumerate(HOMOGRAPHIES)))
     scores = Scores(ncc={}, kept=list(range(6)))
     results = {}
-    for cls, params in ((MinCompositor, {}), (PercentileCompositor, {"q": 30.0}),
-                        (MedianCompositor, {})):
+    for cls, params in (
+        (MinCompositor, {}),
+        (PercentileCompositor, {"q": 30.0}),
+        (MedianCompositor, {}),
+    ):
         ctx = StageContext("c", cls.defaults() | params, seed=0)
-        results[cls.name] = cls().run(ctx, capture=capture, alignment=alignment,
-                                      scores=scores)["diffuse"].pixels
+        results[cls.name] = (
+            cls().run(ctx, capture=capture, alignment=alignment, scores=scores)["diffuse"].pixels
+        )
     lit = lit_region() & interior()
-    errors = [mse8(results[n], truth, lit) for n in
-              ("compositor.min", "compositor.percentile", "compositor.median")]
+    errors = [
+        mse8(results[n], truth, lit)
+        for n in ("compositor.min", "compositor.percentile", "compositor.median")
+    ]
     assert errors[0] < errors[1] < errors[2]
 
 
@@ -246,17 +272,21 @@ def test_luma_min_keeps_each_pixel_colour_from_one_frame():
     assert source[0, 0] == 0 and (source[1:] == 1).all()
     # a per-channel minimum would invent a colour that neither frame saw
     assert not np.allclose(composite_min([(a, ok), (b, ok)])[0][2, 2], b[2, 2])
-    np.testing.assert_allclose(luminance(b)[1, 1], 0.0722 * 0.8 + 0.7152 * 0.2 + 0.2126 * 0.8,
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        luminance(b)[1, 1], 0.0722 * 0.8 + 0.7152 * 0.2 + 0.2126 * 0.8, rtol=1e-6
+    )
 
 
 def test_luma_min_stage_on_highlights(scene, tmp_path):
     truth, frames = scene
     capture = write_capture(tmp_path / "cap", frames)
     ctx = StageContext("c", {}, seed=0)
-    out = LumaMinCompositor().run(ctx, capture=capture,
-                                  alignment=Alignment(homographies=dict(enumerate(HOMOGRAPHIES))),
-                                  scores=Scores(ncc={}, kept=list(range(6))))["diffuse"]
+    out = LumaMinCompositor().run(
+        ctx,
+        capture=capture,
+        alignment=Alignment(homographies=dict(enumerate(HOMOGRAPHIES))),
+        scores=Scores(ncc={}, kept=list(range(6))),
+    )["diffuse"]
     assert mse8(out.pixels, truth, lit_region() & interior()) < 3.0
     share = ctx.record["pixel_share"]
     assert set(share) == {str(i) for i in range(6)}
@@ -267,8 +297,9 @@ def test_reference_compositor_is_the_reference_frame(scene, tmp_path):
     truth, frames = scene
     capture = write_capture(tmp_path / "cap", frames, reference=2)
     ctx = StageContext("c", {}, seed=0)
-    out = ReferenceCompositor().run(ctx, capture=capture, alignment=Alignment(homographies={}),
-                                    scores=Scores(ncc={}, kept=[2]))["diffuse"]
+    out = ReferenceCompositor().run(
+        ctx, capture=capture, alignment=Alignment(homographies={}), scores=Scores(ncc={}, kept=[2])
+    )["diffuse"]
     np.testing.assert_array_equal(out.pixels, capture.load(2))
     assert out.valid.all() and ctx.record["frames_used"] == [2]
 
@@ -277,11 +308,15 @@ def test_debug_pictures(scene, tmp_path):
     truth, frames = scene
     capture = write_capture(tmp_path / "cap", frames)
     pictures = {}
-    ctx = StageContext("composite", {}, seed=0,
-                       debug_writer=lambda name, image: pictures.__setitem__(name, image))
-    MinCompositor().run(ctx, capture=capture,
-                        alignment=Alignment(homographies=dict(enumerate(HOMOGRAPHIES))),
-                        scores=Scores(ncc={}, kept=list(range(6))))
+    ctx = StageContext(
+        "composite", {}, seed=0, debug_writer=lambda name, image: pictures.__setitem__(name, image)
+    )
+    MinCompositor().run(
+        ctx,
+        capture=capture,
+        alignment=Alignment(homographies=dict(enumerate(HOMOGRAPHIES))),
+        scores=Scores(ncc={}, kept=list(range(6))),
+    )
     assert set(pictures) == {"composite-aligned", "composite-composite"}
     sheet = pictures["composite-aligned"]
     assert sheet.dtype == np.uint8 and sheet.shape[0] > 2 * 150 and sheet.shape[1] > 3 * 200

@@ -1,6 +1,7 @@
 """Runs at the same time: two into one OUT (one proceeds, the other is refused with exit 2),
 and runs sharing one stage cache (each result correct; cache entries are written atomically).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -17,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import PIPELINE, Run, needs_posix_proc, without_timings
 
 from difftex.artifacts import Image
 from difftex.cache import StageCache
 from difftex.cli import main
 from difftex.outdir import LOCK, OutputDir
-
-from helpers import PIPELINE, Run, needs_posix_proc, without_timings
 
 # the same POSIX and /proc needs as test_interrupted_runs.py; full runs at the same time
 pytestmark = [needs_posix_proc, pytest.mark.slow]
@@ -48,20 +48,21 @@ def reference(sim_capture, tmp_path_factory):
     return root / "out"
 
 
-def test_a_second_run_into_a_busy_out_is_refused(sim_capture, tmp_path, reference,
-                                                 monkeypatch):
+def test_a_second_run_into_a_busy_out_is_refused(sim_capture, tmp_path, reference, monkeypatch):
     out, cache = tmp_path / "out", tmp_path / "cache"
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(cache))
     first = Run(sim_capture, out, cache, stop_at="stage:align")
     first.wait_for(r"stopped at stage:align \(")
     assert first.stopped()
     for extra in ([], ["--overwrite"]):
-        rc, err = cli(["run", str(PIPELINE), "--capture", str(sim_capture), "--out", str(out),
-                       *extra])
+        rc, err = cli(
+            ["run", str(PIPELINE), "--capture", str(sim_capture), "--out", str(out), *extra]
+        )
         assert rc == 2, err
         assert err.strip().splitlines() == [
             f"difftex: error: {out}: another difftex run (pid {first.proc.pid}) is writing to "
-            f"this output directory; wait for it to finish or choose another --out"]
+            f"this output directory; wait for it to finish or choose another --out"
+        ]
     assert not (out / "report.json").exists()
     first.proc.send_signal(signal.SIGCONT)
     rc, err, _ = first.finish()
@@ -94,7 +95,7 @@ def test_a_killed_runs_lock_is_taken_over_but_a_live_one_is_not(tmp_path):
     first.claim()
     assert (out / LOCK).read_text().split()[0] == str(os.getpid())
     with pytest.raises(Exception, match=rf"another difftex run \(pid {os.getpid()}\)"):
-        OutputDir(out).claim()   # a second claimant, even in the same process
+        OutputDir(out).claim()  # a second claimant, even in the same process
     first.release()
     assert not (out / LOCK).exists()
     again = OutputDir(out)
@@ -158,8 +159,10 @@ def test_concurrent_stores_of_one_key_leave_one_whole_entry(tmp_path):
     for t in threads:
         t.join(timeout=120)
     assert not failures
-    assert seen and all(np.array_equal(image.pixels, pixels) and
-                        np.array_equal(image.valid, value.valid) for image in seen)
+    assert seen and all(
+        np.array_equal(image.pixels, pixels) and np.array_equal(image.valid, value.valid)
+        for image in seen
+    )
     entries = list((tmp_path / "stages").glob("*/*"))
     assert [p.name for p in entries] == [key]
     assert np.all([not p.name.startswith(".") for p in (tmp_path / "stages").rglob("*")])

@@ -9,12 +9,11 @@ user's deleted or changed), nothing new outside OUT and, for a refusal, no new f
 a refusal within 10 s and, in a subprocess, under 1 GB peak RSS. Counts go into
 ``fuzz_support.CASES`` (families ``corpus:<family>``) for the summary line.
 """
+
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import io
-import json
 import os
 import re
 import shutil
@@ -24,21 +23,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import fuzz_support as fz
 import pytest
 import yaml
 
-from difftex.cli import main
-
-import fuzz_support as fz
-
 CORPUS = Path(__file__).resolve().parent / "corpus"
 REPO = fz.REPO
-HANG_S = 10.0           # a refusal takes at most this long
-TIMEOUT_S = 30.0        # a subprocess is killed after this
-MAX_RSS_MB = 1024.0     # peak RSS of a refusing (or cache-missing) subprocess
-KILL_RSS_MB = 3072.0    # a subprocess past this is killed at once (the shared machine)
+HANG_S = 10.0  # a refusal takes at most this long
+TIMEOUT_S = 30.0  # a subprocess is killed after this
+MAX_RSS_MB = 1024.0  # peak RSS of a refusing (or cache-missing) subprocess
+KILL_RSS_MB = 3072.0  # a subprocess past this is killed at once (the shared machine)
 MARKERS = {"@HUGE@": "9" * 400, "@A300@": "a" * 300, "@NUL@": "\0", "@FIELD@": "2" * 200_000}
-PEAKS = fz.PEAKS   # case id -> peak RSS (MB) of the subprocess cases
+PEAKS = fz.PEAKS  # case id -> peak RSS (MB) of the subprocess cases
 
 
 def load_corpus() -> list[tuple[str, dict]]:
@@ -55,6 +51,7 @@ CASES_FIXED = load_corpus()
 
 
 # --------------------------------------------------------------------------- sandbox
+
 
 def expand(text: str, marks: dict[str, str]) -> str:
     for key, value in marks.items():
@@ -89,8 +86,17 @@ def populated_cache(tmp_path_factory):
     box = fz.Sandbox(root / "box")
     cache = root / "cache"
     with env_and_cwd({"DIFFTEX_CACHE_DIR": str(cache)}, box.root / "cwd"):
-        rc, _, err = fz.invoke(["run", str(box.pipeline), "--capture", str(box.cap), "--out",
-                                str(box.fresh_out()), "--no-debug"])
+        rc, _, err = fz.invoke(
+            [
+                "run",
+                str(box.pipeline),
+                "--capture",
+                str(box.cap),
+                "--out",
+                str(box.fresh_out()),
+                "--no-debug",
+            ]
+        )
     assert rc == 0, err
     return cache
 
@@ -147,7 +153,8 @@ def apply_setup(box: fz.Sandbox, steps: list[dict], marks: dict[str, str], cache
             (root / step["to"]).write_text(text)
         elif "set_param" in step:
             (root / step["set_param"]).write_text(
-                set_param(root / step["from"], step["stage"], step["param"], step["value"]))
+                set_param(root / step["from"], step["stage"], step["param"], step["value"])
+            )
         elif "mkdir" in step:
             (root / step["mkdir"]).mkdir(parents=True, exist_ok=True)
         elif "mkfifo" in step:
@@ -172,8 +179,12 @@ def apply_setup(box: fz.Sandbox, steps: list[dict], marks: dict[str, str], cache
             shutil.rmtree(box.cache, ignore_errors=True)
             shutil.copytree(cache, box.cache, symlinks=True)
         elif "cache_file" in step:
-            victims = [p for p in box.cache.rglob("*") if p.is_file() and (
-                p.name == step["cache_file"] or p.suffix == "." + step["cache_file"])]
+            victims = [
+                p
+                for p in box.cache.rglob("*")
+                if p.is_file()
+                and (p.name == step["cache_file"] or p.suffix == "." + step["cache_file"])
+            ]
             assert victims, step
             for path in victims:
                 path.unlink()
@@ -189,6 +200,7 @@ def apply_setup(box: fz.Sandbox, steps: list[dict], marks: dict[str, str], cache
 
 # --------------------------------------------------------------------------- running
 
+
 def run_inprocess(argv, env, cwd) -> tuple[int, str, str, float, None]:
     with env_and_cwd(env, cwd):
         start = time.monotonic()
@@ -200,11 +212,17 @@ def run_subprocess(argv, env, cwd) -> tuple[int | None, str, str, float, float]:
     """``difftex -q ARGV`` in a fresh process: exit status (None: killed), stdout, stderr,
     wall time and peak RSS (MB, from wait4's rusage of that process)."""
     import subprocess
+
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.monotonic()
-        proc = subprocess.Popen([sys.executable, "-m", "difftex", "-q", *argv], cwd=cwd,
-                                env={**os.environ, **env}, stdout=out, stderr=err,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "difftex", "-q", *argv],
+            cwd=cwd,
+            env={**os.environ, **env},
+            stdout=out,
+            stderr=err,
+            start_new_session=True,
+        )
         killed = None
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
@@ -212,8 +230,13 @@ def run_subprocess(argv, env, cwd) -> tuple[int | None, str, str, float, float]:
                 break
             elapsed = time.monotonic() - start
             try:
-                rss_kb = int(next(line for line in open(f"/proc/{proc.pid}/status")
-                                  if line.startswith("VmRSS:")).split()[1])
+                rss_kb = int(
+                    next(
+                        line
+                        for line in open(f"/proc/{proc.pid}/status")
+                        if line.startswith("VmRSS:")
+                    ).split()[1]
+                )
             except (OSError, StopIteration, ValueError):
                 rss_kb = 0
             if elapsed > TIMEOUT_S or rss_kb > KILL_RSS_MB * 1024:
@@ -229,21 +252,35 @@ def run_subprocess(argv, env, cwd) -> tuple[int | None, str, str, float, float]:
         stderr = err.read().decode("utf-8", "replace")
         if killed:
             stderr += f"\n[killed: {killed} after {wall:.1f} s]"
-        return (None if killed else proc.returncode, out.read().decode("utf-8", "replace"),
-                stderr, wall, usage.ru_maxrss / 1024)
+        return (
+            None if killed else proc.returncode,
+            out.read().decode("utf-8", "replace"),
+            stderr,
+            wall,
+            usage.ru_maxrss / 1024,
+        )
 
 
 def replay(family: str, case: dict, tmp: Path, cache: Path | None, sim: Path | None) -> dict:
     """Run one case and check it; returns what happened (for the report)."""
     box = fz.Sandbox(tmp)
     shutil.copy(REPO / "pipelines" / "best.yaml", box.root / "pipelines")
-    marks = {"@ROOT@": str(box.root), "@CAP@": str(box.cap), "@PIPES@": str(box.root / "pipelines"),
-             "@WORK@": str(box.root / "work"), "@OUT@": str(box.outs / "X"),
-             "@OUTS@": str(box.outs), "@SIM@": str(sim), **MARKERS}
+    marks = {
+        "@ROOT@": str(box.root),
+        "@CAP@": str(box.cap),
+        "@PIPES@": str(box.root / "pipelines"),
+        "@WORK@": str(box.root / "work"),
+        "@OUT@": str(box.outs / "X"),
+        "@OUTS@": str(box.outs),
+        "@SIM@": str(sim),
+        **MARKERS,
+    }
     apply_setup(box, case.get("setup", []), marks, cache)
     argv = [expand(str(a), marks) for a in case["argv"]]
-    env = {"DIFFTEX_CACHE_DIR": str(box.cache),
-           **{k: expand(str(v), marks) for k, v in (case.get("env") or {}).items()}}
+    env = {
+        "DIFFTEX_CACHE_DIR": str(box.cache),
+        **{k: expand(str(v), marks) for k, v in (case.get("env") or {}).items()},
+    }
     out = Path(expand(case["out"], marks)) if case.get("out") else None
     escaped = sorted(Path(tempfile.gettempdir()).glob("escaped_*"))
     before = snapshot(box.root, (box.cache,))
@@ -251,8 +288,10 @@ def replay(family: str, case: dict, tmp: Path, cache: Path | None, sim: Path | N
     rc, stdout, stderr, wall, peak = runner(argv, env, box.root / "cwd")
     fz.CASES[f"corpus:{family}"] += 1
     after = snapshot(box.root, (box.cache,))
-    detail = (f"[{family}/{case['id']}] difftex {' '.join(a[:80] for a in argv)}\n"
-              f"exit {rc}, {wall:.1f} s, peak {peak} MB\nstderr: {stderr[-1500:]}")
+    detail = (
+        f"[{family}/{case['id']}] difftex {' '.join(a[:80] for a in argv)}\n"
+        f"exit {rc}, {wall:.1f} s, peak {peak} MB\nstderr: {stderr[-1500:]}"
+    )
     expected = case["exit"]
     assert rc == expected, detail
     assert "Traceback" not in stderr and "internal error" not in stderr, detail
@@ -260,9 +299,10 @@ def replay(family: str, case: dict, tmp: Path, cache: Path | None, sim: Path | N
     assert not lost, f"files changed or deleted: {sorted(lost)[:8]}\n{detail}"
     new = sorted(set(after) - set(before))
     out_rel = str(out.relative_to(box.root)) if out is not None else None
-    outside = [p for p in new if out_rel is None or not (p == out_rel or
-                                                         p.startswith(out_rel + os.sep))]
-    if rc == 0 and case["argv"][0] == "run" and out is None:   # runs/<name>-<time>/ in cwd
+    outside = [
+        p for p in new if out_rel is None or not (p == out_rel or p.startswith(out_rel + os.sep))
+    ]
+    if rc == 0 and case["argv"][0] == "run" and out is None:  # runs/<name>-<time>/ in cwd
         outside = [p for p in outside if not p.startswith("cwd" + os.sep + "runs")]
     assert not outside, f"written outside OUT: {outside[:8]}\n{detail}"
     assert sorted(Path(tempfile.gettempdir()).glob("escaped_*")) == escaped, detail
@@ -287,22 +327,37 @@ def _sim_capture(request):
     return request.getfixturevalue("sim_capture")
 
 
-@pytest.mark.parametrize("family, case", [
-    pytest.param(fam, case, id=f"{fam}/{case['id']}",   # a "sim" case renders the studio capture
-                 marks=[pytest.mark.render] if case.get("capture") == "sim" else [])
-    for fam, case in CASES_FIXED])
+@pytest.mark.parametrize(
+    "family, case",
+    [
+        pytest.param(
+            fam,
+            case,
+            id=f"{fam}/{case['id']}",  # a "sim" case renders the studio capture
+            marks=[pytest.mark.render] if case.get("capture") == "sim" else [],
+        )
+        for fam, case in CASES_FIXED
+    ],
+)
 def test_corpus_case(family, case, tmp_path, request):
     steps = case.get("setup", [])
-    cache = request.getfixturevalue("populated_cache") if any("cache" in s for s in steps) \
-        else None
+    cache = request.getfixturevalue("populated_cache") if any("cache" in s for s in steps) else None
     sim = _sim_capture(request) if case.get("capture") == "sim" else None
     replay(family, case, tmp_path, cache, sim)
 
 
 def test_the_corpus_covers_every_family_the_issue_lists():
     families = {family for family, _ in CASES_FIXED}
-    assert families == {"huge-numbers", "sensor", "names", "out-layouts", "environment",
-                        "import", "hangs", "cache"}
+    assert families == {
+        "huge-numbers",
+        "sensor",
+        "names",
+        "out-layouts",
+        "environment",
+        "import",
+        "hangs",
+        "cache",
+    }
     assert len(CASES_FIXED) >= 100
     for _, case in CASES_FIXED:
         assert case["exit"] in (0, 2), case["id"]

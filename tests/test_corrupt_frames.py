@@ -10,6 +10,7 @@ after the damage carry a wrong DC value, without a warning. What libjpeg does no
 and :func:`test_silent_jpeg_desync_is_not_used` checks that such frames are not used
 (docs/reliability.md).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -22,13 +23,12 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from helpers import entropy_span, flip_run, write_capture
 
 from difftex.capture import open_capture
-from difftex.errors import CaptureError
 from difftex.cli import main
+from difftex.errors import CaptureError
 from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr
-
-from helpers import entropy_span, flip_run, write_capture
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -60,16 +60,19 @@ def corpus(image: np.ndarray) -> dict[str, tuple[str, bytes, str]]:
     deep = image.astype(np.uint16) * 257
     return {
         "png-truncated-header": (".png", png[:33], "truncated PNG"),
-        "png-truncated-30%": (".png", png[:len(png) * 3 // 10], "truncated PNG"),
-        "png-truncated-90%": (".png", png[:len(png) * 9 // 10], "truncated PNG"),
+        "png-truncated-30%": (".png", png[: len(png) * 3 // 10], "truncated PNG"),
+        "png-truncated-90%": (".png", png[: len(png) * 9 // 10], "truncated PNG"),
         "png-truncated-iend": (".png", png[:-12], "truncated PNG"),
         "png-flipped-idat": (".png", flip_png_idat(png), "cannot decode"),
         "png-iend-overwritten": (".png", png[:-8] + b"\0\0\0\0" + png[-4:], "truncated PNG"),
         "jpeg-truncated-header": (".jpg", jpg[:200], "truncated JPEG"),
-        "jpeg-truncated-50%": (".jpg", jpg[:len(jpg) // 2], "truncated JPEG"),
+        "jpeg-truncated-50%": (".jpg", jpg[: len(jpg) // 2], "truncated JPEG"),
         "jpeg-truncated-eoi": (".jpg", jpg[:-2], "truncated JPEG"),
-        "jpeg-middle-removed": (".jpg", jpg[:len(jpg) // 3] + jpg[2 * len(jpg) // 3:],
-                                "damaged JPEG data"),
+        "jpeg-middle-removed": (
+            ".jpg",
+            jpg[: len(jpg) // 3] + jpg[2 * len(jpg) // 3 :],
+            "damaged JPEG data",
+        ),
         "jpeg-flipped-entropy-50%": (".jpg", flip_jpeg_entropy(jpg, 0.5), "damaged JPEG data"),
         "zero-bytes-png": (".png", b"", "empty image file"),
         "zero-bytes-jpeg": (".jpg", b"", "empty image file"),
@@ -79,8 +82,11 @@ def corpus(image: np.ndarray) -> dict[str, tuple[str, bytes, str]]:
         "sixteen-bit": (".png", png_bytes(deep), "uint16 but the reference is uint8"),
         "grey": (".png", png_bytes(grey), "grey"),
         "rgba": (".png", png_bytes(rgba), "alpha channel"),
-        "other-size": (".png", png_bytes(cv2.resize(image, (w // 2, h // 2))),
-                       f"is {w // 2}x{h // 2} but the reference is {w}x{h}"),
+        "other-size": (
+            ".png",
+            png_bytes(cv2.resize(image, (w // 2, h // 2))),
+            f"is {w // 2}x{h // 2} but the reference is {w}x{h}",
+        ),
     }
 
 
@@ -143,24 +149,38 @@ def test_every_corrupt_variant_is_detected_with_its_reason(sim_capture, tmp_path
     assert capture.try_load(0)[0] is not None  # the reference is fine
 
 
-@pytest.mark.parametrize("variant", ["png-truncated-90%", "jpeg-truncated-eoi",
-                                     "jpeg-flipped-entropy-50%", "zero-bytes-png",
-                                     "png-flipped-idat", "grey", "rgba", "png-named-jpg",
-                                     "text-named-png"])
-def test_a_corrupt_reference_is_refused_with_exit_2(sim_capture, tmp_path, variant,
-                                                    isolated_cache):
+@pytest.mark.parametrize(
+    "variant",
+    [
+        "png-truncated-90%",
+        "jpeg-truncated-eoi",
+        "jpeg-flipped-entropy-50%",
+        "zero-bytes-png",
+        "png-flipped-idat",
+        "grey",
+        "rgba",
+        "png-named-jpg",
+        "text-named-png",
+    ],
+)
+def test_a_corrupt_reference_is_refused_with_exit_2(sim_capture, tmp_path, variant, isolated_cache):
     root, doc = copy_capture(sim_capture, tmp_path / "cap")
     good = cv2.imread(str(root / doc["frames"][0]["image"]))
     suffix, data, reason = corpus(good)[variant]
     install(root, doc, 0, suffix, data)
     save(root, doc)
     out = tmp_path / "out"
-    rc, err = cli(["run", str(REPO / "pipelines" / "numpy.yaml"), "--capture", str(root),
-                   "--out", str(out)])
+    rc, err = cli(
+        ["run", str(REPO / "pipelines" / "numpy.yaml"), "--capture", str(root), "--out", str(out)]
+    )
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1, err
-    assert lines[0].startswith(f"difftex: error: {root / doc['frames'][0]['image']}: the "
-                               f"reference frame is unusable") and reason in lines[0], err
+    assert (
+        lines[0].startswith(
+            f"difftex: error: {root / doc['frames'][0]['image']}: the reference frame is unusable"
+        )
+        and reason in lines[0]
+    ), err
     assert not out.exists()
 
 
@@ -178,15 +198,27 @@ def without_frames(src: Path, dst: Path, drop: list[int]) -> Path:
 
 
 @pytest.mark.slow
-def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_path,
-                                                             isolated_cache):
+def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_path, isolated_cache):
     """The frames a clean run uses (besides the reference) are the ones damaged: each is
     dropped with its reason, the run succeeds on the others, and the result is as good as a
     run on the capture without those frames (losing the three best views costs accuracy:
     diffuse_mse 6.4 -> about 22 at this size, damaged or left out alike)."""
     clean_out = tmp_path / "clean"
-    assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(sim_capture),
-                "--out", str(clean_out), "--no-cache", "--no-debug"])[0] == 0
+    assert (
+        cli(
+            [
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(sim_capture),
+                "--out",
+                str(clean_out),
+                "--no-cache",
+                "--no-debug",
+            ]
+        )[0]
+        == 0
+    )
     clean = json.loads((clean_out / "report.json").read_text())
     used = [i for i in clean["frames"]["used"] if i != 0]
     assert len(used) == 3
@@ -200,8 +232,18 @@ def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_pa
         expected[str(index)] = reason
     save(root, doc)
     out = tmp_path / "out"
-    rc, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                   "--out", str(out), "--no-cache", "--no-debug"])
+    rc, err = cli(
+        [
+            "run",
+            str(REPO / "pipelines" / "default.yaml"),
+            "--capture",
+            str(root),
+            "--out",
+            str(out),
+            "--no-cache",
+            "--no-debug",
+        ]
+    )
     assert rc == 0, err
     report = json.loads((out / "report.json").read_text())
     frames = report["frames"]
@@ -212,8 +254,21 @@ def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_pa
     assert (out / "texture.png").is_file() and len(frames["used"]) >= 3
     removed_out = tmp_path / "removed"
     removed = without_frames(sim_capture, tmp_path / "removed-cap", used)
-    assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(removed),
-                "--out", str(removed_out), "--no-cache", "--no-debug"])[0] == 0
+    assert (
+        cli(
+            [
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(removed),
+                "--out",
+                str(removed_out),
+                "--no-cache",
+                "--no-debug",
+            ]
+        )[0]
+        == 0
+    )
     baseline = json.loads((removed_out / "report.json").read_text())["metrics"]
     metrics = report["metrics"]
     assert metrics["diffuse_mse"] < 1.25 * baseline["diffuse_mse"] + 1.0, (metrics, baseline)
@@ -257,8 +312,10 @@ def test_jpeg_entropy_damage_is_dropped_with_its_reason(sim_capture, tmp_path):
         else:
             clean = cv2.imdecode(np.frombuffer(jpeg_bytes(originals[index]), np.uint8), 1)
             passed[index] = float(np.abs(np.float32(capture.load_raw(index)) - clean).mean())
-    print(f"\nlibjpeg reported {by_libjpeg} of 12 damaged frames, the desync check "
-          f"{by_desync}; passed, mean damage in levels: {passed}")
+    print(
+        f"\nlibjpeg reported {by_libjpeg} of 12 damaged frames, the desync check "
+        f"{by_desync}; passed, mean damage in levels: {passed}"
+    )
     assert by_libjpeg >= 6, (by_libjpeg, by_desync, passed)
     assert by_libjpeg + by_desync + len(passed) == 12
     assert all(damage <= 2.0 for damage in passed.values()), passed
@@ -279,8 +336,7 @@ def silent_desync(root: Path, doc: dict, index: int, monkeypatch) -> bool:
                 image, why = open_capture(root).try_load(index)
             except CaptureError:  # the reference, damaged in a way libjpeg reports
                 continue
-            if image is not None and np.abs(np.float32(image) * 255 -
-                                            np.float32(clean)).mean() > 2:
+            if image is not None and np.abs(np.float32(image) * 255 - np.float32(clean)).mean() > 2:
                 return True
     path.write_bytes(data)
     return False
@@ -292,15 +348,42 @@ def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache, m
     each is dropped as desynchronised, and the run still makes its texture."""
     root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
     out_clean = tmp_path / "clean"
-    assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                "--out", str(out_clean), "--no-cache", "--no-debug"])[0] == 0
-    used = [i for i in json.loads((out_clean / "report.json").read_text())["frames"]["used"]
-            if i != 0]
+    assert (
+        cli(
+            [
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(root),
+                "--out",
+                str(out_clean),
+                "--no-cache",
+                "--no-debug",
+            ]
+        )[0]
+        == 0
+    )
+    used = [
+        i for i in json.loads((out_clean / "report.json").read_text())["frames"]["used"] if i != 0
+    ]
     silent = [i for i in used if silent_desync(root, doc, i, monkeypatch)]
     assert len(silent) >= 2, "too few silent desyncs found to test with"
     out = tmp_path / "out"
-    assert cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                "--out", str(out), "--no-cache", "--no-debug"])[0] == 0
+    assert (
+        cli(
+            [
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(root),
+                "--out",
+                str(out),
+                "--no-cache",
+                "--no-debug",
+            ]
+        )[0]
+        == 0
+    )
     frames = json.loads((out / "report.json").read_text())["frames"]
     assert not set(silent) & set(frames["used"]), (silent, frames["used"], frames["dropped"])
     for i in silent:
@@ -330,8 +413,17 @@ def test_silent_desync_of_the_reference_is_refused(tmp_path, isolated_cache):
     doc = yaml.safe_load((root / "capture.yaml").read_text())
     install(root, doc, 0, ".jpg", (FIXTURES / "desync-reference.jpg").read_bytes())
     save(root, doc)
-    code, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                     "--out", str(tmp_path / "out"), "--no-debug"])
+    code, err = cli(
+        [
+            "run",
+            str(REPO / "pipelines" / "default.yaml"),
+            "--capture",
+            str(root),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-debug",
+        ]
+    )
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1, err
     assert "libjpeg does not report" in err and "damaged-0000.jpg" in err, err
@@ -345,12 +437,14 @@ def write_exr(path: Path, image: np.ndarray) -> None:
         assert cv2.imwrite(str(path), image)
         return
     import mitsuba as mi
+
     rgb = image[..., ::-1] if image.ndim == 3 else image
     mi.Bitmap(np.ascontiguousarray(rgb, dtype=np.float32)).write(str(path))
 
 
-def float_capture(root: Path, suffix: str, n_frames: int = 3, seed: int = 5) -> tuple[Path, dict,
-                                                                                    list]:
+def float_capture(
+    root: Path, suffix: str, n_frames: int = 3, seed: int = 5
+) -> tuple[Path, dict, list]:
     """A capture of seeded float32 frames (linear, 0..1.5) stored with ``suffix``."""
     rng = np.random.default_rng(seed)
     (root / "frames").mkdir(parents=True)
@@ -382,14 +476,20 @@ def test_exr_frames_load_with_their_values(tmp_path):
 def test_a_damaged_exr_is_dropped_with_its_reason(tmp_path):
     root, doc, _ = float_capture(tmp_path / "cap", ".exr")
     path = root / doc["frames"][1]["image"]
-    path.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2])
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
     image, why = open_capture(root).try_load(1)
     assert image is None and "cannot decode image" in why, why
 
 
-@pytest.mark.parametrize("value, reason", [(1e30, "outside the radiometric range"),
-                                           (np.nan, "non-finite"), (np.inf, "non-finite"),
-                                           (-5.0, "outside the radiometric range")])
+@pytest.mark.parametrize(
+    "value, reason",
+    [
+        (1e30, "outside the radiometric range"),
+        (np.nan, "non-finite"),
+        (np.inf, "non-finite"),
+        (-5.0, "outside the radiometric range"),
+    ],
+)
 def test_absurd_float_tiff_values_are_refused(tmp_path, isolated_cache, value, reason):
     """A block of 1e30 (or NaN, infinity, -5) in a float32 TIFF: dropped with the reason as a
     frame, exit 2 naming the file as the reference, never an assertion in a stage."""
@@ -412,8 +512,17 @@ def test_absurd_float_tiff_values_are_refused(tmp_path, isolated_cache, value, r
     doc["reference"] = 0
     save(root, doc)
     out = tmp_path / "out"
-    rc, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                   "--out", str(out), "--no-debug"])
+    rc, err = cli(
+        [
+            "run",
+            str(REPO / "pipelines" / "default.yaml"),
+            "--capture",
+            str(root),
+            "--out",
+            str(out),
+            "--no-debug",
+        ]
+    )
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert "frames/0000.tif" in err and reason in err, err
     assert not out.exists()
@@ -433,14 +542,22 @@ def test_a_2_gib_frame_is_dropped_by_its_size_before_it_is_read(tmp_path, isolat
     sparse_frame(root / doc["frames"][2]["image"])
     capture = open_capture(root)
     why = capture.unusable[2]
-    assert why.startswith("file of 2147483648 bytes is larger than a 64x48 picture can need"), \
-        why
+    assert why.startswith("file of 2147483648 bytes is larger than a 64x48 picture can need"), why
     assert capture.try_load(2) == (None, why)
     capture.digest()  # does not read the padded file either
     sparse_frame(root / doc["frames"][0]["image"])
     out = tmp_path / "out"
-    rc, err = cli(["run", str(REPO / "pipelines" / "default.yaml"), "--capture", str(root),
-                   "--out", str(out), "--no-debug"])
+    rc, err = cli(
+        [
+            "run",
+            str(REPO / "pipelines" / "default.yaml"),
+            "--capture",
+            str(root),
+            "--out",
+            str(out),
+            "--no-debug",
+        ]
+    )
     assert rc == 2 and "frames/0000.png" in err and "2147483648 bytes" in err, err
     assert not out.exists()
 
@@ -451,6 +568,7 @@ def test_the_2_gib_frame_costs_little_memory(tmp_path):
     import subprocess
     import sys
     import textwrap
+
     root = write_capture(tmp_path / "cap", n_frames=3)
     doc = yaml.safe_load((root / "capture.yaml").read_text())
     sparse_frame(root / doc["frames"][1]["image"])
@@ -462,8 +580,9 @@ def test_the_2_gib_frame_costs_little_memory(tmp_path):
         print([capture.try_load(i)[1] is None for i in range(3)],
               resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
     """)
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                            check=True)
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    )
     usable, peak = result.stdout.split("]")
     assert usable + "]" == "[True, False, True]"
     assert int(peak) < 2**30, peak

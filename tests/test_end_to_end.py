@@ -1,4 +1,5 @@
 """The paper's claims, end to end on simulated captures with exact ground truth."""
+
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ import yaml
 
 import difftex
 
-pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
+pytestmark = pytest.mark.slow  # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 SCENES = ("studio", "sun_clipped", "two_materials")
 
@@ -23,8 +24,13 @@ def cache_dir(tmp_path_factory):
 
 
 def run(pipeline: str, capture, out, cache_dir, *overrides):
-    return difftex.run(PIPELINES / f"{pipeline}.yaml", capture=capture, out=out,
-                       overrides=list(overrides), cache_dir=cache_dir)
+    return difftex.run(
+        PIPELINES / f"{pipeline}.yaml",
+        capture=capture,
+        out=out,
+        overrides=list(overrides),
+        cache_dir=cache_dir,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +40,10 @@ def suite(sim_capture_factory, cache_dir, tmp_path_factory):
     results = {}
     for scene in SCENES:
         capture = sim_capture_factory(scene)
-        results[scene] = {p: run(p, capture, out / f"{scene}-{p}", cache_dir)
-                          for p in ("default", "baseline-median", "baseline-reference")}
+        results[scene] = {
+            p: run(p, capture, out / f"{scene}-{p}", cache_dir)
+            for p in ("default", "baseline-median", "baseline-reference")
+        }
     return results
 
 
@@ -64,8 +72,9 @@ def test_default_pipeline_numbers_on_the_studio_scene(suite):
     assert m["corner_error_px"] < 1.0
     report = suite["studio"]["default"]
     assert report["frames"]["used"][0] == 0 and len(report["frames"]["used"]) >= 3
-    assert set(report["frames"]["dropped"]) | set(map(str, report["frames"]["used"])) == \
-        {str(i) for i in range(report["frames"]["total"])}
+    assert set(report["frames"]["dropped"]) | set(map(str, report["frames"]["used"])) == {
+        str(i) for i in range(report["frames"]["total"])
+    }
     assert "Portable Computing Language" in report["versions"]["opencl_device"]
 
 
@@ -92,10 +101,24 @@ def test_capture_without_orientation_runs_to_a_texture(sim_capture, cache_dir, t
 
 def test_all_frames_rejected_is_exit_2_naming_the_threshold(sim_capture, tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "difftex", "run",
-                           str(PIPELINES / "default.yaml"), "--capture", str(sim_capture),
-                           "--out", str(out), "--set", "score.threshold=0.9999", "--no-cache"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "difftex",
+            "run",
+            str(PIPELINES / "default.yaml"),
+            "--capture",
+            str(sim_capture),
+            "--out",
+            str(out),
+            "--set",
+            "score.threshold=0.9999",
+            "--no-cache",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2, proc.stderr
     error = [line for line in proc.stderr.splitlines() if "error" in line]
     assert len(error) == 1 and "score.threshold" in error[0] and "capture.yaml" in error[0]

@@ -4,6 +4,7 @@ The jittered capture is the small studio scene rendered with the simulator's per
 jitter (``camera.exposure_jitter``, ``camera.white_balance_jitter``); its truth records every
 frame's true gains (``exposure_gain_rgb``) and its diffuse truth is the un-jittered one.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -12,14 +13,21 @@ import pytest
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.composite.exposure import (ToneCurve, estimate_contrast_gain, estimate_gain,
-                                      linear_to_srgb, srgb_slope, srgb_to_linear, tone_curve_for,
-                                      vignette_at)
+from difftex.plugins.composite.exposure import (
+    ToneCurve,
+    estimate_contrast_gain,
+    estimate_gain,
+    linear_to_srgb,
+    srgb_slope,
+    srgb_to_linear,
+    tone_curve_for,
+    vignette_at,
+)
 from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 #: the jittered studio capture: 8 % exposure drift (all channels) plus 2 % white balance drift
-pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
+pytestmark = pytest.mark.slow  # whole pipelines or suites: not in the quick run (-m "not slow")
 JITTER = {"camera__exposure_jitter": 0.08, "camera__white_balance_jitter": 0.02}
 
 
@@ -69,13 +77,13 @@ def true_gains_bgr(capture) -> list[np.ndarray]:
 
 
 def composite(capture, **params):
-    homographies = {i: np.asarray(H, np.float64) for i, H in
-                    enumerate(capture.truth.homographies)}
+    homographies = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
     n = len(capture.frames)
     scores = Scores(ncc={i: 1.0 for i in range(n)}, kept=list(range(n)))
     ctx = StageContext("composite", RobustMinCompositor.defaults() | params, seed=0)
-    out = RobustMinCompositor().run(ctx, capture=capture,
-                                    alignment=Alignment(homographies=homographies), scores=scores)
+    out = RobustMinCompositor().run(
+        ctx, capture=capture, alignment=Alignment(homographies=homographies), scores=scores
+    )
     return out["diffuse"].pixels, ctx.record
 
 
@@ -100,7 +108,7 @@ def test_gains_recovered(jittered, compensated):
     capture, _ = jittered
     truth = true_gains_bgr(capture)
     assert np.all(truth[0] == 1.0)
-    assert max(np.abs(g - 1).max() for g in truth) > 0.15      # the jitter is real
+    assert max(np.abs(g - 1).max() for g in truth) > 0.15  # the jitter is real
     _, record = compensated
     applied = 0
     for key, entry in record["gains"].items():
@@ -117,8 +125,10 @@ def test_exposure_jitter_compensated(jittered, compensated):
     """Without compensation the under-exposed frames win the lower envelope (MSE ~80); with it
     the result is as good as the un-jittered capture's."""
     capture, original = jittered
-    assert capture.truth.load("diffuse_reference").tobytes() == \
-        original.truth.load("diffuse_reference").tobytes()
+    assert (
+        capture.truth.load("diffuse_reference").tobytes()
+        == original.truth.load("diffuse_reference").tobytes()
+    )
     off, _ = composite(capture, exposure=False)
     on, _ = compensated
     clean, _ = composite(original, exposure=False)

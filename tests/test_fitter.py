@@ -1,6 +1,7 @@
 """fitter.annealing: projected-rectangle fitting on synthetic views of known rectangles
 (tests/fitter_views.py builds them).
 """
+
 from __future__ import annotations
 
 import math
@@ -8,24 +9,35 @@ import math
 import cv2
 import numpy as np
 import pytest
+from fitter_views import (
+    corner_distances,
+    fit,
+    make_view,
+    perturbed,
+    reference_frame_refinement,
+    srgb_view,
+    write_view_capture,
+)
 
 from difftex.artifacts import Image, Mask
 from difftex.errors import StageError
+from difftex.geometry import camera_from_world, plane_homography
 from difftex.metrics import quad_mask
 from difftex.plugins.composite.exposure import srgb_to_linear
-from difftex.plugins.fit.stage import AnnealingFitter
-from difftex.plugins.fit.rectangle import RectangleProblem, outline_pixels, signed_area
+from difftex.plugins.fit.annealing import (
+    _kth_true,
+    anneal_rectangle,
+    dominant_angles,
+    material_distance,
+    order_corners,
+)
 from difftex.plugins.fit.edges import _coverage_offsets, refine_corners
-from difftex.plugins.fit.annealing import (_kth_true, anneal_rectangle, dominant_angles,
-                                           material_distance, order_corners)
-from difftex.geometry import camera_from_world, plane_homography
+from difftex.plugins.fit.rectangle import RectangleProblem, outline_pixels, signed_area
+from difftex.plugins.fit.stage import AnnealingFitter
 from difftex.stage import StageContext
 
-from fitter_views import (corner_distances, fit, make_view, perturbed, reference_frame_refinement,
-                          srgb_view, write_view_capture)
-
-
 # ---------------------------------------------------------------------------- unit pieces
+
 
 def test_outline_is_four_connected_and_closed():
     corners = np.array([[10.2, 5.7], [60.9, 20.3], [50.1, 70.4], [3.3, 40.8]])
@@ -41,8 +53,9 @@ def test_outline_is_four_connected_and_closed():
 def test_a_background_pixel_on_the_outline_makes_a_rectangle_infeasible():
     mask = np.ones((100, 120), bool)
     mask[0, :] = False
-    problem = RectangleProblem.create(mask, np.array([[100.0, 0, 59.5], [0, 100.0, 49.5],
-                                                      [0, 0, 1]]))
+    problem = RectangleProblem.create(
+        mask, np.array([[100.0, 0, 59.5], [0, 100.0, 49.5], [0, 0, 1]])
+    )
     state = np.array([0.0, 0.0, 30.0, 20.0, 0.1])
     assert problem.evaluate(state) > 0
     corners = problem.image_corners(state)[0]
@@ -68,6 +81,7 @@ def test_dominant_angle_of_a_rotated_rectangle():
     view = make_view(tilt=35, yaw=-20, angle=0.3)
     problem = RectangleProblem.create(view.mask, view.K, camera_from_world(view.q))
     from difftex.plugins.fit.annealing import _contour_on_plane
+
     angle = dominant_angles(*_contour_on_plane(problem))[0]
     # the plane's axes are the world's up to a rotation the yaw does not change
     assert abs((angle - 0.3 + math.pi / 4) % (math.pi / 2) - math.pi / 4) < math.radians(1.0)
@@ -92,7 +106,7 @@ def test_material_distance_is_the_whole_image_transform(centre):
     crop, (x0, y0) = material_distance(mask)
     assert crop.shape[0] * crop.shape[1] < 0.7 * mask.size
     inside = np.zeros_like(full)
-    inside[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
+    inside[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] = crop
     np.testing.assert_array_equal(inside, full)
     assert material_distance(np.zeros((5, 7), bool))[0].size == 0
 
@@ -111,12 +125,13 @@ def test_cropped_refinement_gives_the_reference_corners(centre):
     start = view.corners + np.random.default_rng(1).normal(0, 0.7, (4, 2))
     full, info = refine_corners(view.image, view.mask, start, 3.0)
     cropped, info_crop = refine_corners(view.image, view.mask, start, 3.0, crop=True)
-    assert np.abs(full - start).max() > 0.3                       # the refinement moved them
+    assert np.abs(full - start).max() > 0.3  # the refinement moved them
     np.testing.assert_array_equal(cropped, full)
     assert info_crop == info
 
 
 # ---------------------------------------------------------------------------- reference function
+
 
 def test_anneal_rectangle_finds_the_rectangle_without_refinement():
     view = make_view(tilt=30, yaw=10, angle=0.15)
@@ -139,6 +154,7 @@ def test_same_seed_same_result():
 
 
 # ---------------------------------------------------------------------------- the stage
+
 
 @pytest.mark.parametrize("tilt,yaw,angle", [(0, 0, 0.3), (40, 25, -0.2), (55, -60, 0.6)])
 def test_stage_corners_within_a_pixel(tmp_path, tilt, yaw, angle):
@@ -187,8 +203,8 @@ def test_corner_zero_is_the_top_left_and_texture_up_is_up(tmp_path):
     view = make_view(tilt=30, yaw=0, angle=0.3)
     quad, _ = fit(tmp_path, view)
     c = quad.corners
-    assert (c[0, 1] - c[3, 1]) < 0 and (c[1, 1] - c[2, 1]) < 0     # up edges point up
-    assert c[1, 0] > c[0, 0] and c[2, 0] > c[3, 0]                # width runs to the right
+    assert (c[0, 1] - c[3, 1]) < 0 and (c[1, 1] - c[2, 1]) < 0  # up edges point up
+    assert c[1, 0] > c[0, 0] and c[2, 0] > c[3, 0]  # width runs to the right
 
 
 def test_shallow_notch_at_the_border_stays_within_tolerance(tmp_path):
@@ -213,7 +229,7 @@ def test_deep_notch_is_excluded(tmp_path):
 @pytest.mark.parametrize("centre,axis,value", [((-0.2, 0.0), 0, -0.5), ((0.0, 0.2), 1, -0.5)])
 def test_sample_cut_by_the_image_border_ends_at_the_edge(tmp_path, centre, axis, value):
     view = make_view(tilt=0, angle=0.0, centre=centre)
-    assert view.corners[:, axis].min() < -10            # really cut
+    assert view.corners[:, axis].min() < -10  # really cut
     expected = view.corners.copy()
     expected[:, axis] = np.maximum(expected[:, axis], value)
     quad, _ = fit(tmp_path, view)
@@ -244,19 +260,21 @@ def test_mask_of_another_size_is_a_stage_error(tmp_path):
     capture = write_view_capture(tmp_path / "cap", view)
     ctx = StageContext("fit", AnnealingFitter.defaults(), seed=0)
     with pytest.raises(StageError, match="mask"):
-        AnnealingFitter().run(ctx, capture=capture, diffuse=Image(view.image),
-                              mask=Mask(view.mask[:100]))
+        AnnealingFitter().run(
+            ctx, capture=capture, diffuse=Image(view.image), mask=Mask(view.mask[:100])
+        )
 
 
 # ---------------------------------------------------------------------------- coverage refinement
+
 
 @pytest.mark.parametrize("edge,contrast", [(0.3, 1.0), (-0.45, 1.0), (0.1, -1.0), (0.77, 0.4)])
 def test_coverage_offsets_place_a_blended_step(edge, contrast):
     """Box-filtered pixels across an edge at ``edge`` (material below it), linear blends of
     two colours, sampled bilinearly along the normal: the area puts the edge back (to 0.04
     px: the +-1 px window cuts the interpolated ramp's ends where the edge is off-centre)."""
-    x = np.arange(-12, 13, dtype=np.float64)                       # pixel centres
-    alpha = np.clip(edge - (x - 0.5), 0.0, 1.0)                     # material fraction
+    x = np.arange(-12, 13, dtype=np.float64)  # pixel centres
+    alpha = np.clip(edge - (x - 0.5), 0.0, 1.0)  # material fraction
     b, s = np.array([0.2, 0.3, 0.1]), np.array([0.2, 0.3, 0.1]) + contrast * 0.3
     pixels = alpha[:, None] * s + (1 - alpha[:, None]) * b
     offsets = np.arange(-6, 6.001, 0.25)
@@ -266,7 +284,7 @@ def test_coverage_offsets_place_a_blended_step(edge, contrast):
     usable, found = _coverage_offsets(values, blocked, offsets, np.array([edge + 0.4, edge - 0.3]))
     assert usable.all()
     np.testing.assert_allclose(found, edge, atol=0.04)
-    blocked[:, np.abs(offsets - edge) < 0.5] = True                 # a clipped pixel at the edge
+    blocked[:, np.abs(offsets - edge) < 0.5] = True  # a clipped pixel at the edge
     assert not _coverage_offsets(values, blocked, offsets, np.array([edge, edge]))[0].any()
 
 
@@ -278,23 +296,26 @@ def test_coverage_refinement_is_unbiased_where_the_gradient_is_not():
     image = srgb_view(view)
     start = view.corners + np.random.default_rng(1).normal(0, 0.7, (4, 2))
     gradient, _ = refine_corners(image, view.mask, start, 3.0)
-    coverage, info = refine_corners(image, view.mask, start, 3.0, method="coverage",
-                                    to_linear=srgb_to_linear)
+    coverage, info = refine_corners(
+        image, view.mask, start, 3.0, method="coverage", to_linear=srgb_to_linear
+    )
     assert corner_distances(gradient, view.corners)[0].mean() > 0.12
     assert corner_distances(coverage, view.corners)[0].max() < 0.04
     assert [e["estimator"] for e in info["edges"]] == ["coverage"] * 4
-    cropped, info_crop = refine_corners(image, view.mask, start, 3.0, method="coverage",
-                                        to_linear=srgb_to_linear, crop=True)
+    cropped, info_crop = refine_corners(
+        image, view.mask, start, 3.0, method="coverage", to_linear=srgb_to_linear, crop=True
+    )
     np.testing.assert_array_equal(cropped, coverage)
     assert info_crop == info
 
 
 def test_clipped_edges_fall_back_to_the_gradient():
     view = make_view(tilt=20, angle=0.3)
-    image = srgb_view(view, material=1.5)                           # the sample clips at 1
+    image = srgb_view(view, material=1.5)  # the sample clips at 1
     start = view.corners + np.random.default_rng(2).normal(0, 0.5, (4, 2))
-    corners, info = refine_corners(image, view.mask, start, 3.0, method="coverage",
-                                   to_linear=srgb_to_linear)
+    corners, info = refine_corners(
+        image, view.mask, start, 3.0, method="coverage", to_linear=srgb_to_linear
+    )
     assert [e["estimator"] for e in info["edges"]] == ["gradient"] * 4
     np.testing.assert_array_equal(corners, refine_corners(image, view.mask, start, 3.0)[0])
 
@@ -313,8 +334,9 @@ def test_reference_of_another_size_falls_back_to_the_diffuse_image(tmp_path):
     small = make_view(tilt=20, angle=0.3, size=(160, 120), f=150.0)
     capture = write_view_capture(tmp_path / "cap", small)
     ctx = StageContext("fit", AnnealingFitter.defaults() | {"refine_image": "reference"}, seed=0)
-    quad = AnnealingFitter().run(ctx, capture=capture, diffuse=Image(view.image),
-                                 mask=Mask(view.mask))["quad"]
+    quad = AnnealingFitter().run(
+        ctx, capture=capture, diffuse=Image(view.image), mask=Mask(view.mask)
+    )["quad"]
     assert ctx.record["refine"]["image"] == "diffuse"
     assert any("reference frame is 160x120" in w for w in ctx.warnings)
     assert corner_distances(quad.corners, view.corners)[0].max() < 1.0

@@ -5,6 +5,7 @@ Synthetic masks with known answers, the rectangle search against a brute force, 
 capture cropped so that the sample fills every frame, and the Oxford 'wall' photographs (read
 from ../shared/data when present, skipped otherwise; research licence, never copied here).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,10 +19,12 @@ import difftex
 from difftex.artifacts import Image, Mask
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.fit.largest_rectangle import (LargestRectangleFitter, largest_rectangle,
-                                                   rectangle_corners)
-from difftex.plugins.segment.floodfill import (FILL_ADVICE, FloodfillSegmenter,
-                                               outline_border_share)
+from difftex.plugins.fit.largest_rectangle import (
+    LargestRectangleFitter,
+    largest_rectangle,
+    rectangle_corners,
+)
+from difftex.plugins.segment.floodfill import FILL_ADVICE, FloodfillSegmenter, outline_border_share
 from difftex.plugins.segment.full_frame import FullFrameSegmenter, full_frame_mask
 from difftex.stage import StageContext
 
@@ -59,6 +62,7 @@ def brute_force(mask) -> int:
 
 # ---------------------------------------------------------------------------- largest rectangle
 
+
 def test_largest_rectangle_of_known_masks():
     full = np.ones((6, 9), bool)
     assert largest_rectangle(full) == (0, 0, 9, 6)
@@ -67,8 +71,8 @@ def test_largest_rectangle_of_known_masks():
     holed[2, 3] = False  # best: rows 3..5 x 9 columns (27) over rows 0..1 (18), columns 4..8 (30)
     assert largest_rectangle(holed) == (4, 0, 9, 6)
     ell = np.zeros((10, 10), bool)
-    ell[:, :3] = True   # 30
-    ell[6:, :] = True   # 40, the winner
+    ell[:, :3] = True  # 30
+    ell[6:, :] = True  # 40, the winner
     assert largest_rectangle(ell) == (0, 6, 10, 10)
     one = np.zeros((5, 7), bool)
     one[3, 4] = True
@@ -91,13 +95,17 @@ def test_largest_rectangle_matches_a_brute_force_on_random_masks():
 
 
 def test_rectangle_corners_are_the_pixels_outer_edges():
-    np.testing.assert_array_equal(rectangle_corners((0, 0, 640, 480)),
-                                  [[-0.5, -0.5], [639.5, -0.5], [639.5, 479.5], [-0.5, 479.5]])
-    np.testing.assert_array_equal(rectangle_corners((2, 3, 5, 9)),
-                                  [[1.5, 2.5], [4.5, 2.5], [4.5, 8.5], [1.5, 8.5]])
+    np.testing.assert_array_equal(
+        rectangle_corners((0, 0, 640, 480)),
+        [[-0.5, -0.5], [639.5, -0.5], [639.5, 479.5], [-0.5, 479.5]],
+    )
+    np.testing.assert_array_equal(
+        rectangle_corners((2, 3, 5, 9)), [[1.5, 2.5], [4.5, 2.5], [4.5, 8.5], [1.5, 8.5]]
+    )
 
 
 # ---------------------------------------------------------------------------- the stages
+
 
 def test_full_frame_mask_and_margin():
     assert full_frame_mask(None, (20, 30)).all()
@@ -132,8 +140,9 @@ def test_stages_on_a_partial_composite_give_the_largest_covered_rectangle(studio
     # covered x 100..319, y 40..239; less 2 px: x 102..317, y 42..237; the notch (to y 61,
     # x 121 after the margin) cuts either rows (y 62..237: 216 x 176) or columns (x 122..317:
     # 196 x 196 = 38416 > 38016)
-    np.testing.assert_allclose(quad.corners, [[121.5, 41.5], [317.5, 41.5], [317.5, 237.5],
-                                              [121.5, 237.5]])
+    np.testing.assert_allclose(
+        quad.corners, [[121.5, 41.5], [317.5, 41.5], [317.5, 237.5], [121.5, 237.5]]
+    )
     assert quad.aspect == pytest.approx(1.0)
     assert fit_ctx.record["full_frame"] is False
 
@@ -144,11 +153,13 @@ def test_fitter_refuses_a_tiny_rectangle(studio):
     m[10:20, 10:20] = True
     diffuse = Image(pixels=np.zeros((h, w, 3), np.float32))
     with pytest.raises(StageError, match="min_area_fraction"):
-        LargestRectangleFitter().run(StageContext("fit", LargestRectangleFitter.defaults()),
-                                     studio, diffuse, Mask(mask=m))
+        LargestRectangleFitter().run(
+            StageContext("fit", LargestRectangleFitter.defaults()), studio, diffuse, Mask(mask=m)
+        )
 
 
 # ---------------------------------------------------------------------------- flood-fill refusal
+
 
 def test_outline_border_share():
     assert outline_border_share(np.ones((30, 40), bool)) == 1.0
@@ -178,15 +189,19 @@ def test_floodfill_refuses_a_textured_frame_with_advice(studio, spots):
     """The advice (wall.yaml or --corners), not a blob of 2 % and not 'lower tolerance' alone."""
     pixels = textured_frame(studio.height, studio.width, spots)
     with pytest.raises(StageError) as info:
-        FloodfillSegmenter().run(StageContext("segment", FloodfillSegmenter.defaults()), studio,
-                                 Image(pixels=pixels))
+        FloodfillSegmenter().run(
+            StageContext("segment", FloodfillSegmenter.defaults()), studio, Image(pixels=pixels)
+        )
     assert FILL_ADVICE in str(info.value)
     if spots:
         assert "border is textured" in str(info.value)
         # fill_check off: the blob comes back, as before the check
         params = FloodfillSegmenter.defaults() | {"fill_check": False, "min_area_fraction": 0.0}
-        mask = FloodfillSegmenter().run(StageContext("segment", params), studio,
-                                        Image(pixels=pixels))["mask"].mask
+        mask = (
+            FloodfillSegmenter()
+            .run(StageContext("segment", params), studio, Image(pixels=pixels))["mask"]
+            .mask
+        )
         assert 0.005 < mask.mean() < 0.03
 
 
@@ -201,6 +216,7 @@ def test_floodfill_keeps_a_sample_on_a_plain_table(studio):
 
 # ---------------------------------------------------------------------------- wall.yaml
 
+
 def crop_capture(src: Path, dst: Path, box) -> Path:
     """``src`` with every frame cut to the same pixel ``box`` (x0, y0, x1, y1), intrinsics
     shifted to match, orientations kept, without ground truth."""
@@ -211,8 +227,12 @@ def crop_capture(src: Path, dst: Path, box) -> Path:
         img = cv2.imread(str(src / frame["image"]), cv2.IMREAD_UNCHANGED)
         cv2.imwrite(str(dst / frame["image"]), img[y0:y1, x0:x1])
     cam = data["camera"]
-    data["camera"] = cam | {"width": x1 - x0, "height": y1 - y0, "cx": cam["cx"] - x0,
-                            "cy": cam["cy"] - y0}
+    data["camera"] = cam | {
+        "width": x1 - x0,
+        "height": y1 - y0,
+        "cx": cam["cx"] - x0,
+        "cy": cam["cy"] - y0,
+    }
     data.pop("metadata", None)
     (dst / "capture.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     return dst
@@ -225,18 +245,20 @@ def filled(sim_capture, tmp_path_factory):
     box = (72, 56, 248, 184)
     cap = crop_capture(Path(sim_capture), tmp_path_factory.mktemp("filled") / "capture", box)
     truth = read_image(Path(sim_capture) / "ground_truth" / "diffuse_reference.png")
-    return cap, truth[box[1]:box[3], box[0]:box[2]]
+    return cap, truth[box[1] : box[3], box[0] : box[2]]
 
 
 def test_wall_pipeline_on_a_sample_that_fills_the_frame(filled, tmp_path):
     cap, truth = filled
     report = difftex.run(WALL_PIPELINE, capture=cap, out=tmp_path / "run", use_cache=False)
     assert report["texture_size"] == [176, 128]
-    np.testing.assert_allclose(report["corners"], [[-0.5, -0.5], [175.5, -0.5], [175.5, 127.5],
-                                                   [-0.5, 127.5]])
+    np.testing.assert_allclose(
+        report["corners"], [[-0.5, -0.5], [175.5, -0.5], [175.5, 127.5], [-0.5, 127.5]]
+    )
     texture = read_image(tmp_path / "run" / "texture.png")
-    reference = read_image(cap / yaml.safe_load((cap / "capture.yaml").read_text())
-                           ["frames"][0]["image"])
+    reference = read_image(
+        cap / yaml.safe_load((cap / "capture.yaml").read_text())["frames"][0]["image"]
+    )
     mse = float(np.mean((texture * 255 - truth * 255) ** 2))
     mse_reference = float(np.mean((reference * 255 - truth * 255) ** 2))
     # the texture is the composite pixel for pixel, highlights removed: measured 7.0 against
@@ -247,12 +269,14 @@ def test_wall_pipeline_on_a_sample_that_fills_the_frame(filled, tmp_path):
 def test_default_pipeline_refuses_the_filled_frame_with_advice(filled, tmp_path):
     cap, _ = filled
     with pytest.raises(StageError) as info:
-        difftex.run(ROOT / "pipelines" / "numpy.yaml", capture=cap, out=tmp_path / "run",
-                    use_cache=False)
+        difftex.run(
+            ROOT / "pipelines" / "numpy.yaml", capture=cap, out=tmp_path / "run", use_cache=False
+        )
     assert ADVICE in str(info.value)
 
 
 # ---------------------------------------------------------------------------- Oxford wall
+
 
 @pytest.fixture(scope="module")
 def oxford_wall(tmp_path_factory):
@@ -265,14 +289,14 @@ def oxford_wall(tmp_path_factory):
         img = cv2.imread(str(WALL / f"img{k}.ppm"))[: WALL_SIZE[1], : WALL_SIZE[0]]
         cv2.imwrite(str(root / f"frames/img{k}.png"), img)
         frames.append({"image": f"frames/img{k}.png"})
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "reference": 0, "frames": frames}, sort_keys=False))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": 0, "frames": frames}, sort_keys=False)
+    )
     return root
 
 
 def test_oxford_wall_texture_covers_the_frame(oxford_wall, tmp_path):
-    report = difftex.run(WALL_PIPELINE, capture=oxford_wall, out=tmp_path / "run",
-                         use_cache=False)
+    report = difftex.run(WALL_PIPELINE, capture=oxford_wall, out=tmp_path / "run", use_cache=False)
     corners = np.asarray(report["corners"], dtype=np.float32)
     coverage = cv2.contourArea(corners) / (WALL_SIZE[0] * WALL_SIZE[1])
     assert coverage >= 0.9, coverage  # measured 1.0: every pixel covered, the whole frame
@@ -287,6 +311,10 @@ def test_oxford_wall_texture_covers_the_frame(oxford_wall, tmp_path):
 
 def test_oxford_wall_default_pipeline_refuses_with_advice(oxford_wall, tmp_path):
     with pytest.raises(StageError) as info:
-        difftex.run(ROOT / "pipelines" / "numpy.yaml", capture=oxford_wall, out=tmp_path / "r",
-                    use_cache=False)
+        difftex.run(
+            ROOT / "pipelines" / "numpy.yaml",
+            capture=oxford_wall,
+            out=tmp_path / "r",
+            use_cache=False,
+        )
     assert ADVICE in str(info.value)

@@ -5,6 +5,7 @@ saturating flash glare, a side view covering about 65 % of the cover that sees t
 without glare. Before: the scorer refused both other frames (NCC 0.50 and 0.47) and the texture
 kept the whole glare.
 """
+
 from __future__ import annotations
 
 import json
@@ -66,9 +67,21 @@ def test_glare_masked_ncc_keeps_the_side_view_and_refuses_misalignment(book):
 @pytest.mark.slow
 def test_three_book_photos_lose_their_glare(book, tmp_path, pipeline):
     out = tmp_path / pipeline
-    subprocess.run(["difftex", "-q", "run", str(ROOT / "pipelines" / f"{pipeline}.yaml"),
-                    "--capture", str(book), "--out", str(out), "--no-cache", "--no-debug"],
-                   check=True)
+    subprocess.run(
+        [
+            "difftex",
+            "-q",
+            "run",
+            str(ROOT / "pipelines" / f"{pipeline}.yaml"),
+            "--capture",
+            str(book),
+            "--out",
+            str(out),
+            "--no-cache",
+            "--no-debug",
+        ],
+        check=True,
+    )
     report = json.loads((out / "report.json").read_text())
     kept = [s for s in report["stages"] if s["id"] == "score"][0]["record"]["kept"]
     assert kept == [0, 1, 2]
@@ -93,9 +106,11 @@ def seam_capture(root: Path) -> Path:
     wide = 0.3 + (wide - wide.mean()) * (0.05 / wide.std())
     albedo = glare_book.to_linear(np.repeat(wide[..., None], 3, axis=2))
     ys, xs = np.mgrid[0:H, 0:W]
-    lit = albedo[:, :W] + 0.25 * np.exp(-((xs - 135) ** 2 + (ys - 80) ** 2) / (2 * 25.0 ** 2))[
-        ..., None]
-    frames = [lit, 0.9 * albedo[:, EDGE:EDGE + W]]
+    lit = (
+        albedo[:, :W]
+        + 0.25 * np.exp(-((xs - 135) ** 2 + (ys - 80) ** 2) / (2 * 25.0**2))[..., None]
+    )
+    frames = [lit, 0.9 * albedo[:, EDGE : EDGE + W]]
     (root / "frames").mkdir(parents=True, exist_ok=True)
     entries = []
     for k, img in enumerate(frames):
@@ -103,24 +118,27 @@ def seam_capture(root: Path) -> Path:
         encoded = glare_book.to_srgb(img) * 65535
         cv2.imwrite(str(root / name), np.clip(np.rint(encoded), 0, 65535).astype(np.uint16))
         entries.append({"image": name})
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "reference": 0, "frames": entries}))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": 0, "frames": entries})
+    )
     return root
 
 
 def composite(stage, capture, **params):
     ctx = StageContext("composite", stage.defaults() | params, seed=0)
-    alignment = Alignment(homographies={0: np.eye(3), 1: np.array(
-        [[1, 0, float(EDGE)], [0, 1, 0], [0, 0, 1]])})
-    out = stage.run(ctx, capture=capture, alignment=alignment,
-                    scores=Scores(ncc={1: 0.9}, kept=[0, 1]))["diffuse"]
+    alignment = Alignment(
+        homographies={0: np.eye(3), 1: np.array([[1, 0, float(EDGE)], [0, 1, 0], [0, 0, 1]])}
+    )
+    out = stage.run(
+        ctx, capture=capture, alignment=alignment, scores=Scores(ncc={1: 0.9}, kept=[0, 1])
+    )["diffuse"]
     return out.pixels, ctx.record
 
 
 def seam_ratio(image: np.ndarray) -> float:
     """Mean |horizontal step| across the coverage edge over the mean of the interior's."""
     step = np.abs(np.diff(image.mean(axis=2), axis=1))
-    return float(step[:, EDGE - 1].mean() / step[:, 20:EDGE - 20].mean())
+    return float(step[:, EDGE - 1].mean() / step[:, 20 : EDGE - 20].mean())
 
 
 @pytest.fixture(scope="module")
@@ -135,9 +153,9 @@ def test_exposure_and_feathering_hide_the_seam(seam):
     assert seam_ratio(soft) < 1.5
     assert record["gains_bgr"]["1"] == pytest.approx([0.9] * 3, abs=0.01)
     # past the band the minimum is the frame's, exposure-matched: the glare is gone there
-    inner = soft[:, EDGE + 30:]
+    inner = soft[:, EDGE + 30 :]
     truth = glare_book.to_srgb(glare_book.to_linear(seam.load(1))[:, 30:] / 0.9)
-    assert np.abs(inner - truth[:, :inner.shape[1]]).max() < 0.01
+    assert np.abs(inner - truth[:, : inner.shape[1]]).max() < 0.01
 
 
 def test_feather_weights_ramp_from_the_coverage_edge():

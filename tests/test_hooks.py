@@ -1,5 +1,6 @@
 """The runner knows no slot name: products and report fragments come from the stages, progress
 and stop points are hooks (difftex/hooks.py)."""
+
 from __future__ import annotations
 
 import ast
@@ -7,29 +8,40 @@ import inspect
 import json
 
 import cv2
+import framework_stages as fs
 import numpy as np
 import pytest
+from helpers import write_capture
 
-import framework_stages as fs
 from difftex import runner
 from difftex.artifacts import Image, Selection
 from difftex.capture import Capture, open_capture
-from difftex.hooks import HookManager, NullHooks, StopPoints, STOP_ENV
+from difftex.hooks import STOP_ENV, HookManager, NullHooks, StopPoints
 from difftex.pipeline import load_pipeline
 from difftex.registry import Registry
 from difftex.runner import run_pipeline
 from difftex.stage import Stage
-from helpers import write_capture
 
-SLOT_NAMES = ("selection", "alignment", "scores", "diffuse", "mask", "quad", "texture",
-              "confidence")
+SLOT_NAMES = (
+    "selection",
+    "alignment",
+    "scores",
+    "diffuse",
+    "mask",
+    "quad",
+    "texture",
+    "confidence",
+)
 
 
 def test_runner_source_names_no_slot():
     """No string in difftex/runner.py (docstrings included) names a stage slot."""
     tree = ast.parse(inspect.getsource(runner))
-    strings = [node.value.lower() for node in ast.walk(tree)
-               if isinstance(node, ast.Constant) and isinstance(node.value, str)]
+    strings = [
+        node.value.lower()
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant) and isinstance(node.value, str)
+    ]
     assert strings
     found = {name for name in SLOT_NAMES for text in strings if name in text}
     assert not found, found
@@ -54,8 +66,11 @@ class Blend(Stage):
 
     def run(self, ctx, capture, picked):
         mean = np.mean([capture.load(i) for i in picked.indices], axis=0)
-        return {"albedo": Image(mean, info={"frames_used": list(picked.indices)}),
-                "flat": Image(np.zeros_like(mean)), "sheet": Image(mean[:8, :12].copy())}
+        return {
+            "albedo": Image(mean, info={"frames_used": list(picked.indices)}),
+            "flat": Image(np.zeros_like(mean)),
+            "sheet": Image(mean[:8, :12].copy()),
+        }
 
     def report_fragment(self, outputs):
         return {**super().report_fragment(outputs), "blend": {"frames": 2}}
@@ -103,9 +118,13 @@ def test_other_slot_names_still_make_products_and_report(other):
     report = run_pipeline(pipeline, cap, tmp / "out", use_cache=False, debug=False)
     out = tmp / "out"
     # the texture product also makes texture.exr and material.gltf (difftex.products.run_files)
-    assert sorted(p.name for p in out.iterdir()) == ["diffuse.png", "material.gltf",
-                                                      "report.json", "texture.exr",
-                                                      "texture.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "diffuse.png",
+        "material.gltf",
+        "report.json",
+        "texture.exr",
+        "texture.png",
+    ]
     diffuse = cv2.imread(str(out / "diffuse.png")).astype(float) / 255
     mean = np.mean([cap.load(i) for i in (0, 1)], axis=0)
     # the blend's image, not the silent stage's later image that no product names
@@ -164,23 +183,34 @@ def test_hooks_are_called_at_each_point(tmp_path):
         registry.add(cls, "tests")
     cap = open_capture(write_capture(tmp_path / "cap", n_frames=3))
     pipe = tmp_path / "p.yaml"
-    pipe.write_text("difftex_pipeline: 1\nstages:\n  - id: pick\n    use: test.pick\n"
-                    "  - id: mean\n    use: test.mean\n")
+    pipe.write_text(
+        "difftex_pipeline: 1\nstages:\n  - id: pick\n    use: test.pick\n"
+        "  - id: mean\n    use: test.mean\n"
+    )
     pipeline = load_pipeline(pipe, registry)
     first, second = Recorder(), Recorder()
     first.out = second.out = tmp_path / "out"
-    run_pipeline(pipeline, cap, tmp_path / "out", cache_dir=tmp_path / "cache",
-                 hooks=[first, second])
-    expected = [("before_run", 2), ("after_stage", "pick", False), ("frames", "mean"),
-                ("after_stage", "mean", False), ("before_commit",), ("before_report",),
-                ("after_run",)]
+    run_pipeline(
+        pipeline, cap, tmp_path / "out", cache_dir=tmp_path / "cache", hooks=[first, second]
+    )
+    expected = [
+        ("before_run", 2),
+        ("after_stage", "pick", False),
+        ("frames", "mean"),
+        ("after_stage", "mean", False),
+        ("before_commit",),
+        ("before_report",),
+        ("after_run",),
+    ]
     assert first.calls == expected and second.calls == expected
     # one partial hook, on a rerun from the cache (no frames loop runs)
-    partial = type("Partial", (), {"after_stage": lambda self, i, n, spec, s, cached:
-                                   seen.append((spec.id, cached))})()
+    partial = type(
+        "Partial",
+        (),
+        {"after_stage": lambda self, i, n, spec, s, cached: seen.append((spec.id, cached))},
+    )()
     seen: list = []
-    run_pipeline(pipeline, cap, tmp_path / "again", cache_dir=tmp_path / "cache",
-                 hooks=partial)
+    run_pipeline(pipeline, cap, tmp_path / "again", cache_dir=tmp_path / "cache", hooks=partial)
     assert seen == [("pick", True), ("mean", True)]
 
 
@@ -193,8 +223,9 @@ def test_after_run_reaches_every_hook_when_the_run_fails(tmp_path):
     pipe.write_text("difftex_pipeline: 1\nstages:\n  - id: bad\n    use: test.broken\n")
     rec = Recorder()
     with pytest.raises(runner.InternalError):
-        run_pipeline(load_pipeline(pipe, registry), cap, tmp_path / "out", use_cache=False,
-                     hooks=[rec])
+        run_pipeline(
+            load_pipeline(pipe, registry), cap, tmp_path / "out", use_cache=False, hooks=[rec]
+        )
     assert rec.calls == [("before_run", 1), ("after_run",)]
 
 

@@ -1,5 +1,6 @@
 """Imported captures (photo folders, videos, sensor logs) run to the same texture as the
 simulated capture they were made from (issue 7: texture_mse within 10 %)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,16 +8,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import exif_for, log_samples, save_exif_photo, write_android_log, write_video
 
 import difftex
+from difftex import geometry as quat
 from difftex import metrics
 from difftex.capture import open_capture
 from difftex.importer import import_source
-from difftex import geometry as quat
 
-from helpers import exif_for, log_samples, save_exif_photo, write_android_log, write_video
-
-pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
+pytestmark = pytest.mark.slow  # whole pipelines or suites: not in the quick run (-m "not slow")
 PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
 # Keep every frame that passes the NCC threshold: with 13 frames, the best-20 % rule keeps 3,
 # and which 3 can flip on a JPEG rounding, which would test the ranking, not the import.
@@ -32,8 +32,13 @@ def original(sim_capture, tmp_path_factory):
     frames = [cap.load_raw(i) for i in range(len(cap.frames))]
     orientations = [quat.normalize(q) for q in cap.truth.orientations_true]
     times = [f.time for f in cap.frames]
-    return {"mse": texture_mse(out, truth_texture), "truth": truth_texture, "frames": frames,
-            "orientations": orientations, "times": times}
+    return {
+        "mse": texture_mse(out, truth_texture),
+        "truth": truth_texture,
+        "frames": frames,
+        "orientations": orientations,
+        "times": times,
+    }
 
 
 def texture_mse(out: Path, truth) -> float:
@@ -42,8 +47,9 @@ def texture_mse(out: Path, truth) -> float:
 
 
 def check(original, capture, tmp_path):
-    difftex.run(PIPELINE, capture=capture, out=tmp_path / "run", overrides=KEEP_ALL,
-                use_cache=False)
+    difftex.run(
+        PIPELINE, capture=capture, out=tmp_path / "run", overrides=KEEP_ALL, use_cache=False
+    )
     mse = texture_mse(tmp_path / "run", original["truth"])
     assert abs(mse - original["mse"]) <= 0.10 * original["mse"], (mse, original["mse"])
 
@@ -71,8 +77,9 @@ def test_jpeg_folder_with_exif_and_sensor_log(original, tmp_path):
     folder.mkdir()
     for i, (img, t) in enumerate(zip(original["frames"], original["times"])):
         # high quality, no chroma subsampling: this checks the import, not JPEG's losses
-        save_exif_photo(folder / f"DSC_{i:03d}.jpg", img, exif_for(t, f35=26), quality=98,
-                        subsampling=0)
+        save_exif_photo(
+            folder / f"DSC_{i:03d}.jpg", img, exif_for(t, f35=26), quality=98, subsampling=0
+        )
     log, offset = android_log(tmp_path, original, original["times"])
     import_source(folder, tmp_path / "cap", log=log, time_offset=offset, reference=0)
     check(original, tmp_path / "cap", tmp_path)
@@ -83,8 +90,14 @@ def test_video_with_sensor_log(original, tmp_path):
     times = [i / fps for i in range(len(original["frames"]))]
     write_video(tmp_path / "sweep.avi", original["frames"], "FFV1", fps=fps)  # lossless
     log, offset = android_log(tmp_path, original, times)
-    import_source(tmp_path / "sweep.avi", tmp_path / "cap", log=log, time_offset=offset,
-                  count=len(times), reference=0)
+    import_source(
+        tmp_path / "sweep.avi",
+        tmp_path / "cap",
+        log=log,
+        time_offset=offset,
+        count=len(times),
+        reference=0,
+    )
     assert len(open_capture(tmp_path / "cap").frames) == len(times)
     check(original, tmp_path / "cap", tmp_path)
 
@@ -97,8 +110,9 @@ def test_folder_of_photos_runs_directly_as_capture(original, tmp_path, monkeypat
     for i in (0, 4, 8):
         cv2.imwrite(str(folder / f"p{i}.png"), original["frames"][i])
     before = sorted(p.name for p in folder.iterdir())
-    report = difftex.run(PIPELINE, capture=folder, out=tmp_path / "run",
-                         overrides=["score.min_frames=2"])
+    report = difftex.run(
+        PIPELINE, capture=folder, out=tmp_path / "run", overrides=["score.min_frames=2"]
+    )
     assert (tmp_path / "run" / "texture.png").exists()
     assert report["frames"]["total"] == 3
     assert sorted(p.name for p in folder.iterdir()) == before  # nothing written there

@@ -5,6 +5,7 @@ with the sensor size (FocalPlaneXResolution, or --sensor-width-mm), or through
 FocalLengthIn35mmFilm / --focal-35mm (by the diagonal, 43.27 mm). Without any, the import says
 so and names the option that would fix it (issue 17).
 """
+
 from __future__ import annotations
 
 import math
@@ -13,11 +14,11 @@ from pathlib import Path
 
 import pytest
 import yaml
+from helpers import save_photo, textured_images, write_video
 from PIL import TiffImagePlugin
 
 from difftex.cli import main
 from difftex.importer import exif as exif_mod
-from helpers import save_photo, textured_images, write_video
 
 W, H = 96, 72
 DIAGONAL = math.hypot(W, H)  # 120 px
@@ -43,9 +44,14 @@ def run_import(tmp_path, source, *extra):
 
 def test_focal_length_and_focal_plane_resolution_give_fx(tmp_path, capsys):
     # 15 px per mm on the sensor (unit 4 = mm) and a 4 mm lens: 60 px
-    folder = photos(tmp_path / "p", {exif_mod.TAG_FOCAL_LENGTH: rational(4.0),
-                                       exif_mod.TAG_FOCAL_PLANE_X_RESOLUTION: rational(15.0),
-                                       exif_mod.TAG_FOCAL_PLANE_RESOLUTION_UNIT: 4})
+    folder = photos(
+        tmp_path / "p",
+        {
+            exif_mod.TAG_FOCAL_LENGTH: rational(4.0),
+            exif_mod.TAG_FOCAL_PLANE_X_RESOLUTION: rational(15.0),
+            exif_mod.TAG_FOCAL_PLANE_RESOLUTION_UNIT: 4,
+        },
+    )
     rc, doc = run_import(tmp_path, folder)
     assert rc == 0
     assert doc["camera"]["fx"] == pytest.approx(60.0)
@@ -85,8 +91,9 @@ def test_focal_35mm_option_overrides_exif_and_works_for_videos(tmp_path):
 
     video = write_video(tmp_path / "clip.avi", textured_images(12, size=(W, H), seed=2))
     out = tmp_path / "vid"
-    assert main(["import", str(video), "--out", str(out), "--count", "4",
-                 "--focal-35mm", "26"]) == 0
+    assert (
+        main(["import", str(video), "--out", str(out), "--count", "4", "--focal-35mm", "26"]) == 0
+    )
     doc = yaml.safe_load((out / "capture.yaml").read_text())
     assert doc["camera"]["fx"] == pytest.approx(26 * DIAGONAL / math.hypot(36, 24))
 
@@ -99,11 +106,14 @@ def test_a_video_without_intrinsics_names_the_options(tmp_path, capsys):
     assert "no intrinsics" in out and "--focal-35mm" in out and "--hfov" in out
 
 
-@pytest.mark.parametrize("extra, words", [
-    (["--focal-35mm", "0.5"], "is not a focal length"),
-    (["--focal-35mm", "nan"], "is not a focal length"),
-    (["--focal-35mm", "26", "--hfov", "60"], "both given"),
-])
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--focal-35mm", "0.5"], "is not a focal length"),
+        (["--focal-35mm", "nan"], "is not a focal length"),
+        (["--focal-35mm", "26", "--hfov", "60"], "both given"),
+    ],
+)
 def test_bad_focal_options_are_one_line_exit_2(tmp_path, capsys, extra, words):
     folder = photos(tmp_path / "p")
     rc, _ = run_import(tmp_path, folder, *extra)

@@ -5,6 +5,7 @@ with EXIF written by Pillow, videos encoded by OpenCV, and sensor logs holding i
 orientations plus noise and a clock offset. Imported orientations must match the truth within
 that noise, and order, reference and intrinsics must be the ones the inputs imply.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,31 +20,36 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from helpers import (
+    NOISE_DEG,
+    T0,
+    exif_for,
+    log_samples,
+    save_exif_photo,
+    write_android_log,
+    write_video,
+)
 from PIL import Image, ImageOps
 
+from difftex import geometry as quat
 from difftex.capture import open_capture
 from difftex.errors import CaptureError, DifftexError, OutputError
-from difftex.importer import (folder_has_images, import_folder, import_source, read_log,
-                              synchronise)
 from difftex.importer import cli as import_cli
 from difftex.importer import exif as exif_mod
-from difftex import geometry as quat
+from difftex.importer import folder_has_images, import_folder, import_source, read_log, synchronise
 from difftex.importer.assemble import view_direction
 from difftex.importer.orientation_logs import IOS_TO_ENU
 from difftex.importer.video import sharpness
-
-from helpers import (NOISE_DEG, T0, exif_for, log_samples, save_exif_photo, write_android_log,
-                     write_video)
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "docs" / "examples"
 
 
 @dataclass
 class Source:
-    images: list            # uint8 BGR frames of the simulated capture
-    orientations: list      # true device -> world quaternions
-    times: list             # seconds since the first frame
-    pngs: list              # the capture's frame files
+    images: list  # uint8 BGR frames of the simulated capture
+    orientations: list  # true device -> world quaternions
+    times: list  # seconds since the first frame
+    pngs: list  # the capture's frame files
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +59,7 @@ def source(sim_capture) -> Source:
     images, orientations, times, pngs = [], [], [], []
     for f in cap.frames:
         images.append(cap.load_raw(f.index))
-        q = truth[f.index] if f.index < len(truth) and truth[f.index] is not None \
-            else f.orientation
+        q = truth[f.index] if f.index < len(truth) and truth[f.index] is not None else f.orientation
         orientations.append(quat.normalize(q))
         times.append(f.time if f.time is not None else 0.6 * f.index)
         pngs.append(f.path)
@@ -95,14 +100,16 @@ def test_png_folder_without_exif_imports_pixel_identical_in_natural_name_order(t
     for frame, png in zip(cap.frames, source.pngs):
         assert frame.path.read_bytes() == png.read_bytes()
         assert frame.orientation is None and frame.time is None
-    assert capture_yaml(tmp_path / "cap")["metadata"]["sources"][:3] == \
-        ["IMG_1.png", "IMG_2.png", "IMG_3.png"]
+    assert capture_yaml(tmp_path / "cap")["metadata"]["sources"][:3] == [
+        "IMG_1.png",
+        "IMG_2.png",
+        "IMG_3.png",
+    ]
     assert cap.camera is None and cap.reference == 0 and result.reference_name == "IMG_1.png"
     assert np.array_equal(cap.load_raw(4), source.images[4])
 
 
-def test_jpeg_folder_orders_by_exif_time_and_takes_orientations_from_android_log(tmp_path,
-                                                                                  source):
+def test_jpeg_folder_orders_by_exif_time_and_takes_orientations_from_android_log(tmp_path, source):
     rng = np.random.default_rng(1)
     n = len(source.images)
     names = [f"DSC_{k:03d}.jpg" for k in rng.permutation(n)]  # name order != time order
@@ -129,21 +136,26 @@ def test_jpeg_folder_orders_by_exif_time_and_takes_orientations_from_android_log
     assert cap.camera.fx == pytest.approx(f, rel=1e-4) and cap.camera.cx == cap.width / 2 - 0.5
     # without the offset the same log gives orientations 1.7 s off: clearly worse
     import_source(folder, tmp_path / "cap0", log=tmp_path / "rv.csv")
-    wrong = [angle_deg(f.orientation, q) for f, q in
-             zip(open_capture(tmp_path / "cap0").frames, source.orientations)]
+    wrong = [
+        angle_deg(f.orientation, q)
+        for f, q in zip(open_capture(tmp_path / "cap0").frames, source.orientations)
+    ]
     assert np.mean(wrong) > 5 * np.mean(errors)
 
 
 def test_epoch_log_is_matched_by_absolute_exif_time(tmp_path, source):
     rng = np.random.default_rng(2)
-    folder = photo_folder(tmp_path, source, [f"p{i:02d}.jpg" for i in range(len(source.images))],
-                          offset="+02:00")
+    folder = photo_folder(
+        tmp_path, source, [f"p{i:02d}.jpg" for i in range(len(source.images))], offset="+02:00"
+    )
     start = T0.replace(tzinfo=timezone(timedelta(hours=2))).timestamp()
     t_log, q_log = log_samples(source.times, source.orientations, rng, pad=3.0)
     lines = ["time,seconds_elapsed,qz,qy,qx,qw,roll,pitch,yaw"]  # Sensor Logger, epoch ns
     for t, (w, x, y, z) in zip(t_log, q_log):
-        lines.append(f"{int(round((start + t) * 1e9))},{t - t_log[0]:.3f},{z:.8f},{y:.8f},"
-                     f"{x:.8f},{w:.8f},0,0,0")
+        lines.append(
+            f"{int(round((start + t) * 1e9))},{t - t_log[0]:.3f},{z:.8f},{y:.8f},"
+            f"{x:.8f},{w:.8f},0,0,0"
+        )
     (tmp_path / "Orientation.csv").write_text("\n".join(lines) + "\n")
     import_source(folder, tmp_path / "cap", log=tmp_path / "Orientation.csv")
     doc = capture_yaml(tmp_path / "cap")
@@ -156,16 +168,21 @@ def test_ios_coremotion_log_is_converted_to_enu(tmp_path, source):
     rng = np.random.default_rng(3)
     folder = photo_folder(tmp_path, source, [f"p{i:02d}.jpg" for i in range(len(source.images))])
     t_log, q_log = log_samples(source.times, source.orientations, rng)
-    lines = ["loggingTime(txt),motionTimestamp_sinceReboot(s),motionQuaternionX(R),"
-             "motionQuaternionY(R),motionQuaternionZ(R),motionQuaternionW(R),"
-             "motionRotationRateX(rad/s),motionRotationRateY(rad/s),motionRotationRateZ(rad/s)"]
+    lines = [
+        "loggingTime(txt),motionTimestamp_sinceReboot(s),motionQuaternionX(R),"
+        "motionQuaternionY(R),motionQuaternionZ(R),motionQuaternionW(R),"
+        "motionRotationRateX(rad/s),motionRotationRateY(rad/s),motionRotationRateZ(rad/s)"
+    ]
     for t, q in zip(t_log, q_log):
         w, x, y, z = quat.multiply(quat.conjugate(IOS_TO_ENU), q)  # ENU -> north-west-up
-        lines.append(f"2024-05-01 10:00:00.000 +0200,{90000 + t:.4f},{x:.8f},{y:.8f},{z:.8f},"
-                     f"{w:.8f},0.3,0.2,0.1")
+        lines.append(
+            f"2024-05-01 10:00:00.000 +0200,{90000 + t:.4f},{x:.8f},{y:.8f},{z:.8f},"
+            f"{w:.8f},0.3,0.2,0.1"
+        )
     (tmp_path / "sensorlog.csv").write_text("\n".join(lines) + "\n")
-    import_source(folder, tmp_path / "cap", log=tmp_path / "sensorlog.csv",
-                  time_offset=float(-t_log[0]))
+    import_source(
+        folder, tmp_path / "cap", log=tmp_path / "sensorlog.csv", time_offset=float(-t_log[0])
+    )
     cap = open_capture(tmp_path / "cap")
     errors = [angle_deg(f.orientation, q) for f, q in zip(cap.frames, source.orientations)]
     assert max(errors) < 5 * NOISE_DEG
@@ -192,8 +209,7 @@ def test_three_photos_without_exif_or_log_import_without_camera_or_orientation(t
     assert all("orientation" not in f and "time" not in f for f in doc["frames"])
     cap = open_capture(tmp_path / "cap")
     assert len(cap.frames) == 3 and result.oriented == 0
-    assert cap.intrinsics().fx == pytest.approx(
-        (cap.width / 2) / math.tan(math.radians(66.0) / 2))
+    assert cap.intrinsics().fx == pytest.approx((cap.width / 2) / math.tan(math.radians(66.0) / 2))
 
 
 def test_unreadable_and_odd_sized_photos_are_named_and_skipped(tmp_path, source, caplog):
@@ -298,8 +314,9 @@ def test_link_mode_hard_links_the_photos(tmp_path, source):
 
 
 def test_focal_length_from_focal_plane_resolution_and_sensor_width():
-    info = exif_mod.PhotoInfo(focal_mm=4.0, focal_plane_xres=1000.0, focal_plane_unit=4,
-                              pixel_x_dimension=4000)
+    info = exif_mod.PhotoInfo(
+        focal_mm=4.0, focal_plane_xres=1000.0, focal_plane_unit=4, pixel_x_dimension=4000
+    )
     f, how = exif_mod.focal_length_px(info, 1000, 750, stored_width=1000)
     assert f == pytest.approx(4.0 * 1000.0 * 1000 / 4000) and "FocalPlane" in how
     f, _ = exif_mod.focal_length_px(info, 750, 1000, stored_width=1000, sensor_width_mm=8.0)
@@ -313,8 +330,9 @@ def test_heic_photos_when_pillow_heif_is_installed(tmp_path, source):
     folder = tmp_path / "heic"
     folder.mkdir()
     for i in range(2):
-        save_exif_photo(folder / f"h{i}.heic", source.images[i], exif_for(i * 0.5, f35=24),
-                        quality=95)
+        save_exif_photo(
+            folder / f"h{i}.heic", source.images[i], exif_for(i * 0.5, f35=24), quality=95
+        )
     result = import_source(folder, tmp_path / "cap")
     cap = open_capture(tmp_path / "cap")
     assert result.frames == 2 and cap.frames[0].path.suffix == ".png"
@@ -323,18 +341,19 @@ def test_heic_photos_when_pillow_heif_is_installed(tmp_path, source):
 
 
 # ---------------------------------------------------------------- videos
-def test_video_keeps_the_sharpest_frame_per_window_and_skips_blurred_and_duplicates(tmp_path,
-                                                                                   source):
+def test_video_keeps_the_sharpest_frame_per_window_and_skips_blurred_and_duplicates(
+    tmp_path, source
+):
     rng = np.random.default_rng(4)
     imgs = source.images[:10]
     blur = [cv2.GaussianBlur(im, (0, 0), 4) for im in imgs]
     video, expect = [], []
     for k, (sharp, soft) in enumerate(zip(imgs, blur)):
-        if k == 3:                       # a window with only blurred frames: dropped
+        if k == 3:  # a window with only blurred frames: dropped
             video += [soft, soft, soft, soft]
-        elif k == 6:                     # the phone rests: a repeat of window 5's frame
+        elif k == 6:  # the phone rests: a repeat of window 5's frame
             video += [imgs[5]] * 4
-        else:                            # the sharp frame hides between blurred ones
+        else:  # the sharp frame hides between blurred ones
             window = [soft, soft, soft, soft]
             window[int(rng.integers(4))] = sharp
             video += window
@@ -345,8 +364,13 @@ def test_video_keeps_the_sharpest_frame_per_window_and_skips_blurred_and_duplica
     times = [0.4 * k + 0.15 for k in range(10)]
     t_log, q_log = log_samples(times, source.orientations[:10], rng, rate=100, pad=0.5)
     write_android_log(tmp_path / "rv.csv", t_log - t_log[0], q_log)
-    result = import_source(tmp_path / "v.avi", tmp_path / "cap", count=10,
-                           log=tmp_path / "rv.csv", time_offset=float(-t_log[0]))
+    result = import_source(
+        tmp_path / "v.avi",
+        tmp_path / "cap",
+        count=10,
+        log=tmp_path / "rv.csv",
+        time_offset=float(-t_log[0]),
+    )
     cap = open_capture(tmp_path / "cap")
     meta = capture_yaml(tmp_path / "cap")["metadata"]
     assert len(cap.frames) == len(expect) == result.frames
@@ -354,7 +378,7 @@ def test_video_keeps_the_sharpest_frame_per_window_and_skips_blurred_and_duplica
         assert np.array_equal(cap.load_raw(frame.index), imgs[k]), k
     assert [video_index // 4 for video_index in meta["video"]["blurred"]] == [3]
     assert [video_index // 4 for video_index in meta["video"]["duplicates"]] == [6]
-    for frame, k in zip(cap.frames, expect):
+    for frame, _ in zip(cap.frames, expect):
         idx = meta["sources"][frame.index]
         assert frame.time == pytest.approx(idx / 10.0, abs=1e-6)
         # the true orientation at the frame's time, by the same path the log follows
@@ -376,7 +400,8 @@ def test_mp4_video_sampled_at_a_rate(tmp_path, source):
         assert 0.5 * k - 1e-6 <= frame.time < 0.5 * (k + 1)
     hfov = import_source(tmp_path / "v.mp4", tmp_path / "cap2", count=3, hfov=60.0)
     assert hfov.frames == 3 and hfov.camera["fx"] == pytest.approx(
-        (cap.width / 2) / math.tan(math.radians(30)))
+        (cap.width / 2) / math.tan(math.radians(30))
+    )
 
 
 def test_sharpness_falls_with_blur(source):
@@ -397,17 +422,22 @@ def test_video_errors(tmp_path):
 # ---------------------------------------------------------------- orientation logs
 def example_trajectory(t):
     """The trajectory every docs/examples/*.csv holds (in ENU): yaw 10 deg/s, tilt 15 deg/s."""
-    return quat.multiply(quat.about_axis([0, 0, 1], math.radians(10.0 * t)),
-                         quat.about_axis([1, 0, 0], math.radians(15.0 * t)))
+    return quat.multiply(
+        quat.about_axis([0, 0, 1], math.radians(10.0 * t)),
+        quat.about_axis([1, 0, 0], math.radians(15.0 * t)),
+    )
 
 
-@pytest.mark.parametrize("name,fmt,epoch", [
-    ("android_rotation_vector.csv", "android", False),
-    ("android_headerless_xyz.csv", "android", False),
-    ("sensor_logger_orientation.csv", "android", True),
-    ("ios_sensorlog.csv", "ios", False),
-    ("ios_coremotion_attitude.csv", "ios", True),
-])
+@pytest.mark.parametrize(
+    "name,fmt,epoch",
+    [
+        ("android_rotation_vector.csv", "android", False),
+        ("android_headerless_xyz.csv", "android", False),
+        ("sensor_logger_orientation.csv", "android", True),
+        ("ios_sensorlog.csv", "ios", False),
+        ("ios_coremotion_attitude.csv", "ios", True),
+    ],
+)
 def test_documented_example_logs_read_as_the_same_enu_trajectory(name, fmt, epoch):
     lg = read_log(EXAMPLES / name)
     assert lg.format == fmt and lg.epoch == epoch and len(lg.times) == 41
@@ -419,11 +449,13 @@ def test_documented_example_logs_read_as_the_same_enu_trajectory(name, fmt, epoc
 
 def test_log_time_units_from_header_or_interval(tmp_path):
     q = "0,0,0,1"
-    (tmp_path / "ms.csv").write_text("time(ms),x,y,z,w\n" + "".join(
-        f"{1000 + 20 * i},{q}\n" for i in range(5)))
+    (tmp_path / "ms.csv").write_text(
+        "time(ms),x,y,z,w\n" + "".join(f"{1000 + 20 * i},{q}\n" for i in range(5))
+    )
     assert read_log(tmp_path / "ms.csv").interval == pytest.approx(0.02)
-    (tmp_path / "us.csv").write_text("t,x,y,z,w\n" + "".join(
-        f"{10_000_000 + 5000 * i},{q}\n" for i in range(5)))
+    (tmp_path / "us.csv").write_text(
+        "t,x,y,z,w\n" + "".join(f"{10_000_000 + 5000 * i},{q}\n" for i in range(5))
+    )
     assert read_log(tmp_path / "us.csv").interval == pytest.approx(0.005)
 
 
@@ -478,8 +510,9 @@ def test_folder_has_images(tmp_path, source):
     assert not folder_has_images(tmp_path)  # already a capture
 
 
-def test_import_folder_caches_by_listing_and_never_writes_into_the_folder(tmp_path, source,
-                                                                          monkeypatch):
+def test_import_folder_caches_by_listing_and_never_writes_into_the_folder(
+    tmp_path, source, monkeypatch
+):
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     folder = tmp_path / "photos"
     folder.mkdir()
@@ -503,13 +536,26 @@ def test_import_folder_caches_by_listing_and_never_writes_into_the_folder(tmp_pa
 def test_cli_import_subcommand(tmp_path, source, capsys):
     parser = argparse.ArgumentParser(prog="difftex")
     import_cli.register(parser.add_subparsers(dest="command"))
-    folder = photo_folder(tmp_path, source, [f"p{i:02d}.jpg" for i in range(len(source.images))],
-                          f35=28)
+    folder = photo_folder(
+        tmp_path, source, [f"p{i:02d}.jpg" for i in range(len(source.images))], f35=28
+    )
     t_log, q_log = log_samples(source.times, source.orientations, np.random.default_rng(5))
     write_android_log(tmp_path / "rv.csv", t_log - t_log[0], q_log)
-    args = parser.parse_args(["import", str(folder), "--out", str(tmp_path / "cap"), "--log",
-                              str(tmp_path / "rv.csv"), "--time-offset", str(-t_log[0]),
-                              "--reference", "p05.jpg", "--link"])
+    args = parser.parse_args(
+        [
+            "import",
+            str(folder),
+            "--out",
+            str(tmp_path / "cap"),
+            "--log",
+            str(tmp_path / "rv.csv"),
+            "--time-offset",
+            str(-t_log[0]),
+            "--reference",
+            "p05.jpg",
+            "--link",
+        ]
+    )
     assert args.func(args) == 0
     assert f"imported {len(source.images)} frames" in capsys.readouterr().out
     cap = open_capture(tmp_path / "cap")

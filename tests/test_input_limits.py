@@ -2,6 +2,7 @@
 intrinsics, huge and non-finite numbers, truth.yaml, --set, the frame-cache variable, orientation
 logs. Each is refused with exit code 2 (or the project's error class) naming the file and line,
 and a document with too many values is refused from its parser events, in bounded memory."""
+
 from __future__ import annotations
 
 import json
@@ -12,14 +13,20 @@ from pathlib import Path
 
 import pytest
 import yaml
+from helpers import line_of, write_capture
 
 from difftex.capture import open_capture
 from difftex.cli import main
 from difftex.errors import CaptureError, PipelineError, YamlError
 from difftex.importer.orientation_logs import read_log
 from difftex.pipeline import load_pipeline
-from difftex.yamlio import MAX_YAML_VALUES, _count_values, _expanded_size, _MarkingLoader, loads_yaml
-from helpers import line_of, write_capture
+from difftex.yamlio import (
+    MAX_YAML_VALUES,
+    _count_values,
+    _expanded_size,
+    _MarkingLoader,
+    loads_yaml,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 HUGE = "9" * 400
@@ -37,23 +44,29 @@ def cap(tmp_path):
 
 # --------------------------------------------------------------------------- metadata.sensor
 
-@pytest.mark.parametrize("sensor, key", [
-    ("{read_noise: -1.0, shot_noise: 0.001}", "read_noise"),
-    ("{read_noise: true, shot_noise: 0.001}", "read_noise"),
-    ("{bit_depth: -8}", "bit_depth"),
-    ("{bit_depth: '8'}", "bit_depth"),
-    ("{vignetting: -10}", "vignetting"),
-    ("{vignetting: 1.5}", "vignetting"),
-    ("{vignetting: '0.2'}", "vignetting"),
-    ("{white_level: 1.0e-300}", "white_level"),
-    ("{read_noise: 2.0}", "read_noise"),            # sd above the whole signal range
-    ("{shot_noise: .nan}", "shot_noise"),
-    ("{exposure: " + HUGE + "}", "exposure"),
-    ("{jpeg_quality: 0}", "jpeg_quality"),
-    ("{tone_curve: gamma22}", "tone_curve"),
-    ("{black_level: 2.0, white_level: 1.0}", "black_level"),
-    ("[1, 2]", "sensor"), ("abc", "sensor"), ("3", "sensor"),
-])
+
+@pytest.mark.parametrize(
+    "sensor, key",
+    [
+        ("{read_noise: -1.0, shot_noise: 0.001}", "read_noise"),
+        ("{read_noise: true, shot_noise: 0.001}", "read_noise"),
+        ("{bit_depth: -8}", "bit_depth"),
+        ("{bit_depth: '8'}", "bit_depth"),
+        ("{vignetting: -10}", "vignetting"),
+        ("{vignetting: 1.5}", "vignetting"),
+        ("{vignetting: '0.2'}", "vignetting"),
+        ("{white_level: 1.0e-300}", "white_level"),
+        ("{read_noise: 2.0}", "read_noise"),  # sd above the whole signal range
+        ("{shot_noise: .nan}", "shot_noise"),
+        ("{exposure: " + HUGE + "}", "exposure"),
+        ("{jpeg_quality: 0}", "jpeg_quality"),
+        ("{tone_curve: gamma22}", "tone_curve"),
+        ("{black_level: 2.0, white_level: 1.0}", "black_level"),
+        ("[1, 2]", "sensor"),
+        ("abc", "sensor"),
+        ("3", "sensor"),
+    ],
+)
 def test_bad_sensor_values_are_refused_at_their_line(cap, capsys, sensor, key):
     text = (cap / "capture.yaml").read_text() + f"metadata:\n  source: test\n  sensor: {sensor}\n"
     (cap / "capture.yaml").write_text(text)
@@ -64,11 +77,23 @@ def test_bad_sensor_values_are_refused_at_their_line(cap, capsys, sensor, key):
 
 
 def test_the_simulators_sensor_block_and_unknown_sensor_keys_are_accepted(cap, capsys):
-    block = {"read_noise": 0.002, "shot_noise": 0.0004, "gain": 0.0004, "white_level": 1.0,
-             "black_level": 0.0, "bit_depth": 8, "tone_curve": "srgb", "jpeg_quality": None,
-             "vignetting": 0.3, "exposure": 0.8, "exposure_jitter": 0.05,
-             "white_balance_jitter": 0.01, "model": "x = ...", "noise_domain": "linear",
-             "future_key": [1, 2]}
+    block = {
+        "read_noise": 0.002,
+        "shot_noise": 0.0004,
+        "gain": 0.0004,
+        "white_level": 1.0,
+        "black_level": 0.0,
+        "bit_depth": 8,
+        "tone_curve": "srgb",
+        "jpeg_quality": None,
+        "vignetting": 0.3,
+        "exposure": 0.8,
+        "exposure_jitter": 0.05,
+        "white_balance_jitter": 0.01,
+        "model": "x = ...",
+        "noise_domain": "linear",
+        "future_key": [1, 2],
+    }
     doc = yaml.safe_load((cap / "capture.yaml").read_text())
     doc["metadata"] = {"sensor": block}
     (cap / "capture.yaml").write_text(yaml.safe_dump(doc))
@@ -78,18 +103,23 @@ def test_the_simulators_sensor_block_and_unknown_sensor_keys_are_accepted(cap, c
 
 # --------------------------------------------------------------------------- huge numbers
 
-@pytest.mark.parametrize("old, new, needle", [
-    ("- 1.0\n", f"- {HUGE}\n", "orientation"),
-    ("time: 0.5", f"time: {HUGE}", "time"),
-    ("time: 0.5", "time: .inf", "time"),
-    ("cx: 31.5", "cx: 1.0e+308", "cx"),
-    ("cy: 23.5", "cy: -200.0", "cy"),                 # principal point 4 image heights away
-    ("fx: 60.0", "fx: 1.0e-05", "fx"),
-    ("fy: 60.0", "fy: 1.0e+9", "fy"),
-    ("fx: 60.0", f"fx: {HUGE}", "fx"),
-    ("width: 64", f"width: {HUGE}", "width"),
-    ("reference: 0", "reference: " + "9" * 5000, "integer"),  # beyond int('...') itself
-], ids=lambda v: v[:24] if isinstance(v, str) else None)
+
+@pytest.mark.parametrize(
+    "old, new, needle",
+    [
+        ("- 1.0\n", f"- {HUGE}\n", "orientation"),
+        ("time: 0.5", f"time: {HUGE}", "time"),
+        ("time: 0.5", "time: .inf", "time"),
+        ("cx: 31.5", "cx: 1.0e+308", "cx"),
+        ("cy: 23.5", "cy: -200.0", "cy"),  # principal point 4 image heights away
+        ("fx: 60.0", "fx: 1.0e-05", "fx"),
+        ("fy: 60.0", "fy: 1.0e+9", "fy"),
+        ("fx: 60.0", f"fx: {HUGE}", "fx"),
+        ("width: 64", f"width: {HUGE}", "width"),
+        ("reference: 0", "reference: " + "9" * 5000, "integer"),  # beyond int('...') itself
+    ],
+    ids=lambda v: v[:24] if isinstance(v, str) else None,
+)
 def test_huge_and_non_finite_capture_numbers(cap, capsys, old, new, needle):
     text = (cap / "capture.yaml").read_text()
     assert old in text
@@ -112,13 +142,16 @@ def write_truth(cap: Path, truth: dict | str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("corners", [
-    f"[[{HUGE}, 0], [1, 0], [1, 1], [0, 1]]",
-    "[[1.0e+300, 0], [1, 0], [1, 1], [0, 1]]",
-    "[[.nan, 0], [1, 0], [1, 1], [0, 1]]",
-    "[[true, 0], [1, 0], [1, 1], [0, 1]]",
-    "[['1', 0], [1, 0], [1, 1], [0, 1]]",
-])
+@pytest.mark.parametrize(
+    "corners",
+    [
+        f"[[{HUGE}, 0], [1, 0], [1, 1], [0, 1]]",
+        "[[1.0e+300, 0], [1, 0], [1, 1], [0, 1]]",
+        "[[.nan, 0], [1, 0], [1, 1], [0, 1]]",
+        "[[true, 0], [1, 0], [1, 1], [0, 1]]",
+        "[['1', 0], [1, 0], [1, 1], [0, 1]]",
+    ],
+)
 def test_bad_truth_corners(cap, capsys, corners):
     path = write_truth(cap, f"difftex_truth: 1\nmaterial_corners: {corners}\n")
     with pytest.raises(CaptureError, match="material_corners") as info:
@@ -132,7 +165,7 @@ def test_validate_truth_alone_with_a_bad_frames_value(cap, capsys):
     rc, err = validate(path, capsys)
     assert rc == 2 and "truth.yaml:2:" in err and "frames" in err, err
     good = write_truth(cap, {"difftex_truth": 1, "frames": [{"homography": None}] * 3})
-    assert validate(good, capsys)[0] == 0   # alone, any frame count is accepted
+    assert validate(good, capsys)[0] == 0  # alone, any frame count is accepted
     with pytest.raises(CaptureError, match="3 frames but the capture has 4"):
         open_capture(cap)
 
@@ -150,9 +183,14 @@ stages:
 """
 
 
-@pytest.mark.parametrize("old, new", [("fraction: 0.2", f"fraction: {HUGE}"),
-                                      ("fraction: 0.2", "fraction: .inf"),
-                                      ("seed: 0", "seed: 18446744073709551616")])
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("fraction: 0.2", f"fraction: {HUGE}"),
+        ("fraction: 0.2", "fraction: .inf"),
+        ("seed: 0", "seed: 18446744073709551616"),
+    ],
+)
 def test_huge_pipeline_values(tmp_path, old, new):
     path = tmp_path / "p.yaml"
     text = PIPELINE.replace(old, new)
@@ -162,9 +200,17 @@ def test_huge_pipeline_values(tmp_path, old, new):
     assert info.value.line == line_of(text, new)
 
 
-@pytest.mark.parametrize("override", [f"align.ratio={HUGE}", "align.ratio=.nan",
-                                      "align.ratio=1e999", "seed=18446744073709551616",
-                                      "seed=" + "9" * 5000, "select.count=" + HUGE])
+@pytest.mark.parametrize(
+    "override",
+    [
+        f"align.ratio={HUGE}",
+        "align.ratio=.nan",
+        "align.ratio=1e999",
+        "seed=18446744073709551616",
+        "seed=" + "9" * 5000,
+        "select.count=" + HUGE,
+    ],
+)
 def test_huge_overrides_are_refused_like_the_yaml(tmp_path, override):
     path = tmp_path / "p.yaml"
     path.write_text(PIPELINE)
@@ -180,7 +226,8 @@ def test_exponents_without_a_dot_are_numbers(tmp_path):
     path = tmp_path / "p.yaml"
     path.write_text(PIPELINE.replace("fraction: 0.2", "fraction: 2e-1"))
     assert loads_yaml("a: [1e308, 1.5e3, -2E-3, 1_0e2, 12, 1e, e5]") == {
-        "a": [1e308, 1500.0, -0.002, 1000.0, 12, "1e", "e5"]}
+        "a": [1e308, 1500.0, -0.002, 1000.0, 12, "1e", "e5"]
+    }
     load_pipeline(path)
     with pytest.raises(PipelineError) as info:
         load_pipeline(path, overrides=["align.ratio=1e308"])
@@ -189,6 +236,7 @@ def test_exponents_without_a_dot_are_numbers(tmp_path):
 
 
 # --------------------------------------------------------------------------- environment
+
 
 @pytest.mark.parametrize("value", ["inf", "nan", "-1", "lots", "1e400"])
 def test_bad_frame_cache_variable_is_refused_naming_it(cap, monkeypatch, capsys, value):
@@ -212,6 +260,7 @@ def test_frame_cache_variable_zero_turns_the_cache_off(cap, monkeypatch):
 
 # --------------------------------------------------------------------------- YAML size
 
+
 def test_values_counted_from_events_match_the_node_count():
     text = "a: &x [1, 2, {b: 3}]\nc: [*x, *x]\nd: &y 7\ne: *y\n"
     loader = _MarkingLoader(text, "t")
@@ -225,40 +274,56 @@ def test_values_counted_from_events_match_the_node_count():
 
 def test_laughs_are_refused_before_composition():
     parts = ["&a0 [q, q, q, q, q, q, q, q, q, q]"] + [
-        f"&a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, 9)]
+        f"&a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, 9)
+    ]
     with pytest.raises(YamlError, match=f"more than {MAX_YAML_VALUES} values"):
         loads_yaml("[" + ", ".join(parts) + "]", "laughs.yaml")
 
 
 def peak_rss_mb(argv: list[str]) -> tuple[int, float, str]:
     """Exit status, peak RSS (MB) and stderr of ``argv`` as the only child of a fresh wrapper."""
-    wrapper = ("import json, resource, subprocess, sys; p = subprocess.run(sys.argv[1:], "
-               "capture_output=True, text=True); print(json.dumps([p.returncode, "
-               "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, p.stderr]))")
-    proc = subprocess.run([sys.executable, "-c", wrapper, *argv], capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "DIFFTEX_CACHE_DIR": "/nonexistent"})
+    wrapper = (
+        "import json, resource, subprocess, sys; p = subprocess.run(sys.argv[1:], "
+        "capture_output=True, text=True); print(json.dumps([p.returncode, "
+        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, p.stderr]))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", wrapper, *argv],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "DIFFTEX_CACHE_DIR": "/nonexistent"},
+    )
     rc, kb, err = json.loads(proc.stdout)
     return rc, kb / 1024, err
 
 
 @pytest.mark.slow
 def test_a_six_megabyte_document_of_three_million_values_is_refused_in_bounded_memory(cap):
-    text = (cap / "capture.yaml").read_text() + "metadata:\n  x: [" + ",".join(
-        ["1"] * 3_000_000) + "]\n"
+    text = (
+        (cap / "capture.yaml").read_text()
+        + "metadata:\n  x: ["
+        + ",".join(["1"] * 3_000_000)
+        + "]\n"
+    )
     (cap / "capture.yaml").write_text(text)
-    rc, peak, err = peak_rss_mb([sys.executable, "-m", "difftex", "validate",
-                                 str(cap / "capture.yaml")])
+    rc, peak, err = peak_rss_mb(
+        [sys.executable, "-m", "difftex", "validate", str(cap / "capture.yaml")]
+    )
     assert rc == 2 and f"more than {MAX_YAML_VALUES} values" in err, err
     assert f"capture.yaml:{line_of(text, '  x: [')}:" in err
-    assert peak < 400, peak   # the node tree alone took 2.3 GB
+    assert peak < 400, peak  # the node tree alone took 2.3 GB
 
 
 # --------------------------------------------------------------------------- orientation logs
 
+
 def test_log_rows_shorter_than_the_header_name_the_line(tmp_path):
     path = tmp_path / "short.csv"
-    path.write_text("# exported\ntimestamp_ns,x,y,z,w\n" +
-                    "".join(f"{i * 10**7},0.1,0.1,0.1\n" for i in range(5)))
+    path.write_text(
+        "# exported\ntimestamp_ns,x,y,z,w\n"
+        + "".join(f"{i * 10**7},0.1,0.1,0.1\n" for i in range(5))
+    )
     with pytest.raises(CaptureError, match="line 3 .*fewer fields than the header") as info:
         read_log(path)
     assert (info.value.path, info.value.line) == (str(path), 3)
@@ -290,10 +355,17 @@ def test_a_log_that_is_a_fifo_or_a_device_is_refused_unread(tmp_path, capsys):
 def test_a_streamed_log_reads_as_before(tmp_path):
     """Decimal commas with ';', a header, a blank line and one bad row: the same samples."""
     path = tmp_path / "semi.csv"
-    rows = [f"{i * 20};0,0;0,0;{0.1 * (i % 2):.1f};{(1 - (0.1 * (i % 2)) ** 2) ** 0.5:.6f}"
-            for i in range(6)]
-    path.write_text("timestamp(ms);x;y;z;w\n" + "\n".join(rows[:3]) + "\n\nbad;row\n" +
-                    "\n".join(rows[3:]) + "\n")
+    rows = [
+        f"{i * 20};0,0;0,0;{0.1 * (i % 2):.1f};{(1 - (0.1 * (i % 2)) ** 2) ** 0.5:.6f}"
+        for i in range(6)
+    ]
+    path.write_text(
+        "timestamp(ms);x;y;z;w\n"
+        + "\n".join(rows[:3])
+        + "\n\nbad;row\n"
+        + "\n".join(rows[3:])
+        + "\n"
+    )
     lg = read_log(path)
     assert lg.dropped_rows == 1
     assert lg.times.tolist() == pytest.approx([0.0, 0.02, 0.04, 0.06, 0.08, 0.1])
@@ -303,6 +375,10 @@ def test_a_streamed_log_reads_as_before(tmp_path):
 def test_import_options_that_no_capture_can_use(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
-    for flag in (["--sensor-width-mm", "nan"], ["--sensor-width-mm", "-3"],
-                 ["--time-offset", "inf"], ["--hfov", "nan"]):
+    for flag in (
+        ["--sensor-width-mm", "nan"],
+        ["--sensor-width-mm", "-3"],
+        ["--time-offset", "inf"],
+        ["--hfov", "nan"],
+    ):
         assert main(["import", str(photos), "--out", str(tmp_path / "o"), *flag]) == 2, flag

@@ -8,6 +8,7 @@ with everything staged, "commit:report" with the pictures moved into OUT but not
 one more is killed as soon as it logs the end of its second stage, i.e. somewhere inside the
 third stage's computation.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,13 +17,12 @@ from pathlib import Path
 
 import cv2
 import pytest
+from helpers import Run, needs_posix_proc, without_timings
 
 from difftex.outdir import LOCK, STAGING
 
-from helpers import Run, needs_posix_proc, without_timings
-
 STAGES = ["select", "align", "score", "composite", "segment", "fit", "reproject"]
-pytestmark = [needs_posix_proc, pytest.mark.slow]   # full runs killed and resumed
+pytestmark = [needs_posix_proc, pytest.mark.slow]  # full runs killed and resumed
 
 
 def assert_no_partial_outputs(out: Path, reference: Path) -> None:
@@ -76,9 +76,11 @@ def test_killed_at_a_stop_point_then_resumed(sim_capture, tmp_path, reference_ru
     expected = json.loads((reference / "report.json").read_text())
     assert without_timings(report) == without_timings(expected)
     cached = [s["id"] for s in report["stages"] if s["cached"]]
-    assert cached == STAGES[:STOP_POINTS[point]], cached
-    print(f"\n{point}: resumed in {seconds:.1f} s, uncached full run {full_seconds:.1f} s, "
-          f"{len(cached)} of {len(STAGES)} stages from the cache")
+    assert cached == STAGES[: STOP_POINTS[point]], cached
+    print(
+        f"\n{point}: resumed in {seconds:.1f} s, uncached full run {full_seconds:.1f} s, "
+        f"{len(cached)} of {len(STAGES)} stages from the cache"
+    )
 
 
 def test_killed_inside_a_stage_then_resumed(sim_capture, tmp_path, reference_run):
@@ -98,7 +100,8 @@ def test_killed_inside_a_stage_then_resumed(sim_capture, tmp_path, reference_run
     for name in ("texture.png", "diffuse.png"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     assert without_timings(report) == without_timings(
-        json.loads((reference / "report.json").read_text()))
+        json.loads((reference / "report.json").read_text())
+    )
 
 
 def test_a_killed_overwrite_keeps_the_old_run_or_none(sim_capture, tmp_path, reference_run):
@@ -108,8 +111,7 @@ def test_a_killed_overwrite_keeps_the_old_run_or_none(sim_capture, tmp_path, ref
     out, cache = tmp_path / "out", tmp_path / "cache"
     assert Run(sim_capture, out, cache).finish()[0] == 0
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    run = Run(sim_capture, out, cache, "--overwrite", "--set", "fit.restarts=3",
-              stop_at="commit")
+    run = Run(sim_capture, out, cache, "--overwrite", "--set", "fit.restarts=3", stop_at="commit")
     run.wait_for(r"stopped at commit \(")
     run.kill()
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file() and p.name != LOCK}

@@ -1,5 +1,6 @@
 """The JPEG desynchronisation check (difftex.jpegdesync): damage libjpeg does not report is
 found, clean pictures of many kinds are not flagged, and the MCU comes from the header."""
+
 from __future__ import annotations
 
 import random
@@ -8,12 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import entropy_span, flip_run
 
 from difftex.errors import FrameError
 from difftex.imageio import _JPEG_DAMAGE, _decode_watching_stderr, read_image
 from difftex.jpegdesync import find_dc_desync, mcu_size
-
-from helpers import entropy_span, flip_run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -58,8 +58,10 @@ def test_damage_libjpeg_misses_is_found_and_clean_frames_are_not_flagged(frames)
     silent = found = 0
     for image in frames:
         for quality in (95, 85, 70):
-            for sampling in (cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
-                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444):
+            for sampling in (
+                cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
+                cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+            ):
                 data = encode(image, quality, sampling)
                 assert find_dc_desync(decode(data), mcu_size(data)) is None, (quality, sampling)
         data = encode(image)
@@ -100,8 +102,9 @@ def test_a_pure_dc_offset_from_one_mcu_on_is_found_and_located():
 
 @pytest.mark.skipif(not (SHARED / "oxford" / "wall").is_dir(), reason="shared data absent")
 def test_real_photos_and_textures_are_not_flagged():
-    paths = sorted((SHARED / "oxford" / "wall").glob("img*.ppm")) + \
-        sorted((SHARED / "textures").glob("*.jpg"))
+    paths = sorted((SHARED / "oxford" / "wall").glob("img*.ppm")) + sorted(
+        (SHARED / "textures").glob("*.jpg")
+    )
     assert paths
     for path in paths:
         image = cv2.imread(str(path))
@@ -110,8 +113,9 @@ def test_real_photos_and_textures_are_not_flagged():
             assert find_dc_desync(decode(data), mcu_size(data)) is None, (path.name, quality)
 
 
-def test_read_image_refuses_a_desynchronised_jpeg_and_the_switch_turns_it_off(tmp_path,
-                                                                              monkeypatch):
+def test_read_image_refuses_a_desynchronised_jpeg_and_the_switch_turns_it_off(
+    tmp_path, monkeypatch
+):
     rng = np.random.default_rng(1)
     base = cv2.GaussianBlur(rng.uniform(40, 200, (256, 320, 3)).astype(np.float32), (0, 0), 2)
     data = encode(base.astype(np.uint8), 95)
@@ -146,8 +150,13 @@ def clean_picture(kind: str, rng: np.random.Generator, size=(240, 320)) -> np.nd
         base = (base - base.mean()) * rng.uniform(2, 8) + rng.uniform(60, 200)
     elif kind == "gradient":
         yy, xx = np.mgrid[:h, :w].astype(np.float32)
-        base = np.stack([rng.uniform(-0.6, 0.6) * yy + rng.uniform(-0.4, 0.4) * xx
-                         + rng.uniform(20, 200) for _ in range(3)], -1)
+        base = np.stack(
+            [
+                rng.uniform(-0.6, 0.6) * yy + rng.uniform(-0.4, 0.4) * xx + rng.uniform(20, 200)
+                for _ in range(3)
+            ],
+            -1,
+        )
         base += rng.normal(0, rng.uniform(0, 3), base.shape)
     elif kind in ("tiles", "rectangles"):
         step = 16 if kind == "tiles" else None
@@ -165,8 +174,12 @@ def clean_picture(kind: str, rng: np.random.Generator, size=(240, 320)) -> np.nd
     elif kind == "stripes":
         period = rng.choice([16, 32, 48]) if rng.random() < 0.5 else rng.uniform(5, 60)
         yy = np.arange(h, dtype=np.float32)[:, None, None]
-        base = np.broadcast_to(np.where((yy // (period / 2)) % 2 == 0, rng.uniform(0, 120, 3),
-                                        rng.uniform(120, 255, 3)), (h, w, 3)).astype(np.float32)
+        base = np.broadcast_to(
+            np.where(
+                (yy // (period / 2)) % 2 == 0, rng.uniform(0, 120, 3), rng.uniform(120, 255, 3)
+            ),
+            (h, w, 3),
+        ).astype(np.float32)
         base = base + rng.normal(0, 4, base.shape)
     else:  # "noise": independent pixels
         base = rng.uniform(0, 255, (h, w, 3)).astype(np.float32)

@@ -11,6 +11,7 @@
 Imports are read from the source with :mod:`ast`, function-level ones included, so a lazy import
 cannot hide a layering break.
 """
+
 from __future__ import annotations
 
 import ast
@@ -59,9 +60,12 @@ def sources(folder: str) -> list[Path]:
 
 
 def breaks(folder: str, forbidden: tuple[str, ...]) -> list[str]:
-    return [f"{p.relative_to(REPO)} imports {name}"
-            for p in sources(folder) for name in sorted(imports_of(p))
-            if any(name == f or name.startswith(f + ".") for f in forbidden)]
+    return [
+        f"{p.relative_to(REPO)} imports {name}"
+        for p in sources(folder)
+        for name in sorted(imports_of(p))
+        if any(name == f or name.startswith(f + ".") for f in forbidden)
+    ]
 
 
 def test_the_sources_are_where_the_layers_say():
@@ -70,13 +74,32 @@ def test_the_sources_are_where_the_layers_say():
 
 
 def test_framework_imports_no_plugin_and_no_simulator():
-    assert breaks("difftex", ("difftex.plugins", "difftex.simulator", "plugins", "simulator",
-                              "mitsuba", "drjit")) == []
+    assert (
+        breaks(
+            "difftex",
+            ("difftex.plugins", "difftex.simulator", "plugins", "simulator", "mitsuba", "drjit"),
+        )
+        == []
+    )
 
 
 def test_plugins_import_no_simulator_and_no_yaml():
-    assert breaks("plugins", ("difftex.simulator", "simulator", "yaml", "difftex.yamlio",
-                              "difftex.pipeline", "difftex.cli", "mitsuba", "drjit")) == []
+    assert (
+        breaks(
+            "plugins",
+            (
+                "difftex.simulator",
+                "simulator",
+                "yaml",
+                "difftex.yamlio",
+                "difftex.pipeline",
+                "difftex.cli",
+                "mitsuba",
+                "drjit",
+            ),
+        )
+        == []
+    )
 
 
 def test_simulator_imports_no_plugin():
@@ -90,7 +113,8 @@ def test_the_checker_sees_a_break():
         planted.write_text("def f():\n    from .plugins.fit import stage\n", encoding="utf-8")
         assert breaks("difftex", ("difftex.plugins",)) == [
             "difftex/_layering_probe.py imports difftex.plugins.fit",
-            "difftex/_layering_probe.py imports difftex.plugins.fit.stage"]
+            "difftex/_layering_probe.py imports difftex.plugins.fit.stage",
+        ]
     finally:
         planted.unlink()
 
@@ -130,9 +154,14 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_module_level_import_cycle(folder):
     modules = {module_name(p): p for p in sources(folder)}
     # a module's own parent packages are initialised before it by Python itself: not a cycle
-    graph = {name: {m for m in imports_of(path, top_level_only=True)
-                    if m in modules and m != name and not name.startswith(m + ".")}
-             for name, path in modules.items()}
+    graph = {
+        name: {
+            m
+            for m in imports_of(path, top_level_only=True)
+            if m in modules and m != name and not name.startswith(m + ".")
+        }
+        for name, path in modules.items()
+    }
     assert _cycles(graph) == []
 
 

@@ -1,6 +1,7 @@
 """``difftex run --corners`` (issue 17): the pipeline's segment and fit stages replaced by
 ``fitter.manual`` (difftex.pipeline.use_corners), the flag's errors (exit 2, one line), and the
 same texture as the fitted quad's when given its corners."""
+
 from __future__ import annotations
 
 import json
@@ -27,9 +28,13 @@ SQUARE = "10,20,110,20,110,120,10,120"
 def test_the_transform_finds_the_fitter_and_drops_the_segmenter():
     pipe = load_pipeline(PIPELINES / "default.yaml", corners=SQUARE)
     assert [(s.id, s.use) for s in pipe.order()] == [
-        ("select", "selector.hemisphere"), ("align", "matcher.sift"), ("score", "scorer.ncc"),
-        ("composite", "compositor.min_opencl"), ("fit", "fitter.manual"),
-        ("reproject", "reprojector.opencl")]
+        ("select", "selector.hemisphere"),
+        ("align", "matcher.sift"),
+        ("score", "scorer.ncc"),
+        ("composite", "compositor.min_opencl"),
+        ("fit", "fitter.manual"),
+        ("reproject", "reprojector.opencl"),
+    ]
     fit = pipe.stage("fit")
     assert fit.params["corners"] == [10.0, 20.0, 110.0, 20.0, 110.0, 120.0, 10.0, 120.0]
     assert fit.inputs == {"capture": ("capture", "capture"), "diffuse": ("composite", "diffuse")}
@@ -56,8 +61,11 @@ stages:
     spec = load_pipeline(pipe, corners=[0, 0, 50, 0, 50, 40, 0, 40])
     assert [s.id for s in spec.stages] == ["a", "b", "c", "d1", "d2", "f", "r"]
     assert spec.stage("f").inputs["diffuse"] == ("d1", "diffuse")
-    assert spec.stage("r").inputs == {"capture": ("capture", "capture"),
-                                      "diffuse": ("d2", "diffuse"), "quad": ("f", "quad")}
+    assert spec.stage("r").inputs == {
+        "capture": ("capture", "capture"),
+        "diffuse": ("d2", "diffuse"),
+        "quad": ("f", "quad"),
+    }
 
 
 def test_parse_corners_forms(tmp_path):
@@ -80,24 +88,42 @@ def test_parse_corners_forms(tmp_path):
 
 def test_quad_geometry_checks():
     assert check_corners([0, 0, 10, 0, 10, 5, 0, 5]).shape == (4, 2)
-    for bad, what in (([0, 0, 0, 5, 10, 5, 10, 0], "counter-clockwise"),
-                      ([0, 0, 10, 5, 10, 0, 0, 5], "convex"),
-                      ([0, 0, 10, 0, 20, 0, 0, 10], "convex"),
-                      ([0, 0, 10, 0, 4, 2, 10, 10], "convex"),
-                      ([0, 0, 0.5, 0, 0.5, 0.5, 0, 0.5], "degenerate"),
-                      ([0, 0, 2e6, 0, 2e6, 10, 0, 10], "finite"),
-                      ([0, 0, 10, 0, 10, 10], "8 numbers")):
+    for bad, what in (
+        ([0, 0, 0, 5, 10, 5, 10, 0], "counter-clockwise"),
+        ([0, 0, 10, 5, 10, 0, 0, 5], "convex"),
+        ([0, 0, 10, 0, 20, 0, 0, 10], "convex"),
+        ([0, 0, 10, 0, 4, 2, 10, 10], "convex"),
+        ([0, 0, 0.5, 0, 0.5, 0.5, 0, 0.5], "degenerate"),
+        ([0, 0, 2e6, 0, 2e6, 10, 0, 10], "finite"),
+        ([0, 0, 10, 0, 10, 10], "8 numbers"),
+    ):
         with pytest.raises(Exception, match=what):
             check_corners(bad)
 
 
-@pytest.mark.parametrize("value, message", [
-    ("1,2,3", "8 numbers"), ("a,b,c,d,e,f,g,h", "comma-separated"),
-    ("0,0,0,10,10,10,10,0", "counter-clockwise"), ("0,0,10,10,10,0,0,10", "convex"),
-    ("nan,0,10,0,10,10,0,10", "finite"), ("missing.yaml", "file not found")])
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ("1,2,3", "8 numbers"),
+        ("a,b,c,d,e,f,g,h", "comma-separated"),
+        ("0,0,0,10,10,10,10,0", "counter-clockwise"),
+        ("0,0,10,10,10,0,0,10", "convex"),
+        ("nan,0,10,0,10,10,0,10", "finite"),
+        ("missing.yaml", "file not found"),
+    ],
+)
 def test_bad_corners_exit_2_with_one_line(value, message, tmp_path, capsys):
-    code = main(["run", str(PIPELINES / "numpy.yaml"), "--capture", str(tmp_path),
-                 "--out", str(tmp_path / "out"), f"--corners={value}"])
+    code = main(
+        [
+            "run",
+            str(PIPELINES / "numpy.yaml"),
+            "--capture",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "out"),
+            f"--corners={value}",
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert len(err) == 1 and err[0].startswith("difftex: error:") and message in err[0], err
@@ -124,8 +150,18 @@ def test_corners_of_the_fitted_quad_give_its_texture(fitted, sim_capture, tmp_pa
     """--corners from the fitted run's report.json: the same texture (the report rounds the
     corners to 1e-4 px, so within a level, not bytes)."""
     report, out = fitted
-    code = main(["run", str(PIPELINES / "numpy.yaml"), "--capture", str(sim_capture),
-                 "--out", str(tmp_path / "manual"), "--corners", str(out / "report.json")])
+    code = main(
+        [
+            "run",
+            str(PIPELINES / "numpy.yaml"),
+            "--capture",
+            str(sim_capture),
+            "--out",
+            str(tmp_path / "manual"),
+            "--corners",
+            str(out / "report.json"),
+        ]
+    )
     assert code == 0
     manual = json.loads((tmp_path / "manual" / "report.json").read_text())
     assert [s["plugin"] for s in manual["stages"]][-2:] == ["fitter.manual", "reprojector.warp"]
@@ -135,7 +171,8 @@ def test_corners_of_the_fitted_quad_give_its_texture(fitted, sim_capture, tmp_pa
     b = cv2.imread(str(tmp_path / "manual" / "texture.png")).astype(int)
     assert np.abs(a - b).max() <= 1 and np.mean(a != b) < 0.01
     assert manual["metrics"]["corner_error_px"] == pytest.approx(
-        report["metrics"]["corner_error_px"], abs=1e-3)
+        report["metrics"]["corner_error_px"], abs=1e-3
+    )
 
 
 def test_exact_corners_give_the_same_bytes(fitted, sim_capture):
@@ -145,8 +182,7 @@ def test_exact_corners_give_the_same_bytes(fitted, sim_capture):
     report, out = fitted
     fit = next(s for s in report["stages"] if s["id"] == "fit")
     corners = np.asarray(fit["record"]["corners"], dtype=np.float64)
-    diffuse = Image(pixels=np.asarray(
-        cv2.imread(str(out / "diffuse.png")), np.float32) / 255.0)
+    diffuse = Image(pixels=np.asarray(cv2.imread(str(out / "diffuse.png")), np.float32) / 255.0)
     ctx = StageContext("fit", ManualFitter.defaults() | {"corners": corners.ravel().tolist()})
     quad = ManualFitter().run(ctx, capture, diffuse)["quad"]
     assert quad.aspect == pytest.approx(fit["record"]["aspect"], rel=1e-12)
@@ -160,8 +196,9 @@ def test_exact_corners_give_the_same_bytes(fitted, sim_capture):
 def test_corners_far_outside_the_image_are_a_stage_error(sim_capture):
     capture = open_capture(sim_capture)
     diffuse = Image(pixels=np.zeros((capture.height, capture.width, 3), np.float32))
-    ctx = StageContext("fit", ManualFitter.defaults()
-                       | {"corners": [0, 0, 5000, 0, 5000, 100, 0, 100]})
+    ctx = StageContext(
+        "fit", ManualFitter.defaults() | {"corners": [0, 0, 5000, 0, 5000, 100, 0, 100]}
+    )
     with pytest.raises(StageError, match="image sizes outside"):
         ManualFitter().run(ctx, capture, diffuse)
     with pytest.raises(StageError, match="no corners"):

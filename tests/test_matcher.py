@@ -1,4 +1,5 @@
 """The matchers recover known homographies to well under a pixel and drop what they cannot align."""
+
 from __future__ import annotations
 
 import json
@@ -12,11 +13,16 @@ import yaml
 from difftex.artifacts import Selection
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.geometry import (corner_distances, homography_corner_error,
-                                      homography_defect, project_points, resize_transform,
-                                      scale_homography)
-from difftex.plugins.align.matcher import AkazeMatcher, OrbMatcher, SiftMatcher, match_pair
+from difftex.geometry import (
+    corner_distances,
+    homography_corner_error,
+    homography_defect,
+    project_points,
+    resize_transform,
+    scale_homography,
+)
 from difftex.plugins.align.features import Features, find_features, guided_matches, working_grey
+from difftex.plugins.align.matcher import AkazeMatcher, OrbMatcher, SiftMatcher, match_pair
 from difftex.stage import StageContext
 
 W, H = 640, 480
@@ -30,7 +36,7 @@ def canvas(size=(900, 700), seed=1) -> np.ndarray:
     img = np.zeros((h, w, 3), np.float32)
     for sigma, amp in ((2, 0.6), (5, 0.8), (14, 1.0)):
         noise = rng.random((h, w, 1)).astype(np.float32)
-        img += amp * (cv2.GaussianBlur(noise, (0, 0), sigma)[..., None] - 0.5) * sigma ** 0.5
+        img += amp * (cv2.GaussianBlur(noise, (0, 0), sigma)[..., None] - 0.5) * sigma**0.5
     for _ in range(700):
         shade = float(rng.uniform(-0.4, 0.4))
         colour = tuple(shade + float(c) for c in rng.uniform(-0.1, 0.1, 3))
@@ -42,14 +48,15 @@ def canvas(size=(900, 700), seed=1) -> np.ndarray:
 
 def view(tex: np.ndarray, A: np.ndarray) -> np.ndarray:
     """The image of ``tex`` under ``A`` (canvas pixels -> image pixels), W x H."""
-    return cv2.warpPerspective(tex, A, (W, H), flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpPerspective(
+        tex, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
 
 
 def add_noise_and_highlight(img, seed, centre=(420, 200), radius=60):
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[:H, :W]
-    blob = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius ** 2))
+    blob = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius**2))
     out = img + 0.9 * blob[..., None].astype(np.float32) + rng.normal(0, 0.01, img.shape)
     return np.clip(out, 0, 1).astype(np.float32)
 
@@ -94,8 +101,9 @@ def synthetic(tmp_path_factory):
 
 
 def run_matcher(cls, capture, indices=None, seed=0, debug=None, **params):
-    ctx = StageContext(stage_id="align", params=cls.defaults() | params, seed=seed,
-                       debug_writer=debug)
+    ctx = StageContext(
+        stage_id="align", params=cls.defaults() | params, seed=seed, debug_writer=debug
+    )
     sel = Selection(list(range(len(capture.frames))) if indices is None else indices)
     return cls().run(ctx, capture=capture, selection=sel)["alignment"], ctx
 
@@ -110,7 +118,8 @@ def test_matcher_recovers_homography_within_a_pixel(synthetic, method):
         assert err < 1.0, f"{method} frame {i}: corner error {err:.3f} px"
         assert alignment.info[i]["n_inliers"] >= 15
         assert alignment.info[i]["n_inliers"] <= alignment.info[i].get(
-            "n_guided_matches", alignment.info[i]["n_matches"])
+            "n_guided_matches", alignment.info[i]["n_matches"]
+        )
     assert alignment.aligned == [0, 1, 2]
     assert ctx.record["aligned"] == 3
     json.dumps(alignment.to_state()[0])
@@ -157,8 +166,7 @@ def test_too_few_inliers_drops_frame_but_keeps_its_homography(tmp_path):
     info = loose.info[1]
     assert info["n_matches"] > 100 and info["n_inliers"] < 0.4 * info["n_matches"]
     # without guided matching, which would find the rest of that quadrant's support
-    strict, _ = run_matcher(SiftMatcher, capture, min_inliers=info["n_inliers"] + 1,
-                            rematch=False)
+    strict, _ = run_matcher(SiftMatcher, capture, min_inliers=info["n_inliers"] + 1, rematch=False)
     assert strict.dropped[1].startswith(f"too few inliers: {info['n_inliers']} of")
     assert 1 in strict.homographies and strict.aligned == [0, 2]
 
@@ -176,8 +184,9 @@ def test_no_frame_aligned_is_a_stage_error_naming_what_to_relax(tmp_path):
 
 def test_debug_picture_shows_matches_of_a_representative_frame(synthetic):
     pictures = {}
-    _, ctx = run_matcher(SiftMatcher, synthetic, debug=lambda name, img: pictures.update(
-        {name: img}))
+    _, ctx = run_matcher(
+        SiftMatcher, synthetic, debug=lambda name, img: pictures.update({name: img})
+    )
     assert list(pictures) == ["align-matches"]
     picture = pictures["align-matches"]
     assert picture.dtype == np.uint8 and picture.shape[1] == 2 * W
@@ -193,8 +202,9 @@ def test_flat_reference_is_a_stage_error(tmp_path):
 
 def test_unreadable_frame_is_dropped_with_its_reason(synthetic, tmp_path):
     tex = canvas()
-    root = write_capture(tmp_path, [view(tex, A_REF), view(tex, A_FRAMES[1]),
-                                    view(tex, A_FRAMES[2])])
+    root = write_capture(
+        tmp_path, [view(tex, A_REF), view(tex, A_FRAMES[1]), view(tex, A_FRAMES[2])]
+    )
     data = (root / "frames/0001.png").read_bytes()
     (root / "frames/0001.png").write_bytes(data[: len(data) // 2])
     alignment, _ = run_matcher(SiftMatcher, open_capture(root))
@@ -238,12 +248,15 @@ def test_steep_view_that_sees_past_the_horizon_is_aligned_not_dropped():
     result = match_pair(frame, ref, "sift")
     assert result.reason is None
     sample = np.array([[0, 0], [899, 0], [899, 899], [0, 899]], float)
-    errors = np.linalg.norm(project_points(result.H, project_points(steep, sample))
-                            - project_points(top, sample), axis=1)
+    errors = np.linalg.norm(
+        project_points(result.H, project_points(steep, sample)) - project_points(top, sample),
+        axis=1,
+    )
     assert errors.max() < 1.5
 
 
 # -- geometry helpers the matcher relies on ------------------------------------------------------
+
 
 def test_resize_transform_follows_opencv_pixel_centres():
     img = np.zeros((300, 400), np.float32)
@@ -313,8 +326,9 @@ def repeated_tiles(size=(900, 700), period=60, marks=3, seed=3) -> np.ndarray:
     for _ in range(marks):
         centre = (int(rng.integers(100, w - 100)), int(rng.integers(100, h - 100)))
         axes = (int(rng.integers(6, 14)), int(rng.integers(3, 8)))
-        cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360,
-                    float(rng.uniform(0, 0.2)), -1)
+        cv2.ellipse(
+            img, centre, axes, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0, 0.2)), -1
+        )
     img = cv2.GaussianBlur(img, (0, 0), 1.0)
     return np.repeat(img[..., None], 3, axis=2)
 
@@ -353,8 +367,11 @@ def test_guided_matches_follow_the_homography_they_are_given():
     right = guided_matches(frame, ref, truth(1), 10.0, 0.75, max_distance=200.0)
     shift = np.array([[1, 0, 25.0], [0, 1, 0], [0, 0, 1]])
     wrong = guided_matches(frame, ref, shift @ truth(1), 10.0, 0.75, max_distance=200.0)
-    residual = np.linalg.norm(project_points(truth(1), frame.points[right[:, 0].astype(int)])
-                              - ref.points[right[:, 1].astype(int)], axis=1)
+    residual = np.linalg.norm(
+        project_points(truth(1), frame.points[right[:, 0].astype(int)])
+        - ref.points[right[:, 1].astype(int)],
+        axis=1,
+    )
     assert len(right) > 0.4 * min(len(frame), len(ref))
     assert np.mean(residual < 1.0) > 0.95
     assert len(wrong) < 0.05 * len(right)

@@ -1,5 +1,6 @@
 """The OpenCL helper: one device choice, programs built once, a fallback when there is no
 platform, and PoCL's kernel cache inside difftex's cache dir."""
+
 from __future__ import annotations
 
 import os
@@ -9,24 +10,27 @@ import textwrap
 
 import numpy as np
 import pytest
+from helpers import DOUBLE
 
 from difftex import opencl
 from difftex.errors import StageError
 from difftex.stage import StageContext
 
-from helpers import DOUBLE
-
 cl = pytest.importorskip("pyopencl")
 
-COPY_TWICE = ("__kernel void copy_twice(__global const float *a, __global float *b) "
-              "{ b[get_global_id(0)] = 2.0f * a[get_global_id(0)]; }")
+COPY_TWICE = (
+    "__kernel void copy_twice(__global const float *a, __global float *b) "
+    "{ b[get_global_id(0)] = 2.0f * a[get_global_id(0)]; }"
+)
 
 
 @pytest.fixture
 def no_platform(monkeypatch):
     """pyopencl as on a machine without any OpenCL driver (the ICD loader finds nothing)."""
+
     def missing():
         raise cl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
+
     monkeypatch.setattr(opencl, "_state", opencl._State())
     monkeypatch.setattr(cl, "get_platforms", missing)
     monkeypatch.delenv(opencl.ENV_DEVICE, raising=False)
@@ -47,7 +51,7 @@ def test_pocl_device_is_found_and_shared(fresh):
     ocl = opencl.get_context()
     assert ocl is not None, opencl.no_device_reason()
     assert opencl.get_context() is ocl
-    assert opencl.get_context("%d:%d" % ocl.index) is ocl
+    assert opencl.get_context("{}:{}".format(*ocl.index)) is ocl
     assert ocl.description.split(" / ")[0] in opencl.list_devices()[0]
     assert opencl.no_device_reason() is None
 
@@ -89,8 +93,7 @@ def test_programs_are_built_once_per_source_and_options(fresh):
     kernel = opencl.get_kernel(a, "twice")
     assert opencl.get_kernel(a, "twice") is kernel
     data = np.arange(64, dtype=np.float32)
-    buf = cl.Buffer(ocl.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
-                    hostbuf=data)
+    buf = cl.Buffer(ocl.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=data)
     kernel(ocl.queue, (64,), None, buf)
     out = np.empty_like(data)
     cl.enqueue_copy(ocl.queue, out, buf)
@@ -169,8 +172,9 @@ def test_a_fresh_process_fills_the_pocl_cache_in_difftex_cache_dir(tmp_path):
     """)
     env = {k: v for k, v in os.environ.items() if k not in ("POCL_CACHE_DIR", opencl.ENV_DEVICE)}
     env["DIFFTEX_CACHE_DIR"] = str(tmp_path)
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     if "Portable Computing Language" not in done.stdout:
         pytest.skip("the default device is not PoCL")
@@ -196,23 +200,26 @@ def test_input_and_output_buffers_round_trip(fresh):
 def test_cache_keys_name_the_device_of_opencl_stages_only(fresh, monkeypatch):
     """A result computed on the OpenCL device is not reused on the reference path (or another
     device), and stages without OpenCL are keyed as before."""
-    from difftex.plugins.composite.minimum_opencl import MinOpenclCompositor
     from difftex.plugins.composite.minimum import MinCompositor
+    from difftex.plugins.composite.minimum_opencl import MinOpenclCompositor
+
     params = MinOpenclCompositor.defaults()
     on_device = MinOpenclCompositor.cache_context(params)
     if opencl.get_context() is None:
         pytest.skip(opencl.no_device_reason())
     assert on_device == {"opencl_device": opencl.get_context().description}
-    assert MinOpenclCompositor.cache_context(params | {"device": "none"}) == \
-        {"opencl_device": None}
+    assert MinOpenclCompositor.cache_context(params | {"device": "none"}) == {"opencl_device": None}
     assert MinCompositor.cache_context(MinCompositor.defaults()) == {}
 
 
-def test_a_run_on_the_reference_path_does_not_reuse_device_results(sim_capture, tmp_path,
-                                                                    monkeypatch):
+def test_a_run_on_the_reference_path_does_not_reuse_device_results(
+    sim_capture, tmp_path, monkeypatch
+):
     import json
     from pathlib import Path
+
     import difftex
+
     pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "default.yaml"
     if opencl.get_context() is None:
         pytest.skip(opencl.no_device_reason())

@@ -1,5 +1,6 @@
 """compositor.min_opencl against the reference compositor.min: a smooth texture seen through
 known homographies, each frame with a highlight at a different place."""
+
 from __future__ import annotations
 
 import tracemalloc
@@ -13,10 +14,13 @@ from difftex import opencl
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.composite.minimum import MinCompositor, composite_min, min_over_frames
 from difftex.geometry import warp_to_reference
-from difftex.plugins.composite.minimum_opencl import (FusedMinimum, MinOpenclCompositor,
-                                               min_over_frames_opencl)
+from difftex.plugins.composite.minimum import MinCompositor, composite_min, min_over_frames
+from difftex.plugins.composite.minimum_opencl import (
+    FusedMinimum,
+    MinOpenclCompositor,
+    min_over_frames_opencl,
+)
 from difftex.stage import StageContext
 
 cl = pytest.importorskip("pyopencl")
@@ -51,16 +55,25 @@ def frames_of(truth) -> list[np.ndarray]:
     out = []
     for c, Hm in zip(CENTRES, HOMOGRAPHIES):
         lit = np.clip(truth + highlight(*c), 0, 1)
-        f = cv2.warpPerspective(lit, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REFLECT)
+        f = cv2.warpPerspective(
+            lit,
+            Hm,
+            (W, H),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT,
+        )
         out.append(np.clip(np.rint(f * 255), 0, 255).astype(np.uint8))
     return out
 
 
 def interior(valid: np.ndarray) -> np.ndarray:
     """``valid`` less a 1-pixel rim (image edge and coverage edge)."""
-    inner = cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8),
-                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    inner = cv2.erode(
+        valid.astype(np.uint8),
+        np.ones((3, 3), np.uint8),
+        borderType=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     return inner.astype(bool)
 
 
@@ -78,9 +91,12 @@ def frame_rims(frames, homographies, size=(W, H)) -> np.ndarray:
 
 
 def reference_min(frames, homographies):
-    return composite_min(warp_to_reference(f.astype(np.float32) * np.float32(LEVEL) if
-                                           f.dtype == np.uint8 else f, h, (W, H))
-                         for f, h in zip(frames, homographies))
+    return composite_min(
+        warp_to_reference(
+            f.astype(np.float32) * np.float32(LEVEL) if f.dtype == np.uint8 else f, h, (W, H)
+        )
+        for f, h in zip(frames, homographies)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -93,16 +109,16 @@ def capture_dir(tmp_path_factory):
         entries.append({"image": f"frames/{i:04d}.png"})
     (root / "frames/broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     entries.append({"image": "frames/broken.png"})
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "reference": 0, "frames": entries}))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": 0, "frames": entries})
+    )
     return root
 
 
 def inputs(capture_dir):
     capture = open_capture(capture_dir)
     n = len(HOMOGRAPHIES)
-    alignment = Alignment(homographies={i: HOMOGRAPHIES[i] for i in range(n)} |
-                          {n: np.eye(3)})
+    alignment = Alignment(homographies={i: HOMOGRAPHIES[i] for i in range(n)} | {n: np.eye(3)})
     scores = Scores(ncc={i: 0.9 for i in range(n + 1)}, kept=list(range(n + 1)))
     return {"capture": capture, "alignment": alignment, "scores": scores}
 
@@ -137,8 +153,9 @@ def test_fused_minimum_matches_the_reference_within_one_level(ocl):
 def test_partial_coverage_matches_the_reference_mask(ocl):
     """Frames that leave part of the reference uncovered: uncovered pixels are 0 and invalid."""
     frame = frames_of(texture())[0]
-    shifts = [np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1]])
-              for dx, dy in [(30.25, 0), (25.5, 12.75)]]
+    shifts = [
+        np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1]]) for dx, dy in [(30.25, 0), (25.5, 12.75)]
+    ]
     acc = FusedMinimum(ocl, W, H)
     for h in shifts:
         acc.add(frame, h)
@@ -159,7 +176,8 @@ def test_widths_that_are_not_a_multiple_of_8(ocl):
     image, valid = acc.result()
     ref_image, ref_valid = composite_min(
         warp_to_reference(f.astype(np.float32) * np.float32(LEVEL), h, (157, 97))
-        for f, h in zip(frames, HOMOGRAPHIES))
+        for f, h in zip(frames, HOMOGRAPHIES)
+    )
     assert image.shape == (97, 157, 3)
     inner = interior(ref_valid)
     rims = frame_rims(frames, HOMOGRAPHIES, (157, 97))
@@ -172,16 +190,21 @@ def test_16_bit_and_float_frames_are_scaled_like_the_reference(ocl, dtype):
     truth = texture(3)
     frames = []
     for c, Hm in zip(CENTRES[:3], HOMOGRAPHIES[:3]):
-        f = cv2.warpPerspective(np.clip(truth + highlight(*c), 0, 1), Hm, (W, H),
-                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REFLECT)
+        f = cv2.warpPerspective(
+            np.clip(truth + highlight(*c), 0, 1),
+            Hm,
+            (W, H),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT,
+        )
         frames.append(np.rint(f * 65535).astype(np.uint16) if dtype == np.uint16 else f)
     acc = FusedMinimum(ocl, W, H)
     for f, h in zip(frames, HOMOGRAPHIES):
         acc.add(f, h)
     image, _ = acc.result()
-    as_float = [f.astype(np.float32) / np.float32(65535) if dtype == np.uint16 else f
-                for f in frames]
+    as_float = [
+        f.astype(np.float32) / np.float32(65535) if dtype == np.uint16 else f for f in frames
+    ]
     ref_image, ref_valid = reference_min(as_float, HOMOGRAPHIES[:3])
     inner = interior(ref_valid) & ~frame_rims(frames, HOMOGRAPHIES[:3])
     assert np.abs(image - ref_image)[inner].max() < 0.05 * LEVEL
@@ -213,7 +236,8 @@ def test_stage_removes_the_highlights_like_compositor_min(ocl, capture_dir):
     assert ctx.record["frames_used"] == ref_ctx.record["frames_used"] == [0, 1, 2, 3, 4, 5]
     assert "6" in ctx.record["frames_skipped"]
     assert ctx.record["mean_darkening_levels"] == pytest.approx(
-        ref_ctx.record["mean_darkening_levels"], abs=0.05)
+        ref_ctx.record["mean_darkening_levels"], abs=0.05
+    )
     assert ctx.record["opencl_device"] == ocl.description
     assert any("frame 6 not composited" in w for w in ctx.warnings)
     assert diffuse.info["compositor"] == "compositor.min_opencl"
@@ -221,8 +245,11 @@ def test_stage_removes_the_highlights_like_compositor_min(ocl, capture_dir):
 
 def test_debug_contact_sheet_is_made_without_full_size_warps(ocl, capture_dir):
     pictures = {}
-    ctx = StageContext("composite", params=MinOpenclCompositor.defaults(),
-                       debug_writer=lambda name, image: pictures.__setitem__(name, image))
+    ctx = StageContext(
+        "composite",
+        params=MinOpenclCompositor.defaults(),
+        debug_writer=lambda name, image: pictures.__setitem__(name, image),
+    )
     MinOpenclCompositor().run(ctx, **inputs(capture_dir))
     sheet = pictures["composite-aligned"]
     assert sheet.dtype == np.uint8 and sheet.shape[0] > 100 and sheet.shape[1] > 300

@@ -1,25 +1,26 @@
 """fitter.annealing_opencl: parity with the numpy reference, determinism, fallback."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from fitter_views import corner_distances, fit, make_view, reference_frame_refinement
 
 from difftex import opencl
-from difftex.errors import StageError
 from difftex.artifacts import Image
 from difftex.capture import open_capture
-from difftex.plugins.fit.stage import AnnealingFitter
-from difftex.plugins.fit.rectangle import RectangleProblem
-from difftex.plugins.fit.annealing import Schedule, anneal_chain, initial_states, polish_state
+from difftex.errors import StageError
 from difftex.geometry import camera_from_world
+from difftex.plugins.fit.annealing import Schedule, anneal_chain, initial_states, polish_state
 from difftex.plugins.fit.annealing_opencl import AnnealingOpenclFitter, DeviceProblem, device_starts
+from difftex.plugins.fit.rectangle import RectangleProblem
+from difftex.plugins.fit.stage import AnnealingFitter
 from difftex.plugins.segment.floodfill import FloodfillSegmenter
 from difftex.stage import StageContext
 
-from fitter_views import corner_distances, fit, make_view, reference_frame_refinement
-
-needs_device = pytest.mark.skipif(opencl.get_context() is None,
-                                  reason=f"no OpenCL device: {opencl.no_device_reason()}")
+needs_device = pytest.mark.skipif(
+    opencl.get_context() is None, reason=f"no OpenCL device: {opencl.no_device_reason()}"
+)
 
 VIEWS = {
     "tilted": dict(tilt=40, yaw=25, angle=-0.2),
@@ -43,10 +44,10 @@ def test_device_evaluation_matches_the_reference():
             c[4] += rng.normal(0, 0.05)
             c[:2] += rng.normal(0, 10, 2)
             states.append(c)
-    states = np.array(states, np.float32).astype(np.float64)   # the device sees float32
+    states = np.array(states, np.float32).astype(np.float64)  # the device sees float32
     host = np.array([problem.evaluate(s) for s in states])
     dev = device.evaluate(states)
-    assert 0.2 < np.mean(host > 0) < 0.9                        # both outcomes are exercised
+    assert 0.2 < np.mean(host > 0) < 0.9  # both outcomes are exercised
     assert np.mean((dev > 0) == (host > 0)) >= 0.99
     both = (dev > 0) & (host > 0)
     assert np.max(np.abs(dev[both] - host[both]) / host[both]) < 1e-4
@@ -109,10 +110,10 @@ def test_device_polish_is_the_reference_polish(name):
     rng = np.random.default_rng(2)
     start = initial_states(problem, 2, rng)[1]
     state = anneal_chain(problem, start, Schedule(iterations=60), rng)[0]
-    state = np.asarray(state, np.float32).astype(np.float64)     # what the device sees
+    state = np.asarray(state, np.float32).astype(np.float64)  # what the device sees
     host = polish_state(problem, state)
     dev = device.polish(state)
-    assert problem.evaluate(host) > problem.evaluate(state) * 1.005      # the polish matters
+    assert problem.evaluate(host) > problem.evaluate(state) * 1.005  # the polish matters
     assert device.evaluate([dev])[0] == pytest.approx(problem.evaluate(host), rel=2e-4)
     d, _ = corner_distances(problem.image_corners(dev)[0], problem.image_corners(host)[0])
     assert d.max() < 0.05, d
@@ -138,7 +139,7 @@ def test_parity_on_simulated_scenes(sim_capture_factory, scene):
         ctx = StageContext("fit", cls.defaults(), seed=0)
         quad = cls().run(ctx, capture=capture, diffuse=diffuse, mask=mask)["quad"]
         quads.setdefault(cls.name, []).append((quad, ctx.record))
-    (ref, ref_rec), = quads["fitter.annealing"]
+    ((ref, ref_rec),) = quads["fitter.annealing"]
     (dev, dev_rec), (again, _) = quads["fitter.annealing_opencl"]
     assert dev_rec["device_chains"] > 0
     assert dev_rec["area_px"] == pytest.approx(ref_rec["area_px"], rel=0.01)

@@ -1,5 +1,6 @@
 """reprojector.opencl against the reference reprojector.warp: the same texture from one kernel,
 and with ``footprint: texel`` an area filter sized per texel."""
+
 from __future__ import annotations
 
 import cv2
@@ -11,10 +12,19 @@ from difftex import opencl
 from difftex.artifacts import Image, Quad
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.reproject.warp_opencl import (OpenclReprojector, lanczos4_table,
-                                                reproject_opencl, spread_table)
-from difftex.plugins.reproject.warp import (WarpReprojector, reproject, supersample_factor,
-                                         texture_coverage, texture_size)
+from difftex.plugins.reproject.warp import (
+    WarpReprojector,
+    reproject,
+    supersample_factor,
+    texture_coverage,
+    texture_size,
+)
+from difftex.plugins.reproject.warp_opencl import (
+    OpenclReprojector,
+    lanczos4_table,
+    reproject_opencl,
+    spread_table,
+)
 from difftex.stage import StageContext
 
 cl = pytest.importorskip("pyopencl")
@@ -47,8 +57,9 @@ def capture(tmp_path_factory):
     root = tmp_path_factory.mktemp("capture")
     (root / "frames").mkdir()
     cv2.imwrite(str(root / "frames/0000.png"), np.full((H, W, 3), 128, np.uint8))
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "frames": [{"image": "frames/0000.png"}]}))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "frames": [{"image": "frames/0000.png"}]})
+    )
     return open_capture(root)
 
 
@@ -95,7 +106,7 @@ def test_lanczos_table_is_opencvs(ocl):
     """A 1/32 px shift of a step edge gives exactly OpenCV's Lanczos values."""
     table = lanczos4_table()
     np.testing.assert_allclose(table.sum(axis=1), 1.0, atol=1e-6)
-    spread = spread_table(table)   # the kernel's layout: tap t's weight on floats 3t .. 3t + 2
+    spread = spread_table(table)  # the kernel's layout: tap t's weight on floats 3t .. 3t + 2
     assert spread.shape == (32, 24)
     np.testing.assert_array_equal(spread.reshape(32, 8, 3), np.repeat(table[:, :, None], 3, 2))
     step = np.zeros((16, 48, 3), np.float32)
@@ -104,8 +115,9 @@ def test_lanczos_table_is_opencvs(ocl):
     for shift in (1 / 32, 3 / 64, 5 / 32):
         corners = full + [shift, 0.0]
         texture, _ = reproject_opencl(ocl, step, corners, (48, 16), "lanczos")
-        np.testing.assert_allclose(texture, reproject(step, corners, (48, 16), "lanczos"),
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            texture, reproject(step, corners, (48, 16), "lanczos"), atol=1e-6
+        )
 
 
 def test_outside_the_image_the_border_is_repeated_like_the_reference(ocl):
@@ -140,8 +152,9 @@ def test_image_narrower_than_a_row_of_taps_is_border_replicated(ocl, interpolati
     image = smooth_image(3)[100:104, 100:105]
     corners = np.array([[-0.3, -0.6], [4.8, -0.2], [4.6, 3.3], [-0.5, 3.1]])
     texture, _ = reproject_opencl(ocl, image, corners, (9, 7), interpolation)
-    np.testing.assert_allclose(texture, reproject(image, corners, (9, 7), interpolation),
-                               atol=LEVEL / 4)
+    np.testing.assert_allclose(
+        texture, reproject(image, corners, (9, 7), interpolation), atol=LEVEL / 4
+    )
 
 
 def test_texel_footprint_is_one_sample_where_the_texture_magnifies(ocl):
@@ -169,6 +182,7 @@ def test_texel_footprint_removes_aliasing_of_fine_stripes(ocl):
 
     def rms(t):
         return float(np.sqrt(np.mean((inner(t) - 0.5) ** 2)))
+
     assert rms(aliased) > 0.15
     assert rms(texel) < 0.05
     assert rms(texel) < 1.5 * rms(reference)
@@ -191,8 +205,9 @@ def test_anisotropic_squeeze_blurs_only_along_the_squeezed_axis(ocl):
 
 def stage_run(stage, capture, image, params=None, corners=CORNERS):
     ctx = StageContext("reproject", params=stage.defaults() | (params or {}), seed=0)
-    out = stage.run(ctx, capture=capture, diffuse=Image(pixels=image),
-                    quad=Quad(corners=corners, aspect=ASPECT))
+    out = stage.run(
+        ctx, capture=capture, diffuse=Image(pixels=image), quad=Quad(corners=corners, aspect=ASPECT)
+    )
     return ctx, out["texture"]
 
 
@@ -209,8 +224,9 @@ def test_stage_matches_reprojector_warp(ocl, capture):
 
 
 def test_stage_texel_footprint_records_its_grid(ocl, capture):
-    ctx, texture = stage_run(OpenclReprojector(), capture, smooth_image(),
-                             {"footprint": "texel", "width": 60})
+    ctx, texture = stage_run(
+        OpenclReprojector(), capture, smooth_image(), {"footprint": "texel", "width": 60}
+    )
     assert texture.pixels.shape == (45, 60, 3)
     low, high = ctx.record["texel_grid"]
     assert 1 <= low <= high <= 8 and high >= 4  # 60 texels across ~240 px: about 4 per texel
@@ -223,8 +239,7 @@ def test_stage_warns_when_the_quad_leaves_the_image(ocl, capture):
 
 def test_degenerate_quad_is_a_stage_error(ocl, capture):
     with pytest.raises(StageError):
-        stage_run(OpenclReprojector(), capture, smooth_image(),
-                  corners=np.full((4, 2), np.nan))
+        stage_run(OpenclReprojector(), capture, smooth_image(), corners=np.full((4, 2), np.nan))
 
 
 def test_without_opencl_the_stage_is_reprojector_warp_with_one_warning(capture, monkeypatch):

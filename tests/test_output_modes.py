@@ -6,6 +6,7 @@ renamed into place; they must end up 0666 less the umask, like any tool's output
 runs in a subprocess whose umask is set first (the umask is per process). Third-party caches
 (Dr.Jit, pytools, pyopencl, matplotlib) go under ``$DIFFTEX_CACHE_DIR`` (difftex.thirdparty).
 """
+
 from __future__ import annotations
 
 import os
@@ -15,19 +16,34 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from helpers import save_photo, textured_images, write_video
 
-pytestmark = pytest.mark.slow   # whole pipelines or suites: not in the quick run (-m "not slow")
+pytestmark = pytest.mark.slow  # whole pipelines or suites: not in the quick run (-m "not slow")
 REPO = Path(__file__).resolve().parent.parent
-SIM = ["--set", "camera.width=160", "--set", "camera.height=120", "--set",
-       "trajectory.frames=8", "--set", "render.spp=4"]
+SIM = [
+    "--set",
+    "camera.width=160",
+    "--set",
+    "camera.height=120",
+    "--set",
+    "trajectory.frames=8",
+    "--set",
+    "render.spp=4",
+]
 #: the subprocess: set the umask, then run difftex's command line
-SCRIPT = ("import os, sys; os.umask(int(sys.argv[1], 8)); from difftex.cli import main; "
-          "sys.exit(main(sys.argv[2:]))")
+SCRIPT = (
+    "import os, sys; os.umask(int(sys.argv[1], 8)); from difftex.cli import main; "
+    "sys.exit(main(sys.argv[2:]))"
+)
 #: environment variables that would move a library's cache and hide a write to HOME
-REDIRECTS = ("XDG_CACHE_HOME", "DRJIT_CACHE_DIR", "MPLCONFIGDIR", "POCL_CACHE_DIR",
-             "POCL_KERNEL_CACHE", "XDG_CONFIG_HOME")
+REDIRECTS = (
+    "XDG_CACHE_HOME",
+    "DRJIT_CACHE_DIR",
+    "MPLCONFIGDIR",
+    "POCL_CACHE_DIR",
+    "POCL_KERNEL_CACHE",
+    "XDG_CONFIG_HOME",
+)
 
 
 def environment(home: Path, cache: Path) -> dict:
@@ -37,8 +53,14 @@ def environment(home: Path, cache: Path) -> dict:
 
 
 def difftex(umask: str, env: dict, cwd: Path, *argv: str) -> None:
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, umask, *argv], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, umask, *argv],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
@@ -52,8 +74,11 @@ def modes(root: Path) -> dict[str, int]:
 
 def assert_modes(root: Path, umask: int) -> None:
     found = modes(root)
-    wrong = {rel: oct(mode) for rel, mode in found.items()
-             if mode != (0o777 if (root / rel).is_dir() else 0o666) & ~umask}
+    wrong = {
+        rel: oct(mode)
+        for rel, mode in found.items()
+        if mode != (0o777 if (root / rel).is_dir() else 0o666) & ~umask
+    }
     assert not wrong, f"under umask {umask:03o}: {wrong}"
 
 
@@ -72,8 +97,17 @@ def test_run_simulate_and_import_outputs_follow_the_umask(shared, umask):
     work.mkdir()
     env = environment(shared / "home", shared / "cache")
     difftex(umask, env, work, "simulate", "studio", "--out", "cap", *SIM)
-    difftex(umask, env, work, "run", str(REPO / "pipelines" / "fast.yaml"), "--capture", "cap",
-            "--out", "out")
+    difftex(
+        umask,
+        env,
+        work,
+        "run",
+        str(REPO / "pipelines" / "fast.yaml"),
+        "--capture",
+        "cap",
+        "--out",
+        "out",
+    )
     photos = work / "photos"
     photos.mkdir()
     for i, img in enumerate(textured_images(4)):
@@ -90,7 +124,9 @@ def test_run_simulate_and_import_outputs_follow_the_umask(shared, umask):
     assert any(rel.startswith("debug/") for rel in out)
     for folder in ("out", "cap", "imported", "from_video"):
         assert_modes(work / folder, mask)
-    assert {"capture.yaml", "frames/0000.png", "ground_truth/truth.yaml"} <= set(modes(work / "cap"))
+    assert {"capture.yaml", "frames/0000.png", "ground_truth/truth.yaml"} <= set(
+        modes(work / "cap")
+    )
     assert (work / "imported" / "capture.yaml").is_file()
     assert len(list((work / "from_video" / "frames").iterdir())) >= 2
 
@@ -106,13 +142,30 @@ def test_nothing_is_written_under_home(tmp_path):
     cache = tmp_path / "cache"
     env = environment(home, cache)
     difftex("022", env, tmp_path, "simulate", "studio", "--out", "cap", *SIM)
-    difftex("022", env, tmp_path, "run", str(REPO / "pipelines" / "fast.yaml"), "--capture",
-            "cap", "--out", "out")
-    plot = ("from pathlib import Path; from difftex.bench.plots import error_plot; "
-            "error_plot({'runs': [{'scene': 's', 'pipeline': 'p', 'status': 'ok', "
-            "'metrics': {'diffuse_mse': 1.0}}]}, Path('plot.png'))")
-    proc = subprocess.run([sys.executable, "-c", plot], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=300)
+    difftex(
+        "022",
+        env,
+        tmp_path,
+        "run",
+        str(REPO / "pipelines" / "fast.yaml"),
+        "--capture",
+        "cap",
+        "--out",
+        "out",
+    )
+    plot = (
+        "from pathlib import Path; from difftex.bench.plots import error_plot; "
+        "error_plot({'runs': [{'scene': 's', 'pipeline': 'p', 'status': 'ok', "
+        "'metrics': {'diffuse_mse': 1.0}}]}, Path('plot.png'))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", plot],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "plot.png").stat().st_size > 1000
     assert sorted(p.relative_to(home).as_posix() for p in home.rglob("*")) == []

@@ -7,6 +7,7 @@ hand-written report.json, a foreign staging folder) is refused with exit 2 befor
 touched. Pipeline names are plain labels. Failures to write (no space, too long a name,
 stdout on /dev/full) are exit 2 with one line, never exit 1.
 """
+
 from __future__ import annotations
 
 import errno
@@ -17,15 +18,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import framework_stages as fs
 import pytest
+from helpers import write_capture
 
 import difftex.outdir as outdir_module
 import difftex.registry as registry_module
-import framework_stages as fs
 from difftex.cli import main
 from difftex.outdir import JOURNAL, LOCK, MANIFEST_KEY, STAGING
 from difftex.registry import Registry
-from helpers import write_capture
 
 REPO = Path(__file__).resolve().parent.parent
 PIPE = """\
@@ -114,8 +115,12 @@ def test_a_killed_runs_staging_folder_is_cleared(env):
     cli, tmp = env
     out = tmp / "X"
     (out / STAGING / "debug").mkdir(parents=True)
-    for rel in ("diffuse.png", "report.json", "debug/mean-first.png",
-                "debug/.mean-first.png.x1y2.tmp"):
+    for rel in (
+        "diffuse.png",
+        "report.json",
+        "debug/mean-first.png",
+        "debug/.mean-first.png.x1y2.tmp",
+    ):
         (out / STAGING / rel).write_bytes(b"partial")
     rc, err = cli(out)
     assert rc == 0, err
@@ -171,8 +176,12 @@ def test_overwrite_refuses_a_file_added_or_edited_in_a_run(env, change):
         name = "diffuse.png"
     before = tree(out)
     rc, err = cli(out, "--overwrite", "--set", "seed=5")
-    assert_one_line_refusal(rc, err, name, "not written by difftex" if change == "added"
-                            else "changed since difftex wrote it")
+    assert_one_line_refusal(
+        rc,
+        err,
+        name,
+        "not written by difftex" if change == "added" else "changed since difftex wrote it",
+    )
     assert tree(out) == before
 
 
@@ -196,8 +205,10 @@ def _link(path: Path):
     path.symlink_to(path.parent / "elsewhere")
 
 
-@pytest.mark.parametrize("name, make", [("report.json", _folder), ("diffuse.png", _folder),
-                                        ("debug", _file), ("debug", _link)])
+@pytest.mark.parametrize(
+    "name, make",
+    [("report.json", _folder), ("diffuse.png", _folder), ("debug", _file), ("debug", _link)],
+)
 def test_an_unexpected_kind_of_file_is_refused_before_anything_is_touched(env, name, make):
     cli, tmp = env
     out = tmp / "X"
@@ -228,8 +239,15 @@ def test_overwrite_replaces_exactly_the_recorded_files(env):
 # ------------------------------------------------------------------ pipeline names
 
 
-BAD_NAMES = {"relative": "../../escaped_rel", "absolute": "/tmp/escaped_abs", "dot": ".",
-             "dotdot": "..", "nul": "a\\0b", "long": "n" * 300, "slash": "a/b"}
+BAD_NAMES = {
+    "relative": "../../escaped_rel",
+    "absolute": "/tmp/escaped_abs",
+    "dot": ".",
+    "dotdot": "..",
+    "nul": "a\\0b",
+    "long": "n" * 300,
+    "slash": "a/b",
+}
 
 
 @pytest.mark.parametrize("case", list(BAD_NAMES))
@@ -367,8 +385,14 @@ def test_run_with_stdout_on_a_full_disk_is_exit_2(env, monkeypatch, capsys):
 @pytest.mark.parametrize("argv", [["plugins"], ["validate", "pipelines/default.yaml"]])
 def test_stdout_on_dev_full_is_exit_2_without_a_traceback(argv):
     with open("/dev/full", "w") as full:
-        proc = subprocess.run([sys.executable, "-m", "difftex", *argv], stdout=full,
-                              stderr=subprocess.PIPE, text=True, cwd=REPO, timeout=120)
+        proc = subprocess.run(
+            [sys.executable, "-m", "difftex", *argv],
+            stdout=full,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+            timeout=120,
+        )
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr
     assert lines == [lines[0]] and lines[0].startswith("difftex: error: <stdout>"), lines
@@ -385,8 +409,9 @@ def test_a_cached_rerun_writes_the_same_debug_pictures(env):
     report = json.loads((second / "report.json").read_text())
     assert all(stage["cached"] for stage in report["stages"])
     pictures = {k: v for k, v in tree(first).items() if k.startswith("debug/")}
-    assert pictures and {k: v for k, v in tree(second).items() if k.startswith("debug/")} \
-        == pictures
+    assert (
+        pictures and {k: v for k, v in tree(second).items() if k.startswith("debug/")} == pictures
+    )
 
 
 def test_a_cache_filled_without_debug_still_gives_debug_pictures(env):
@@ -396,15 +421,17 @@ def test_a_cache_filled_without_debug_still_gives_debug_pictures(env):
     assert cli(tmp / "A", "--no-debug")[0] == 0
     assert cli(tmp / "B")[0] == 0
     assert files(tmp / "B") == RUN_OUTPUTS
-    cached = {s["id"]: s["cached"] for s in
-              json.loads((tmp / "B" / "report.json").read_text())["stages"]}
+    cached = {
+        s["id"]: s["cached"] for s in json.loads((tmp / "B" / "report.json").read_text())["stages"]
+    }
     assert cached == {"pick": False, "mean": False}, cached
     assert (tmp / "A" / "diffuse.png").read_bytes() == (tmp / "B" / "diffuse.png").read_bytes()
     assert cli(tmp / "C")[0] == 0
     report = json.loads((tmp / "C" / "report.json").read_text())
     assert all(s["cached"] for s in report["stages"]) and files(tmp / "C") == RUN_OUTPUTS
-    assert (tmp / "C" / "debug" / "mean-first.png").read_bytes() == \
-        (tmp / "B" / "debug" / "mean-first.png").read_bytes()
+    assert (tmp / "C" / "debug" / "mean-first.png").read_bytes() == (
+        tmp / "B" / "debug" / "mean-first.png"
+    ).read_bytes()
 
 
 @pytest.mark.slow
@@ -413,10 +440,24 @@ def test_default_pipeline_cached_rerun_keeps_its_debug_pictures(sim_capture, tmp
     env = {**os.environ, "DIFFTEX_CACHE_DIR": str(tmp_path / "cache")}
     outs = [tmp_path / "first", tmp_path / "again"]
     for out in outs:
-        proc = subprocess.run([sys.executable, "-m", "difftex", "-q", "run",
-                               str(REPO / "pipelines" / "default.yaml"), "--capture",
-                               str(sim_capture), "--out", str(out)],
-                              capture_output=True, text=True, env=env, timeout=600)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "difftex",
+                "-q",
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(sim_capture),
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+        )
         assert proc.returncode == 0, proc.stderr
     report = json.loads((outs[1] / "report.json").read_text())
     assert all(stage["cached"] for stage in report["stages"]), report["stages"]

@@ -5,6 +5,7 @@
 A synthetic capture of a smooth colour pattern and a pipeline of one test stage (the reference
 frame as the diffuse image), ``fitter.manual`` and the reprojector, so each run takes a second.
 """
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,13 @@ def pattern(seed: int = 0) -> np.ndarray:
     """A smooth, colourful float BGR picture in [0.05, 0.95]."""
     y, x = np.mgrid[0:H, 0:W].astype(np.float32)
     rng = np.random.default_rng(seed)
-    chans = [0.5 + 0.45 * np.sin(x / (7 + 3 * c) + rng.uniform(0, 6)) *
-             np.cos(y / (9 + 2 * c) + rng.uniform(0, 6)) for c in range(3)]
+    chans = [
+        0.5
+        + 0.45
+        * np.sin(x / (7 + 3 * c) + rng.uniform(0, 6))
+        * np.cos(y / (9 + 2 * c) + rng.uniform(0, 6))
+        for c in range(3)
+    ]
     return np.stack(chans, axis=-1).astype(np.float32)
 
 
@@ -54,12 +60,20 @@ def make_capture(root: Path, dtype=np.uint8, extra: dict | None = None) -> Path:
     (root / "frames").mkdir(parents=True)
     scale = 255 if dtype == np.uint8 else 65535
     for i in range(2):
-        cv2.imwrite(str(root / f"frames/{i:04d}.png"),
-                    np.rint(pattern() * scale).astype(dtype))
-    doc = {"difftex_capture": 1, "reference": 0,
-           "frames": [{"image": f"frames/{i:04d}.png"} for i in range(2)],
-           "camera": {"width": W, "height": H, "fx": 150.0, "fy": 150.0,
-                      "cx": W / 2 - 0.5, "cy": H / 2 - 0.5}}
+        cv2.imwrite(str(root / f"frames/{i:04d}.png"), np.rint(pattern() * scale).astype(dtype))
+    doc = {
+        "difftex_capture": 1,
+        "reference": 0,
+        "frames": [{"image": f"frames/{i:04d}.png"} for i in range(2)],
+        "camera": {
+            "width": W,
+            "height": H,
+            "fx": 150.0,
+            "fy": 150.0,
+            "cx": W / 2 - 0.5,
+            "cy": H / 2 - 0.5,
+        },
+    }
     doc.update(extra or {})
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     return root
@@ -69,10 +83,23 @@ def pipeline_text(reproject: str = "reprojector.warp", **params) -> str:
     stage = {"id": "reproject", "use": reproject}
     if params:
         stage["with"] = params
-    return yaml.safe_dump({"difftex_pipeline": 1, "name": "formats", "seed": 0, "stages": [
-        {"id": "diffuse", "use": "test.reference_diffuse"},
-        {"id": "fit", "use": "fitter.manual", "with": {"corners": CORNERS, "aspect": 4 / 3}},
-        stage]}, sort_keys=False)
+    return yaml.safe_dump(
+        {
+            "difftex_pipeline": 1,
+            "name": "formats",
+            "seed": 0,
+            "stages": [
+                {"id": "diffuse", "use": "test.reference_diffuse"},
+                {
+                    "id": "fit",
+                    "use": "fitter.manual",
+                    "with": {"corners": CORNERS, "aspect": 4 / 3},
+                },
+                stage,
+            ],
+        },
+        sort_keys=False,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +114,14 @@ def run(tmp_path, registry, capture_dir, name="out", previewer=None, **params) -
     pipe = tmp_path / f"{name}.yaml"
     pipe.write_text(pipeline_text(**params))
     out = tmp_path / name
-    run_pipeline(load_pipeline(pipe, registry), open_capture(capture_dir), out,
-                 cache_dir=tmp_path / "cache", debug=False, previewer=previewer)
+    run_pipeline(
+        load_pipeline(pipe, registry),
+        open_capture(capture_dir),
+        out,
+        cache_dir=tmp_path / "cache",
+        debug=False,
+        previewer=previewer,
+    )
     return out
 
 
@@ -103,6 +136,7 @@ def read_exr(path: Path) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------ texture.exr
+
 
 def test_texture_exr_is_the_png_in_linear_light(plain_run):
     png = cv2.imread(str(plain_run / "texture.png"), cv2.IMREAD_UNCHANGED)
@@ -133,6 +167,7 @@ def test_exr_writer_round_trips_and_is_deterministic():
     import io
 
     import OpenEXR
+
     with OpenEXR.File(io.BytesIO(data)) as exr:
         rgb = exr.channels()["RGB"].pixels
     assert np.array_equal(rgb, img[..., ::-1])  # stored as RGB, values untouched
@@ -148,6 +183,7 @@ def test_linear_capture_texture_exr_is_not_decoded(tmp_path, registry):
 
 # ------------------------------------------------------------------------ material.gltf
 
+
 def test_material_gltf_round_trips_through_pygltflib(plain_run):
     pygltflib = pytest.importorskip("pygltflib")
     gltf = pygltflib.GLTF2().load(str(plain_run / "material.gltf"))
@@ -160,7 +196,7 @@ def test_material_gltf_round_trips_through_pygltflib(plain_run):
     def array(index, dtype, width):
         view = gltf.bufferViews[acc[index].bufferView]
         blob = gltf.get_data_from_buffer_uri(gltf.buffers[view.buffer].uri)
-        data = blob[view.byteOffset:view.byteOffset + view.byteLength]
+        data = blob[view.byteOffset : view.byteOffset + view.byteLength]
         return np.frombuffer(data, dtype).reshape(-1, width)
 
     pos = array(prim.attributes.POSITION, "<f4", 3)
@@ -193,6 +229,7 @@ def test_gltf_uses_the_physical_size_when_known(tmp_path, registry):
 
 # ------------------------------------------------------------------------ 16-bit
 
+
 def test_sixteen_bit_frames_give_a_sixteen_bit_texture(tmp_path, registry):
     out = run(tmp_path, registry, make_capture(tmp_path / "cap", dtype=np.uint16))
     png = cv2.imread(str(out / "texture.png"), cv2.IMREAD_UNCHANGED)
@@ -203,9 +240,18 @@ def test_sixteen_bit_frames_give_a_sixteen_bit_texture(tmp_path, registry):
 
 # ------------------------------------------------------------------------ power of two, tileable
 
+
 def test_nearest_power_of_two():
-    assert [finish.nearest_power_of_two(n) for n in (1, 2, 3, 90, 120, 181, 182, 5000)] == \
-        [1, 2, 4, 64, 128, 128, 256, 4096]
+    assert [finish.nearest_power_of_two(n) for n in (1, 2, 3, 90, 120, 181, 182, 5000)] == [
+        1,
+        2,
+        4,
+        64,
+        128,
+        128,
+        256,
+        4096,
+    ]
     assert finish.nearest_power_of_two(5000, maximum=4096) == 4096
 
 
@@ -213,8 +259,16 @@ def test_nearest_power_of_two():
 def test_power_of_two_and_tileable(tmp_path, registry, reprojector):
     cap = make_capture(tmp_path / "cap")
     plain = run(tmp_path, registry, cap, "plain", reproject=reprojector)
-    out = run(tmp_path, registry, cap, "pot", reproject=reprojector, power_of_two=True,
-              tileable=True, tile_band=0.125)
+    out = run(
+        tmp_path,
+        registry,
+        cap,
+        "pot",
+        reproject=reprojector,
+        power_of_two=True,
+        tileable=True,
+        tile_band=0.125,
+    )
     tex = cv2.imread(str(out / "texture.png")).astype(float)
     assert tex.shape[:2] == (64, 128)  # 90 -> 64, 120 -> 128
     tiled = cv2.imread(str(out / "texture_tileable.png")).astype(float)
@@ -243,6 +297,7 @@ def test_tileable_cross_fade():
 
 # ------------------------------------------------------------------------ preview
 
+
 def test_preview_is_refused_without_a_previewer(monkeypatch):
     monkeypatch.setattr(products.importlib_metadata, "entry_points", lambda group: [])
     with pytest.raises(products.DifftexError, match="no previewer is installed"):
@@ -251,8 +306,9 @@ def test_preview_is_refused_without_a_previewer(monkeypatch):
 
 @pytest.mark.slow
 def test_preview_renders_the_material(tmp_path, registry):
-    out = run(tmp_path, registry, make_capture(tmp_path / "cap"),
-              previewer=products.load_previewer())
+    out = run(
+        tmp_path, registry, make_capture(tmp_path / "cap"), previewer=products.load_previewer()
+    )
     preview = cv2.imread(str(out / "preview.png"))
     assert preview.shape[1] == 256 and preview.std() > 5
     assert "preview.png" in json.loads((out / "report.json").read_text())["outputs"]
@@ -264,14 +320,19 @@ def test_preview_renders_the_material(tmp_path, registry):
 
 def test_preview_shows_the_texture_the_right_way_round():
     from difftex.simulator.preview import render_preview
+
     tex = np.full((90, 120, 3), 0.05, np.float32)
     tex[:45, :60, 2] = tex[:45, 60:, 0] = tex[45:, :60, 1] = 0.8  # BGR: red, blue / green, grey
     tex[45:, 60:] = 0.5
     picture = render_preview(tex, (0.2, 0.15))
     assert picture.shape == (192, 256, 3) and picture.dtype == np.float32
     # image quadrants around the quad's: the nearer (bottom) edge is wider in perspective
-    patches = {"red": picture[50:70, 70:90], "blue": picture[50:70, 165:185],
-               "green": picture[130:150, 65:85], "grey": picture[130:150, 170:190]}
+    patches = {
+        "red": picture[50:70, 70:90],
+        "blue": picture[50:70, 165:185],
+        "green": picture[130:150, 65:85],
+        "grey": picture[130:150, 170:190],
+    }
     dominant = {name: int(np.argmax(p.reshape(-1, 3).mean(0))) for name, p in patches.items()}
     assert dominant["red"] == 2 and dominant["blue"] == 0 and dominant["green"] == 1
     grey = patches["grey"].reshape(-1, 3).mean(0)

@@ -11,6 +11,7 @@ it by up to 3-4 px at the far corners of img1. So the test asks for agreement on
 part of img1 that imgK sees (a grid), a bound on the worst grid point, and that our estimate
 aligns the pixels at least as well as the published one.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -31,8 +32,10 @@ WALL = Path(__file__).resolve().parents[2] / "shared" / "data" / "oxford" / "wal
 SIZE = (880, 680)
 PAIRS = (2, 3, 4)
 
-pytestmark = pytest.mark.skipif(not (WALL / "img1.ppm").exists() or not all(
-    (WALL / f"H1to{k}p").exists() for k in PAIRS), reason="Oxford wall data not present")
+pytestmark = pytest.mark.skipif(
+    not (WALL / "img1.ppm").exists() or not all((WALL / f"H1to{k}p").exists() for k in PAIRS),
+    reason="Oxford wall data not present",
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,12 +49,14 @@ def wall(tmp_path_factory):
         assert img.shape[:2] == (SIZE[1], SIZE[0])
         cv2.imwrite(str(root / f"frames/img{k}.png"), img)
         frames.append({"image": f"frames/img{k}.png"})
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "reference": 0, "frames": frames}, sort_keys=False))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": 0, "frames": frames}, sort_keys=False)
+    )
     capture = open_capture(root)
     ctx = StageContext(stage_id="align", params=SiftMatcher.defaults(), seed=0)
-    alignment = SiftMatcher().run(ctx, capture=capture,
-                                  selection=Selection(list(range(len(frames)))))["alignment"]
+    alignment = SiftMatcher().run(
+        ctx, capture=capture, selection=Selection(list(range(len(frames))))
+    )["alignment"]
     truths = {i: np.loadtxt(WALL / f"H1to{k}p") for i, k in enumerate(PAIRS, start=1)}
     return capture, alignment, truths
 

@@ -1,13 +1,14 @@
 """Pipeline files: every error names file:line:column and the fix."""
+
 from __future__ import annotations
 
 import pytest
+from framework_stages import ALL
+from helpers import line_of
 
 from difftex.errors import PipelineError, YamlError
 from difftex.pipeline import load_pipeline
 from difftex.registry import Registry
-from framework_stages import ALL
-from helpers import line_of
 
 
 @pytest.fixture
@@ -52,8 +53,10 @@ def test_good_pipeline_wires_by_slot_name(tmp_path, registry):
     p = load_pipeline(write(tmp_path, GOOD), registry)
     assert (p.name, p.seed) == ("demo", 7)
     assert [s.id for s in p.order()] == ["pick", "mean", "mask"]
-    assert p.stage("mean").inputs == {"capture": ("capture", "capture"),
-                                      "selection": ("pick", "selection")}
+    assert p.stage("mean").inputs == {
+        "capture": ("capture", "capture"),
+        "selection": ("pick", "selection"),
+    }
     assert p.stage("mask").inputs == {"diffuse": ("mean", "diffuse")}
     assert p.stage("pick").params == {"count": 3}
     assert p.stage("mask").params == {"level": 0.4, "mode": "above"}
@@ -120,19 +123,23 @@ def test_broken_wiring_names_the_missing_input(tmp_path, registry):
 
 
 def test_explicit_wiring_to_unknown_stage_and_slot(tmp_path, registry):
-    text = GOOD.replace("    use: test.threshold\n",
-                        "    use: test.threshold\n    inputs: {diffuse: maen}\n")
+    text = GOOD.replace(
+        "    use: test.threshold\n", "    use: test.threshold\n    inputs: {diffuse: maen}\n"
+    )
     err = error_of(tmp_path, text, registry)
     assert "unknown stage 'maen'" in str(err) and "did you mean 'mean'" in str(err)
-    text = GOOD.replace("    use: test.threshold\n",
-                        "    use: test.threshold\n    inputs: {difuse: mean}\n")
+    text = GOOD.replace(
+        "    use: test.threshold\n", "    use: test.threshold\n    inputs: {difuse: mean}\n"
+    )
     err = error_of(tmp_path, text, registry)
     assert err.line == line_of(text, "difuse") and "has no input 'difuse'" in str(err)
 
 
 def test_explicit_wiring_checks_artifact_types(tmp_path, registry):
-    text = GOOD.replace("    use: test.threshold\n",
-                        "    use: test.threshold\n    inputs: {diffuse: pick.selection}\n")
+    text = GOOD.replace(
+        "    use: test.threshold\n",
+        "    use: test.threshold\n    inputs: {diffuse: pick.selection}\n",
+    )
     err = error_of(tmp_path, text, registry)
     assert "needs Image but stage 'pick' gives Selection" in str(err)
 
@@ -179,12 +186,14 @@ def test_overrides_use_the_same_validation(tmp_path, registry):
     assert p.stage("pick").params["count"] == 5
     assert p.stage("mask").params["mode"] == "below"
     assert p.seed == 11
-    for bad, needle in [("pick.count=x", "must be an integer"),
-                        ("pick.cont=3", "did you mean 'count'"),
-                        ("pik.count=3", "did you mean 'pick'"),
-                        ("count=3", "STAGE_ID.PARAM"),
-                        ("mask.level=2", "<= 1.0"),
-                        ("seed=-1", "non-negative")]:
+    for bad, needle in [
+        ("pick.count=x", "must be an integer"),
+        ("pick.cont=3", "did you mean 'count'"),
+        ("pik.count=3", "did you mean 'pick'"),
+        ("count=3", "STAGE_ID.PARAM"),
+        ("mask.level=2", "<= 1.0"),
+        ("seed=-1", "non-negative"),
+    ]:
         with pytest.raises(PipelineError) as info:
             load_pipeline(path, registry, [bad])
         assert needle in str(info.value), bad

@@ -1,5 +1,6 @@
 """aligner.refine_ecc (and its helpers) on the small simulated studio capture, whose ground
 truth holds every frame's exact homography."""
+
 from __future__ import annotations
 
 import cv2
@@ -8,13 +9,20 @@ import pytest
 
 from difftex.artifacts import Alignment, Scores, Selection
 from difftex.capture import open_capture
-from difftex.plugins.composite.minimum import MinCompositor
 from difftex.geometry import project_points
+from difftex.plugins.align.ecc import (
+    EccRefiner,
+    refine_ecc_pyramid,
+    residual_misalignment,
+    sample_region,
+)
+from difftex.plugins.align.guided import (
+    GuidedSiftMatcher,
+    frame_homography_prior,
+    prediction_disagreement,
+)
 from difftex.plugins.align.matcher import SiftMatcher
-from difftex.plugins.align.ecc import (EccRefiner, refine_ecc_pyramid, residual_misalignment,
-                                       sample_region)
-from difftex.plugins.align.guided import (GuidedSiftMatcher, frame_homography_prior,
-                                          prediction_disagreement)
+from difftex.plugins.composite.minimum import MinCompositor
 from difftex.stage import StageContext
 
 
@@ -41,16 +49,20 @@ def polished(sim_capture):
     """The matcher's default: SIFT at 640 px polished by optical flow (plugins/align/polish.py)."""
     capture = open_capture(sim_capture)
     selection = Selection(indices=list(range(len(capture.frames))))
-    return SiftMatcher().run(StageContext("align", SiftMatcher.defaults()), capture=capture,
-                             selection=selection)["alignment"]
+    return SiftMatcher().run(
+        StageContext("align", SiftMatcher.defaults()), capture=capture, selection=selection
+    )["alignment"]
 
 
 @pytest.fixture(scope="module")
 def aligned(sim_capture):
     capture = open_capture(sim_capture)
     selection = Selection(indices=list(range(len(capture.frames))))
-    sift = SiftMatcher().run(StageContext("align", SiftMatcher.defaults() | PAPER_SIFT),
-                             capture=capture, selection=selection)["alignment"]
+    sift = SiftMatcher().run(
+        StageContext("align", SiftMatcher.defaults() | PAPER_SIFT),
+        capture=capture,
+        selection=selection,
+    )["alignment"]
     ctx = StageContext("refine", EccRefiner.defaults())
     refined = EccRefiner().run(ctx, capture=capture, alignment=sift)["alignment"]
     return capture, sift, refined, ctx.record
@@ -108,8 +120,13 @@ def test_seams_from_misalignment(aligned, polished):
     def composite_mse(alignment):
         kept = alignment.aligned
         scores = Scores(ncc={i: 1.0 for i in kept}, kept=kept)
-        out = MinCompositor().run(StageContext("c", {}), capture=capture, alignment=alignment,
-                                  scores=scores)["diffuse"].pixels
+        out = (
+            MinCompositor()
+            .run(StageContext("c", {}), capture=capture, alignment=alignment, scores=scores)[
+                "diffuse"
+            ]
+            .pixels
+        )
         err = np.rint(out * 255) - np.rint(truth * 255)
         return float(np.mean(err[mask] ** 2))
 
@@ -159,8 +176,9 @@ def test_a_frame_that_cannot_be_refined_is_dropped(sim_capture):
     true = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
     wrong = np.array([[1, 0, 40.0], [0, 1, 25.0], [0, 0, 1.0]]) @ true[2]
     alignment = Alignment({0: np.eye(3), 2: wrong, 3: true[3]})
-    out = EccRefiner().run(StageContext("refine", EccRefiner.defaults()), capture=capture,
-                           alignment=alignment)["alignment"]
+    out = EccRefiner().run(
+        StageContext("refine", EccRefiner.defaults()), capture=capture, alignment=alignment
+    )["alignment"]
     assert 2 in out.dropped and ("ECC" in out.dropped[2] or "residual" in out.dropped[2])
     assert 2 in out.homographies
     assert 3 in out.aligned and error_px(capture, 3, out.homographies[3]) < 0.15
@@ -177,31 +195,40 @@ def test_orientation_prior_predicts_up_to_a_similarity(sim_capture):
     disagreements = []
     for i in range(1, len(capture.frames)):
         prior = frame_homography_prior(K, capture.frames[i].orientation, q0)
-        disagreements.append(prediction_disagreement(
-            np.asarray(capture.truth.homographies[i]), prior, capture.width, capture.height))
+        disagreements.append(
+            prediction_disagreement(
+                np.asarray(capture.truth.homographies[i]), prior, capture.width, capture.height
+            )
+        )
     assert np.median(disagreements) < 0.03 * 400
     true = np.asarray(capture.truth.homographies[4])
     prior = frame_homography_prior(K, capture.frames[4].orientation, q0)
     tilt = np.array([[1, 0, 0], [0, 1, 0], [0.0015, 0.0, 1.0]])
-    assert prediction_disagreement(tilt @ true, prior, capture.width, capture.height) > \
-        3 * max(disagreements[3], 5.0)
+    assert prediction_disagreement(tilt @ true, prior, capture.width, capture.height) > 3 * max(
+        disagreements[3], 5.0
+    )
 
 
 def test_guided_matcher_on_a_repetitive_checker(sim_capture_factory):
     """On a 2 cm checker most SIFT + RANSAC fits fail (ambiguous descriptors) or are off; the
     guided matcher adds the prior-plus-correlation candidates, and after ECC more frames are
     within half a pixel than with SIFT alone."""
-    capture = open_capture(sim_capture_factory("studio", sets={
-        "material.albedo.generator": "checker", "material.albedo.scale_m": 0.02}))
+    capture = open_capture(
+        sim_capture_factory(
+            "studio", sets={"material.albedo.generator": "checker", "material.albedo.scale_m": 0.02}
+        )
+    )
     selection = Selection(indices=list(range(len(capture.frames))))
 
     def good_frames(matcher):
         ctx = StageContext("align", matcher.defaults())
         alignment = matcher().run(ctx, capture=capture, selection=selection)["alignment"]
-        refined = EccRefiner().run(StageContext("refine", EccRefiner.defaults()),
-                                   capture=capture, alignment=alignment)["alignment"]
-        return [i for i in refined.aligned if i and error_px(capture, i, refined.homographies[i])
-                < 0.5], ctx.record
+        refined = EccRefiner().run(
+            StageContext("refine", EccRefiner.defaults()), capture=capture, alignment=alignment
+        )["alignment"]
+        return [
+            i for i in refined.aligned if i and error_px(capture, i, refined.homographies[i]) < 0.5
+        ], ctx.record
 
     sift_good, _ = good_frames(SiftMatcher)
     guided_good, record = good_frames(GuidedSiftMatcher)

@@ -1,12 +1,13 @@
 """The stage registry: entry points, broken plugins, duplicate names."""
+
 from __future__ import annotations
 
 import warnings
 from importlib import metadata
 
+import framework_stages as fs
 import pytest
 
-import framework_stages as fs
 from difftex.errors import PluginError
 from difftex.registry import Registry
 from difftex.stage import Stage
@@ -34,15 +35,27 @@ def with_eps(monkeypatch, eps):
 def test_builtin_stages_come_from_entry_points():
     names = Registry()
     names.load_entry_points()
-    for expected in ("selector.hemisphere", "matcher.sift", "scorer.ncc", "compositor.min",
-                     "segmenter.floodfill", "fitter.annealing", "reprojector.warp"):
+    for expected in (
+        "selector.hemisphere",
+        "matcher.sift",
+        "scorer.ncc",
+        "compositor.min",
+        "segmenter.floodfill",
+        "fitter.annealing",
+        "reprojector.warp",
+    ):
         assert expected in names.names() or expected in names.broken
 
 
 def test_broken_plugin_warns_once_naming_its_distribution(monkeypatch):
-    with_eps(monkeypatch, [FakeEP("test.pick", fs.PickFrames, "good-dist"),
-                           FakeEP("bad.one", ImportError("no module named foo"), "bad-dist"),
-                           FakeEP("bad.two", ImportError("no module named foo"), "bad-dist")])
+    with_eps(
+        monkeypatch,
+        [
+            FakeEP("test.pick", fs.PickFrames, "good-dist"),
+            FakeEP("bad.one", ImportError("no module named foo"), "bad-dist"),
+            FakeEP("bad.two", ImportError("no module named foo"), "bad-dist"),
+        ],
+    )
     r = Registry()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -54,8 +67,13 @@ def test_broken_plugin_warns_once_naming_its_distribution(monkeypatch):
 
 
 def test_two_distributions_with_one_stage_name_is_an_error(monkeypatch):
-    with_eps(monkeypatch, [FakeEP("test.pick", fs.PickFrames, "one-dist"),
-                           FakeEP("test.pick", fs.PickFrames, "other-dist")])
+    with_eps(
+        monkeypatch,
+        [
+            FakeEP("test.pick", fs.PickFrames, "one-dist"),
+            FakeEP("test.pick", fs.PickFrames, "other-dist"),
+        ],
+    )
     with pytest.raises(PluginError, match="one-dist and other-dist"):
         Registry().load_entry_points()
 

@@ -1,6 +1,7 @@
 """OUT/report.html (difftex/report_html.py): written for every CLI/API run unless --no-report,
 recorded in report.json's outputs, self-contained (no URL, no file path), one thumbnail per
 frame, the texture, every staged picture, the warnings."""
+
 from __future__ import annotations
 
 import json
@@ -10,12 +11,12 @@ from html.parser import HTMLParser
 import cv2
 import numpy as np
 import pytest
+from helpers import write_capture
+from warning_stages import PIPE, Mean, Pick
 
 from difftex import cli
 from difftex.registry import Registry
 from difftex.report_html import FRAME_SIDE, TEXTURE_SIDE, frame_caption
-from helpers import write_capture
-from warning_stages import PIPE, Mean, Pick
 
 
 class Page(HTMLParser):
@@ -44,13 +45,27 @@ def cli_run(tmp_path, monkeypatch):
     cap = write_capture(tmp_path / "cap", n_frames=5, size=(1600, 1200))
 
     def run(out, *flags):
-        return cli.main(["run", str(tmp_path / "p.yaml"), "--capture", str(cap), "--out",
-                         str(tmp_path / out), "--no-cache", "--set", "pick.count=3", *flags])
+        return cli.main(
+            [
+                "run",
+                str(tmp_path / "p.yaml"),
+                "--capture",
+                str(cap),
+                "--out",
+                str(tmp_path / out),
+                "--no-cache",
+                "--set",
+                "pick.count=3",
+                *flags,
+            ]
+        )
+
     return run, tmp_path
 
 
 def _uri_size(uri: str) -> tuple[int, int]:
     import base64
+
     data = base64.b64decode(uri.split(",", 1)[1])
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     return img.shape[1], img.shape[0]
@@ -106,9 +121,14 @@ def test_overwrite_replaces_report_html(cli_run):
 
 
 def test_frame_caption():
-    frames = {"used": [0, 2], "ncc": {"2": 0.931, "1": 0.5},
-              "dropped": {"1": "ncc 0.50 below threshold 0.75"}}
+    frames = {
+        "used": [0, 2],
+        "ncc": {"2": 0.931, "1": 0.5},
+        "dropped": {"1": "ncc 0.50 below threshold 0.75"},
+    }
     assert frame_caption(0, frames, 0) == (True, "frame 0 (reference): used")
     assert frame_caption(2, frames, 0) == (True, "frame 2, NCC 0.931: used")
     assert frame_caption(1, frames, 0) == (
-        False, "frame 1, NCC 0.500: dropped: ncc 0.50 below threshold 0.75")
+        False,
+        "frame 1, NCC 0.500: dropped: ncc 0.50 below threshold 0.75",
+    )

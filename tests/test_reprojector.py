@@ -1,17 +1,25 @@
 """reprojector.warp: corner convention, perspective-correct reproduction, aspect, anti-aliasing."""
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
+from helpers import write_capture
 
 from difftex.artifacts import Image, Quad
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.reproject.warp import (WarpReprojector, default_size, minification, reproject,
-                                         supersample_factor, texture_size, texture_to_reference)
+from difftex.plugins.reproject.warp import (
+    WarpReprojector,
+    default_size,
+    minification,
+    reproject,
+    supersample_factor,
+    texture_size,
+    texture_to_reference,
+)
 from difftex.stage import StageContext
-from helpers import write_capture
 
 TILTED = np.array([[40.3, 30.2], [260.7, 45.1], [250.2, 210.6], [30.9, 190.4]])
 
@@ -28,11 +36,16 @@ def levels_mse(a, b, border=2):
 
 
 def run_stage(tmp_path, image, corners, aspect, **params):
-    capture = open_capture(write_capture(tmp_path / "cap", n_frames=1,
-                                         size=(image.shape[1], image.shape[0])))
+    capture = open_capture(
+        write_capture(tmp_path / "cap", n_frames=1, size=(image.shape[1], image.shape[0]))
+    )
     ctx = StageContext("reproject", WarpReprojector.defaults() | params, seed=0)
-    out = WarpReprojector().run(ctx, capture=capture, diffuse=Image(image),
-                                quad=Quad(np.asarray(corners, np.float64), aspect))
+    out = WarpReprojector().run(
+        ctx,
+        capture=capture,
+        diffuse=Image(image),
+        quad=Quad(np.asarray(corners, np.float64), aspect),
+    )
     return out["texture"], ctx
 
 
@@ -59,8 +72,9 @@ def test_texture_to_reference_maps_pixel_edges_to_corners():
 def test_reproduces_a_perspective_warped_texture(tmp_path):
     tex = smooth_texture()
     T = texture_to_reference(TILTED, (160, 120))
-    ref = cv2.warpPerspective(tex, T, (300, 240), flags=cv2.INTER_CUBIC,
-                              borderMode=cv2.BORDER_REPLICATE)
+    ref = cv2.warpPerspective(
+        tex, T, (300, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+    )
     texture, ctx = run_stage(tmp_path, ref, TILTED, 160 / 120, width=160)
     assert texture.pixels.shape == (120, 160, 3)
     assert levels_mse(texture.pixels, tex) < 1.0
@@ -75,8 +89,9 @@ def test_bilinear_blurs_more_than_the_default_cubic():
     tex = smooth_texture()
     corners = np.array([[10.3, 10.3], [190.3, 19.3], [183.9, 145.3], [17.5, 139.9]])
     T = texture_to_reference(corners, (160, 120))
-    ref = cv2.warpPerspective(tex, T, (210, 160), flags=cv2.INTER_CUBIC,
-                              borderMode=cv2.BORDER_REPLICATE)
+    ref = cv2.warpPerspective(
+        tex, T, (210, 160), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+    )
     cubic = levels_mse(reproject(ref, corners, (160, 120), "cubic"), tex)
     linear = levels_mse(reproject(ref, corners, (160, 120), "linear"), tex)
     assert cubic < 1.0 < linear
@@ -105,7 +120,7 @@ def test_minified_fine_checker_is_uniform_grey():
     yy, xx = np.mgrid[0:480, 0:640]
     checker = ((xx + yy) % 2).astype(np.float32)[..., None].repeat(3, axis=2)
     corners = np.array([[60.3, 50.2], [600.7, 75.1], [560.2, 430.6], [30.9, 400.4]])
-    size = (100, 75)                         # about 5x smaller than the quad
+    size = (100, 75)  # about 5x smaller than the quad
     assert minification(texture_to_reference(corners, size), size) > 4
     assert supersample_factor(corners, size) >= 5
     tex = reproject(checker, corners, size)

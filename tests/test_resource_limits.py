@@ -2,6 +2,7 @@
 the pixel budget is configurable (``DIFFTEX_PIXEL_BUDGET``, ``open_capture(pixel_budget=)``),
 and a 200-frame capture costs about the memory of a 13-frame one (the selector keeps 30).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -29,44 +30,67 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + \
-        struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+    return (
+        struct.pack(">I", len(body))
+        + kind
+        + body
+        + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+    )
 
 
 def png_bomb(width: int, height: int) -> bytes:
     """A PNG header promising ``width`` x ``height`` RGB pixels (a few hundred bytes)."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + \
-        _chunk(b"IDAT", zlib.compress(b"\0" * 10000, 9)) + _chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _chunk(b"IHDR", ihdr)
+        + _chunk(b"IDAT", zlib.compress(b"\0" * 10000, 9))
+        + _chunk(b"IEND", b"")
+    )
 
 
 def jpeg_bomb(width: int, height: int) -> bytes:
     sof = struct.pack(">HBHHB", 17, 8, height, width, 3) + b"\x01\x22\x00\x02\x11\x01\x03\x11\x01"
-    return b"\xff\xd8" + b"\xff\xc0" + sof + b"\xff\xda\x00\x0c\x03\x01\x00\x02\x11\x03\x11" \
+    return (
+        b"\xff\xd8" + b"\xff\xc0" + sof + b"\xff\xda\x00\x0c\x03\x01\x00\x02\x11\x03\x11"
         b"\x00\x3f\x00" + b"\x00" * 64 + b"\xff\xd9"
+    )
 
 
 def tiff_bomb(width: int, height: int, big: bool = False) -> bytes:
     if big:  # BigTIFF: 16-byte header, 8-byte counts and values
         entries = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 8), (277, 3, 1, 3)]
-        ifd = struct.pack("<Q", len(entries)) + b"".join(
-            struct.pack("<HHQQ", *e) for e in entries) + struct.pack("<Q", 0)
+        ifd = (
+            struct.pack("<Q", len(entries))
+            + b"".join(struct.pack("<HHQQ", *e) for e in entries)
+            + struct.pack("<Q", 0)
+        )
         return b"II+\x00" + struct.pack("<HHQ", 8, 0, 16) + ifd
     entries = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 8), (277, 3, 1, 3)]
-    ifd = struct.pack("<H", len(entries)) + b"".join(
-        struct.pack("<HHII", *e) for e in entries) + struct.pack("<I", 0)
+    ifd = (
+        struct.pack("<H", len(entries))
+        + b"".join(struct.pack("<HHII", *e) for e in entries)
+        + struct.pack("<I", 0)
+    )
     return b"II*\x00" + struct.pack("<I", 8) + ifd
 
 
 def exr_bomb(width: int, height: int) -> bytes:
     def attribute(name: bytes, kind: bytes, value: bytes) -> bytes:
         return name + b"\0" + kind + b"\0" + struct.pack("<i", len(value)) + value
+
     window = struct.pack("<iiii", 0, 0, width - 1, height - 1)
-    return b"\x76\x2f\x31\x01" + struct.pack("<I", 2) + \
-        attribute(b"channels", b"chlist", b"R\0" + struct.pack("<iBBBBii", 1, 0, 0, 0, 0, 1, 1)
-                  + b"\0") + attribute(b"compression", b"compression", b"\0") + \
-        attribute(b"dataWindow", b"box2i", window) + attribute(b"displayWindow", b"box2i",
-                                                               window) + b"\0"
+    return (
+        b"\x76\x2f\x31\x01"
+        + struct.pack("<I", 2)
+        + attribute(
+            b"channels", b"chlist", b"R\0" + struct.pack("<iBBBBii", 1, 0, 0, 0, 0, 1, 1) + b"\0"
+        )
+        + attribute(b"compression", b"compression", b"\0")
+        + attribute(b"dataWindow", b"box2i", window)
+        + attribute(b"displayWindow", b"box2i", window)
+        + b"\0"
+    )
 
 
 BOMBS = {".png": png_bomb, ".jpg": jpeg_bomb, ".tif": tiff_bomb, ".exr": exr_bomb}
@@ -75,8 +99,10 @@ BOMBS = {".png": png_bomb, ".jpg": jpeg_bomb, ".tif": tiff_bomb, ".exr": exr_bom
 @pytest.fixture()
 def no_decoding(monkeypatch):
     """Fail the test if anything reaches the decoder."""
+
     def refuse(*args, **kwargs):
         raise AssertionError("cv2.imdecode was called on a frame over the pixel budget")
+
     monkeypatch.setattr(imageio.cv2, "imdecode", refuse)
 
 
@@ -85,8 +111,11 @@ def test_bombs_are_refused_from_their_header(tmp_path, suffix, no_decoding):
     path = tmp_path / f"bomb{suffix}"
     path.write_bytes(BOMBS[suffix](60_000, 40_000))
     assert path.stat().st_size < 20_000
-    with pytest.raises(FrameError, match=r"image of 60000x40000 pixels exceeds the pixel "
-                                         rf"budget of {DEFAULT_PIXEL_BUDGET}"):
+    with pytest.raises(
+        FrameError,
+        match=r"image of 60000x40000 pixels exceeds the pixel "
+        rf"budget of {DEFAULT_PIXEL_BUDGET}",
+    ):
         read_image(path)
 
 
@@ -108,8 +137,9 @@ def small_capture(sim_capture: Path, dst: Path) -> tuple[Path, dict]:
     return dst, yaml.safe_load((dst / "capture.yaml").read_text())
 
 
-def test_a_bomb_among_the_frames_is_dropped_and_as_reference_refused(sim_capture, tmp_path,
-                                                                     monkeypatch):
+def test_a_bomb_among_the_frames_is_dropped_and_as_reference_refused(
+    sim_capture, tmp_path, monkeypatch
+):
     root, doc = small_capture(sim_capture, tmp_path / "cap")
     (root / "frames" / "bomb.png").write_bytes(png_bomb(50_000, 50_000))
     doc["frames"][3]["image"] = "frames/bomb.png"
@@ -122,13 +152,22 @@ def test_a_bomb_among_the_frames_is_dropped_and_as_reference_refused(sim_capture
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        rc = main(["run", str(REPO / "pipelines" / "numpy.yaml"), "--capture", str(root),
-                   "--out", str(tmp_path / "out")])
+        rc = main(
+            [
+                "run",
+                str(REPO / "pipelines" / "numpy.yaml"),
+                "--capture",
+                str(root),
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
     assert rc == 2
     assert err.getvalue().strip() == (
         f"difftex: error: {root / 'frames' / 'bomb.png'}: the reference frame is unusable: "
         f"image of 50000x50000 pixels exceeds the pixel budget of {DEFAULT_PIXEL_BUDGET}; "
-        f"repair it or choose another frame as 'reference' in capture.yaml")
+        f"repair it or choose another frame as 'reference' in capture.yaml"
+    )
 
 
 def test_the_budget_is_configurable(sim_capture, tmp_path, monkeypatch):
@@ -137,8 +176,11 @@ def test_the_budget_is_configurable(sim_capture, tmp_path, monkeypatch):
     assert not open_capture(root).unusable
     capture = open_capture(root, pixel_budget=pixels)  # the parameter
     assert capture.pixel_budget == pixels and not capture.unusable
-    with pytest.raises(CaptureError, match="reference frame is unusable: image of 320x240 "
-                                           "pixels exceeds the pixel budget of 76799"):
+    with pytest.raises(
+        CaptureError,
+        match="reference frame is unusable: image of 320x240 "
+        "pixels exceeds the pixel budget of 76799",
+    ):
         open_capture(root, pixel_budget=pixels - 1)
     monkeypatch.setenv(PIXEL_BUDGET_ENV, str(pixels))  # the environment
     assert open_capture(root).pixel_budget == pixels
@@ -154,18 +196,29 @@ def test_the_budget_is_configurable(sim_capture, tmp_path, monkeypatch):
 def test_the_budget_through_the_command_line(sim_capture, tmp_path):
     root, _ = small_capture(sim_capture, tmp_path / "cap")
     env = {**os.environ, "DIFFTEX_CACHE_DIR": str(tmp_path / "cache"), PIXEL_BUDGET_ENV: "1000"}
-    proc = subprocess.run([sys.executable, "-m", "difftex", "validate",
-                           str(root / "capture.yaml")], capture_output=True, text=True, env=env,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "difftex", "validate", str(root / "capture.yaml")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == 2
-    assert proc.stderr.strip().endswith("exceeds the pixel budget of 1000; repair it or choose "
-                                        "another frame as 'reference' in capture.yaml")
+    assert proc.stderr.strip().endswith(
+        "exceeds the pixel budget of 1000; repair it or choose "
+        "another frame as 'reference' in capture.yaml"
+    )
     env[PIXEL_BUDGET_ENV] = "many"
-    proc = subprocess.run([sys.executable, "-m", "difftex", "validate",
-                           str(root / "capture.yaml")], capture_output=True, text=True, env=env,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "difftex", "validate", str(root / "capture.yaml")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == 2 and proc.stderr.startswith(
-        f"difftex: error: {PIXEL_BUDGET_ENV}: {PIXEL_BUDGET_ENV}='many' is not a positive")
+        f"difftex: error: {PIXEL_BUDGET_ENV}: {PIXEL_BUDGET_ENV}='many' is not a positive"
+    )
 
 
 def many_frames(sim_capture: Path, dst: Path, total: int) -> Path:
@@ -179,7 +232,7 @@ def many_frames(sim_capture: Path, dst: Path, total: int) -> Path:
         os.link(root / source["image"], root / name)
         w, x, y, z = source["orientation"]
         half = 0.002 * n
-        c, s = np.cos(half), np.sin(half)   # q_z(angle) * q
+        c, s = np.cos(half), np.sin(half)  # q_z(angle) * q
         turned = [c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w]
         frames.append({"image": name, "time": 0.1 * n, "orientation": [float(v) for v in turned]})
     (root / "capture.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
@@ -189,11 +242,14 @@ def many_frames(sim_capture: Path, dst: Path, total: int) -> Path:
 def peak_rss_mb(argv: list[str], env: dict) -> tuple[int, float, str]:
     """Exit status and peak RSS (MB) of ``argv`` run as the only child of a fresh wrapper
     (``RUSAGE_CHILDREN`` is the largest of all children ever waited for)."""
-    wrapper = ("import json, resource, subprocess, sys; p = subprocess.run(sys.argv[1:], "
-               "capture_output=True, text=True); print(json.dumps([p.returncode, "
-               "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, p.stderr]))")
-    proc = subprocess.run([sys.executable, "-c", wrapper, *argv], capture_output=True, text=True,
-                          env=env, timeout=600)
+    wrapper = (
+        "import json, resource, subprocess, sys; p = subprocess.run(sys.argv[1:], "
+        "capture_output=True, text=True); print(json.dumps([p.returncode, "
+        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, p.stderr]))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", wrapper, *argv], capture_output=True, text=True, env=env, timeout=600
+    )
     rc, kb, err = json.loads(proc.stdout)
     return rc, kb / 1024, err
 
@@ -208,8 +264,22 @@ def test_memory_stays_bounded_with_200_frames(sim_capture, tmp_path):
     for name, capture in (("warm-up", small), ("13", small), ("200", large)):
         out = tmp_path / f"out{name}"
         rc, peaks[name], err = peak_rss_mb(
-            [sys.executable, "-m", "difftex", "-q", "run", str(REPO / "pipelines" / "default.yaml"),
-             "--capture", str(capture), "--out", str(out), "--no-cache", "--no-debug"], env)
+            [
+                sys.executable,
+                "-m",
+                "difftex",
+                "-q",
+                "run",
+                str(REPO / "pipelines" / "default.yaml"),
+                "--capture",
+                str(capture),
+                "--out",
+                str(out),
+                "--no-cache",
+                "--no-debug",
+            ],
+            env,
+        )
         assert rc == 0, err
         if name == "warm-up":
             continue

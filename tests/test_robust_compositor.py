@@ -5,6 +5,7 @@ by known homographies) + a moving highlight + sensor noise (the simulator's mode
 shot * x + read^2 in linear units, then sRGB and 8-bit rounding), with the noise model in
 capture.yaml's metadata.sensor as the simulator writes it.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -14,29 +15,40 @@ import yaml
 
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import open_capture
-from difftex.plugins.composite.minimum import MinCompositor
-from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
 from difftex.plugins.composite.emg import emg_envelope
 from difftex.plugins.composite.envelope import robust_envelope
+from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
 from difftex.plugins.composite.jacobian import warp_resolution
+from difftex.plugins.composite.minimum import MinCompositor
 from difftex.plugins.composite.noise_model import NoiseModel, estimate_noise, sensor_noise
 from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
 W, H = 96, 72
-READ, SHOT = 0.004, 0.0004          # about 2.5 levels of noise at mid grey
+READ, SHOT = 0.004, 0.0004  # about 2.5 levels of noise at mid grey
 
 
 def sensor_block(read=READ, shot=SHOT):
-    return {"model": "test", "exposure": 1.0, "read_noise": read, "shot_noise": shot,
-            "gain": shot, "white_level": 1.0, "black_level": 0.0, "bit_depth": 8,
-            "tone_curve": "srgb", "jpeg_quality": None, "vignetting": 0.0}
+    return {
+        "model": "test",
+        "exposure": 1.0,
+        "read_noise": read,
+        "shot_noise": shot,
+        "gain": shot,
+        "white_level": 1.0,
+        "black_level": 0.0,
+        "bit_depth": 8,
+        "tone_curve": "srgb",
+        "jpeg_quality": None,
+        "vignetting": 0.0,
+    }
 
 
 def record(linear, rng, read=READ, shot=SHOT):
     """Linear BGR -> 8-bit BGR through the simulator's sensor model."""
-    x = linear + np.sqrt(shot * np.clip(linear, 0, None) + read ** 2) * rng.standard_normal(
-        linear.shape)
+    x = linear + np.sqrt(shot * np.clip(linear, 0, None) + read**2) * rng.standard_normal(
+        linear.shape
+    )
     return np.clip(np.rint(linear_to_srgb(np.clip(x, 0, 1)) * 255), 0, 255).astype(np.uint8)
 
 
@@ -59,15 +71,16 @@ def textured_diffuse(rng, width=W, height=H, fine=False):
         base = rng.random((height, width, 3))
         base = cv2.GaussianBlur(base.astype(np.float32), (0, 0), 0.7)
     else:
-        base = cv2.resize(rng.random((6, 8, 3)).astype(np.float32), (width, height),
-                          interpolation=cv2.INTER_CUBIC)
+        base = cv2.resize(
+            rng.random((6, 8, 3)).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC
+        )
     base = (base - base.min()) / (base.max() - base.min())
     return (0.05 + 0.4 * base).astype(np.float32)
 
 
 def blob(cx, cy, radius, amplitude, width=W, height=H):
     ys, xs = np.mgrid[0:height, 0:width]
-    g = amplitude * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * radius ** 2))
+    g = amplitude * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * radius**2))
     return g[..., None].astype(np.float32) * np.ones(3, np.float32)
 
 
@@ -87,7 +100,7 @@ def levels_error(image, truth_linear, mask=None):
     err = np.rint(np.clip(image, 0, 1) * 255) - truth
     if mask is not None:
         err = err[mask]
-    return float(np.mean(err ** 2)), float(np.mean(err))
+    return float(np.mean(err**2)), float(np.mean(err))
 
 
 @pytest.fixture(scope="module")
@@ -136,8 +149,10 @@ def test_every_method_beats_the_minimum_on_noise(highlight_capture, method):
     capture, diffuse = highlight_capture
     plain, _ = run_stage(MinCompositor, capture)
     robust, _ = run_stage(RobustMinCompositor, capture, method=method)
-    assert levels_error(robust["diffuse"].pixels, diffuse)[0] < \
-        0.6 * levels_error(plain["diffuse"].pixels, diffuse)[0]
+    assert (
+        levels_error(robust["diffuse"].pixels, diffuse)[0]
+        < 0.6 * levels_error(plain["diffuse"].pixels, diffuse)[0]
+    )
 
 
 def test_noise_estimated_from_data_matches_the_sensor(highlight_capture):
@@ -159,8 +174,13 @@ def oblique(image, H_frame_to_ref, squeeze):
     covers along x (box blur), then samples."""
     box = max(1, int(round(1 / squeeze)))
     blurred = cv2.blur(image, (box, 1)) if box > 1 else image
-    return cv2.warpPerspective(blurred, np.linalg.inv(H_frame_to_ref), (W, H),
-                               flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpPerspective(
+        blurred,
+        np.linalg.inv(H_frame_to_ref),
+        (W, H),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def test_blur_from_oblique_frames(tmp_path):
@@ -174,8 +194,10 @@ def test_blur_from_oblique_frames(tmp_path):
     diffuse = textured_diffuse(rng, fine=True)
     squeeze = 1 / 3
     S = np.array([[1 / squeeze, 0, -(1 / squeeze - 1) * (W - 1) / 2], [0, 1, 0], [0, 0, 1.0]])
-    frames = [record(diffuse + blob(25, 36, 9, 0.6), rng),
-              record(diffuse + blob(70, 36, 9, 0.6), rng)]
+    frames = [
+        record(diffuse + blob(25, 36, 9, 0.6), rng),
+        record(diffuse + blob(70, 36, 9, 0.6), rng),
+    ]
     homographies = {0: np.eye(3), 1: np.eye(3)}
     for k in range(5):
         shift = np.array([[1, 0, 0], [0, 1, 0.2 * k], [0, 0, 1.0]])
@@ -197,8 +219,8 @@ def test_blur_from_oblique_frames(tmp_path):
 
 def test_warp_resolution():
     """Frame pixels per reference pixel along the worst direction."""
-    closer = np.diag([0.5, 0.5, 1.0])            # frame twice as large: 2 frame px per ref px
-    squeezed = np.diag([1.0, 3.0, 1.0])          # frame y squeezed 3x
+    closer = np.diag([0.5, 0.5, 1.0])  # frame twice as large: 2 frame px per ref px
+    squeezed = np.diag([1.0, 3.0, 1.0])  # frame y squeezed 3x
     assert np.allclose(warp_resolution(closer, 8, (0, 4)), 2.0, atol=1e-5)
     assert np.allclose(warp_resolution(squeezed, 8, (0, 4)), 1 / 3, atol=1e-5)
 
@@ -206,12 +228,13 @@ def test_warp_resolution():
 def test_lone_dark_sample_is_not_the_seed():
     """min_support=2: one sample 10 sigma below four consistent ones is passed over."""
     stack = np.full((5, 1, 1, 1), 0.2, np.float32) + np.float32(0.001) * np.arange(5).reshape(
-        5, 1, 1, 1)
+        5, 1, 1, 1
+    )
     stack[2] = 0.1
     valid = np.ones((5, 1, 1), bool)
 
     def variance(mu):
-        return np.full((5,) + mu.shape, 0.01 ** 2, np.float32)
+        return np.full((5,) + mu.shape, 0.01**2, np.float32)
 
     value, window = robust_envelope(stack, valid, variance, min_support=2)
     assert abs(float(value[0, 0, 0]) - 0.202) < 0.002
@@ -282,6 +305,7 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
     ``diffuse`` matches the truth as the reference camera records it (its vignette),
     ``diffuse_flat`` the flat truth (diffuse_texture's contract), the minimum neither."""
     from difftex.plugins.composite.exposure import vignette_at
+
     rng = np.random.default_rng(5)
     strength = 0.3
     diffuse = textured_diffuse(rng)
@@ -291,9 +315,13 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
     frames, homographies = [], {}
     for k, (dx, dy) in enumerate(shifts):
         # frame pixel q shows reference pixel q + (dx, dy)
-        moved = cv2.warpAffine(diffuse, np.float32([[1, 0, dx], [0, 1, dy]]), (W, H),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REFLECT)
+        moved = cv2.warpAffine(
+            diffuse,
+            np.float32([[1, 0, dx], [0, 1, dy]]),
+            (W, H),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT,
+        )
         frames.append(record(moved * v, rng))
         homographies[k] = np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1]])
     block = sensor_block() | {"vignetting": strength}
@@ -308,7 +336,7 @@ def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_fla
     assert out["diffuse"].info["vignetting"] == "reference"
     assert out["diffuse_flat"].info["vignetting"] == "none"
     assert mse_ref < 4.0 and mse_flat < 4.0, (mse_ref, mse_flat)
-    assert cross > 10 and bias > 2                   # the flat image is brighter off-centre
+    assert cross > 10 and bias > 2  # the flat image is brighter off-centre
     plain, _ = run_stage(MinCompositor, capture, homographies)
     assert levels_error(plain["diffuse"].pixels, diffuse * v, inner)[0] > 3 * mse_ref
     same, _ = run_stage(RobustMinCompositor, capture, homographies, vignetting_output="none")
@@ -329,7 +357,7 @@ def test_split_lean_keeps_the_smooth_offset_and_drops_the_noise():
     covered = np.ones((H, W), bool)
     out = split_lean(detail, leaning, covered, 6.0)
     inner = (slice(8, -8), slice(8, -8))
-    assert np.abs(out - (detail + offset))[inner].std() < 0.0015      # noise sd 0.01 in
+    assert np.abs(out - (detail + offset))[inner].std() < 0.0015  # noise sd 0.01 in
     assert abs(float((out - detail)[inner].mean()) - float(offset[inner].mean())) < 5e-4
     assert np.allclose(split_lean(detail, detail, covered, 6.0), detail, atol=1e-6)
 
@@ -380,8 +408,9 @@ def no_glare_fine_capture(tmp_path_factory):
         angle = rng.uniform(0, 2 * np.pi)
         shift = 0.0 if k == 0 else rng.uniform(0.1, 0.3)
         M = np.array([[1, 0, shift * np.cos(angle)], [0, 1, shift * np.sin(angle)]])
-        img = cv2.warpAffine(diffuse, M, (W, H), flags=cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REFLECT)
+        img = cv2.warpAffine(
+            diffuse, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
         if k % 2:
             img = cv2.GaussianBlur(img, (0, 0), 0.8)
         frames.append(record(img, rng))
@@ -401,8 +430,13 @@ def test_texture_spread_is_not_read_as_glare(no_glare_fine_capture):
     inner = np.zeros((H, W), bool)
     inner[12:-12, 12:-12] = True
     new, rec = run_stage(RobustMinCompositor, capture)
-    old, _ = run_stage(RobustMinCompositor, capture, glare_sigma_px=2.0, glare_fine_sigma_px=0.0,
-                       noise_excess_weight=0.75)
+    old, _ = run_stage(
+        RobustMinCompositor,
+        capture,
+        glare_sigma_px=2.0,
+        glare_fine_sigma_px=0.0,
+        noise_excess_weight=0.75,
+    )
     mse_new, bias_new = levels_error(new["diffuse"].pixels, diffuse, inner)
     mse_old, bias_old = levels_error(old["diffuse"].pixels, diffuse, inner)
     assert bias_old < -1.0
@@ -414,12 +448,13 @@ def test_sorted_median_excess_is_the_nanmedian_of_the_others():
     """The glare map reads the median off the sorted stack instead of a second nanmedian pass:
     the same numbers, with 0 where fewer than two samples are valid."""
     from difftex.plugins.composite.emg import sorted_median_excess
+
     rng = np.random.default_rng(3)
     values = rng.random((9, 6, 7, 3)).astype(np.float32)
     valid = rng.random((9, 6, 7)) > 0.4
     valid[:, 0, 0] = False
     valid[:, 0, 1] = False
-    valid[4, 0, 1] = True                       # one sample only
+    valid[4, 0, 1] = True  # one sample only
     ordered = np.sort(np.where(valid[..., None], values, np.float32(np.inf)), axis=0)
     got = sorted_median_excess(ordered, valid.sum(axis=0))
     for y in range(6):

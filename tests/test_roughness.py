@@ -5,6 +5,7 @@ The reference function on views with known answers, the stage's parameter bounds
 simulated studio captures differing only in the sample's specular roughness (0.05 vs 0.4):
 the rougher one must read clearly rougher, in roughness.png and in material.gltf.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,12 @@ import numpy as np
 import pytest
 
 from difftex import api
-from difftex.plugins.estimate.roughness import (MIN_NCC, RoughnessConfig, RoughnessEstimator,
-                                                roughness_maps)
+from difftex.plugins.estimate.roughness import (
+    MIN_NCC,
+    RoughnessConfig,
+    RoughnessEstimator,
+    roughness_maps,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 MATERIAL = ROOT / "pipelines" / "material.yaml"
@@ -27,8 +32,7 @@ CONFIG = RoughnessConfig(min_ncc=MIN_NCC, highlight=0.1, floor=0.02, fill_rough=
 def views(excesses, diffuse=0.2, size=(3, 2)):
     """(warped, valid) pairs of a uniform ``diffuse`` grey plus each view's excess (linear)."""
     w, h = size
-    return [(np.full((h, w, 3), diffuse + e, np.float32), np.ones((h, w), bool))
-            for e in excesses]
+    return [(np.full((h, w, 3), diffuse + e, np.float32), np.ones((h, w), bool)) for e in excesses]
 
 
 def test_fill_factor_of_known_views():
@@ -43,8 +47,12 @@ def test_fill_factor_of_known_views():
     rough = roughness_maps(views([0, 0.1, 0.1, 0.1, 0.1]), diffuse, "linear", CONFIG)
     assert np.allclose(rough["fill"], 0.8, atol=1e-6) and np.allclose(rough["roughness"], 1.0)
     # a strength-free statistic: ten times the highlight, same value
-    strong = roughness_maps(views([0, 5.0, 0, 0, 0], diffuse=0.02), np.full((2, 3, 3), 0.02,
-                            np.float32), "linear", CONFIG)
+    strong = roughness_maps(
+        views([0, 5.0, 0, 0, 0], diffuse=0.02),
+        np.full((2, 3, 3), 0.02, np.float32),
+        "linear",
+        CONFIG,
+    )
     assert np.allclose(strong["fill"], 0.2, atol=1e-6)
     # no view above highlight x (d + floor) = 0.022: matte default 1, not seen
     matte = roughness_maps(views([0, 0.01, 0.005]), diffuse, "linear", CONFIG)
@@ -59,8 +67,7 @@ def test_invalid_views_do_not_count_and_srgb_is_linearised():
     assert maps["views"].tolist() == [[3, 2]]
     assert np.allclose(maps["fill"], [[2 / 3, 1 / 2]], atol=1e-6)
     # sRGB: the excess is taken in linear light (0.5 encoded is 0.214 linear, 0.2 is 0.0331)
-    srgb = roughness_maps(views([0, 0.3]), np.full((2, 3, 3), 0.2, np.float32), "srgb",
-                          CONFIG)
+    srgb = roughness_maps(views([0, 0.3]), np.full((2, 3, 3), 0.2, np.float32), "srgb", CONFIG)
     assert np.allclose(srgb["peak"], (0.21404 - 0.03310) / (0.03310 + 0.02), atol=1e-3)
 
 

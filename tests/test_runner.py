@@ -1,21 +1,22 @@
 """The runner: order, seeds, cache reuse and invalidation, atomic and unmixed outputs."""
+
 from __future__ import annotations
 
 import json
 import os
 
 import cv2
+import framework_stages as fs
 import numpy as np
 import pytest
+from helpers import write_capture
 
-import framework_stages as fs
 from difftex.capture import open_capture
 from difftex.errors import OutputError
 from difftex.outdir import LOCK
 from difftex.pipeline import load_pipeline
 from difftex.registry import Registry
 from difftex.runner import InternalError, run_pipeline
-from helpers import write_capture
 
 PIPE = """\
 difftex_pipeline: 1
@@ -95,15 +96,17 @@ def test_second_run_reuses_cache_and_changed_param_recomputes(setup):
     assert all(s["cached"] for s in second["stages"])
     run("c", overrides=["mask.level=0.3"])  # only the last stage changes
     assert fs.CALLS["test.threshold"] == 2 and fs.CALLS["test.mean"] == 1
-    run("d", overrides=["pick.count=2"])    # the first stage changes: all recompute
+    run("d", overrides=["pick.count=2"])  # the first stage changes: all recompute
     assert fs.CALLS == {"test.pick": 2, "test.mean": 2, "test.noise": 2, "test.threshold": 3}
 
 
 def test_swapping_a_stage_reuses_the_stages_before_it(setup):
     run, _, _ = setup
     run("a")
-    run("b", text=PIPE.replace("use: test.threshold", "use: test.threshold\n    with: "
-                                                      "{mode: below}"))
+    run(
+        "b",
+        text=PIPE.replace("use: test.threshold", "use: test.threshold\n    with: {mode: below}"),
+    )
     assert fs.CALLS["test.mean"] == 1 and fs.CALLS["test.threshold"] == 2
 
 
@@ -160,10 +163,11 @@ def test_a_live_lock_refuses_a_second_run(setup):
     out = tmp / "busy"
     out.mkdir()
     import socket
+
     (out / LOCK).write_text(f"{os.getppid()} {socket.gethostname()}\n")  # a live process
     with pytest.raises(OutputError, match="another difftex run"):
         run("busy")
-    (out / LOCK).write_text(f"999999999 {socket.gethostname()}\n")       # a dead one
+    (out / LOCK).write_text(f"999999999 {socket.gethostname()}\n")  # a dead one
     run("busy")
     assert not (out / LOCK).exists() and (out / "report.json").exists()
 

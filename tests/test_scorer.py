@@ -1,4 +1,5 @@
 """NCC scoring keeps well-aligned frames and drops a frame misaligned by a few pixels."""
+
 from __future__ import annotations
 
 import json
@@ -7,15 +8,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from difftex.errors import StageError
 import yaml
 
 from difftex.artifacts import Alignment
 from difftex.capture import open_capture
+from difftex.errors import StageError
 from difftex.geometry import warp_to_reference
-from difftex.plugins.score.ncc import (GlareRule, NccScorer, choose_frames, masked_ncc,
-                                      score_frames)
+from difftex.plugins.score.ncc import GlareRule, NccScorer, choose_frames, masked_ncc, score_frames
 from difftex.stage import StageContext
 
 W, H = 320, 240
@@ -39,7 +38,7 @@ def view(tex, A):
 
 def highlight(img, centre, radius=12, amp=0.5):
     yy, xx = np.mgrid[:H, :W]
-    blob = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius ** 2))
+    blob = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * radius**2))
     return np.clip(img + amp * blob[..., None], 0, 1).astype(np.float32)
 
 
@@ -61,8 +60,9 @@ SHIFT_8PX = np.array([[1, 0, 8.0], [0, 1, 0], [0, 0, 1]])
 
 def frame_transform(k: int) -> np.ndarray:
     a = 0.02 * k
-    return np.array([[1 + a, 0.03 * np.sin(k), -80 - 5 * k], [-0.02 * k, 1 - a / 2, -60],
-                     [1e-5 * k, 0, 1]])
+    return np.array(
+        [[1 + a, 0.03 * np.sin(k), -80 - 5 * k], [-0.02 * k, 1 - a / 2, -60], [1e-5 * k, 0, 1]]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -139,8 +139,9 @@ def test_working_size_changes_ncc_little(scene):
     small, _ = run_scorer(capture, alignment, working_size=160)
     for k in range(1, 5):
         assert abs(full.ncc[k] - small.ncc[k]) < 0.05
-    direct = score_frames(capture.load(0), {1: capture.load(1)}, alignment.homographies,
-                          glare=GlareRule())
+    direct = score_frames(
+        capture.load(0), {1: capture.load(1)}, alignment.homographies, glare=GlareRule()
+    )
     assert direct[1][0] == pytest.approx(full.ncc[1], abs=1e-9)
 
 
@@ -158,8 +159,9 @@ def test_when_nothing_passes_the_error_names_the_threshold_to_relax(scene):
 
 def test_frame_mapped_off_the_reference_is_dropped_for_overlap(scene):
     capture, alignment = scene
-    far = Alignment(homographies={0: np.eye(3), 1: np.array([[1, 0, 5000.0], [0, 1, 0],
-                                                             [0, 0, 1]])})
+    far = Alignment(
+        homographies={0: np.eye(3), 1: np.array([[1, 0, 5000.0], [0, 1, 0], [0, 0, 1]])}
+    )
     with pytest.raises(StageError, match="all 1 aligned frames were rejected"):
         run_scorer(capture, far)
     near = Alignment(homographies={**far.homographies, 2: alignment.homographies[2]})

@@ -1,5 +1,6 @@
 """Flood-fill segmenter on synthetic images: a textured, perspective-distorted sample on a
 plain or wood-grain table, rendered with anti-aliased edges (4x supersampling)."""
+
 from __future__ import annotations
 
 import cv2
@@ -10,9 +11,17 @@ import yaml
 from difftex.artifacts import Image
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.segment.floodfill import (FloodfillSegmenter, border_pixels, fit_background,
-                                       mahalanobis, mask_overlay, masked_mean_cov,
-                                       refine_edges, segment_floodfill, to_lab)
+from difftex.plugins.segment.floodfill import (
+    FloodfillSegmenter,
+    border_pixels,
+    fit_background,
+    mahalanobis,
+    mask_overlay,
+    masked_mean_cov,
+    refine_edges,
+    segment_floodfill,
+    to_lab,
+)
 from difftex.stage import StageContext
 
 W, H = 400, 300
@@ -90,16 +99,19 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / (a | b).sum())
 
 
-QUAD = [(95, 70), (318, 58), (335, 240), (80, 228)]      # inside the frame, perspective
+QUAD = [(95, 70), (318, 58), (335, 240), (80, 228)]  # inside the frame, perspective
 CROSSING = [(170, 70), (470, 95), (455, 345), (150, 320)]  # leaves through right and bottom
 
 
-@pytest.mark.parametrize("table_fn,corners,case", [
-    (plain_table, QUAD, "plain"),
-    (wood_table, QUAD, "wood"),
-    (wood_table, CROSSING, "wood_crossing"),
-    (plain_table, CROSSING, "plain_crossing"),
-])
+@pytest.mark.parametrize(
+    "table_fn,corners,case",
+    [
+        (plain_table, QUAD, "plain"),
+        (wood_table, QUAD, "wood"),
+        (wood_table, CROSSING, "wood_crossing"),
+        (plain_table, CROSSING, "plain_crossing"),
+    ],
+)
 def test_segments_sample(table_fn, corners, case):
     image, truth = render(table_fn, corners)
     seg = segment_floodfill(image)
@@ -166,8 +178,9 @@ def test_local_background_follows_uneven_lighting():
 def write_capture(root, image):
     (root / "frames").mkdir(parents=True)
     cv2.imwrite(str(root / "frames/0000.png"), np.rint(image * 255).astype(np.uint8))
-    (root / "capture.yaml").write_text(yaml.safe_dump(
-        {"difftex_capture": 1, "frames": [{"image": "frames/0000.png"}]}))
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "frames": [{"image": "frames/0000.png"}]})
+    )
     return open_capture(root)
 
 
@@ -175,8 +188,12 @@ def test_stage_records_and_debug(tmp_path):
     image, truth = render(wood_table, QUAD)
     capture = write_capture(tmp_path / "cap", image)
     pictures = {}
-    ctx = StageContext("segment", FloodfillSegmenter.defaults(), seed=0,
-                       debug_writer=lambda n, im: pictures.__setitem__(n, im))
+    ctx = StageContext(
+        "segment",
+        FloodfillSegmenter.defaults(),
+        seed=0,
+        debug_writer=lambda n, im: pictures.__setitem__(n, im),
+    )
     out = FloodfillSegmenter().run(ctx, capture=capture, diffuse=Image(image))["mask"]
     assert out.mask.dtype == bool and out.mask.shape == (H, W)
     assert iou(out.mask, truth) >= 0.98
@@ -213,8 +230,7 @@ def test_fast_distance_and_covariance_equal_the_plain_numpy_formulas():
     m, c, n = masked_mean_cov(lab, mask)
     assert n == mask.sum()
     assert np.allclose(m, lab[mask].mean(axis=0), atol=1e-4)
-    assert np.allclose(c, np.cov(lab[mask].astype(np.float64), rowvar=False), rtol=1e-5,
-                       atol=1e-4)
+    assert np.allclose(c, np.cov(lab[mask].astype(np.float64), rowvar=False), rtol=1e-5, atol=1e-4)
 
 
 def test_edge_refinement_in_the_band_box_equals_the_whole_image_rule():
@@ -234,7 +250,7 @@ def test_edge_refinement_in_the_band_box_equals_the_whole_image_rule():
     backgr = blur(image * outer[..., None]) / np.maximum(blur(outer), 1e-6)[..., None]
     d = sample - backgr
     alpha = ((image - backgr) * d).sum(axis=2) / np.maximum((d * d).sum(axis=2), 1e-12)
-    decide = band & (blur(inner) > 0.05) & (blur(outer) > 0.05) & ((d * d).sum(axis=2) >= 0.04 ** 2)
+    decide = band & (blur(inner) > 0.05) & (blur(outer) > 0.05) & ((d * d).sum(axis=2) >= 0.04**2)
     expected = grown.copy()
     expected[decide] = alpha[decide] >= 0.5
     assert (got != expected).sum() == 0

@@ -1,4 +1,5 @@
 """The hemisphere selector spreads the chosen views over the hemisphere; fallbacks never crash."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,14 @@ import yaml
 
 from difftex.capture import open_capture
 from difftex.geometry import angle_deg, camera_direction, quaternion_to_rotation
-from difftex.plugins.select.selector import (AllFramesSelector, HemisphereSelector, evenly_spaced,
-                                      hemisphere_directions, rotation_to_axis,
-                                      select_by_direction)
+from difftex.plugins.select.selector import (
+    AllFramesSelector,
+    HemisphereSelector,
+    evenly_spaced,
+    hemisphere_directions,
+    rotation_to_axis,
+    select_by_direction,
+)
 from difftex.stage import StageContext
 
 
@@ -31,8 +37,12 @@ def quaternion_for_direction(d, roll_deg: float = 0.0) -> list[float]:
     q_roll = np.array([math.cos(r / 2), 0.0, 0.0, math.sin(r / 2)])
     w1, x1, y1, z1 = q_dir
     w2, x2, y2, z2 = q_roll
-    return [w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2]
+    return [
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ]
 
 
 def direction(polar_deg: float, azimuth_deg: float) -> np.ndarray:
@@ -40,8 +50,7 @@ def direction(polar_deg: float, azimuth_deg: float) -> np.ndarray:
     return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
 
 
-def write_capture(root: Path, orientations: list, reference: int = 0,
-                  truncate: tuple = ()) -> Path:
+def write_capture(root: Path, orientations: list, reference: int = 0, truncate: tuple = ()) -> Path:
     """A capture of tiny noise frames with the given orientations (None: no orientation)."""
     (root / "frames").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
@@ -117,7 +126,8 @@ def test_rare_oblique_views_win_over_many_near_duplicates(tmp_path):
     spread = selection.info["spread"]
     assert spread["polar_max_deg"] == pytest.approx(60.0, abs=0.01)
     assert spread["max_pairwise_deg"] == pytest.approx(
-        angle_deg(direction(60, 0), direction(60, 120)), abs=0.01)
+        angle_deg(direction(60, 0), direction(60, 120)), abs=0.01
+    )
     assert ctx.record["selected"] == [4, 20, 21, 22]
     json.dumps(selection.to_state()[0])
     json.dumps(ctx.record)
@@ -164,8 +174,10 @@ def test_reference_axis_rotates_the_hemisphere_to_the_reference_view(tmp_path):
     R = rotation_to_axis(direction(90, 0))
     assert np.allclose(R @ [0, 0, 1], direction(90, 0))
     # a sample on a wall: cameras look at it horizontally, around world +x
-    dirs = [direction(90, 0)] + [direction(90 - 40 * math.cos(a), 40 * math.sin(a))
-                                 for a in np.linspace(0, 2 * math.pi, 9)[:-1]]
+    dirs = [direction(90, 0)] + [
+        direction(90 - 40 * math.cos(a), 40 * math.sin(a))
+        for a in np.linspace(0, 2 * math.pi, 9)[:-1]
+    ]
     capture = open_capture(write_capture(tmp_path, [quaternion_for_direction(d) for d in dirs]))
     selection, _ = select(capture, count=5, axis="reference")
     assert selection.info["axis"] == pytest.approx([1.0, 0.0, 0.0], abs=1e-4)

@@ -1,4 +1,5 @@
 """The simulated capture rig: exactness of the truth, conventions, determinism, statistics."""
+
 from __future__ import annotations
 
 import math
@@ -13,14 +14,19 @@ from difftex.simulator import load_scene
 from difftex.simulator import mitsuba_render as mr
 from difftex.simulator.diffuse import diffuse_pass
 from difftex.simulator.environment import EnvironmentSpec, irradiance, radiance_map
-from difftex.simulator.geometry import (Intrinsics, apply_homography, look_at, matrix_to_rotvec,
-                                        pixel_rays, quaternion_to_matrix)
+from difftex.simulator.geometry import (
+    Intrinsics,
+    apply_homography,
+    look_at,
+    matrix_to_rotvec,
+    pixel_rays,
+    quaternion_to_matrix,
+)
 from difftex.simulator.rig import prepare
 from difftex.simulator.scene import ImuSpec, builtin_scene_path
 from difftex.simulator.sensor import Sensor
-from difftex.simulator.trajectory import ImuModel
 from difftex.simulator.testing import make_capture
-
+from difftex.simulator.trajectory import ImuModel
 
 #: the Mitsuba variant: its users render (tests/conftest.py marks them ``render``)
 RENDER_FIXTURES = {"variant"}
@@ -40,16 +46,26 @@ def _tiny_setup(name="studio", **values):
 def _diffuse_renderer(setup, variant):
     mi = mr.mitsuba(variant)
     s, m = setup.scene, setup.scene.material
-    return mr.Renderer(variant, mr.scene_dict(
-        mi, setup.env, s.environment.rotation_deg, m.size_m, m.thickness_m, s.base.size_m,
-        mr.diffuse_bsdf(mi, setup.flat.albedo),
-        mr.diffuse_bsdf(mi, constant=setup.flat.base_albedo)))
+    return mr.Renderer(
+        variant,
+        mr.scene_dict(
+            mi,
+            setup.env,
+            s.environment.rotation_deg,
+            m.size_m,
+            m.thickness_m,
+            s.base.size_m,
+            mr.diffuse_bsdf(mi, setup.flat.albedo),
+            mr.diffuse_bsdf(mi, constant=setup.flat.base_albedo),
+        ),
+    )
 
 
 def test_analytic_diffuse_agrees_with_mitsuba_within_mc_error(variant):
     # an asymmetric texture and an off-centre principal point catch flips and offsets
-    setup = _tiny_setup(**{"material.albedo": {"generator": "wood"}, "camera.cx": 17.0,
-                           "camera.cy": 16.5})
+    setup = _tiny_setup(
+        **{"material.albedo": {"generator": "wood"}, "camera.cx": 17.0, "camera.cy": 16.5}
+    )
     r = _diffuse_renderer(setup, variant)
     for i in (0, 2):
         pose = setup.planned[i].pose
@@ -76,14 +92,19 @@ def test_irradiance_closed_forms():
 
 @pytest.mark.parametrize("env_type", ["studio", "sun"])
 def test_irradiance_agrees_with_mitsuba_white_plane(variant, env_type):
-    spec = EnvironmentSpec(type=env_type, resolution=1024 if env_type == "studio" else 2048,
-                           rotation_deg=33.0, sun_elevation_deg=40.0)
+    spec = EnvironmentSpec(
+        type=env_type,
+        resolution=1024 if env_type == "studio" else 2048,
+        rotation_deg=33.0,
+        sun_elevation_deg=40.0,
+    )
     env = radiance_map(spec)
     e = irradiance(env)
     mi = mr.mitsuba(variant)
     white = mr.diffuse_bsdf(mi, constant=[1.0, 1.0, 1.0])
-    r = mr.Renderer(variant, mr.scene_dict(mi, env, spec.rotation_deg, (0.2, 0.15), 0.0005, 20.0,
-                                           white, white))
+    r = mr.Renderer(
+        variant, mr.scene_dict(mi, env, spec.rotation_deg, (0.2, 0.15), 0.0005, 20.0, white, white)
+    )
     intr = Intrinsics.from_fov(8, 6, 20.0)
     pose = look_at([0.03, -0.02, 0.5], [0.0, 0.0, 0.0], [0, 1, 0])
     img = r.render(intr, pose, 4096, 3)
@@ -119,6 +140,7 @@ def test_capture_loads_with_truth(sim_capture):
 
 def _truth_yaml(directory):
     import yaml
+
     return yaml.safe_load((directory / "ground_truth" / "truth.yaml").read_text())
 
 
@@ -127,14 +149,18 @@ def test_homographies_reproject_corners_and_diffuse(sim_capture):
     truth = _truth_yaml(sim_capture)
     corners_ref = np.array(truth["material_corners"])
     k = cap.camera.matrix()
-    setup = prepare(load_scene(builtin_scene_path("studio"),
-                               values={"camera.width": 320, "camera.height": 240,
-                                       "trajectory.frames": 12}))
+    setup = prepare(
+        load_scene(
+            builtin_scene_path("studio"),
+            values={"camera.width": 320, "camera.height": 240, "trajectory.frames": 12},
+        )
+    )
     ref_diffuse, cover = diffuse_pass(setup.flat, setup.intr, setup.planned[0].pose, 2)
     inner = cv2.erode((cover > 0.999).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
     w, h = truth["material_size_m"]
-    world = np.array([[-w / 2, h / 2, 0, 1], [w / 2, h / 2, 0, 1], [w / 2, -h / 2, 0, 1],
-                      [-w / 2, -h / 2, 0, 1]])
+    world = np.array(
+        [[-w / 2, h / 2, 0, 1], [w / 2, h / 2, 0, 1], [w / 2, -h / 2, 0, 1], [-w / 2, -h / 2, 0, 1]]
+    )
     for i, frame in enumerate(truth["frames"]):
         c2w = np.array(frame["camera_to_world"])
         pc = (np.linalg.inv(c2w) @ world.T).T[:, :3]
@@ -152,8 +178,9 @@ def test_homographies_reproject_corners_and_diffuse(sim_capture):
         for shift in (0.0, 0.5):
             h = np.array([[1, 0, shift], [0, 1, 0], [0, 0, 1.0]]) @ hom
             warped = cv2.warpPerspective(diffuse, h, (320, 240), flags=cv2.INTER_LINEAR)
-            nccs.append(np.corrcoef(cv2.GaussianBlur(warped, (0, 0), 1.0)[inner].ravel(),
-                                    ref_blur)[0, 1])
+            nccs.append(
+                np.corrcoef(cv2.GaussianBlur(warped, (0, 0), 1.0)[inner].ravel(), ref_blur)[0, 1]
+            )
         assert nccs[0] > 0.995 and nccs[1] < nccs[0], (i, nccs)
 
 
@@ -161,6 +188,7 @@ def linear_light_warp(texture_u8: np.ndarray, h: np.ndarray, size, ss: int = 4) 
     """Warp an sRGB image as a camera would see it: in linear light, area-averaged over each
     output pixel (ss x ss sub-pixels), then re-encoded; returns 8-bit-scale floats."""
     from difftex.simulator.colour import linear_to_srgb, srgb_to_linear
+
     s = np.array([[ss, 0, 0.5 * ss - 0.5], [0, ss, 0.5 * ss - 0.5], [0, 0, 1.0]])
     lin = srgb_to_linear(texture_u8 / 255.0).astype(np.float32)
     big = cv2.warpPerspective(lin, s @ h, (size[0] * ss, size[1] * ss), flags=cv2.INTER_LINEAR)
@@ -206,7 +234,7 @@ def test_orientation_convention_points_back_camera_at_sample(sim_capture):
         reported = quaternion_to_matrix(cap.frames[i].orientation)
         assert np.degrees(np.linalg.norm(matrix_to_rotvec(reported @ r.T))) < 5.0
     ref = quaternion_to_matrix(truth["frames"][0]["orientation_true"])
-    assert (ref @ [0, 0, 1])[2] > math.cos(math.radians(5))   # nearly parallel above
+    assert (ref @ [0, 0, 1])[2] > math.cos(math.radians(5))  # nearly parallel above
     elevations = [f["elevation_deg"] for f in truth["frames"][1:]]
     assert min(elevations) >= 35 - 1e-6 and max(elevations) <= 80 + 1e-6
 
@@ -242,8 +270,9 @@ def test_sensor_noise_statistics():
         flat = np.full((200, 200, 3), level, np.float64)
         stored = sensor.record(flat, rng).astype(np.float64) / 65535
         from difftex.simulator.colour import srgb_to_linear
+
         lin = srgb_to_linear(stored)
-        assert np.std(lin) == pytest.approx(math.sqrt(0.001 * level + 0.01 ** 2), rel=0.03)
+        assert np.std(lin) == pytest.approx(math.sqrt(0.001 * level + 0.01**2), rel=0.03)
         assert np.mean(lin) == pytest.approx(level, abs=2e-3)
 
 
@@ -251,6 +280,7 @@ def test_sensor_noise_statistics():
 def test_specular_pass_nonnegative_and_sun_clips(variant, tmp_path):
     setup = _tiny_setup("sun_clipped", **{"camera.width": 96, "camera.height": 72})
     from difftex.simulator.rig import specular_renderer
+
     r = specular_renderer(setup, variant)
     peak = 0.0
     for i, planned in enumerate(setup.planned):
@@ -258,8 +288,13 @@ def test_specular_pass_nonnegative_and_sun_clips(variant, tmp_path):
         assert np.all(np.isfinite(spec)) and spec.min() >= 0.0
         peak = max(peak, float(spec.max()))
     assert peak > 0
-    cap_dir = make_capture(tmp_path / "sun", "sun_clipped", camera__width=160, camera__height=120,
-                           trajectory__frames=30)
+    cap_dir = make_capture(
+        tmp_path / "sun",
+        "sun_clipped",
+        camera__width=160,
+        camera__height=120,
+        trajectory__frames=30,
+    )
     truth = _truth_yaml(cap_dir)
     assert max(f["clipped_fraction"] for f in truth["frames"]) > 0.002
     frames = [cv2.imread(str(p)) for p in sorted((cap_dir / "frames").glob("*.png"))]
@@ -268,12 +303,20 @@ def test_specular_pass_nonnegative_and_sun_clips(variant, tmp_path):
 
 def test_sun_highlight_where_the_mirror_reflection_predicts(variant, tmp_path):
     # bearing 100 + rotation 50 = 150 degrees; a high sun puts its mirror image near the centre
-    cap_dir = make_capture(tmp_path / "hl", "sun_clipped", camera__width=160, camera__height=120,
-                           trajectory__frames=0, render__spp=16,
-                           sets={"environment.sun_elevation_deg": 78.0,
-                                 "environment.sun_azimuth_deg": 100.0,
-                                 "environment.rotation_deg": 50.0,
-                                 "material.specular.roughness": 0.03})
+    cap_dir = make_capture(
+        tmp_path / "hl",
+        "sun_clipped",
+        camera__width=160,
+        camera__height=120,
+        trajectory__frames=0,
+        render__spp=16,
+        sets={
+            "environment.sun_elevation_deg": 78.0,
+            "environment.sun_azimuth_deg": 100.0,
+            "environment.rotation_deg": 50.0,
+            "material.specular.roughness": 0.03,
+        },
+    )
     truth = _truth_yaml(cap_dir)
     hl = truth["highlight"]
     light = np.array(hl["light_direction"])
@@ -305,18 +348,26 @@ def test_exposure_jitter_scales_frames_and_keeps_the_truth(tmp_path):
     times its recorded gain (linear, per channel); the reference and the diffuse truth are
     unchanged."""
     from difftex.simulator.colour import srgb_to_linear
+
     small = dict(camera__width=96, camera__height=72, trajectory__frames=3, render__spp=2)
     clean = make_capture(tmp_path / "clean", "studio", **small)
-    jit = make_capture(tmp_path / "jit", "studio", camera__exposure_jitter=0.1,
-                       camera__white_balance_jitter=0.03, **small)
+    jit = make_capture(
+        tmp_path / "jit",
+        "studio",
+        camera__exposure_jitter=0.1,
+        camera__white_balance_jitter=0.03,
+        **small,
+    )
     truth = _truth_yaml(jit)
     gains = np.array([f["exposure_gain_rgb"] for f in truth["frames"]])
     assert np.all(gains[0] == 1.0) and np.all(np.abs(np.log(gains[1:])) < 0.6)
     assert np.abs(gains[1:] - 1).max() > 0.03
-    assert np.all([f["exposure_gain_rgb"] == [1.0, 1.0, 1.0]
-                   for f in _truth_yaml(clean)["frames"]])
-    for rel in ("frames/0000.png", "ground_truth/diffuse_reference.png",
-                "ground_truth/diffuse_texture.png"):
+    assert np.all([f["exposure_gain_rgb"] == [1.0, 1.0, 1.0] for f in _truth_yaml(clean)["frames"]])
+    for rel in (
+        "frames/0000.png",
+        "ground_truth/diffuse_reference.png",
+        "ground_truth/diffuse_texture.png",
+    ):
         assert (clean / rel).read_bytes() == (jit / rel).read_bytes(), rel
     for i in (1, 2, 3):
         a = srgb_to_linear(cv2.imread(str(clean / f"frames/{i:04d}.png"))[..., ::-1] / 255.0)
@@ -337,6 +388,7 @@ def test_specular_floor_takes_the_least_specular_through_the_true_warp():
     dim columns land (10..29, not -10..9: the warp's direction), 5 where only A sees the
     pixel or B is brighter, 9 where only B does, 0 where no frame does."""
     from difftex.simulator.floor import SpecularFloor
+
     floor = SpecularFloor(20, 60, denoise_px=0)
     floor.add(np.full((20, 40, 3), 5.0, np.float32), np.eye(3))
     b = np.full((20, 40, 3), 9.0, np.float32)
@@ -346,8 +398,8 @@ def test_specular_floor_takes_the_least_specular_through_the_true_warp():
     np.testing.assert_allclose(got[10:29], 1.0)
     np.testing.assert_allclose(got[:10], 5.0)
     np.testing.assert_allclose(got[31:40], 5.0)
-    np.testing.assert_allclose(got[41:49], 9.0)      # only B: A ends at column 39
-    np.testing.assert_allclose(got[50:], 0.0)        # B's last column lands on 49
+    np.testing.assert_allclose(got[41:49], 9.0)  # only B: A ends at column 39
+    np.testing.assert_allclose(got[50:], 0.0)  # B's last column lands on 49
 
 
 def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
@@ -356,6 +408,7 @@ def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
     homographies) lies on it up to the minimum's noise bias, never far above it."""
     from difftex import metrics
     from difftex.simulator.colour import srgb_to_linear
+
     cap = open_capture(sim_capture)
     truth = _truth_yaml(sim_capture)
     assert truth["diffuse_floor_reference"] == "diffuse_floor_reference.png"
@@ -363,7 +416,7 @@ def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
     f = cap.truth.load("diffuse_floor_reference")
     mask = metrics.quad_mask(t.shape, cap.truth.material_corners, erode_px=3)
     gap = (metrics.to_levels(f) - metrics.to_levels(t))[mask]
-    assert gap.min() >= -0.5 and gap.mean() > 0.3           # studio: the softboxes' coat glare
+    assert gap.min() >= -0.5 and gap.mean() > 0.3  # studio: the softboxes' coat glare
     # the same floor in texture space (studio has no vignetting: the same levels on average)
     tt, ft = cap.truth.load("diffuse_texture"), cap.truth.load("diffuse_floor_texture")
     assert ft.shape == tt.shape
@@ -373,12 +426,18 @@ def test_floor_reference_lies_between_the_truth_and_every_frame(sim_capture):
     lowest = np.full(t.shape, np.inf, np.float32)
     for i, h in enumerate(cap.truth.homographies):
         lin = srgb_to_linear(cap.load(i))
-        warped = cv2.warpPerspective(lin, np.asarray(h), (cap.width, cap.height),
-                                     flags=cv2.INTER_LINEAR, borderValue=(np.inf,) * 3)
+        warped = cv2.warpPerspective(
+            lin,
+            np.asarray(h),
+            (cap.width, cap.height),
+            flags=cv2.INTER_LINEAR,
+            borderValue=(np.inf,) * 3,
+        )
         lowest = np.minimum(lowest, warped)
     floor_lin = srgb_to_linear(f)
-    sigma = math.sqrt(cap.metadata["sensor"]["read_noise"] ** 2
-                      + cap.metadata["sensor"]["shot_noise"] * 0.2)
+    sigma = math.sqrt(
+        cap.metadata["sensor"]["read_noise"] ** 2 + cap.metadata["sensor"]["shot_noise"] * 0.2
+    )
     excess = ((lowest - floor_lin) / sigma)[mask]
     excess = excess[np.isfinite(excess)]
     # the minimum keeps some noise bias (measured -0.4 sd; without the floor, against the

@@ -1,4 +1,5 @@
 """Scene files, generators, the `simulate` command, the render cache and the sample capture."""
+
 from __future__ import annotations
 
 import argparse
@@ -22,8 +23,13 @@ from difftex.simulator.testing import make_capture
 from difftex.simulator.textures import GENERATORS, TextureSpec, albedo
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
-TINY = {"camera.width": 64, "camera.height": 48, "trajectory.frames": 2, "render.spp": 1,
-        "render.supersample": 1}
+TINY = {
+    "camera.width": 64,
+    "camera.height": 48,
+    "trajectory.frames": 2,
+    "render.spp": 1,
+    "render.supersample": 1,
+}
 
 
 def _scene_file(tmp_path, text: str, name: str = "scene.yaml") -> Path:
@@ -36,8 +42,16 @@ def test_at_least_eight_scenes_validate():
     files = sorted(SCENES.glob("*.yaml"))
     names = {p.stem for p in files}
     assert len(files) >= 8
-    assert {"studio", "sun_clipped", "mirror", "low_albedo", "low_light_jpeg",
-            "featureless_plate", "two_materials", "real_hdr"} <= names
+    assert {
+        "studio",
+        "sun_clipped",
+        "mirror",
+        "low_albedo",
+        "low_light_jpeg",
+        "featureless_plate",
+        "two_materials",
+        "real_hdr",
+    } <= names
     for path in files:
         scene = load_scene(path)
         assert scene.name == path.stem
@@ -58,13 +72,19 @@ def test_every_scene_renders_a_loadable_capture(name, tmp_path):
 
 
 def test_scene_errors_name_file_line_and_fix(tmp_path):
-    path = _scene_file(tmp_path, "difftex_scene: 1\nmaterial:\n  albedo: {generator: tiles}\n"
-                                 "  sise_m: [0.2, 0.1]\nenvironment: {type: studio}\n")
+    path = _scene_file(
+        tmp_path,
+        "difftex_scene: 1\nmaterial:\n  albedo: {generator: tiles}\n"
+        "  sise_m: [0.2, 0.1]\nenvironment: {type: studio}\n",
+    )
     with pytest.raises(YamlError) as exc:
         load_scene(path)
     assert exc.value.line == 4 and "did you mean 'size_m'" in str(exc.value)
-    good = _scene_file(tmp_path, "difftex_scene: 1\nmaterial:\n  albedo: {generator: wood}\n"
-                                 "environment: {type: studio}\n", "good.yaml")
+    good = _scene_file(
+        tmp_path,
+        "difftex_scene: 1\nmaterial:\n  albedo: {generator: wood}\nenvironment: {type: studio}\n",
+        "good.yaml",
+    )
     with pytest.raises(YamlError, match="camera.width must be an integer"):
         load_scene(good, ["camera.width=wide"])
     with pytest.raises(YamlError, match="not key=value"):
@@ -77,6 +97,7 @@ def test_scene_errors_name_file_line_and_fix(tmp_path):
         load_scene(good, ["environment.file=x.hdr"])
     assert load_scene(good, ["camera.width=320", "trajectory.frames=5"]).camera.width == 320
     from difftex.simulator.scene import validate_scene_file
+
     validate_scene_file(good)
     with pytest.raises(YamlError):
         validate_scene_file(path)
@@ -94,7 +115,7 @@ def test_generators_are_seeded_distinct_and_textured():
         outputs[name] = a
         if name != "constant":
             assert a.std() > 3, name
-        if name not in ("constant", "checker"):      # the two deterministic patterns
+        if name not in ("constant", "checker"):  # the two deterministic patterns
             c, _ = albedo(TextureSpec(name), shape, size, seed=4)
             assert not np.array_equal(a, c), name
     # the printed page is mostly paper with a few percent of dark strokes
@@ -126,11 +147,13 @@ def test_simulate_command_caches_and_guards_output(tmp_path, monkeypatch, capsys
     assert _cli(["simulate", "studio", "--out", str(out), "--force", *sets]) == 0
     assert "cached render" in capsys.readouterr().out
     assert (cached[0] / "frames" / "0001.png").stat().st_mtime_ns == first
-    assert (out / "frames" / "0001.png").read_bytes() == \
-        (cached[0] / "frames" / "0001.png").read_bytes()
+    assert (out / "frames" / "0001.png").read_bytes() == (
+        cached[0] / "frames" / "0001.png"
+    ).read_bytes()
     # another override is another cache entry
-    assert _cli(["simulate", "studio", "--out", str(tmp_path / "o2"), *sets,
-                 "--set", "seed=11"]) == 0
+    assert (
+        _cli(["simulate", "studio", "--out", str(tmp_path / "o2"), *sets, "--set", "seed=11"]) == 0
+    )
     assert len(list((tmp_path / "cache" / "captures").iterdir())) == 2
     with pytest.raises(DifftexError):
         _cli(["simulate", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "o3")])
@@ -175,8 +198,12 @@ def test_concurrent_builds_leave_one_complete_capture(tmp_path):
 
 def _tiny_sample(tmp_path) -> Path:
     tiny = tmp_path / "sample.yaml"
-    tiny.write_text(sample_mod.SAMPLE_SCENE.read_text().replace("width: 640", "width: 64")
-                    .replace("height: 480", "height: 48").replace("frames: 29", "frames: 2"))
+    tiny.write_text(
+        sample_mod.SAMPLE_SCENE.read_text()
+        .replace("width: 640", "width: 64")
+        .replace("height: 480", "height: 48")
+        .replace("frames: 29", "frames: 2")
+    )
     return tiny
 
 
@@ -184,8 +211,12 @@ def _tiny_sample(tmp_path) -> Path:
 def test_sample_capture_builds_once_and_reuses(tmp_path, monkeypatch):
     monkeypatch.setattr(sample_mod, "SAMPLE_SCENE", _tiny_sample(tmp_path))
     results = []
-    threads = [threading.Thread(target=lambda: results.append(
-        sample_mod.sample_capture(tmp_path / "cache"))) for _ in range(2)]
+    threads = [
+        threading.Thread(
+            target=lambda: results.append(sample_mod.sample_capture(tmp_path / "cache"))
+        )
+        for _ in range(2)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -202,12 +233,20 @@ def test_sample_capture_builds_once_and_reuses(tmp_path, monkeypatch):
 @pytest.mark.render
 @pytest.mark.slow
 def test_concurrent_first_use_from_two_processes(tmp_path):
-    code = ("import sys; from difftex.simulator.cache import cached_capture; "
-            "from difftex.simulator.scene import load_scene; "
-            "print(cached_capture(load_scene(sys.argv[1]), sys.argv[2]))")
+    code = (
+        "import sys; from difftex.simulator.cache import cached_capture; "
+        "from difftex.simulator.scene import load_scene; "
+        "print(cached_capture(load_scene(sys.argv[1]), sys.argv[2]))"
+    )
     scene = _tiny_sample(tmp_path)
-    procs = [subprocess.Popen([sys.executable, "-c", code, str(scene), str(tmp_path / "cache")],
-                              stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(scene), str(tmp_path / "cache")],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=300)[0].strip() for p in procs]
     assert [p.returncode for p in procs] == [0, 0]
     assert outs[0] == outs[1]
@@ -235,15 +274,22 @@ def test_exposure_jitter_keys_validate(tmp_path):
     """camera.exposure_jitter / white_balance_jitter parse (default 0) and bad values name the
     line, through the same path `difftex validate` takes."""
     from difftex.simulator.scene import validate_scene_file
+
     body = "difftex_scene: 1\nmaterial:\n  albedo: {generator: wood}\nenvironment: {type: studio}\n"
     assert load_scene(_scene_file(tmp_path, body, "plain.yaml")).camera.exposure_jitter == 0.0
-    good = _scene_file(tmp_path, body + "camera:\n  exposure_jitter: 0.05\n"
-                                        "  white_balance_jitter: 0.01\n", "jitter.yaml")
+    good = _scene_file(
+        tmp_path,
+        body + "camera:\n  exposure_jitter: 0.05\n  white_balance_jitter: 0.01\n",
+        "jitter.yaml",
+    )
     validate_scene_file(good)
     camera = load_scene(good).camera
     assert (camera.exposure_jitter, camera.white_balance_jitter) == (0.05, 0.01)
-    bad = _scene_file(tmp_path, body + "camera:\n  exposure_jitter: 0.05\n"
-                                       "  white_balance_jitter: lots\n", "bad.yaml")
+    bad = _scene_file(
+        tmp_path,
+        body + "camera:\n  exposure_jitter: 0.05\n  white_balance_jitter: lots\n",
+        "bad.yaml",
+    )
     with pytest.raises(YamlError) as exc:
         validate_scene_file(bad)
     assert exc.value.line == 7 and "white_balance_jitter" in str(exc.value)

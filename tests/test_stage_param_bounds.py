@@ -6,6 +6,7 @@ parameters that multiply the work (restarts x iterations, width x height) are re
 stages' ``check_params`` at load time, and the declared maxima themselves finish in bounded time
 on small synthetic inputs, so the bounds are honest.
 """
+
 from __future__ import annotations
 
 import time
@@ -17,43 +18,56 @@ import pytest
 from difftex.cli import main
 from difftex.errors import PipelineError, StageError
 from difftex.pipeline import load_pipeline
-from difftex.registry import default_registry
-
 from difftex.plugins.fit.annealing import Schedule, anneal_chain, initial_states
 from difftex.plugins.fit.annealing_opencl import MAX_CHAIN_STEPS
 from difftex.plugins.fit.edges import refine_corners
 from difftex.plugins.fit.rectangle import RectangleProblem
 from difftex.plugins.fit.stage import MAX_SEARCH_PX, MAX_STEPS, rectangle_problem
 from difftex.plugins.reproject.warp import MAX_SIDE, MAX_TEXELS, reproject, texture_coverage
-from difftex.plugins.segment.floodfill import (MAX_RADIUS, SegmentationError,
-                                              segment_floodfill)
+from difftex.plugins.segment.floodfill import MAX_RADIUS, SegmentationError, segment_floodfill
+from difftex.registry import default_registry
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = str(ROOT / "pipelines" / "default.yaml")
 #: stage id in default.yaml of each of these stage families (fitter/reprojector: the OpenCL
 #: stages; their reference twins declare the same parameters)
-STAGE_IDS = {"selector.hemisphere": "select", "scorer.ncc": "score",
-             "segmenter.floodfill": "segment", "fitter.annealing_opencl": "fit",
-             "reprojector.opencl": "reproject"}
-ABSURD = ("1e308", "-1e308", "2147483647", "-2147483648", str(10 ** 400))
+STAGE_IDS = {
+    "selector.hemisphere": "select",
+    "scorer.ncc": "score",
+    "segmenter.floodfill": "segment",
+    "fitter.annealing_opencl": "fit",
+    "reprojector.opencl": "reproject",
+}
+ABSURD = ("1e308", "-1e308", "2147483647", "-2147483648", str(10**400))
 #: seconds a function may take at a declared maximum (shared, slow CI cores)
 TIME_LIMIT_S = 30.0
 
 REGISTRY = default_registry()
 FAMILIES = ("selector.", "scorer.", "segmenter.", "fitter.", "reprojector.")
-NUMERIC = [(e.name, p) for e in REGISTRY.entries() if e.name.startswith(FAMILIES)
-           for p in e.cls.params if p.type in ("int", "float")]
+NUMERIC = [
+    (e.name, p)
+    for e in REGISTRY.entries()
+    if e.name.startswith(FAMILIES)
+    for p in e.cls.params
+    if p.type in ("int", "float")
+]
 
 
 def test_every_numeric_parameter_is_bounded():
     assert NUMERIC
-    unbounded = [f"{name}.{p.name}" for name, p in NUMERIC
-                 if p.choices is None and (p.minimum is None or p.maximum is None)]
+    unbounded = [
+        f"{name}.{p.name}"
+        for name, p in NUMERIC
+        if p.choices is None and (p.minimum is None or p.maximum is None)
+    ]
     assert unbounded == []
 
 
-@pytest.mark.parametrize("stage,param", [(n, p) for n, p in NUMERIC if n in STAGE_IDS],
-                         ids=lambda v: getattr(v, "name", v))
+@pytest.mark.parametrize(
+    "stage,param",
+    [(n, p) for n, p in NUMERIC if n in STAGE_IDS],
+    ids=lambda v: getattr(v, "name", v),
+)
 def test_absurd_values_are_refused_at_load(stage, param):
     key = f"{STAGE_IDS[stage]}.{param.name}"
     for value in ABSURD:
@@ -62,15 +76,25 @@ def test_absurd_values_are_refused_at_load(stage, param):
         assert key in str(err.value)
 
 
-@pytest.mark.parametrize("overrides", [
-    ["segment.noise_floor=1e308"], ["segment.open_radius=2147483647"],
-    ["segment.close_radius=2147483647"], ["segment.open_radius=5000"],
-    ["fit.refine_search_px=1e308"], ["fit.refine_search_px=100000"],
-    ["fit.restarts=1000", "fit.iterations=1000000"], ["fit.restarts=1000", "fit.iterations=21"],
-    ["fit.restarts=100", "fit.population=4096", "fit.iterations=200"],
-    ["reproject.width=32768"], ["reproject.width=1", "reproject.height=32768"],
-    ["reproject.width=8192"], ["reproject.width=4096", "reproject.height=4097"],
-], ids=lambda v: " ".join(v))
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["segment.noise_floor=1e308"],
+        ["segment.open_radius=2147483647"],
+        ["segment.close_radius=2147483647"],
+        ["segment.open_radius=5000"],
+        ["fit.refine_search_px=1e308"],
+        ["fit.refine_search_px=100000"],
+        ["fit.restarts=1000", "fit.iterations=1000000"],
+        ["fit.restarts=1000", "fit.iterations=21"],
+        ["fit.restarts=100", "fit.population=4096", "fit.iterations=200"],
+        ["reproject.width=32768"],
+        ["reproject.width=1", "reproject.height=32768"],
+        ["reproject.width=8192"],
+        ["reproject.width=4096", "reproject.height=4097"],
+    ],
+    ids=lambda v: " ".join(v),
+)
 def test_reported_cases_exit_2_at_load(overrides, capsys, tmp_path):
     args = ["run", DEFAULT, "--out", str(tmp_path / "out")]
     for text in overrides:
@@ -83,10 +107,18 @@ def test_reported_cases_exit_2_at_load(overrides, capsys, tmp_path):
 
 def test_products_at_their_maxima_load():
     load_pipeline(DEFAULT, overrides=["fit.restarts=100", f"fit.iterations={MAX_STEPS // 100}"])
-    load_pipeline(DEFAULT, overrides=[f"reproject.width={MAX_SIDE}",
-                                      f"reproject.height={MAX_TEXELS // MAX_SIDE}"])
-    load_pipeline(DEFAULT, overrides=["fit.restarts=1", "fit.population=4096",
-                                      f"fit.iterations={MAX_CHAIN_STEPS // 4096}"])
+    load_pipeline(
+        DEFAULT,
+        overrides=[f"reproject.width={MAX_SIDE}", f"reproject.height={MAX_TEXELS // MAX_SIDE}"],
+    )
+    load_pipeline(
+        DEFAULT,
+        overrides=[
+            "fit.restarts=1",
+            "fit.population=4096",
+            f"fit.iterations={MAX_CHAIN_STEPS // 4096}",
+        ],
+    )
 
 
 def _timed(fn, *args, allowed=(), **kwargs):
@@ -104,17 +136,23 @@ def _timed(fn, *args, allowed=(), **kwargs):
 def _plate(size=96):
     """A grey plate on a darker table, BGR float."""
     image = np.full((size, size, 3), 0.25, np.float32)
-    image[size // 4:3 * size // 4, size // 5:4 * size // 5] = (0.7, 0.6, 0.5)
+    image[size // 4 : 3 * size // 4, size // 5 : 4 * size // 5] = (0.7, 0.6, 0.5)
     return image
 
 
 def test_segmenter_maxima_finish():
     image = _plate()
     # at extreme values no sample may be left: a SegmentationError (exit 2), not a hang
-    for options in ({"noise_floor": 100.0}, {"outlier_sigma": 100.0}, {"tolerance": 1000.0},
-                    {"open_radius": MAX_RADIUS}, {"close_radius": MAX_RADIUS},
-                    {"refine_passes": 100, "shading_sigma": 4096.0}, {"border_width": 4096.0},
-                    {"sample_tolerance": 1000.0, "open_radius": MAX_RADIUS}):
+    for options in (
+        {"noise_floor": 100.0},
+        {"outlier_sigma": 100.0},
+        {"tolerance": 1000.0},
+        {"open_radius": MAX_RADIUS},
+        {"close_radius": MAX_RADIUS},
+        {"refine_passes": 100, "shading_sigma": 4096.0},
+        {"border_width": 4096.0},
+        {"sample_tolerance": 1000.0, "open_radius": MAX_RADIUS},
+    ):
         _timed(segment_floodfill, image, allowed=SegmentationError, **options)
 
 
@@ -139,6 +177,7 @@ def test_fitter_maxima_finish():
 def test_singular_projection_is_a_stage_error(tmp_path):
     class Capture:
         yaml_path = tmp_path / "capture.yaml"
+
     K = np.array([[80.0, 0, 1e308], [0, 80.0, 30], [0, 0, 1]])
     with pytest.raises(StageError, match="intrinsics"):
         rectangle_problem("fit", Capture(), np.ones((8, 8), bool), K, None)

@@ -1,6 +1,7 @@
 """Frames are decoded once and streamed (issue 15): the grey thumbnails the matcher keeps are
 exactly what the scorer would compute, threads change no score, and the bounded frame cache
 keeps the reference."""
+
 from __future__ import annotations
 
 import cv2
@@ -10,14 +11,16 @@ import pytest
 from difftex.artifacts import Alignment
 from difftex.capture import open_capture
 from difftex.imaging import as_grey
-from difftex.plugins.score.ncc import ReferenceGrid, ScorerConfig, NccScorer, score_aligned
+from difftex.plugins.score.ncc import NccScorer, ReferenceGrid, ScorerConfig, score_aligned
 
 
 @pytest.fixture(scope="module")
 def capture_dir(tmp_path_factory):
     from difftex.simulator.testing import make_capture
-    return make_capture(None, "studio", cache=True, camera__width=800, camera__height=600,
-                        trajectory__frames=5)
+
+    return make_capture(
+        None, "studio", cache=True, camera__width=800, camera__height=600, trajectory__frames=5
+    )
 
 
 def test_grey_thumbnail_is_the_scorers_reduction(capture_dir):
@@ -59,3 +62,16 @@ def test_frame_cache_keeps_the_reference(capture_dir, monkeypatch):
         cap.load(i)
     assert cap.reference in cap._decoded and len(cap._decoded) == 2
     assert others[-1] in cap._decoded
+
+
+def test_previews_are_kept_at_decode_for_report_html(capture_dir):
+    cap = open_capture(capture_dir)
+    raw = cap.load_raw(1)
+    assert 1 in cap._previews  # made while decoding: report.html decodes nothing again
+    preview, why = cap.try_preview(1)
+    assert why is None and max(preview.shape[:2]) == 320 and preview.dtype == raw.dtype
+    assert np.array_equal(
+        preview, cv2.resize(raw, preview.shape[1::-1], interpolation=cv2.INTER_AREA)
+    )
+    fresh, _ = open_capture(capture_dir).try_preview(2)  # never decoded: decoded now
+    assert fresh.shape == preview.shape

@@ -1,6 +1,7 @@
 """The test suite's own layout (issue 18, "test hygiene"): no test module imports another (shared
 builders live in tests/helpers.py, tests/conftest.py or a helper module whose name does not start
 with ``test_``), and the markers the suite uses are registered."""
+
 from __future__ import annotations
 
 import ast
@@ -20,31 +21,45 @@ def imports_of_test_modules(path: Path) -> list[tuple[int, str]]:
             names = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             names = [node.module or ""]
-            if node.level or not node.module:   # from . import test_x
+            if node.level or not node.module:  # from . import test_x
                 names += [alias.name for alias in node.names]
         else:
             continue
-        found += [(node.lineno, name) for name in names
-                  if name.split(".")[-1].startswith("test_") or name.startswith("tests.test_")
-                  or name.split(".")[0].startswith("test_")]
+        found += [
+            (node.lineno, name)
+            for name in names
+            if name.split(".")[-1].startswith("test_")
+            or name.startswith("tests.test_")
+            or name.split(".")[0].startswith("test_")
+        ]
     return found
 
 
 def test_the_checker_sees_every_import_form(tmp_path):
     sample = tmp_path / "test_sample.py"
-    sample.write_text("import os\nimport test_a\nimport test_b as b\nfrom test_c import x\n"
-                      "from tests.test_d import y\nfrom . import test_e\n"
-                      "def f():\n    from test_f import z\n"
-                      "from helpers import test_like_name\nimport fuzz_support\n")
+    sample.write_text(
+        "import os\nimport test_a\nimport test_b as b\nfrom test_c import x\n"
+        "from tests.test_d import y\nfrom . import test_e\n"
+        "def f():\n    from test_f import z\n"
+        "from helpers import test_like_name\nimport fuzz_support\n"
+    )
     assert [name for _, name in sorted(imports_of_test_modules(sample))] == [
-        "test_a", "test_b", "test_c", "tests.test_d", "test_e", "test_f"]
+        "test_a",
+        "test_b",
+        "test_c",
+        "tests.test_d",
+        "test_e",
+        "test_f",
+    ]
 
 
 @pytest.mark.parametrize("path", TEST_MODULES, ids=[p.name for p in TEST_MODULES])
 def test_no_test_module_imports_another(path):
     found = imports_of_test_modules(path)
-    assert not found, (f"{path.name} imports test modules {found}: move the shared piece into "
-                       "tests/helpers.py, tests/conftest.py or a helper module not named test_*")
+    assert not found, (
+        f"{path.name} imports test modules {found}: move the shared piece into "
+        "tests/helpers.py, tests/conftest.py or a helper module not named test_*"
+    )
 
 
 def test_the_markers_are_registered(pytestconfig):

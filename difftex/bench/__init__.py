@@ -11,14 +11,19 @@ serial or Dask scheduling), :mod:`.results` (rows, files), :mod:`.summary` (Mark
 :mod:`.cli` (the subcommand). Submodules are imported lazily so that ``python -m
 difftex.bench.execute`` (the worker) stays light.
 """
+
 from __future__ import annotations
 
 import importlib
 
 _EXPORTS = {
-    "load_suite": "suite", "Suite": "suite", "SuiteError": "suite",
-    "run_suite": "execute", "find_renderer": "execute",
-    "load_results": "results", "compare_results": "compare",
+    "load_suite": "suite",
+    "Suite": "suite",
+    "SuiteError": "suite",
+    "run_suite": "execute",
+    "find_renderer": "execute",
+    "load_results": "results",
+    "compare_results": "compare",
 }
 
 

@@ -20,6 +20,7 @@ signature is ``capture_for_scene(scene_path: str, sets: dict, cache_dir: str | N
 
 The worker process is this module run as ``python -m difftex.bench.execute TASK.json``.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,9 +30,9 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Iterator
 
 log = logging.getLogger("difftex")
 
@@ -43,6 +44,7 @@ MARKER = ".difftex-bench"
 
 # --------------------------------------------------------------------------- renderer
 
+
 def find_renderer(name: str = RENDERER_NAME) -> Callable[[str, dict, str | None], str]:
     """The function that renders a scene file into a (cached) capture directory."""
     from difftex.errors import PluginError
@@ -52,20 +54,26 @@ def find_renderer(name: str = RENDERER_NAME) -> Callable[[str, dict, str | None]
         module, _, attr = spec.partition(":")
         try:
             import importlib
+
             return getattr(importlib.import_module(module), attr)
         except Exception as exc:
-            raise PluginError(f"${RENDERER_ENV}={spec!r} cannot be loaded ({exc})",
-                              fix="set it to module:function, or unset it") from None
+            raise PluginError(
+                f"${RENDERER_ENV}={spec!r} cannot be loaded ({exc})",
+                fix="set it to module:function, or unset it",
+            ) from None
     for ep in metadata.entry_points(group=RENDERERS_GROUP):
         if ep.name == name:
             try:
                 return ep.load()
             except Exception as exc:
-                raise PluginError(f"the scene renderer {ep.value!r} failed to load ({exc})",
-                                  fix="reinstall difftex with its simulator") from None
-    raise PluginError(f"no scene renderer is installed (entry-point group {RENDERERS_GROUP!r})",
-                      fix="install difftex with its simulator, or list captures instead of "
-                          "scenes in the suite")
+                raise PluginError(
+                    f"the scene renderer {ep.value!r} failed to load ({exc})",
+                    fix="reinstall difftex with its simulator",
+                ) from None
+    raise PluginError(
+        f"no scene renderer is installed (entry-point group {RENDERERS_GROUP!r})",
+        fix="install difftex with its simulator, or list captures instead of scenes in the suite",
+    )
 
 
 def render_input(task: dict) -> dict:
@@ -100,16 +108,23 @@ def in_worker_process(task: dict) -> dict:
     result_file.unlink(missing_ok=True)
     started = time.perf_counter()
     with open(task["log_file"], "wb") as log_stream:
-        proc = subprocess.run([sys.executable, "-m", "difftex.bench.execute", task["task_file"]],
-                              stdin=subprocess.DEVNULL, stdout=log_stream, stderr=log_stream,
-                              env=_worker_env())
+        proc = subprocess.run(
+            [sys.executable, "-m", "difftex.bench.execute", task["task_file"]],
+            stdin=subprocess.DEVNULL,
+            stdout=log_stream,
+            stderr=log_stream,
+            env=_worker_env(),
+        )
     wall = time.perf_counter() - started
     if result_file.is_file():
         result = json.loads(result_file.read_text())
     else:
         tail = Path(task["log_file"]).read_text(errors="replace")[-2000:]
-        result = {"status": "error", "error": f"worker process exited with code "
-                                             f"{proc.returncode} and no result: {tail.strip()}"}
+        result = {
+            "status": "error",
+            "error": f"worker process exited with code "
+            f"{proc.returncode} and no result: {tail.strip()}",
+        }
     result["exit_code"] = proc.returncode
     result["process_seconds"] = round(wall, 4)
     return result
@@ -136,6 +151,7 @@ def peak_rss_mb() -> float:
     except OSError:
         pass
     import resource
+
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # ru_maxrss is KiB on Linux, bytes on macOS
     return round(maxrss / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0), 1)
@@ -153,8 +169,11 @@ def _render_in_worker(task: dict) -> dict:
     except Exception as exc:
         traceback.print_exc()
         return {"status": "error", "error": f"{type(exc).__name__}: {exc}", "bad_input": False}
-    return {"status": "ok", "capture": str(capture),
-            "seconds": round(time.perf_counter() - started, 3)}
+    return {
+        "status": "ok",
+        "capture": str(capture),
+        "seconds": round(time.perf_counter() - started, 3),
+    }
 
 
 def _run_in_worker(task: dict) -> dict:
@@ -165,10 +184,17 @@ def _run_in_worker(task: dict) -> dict:
     result: dict = {"status": "ok", "error": None, "baseline_rss_mb": peak_rss_mb()}
     started = time.perf_counter()
     try:
-        report = run(task["pipeline"], capture=task["capture"], out=task["out"],
-                     overrides=task["overrides"], use_cache=task["use_cache"],
-                     cache_dir=task.get("cache_dir"), overwrite=True, debug=task["debug"],
-                     progress=Progress(enabled=False))
+        report = run(
+            task["pipeline"],
+            capture=task["capture"],
+            out=task["out"],
+            overrides=task["overrides"],
+            use_cache=task["use_cache"],
+            cache_dir=task.get("cache_dir"),
+            overwrite=True,
+            debug=task["debug"],
+            progress=Progress(enabled=False),
+        )
         report.pop("out", None)
         result["report"] = report
     except DifftexError as exc:
@@ -194,6 +220,7 @@ def _worker_main(task_file: str) -> int:
 
 # --------------------------------------------------------------------------- scheduling
 
+
 class SerialExecutor:
     """Runs tasks one after the other in this process (no Dask)."""
 
@@ -216,8 +243,11 @@ class DaskExecutor:
             from dask.distributed import Client, LocalCluster
         except ImportError:
             from difftex.errors import DifftexError
-            raise DifftexError("running on several workers needs dask.distributed",
-                               fix='pip install "dask[distributed]", or pass --workers 1') from None
+
+            raise DifftexError(
+                "running on several workers needs dask.distributed",
+                fix='pip install "dask[distributed]", or pass --workers 1',
+            ) from None
         self.cluster = None
         if scheduler:
             self.client = Client(scheduler)
@@ -226,18 +256,25 @@ class DaskExecutor:
             # Threads, not processes: each task only waits on its own worker process, and an
             # in-process cluster needs no ports and no re-import of the caller's __main__.
             n = workers or os.cpu_count() or 1
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=False,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=False,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            )
             self.client = Client(self.cluster)
             self.description = f"dask LocalCluster, {n} workers"
         self.workers = len(self.client.scheduler_info().get("workers", {})) or workers or 1
 
     def map_unordered(self, fn: Callable[[dict], dict], tasks: list[dict]) -> Iterator[dict]:
         from dask.distributed import as_completed
+
         if not tasks:
             return
-        futures = self.client.map(fn, tasks, pure=False, key=[f"{fn.__name__}-{t['key']}"
-                                                               for t in tasks])
+        futures = self.client.map(
+            fn, tasks, pure=False, key=[f"{fn.__name__}-{t['key']}" for t in tasks]
+        )
         for future in as_completed(futures):
             yield future.result()
 
@@ -263,6 +300,7 @@ class ProgressBar:
         self.bar = None
         if self.tty and total:
             from tqdm import tqdm
+
             self.bar = tqdm(total=total, desc=desc, unit="run", file=sys.stderr)
 
     def update(self, note: str) -> None:
@@ -280,22 +318,31 @@ class ProgressBar:
 
 # --------------------------------------------------------------------------- the suite
 
+
 def prepare_out_dir(out: Path, overwrite: bool) -> None:
     """OUT may be absent, empty, or a previous bench (marker file); that one only with
     ``overwrite``. Someone else's folder is refused."""
-    from difftex.errors import OutputError
     import shutil
 
+    from difftex.errors import OutputError
+
     if out.exists() and not out.is_dir():
-        raise OutputError("the bench output is a file, not a folder", out,
-                          fix="choose another --out")
+        raise OutputError(
+            "the bench output is a file, not a folder", out, fix="choose another --out"
+        )
     if out.is_dir() and any(out.iterdir()):
         if not (out / MARKER).is_file():
-            raise OutputError("the bench output folder holds files difftex did not write", out,
-                              fix="choose a new or empty --out")
+            raise OutputError(
+                "the bench output folder holds files difftex did not write",
+                out,
+                fix="choose a new or empty --out",
+            )
         if not overwrite:
-            raise OutputError("the bench output folder holds a previous bench", out,
-                              fix="pass --overwrite to replace it, or choose another --out")
+            raise OutputError(
+                "the bench output folder holds a previous bench",
+                out,
+                fix="pass --overwrite to replace it, or choose another --out",
+            )
         for name in ("runs", "logs", "tasks", "plots"):
             shutil.rmtree(out / name, ignore_errors=True)
         for name in ("results.json", "results.csv", "summary.md", "report.html"):
@@ -314,8 +361,9 @@ def default_bench_dir(suite_name: str, base: Path | None = None) -> Path:
     return candidate
 
 
-def render_inputs(suite, executor, out: Path, cache_dir: str | None,
-                  progress: bool | None = None) -> dict[str, dict]:
+def render_inputs(
+    suite, executor, out: Path, cache_dir: str | None, progress: bool | None = None
+) -> dict[str, dict]:
     """Capture directory (and render seconds) of every input, rendering scenes as needed."""
     from .suite import SuiteError
 
@@ -326,13 +374,20 @@ def render_inputs(suite, executor, out: Path, cache_dir: str | None,
             captures[inp.name] = {"capture": str(inp.path), "seconds": 0.0}
         else:
             name = f"render-{inp.slug}"
-            tasks.append({"key": name, "input": inp.name, "scene": str(inp.path),
-                          "sets": dict(inp.sets), "cache_dir": cache_dir,
-                          "task_file": str(out / "tasks" / f"{name}.json"),
-                          "result_file": str(out / "tasks" / f"{name}.result.json"),
-                          "log_file": str(out / "logs" / f"{name}.log")})
+            tasks.append(
+                {
+                    "key": name,
+                    "input": inp.name,
+                    "scene": str(inp.path),
+                    "sets": dict(inp.sets),
+                    "cache_dir": cache_dir,
+                    "task_file": str(out / "tasks" / f"{name}.json"),
+                    "result_file": str(out / "tasks" / f"{name}.result.json"),
+                    "log_file": str(out / "logs" / f"{name}.log"),
+                }
+            )
     if tasks:
-        find_renderer()          # fail before any work when no renderer is installed
+        find_renderer()  # fail before any work when no renderer is installed
     bar = ProgressBar(len(tasks), "render", progress)
     try:
         for result in executor.map_unordered(render_input, tasks):
@@ -340,22 +395,34 @@ def render_inputs(suite, executor, out: Path, cache_dir: str | None,
             if result["status"] != "ok":
                 inp = next(i for i in suite.inputs if i.name == result["input"])
                 if result.get("bad_input"):
-                    raise SuiteError(f"scene {inp.name!r} cannot be rendered: {result['error']}",
-                                     suite.path, inp.line,
-                                     fix="fix the scene file or its 'set:' values")
-                raise RuntimeError(f"rendering scene {inp.name!r} failed: {result['error']} "
-                                   f"(log: {out / 'logs' / ('render-' + inp.slug + '.log')})")
-            captures[result["input"]] = {"capture": result["capture"],
-                                         "seconds": result["seconds"]}
+                    raise SuiteError(
+                        f"scene {inp.name!r} cannot be rendered: {result['error']}",
+                        suite.path,
+                        inp.line,
+                        fix="fix the scene file or its 'set:' values",
+                    )
+                raise RuntimeError(
+                    f"rendering scene {inp.name!r} failed: {result['error']} "
+                    f"(log: {out / 'logs' / ('render-' + inp.slug + '.log')})"
+                )
+            captures[result["input"]] = {"capture": result["capture"], "seconds": result["seconds"]}
     finally:
         bar.close()
     return captures
 
 
-def run_suite(suite, out: str | Path | None = None, *, workers: int | None = None,
-              scheduler: str | None = None, cache: bool | None = None,
-              cache_dir: str | Path | None = None, overwrite: bool = False,
-              progress: bool | None = None, write_report: bool = True) -> dict:
+def run_suite(
+    suite,
+    out: str | Path | None = None,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    cache: bool | None = None,
+    cache_dir: str | Path | None = None,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    write_report: bool = True,
+) -> dict:
     """Run every combination of ``suite`` (a :class:`~.suite.Suite` or a suite path) into
     ``out``; returns the results dict (also written as results.json, results.csv, summary.md,
     report.html). ``cache``: reuse the stage cache (default: the suite's ``cache:``)."""
@@ -370,6 +437,7 @@ def run_suite(suite, out: str | Path | None = None, *, workers: int | None = Non
     use_cache = suite.cache if cache is None else cache
     if cache_dir is None:
         from difftex.cache import default_cache_dir
+
         cache_dir = default_cache_dir()
     cache_dir = str(Path(cache_dir).resolve())
     workers = workers or suite.workers
@@ -392,28 +460,44 @@ def run_suite(suite, out: str | Path | None = None, *, workers: int | None = Non
         n_workers = executor.workers
     finally:
         executor.close()
-    settings = {"executor": description, "workers": n_workers, "scheduler": scheduler,
-                "cache": use_cache, "cache_dir": cache_dir, "debug": suite.debug,
-                "frames_param": suite.frames_param}
-    results = build_results(suite, combos, by_id, captures, out, settings, started_at,
-                            time.perf_counter() - t0)
+    settings = {
+        "executor": description,
+        "workers": n_workers,
+        "scheduler": scheduler,
+        "cache": use_cache,
+        "cache_dir": cache_dir,
+        "debug": suite.debug,
+        "frames_param": suite.frames_param,
+    }
+    results = build_results(
+        suite, combos, by_id, captures, out, settings, started_at, time.perf_counter() - t0
+    )
     if write_report:
         write_outputs(results, out)
     else:
         from .results import write_results_json
+
         write_results_json(results, out / "results.json")
     return results
 
 
-def _run_task(combo, captures: dict, out: Path, use_cache: bool, cache_dir: str,
-              debug: bool) -> dict:
-    return {"key": combo.id, "id": combo.id, "pipeline": str(combo.pipeline.path),
-            "capture": captures[combo.input.name]["capture"],
-            "out": str(out / "runs" / combo.id), "overrides": combo.overrides,
-            "use_cache": use_cache, "cache_dir": cache_dir, "debug": debug,
-            "task_file": str(out / "tasks" / f"{combo.id}.json"),
-            "result_file": str(out / "tasks" / f"{combo.id}.result.json"),
-            "log_file": str(out / "logs" / f"{combo.id}.log")}
+def _run_task(
+    combo, captures: dict, out: Path, use_cache: bool, cache_dir: str, debug: bool
+) -> dict:
+    return {
+        "key": combo.id,
+        "id": combo.id,
+        "pipeline": str(combo.pipeline.path),
+        "capture": captures[combo.input.name]["capture"],
+        "out": str(out / "runs" / combo.id),
+        "overrides": combo.overrides,
+        "use_cache": use_cache,
+        "cache_dir": cache_dir,
+        "debug": debug,
+        "task_file": str(out / "tasks" / f"{combo.id}.json"),
+        "result_file": str(out / "tasks" / f"{combo.id}.result.json"),
+        "log_file": str(out / "logs" / f"{combo.id}.log"),
+    }
 
 
 if __name__ == "__main__":

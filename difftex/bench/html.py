@@ -5,6 +5,7 @@ reference frame and the truth (diffuse_reference with the true quad, diffuse_tex
 pipeline the estimated diffuse image, an error heat map against the truth, the segmentation mask
 with the fitted rectangle (yellow) and the true one (red), and the texture.
 """
+
 from __future__ import annotations
 
 import base64
@@ -45,6 +46,7 @@ img.plot { max-width: 100%; border: 1px solid #ddd; }
 
 # --------------------------------------------------------------------------- pictures
 
+
 def data_uri(image: np.ndarray, kind: str = "jpeg") -> str:
     """``image`` (uint8 BGR or grey) as a data URI."""
     if kind == "png":
@@ -56,11 +58,11 @@ def data_uri(image: np.ndarray, kind: str = "jpeg") -> str:
     return f"data:image/{kind};base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def to_display(image: np.ndarray, width: int = THUMB_WIDTH, *,
-               enlarge: bool = True) -> np.ndarray:
+def to_display(image: np.ndarray, width: int = THUMB_WIDTH, *, enlarge: bool = True) -> np.ndarray:
     """Float [0,1] or integer image -> uint8 BGR, resized to ``width`` (``enlarge`` False:
     only made smaller, to at most ``width`` on its longer side)."""
     from difftex.metrics import to_levels
+
     levels = to_levels(image)
     img = np.clip(levels + 0.5, 0, 255).astype(np.uint8)
     if img.ndim == 2:
@@ -83,15 +85,18 @@ def draw_quad(img: np.ndarray, corners, scale: float, colour, thickness: int = 2
         return
     shift = 4
     pts = np.round((np.asarray(corners, float) + 0.5) * scale * (1 << shift) - 0.5 * (1 << shift))
-    cv2.polylines(img, [pts.astype(np.int32).reshape(-1, 1, 2)], True, colour, thickness,
-                  cv2.LINE_AA, shift)
+    cv2.polylines(
+        img, [pts.astype(np.int32).reshape(-1, 1, 2)], True, colour, thickness, cv2.LINE_AA, shift
+    )
 
 
-def heat_map(diffuse: np.ndarray, truth: np.ndarray, corners,
-             scale_levels: float = HEAT_SCALE_LEVELS) -> np.ndarray:
+def heat_map(
+    diffuse: np.ndarray, truth: np.ndarray, corners, scale_levels: float = HEAT_SCALE_LEVELS
+) -> np.ndarray:
     """|diffuse - truth| (levels, mean over channels) in the inferno colour map; outside the
     scored region (the true quad eroded as diffuse_mse does) dimmed."""
     from difftex.metrics import DEFAULT_ERODE_PX, quad_mask, to_levels
+
     err = np.abs(to_levels(diffuse) - to_levels(truth))
     if err.ndim == 3:
         err = err.mean(axis=2)
@@ -106,6 +111,7 @@ def heat_map(diffuse: np.ndarray, truth: np.ndarray, corners,
 def read_picture(path: Path) -> np.ndarray | None:
     """A picture as float [0, 1], or None when it is missing or cannot be read."""
     from difftex.imageio import read_image, to_float
+
     if not path.is_file():
         return None
     try:
@@ -119,8 +125,10 @@ _read = read_picture
 
 def figure(uri: str, caption: str, css_class: str = "thumb") -> str:
     """An embedded picture with its caption (the text escaped)."""
-    return (f'<figure><img class="{css_class}" src="{uri}" alt="{html.escape(caption)}">'
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    return (
+        f'<figure><img class="{css_class}" src="{uri}" alt="{html.escape(caption)}">'
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+    )
 
 
 _figure = figure
@@ -128,9 +136,16 @@ _figure = figure
 
 def page(title: str, body: list[str], css: str = "") -> str:
     """A whole self-contained page: the bench's style (plus ``css``) and ``body``."""
-    return "\n".join(["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-                      f"<title>{html.escape(title)}</title>",
-                      f"<style>{CSS}{css}</style></head><body>", *body, "</body></html>"])
+    return "\n".join(
+        [
+            "<!DOCTYPE html>",
+            '<html lang="en"><head><meta charset="utf-8">',
+            f"<title>{html.escape(title)}</title>",
+            f"<style>{CSS}{css}</style></head><body>",
+            *body,
+            "</body></html>",
+        ]
+    )
 
 
 class SceneImages:
@@ -138,6 +153,7 @@ class SceneImages:
 
     def __init__(self, capture_dir: str):
         from difftex.capture import open_capture
+
         self.capture = open_capture(capture_dir)
         self.reference = self.capture.load(self.capture.reference)
         truth = self.capture.truth
@@ -149,15 +165,17 @@ class SceneImages:
         return THUMB_WIDTH / self.reference.shape[1]
 
     def figures(self) -> list[str]:
-        out = [_figure(data_uri(to_display(self.reference)),
-                       f"reference frame {self.capture.reference}")]
+        out = [
+            _figure(
+                data_uri(to_display(self.reference)), f"reference frame {self.capture.reference}"
+            )
+        ]
         if self.diffuse_truth is not None:
             img = to_display(self.diffuse_truth)
             draw_quad(img, self.corners, self.scale(), (0, 0, 255), 1)
             out.append(_figure(data_uri(img), "truth: diffuse_reference (true quad in red)"))
         if self.texture_truth is not None:
-            out.append(_figure(data_uri(to_display(self.texture_truth)),
-                               "truth: diffuse_texture"))
+            out.append(_figure(data_uri(to_display(self.texture_truth)), "truth: diffuse_texture"))
         return out
 
 
@@ -169,8 +187,12 @@ def run_figures(row: dict, out: Path, scene: SceneImages) -> list[str]:
         figs.append(_figure(data_uri(to_display(diffuse)), "estimated diffuse"))
         if scene.diffuse_truth is not None and diffuse.shape == scene.diffuse_truth.shape:
             heat = to_display(heat_map(diffuse, scene.diffuse_truth, scene.corners))
-            figs.append(_figure(data_uri(heat), f"|diffuse - truth|, 0 to "
-                                                f"{HEAT_SCALE_LEVELS:.0f} levels (inferno)"))
+            figs.append(
+                _figure(
+                    data_uri(heat),
+                    f"|diffuse - truth|, 0 to {HEAT_SCALE_LEVELS:.0f} levels (inferno)",
+                )
+            )
     mask = _read(run_dir / "debug" / "segment-mask.png")
     base = mask if mask is not None else diffuse
     if base is not None:
@@ -181,8 +203,9 @@ def run_figures(row: dict, out: Path, scene: SceneImages) -> list[str]:
         figs.append(_figure(data_uri(img), f"{what}, fitted rectangle (yellow), truth (red)"))
     texture = _read(run_dir / "texture.png")
     if texture is not None:
-        figs.append(_figure(data_uri(to_display(texture)),
-                            f"texture {texture.shape[1]}x{texture.shape[0]}"))
+        figs.append(
+            _figure(data_uri(to_display(texture)), f"texture {texture.shape[1]}x{texture.shape[0]}")
+        )
     return figs
 
 
@@ -210,9 +233,13 @@ def markdown_to_html(lines: list[str]) -> str:
         head, body = table[0], [r for r in table[2:]]
         out.append("<table><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr>")
         for r in body:
-            out.append("<tr>" + "".join(
-                f'<td class="{"num" if i else ""}">{_inline(c)}</td>' for i, c in enumerate(r))
-                + "</tr>")
+            out.append(
+                "<tr>"
+                + "".join(
+                    f'<td class="{"num" if i else ""}">{_inline(c)}</td>' for i, c in enumerate(r)
+                )
+                + "</tr>"
+            )
         out.append("</table>")
         table.clear()
 
@@ -242,8 +269,10 @@ def markdown_to_html(lines: list[str]) -> str:
 
 def _metrics_text(row: dict) -> str:
     parts = [f"{k} {fmt(row['metrics'][k], k)}" for k in SUMMARY_METRICS if k in row["metrics"]]
-    parts.append(f"{fmt(row['seconds_total'])} s, peak RSS {fmt(row['peak_rss_mb'])} MB, "
-                 f"{row['frames_kept']} of {row['frames_selected']} selected frames kept")
+    parts.append(
+        f"{fmt(row['seconds_total'])} s, peak RSS {fmt(row['peak_rss_mb'])} MB, "
+        f"{row['frames_kept']} of {row['frames_selected']} selected frames kept"
+    )
     return " &middot; ".join(html.escape(p) for p in parts)
 
 
@@ -252,9 +281,11 @@ def scene_sections(results: dict, out: Path) -> list[str]:
     for inp in results["inputs"]:
         rows = [r for r in results["runs"] if r["scene"] == inp["name"]]
         parts.append(f"<h3>{html.escape(inp['name'])}</h3>")
-        parts.append(f"<p class=\"metrics\">{html.escape(inp['kind'])} "
-                     f"<code>{html.escape(inp['path'])}</code> &rarr; capture "
-                     f"<code>{html.escape(inp['capture'])}</code></p>")
+        parts.append(
+            f'<p class="metrics">{html.escape(inp["kind"])} '
+            f"<code>{html.escape(inp['path'])}</code> &rarr; capture "
+            f"<code>{html.escape(inp['capture'])}</code></p>"
+        )
         try:
             scene = SceneImages(inp["capture"])
         except Exception as exc:
@@ -265,8 +296,10 @@ def scene_sections(results: dict, out: Path) -> list[str]:
             parts.append('<div class="run">')
             parts.append(f"<h4>{html.escape(run_label(row))}</h4>")
             if row["status"] != "ok":
-                parts.append(f'<p class="error">{html.escape(row["status"])}: '
-                             f'{html.escape(row["error"] or "")}</p>')
+                parts.append(
+                    f'<p class="error">{html.escape(row["status"])}: '
+                    f"{html.escape(row['error'] or '')}</p>"
+                )
             else:
                 parts.append(f'<p class="metrics">{_metrics_text(row)}</p>')
             parts.append('<div class="figs">' + "".join(run_figures(row, out, scene)) + "</div>")
@@ -280,8 +313,10 @@ def render_report(results: dict, out: Path, plots: dict[str, Path] | None = None
         parts.append('<h2>Plots</h2><div class="figs">')
         for name, path in plots.items():
             uri = "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
-            parts.append(f'<figure><img class="plot" src="{uri}" alt="{html.escape(name)}">'
-                         f"<figcaption>{html.escape(name)}</figcaption></figure>")
+            parts.append(
+                f'<figure><img class="plot" src="{uri}" alt="{html.escape(name)}">'
+                f"<figcaption>{html.escape(name)}</figcaption></figure>"
+            )
         parts.append("</div>")
     parts += scene_sections(results, Path(out))
     return page(f"difftex bench: {results['name']}", parts)

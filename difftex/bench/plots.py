@@ -1,6 +1,7 @@
 """Figures of a bench (matplotlib, drawn off-screen through ``Figure`` without pyplot's global
 state): error per pipeline, seconds per stage, and for frame-count sweeps the seconds and error
 against the number of selected frames (the paper's Table 1 and Figure 5)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,15 +9,21 @@ from pathlib import Path
 from .summary import mean, ordered, run_label, scaling_rows, stage_seconds
 
 ERROR_METRICS = ("texture_mse_aligned", "diffuse_mse", "corner_error_px")
-PLOT_FILES = ("error_per_pipeline.png", "time_per_stage.png", "time_vs_frames.png",
-              "error_vs_frames.png")
+PLOT_FILES = (
+    "error_per_pipeline.png",
+    "time_per_stage.png",
+    "time_vs_frames.png",
+    "error_vs_frames.png",
+)
 DPI = 100
 
 
 def _figure(width: float, height: float):
     from difftex.thirdparty import redirect_matplotlib
+
     redirect_matplotlib()  # its font cache under difftex's, not ~/.cache/matplotlib
     from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     return fig
 
@@ -53,8 +60,12 @@ def error_plot(results: dict, path: Path) -> Path | None:
                 ys.append(row["metrics"].get(metric) if row and row["status"] == "ok" else None)
             values += ys
             xs = [i + (j - (len(labels) - 1) / 2) * width for i in range(len(scenes))]
-            ax.bar([x for x, y in zip(xs, ys) if y is not None],
-                   [y for y in ys if y is not None], width, label=label)
+            ax.bar(
+                [x for x, y in zip(xs, ys) if y is not None],
+                [y for y in ys if y is not None],
+                width,
+                label=label,
+            )
             missing = [x for x, y in zip(xs, ys) if y is None]
             if missing:
                 ax.plot(missing, [0] * len(missing), "x", color="red")
@@ -64,8 +75,9 @@ def error_plot(results: dict, path: Path) -> Path | None:
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_title("error per pipeline (lower is better; x = run failed)")
     handles, names = axes[0].get_legend_handles_labels()
-    fig.legend(handles, names, fontsize="small", ncols=min(len(labels), 4),
-               loc="outside lower center")
+    fig.legend(
+        handles, names, fontsize="small", ncols=min(len(labels), 4), loc="outside lower center"
+    )
     return _save(fig, path)
 
 
@@ -80,8 +92,10 @@ def stage_time_plot(results: dict, path: Path) -> Path | None:
     ax = fig.subplots()
     left = [0.0] * len(labels)
     for sid in ids:
-        widths = [mean(stage_seconds(r).get(sid) for r in rows if run_label(r) == label) or 0.0
-                  for label in labels]
+        widths = [
+            mean(stage_seconds(r).get(sid) for r in rows if run_label(r) == label) or 0.0
+            for label in labels
+        ]
         ax.barh(range(len(labels)), widths, left=left, label=sid)
         left = [a + b for a, b in zip(left, widths)]
     ax.set_yticks(range(len(labels)), labels)
@@ -89,8 +103,7 @@ def stage_time_plot(results: dict, path: Path) -> Path | None:
     ax.set_xlabel("seconds (mean over scenes)")
     ax.set_title("time per stage")
     handles, names = ax.get_legend_handles_labels()
-    fig.legend(handles, names, fontsize="small", ncols=min(len(ids), 7),
-               loc="outside lower center")
+    fig.legend(handles, names, fontsize="small", ncols=min(len(ids), 7), loc="outside lower center")
     ax.grid(axis="x", alpha=0.3)
     return _save(fig, path)
 
@@ -112,8 +125,9 @@ def time_vs_frames_plot(results: dict, path: Path) -> Path | None:
         if ref:
             pts = sorted((int(k), v) for k, v in ref["seconds"].items())
             ax2 = ax.twinx()
-            ax2.plot([p[0] for p in pts], [p[1] for p in pts], "D--", color="grey",
-                     label=ref["label"])
+            ax2.plot(
+                [p[0] for p in pts], [p[1] for p in pts], "D--", color="grey", label=ref["label"]
+            )
             ax2.set_ylabel(f"{ref['label']} seconds", color="grey")
             ax2.set_ylim(bottom=0)
             ax2.legend(fontsize="small", loc="upper center")
@@ -136,8 +150,14 @@ def error_vs_frames_plot(results: dict, path: Path) -> Path | None:
     axes = fig.subplots(len(metrics), 1, squeeze=False)[:, 0]
     for ax, metric in zip(axes, metrics):
         for pipeline in ordered(r["pipeline"] for r in rows):
-            ys = [mean(r["metrics"].get(metric) for r in rows
-                       if r["pipeline"] == pipeline and r["frames"] == n) for n in counts]
+            ys = [
+                mean(
+                    r["metrics"].get(metric)
+                    for r in rows
+                    if r["pipeline"] == pipeline and r["frames"] == n
+                )
+                for n in counts
+            ]
             ax.plot(counts, ys, "o-", label=pipeline)
         ax.set_ylabel(metric)
         ax.set_xlabel("selected frames")
@@ -153,12 +173,12 @@ def write_plots(results: dict, folder: Path) -> dict[str, Path]:
     for name in PLOT_FILES:
         (folder / name).unlink(missing_ok=True)
     sweep = any(r.get("frames") is not None for r in results["runs"])
-    made = {    # a frame sweep shows its errors against the frame count instead
-        "error per pipeline": None if sweep else error_plot(results,
-                                                            folder / "error_per_pipeline.png"),
+    made = {  # a frame sweep shows its errors against the frame count instead
+        "error per pipeline": None
+        if sweep
+        else error_plot(results, folder / "error_per_pipeline.png"),
         "time per stage": stage_time_plot(results, folder / "time_per_stage.png"),
         "time against frame count": time_vs_frames_plot(results, folder / "time_vs_frames.png"),
-        "error against frame count": error_vs_frames_plot(results,
-                                                          folder / "error_vs_frames.png"),
+        "error against frame count": error_vs_frames_plot(results, folder / "error_vs_frames.png"),
     }
     return {k: v for k, v in made.items() if v is not None}

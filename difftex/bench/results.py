@@ -3,6 +3,7 @@
 The metrics in a row are the ``metrics`` of the run's report.json, i.e. what
 :func:`difftex.metrics.compute_metrics` gave inside the runner: the bench never recomputes them.
 """
+
 from __future__ import annotations
 
 import csv
@@ -18,17 +19,40 @@ RESULTS_VERSION = 1
 
 #: +1: higher is better, -1: lower is better, 0: a property of the scene, not of the method
 METRIC_DIRECTION = {
-    "diffuse_mse": -1, "texture_mse": -1, "texture_mse_aligned": -1, "corner_error_px": -1,
-    "diffuse_psnr": +1, "texture_psnr": +1, "texture_ssim": +1, "diffuse_ssim": +1,
-    "highlight_residual": -1, "highlight_residual_reference": 0, "highlight_pixels": 0,
-    "floor_mse": 0, "diffuse_mse_floor": -1, "texture_floor_mse": 0,
+    "diffuse_mse": -1,
+    "texture_mse": -1,
+    "texture_mse_aligned": -1,
+    "corner_error_px": -1,
+    "diffuse_psnr": +1,
+    "texture_psnr": +1,
+    "texture_ssim": +1,
+    "diffuse_ssim": +1,
+    "highlight_residual": -1,
+    "highlight_residual_reference": 0,
+    "highlight_pixels": 0,
+    "floor_mse": 0,
+    "diffuse_mse_floor": -1,
+    "texture_floor_mse": 0,
 }
 #: measured resources, lower is better; never part of the serial == Dask comparison
 RESOURCE_DIRECTION = {"seconds_total": -1, "peak_rss_mb": -1}
 #: the row fields that must not depend on how or where a run was scheduled
-COMPARABLE_FIELDS = ("id", "scene", "pipeline", "frames", "status", "error", "metrics",
-                     "frames_total", "frames_selected", "frames_kept", "selected", "used",
-                     "corners", "texture_size")
+COMPARABLE_FIELDS = (
+    "id",
+    "scene",
+    "pipeline",
+    "frames",
+    "status",
+    "error",
+    "metrics",
+    "frames_total",
+    "frames_selected",
+    "frames_kept",
+    "selected",
+    "used",
+    "corners",
+    "texture_size",
+)
 
 
 class ResultsError(DifftexError):
@@ -37,6 +61,7 @@ class ResultsError(DifftexError):
 
 def metric_keys() -> tuple[str, ...]:
     from difftex.metrics import METRIC_KEYS
+
     return tuple(METRIC_KEYS)
 
 
@@ -61,8 +86,15 @@ def build_row(combo, result: dict, capture: str) -> dict:
         "out": f"runs/{combo.id}",
         "overrides": list(combo.overrides),
         "metrics": dict(report.get("metrics") or {}),
-        "stages": [{"id": s["id"], "plugin": s["plugin"], "seconds": s["seconds"],
-                    "cached": s.get("cached", False)} for s in report.get("stages", [])],
+        "stages": [
+            {
+                "id": s["id"],
+                "plugin": s["plugin"],
+                "seconds": s["seconds"],
+                "cached": s.get("cached", False),
+            }
+            for s in report.get("stages", [])
+        ],
         "seconds_total": report.get("seconds_total"),
         "process_seconds": result.get("process_seconds"),
         "peak_rss_mb": result.get("peak_rss_mb"),
@@ -86,11 +118,24 @@ def check_row(row: dict, expectations) -> list[dict]:
             for metric, limit in bounds.items():
                 value = row["metrics"].get(metric) if row["status"] == "ok" else None
                 ok = value is not None and (value <= limit if side == "max" else value >= limit)
-                checks.append({"id": row["id"], "metric": metric, "bound": side, "limit": limit,
-                               "value": value, "ok": bool(ok), "suite_line": exp.line,
-                               "note": None if value is not None else
-                               (f"run {row['status']}" if row["status"] != "ok"
-                                else "metric not computed")})
+                checks.append(
+                    {
+                        "id": row["id"],
+                        "metric": metric,
+                        "bound": side,
+                        "limit": limit,
+                        "value": value,
+                        "ok": bool(ok),
+                        "suite_line": exp.line,
+                        "note": None
+                        if value is not None
+                        else (
+                            f"run {row['status']}"
+                            if row["status"] != "ok"
+                            else "metric not computed"
+                        ),
+                    }
+                )
     return checks
 
 
@@ -99,14 +144,29 @@ def machine_info() -> dict:
     import numpy as np
 
     from difftex import __version__
-    return {"hostname": socket.gethostname(), "cpus": os.cpu_count(),
-            "platform": platform.platform(), "processor": platform.processor() or None,
-            "python": platform.python_version(), "difftex": __version__,
-            "opencv": cv2.__version__, "numpy": np.__version__}
+
+    return {
+        "hostname": socket.gethostname(),
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or None,
+        "python": platform.python_version(),
+        "difftex": __version__,
+        "opencv": cv2.__version__,
+        "numpy": np.__version__,
+    }
 
 
-def build_results(suite, combos, by_id: dict, captures: dict, out: Path, settings: dict,
-                  started_at: str, seconds: float) -> dict:
+def build_results(
+    suite,
+    combos,
+    by_id: dict,
+    captures: dict,
+    out: Path,
+    settings: dict,
+    started_at: str,
+    seconds: float,
+) -> dict:
     rows, checks = [], []
     for combo in combos:
         result = by_id.get(combo.id, {"status": "error", "error": "no result came back"})
@@ -123,11 +183,21 @@ def build_results(suite, combos, by_id: dict, captures: dict, out: Path, setting
         "seconds": round(seconds, 2),
         "settings": settings,
         "machine": machine_info(),
-        "inputs": [{"name": i.name, "kind": i.kind, "path": str(i.path), "sets": i.sets,
-                    "capture": captures[i.name]["capture"],
-                    "render_seconds": captures[i.name]["seconds"]} for i in suite.inputs],
-        "pipelines": [{"name": p.name, "path": str(p.path), "overrides": list(p.overrides)}
-                      for p in suite.pipelines],
+        "inputs": [
+            {
+                "name": i.name,
+                "kind": i.kind,
+                "path": str(i.path),
+                "sets": i.sets,
+                "capture": captures[i.name]["capture"],
+                "render_seconds": captures[i.name]["seconds"],
+            }
+            for i in suite.inputs
+        ],
+        "pipelines": [
+            {"name": p.name, "path": str(p.path), "overrides": list(p.overrides)}
+            for p in suite.pipelines
+        ],
         "frames": suite.frames,
         "reference_times": _jsonable_reference(suite.reference_times),
         "runs": rows,
@@ -142,6 +212,7 @@ def _jsonable_reference(ref: dict | None) -> dict | None:
 
 
 # --------------------------------------------------------------------------- files
+
 
 def write_results_json(results: dict, path: Path) -> None:
     tmp = path.with_suffix(".json.tmp")
@@ -162,10 +233,20 @@ def stage_ids(rows: list[dict]) -> list[str]:
 def csv_columns(rows: list[dict]) -> list[str]:
     present = {k for r in rows for k in r["metrics"]}
     metrics = [k for k in metric_keys() if k in present]
-    return (["id", "scene", "pipeline", "frames", "status"] + metrics
-            + ["frames_total", "frames_selected", "frames_kept", "seconds_total",
-               "process_seconds", "peak_rss_mb"]
-            + [f"seconds_{s}" for s in stage_ids(rows)] + ["error"])
+    return (
+        ["id", "scene", "pipeline", "frames", "status"]
+        + metrics
+        + [
+            "frames_total",
+            "frames_selected",
+            "frames_kept",
+            "seconds_total",
+            "process_seconds",
+            "peak_rss_mb",
+        ]
+        + [f"seconds_{s}" for s in stage_ids(rows)]
+        + ["error"]
+    )
 
 
 def write_results_csv(results: dict, path: Path) -> None:
@@ -175,8 +256,11 @@ def write_results_csv(results: dict, path: Path) -> None:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         for row in rows:
-            flat = {k: row.get(k) for k in columns if not k.startswith("seconds_")
-                    or k == "seconds_total"}
+            flat = {
+                k: row.get(k)
+                for k in columns
+                if not k.startswith("seconds_") or k == "seconds_total"
+            }
             flat.update(row["metrics"])
             for s in row["stages"]:
                 flat[f"seconds_{s['id']}"] = s["seconds"]
@@ -191,14 +275,21 @@ def load_results(path: str | Path) -> dict:
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ResultsError("results file not found", path,
-                           fix="pass the results.json of a previous difftex bench") from None
+        raise ResultsError(
+            "results file not found", path, fix="pass the results.json of a previous difftex bench"
+        ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ResultsError(f"cannot read results: {exc}", path,
-                           fix="pass the results.json of a previous difftex bench") from None
+        raise ResultsError(
+            f"cannot read results: {exc}",
+            path,
+            fix="pass the results.json of a previous difftex bench",
+        ) from None
     if not isinstance(data, dict) or data.get("difftex_bench_results") != RESULTS_VERSION:
-        raise ResultsError("not a difftex bench results file (difftex_bench_results: 1 missing)",
-                           path, fix="pass the results.json of a previous difftex bench")
+        raise ResultsError(
+            "not a difftex bench results file (difftex_bench_results: 1 missing)",
+            path,
+            fix="pass the results.json of a previous difftex bench",
+        )
     return data
 
 

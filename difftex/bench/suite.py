@@ -8,6 +8,7 @@ the scene is rendered (the framework does not import the simulator).
 
 Paths in a suite are relative to the suite file.
 """
+
 from __future__ import annotations
 
 import glob as globlib
@@ -21,9 +22,22 @@ from difftex.errors import DifftexError, YamlError
 from difftex.yamlio import MarkedDict, Node, check_value, load_yaml
 
 SUITE_VERSION = 1
-TOP_KEYS = ["difftex_suite", "name", "description", "scene_set", "scenes", "captures",
-            "pipelines", "frames", "frames_param", "cache", "debug", "workers", "expect",
-            "reference_times"]
+TOP_KEYS = [
+    "difftex_suite",
+    "name",
+    "description",
+    "scene_set",
+    "scenes",
+    "captures",
+    "pipelines",
+    "frames",
+    "frames_param",
+    "cache",
+    "debug",
+    "workers",
+    "expect",
+    "reference_times",
+]
 DEFAULT_FRAMES_PARAM = "select.count"
 SCENE_SUFFIXES = (".yaml", ".yml")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=,@\[\]-]*$")
@@ -38,9 +52,9 @@ class Input:
     """One thing to run pipelines on: a scene to simulate, or an existing capture directory."""
 
     name: str
-    kind: str                       # "scene" or "capture"
+    kind: str  # "scene" or "capture"
     path: Path
-    sets: dict = field(default_factory=dict)     # dotted scene key -> value (scenes only)
+    sets: dict = field(default_factory=dict)  # dotted scene key -> value (scenes only)
     line: int | None = None
 
     @property
@@ -99,9 +113,11 @@ class Expectation:
     line: int | None = None
 
     def matches(self, combo: Combination) -> bool:
-        return ((self.scenes is None or combo.input.name in self.scenes)
-                and (self.pipelines is None or combo.pipeline.name in self.pipelines)
-                and (self.frames is None or self.frames == combo.frames))
+        return (
+            (self.scenes is None or combo.input.name in self.scenes)
+            and (self.pipelines is None or combo.pipeline.name in self.pipelines)
+            and (self.frames is None or self.frames == combo.frames)
+        )
 
 
 @dataclass
@@ -115,15 +131,19 @@ class Suite:
     frames_param: str = DEFAULT_FRAMES_PARAM
     cache: bool = True
     debug: bool = True
-    workers: int | None = None               # None: sized to the machine
+    workers: int | None = None  # None: sized to the machine
     expectations: list[Expectation] = field(default_factory=list)
-    reference_times: dict | None = None      # {"label": str, "seconds": {frames: seconds}}
+    reference_times: dict | None = None  # {"label": str, "seconds": {frames: seconds}}
 
     def combinations(self) -> list[Combination]:
         """Every input x pipeline x frame count, in suite order."""
         counts = self.frames or [None]
-        return [Combination(i, p, n, self.frames_param)
-                for i in self.inputs for p in self.pipelines for n in counts]
+        return [
+            Combination(i, p, n, self.frames_param)
+            for i in self.inputs
+            for p in self.pipelines
+            for n in counts
+        ]
 
     def expectations_for(self, combo: Combination) -> list[Expectation]:
         return [e for e in self.expectations if e.matches(combo)]
@@ -141,6 +161,7 @@ def value_text(value: Any) -> str:
 
 # --------------------------------------------------------------------------- loading
 
+
 def load_suite(path: str | Path) -> Suite:
     """Read and validate a suite file; raises :class:`SuiteError` (or the error of a pipeline
     file it names) with file:line:column."""
@@ -148,13 +169,18 @@ def load_suite(path: str | Path) -> Suite:
     data = load_yaml(path)
     node = Node(data, path, error=SuiteError)
     if "difftex_suite" not in node.data:
-        node.fail("not a difftex suite: 'difftex_suite: 1' is missing",
-                  fix="start the file with 'difftex_suite: 1'")
+        node.fail(
+            "not a difftex suite: 'difftex_suite: 1' is missing",
+            fix="start the file with 'difftex_suite: 1'",
+        )
     node.check_keys(TOP_KEYS, required=["difftex_suite", "pipelines"])
     version = node.get("difftex_suite", int)
     if version != SUITE_VERSION:
-        node.fail(f"unsupported suite version {version}", "difftex_suite",
-                  fix=f"this difftex reads difftex_suite: {SUITE_VERSION}")
+        node.fail(
+            f"unsupported suite version {version}",
+            "difftex_suite",
+            fix=f"this difftex reads difftex_suite: {SUITE_VERSION}",
+        )
     base = path.parent
     scene_set = _sets(node, "scene_set") if node.has("scene_set") else {}
     inputs = _scenes(node, base, scene_set) + _captures(node, base)
@@ -166,18 +192,24 @@ def load_suite(path: str | Path) -> Suite:
     frames = _frames(node)
     pipelines = _pipelines(node, base, frames, frames_param)
     _unique(node, [(p.name, p.line) for p in pipelines], "pipeline", "pipelines")
-    _unique(node, [(p.slug, p.line) for p in pipelines], "pipeline (as a folder name)",
-            "pipelines")
+    _unique(node, [(p.slug, p.line) for p in pipelines], "pipeline (as a folder name)", "pipelines")
     workers = None
     if node.has("workers"):
         raw = node.data["workers"]
         workers = None if raw == "auto" else node.get("workers", int, minimum=1)
     suite = Suite(
-        path=path, name=node.get("name", str, path.stem),
+        path=path,
+        name=node.get("name", str, path.stem),
         description=node.get("description", str, ""),
-        inputs=inputs, pipelines=pipelines, frames=frames, frames_param=frames_param,
-        cache=node.get("cache", bool, True), debug=node.get("debug", bool, True),
-        workers=workers, reference_times=_reference_times(node))
+        inputs=inputs,
+        pipelines=pipelines,
+        frames=frames,
+        frames_param=frames_param,
+        cache=node.get("cache", bool, True),
+        debug=node.get("debug", bool, True),
+        workers=workers,
+        reference_times=_reference_times(node),
+    )
     suite.expectations = _expectations(node, suite)
     return suite
 
@@ -195,16 +227,23 @@ def _unique(node: Node, names: list[tuple[str, int | None]], what: str, key: str
     seen: dict[str, int | None] = {}
     for name, line in names:
         if name in seen:
-            raise SuiteError(f"{what} name {name!r} is used twice (first at line {seen[name]})",
-                             node.path, line, fix="give each entry a unique 'name:'")
+            raise SuiteError(
+                f"{what} name {name!r} is used twice (first at line {seen[name]})",
+                node.path,
+                line,
+                fix="give each entry a unique 'name:'",
+            )
         seen[name] = line
 
 
 def _name(item: Node, default: str) -> str:
     name = item.get("name", str, default)
     if not _NAME_RE.match(name):
-        item.fail(f"name {name!r} is not a valid label", "name",
-                  fix="use letters, digits and . _ + - = , @ [ ]")
+        item.fail(
+            f"name {name!r} is not a valid label",
+            "name",
+            fix="use letters, digits and . _ + - = , @ [ ]",
+        )
     return name
 
 
@@ -214,11 +253,18 @@ def _sets(node: Node, key: str) -> dict:
     out = {}
     for k, v in sets.data.items():
         if not isinstance(k, str) or not all(k.split(".")):
-            sets.fail(f"{sets.context} key {k!r} is not a dotted name", k, at_value=False,
-                      fix="write e.g. camera.width: 320")
+            sets.fail(
+                f"{sets.context} key {k!r} is not a dotted name",
+                k,
+                at_value=False,
+                fix="write e.g. camera.width: 320",
+            )
         if isinstance(v, dict):
-            sets.fail(f"{sets.context}.{k} must be a value, not a mapping", k,
-                      fix="write the full dotted key for each value")
+            sets.fail(
+                f"{sets.context}.{k} must be a value, not a mapping",
+                k,
+                fix="write the full dotted key for each value",
+            )
         out[k] = v
     return out
 
@@ -237,8 +283,11 @@ def _expand_glob(item: Node, base: Path, suffixes: tuple[str, ...] | None) -> li
     if suffixes is not None:
         matches = [p for p in matches if p.suffix in suffixes]
     if not matches:
-        item.fail(f"glob {pattern!r} matches no file (relative to {base})", "glob",
-                  fix="check the pattern; paths are relative to the suite file")
+        item.fail(
+            f"glob {pattern!r} matches no file (relative to {base})",
+            "glob",
+            fix="check the pattern; paths are relative to the suite file",
+        )
     return matches
 
 
@@ -251,12 +300,17 @@ def _scenes(node: Node, base: Path, scene_set: dict) -> list[Input]:
         if item.has("set"):
             sets.update(_sets(item, "set"))
         if item.has("glob") == item.has("scene"):
-            item.fail(f"scenes[{i}] needs exactly one of 'scene:' or 'glob:'",
-                      fix="write scene: FILE.yaml or glob: '../scenes/*.yaml'")
+            item.fail(
+                f"scenes[{i}] needs exactly one of 'scene:' or 'glob:'",
+                fix="write scene: FILE.yaml or glob: '../scenes/*.yaml'",
+            )
         if item.has("glob"):
             if item.has("name"):
-                item.fail("a glob entry takes its names from the files", "name",
-                          fix="remove 'name:' or list the scene on its own")
+                item.fail(
+                    "a glob entry takes its names from the files",
+                    "name",
+                    fix="remove 'name:' or list the scene on its own",
+                )
             listed = {(i.path, tuple(sorted(i.sets.items()))) for i in out}
             for p in _expand_glob(item, base, SCENE_SUFFIXES):
                 if (p.resolve(), tuple(sorted(sets.items()))) not in listed:
@@ -264,11 +318,17 @@ def _scenes(node: Node, base: Path, scene_set: dict) -> list[Input]:
             continue
         path = base / item.get("scene", str)
         if path.suffix not in SCENE_SUFFIXES:
-            item.fail(f"scene {item.data['scene']!r} is not a .yaml file", "scene",
-                      fix="name a scene file, e.g. ../scenes/studio.yaml")
+            item.fail(
+                f"scene {item.data['scene']!r} is not a .yaml file",
+                "scene",
+                fix="name a scene file, e.g. ../scenes/studio.yaml",
+            )
         if not path.is_file():
-            item.fail(f"scene file {str(path)!r} not found", "scene",
-                      fix="paths are relative to the suite file")
+            item.fail(
+                f"scene file {str(path)!r} not found",
+                "scene",
+                fix="paths are relative to the suite file",
+            )
         out.append(Input(_name(item, path.stem), "scene", path.resolve(), sets, _line(mark)))
     return out
 
@@ -280,10 +340,14 @@ def _captures(node: Node, base: Path) -> list[Input]:
         item.check_keys(["capture", "name"], required=["capture"])
         path = base / item.get("capture", str)
         if not (path / "capture.yaml").is_file():
-            item.fail(f"{str(path)!r} is not a capture directory (no capture.yaml)", "capture",
-                      fix="name a folder holding capture.yaml; paths are relative to the suite")
-        out.append(Input(_name(item, path.resolve().name), "capture", path.resolve(), {},
-                         _line(mark)))
+            item.fail(
+                f"{str(path)!r} is not a capture directory (no capture.yaml)",
+                "capture",
+                fix="name a folder holding capture.yaml; paths are relative to the suite",
+            )
+        out.append(
+            Input(_name(item, path.resolve().name), "capture", path.resolve(), {}, _line(mark))
+        )
     return out
 
 
@@ -307,8 +371,9 @@ def _frames(node: Node) -> list[int] | None:
     else:
         values = []
         for j, (v, m) in enumerate(node.items_of("frames")):
-            values.append(check_value(v, int, f"frames[{j}]", node.path, m, minimum=1,
-                                      error=SuiteError))
+            values.append(
+                check_value(v, int, f"frames[{j}]", node.path, m, minimum=1, error=SuiteError)
+            )
     if not values:
         node.fail("frames is an empty list", "frames", fix="list frame counts or remove it")
     if len(set(values)) != len(values):
@@ -325,8 +390,12 @@ def _pipeline_overrides(item: Node) -> tuple[str, ...]:
         for j, (v, m) in enumerate(item.items_of("set")):
             text = check_value(v, str, f"{item.context}.set[{j}]", item.path, m, error=SuiteError)
             if "=" not in text:
-                raise SuiteError(f"override {text!r} is not STAGE_ID.PARAM=VALUE", item.path,
-                                 *m, fix="write e.g. align.estimator=usac_magsac")
+                raise SuiteError(
+                    f"override {text!r} is not STAGE_ID.PARAM=VALUE",
+                    item.path,
+                    *m,
+                    fix="write e.g. align.estimator=usac_magsac",
+                )
             out.append(text)
         return tuple(out)
     return tuple(f"{k}={value_text(v)}" for k, v in _sets(item, "set").items())
@@ -338,8 +407,9 @@ def _variant_name(path: Path, overrides: tuple[str, ...]) -> str:
     return f"{path.stem}[{','.join(o.replace(' ', '') for o in overrides)}]"
 
 
-def _pipelines(node: Node, base: Path, frames: list[int] | None,
-               frames_param: str) -> list[PipelineVariant]:
+def _pipelines(
+    node: Node, base: Path, frames: list[int] | None, frames_param: str
+) -> list[PipelineVariant]:
     from difftex.pipeline import load_pipeline
 
     out: list[PipelineVariant] = []
@@ -350,48 +420,77 @@ def _pipelines(node: Node, base: Path, frames: list[int] | None,
         item = _item_node(raw, mark, node.path, f"pipelines[{i}]", "pipeline")
         item.check_keys(["pipeline", "glob", "name", "set"])
         if item.has("glob") == item.has("pipeline"):
-            item.fail(f"pipelines[{i}] needs exactly one of 'pipeline:' or 'glob:'",
-                      fix="write pipeline: FILE.yaml or glob: '../pipelines/*.yaml'")
+            item.fail(
+                f"pipelines[{i}] needs exactly one of 'pipeline:' or 'glob:'",
+                fix="write pipeline: FILE.yaml or glob: '../pipelines/*.yaml'",
+            )
         overrides = _pipeline_overrides(item)
         if item.has("glob"):
             if item.has("name"):
-                item.fail("a glob entry takes its names from the files", "name",
-                          fix="remove 'name:' or list the pipeline on its own")
-            listed = {(v.path, v.overrides) for v in out}    # a glob adds only the others
-            paths = [p for p in _expand_glob(item, base, (".yaml", ".yml"))
-                     if (p.resolve(), overrides) not in listed]
-            variants = [PipelineVariant(_variant_name(p, overrides), p.resolve(), overrides,
-                                        _line(mark)) for p in paths]
+                item.fail(
+                    "a glob entry takes its names from the files",
+                    "name",
+                    fix="remove 'name:' or list the pipeline on its own",
+                )
+            listed = {(v.path, v.overrides) for v in out}  # a glob adds only the others
+            paths = [
+                p
+                for p in _expand_glob(item, base, (".yaml", ".yml"))
+                if (p.resolve(), overrides) not in listed
+            ]
+            variants = [
+                PipelineVariant(_variant_name(p, overrides), p.resolve(), overrides, _line(mark))
+                for p in paths
+            ]
         else:
             path = base / item.get("pipeline", str)
             if not path.is_file():
-                item.fail(f"pipeline file {str(path)!r} not found", "pipeline",
-                          fix="paths are relative to the suite file")
-            variants = [PipelineVariant(_name(item, _variant_name(path, overrides)),
-                                        path.resolve(), overrides, _line(mark))]
+                item.fail(
+                    f"pipeline file {str(path)!r} not found",
+                    "pipeline",
+                    fix="paths are relative to the suite file",
+                )
+            variants = [
+                PipelineVariant(
+                    _name(item, _variant_name(path, overrides)),
+                    path.resolve(),
+                    overrides,
+                    _line(mark),
+                )
+            ]
         for variant in variants:
-            load_pipeline(variant.path)            # the pipeline file's own errors, as they are
+            load_pipeline(variant.path)  # the pipeline file's own errors, as they are
             where = item.value_mark("set") if item.has("set") else mark
             _try_overrides(variant, list(overrides), node.path, where)
             if frames:
-                _try_overrides(variant, list(overrides) + [f"{frames_param}={frames[0]}"],
-                               node.path, node.value_mark("frames"),
-                               hint=f"frames are applied as --set {frames_param}=N; "
-                                    "set 'frames_param:' to the selector's count parameter")
+                _try_overrides(
+                    variant,
+                    list(overrides) + [f"{frames_param}={frames[0]}"],
+                    node.path,
+                    node.value_mark("frames"),
+                    hint=f"frames are applied as --set {frames_param}=N; "
+                    "set 'frames_param:' to the selector's count parameter",
+                )
         out.extend(variants)
     return out
 
 
-def _try_overrides(variant: PipelineVariant, overrides: list[str], path: str, mark,
-                   hint: str | None = None) -> None:
+def _try_overrides(
+    variant: PipelineVariant, overrides: list[str], path: str, mark, hint: str | None = None
+) -> None:
     from difftex.pipeline import load_pipeline
+
     if not overrides:
         return
     try:
         load_pipeline(variant.path, overrides=overrides)
     except DifftexError as exc:
-        raise SuiteError(f"pipeline {variant.name!r}: {exc.message}", path, *(mark or (None,)),
-                         fix=hint or exc.fix) from None
+        raise SuiteError(
+            f"pipeline {variant.name!r}: {exc.message}",
+            path,
+            *(mark or (None,)),
+            fix=hint or exc.fix,
+        ) from None
 
 
 def _reference_times(node: Node) -> dict | None:
@@ -403,8 +502,12 @@ def _reference_times(node: Node) -> dict | None:
     table = {}
     for k in seconds.data:
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-            seconds.fail(f"reference_times.seconds key {k!r} must be a frame count", k,
-                         at_value=False, fix="write e.g. 30: 150")
+            seconds.fail(
+                f"reference_times.seconds key {k!r} must be a frame count",
+                k,
+                at_value=False,
+                fix="write e.g. 30: 150",
+            )
         table[k] = seconds.get(k, "number", minimum=0)
     return {"label": ref.get("label", str, "reference"), "seconds": table}
 
@@ -420,8 +523,11 @@ def _expectations(node: Node, suite: Suite) -> list[Expectation]:
         item.check_keys(["scene", "pipeline", "frames", "max", "min"])
         scene = _names(item, "scene", inputs)
         pipeline = _names(item, "pipeline", pipelines)
-        frames = item.get("frames", int, None, choices=suite.frames or []) \
-            if item.has("frames") else None
+        frames = (
+            item.get("frames", int, None, choices=suite.frames or [])
+            if item.has("frames")
+            else None
+        )
         bounds = {}
         for side in ("max", "min"):
             bounds[side] = {}
@@ -430,14 +536,19 @@ def _expectations(node: Node, suite: Suite) -> list[Expectation]:
                 continue
             for metric in section.data:
                 if metric not in METRIC_KEYS:
-                    section.fail(f"unknown metric {metric!r}", metric, at_value=False,
-                                 fix="metrics: " + ", ".join(METRIC_KEYS))
+                    section.fail(
+                        f"unknown metric {metric!r}",
+                        metric,
+                        at_value=False,
+                        fix="metrics: " + ", ".join(METRIC_KEYS),
+                    )
                 bounds[side][metric] = section.get(metric, "number")
         if not bounds["max"] and not bounds["min"]:
-            item.fail(f"expect[{i}] has neither 'max:' nor 'min:'",
-                      fix="add e.g. max: {texture_mse_aligned: 10}")
-        out.append(Expectation(scene, pipeline, frames, bounds["max"], bounds["min"],
-                               _line(mark)))
+            item.fail(
+                f"expect[{i}] has neither 'max:' nor 'min:'",
+                fix="add e.g. max: {texture_mse_aligned: 10}",
+            )
+        out.append(Expectation(scene, pipeline, frames, bounds["max"], bounds["min"], _line(mark)))
     return out
 
 
@@ -446,7 +557,10 @@ def _names(item: Node, key: str, known: list[str]) -> tuple[str, ...] | None:
     if not item.has(key):
         return None
     if isinstance(item.data[key], list):
-        return tuple(check_value(v, str, f"{item.context}.{key}[{j}]", item.path, m,
-                                 choices=known, error=SuiteError)
-                     for j, (v, m) in enumerate(item.items_of(key)))
+        return tuple(
+            check_value(
+                v, str, f"{item.context}.{key}[{j}]", item.path, m, choices=known, error=SuiteError
+            )
+            for j, (v, m) in enumerate(item.items_of(key))
+        )
     return (item.get(key, str, choices=known),)

@@ -4,6 +4,7 @@ For each metric a pipeline x scene table (the best value in each scene's column 
 time and memory, the per-stage seconds, and, when the suite sweeps frame counts, the scaling
 table (seconds per stage against the number of selected frames, as the paper's Table 1).
 """
+
 from __future__ import annotations
 
 import math
@@ -15,26 +16,35 @@ from .results import METRIC_DIRECTION, RESOURCE_DIRECTION, stage_ids
 DIRECTIONS = {**METRIC_DIRECTION, **RESOURCE_DIRECTION}
 
 #: the metrics tabulated in summary.md and report.html (all of them are in results.csv)
-SUMMARY_METRICS = ("texture_mse_aligned", "texture_mse", "diffuse_mse", "corner_error_px",
-                   "texture_ssim", "diffuse_ssim", "highlight_residual", "diffuse_mse_floor",
-                   "floor_mse", "texture_floor_mse")
+SUMMARY_METRICS = (
+    "texture_mse_aligned",
+    "texture_mse",
+    "diffuse_mse",
+    "corner_error_px",
+    "texture_ssim",
+    "diffuse_ssim",
+    "highlight_residual",
+    "diffuse_mse_floor",
+    "floor_mse",
+    "texture_floor_mse",
+)
 METRIC_NOTES = {
     "texture_mse_aligned": "MSE of texture.png against the truth after ECC alignment, interior "
-                           "(radiometric error; the paper's 1.83)",
+    "(radiometric error; the paper's 1.83)",
     "texture_mse": "MSE of texture.png against the resampled truth (also charges geometry)",
     "diffuse_mse": "MSE of diffuse.png against diffuse_reference inside the eroded true quad",
     "corner_error_px": "mean distance of the fitted corners to the true ones, reference pixels",
     "texture_ssim": "SSIM of texture.png against the truth",
     "diffuse_ssim": "SSIM of diffuse.png inside the true quad",
     "highlight_residual": "mean positive error left where the reference frame has highlights "
-                          "(levels)",
+    "(levels)",
     "diffuse_mse_floor": "MSE of diffuse.png against diffuse_floor_reference: the error the "
-                         "method leaves beyond the specular floor every frame carries",
+    "method leaves beyond the specular floor every frame carries",
     "floor_mse": "MSE the specular floor alone costs (the least specular any frame recorded, "
-                 "per pixel): a property of the capture, the same for every pipeline",
+    "per pixel): a property of the capture, the same for every pipeline",
     "texture_floor_mse": "the same in texture space, on texture_mse_aligned's interior: the "
-                         "least texture_mse_aligned a per-pixel envelope reaches without a "
-                         "prior on the floor",
+    "least texture_mse_aligned a per-pixel envelope reaches without a "
+    "prior on the floor",
 }
 
 
@@ -81,13 +91,14 @@ def metric_table(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
     """Markdown lines: one row per run label, one column per scene, best per column in bold."""
     scenes = ordered(r["scene"] for r in rows)
     labels = ordered(run_label(r) for r in rows)
-    cell = {(run_label(r), r["scene"]): (r["metrics"].get(metric) if r["status"] == "ok"
-                                        else None) for r in rows}
+    cell = {
+        (run_label(r), r["scene"]): (r["metrics"].get(metric) if r["status"] == "ok" else None)
+        for r in rows
+    }
     failed = {(run_label(r), r["scene"]) for r in rows if r["status"] != "ok"}
     direction = DIRECTIONS.get(metric, 0)
-    best = {s: best_of([cell.get((l, s)) for l in labels], direction) for s in scenes}
-    lines = ["| pipeline | " + " | ".join(scenes) + " |",
-             "|---|" + "---:|" * len(scenes)]
+    best = {s: best_of([cell.get((label, s)) for label in labels], direction) for s in scenes}
+    lines = ["| pipeline | " + " | ".join(scenes) + " |", "|---|" + "---:|" * len(scenes)]
     for label in labels:
         cells = []
         for s in scenes:
@@ -98,8 +109,9 @@ def metric_table(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
             cells.append(text)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for label, values in extra_rows:
-        lines.append(f"| {label} | " + " | ".join(fmt(values.get(s), metric) for s in scenes)
-                     + " |")
+        lines.append(
+            f"| {label} | " + " | ".join(fmt(values.get(s), metric) for s in scenes) + " |"
+        )
     return lines
 
 
@@ -116,21 +128,28 @@ def stage_table(rows: list[dict]) -> list[str]:
     """Per run label: mean seconds of each stage over the scenes, total, memory, frames."""
     ok = [r for r in rows if r["status"] == "ok"]
     ids = stage_ids(ok)
-    lines = ["| pipeline | runs | " + " | ".join(ids) + " | total s | peak RSS MB | selected "
-             "| kept |", "|---|---:|" + "---:|" * (len(ids) + 4)]
+    lines = [
+        "| pipeline | runs | " + " | ".join(ids) + " | total s | peak RSS MB | selected | kept |",
+        "|---|---:|" + "---:|" * (len(ids) + 4),
+    ]
     groups: dict[str, list[dict]] = defaultdict(list)
     for r in ok:
         groups[run_label(r)].append(r)
     for label in ordered(run_label(r) for r in ok):
         g = groups[label]
         cached = {s["id"] for r in g for s in r["stages"] if s.get("cached")}
-        cells = [fmt(mean(stage_seconds(r).get(i) for r in g)) + ("&nbsp;c" if i in cached
-                                                                  else "") for i in ids]
-        lines.append(f"| {label} | {len(g)} | " + " | ".join(cells)
-                     + f" | {fmt(mean(r['seconds_total'] for r in g))}"
-                     + f" | {fmt(mean(r['peak_rss_mb'] for r in g))}"
-                     + f" | {fmt_count(mean(r['frames_selected'] for r in g))}"
-                     + f" | {fmt_count(mean(r['frames_kept'] for r in g))} |")
+        cells = [
+            fmt(mean(stage_seconds(r).get(i) for r in g)) + ("&nbsp;c" if i in cached else "")
+            for i in ids
+        ]
+        lines.append(
+            f"| {label} | {len(g)} | "
+            + " | ".join(cells)
+            + f" | {fmt(mean(r['seconds_total'] for r in g))}"
+            + f" | {fmt(mean(r['peak_rss_mb'] for r in g))}"
+            + f" | {fmt_count(mean(r['frames_selected'] for r in g))}"
+            + f" | {fmt_count(mean(r['frames_kept'] for r in g))} |"
+        )
     return lines
 
 
@@ -144,13 +163,18 @@ def scaling_rows(results: dict) -> dict[str, list[dict]]:
         for n in sorted({r["frames"] for r in mine}):
             g = [r for r in mine if r["frames"] == n]
             ids = stage_ids(g)
-            table.append({"frames": n, "runs": len(g),
-                          "stages": {i: mean(stage_seconds(r).get(i) for r in g) for i in ids},
-                          "total": mean(r["seconds_total"] for r in g),
-                          "selected": mean(r["frames_selected"] for r in g),
-                          "kept": mean(r["frames_kept"] for r in g),
-                          "peak_rss_mb": mean(r["peak_rss_mb"] for r in g),
-                          "cached": any(s.get("cached") for r in g for s in r["stages"])})
+            table.append(
+                {
+                    "frames": n,
+                    "runs": len(g),
+                    "stages": {i: mean(stage_seconds(r).get(i) for r in g) for i in ids},
+                    "total": mean(r["seconds_total"] for r in g),
+                    "selected": mean(r["frames_selected"] for r in g),
+                    "kept": mean(r["frames_kept"] for r in g),
+                    "peak_rss_mb": mean(r["peak_rss_mb"] for r in g),
+                    "cached": any(s.get("cached") for r in g for s in r["stages"]),
+                }
+            )
         out[pipeline] = table
     return out
 
@@ -163,19 +187,24 @@ def scaling_table(results: dict) -> list[str]:
         head = "| frames | selected | kept | " + " | ".join(ids) + " | total s | peak RSS MB |"
         if ref:
             head += f" {ref['label']} s |"
-        lines += [f"### {pipeline}", "", head,
-                  "|" + "---:|" * (len(ids) + 5 + (1 if ref else 0))]
+        lines += [f"### {pipeline}", "", head, "|" + "---:|" * (len(ids) + 5 + (1 if ref else 0))]
         for t in table:
             cells = [fmt(t["stages"].get(i)) for i in ids]
-            line = (f"| {t['frames']} | {fmt_count(t['selected'])} | {fmt_count(t['kept'])} | "
-                    + " | ".join(cells) + f" | {fmt(t['total'])} | {fmt(t['peak_rss_mb'])} |")
+            line = (
+                f"| {t['frames']} | {fmt_count(t['selected'])} | {fmt_count(t['kept'])} | "
+                + " | ".join(cells)
+                + f" | {fmt(t['total'])} | {fmt(t['peak_rss_mb'])} |"
+            )
             if ref:
                 ref_s = ref["seconds"].get(str(t["frames"]))
                 line += f" {'-' if ref_s is None else f'{ref_s:g}'} |"
             lines.append(line)
         if any(t["cached"] for t in table):
-            lines += ["", "Some stages came from the stage cache: their seconds are those "
-                          "recorded when they were computed."]
+            lines += [
+                "",
+                "Some stages came from the stage cache: their seconds are those "
+                "recorded when they were computed.",
+            ]
         lines.append("")
     return lines
 
@@ -189,8 +218,10 @@ def checks_section(results: dict) -> list[str]:
     if failed:
         lines += ["", "| run | metric | bound | value | note |", "|---|---|---|---:|---|"]
         for c in failed:
-            lines.append(f"| {c['id']} | {c['metric']} | {c['bound']} {fmt(c['limit'])} | "
-                         f"{fmt(c['value'])} | {c['note'] or ''} |")
+            lines.append(
+                f"| {c['id']} | {c['metric']} | {c['bound']} {fmt(c['limit'])} | "
+                f"{fmt(c['value'])} | {c['note'] or ''} |"
+            )
     return lines + [""]
 
 
@@ -199,11 +230,16 @@ def header_lines(results: dict) -> list[str]:
     ok = sum(r["status"] == "ok" for r in runs)
     s, m = results["settings"], results["machine"]
     cache = "stage cache on" if s["cache"] else "stage cache off"
-    return [f"# difftex bench: {results['name']}", "",
-            results.get("description") or "", "",
-            f"Suite `{results['suite']}`: {len(runs)} runs ({ok} ok) in {results['seconds']:.0f} s "
-            f"on {m['hostname']} ({m['cpus']} CPUs, Python {m['python']}, OpenCV {m['opencv']}); "
-            f"{s['executor']}; {cache}; started {results['started']}.", ""]
+    return [
+        f"# difftex bench: {results['name']}",
+        "",
+        results.get("description") or "",
+        "",
+        f"Suite `{results['suite']}`: {len(runs)} runs ({ok} ok) in {results['seconds']:.0f} s "
+        f"on {m['hostname']} ({m['cpus']} CPUs, Python {m['python']}, OpenCV {m['opencv']}); "
+        f"{s['executor']}; {cache}; started {results['started']}.",
+        "",
+    ]
 
 
 def summary_lines(results: dict, plots: dict[str, Path] | None = None) -> list[str]:
@@ -212,34 +248,44 @@ def summary_lines(results: dict, plots: dict[str, Path] | None = None) -> list[s
     bad = [r for r in rows if r["status"] != "ok"]
     if bad:
         lines += ["## Failed runs", "", "| run | status | error |", "|---|---|---|"]
-        lines += [f"| {r['id']} | {r['status']} | {(r['error'] or '').replace('|', '/')} |"
-                  for r in bad]
+        lines += [
+            f"| {r['id']} | {r['status']} | {(r['error'] or '').replace('|', '/')} |" for r in bad
+        ]
         lines.append("")
     present = {k for r in rows for k in r["metrics"]}
     for metric in SUMMARY_METRICS:
         if metric not in present:
             continue
         better = {1: "higher is better", -1: "lower is better"}.get(
-            METRIC_DIRECTION[metric], "a property of the capture")
+            METRIC_DIRECTION[metric], "a property of the capture"
+        )
         extra = []
         if metric == "highlight_residual":
             ref = {r["scene"]: r["metrics"].get("highlight_residual_reference") for r in rows}
             extra = [("(reference frame, no method)", ref)]
         lines += [f"## {metric} ({better})", "", METRIC_NOTES.get(metric, ""), ""]
         lines += metric_table(rows, metric, extra) + [""]
-    lines += ["## Time and memory", "",
-              "Mean over the scenes; seconds per stage as report.json records them "
-              "(c: some came from the stage cache, with the seconds recorded when computed); "
-              "peak RSS of the worker process running the pipeline.", ""]
+    lines += [
+        "## Time and memory",
+        "",
+        "Mean over the scenes; seconds per stage as report.json records them "
+        "(c: some came from the stage cache, with the seconds recorded when computed); "
+        "peak RSS of the worker process running the pipeline.",
+        "",
+    ]
     lines += stage_table(rows) + [""]
     lines += ["## seconds_total (lower is better)", ""]
     lines += metric_table([_as_metric(r, "seconds_total") for r in rows], "seconds_total") + [""]
     lines += ["## peak_rss_mb (lower is better)", ""]
     lines += metric_table([_as_metric(r, "peak_rss_mb") for r in rows], "peak_rss_mb") + [""]
     if any(r.get("frames") is not None for r in rows):
-        lines += ["## Scaling: seconds against selected frames", "",
-                  f"Frame counts are applied as `--set {results['settings']['frames_param']}=N`; "
-                  "mean over the scenes.", ""]
+        lines += [
+            "## Scaling: seconds against selected frames",
+            "",
+            f"Frame counts are applied as `--set {results['settings']['frames_param']}=N`; "
+            "mean over the scenes.",
+            "",
+        ]
         lines += scaling_table(results)
     for name, path in (plots or {}).items():
         lines += [f"![{name}](plots/{Path(path).name})", ""]

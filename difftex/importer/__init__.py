@@ -6,30 +6,60 @@
 lets ``difftex run --capture PATH`` import a plain photo folder or a video implicitly into the
 cache. Framework code: imports no plugin and no Mitsuba.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
 from ..errors import CaptureError
 from .assemble import ImportResult
-from .implicit import (capture_source, folder_digest, folder_has_images, import_folder,
-                       import_video_cached)
+from .implicit import (
+    capture_source,
+    folder_digest,
+    folder_has_images,
+    import_folder,
+    import_video_cached,
+)
 from .orientation_logs import OrientationLog, read_log, synchronise
 from .photos import PHOTO_SUFFIXES, import_photos
 from .video import VIDEO_SUFFIXES, import_video
 
-__all__ = ["ImportResult", "OrientationLog", "PHOTO_SUFFIXES", "VIDEO_SUFFIXES",
-           "capture_source", "folder_digest", "folder_has_images", "import_folder",
-           "import_photos", "import_video_cached",
-           "import_source", "import_video", "read_log", "synchronise"]
+__all__ = [
+    "ImportResult",
+    "OrientationLog",
+    "PHOTO_SUFFIXES",
+    "VIDEO_SUFFIXES",
+    "capture_source",
+    "folder_digest",
+    "folder_has_images",
+    "import_folder",
+    "import_photos",
+    "import_video_cached",
+    "import_source",
+    "import_video",
+    "read_log",
+    "synchronise",
+]
 
 
-def import_source(source, out, *, log=None, log_format: str = "auto", time_offset: float = 0.0,
-                  sync: str = "auto", reference=None, link: bool = False,
-                  fps: float | None = None, count: int | None = None,
-                  hfov: float | None = None, sensor_width_mm: float | None = None,
-                  focal_35mm: float | None = None,
-                  blur_ratio: float | None = None, overwrite: bool = False) -> ImportResult:
+def import_source(
+    source,
+    out,
+    *,
+    log=None,
+    log_format: str = "auto",
+    time_offset: float = 0.0,
+    sync: str = "auto",
+    reference=None,
+    link: bool = False,
+    fps: float | None = None,
+    count: int | None = None,
+    hfov: float | None = None,
+    sensor_width_mm: float | None = None,
+    focal_35mm: float | None = None,
+    blur_ratio: float | None = None,
+    overwrite: bool = False,
+) -> ImportResult:
     """Import a photo folder or a video at ``source`` into capture directory ``out``.
 
     ``log``: an orientation CSV (read first, so a bad log fails before any frame is written).
@@ -40,28 +70,54 @@ def import_source(source, out, *, log=None, log_format: str = "auto", time_offse
     orientation_log = read_log(log, log_format) if log is not None else None
     if source.is_dir():
         if (source / "capture.yaml").exists():
-            raise CaptureError("this folder already is a capture (it has capture.yaml)", source,
-                               fix="pass it to 'difftex run --capture' as it is")
+            raise CaptureError(
+                "this folder already is a capture (it has capture.yaml)",
+                source,
+                fix="pass it to 'difftex run --capture' as it is",
+            )
         if fps is not None or count is not None:
-            raise CaptureError("--fps and --count apply to videos, not photo folders", source,
-                               fix="leave them out")
-        return import_photos(source, out, orientation_log=orientation_log,
-                             time_offset=time_offset, sync=sync, reference=reference,
-                             link=link, hfov=hfov, sensor_width_mm=sensor_width_mm,
-                             focal_35mm=focal_35mm,
-                             overwrite=overwrite)
+            raise CaptureError(
+                "--fps and --count apply to videos, not photo folders", source, fix="leave them out"
+            )
+        return import_photos(
+            source,
+            out,
+            orientation_log=orientation_log,
+            time_offset=time_offset,
+            sync=sync,
+            reference=reference,
+            link=link,
+            hfov=hfov,
+            sensor_width_mm=sensor_width_mm,
+            focal_35mm=focal_35mm,
+            overwrite=overwrite,
+        )
     if not source.exists():
-        raise CaptureError("source not found", source,
-                           fix="pass a folder of photos or a video file")
+        raise CaptureError(
+            "source not found", source, fix="pass a folder of photos or a video file"
+        )
     if source.suffix.lower() in PHOTO_SUFFIXES:
-        raise CaptureError("a single photo is not a capture", source,
-                           fix="pass the folder that holds the photos")
+        raise CaptureError(
+            "a single photo is not a capture", source, fix="pass the folder that holds the photos"
+        )
     if source.suffix.lower() not in VIDEO_SUFFIXES:
-        raise CaptureError(f"unknown source type {source.suffix or '(no suffix)'}", source,
-                           fix="pass a folder of photos or a video (" +
-                               ", ".join(VIDEO_SUFFIXES) + ")")
+        raise CaptureError(
+            f"unknown source type {source.suffix or '(no suffix)'}",
+            source,
+            fix="pass a folder of photos or a video (" + ", ".join(VIDEO_SUFFIXES) + ")",
+        )
     extra = {} if blur_ratio is None else {"blur_ratio": blur_ratio}
-    return import_video(source, out, orientation_log=orientation_log, time_offset=time_offset,
-                        sync=sync, reference=reference, fps=fps, count=count, hfov=hfov,
-                        focal_35mm=focal_35mm,
-                        overwrite=overwrite, **extra)
+    return import_video(
+        source,
+        out,
+        orientation_log=orientation_log,
+        time_offset=time_offset,
+        sync=sync,
+        reference=reference,
+        fps=fps,
+        count=count,
+        hfov=hfov,
+        focal_35mm=focal_35mm,
+        overwrite=overwrite,
+        **extra,
+    )

@@ -1,4 +1,5 @@
 """What photo and video imports share: orientations from a log, the reference frame, the result."""
+
 from __future__ import annotations
 
 import logging
@@ -8,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import geometry as quat
 from ..capture import FOCAL_RANGE, Camera
 from ..errors import CaptureError
-from .. import geometry as quat
 from .exif import FULL_FRAME_DIAGONAL_MM
 from .orientation_logs import OrientationLog, synchronise
 
@@ -26,25 +27,29 @@ class ImportResult:
     """What an import wrote, for the CLI's summary line and for callers."""
 
     out: Path
-    kind: str                          # "photos" or "video"
+    kind: str  # "photos" or "video"
     frames: int
     reference: int
     reference_name: str
-    oriented: int                      # frames with an orientation
+    oriented: int  # frames with an orientation
     camera: dict | None
-    skipped: dict = field(default_factory=dict)   # source name -> reason
+    skipped: dict = field(default_factory=dict)  # source name -> reason
     metadata: dict = field(default_factory=dict)
 
     def summary(self) -> str:
         hint = self.metadata.get("camera_hint")
-        cam = (f"fx {self.camera['fx']:.1f} px from {self.metadata.get('camera_from')}"
-               if self.camera else "no intrinsics (default field of view"
-               + (f"; {hint}" if hint else "") + ")")
+        cam = (
+            f"fx {self.camera['fx']:.1f} px from {self.metadata.get('camera_from')}"
+            if self.camera
+            else "no intrinsics (default field of view" + (f"; {hint}" if hint else "") + ")"
+        )
         skipped = f", {len(self.skipped)} skipped" if self.skipped else ""
         what = "a photo folder" if self.kind == "photos" else "a video"
-        return (f"imported {self.frames} frames from {what} into {self.out} "
-                f"({self.oriented} with orientation, reference {self.reference} = "
-                f"{self.reference_name}, {cam}{skipped})")
+        return (
+            f"imported {self.frames} frames from {what} into {self.out} "
+            f"({self.oriented} with orientation, reference {self.reference} = "
+            f"{self.reference_name}, {cam}{skipped})"
+        )
 
 
 def view_direction(q) -> np.ndarray:
@@ -73,8 +78,9 @@ def most_fronto_parallel(orientations: list) -> tuple[int, str]:
     return known[best][0], f"most fronto-parallel: camera axis {angle:.1f} deg from {basis}"
 
 
-def choose_reference(reference, names: list[str], orientations: list,
-                     source: Path) -> tuple[int, str]:
+def choose_reference(
+    reference, names: list[str], orientations: list, source: Path
+) -> tuple[int, str]:
     """``reference``: None (automatic), an index, or a source file name / stem."""
     n = len(names)
     if reference is not None and str(reference).strip() != "":
@@ -82,28 +88,38 @@ def choose_reference(reference, names: list[str], orientations: list,
         if text.lstrip("-").isdigit():
             index = int(text)
             if not 0 <= index < n:
-                raise CaptureError(f"--reference {index} is out of range ({n} frames imported)",
-                                   source, fix=f"use an index from 0 to {n - 1}, or a file name")
+                raise CaptureError(
+                    f"--reference {index} is out of range ({n} frames imported)",
+                    source,
+                    fix=f"use an index from 0 to {n - 1}, or a file name",
+                )
             return index, "given by index"
         lowered = text.lower()
         for i, name in enumerate(names):
             if name.lower() == lowered or Path(name).stem.lower() == lowered:
                 return i, "given by name"
-        raise CaptureError(f"--reference {text!r} names no imported frame", source,
-                           fix="use a file name from the folder (e.g. "
-                               f"{names[0]}) or an index from 0 to {n - 1}")
+        raise CaptureError(
+            f"--reference {text!r} names no imported frame",
+            source,
+            fix=f"use a file name from the folder (e.g. {names[0]}) or an index from 0 to {n - 1}",
+        )
     if any(q is not None for q in orientations):
         return most_fronto_parallel(orientations)
     return 0, "first frame (no orientation known)"
 
 
-def orientations_from_log(orientation_log: OrientationLog | None, times_relative: list,
-                          times_absolute: list | None, time_offset: float,
-                          sync: str) -> tuple[list, dict | None]:
+def orientations_from_log(
+    orientation_log: OrientationLog | None,
+    times_relative: list,
+    times_absolute: list | None,
+    time_offset: float,
+    sync: str,
+) -> tuple[list, dict | None]:
     if orientation_log is None:
         return [None] * len(times_relative), None
-    result = synchronise(orientation_log, times_relative, times_absolute,
-                         time_offset=time_offset, mode=sync)
+    result = synchronise(
+        orientation_log, times_relative, times_absolute, time_offset=time_offset, mode=sync
+    )
     return result.orientations, result.info
 
 
@@ -114,11 +130,22 @@ def camera_block(width: int, height: int, focal_px: float | None) -> dict | None
         return None
     side = max(width, height)
     if not FOCAL_RANGE[0] * side <= focal_px <= FOCAL_RANGE[1] * side:  # also false for nan
-        log.warning("a focal length of %g px is no lens for a %dx%d image; using the default "
-                    "field of view (pass --hfov)", focal_px, width, height)
+        log.warning(
+            "a focal length of %g px is no lens for a %dx%d image; using the default "
+            "field of view (pass --hfov)",
+            focal_px,
+            width,
+            height,
+        )
         return None
-    return {"width": width, "height": height, "fx": focal_px, "fy": focal_px,
-            "cx": width / 2 - 0.5, "cy": height / 2 - 0.5}
+    return {
+        "width": width,
+        "height": height,
+        "fx": focal_px,
+        "fy": focal_px,
+        "cx": width / 2 - 0.5,
+        "cy": height / 2 - 0.5,
+    }
 
 
 def focal_from_hfov(width: int, hfov_deg: float) -> float:
@@ -136,33 +163,59 @@ def intrinsics_hint(focal_mm: float | None = None) -> str:
     """What to pass when an import finds no intrinsics (then the default field of view, whose
     error bends the fitted rectangle, is used)."""
     if focal_mm:
-        return (f"EXIF gives FocalLength {focal_mm:g} mm but not the sensor size: pass "
-                f"--sensor-width-mm W (the sensor's long side), --focal-35mm F (the 35 mm "
-                f"equivalent) or --hfov DEG")
-    return ("pass --focal-35mm F (the 35 mm equivalent focal length from the phone's "
-            "specifications) or --hfov DEG")
+        return (
+            f"EXIF gives FocalLength {focal_mm:g} mm but not the sensor size: pass "
+            f"--sensor-width-mm W (the sensor's long side), --focal-35mm F (the 35 mm "
+            f"equivalent) or --hfov DEG"
+        )
+    return (
+        "pass --focal-35mm F (the 35 mm equivalent focal length from the phone's "
+        "specifications) or --hfov DEG"
+    )
 
 
-def check_options(time_offset: float, hfov: float | None, source: Path, *,
-                  sensor_width_mm: float | None = None, blur_ratio: float | None = None,
-                  focal_35mm: float | None = None) -> None:
+def check_options(
+    time_offset: float,
+    hfov: float | None,
+    source: Path,
+    *,
+    sensor_width_mm: float | None = None,
+    blur_ratio: float | None = None,
+    focal_35mm: float | None = None,
+) -> None:
     """Refuse command-line numbers that no capture can use (nan, inf, out of range)."""
     if focal_35mm is not None and not 2.0 <= focal_35mm <= 2000.0:
-        raise CaptureError(f"--focal-35mm {focal_35mm:g} is not a focal length", source,
-                           fix="pass the 35 mm equivalent focal length in millimetres "
-                               "(2 to 2000, e.g. 26 for a phone's main camera)")
+        raise CaptureError(
+            f"--focal-35mm {focal_35mm:g} is not a focal length",
+            source,
+            fix="pass the 35 mm equivalent focal length in millimetres "
+            "(2 to 2000, e.g. 26 for a phone's main camera)",
+        )
     if hfov is not None and focal_35mm is not None:
-        raise CaptureError("--hfov and --focal-35mm both given", source,
-                           fix="pass only one of them")
+        raise CaptureError(
+            "--hfov and --focal-35mm both given", source, fix="pass only one of them"
+        )
     if sensor_width_mm is not None and not 0.5 <= sensor_width_mm <= 100.0:
-        raise CaptureError(f"--sensor-width-mm {sensor_width_mm:g} is not a sensor width", source,
-                           fix="pass the sensor's long side in millimetres (0.5 to 100)")
+        raise CaptureError(
+            f"--sensor-width-mm {sensor_width_mm:g} is not a sensor width",
+            source,
+            fix="pass the sensor's long side in millimetres (0.5 to 100)",
+        )
     if blur_ratio is not None and not 0.0 <= blur_ratio <= 1.0:
-        raise CaptureError(f"--blur-ratio {blur_ratio:g} must be from 0 to 1", source,
-                           fix="pass e.g. --blur-ratio 0.3 (0 keeps every frame)")
+        raise CaptureError(
+            f"--blur-ratio {blur_ratio:g} must be from 0 to 1",
+            source,
+            fix="pass e.g. --blur-ratio 0.3 (0 keeps every frame)",
+        )
     if not math.isfinite(time_offset):
-        raise CaptureError("--time-offset must be a finite number of seconds", source,
-                           fix="pass e.g. --time-offset -1.5")
+        raise CaptureError(
+            "--time-offset must be a finite number of seconds",
+            source,
+            fix="pass e.g. --time-offset -1.5",
+        )
     if hfov is not None and not 1.0 <= hfov <= 179.0:
-        raise CaptureError(f"--hfov {hfov:g} is not a field of view", source,
-                           fix="pass the horizontal field of view in degrees (1 to 179)")
+        raise CaptureError(
+            f"--hfov {hfov:g} is not a field of view",
+            source,
+            fix="pass the horizontal field of view in degrees (1 to 179)",
+        )

@@ -6,6 +6,7 @@ Pixels are decoded by OpenCV, as the rest of difftex reads frames; only HEIC pix
 pillow-heif. OpenCV's ``IMREAD_UNCHANGED`` ignores the EXIF orientation, so
 :func:`apply_orientation` turns the pixels upright itself.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,8 +51,11 @@ def pillow():
     try:
         from PIL import Image
     except ImportError:
-        _warn_once("pillow", "Pillow is not installed: EXIF time, orientation and focal length "
-                             "are ignored (pip install pillow)")
+        _warn_once(
+            "pillow",
+            "Pillow is not installed: EXIF time, orientation and focal length "
+            "are ignored (pip install pillow)",
+        )
         return None
     return Image
 
@@ -175,7 +179,8 @@ def read_info(path: str | Path) -> PhotoInfo:
         focal_35mm=_number(get(TAG_FOCAL_LENGTH_35MM)),
         focal_plane_xres=_number(get(TAG_FOCAL_PLANE_X_RESOLUTION)),
         focal_plane_unit=int(unit) if isinstance(unit, int) else None,
-        pixel_x_dimension=int(pixel_x) if isinstance(pixel_x, int) and pixel_x > 0 else None)
+        pixel_x_dimension=int(pixel_x) if isinstance(pixel_x, int) and pixel_x > 0 else None,
+    )
 
 
 def swaps_axes(orientation: int) -> bool:
@@ -187,19 +192,24 @@ def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
     """Pixels as a viewer shows them for EXIF ``orientation`` (1-8), as Pillow's exif_transpose."""
     ops = {
         1: lambda a: a,
-        2: lambda a: a[:, ::-1],                      # mirror left-right
-        3: lambda a: a[::-1, ::-1],                   # rotate 180
-        4: lambda a: a[::-1],                         # mirror top-bottom
-        5: lambda a: np.swapaxes(a, 0, 1),            # transpose
-        6: lambda a: np.rot90(a, -1),                 # rotate 90 clockwise
+        2: lambda a: a[:, ::-1],  # mirror left-right
+        3: lambda a: a[::-1, ::-1],  # rotate 180
+        4: lambda a: a[::-1],  # mirror top-bottom
+        5: lambda a: np.swapaxes(a, 0, 1),  # transpose
+        6: lambda a: np.rot90(a, -1),  # rotate 90 clockwise
         7: lambda a: np.swapaxes(a[::-1, ::-1], 0, 1),  # transverse
-        8: lambda a: np.rot90(a, 1),                  # rotate 90 counter-clockwise
+        8: lambda a: np.rot90(a, 1),  # rotate 90 counter-clockwise
     }
     return np.ascontiguousarray(ops.get(orientation, ops[1])(image))
 
 
-def focal_length_px(info: PhotoInfo, width: int, height: int, stored_width: int,
-                    sensor_width_mm: float | None = None) -> tuple[float | None, str | None]:
+def focal_length_px(
+    info: PhotoInfo,
+    width: int,
+    height: int,
+    stored_width: int,
+    sensor_width_mm: float | None = None,
+) -> tuple[float | None, str | None]:
     """Focal length in pixels of the upright ``width`` x ``height`` image, and how it was found.
 
     In order: FocalLength with ``sensor_width_mm`` (the long side of the sensor, the image
@@ -207,8 +217,10 @@ def focal_length_px(info: PhotoInfo, width: int, height: int, stored_width: int,
     from PixelXDimension to the stored width); FocalLengthIn35mmFilm, scaled by the diagonal.
     """
     if info.focal_mm and sensor_width_mm:
-        return (info.focal_mm * max(width, height) / sensor_width_mm,
-                f"FocalLength {info.focal_mm:g} mm on a {sensor_width_mm:g} mm wide sensor")
+        return (
+            info.focal_mm * max(width, height) / sensor_width_mm,
+            f"FocalLength {info.focal_mm:g} mm on a {sensor_width_mm:g} mm wide sensor",
+        )
     unit_mm = _UNIT_MM.get(info.focal_plane_unit or 2)
     if info.focal_mm and info.focal_plane_xres and unit_mm:
         scale = stored_width / info.pixel_x_dimension if info.pixel_x_dimension else 1.0

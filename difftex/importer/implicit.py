@@ -14,6 +14,7 @@ importer's defaults: 60 sampled windows, no log). :func:`capture_source` decides
 ``--capture`` path is, and names the suffixes it found and the ones it takes when a folder is
 neither a capture nor a photo folder.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -46,8 +47,10 @@ def folder_has_images(path) -> bool:
     if not folder.is_dir() or (folder / CAPTURE_FILE).exists():
         return False
     try:
-        return any(p.is_file() and not p.name.startswith(".")
-                   and p.suffix.lower() in PHOTO_SUFFIXES for p in folder.iterdir())
+        return any(
+            p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES
+            for p in folder.iterdir()
+        )
     except OSError:
         return False
 
@@ -100,8 +103,9 @@ def _import_files(target: Path, known: dict[tuple[int, int], str]) -> dict[str, 
 
 
 def _manifest_digest(body: dict) -> str:
-    blob = json.dumps({k: v for k, v in body.items() if k != "digest"}, sort_keys=True,
-                      separators=(",", ":"))
+    blob = json.dumps(
+        {k: v for k, v in body.items() if k != "digest"}, sort_keys=True, separators=(",", ":")
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -115,8 +119,11 @@ def _write_manifest(target: Path, key: str, files: dict[str, str]) -> None:
             json.dump(body, f, sort_keys=True)
         os.replace(tmp, target.with_suffix(".json"))
     except OSError as exc:
-        log.warning("cannot record the import at %s (%s); it will be imported again next time",
-                    target, exc.strerror or exc)
+        log.warning(
+            "cannot record the import at %s (%s); it will be imported again next time",
+            target,
+            exc.strerror or exc,
+        )
         try:
             os.unlink(tmp)
         except (OSError, UnboundLocalError):
@@ -126,10 +133,14 @@ def _write_manifest(target: Path, key: str, files: dict[str, str]) -> None:
 def _verify(target: Path, key: str, known: dict[tuple[int, int], str]) -> str | None:
     """None when the import at ``target`` is exactly what was recorded, else the reason."""
     try:
-        body = json.loads(read_regular(target.with_suffix(".json"), _MANIFEST_BYTES,
-                                       "import record"))
-        if not isinstance(body, dict) or body.get("key") != key or \
-                body.get("digest") != _manifest_digest(body):
+        body = json.loads(
+            read_regular(target.with_suffix(".json"), _MANIFEST_BYTES, "import record")
+        )
+        if (
+            not isinstance(body, dict)
+            or body.get("key") != key
+            or body.get("digest") != _manifest_digest(body)
+        ):
             return "its record does not match"
         if _import_files(target, known) != body.get("files"):
             return "its files changed"
@@ -159,8 +170,9 @@ def import_folder(path, out=None) -> Path:
     photos = _photo_digests(folder)
     key = _listing_digest(photos)
     known = {inode: digest for _, digest, inode in photos}
-    return _cached_import(folder, key, known,
-                          lambda target: import_photos(folder, target, link=True))
+    return _cached_import(
+        folder, key, known, lambda target: import_photos(folder, target, link=True)
+    )
 
 
 def video_digest(video: Path) -> str:
@@ -173,8 +185,9 @@ def import_video_cached(path) -> Path:
     """Import video ``path`` with the importer's defaults into the cache (reused when the
     video's content is unchanged and the import verifies) and return the capture directory."""
     video = Path(path)
-    return _cached_import(video, video_digest(video), {},
-                          lambda target: import_video(video, target))
+    return _cached_import(
+        video, video_digest(video), {}, lambda target: import_video(video, target)
+    )
 
 
 def capture_source(path) -> Path:
@@ -188,18 +201,24 @@ def capture_source(path) -> Path:
             raise CaptureError("video file not found", path, fix="check the path")
         return import_video_cached(path)
     if path.is_file():
-        raise CaptureError(f"--capture takes a capture directory, a photo folder or a video "
-                           f"({', '.join(VIDEO_SUFFIXES)}), not a {path.suffix or 'suffix-less'} "
-                           f"file", path, fix="pass the folder that holds capture.yaml or the "
-                                              "photos, or a video file")
+        raise CaptureError(
+            f"--capture takes a capture directory, a photo folder or a video "
+            f"({', '.join(VIDEO_SUFFIXES)}), not a {path.suffix or 'suffix-less'} "
+            f"file",
+            path,
+            fix="pass the folder that holds capture.yaml or the photos, or a video file",
+        )
     if folder_has_images(path):
         return import_folder(path)
     if path.is_dir() and not (path / CAPTURE_FILE).exists():
         found = suffixes_found(path)
-        held = (f"it holds {', '.join(found)} files" if found else "it holds no files")
-        raise CaptureError(f"neither a capture (no {CAPTURE_FILE}) nor a photo folder: {held}",
-                           path, fix=f"pass a folder of {', '.join(PHOTO_SUFFIXES)} photos, a "
-                                     f"video, or a capture directory")
+        held = f"it holds {', '.join(found)} files" if found else "it holds no files"
+        raise CaptureError(
+            f"neither a capture (no {CAPTURE_FILE}) nor a photo folder: {held}",
+            path,
+            fix=f"pass a folder of {', '.join(PHOTO_SUFFIXES)} photos, a "
+            f"video, or a capture directory",
+        )
     return path
 
 
@@ -211,16 +230,20 @@ def _cached_import(source: Path, key: str, known: dict, run_import) -> Path:
     try:
         imports.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"cannot create the import cache: {exc.strerror or exc}", imports,
-                          fix="set DIFFTEX_CACHE_DIR to a writable folder, or run "
-                          "'difftex import SOURCE --out OUT' and pass --capture OUT") from None
+        raise OutputError(
+            f"cannot create the import cache: {exc.strerror or exc}",
+            imports,
+            fix="set DIFFTEX_CACHE_DIR to a writable folder, or run "
+            "'difftex import SOURCE --out OUT' and pass --capture OUT",
+        ) from None
     if target.exists() or target.is_symlink():
         reason = _verify(target, key, known)
         if reason is None:
             log.info("using the import of %s cached at %s", source, target)
             return target
-        log.warning("the cached import %s is stale or damaged (%s); importing again",
-                    target, reason)
+        log.warning(
+            "the cached import %s is stale or damaged (%s); importing again", target, reason
+        )
         _discard(target)
     try:
         result = run_import(target)

@@ -20,6 +20,7 @@ Times: a time column is found by name; its unit comes from the header (``time_ns
 ``timestamp(ms)``, ``motionTimestamp_sinceReboot(s)``) or, when the header does not say, from the
 median sample interval (a 2-1000 Hz sensor). Times after 2001 in seconds are Unix epoch times.
 """
+
 from __future__ import annotations
 
 import csv
@@ -33,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import geometry as quat
 from ..errors import CaptureError
 from ..safeio import UnsafeFileError, open_regular
-from .. import geometry as quat
 
 log = logging.getLogger("difftex.importer")
 
@@ -54,18 +55,49 @@ IOS_TO_ENU = quat.about_axis([0.0, 0.0, 1.0], math.pi / 2)
 EPOCH_THRESHOLD_S = 1.0e9
 _UNIT_SECONDS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _UNIT_WORDS = {
-    "ns": "ns", "nanos": "ns", "nanosecond": "ns", "nanoseconds": "ns",
-    "us": "us", "\u00b5s": "us", "micros": "us", "microsecond": "us", "microseconds": "us",
-    "ms": "ms", "millis": "ms", "millisecond": "ms", "milliseconds": "ms",
-    "s": "s", "sec": "s", "secs": "s", "second": "s", "seconds": "s",
+    "ns": "ns",
+    "nanos": "ns",
+    "nanosecond": "ns",
+    "nanoseconds": "ns",
+    "us": "us",
+    "\u00b5s": "us",
+    "micros": "us",
+    "microsecond": "us",
+    "microseconds": "us",
+    "ms": "ms",
+    "millis": "ms",
+    "millisecond": "ms",
+    "milliseconds": "ms",
+    "s": "s",
+    "sec": "s",
+    "secs": "s",
+    "second": "s",
+    "seconds": "s",
 }
 #: time column names in order of preference (normalised: lower case, letters and digits only,
 #: units in brackets removed)
 _TIME_NAMES = (
-    "timestamp", "time", "t", "timestampns", "timens", "timestampus", "timeus", "timestampms",
-    "timems", "timestamps", "times", "sensortimestamp", "eventtimestamp",
-    "motiontimestampsincereboot", "motiontimestamp", "attitudetimestamp",
-    "secondselapsed", "elapsedtime", "elapsed", "seconds", "sec",
+    "timestamp",
+    "time",
+    "t",
+    "timestampns",
+    "timens",
+    "timestampus",
+    "timeus",
+    "timestampms",
+    "timems",
+    "timestamps",
+    "times",
+    "sensortimestamp",
+    "eventtimestamp",
+    "motiontimestampsincereboot",
+    "motiontimestamp",
+    "attitudetimestamp",
+    "secondselapsed",
+    "elapsedtime",
+    "elapsed",
+    "seconds",
+    "sec",
 )
 _AXIS_NAME = re.compile(r"^(?P<prefix>[a-z0-9]*?)(?P<axis>[wxyz])$")
 _VALUES_NAME = re.compile(r"^(?P<prefix>[a-z0-9]*?)values?(?P<index>[0-3])$")
@@ -77,11 +109,11 @@ class OrientationLog:
     """A parsed log: ``times`` in seconds on the log's own clock, ``quaternions`` device -> ENU."""
 
     path: Path
-    format: str                  # "android" or "ios" (after auto-detection)
-    layout: str                  # what was read, for messages and capture metadata
-    times: np.ndarray            # N, seconds, strictly increasing
-    quaternions: np.ndarray      # N x 4, [w, x, y, z], consecutive samples in one hemisphere
-    epoch: bool                  # times are Unix epoch seconds
+    format: str  # "android" or "ios" (after auto-detection)
+    layout: str  # what was read, for messages and capture metadata
+    times: np.ndarray  # N, seconds, strictly increasing
+    quaternions: np.ndarray  # N x 4, [w, x, y, z], consecutive samples in one hemisphere
+    epoch: bool  # times are Unix epoch seconds
     dropped_rows: int = 0
 
     @property
@@ -105,14 +137,19 @@ class OrientationLog:
         return quat.canonical(quat.slerp(self.quaternions[i], self.quaternions[i + 1], frac))
 
     def describe(self) -> dict:
-        return {"log": str(self.path), "format": self.format, "layout": self.layout,
-                "samples": int(len(self.times)), "clock": "epoch" if self.epoch else "relative",
-                "span_s": round(float(self.times[-1] - self.times[0]), 3)}
+        return {
+            "log": str(self.path),
+            "format": self.format,
+            "layout": self.layout,
+            "samples": int(len(self.times)),
+            "clock": "epoch" if self.epoch else "relative",
+            "span_s": round(float(self.times[-1] - self.times[0]), 3),
+        }
 
 
 @dataclass
 class SyncResult:
-    orientations: list            # per frame: np.ndarray [w,x,y,z] or None
+    orientations: list  # per frame: np.ndarray [w,x,y,z] or None
     info: dict = field(default_factory=dict)
 
 
@@ -155,13 +192,13 @@ class _Table:
 
     def __init__(self, path: Path):
         self.path = path
-        self.header: list[str] | None = None   # the first row, as text
+        self.header: list[str] | None = None  # the first row, as text
         self.chunks: list[np.ndarray] = []
         self.pending: list[list[float]] = []
         self.rows = 0
         self.width = 0
-        self.first_line = 0                     # file line of the first row
-        self.short_line: int | None = None      # file line of the first row shorter than the header
+        self.first_line = 0  # file line of the first row
+        self.short_line: int | None = None  # file line of the first row shorter than the header
 
     def add(self, row: list[str], line: int, comma_decimals: bool) -> None:
         if self.header is None:
@@ -173,11 +210,16 @@ class _Table:
             self.short_line = line
         self.width = max(self.width, len(row))
         self.rows += 1
-        if self.rows * max(self.width, len(self.header)) > MAX_LOG_CELLS or \
-                self.rows > MAX_LOG_ROWS:
-            raise CaptureError(f"the orientation log has more than {MAX_LOG_ROWS} rows or "
-                               f"{MAX_LOG_CELLS} values (at line {line})", self.path,
-                               fix="cut the log to the capture's time span")
+        if (
+            self.rows * max(self.width, len(self.header)) > MAX_LOG_CELLS
+            or self.rows > MAX_LOG_ROWS
+        ):
+            raise CaptureError(
+                f"the orientation log has more than {MAX_LOG_ROWS} rows or "
+                f"{MAX_LOG_CELLS} values (at line {line})",
+                self.path,
+                fix="cut the log to the capture's time span",
+            )
         if comma_decimals:  # decimal commas, as European locales write them
             row = [cell.replace(",", ".") for cell in row]
         self.pending.append([_to_float(c) for c in row])
@@ -189,7 +231,7 @@ class _Table:
             width = max(len(r) for r in self.pending)
             chunk = np.full((len(self.pending), width), np.nan)
             for i, row in enumerate(self.pending):
-                chunk[i, :len(row)] = row
+                chunk[i, : len(row)] = row
             self.chunks.append(chunk)
             self.pending = []
 
@@ -199,7 +241,7 @@ class _Table:
         out = np.full((self.rows, width), np.nan)
         at = 0
         for chunk in self.chunks:
-            out[at:at + len(chunk), :chunk.shape[1]] = chunk
+            out[at : at + len(chunk), : chunk.shape[1]] = chunk
             at += len(chunk)
         self.chunks = []
         return out
@@ -232,18 +274,24 @@ def _read_table(path: Path, encoding: str) -> _Table:
         raw = open_regular(path, MAX_LOG_BYTES, what="orientation log")
     except UnsafeFileError as exc:
         if exc.reason == "does not exist":
-            raise CaptureError("orientation log not found", path, fix="check the --log path") \
-                from None
-        raise CaptureError(f"cannot read the orientation log: it {exc.reason}", path,
-                           fix=exc.fix or "pass the log's CSV file") from None
+            raise CaptureError(
+                "orientation log not found", path, fix="check the --log path"
+            ) from None
+        raise CaptureError(
+            f"cannot read the orientation log: it {exc.reason}",
+            path,
+            fix=exc.fix or "pass the log's CSV file",
+        ) from None
     with raw, io.TextIOWrapper(raw, encoding=encoding, newline="") as text:
         lines = _lines(text, counter)
         try:
             first = next(lines, None)
             if first is None:
-                raise CaptureError("the orientation log is empty", path,
-                                   fix="export the log again; docs/import.md lists the accepted "
-                                       "layouts")
+                raise CaptureError(
+                    "the orientation log is empty",
+                    path,
+                    fix="export the log again; docs/import.md lists the accepted layouts",
+                )
             counts = {d: first.count(d) for d in (",", ";", "\t", "|")}
             delimiter = max(counts, key=counts.get)
             if counts[delimiter] == 0:
@@ -255,17 +303,27 @@ def _read_table(path: Path, encoding: str) -> _Table:
             for row in rows:
                 table.add(row, counter[0], delimiter != ",")
         except csv.Error as exc:
-            raise CaptureError(f"the orientation log is not valid CSV at line {counter[0]}: "
-                               f"{exc}", path, counter[0],
-                               fix="export the log again as CSV (no field over "
-                                   f"{csv.field_size_limit()} characters)") from None
+            raise CaptureError(
+                f"the orientation log is not valid CSV at line {counter[0]}: {exc}",
+                path,
+                counter[0],
+                fix="export the log again as CSV (no field over "
+                f"{csv.field_size_limit()} characters)",
+            ) from None
         except _LineTooLong as exc:
-            raise CaptureError(f"line {exc.args[0]} of the orientation log is longer than "
-                               f"{MAX_LOG_LINE} characters", path, exc.args[0],
-                               fix="export the log again as CSV, one sample per line") from None
+            raise CaptureError(
+                f"line {exc.args[0]} of the orientation log is longer than "
+                f"{MAX_LOG_LINE} characters",
+                path,
+                exc.args[0],
+                fix="export the log again as CSV, one sample per line",
+            ) from None
         except OSError as exc:
-            raise CaptureError(f"cannot read the orientation log: {exc.strerror or exc}", path,
-                               fix="check the file") from None
+            raise CaptureError(
+                f"cannot read the orientation log: {exc.strerror or exc}",
+                path,
+                fix="check the file",
+            ) from None
     return table
 
 
@@ -315,8 +373,11 @@ def _orientation_columns(names: list[str]) -> tuple[dict[str, int], str] | None:
             return 1
         return 0
 
-    usable = [(score(p), "w" in cols, -min(cols.values()), p) for p, cols in groups.items()
-              if {"x", "y", "z"} <= set(cols) and score(p) > 0]
+    usable = [
+        (score(p), "w" in cols, -min(cols.values()), p)
+        for p, cols in groups.items()
+        if {"x", "y", "z"} <= set(cols) and score(p) > 0
+    ]
     if not usable:
         return None
     best = max(usable)[3]
@@ -345,21 +406,25 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
     """Parse an Android rotation-vector or iOS CoreMotion CSV (docs/import.md)."""
     path = Path(path)
     if log_format not in LOG_FORMATS:
-        raise CaptureError(f"unknown log format {log_format!r}", path,
-                           fix="use --log-format auto, android or ios")
+        raise CaptureError(
+            f"unknown log format {log_format!r}", path, fix="use --log-format auto, android or ios"
+        )
     read = _rows(path)
     header = read.header
     has_header = not all(_is_number(c) for c in header if c.strip())
     n_rows = read.rows + (0 if has_header or not any(c.strip() for c in header) else 1)
     if n_rows < 2:
-        raise CaptureError(f"the orientation log has {n_rows} sample rows; at least 2 are "
-                           "needed", path, fix="record the sensor for the whole capture")
+        raise CaptureError(
+            f"the orientation log has {n_rows} sample rows; at least 2 are needed",
+            path,
+            fix="record the sensor for the whole capture",
+        )
     # a header longer than every row still names its columns (they read as missing values)
     width = max(read.width, len(header))
     table = read.table(width)
     if not has_header:  # the first row is a sample too
         first = np.full((1, width), np.nan)
-        first[0, :len(header)] = [_to_float(c) for c in header]
+        first[0, : len(header)] = [_to_float(c) for c in header]
         table = np.concatenate([first, table])
     short_line = read.short_line if has_header else None
 
@@ -371,10 +436,12 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
         found = _orientation_columns(names)
         if t_col is None or found is None:
             missing = "a time column" if t_col is None else "quaternion columns x, y, z[, w]"
-            raise CaptureError(f"cannot find {missing} in the orientation log header "
-                               f"({', '.join(raw_names[:12])})", path,
-                               fix="name the columns as docs/import.md shows, e.g. "
-                                   "timestamp_ns,x,y,z,w")
+            raise CaptureError(
+                f"cannot find {missing} in the orientation log header "
+                f"({', '.join(raw_names[:12])})",
+                path,
+                fix="name the columns as docs/import.md shows, e.g. timestamp_ns,x,y,z,w",
+            )
         cols, prefix = found
         fmt = _detect_format(names) if log_format == "auto" else log_format
         unit = _unit_from_header(raw_names[t_col])
@@ -383,9 +450,12 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
         layout_cols = [raw_names[cols[a]] for a in "xyzw" if a in cols]
     else:
         if width not in (4, 5):
-            raise CaptureError(f"a log without a header must have 4 or 5 columns (time, x, y, "
-                               f"z[, w]); this one has {width}", path,
-                               fix="add a header line naming the columns (timestamp_ns,x,y,z,w)")
+            raise CaptureError(
+                f"a log without a header must have 4 or 5 columns (time, x, y, "
+                f"z[, w]); this one has {width}",
+                path,
+                fix="add a header line naming the columns (timestamp_ns,x,y,z,w)",
+            )
         t_col = 0
         cols = {"x": 1, "y": 2, "z": 3} | ({"w": 4} if width == 5 else {})
         fmt = "android" if log_format == "auto" else log_format
@@ -407,12 +477,19 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
     dropped = int(np.count_nonzero(~good))
     if not good.any():
         what = "unit quaternions" if "w" in cols else "rotation vectors (|x,y,z| <= 1)"
-        short = (f" (line {short_line} and maybe others have fewer fields than the header)"
-                 if short_line is not None else "")
-        raise CaptureError(f"no row of the orientation log holds {what} in columns "
-                           f"{', '.join(layout_cols)}{short}", path, short_line,
-                           fix="pass the rotation-vector or attitude log (not accelerometer "
-                               "or Euler angles); docs/import.md lists the layouts")
+        short = (
+            f" (line {short_line} and maybe others have fewer fields than the header)"
+            if short_line is not None
+            else ""
+        )
+        raise CaptureError(
+            f"no row of the orientation log holds {what} in columns "
+            f"{', '.join(layout_cols)}{short}",
+            path,
+            short_line,
+            fix="pass the rotation-vector or attitude log (not accelerometer "
+            "or Euler angles); docs/import.md lists the layouts",
+        )
     times, q = times[good], q[good] / norms[good, None]
     if unit is None:
         unit = _unit_from_interval(times)
@@ -424,23 +501,40 @@ def read_log(path: str | Path, log_format: str = "auto") -> OrientationLog:
     dropped += int(np.count_nonzero(~keep))
     times, q = times[keep], q[keep]
     if len(times) < 2:
-        raise CaptureError("the orientation log has fewer than 2 distinct sample times", path,
-                           fix="check the time column and its unit")
+        raise CaptureError(
+            "the orientation log has fewer than 2 distinct sample times",
+            path,
+            fix="check the time column and its unit",
+        )
     if fmt == "ios":
         q = quat.multiply(IOS_TO_ENU, q)
     q = quat.make_continuous(quat.normalize(q))
     if dropped:
         log.warning("%s: %d rows without a valid orientation or time were skipped", path, dropped)
-    layout = (f"{fmt}: time {time_name!r} in {unit} (unit from the {unit_how}), "
-              f"{'quaternion' if 'w' in cols else 'rotation vector'} "
-              f"{', '.join(layout_cols)}" + (" (CoreMotion north-west-up -> ENU)"
-                                             if fmt == "ios" else ""))
-    return OrientationLog(path=path, format=fmt, layout=layout, times=times, quaternions=q,
-                          epoch=bool(times[0] > EPOCH_THRESHOLD_S), dropped_rows=dropped)
+    layout = (
+        f"{fmt}: time {time_name!r} in {unit} (unit from the {unit_how}), "
+        f"{'quaternion' if 'w' in cols else 'rotation vector'} "
+        f"{', '.join(layout_cols)}" + (" (CoreMotion north-west-up -> ENU)" if fmt == "ios" else "")
+    )
+    return OrientationLog(
+        path=path,
+        format=fmt,
+        layout=layout,
+        times=times,
+        quaternions=q,
+        epoch=bool(times[0] > EPOCH_THRESHOLD_S),
+        dropped_rows=dropped,
+    )
 
 
-def synchronise(orientation_log: OrientationLog, times_relative: list, times_absolute: list | None,
-                *, time_offset: float = 0.0, mode: str = "auto") -> SyncResult:
+def synchronise(
+    orientation_log: OrientationLog,
+    times_relative: list,
+    times_absolute: list | None,
+    *,
+    time_offset: float = 0.0,
+    mode: str = "auto",
+) -> SyncResult:
     """Orientation of each frame: the log at (frame time + ``time_offset``).
 
     ``relative``: frame seconds since the first frame, against log seconds since the first
@@ -450,14 +544,21 @@ def synchronise(orientation_log: OrientationLog, times_relative: list, times_abs
     """
     lg = orientation_log
     if mode not in SYNC_MODES:
-        raise CaptureError(f"unknown sync mode {mode!r}", lg.path,
-                           fix="use --sync auto, relative or epoch")
+        raise CaptureError(
+            f"unknown sync mode {mode!r}", lg.path, fix="use --sync auto, relative or epoch"
+        )
     has_abs = times_absolute is not None and any(t is not None for t in times_absolute)
     if mode == "epoch" and not (lg.epoch and has_abs):
-        why = "the log's clock is not Unix time" if not lg.epoch else \
-            "the frames have no absolute times (EXIF DateTimeOriginal)"
-        raise CaptureError(f"cannot synchronise by epoch: {why}", lg.path,
-                           fix="use --sync relative with --time-offset")
+        why = (
+            "the log's clock is not Unix time"
+            if not lg.epoch
+            else "the frames have no absolute times (EXIF DateTimeOriginal)"
+        )
+        raise CaptureError(
+            f"cannot synchronise by epoch: {why}",
+            lg.path,
+            fix="use --sync relative with --time-offset",
+        )
 
     def match(clock: str):
         frame_times = times_absolute if clock == "epoch" else times_relative
@@ -468,33 +569,56 @@ def synchronise(orientation_log: OrientationLog, times_relative: list, times_abs
         return out
 
     timed = sum(t is not None for t in times_relative)
-    clock = "epoch" if (mode == "epoch" or (mode == "auto" and lg.epoch and has_abs)) \
-        else "relative"
+    clock = (
+        "epoch" if (mode == "epoch" or (mode == "auto" and lg.epoch and has_abs)) else "relative"
+    )
     result = match(clock)
-    if mode == "auto" and clock == "epoch" and \
-            sum(q is not None for q in result) < max(1, timed) / 2:
-        log.warning("%s: the photos' EXIF times fall outside the epoch-based log; "
-                    "synchronising by time since the first frame instead", lg.path)
+    if (
+        mode == "auto"
+        and clock == "epoch"
+        and sum(q is not None for q in result) < max(1, timed) / 2
+    ):
+        log.warning(
+            "%s: the photos' EXIF times fall outside the epoch-based log; "
+            "synchronising by time since the first frame instead",
+            lg.path,
+        )
         clock = "relative"
         result = match(clock)
     matched = [i for i, q in enumerate(result) if q is not None]
     if not matched:
-        span = (lg.times[0], lg.times[-1]) if clock == "epoch" else \
-            (0.0, lg.times[-1] - lg.times[0])
-        frame_times = [t for t in (times_absolute if clock == "epoch" else times_relative)
-                       if t is not None]
+        span = (
+            (lg.times[0], lg.times[-1]) if clock == "epoch" else (0.0, lg.times[-1] - lg.times[0])
+        )
+        frame_times = [
+            t for t in (times_absolute if clock == "epoch" else times_relative) if t is not None
+        ]
         if not frame_times:
-            raise CaptureError("no frame has a time to look up in the orientation log", lg.path,
-                               fix="use photos with EXIF DateTimeOriginal, or a video")
+            raise CaptureError(
+                "no frame has a time to look up in the orientation log",
+                lg.path,
+                fix="use photos with EXIF DateTimeOriginal, or a video",
+            )
         raise CaptureError(
             f"no frame time falls within the log ({clock} clock: log {span[0]:.3f} to "
             f"{span[1]:.3f} s, frames {min(frame_times) + time_offset:.3f} to "
             f"{max(frame_times) + time_offset:.3f} s after --time-offset {time_offset:g})",
-            lg.path, fix="set --time-offset (seconds added to frame times) or --sync")
+            lg.path,
+            fix="set --time-offset (seconds added to frame times) or --sync",
+        )
     unmatched = [i for i, q in enumerate(result) if q is None]
     if unmatched:
-        log.warning("%s: %d of %d frames fall outside the log and get no orientation (frames %s)",
-                    lg.path, len(unmatched), len(result), unmatched[:20])
-    info = lg.describe() | {"sync": clock, "time_offset": float(time_offset),
-                            "matched": len(matched), "frames": len(result)}
+        log.warning(
+            "%s: %d of %d frames fall outside the log and get no orientation (frames %s)",
+            lg.path,
+            len(unmatched),
+            len(result),
+            unmatched[:20],
+        )
+    info = lg.describe() | {
+        "sync": clock,
+        "time_offset": float(time_offset),
+        "matched": len(matched),
+        "frames": len(result),
+    }
     return SyncResult(result, info)

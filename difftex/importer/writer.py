@@ -6,6 +6,7 @@ which is replaced. Everything is built in a hidden staging folder beside ``out``
 into place last, so a killed import leaves no capture.yaml that points at missing frames, and two
 imports racing for one cache entry cannot mix their files.
 """
+
 from __future__ import annotations
 
 import errno
@@ -46,22 +47,32 @@ def check_out(out: Path, overwrite: bool = False, source: Path | None = None) ->
         src = source.resolve()
         dst = out.resolve()
         if dst == src or (src.is_dir() and dst in src.parents):
-            raise OutputError("the output directory is, or contains, the source", out,
-                              fix="choose an --out outside the photo folder")
+            raise OutputError(
+                "the output directory is, or contains, the source",
+                out,
+                fix="choose an --out outside the photo folder",
+            )
     if not out.exists():
         return
     if not out.is_dir():
-        raise OutputError("the output path exists and is not a directory", out,
-                          fix="choose another --out")
+        raise OutputError(
+            "the output path exists and is not a directory", out, fix="choose another --out"
+        )
     if not any(out.iterdir()):
         return
     if overwrite and _previous_import(out):
         return
     if overwrite:
-        raise OutputError("the output directory holds files that are not a difftex import",
-                          out, fix="choose an empty or new --out")
-    raise OutputError("the output directory is not empty", out,
-                      fix="choose a new --out, or pass --overwrite to replace a previous import")
+        raise OutputError(
+            "the output directory holds files that are not a difftex import",
+            out,
+            fix="choose an empty or new --out",
+        )
+    raise OutputError(
+        "the output directory is not empty",
+        out,
+        fix="choose a new --out, or pass --overwrite to replace a previous import",
+    )
 
 
 class CaptureWriter:
@@ -72,14 +83,15 @@ class CaptureWriter:
         self.overwrite = overwrite
         check_out(self.out, overwrite, source)
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.importing-",
-                                           dir=self.out.parent))
+        self.stage = Path(
+            tempfile.mkdtemp(prefix=f".{self.out.name}.importing-", dir=self.out.parent)
+        )
         os.chmod(self.stage, dir_mode())  # mkdtemp's 0700 would hide the capture
         (self.stage / "frames").mkdir()
         self.scratch = self.stage / ".scratch"
         self.link_fallbacks = 0
 
-    def __enter__(self) -> "CaptureWriter":
+    def __enter__(self) -> CaptureWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -98,8 +110,13 @@ class CaptureWriter:
         try:
             os.link(src, self.frame_path(name))
         except OSError as exc:
-            if exc.errno not in (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP,
-                                 errno.EACCES):
+            if exc.errno not in (
+                errno.EXDEV,
+                errno.EPERM,
+                errno.EMLINK,
+                errno.ENOTSUP,
+                errno.EACCES,
+            ):
                 raise
             self.link_fallbacks += 1
             shutil.copyfile(src, self.frame_path(name))
@@ -137,8 +154,11 @@ class CaptureWriter:
             if old is not None:
                 os.replace(old, self.out)
             self.abort()
-            raise OutputError(f"cannot move the import into place: {exc.strerror}", self.out,
-                              fix="choose another --out") from None
+            raise OutputError(
+                f"cannot move the import into place: {exc.strerror}",
+                self.out,
+                fix="choose another --out",
+            ) from None
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         return self.out
@@ -155,13 +175,17 @@ def _round(values, digits: int = 9) -> list:
     return [round(float(v), digits) for v in values]
 
 
-def capture_document(frames: list[dict], reference: int, camera: dict | None,
-                     metadata: dict) -> dict:
+def capture_document(
+    frames: list[dict], reference: int, camera: dict | None, metadata: dict
+) -> dict:
     """capture.yaml as a dict. ``frames``: dicts with image, optional time and orientation."""
     doc: dict = {"difftex_capture": 1}
     if camera is not None:
-        doc["camera"] = {"width": int(camera["width"]), "height": int(camera["height"]),
-                         **{k: round(float(camera[k]), 4) for k in ("fx", "fy", "cx", "cy")}}
+        doc["camera"] = {
+            "width": int(camera["width"]),
+            "height": int(camera["height"]),
+            **{k: round(float(camera[k]), 4) for k in ("fx", "fy", "cx", "cy")},
+        }
     doc["reference"] = int(reference)
     entries = []
     for frame in frames:

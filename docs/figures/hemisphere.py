@@ -4,6 +4,7 @@ Run from the repository root: ``python docs/figures/hemisphere.py``. The points 
 selector's own :func:`hemisphere_directions` (Fibonacci spiral, equal solid angle each), so the
 figure in docs/capture.md stays what the default pipeline asks of a capture.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,7 +21,7 @@ OUT = Path(__file__).with_suffix(".png")
 
 def main() -> Path:
     d = hemisphere_directions(COUNT)
-    tilt = np.degrees(np.arccos(np.clip(d[:, 2], -1, 1)))      # from straight above
+    tilt = np.degrees(np.arccos(np.clip(d[:, 2], -1, 1)))  # from straight above
     azimuth = np.arctan2(d[:, 1], d[:, 0])
     fig = Figure(figsize=(7.2, 3.4), dpi=90, layout="constrained")
     top = fig.add_subplot(1, 2, 1, projection="polar")
@@ -28,12 +29,20 @@ def main() -> Path:
     top.set_rlim(0, 90)
     top.set_rticks([30, 60, 90], labels=["30°", "60°", "90°"])
     top.set_xticks([])
-    top.set_title("seen from above: where the phone goes\n(distance from centre = tilt)",
-                  fontsize=9)
+    top.set_title(
+        "seen from above: where the phone goes\n(distance from centre = tilt)", fontsize=9
+    )
     side = fig.add_subplot(1, 2, 2)
     radius = np.hypot(d[:, 0], d[:, 1])
-    side.scatter(np.where(d[:, 0] >= 0, radius, -radius), d[:, 2], c=tilt, cmap="viridis",
-                 vmin=0, vmax=90, s=28)
+    side.scatter(
+        np.where(d[:, 0] >= 0, radius, -radius),
+        d[:, 2],
+        c=tilt,
+        cmap="viridis",
+        vmin=0,
+        vmax=90,
+        s=28,
+    )
     arc = np.linspace(0, math.pi, 91)
     side.plot(np.cos(arc), np.sin(arc), color="0.7", lw=0.8)
     for deg in (30, 60):
@@ -46,8 +55,11 @@ def main() -> Path:
     side.set_xlim(-1.15, 1.15)
     side.set_ylim(-0.25, 1.12)
     side.axis("off")
-    side.set_title(f"from the side: {COUNT} directions, equal solid angle each,\nmost of them "
-                   f"tilted (half beyond 60°)", fontsize=9)
+    side.set_title(
+        f"from the side: {COUNT} directions, equal solid angle each,\nmost of them "
+        f"tilted (half beyond 60°)",
+        fontsize=9,
+    )
     fig.savefig(OUT, format="png", metadata={"Software": None})
     return OUT
 

@@ -22,6 +22,7 @@ measured by phase correlation (sub-pixel), and the median and 90th percentile of
 lengths, in reference pixels, go to ``Alignment.info[i]`` (``residual_px``,
 ``residual_max_px``), with the ECC correlation and the refinement's own shift.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,10 +36,10 @@ import numpy as np
 from difftex.artifacts import Alignment
 from difftex.capture import Capture
 from difftex.errors import StageError
-from difftex.params import Param
-from difftex.stage import Stage, StageContext
 from difftex.geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from difftex.imaging import SATURATED, as_grey, high_pass
+from difftex.params import Param
+from difftex.stage import Stage, StageContext
 
 from ..segment.floodfill import SegmentationError, segment_floodfill
 from .matcher import MAX_SCALE
@@ -48,7 +49,7 @@ def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> 
     """How many levels to use: at most ``levels``, the coarsest short side at least
     ``coarsest`` pixels."""
     n = 1
-    while n < levels and min(width, height) / 2 ** n >= coarsest:
+    while n < levels and min(width, height) / 2**n >= coarsest:
         n += 1
     return n
 
@@ -80,14 +81,23 @@ def ecc_threads(frames: int) -> int:
 
 # --------------------------------------------------------------------------- ECC
 
+
 class EccFailure(Exception):
     """The ECC refinement did not converge (the reason is the message)."""
 
 
-def refine_ecc_pyramid(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
-                       region: np.ndarray | None = None, *, levels: int = 3,
-                       iterations: int = 60, eps: float = 1e-6, hp_sigma: float = 3.0,
-                       gauss_size: int = 3) -> tuple[np.ndarray, float]:
+def refine_ecc_pyramid(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    H: np.ndarray,
+    region: np.ndarray | None = None,
+    *,
+    levels: int = 3,
+    iterations: int = 60,
+    eps: float = 1e-6,
+    hp_sigma: float = 3.0,
+    gauss_size: int = 3,
+) -> tuple[np.ndarray, float]:
     """Reference function: ``H`` (frame -> reference) refined by ECC on a pyramid.
 
     ``frame``, ``reference``: BGR float (or grey) images; ``region``: bool mask of reference
@@ -106,15 +116,18 @@ def refine_ecc_pyramid(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
     correlation = float("nan")
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, eps)
     for level in reversed(range(n)):
-        s = 2 ** level
+        s = 2**level
         rsize = (max(8, round(rw / s)), max(8, round(rh / s)))
         fsize = (max(8, round(fw / s)), max(8, round(fh / s)))
         S_r = resize_transform((rw, rh), rsize)
         S_f = resize_transform((fw, fh), fsize)
         r_img = cv2.resize(ref_g, rsize, interpolation=cv2.INTER_AREA) if s > 1 else ref_g
         f_img = cv2.resize(img_g, fsize, interpolation=cv2.INTER_AREA) if s > 1 else img_g
-        r_mask = region if s == 1 else cv2.resize(region.astype(np.float32), rsize,
-                                                  interpolation=cv2.INTER_AREA) > 0.5
+        r_mask = (
+            region
+            if s == 1
+            else cv2.resize(region.astype(np.float32), rsize, interpolation=cv2.INTER_AREA) > 0.5
+        )
         r_mask = (r_mask & (r_img < SATURATED)).astype(np.uint8)
         f_mask = (f_img < SATURATED).astype(np.uint8)
         if r_mask.sum() < 64:
@@ -124,12 +137,20 @@ def refine_ecc_pyramid(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
         warp = (warp / warp[2, 2]).astype(np.float32)
         try:
             correlation, warp = cv2.findTransformECCWithMask(
-                high_pass(r_img, hp_sigma), high_pass(f_img, hp_sigma), r_mask, f_mask, warp,
-                cv2.MOTION_HOMOGRAPHY, criteria, gauss_size)
+                high_pass(r_img, hp_sigma),
+                high_pass(f_img, hp_sigma),
+                r_mask,
+                f_mask,
+                warp,
+                cv2.MOTION_HOMOGRAPHY,
+                criteria,
+                gauss_size,
+            )
         except cv2.error as exc:
             text = str(exc).strip().splitlines()[-1] if str(exc).strip() else "cv2.error"
-            raise EccFailure(f"ECC did not converge at pyramid level {level}: "
-                             f"{text[:120]}") from None
+            raise EccFailure(
+                f"ECC did not converge at pyramid level {level}: {text[:120]}"
+            ) from None
         if not np.all(np.isfinite(warp)) or abs(np.linalg.det(warp)) < 1e-12:
             raise EccFailure(f"ECC diverged at pyramid level {level}")
         H_l = np.linalg.inv(warp.astype(np.float64))
@@ -138,8 +159,9 @@ def refine_ecc_pyramid(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
     return H, float(correlation)
 
 
-def _cell_shift(ref: np.ndarray, img: np.ndarray, use: np.ndarray, iterations: int,
-                min_eigen: float) -> np.ndarray | None:
+def _cell_shift(
+    ref: np.ndarray, img: np.ndarray, use: np.ndarray, iterations: int, min_eigen: float
+) -> np.ndarray | None:
     """Lucas-Kanade translation (dx, dy) that moves ``img`` onto ``ref`` over ``use``, or None
     if the cell's gradients do not fix both directions (the aperture problem: a cell that only
     holds lines of one direction)."""
@@ -154,8 +176,13 @@ def _cell_shift(ref: np.ndarray, img: np.ndarray, use: np.ndarray, iterations: i
     h, w = ref.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     for _ in range(iterations):
-        moved = cv2.remap(img, xs + np.float32(d[0]), ys + np.float32(d[1]), cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT)[use]
+        moved = cv2.remap(
+            img,
+            xs + np.float32(d[0]),
+            ys + np.float32(d[1]),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REFLECT,
+        )[use]
         moved = moved - moved.mean()
         scale = math.sqrt(float(np.dot(r, r)) / max(float(np.dot(moved, moved)), 1e-12))
         e = moved * scale - r
@@ -166,10 +193,18 @@ def _cell_shift(ref: np.ndarray, img: np.ndarray, use: np.ndarray, iterations: i
     return d
 
 
-def residual_misalignment(frame: np.ndarray, reference: np.ndarray, H: np.ndarray,
-                          region: np.ndarray | None = None, *, grid: int = 3,
-                          smooth_sigma: float = 1.0, hp_sigma: float = 4.0,
-                          iterations: int = 4, min_eigen: float = 1e-6) -> dict:
+def residual_misalignment(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    H: np.ndarray,
+    region: np.ndarray | None = None,
+    *,
+    grid: int = 3,
+    smooth_sigma: float = 1.0,
+    hp_sigma: float = 4.0,
+    iterations: int = 4,
+    min_eigen: float = 1e-6,
+) -> dict:
     """Reference function: how far the warped frame still is from the reference, in pixels.
 
     The frame is warped by ``H``; both images are grey, band-passed (a Gaussian of
@@ -190,8 +225,10 @@ def residual_misalignment(frame: np.ndarray, reference: np.ndarray, H: np.ndarra
     ok = region & valid & (ref_g < SATURATED) & (warped < SATURATED)
 
     def band(image):
-        return (cv2.GaussianBlur(image, (0, 0), smooth_sigma)
-                - cv2.GaussianBlur(image, (0, 0), hp_sigma)).astype(np.float32)
+        return (
+            cv2.GaussianBlur(image, (0, 0), smooth_sigma)
+            - cv2.GaussianBlur(image, (0, 0), hp_sigma)
+        ).astype(np.float32)
 
     ref_b, img_b = band(ref_g), band(warped)
     ok = cv2.erode(ok.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
@@ -207,23 +244,26 @@ def residual_misalignment(frame: np.ndarray, reference: np.ndarray, H: np.ndarra
             use = ok[y0:y1, x0:x1]
             if use.sum() < 50:
                 continue
-            d = _cell_shift(ref_b[y0:y1, x0:x1], img_b[y0:y1, x0:x1], use, iterations,
-                            min_eigen)
+            d = _cell_shift(ref_b[y0:y1, x0:x1], img_b[y0:y1, x0:x1], use, iterations, min_eigen)
             if d is not None:
                 lengths.append(float(np.hypot(*d)))
     if not lengths:
         return empty
-    return {"residual_px": round(float(np.mean(lengths)), 4),
-            "residual_max_px": round(float(np.max(lengths)), 4),
-            "residual_cells": len(lengths)}
+    return {
+        "residual_px": round(float(np.mean(lengths)), 4),
+        "residual_max_px": round(float(np.max(lengths)), 4),
+        "residual_cells": len(lengths),
+    }
 
 
 def region_shift(H_a: np.ndarray, H_b: np.ndarray, region: np.ndarray) -> float:
     """Largest distance (reference px) between where ``H_a`` and ``H_b`` put the frame points
     that land on the corners of ``region``'s bounding box."""
     ys, xs = np.nonzero(region)
-    box = np.array([[xs.min(), ys.min()], [xs.max(), ys.min()], [xs.max(), ys.max()],
-                    [xs.min(), ys.max()]], np.float64)
+    box = np.array(
+        [[xs.min(), ys.min()], [xs.max(), ys.min()], [xs.max(), ys.max()], [xs.min(), ys.max()]],
+        np.float64,
+    )
     frame_pts = project_points(np.linalg.inv(H_a), box)
     return float(np.max(np.linalg.norm(project_points(H_b, frame_pts) - box, axis=1)))
 
@@ -243,7 +283,7 @@ class EccConfig:
     max_scale: float = 8.0
 
     @classmethod
-    def from_params(cls, p: dict) -> "EccConfig":
+    def from_params(cls, p: dict) -> EccConfig:
         return cls(**{f.name: p[f.name] for f in fields(cls)})
 
     def region_of(self, reference: np.ndarray) -> tuple[np.ndarray, str]:
@@ -253,48 +293,77 @@ class EccConfig:
         return np.ones(reference.shape[:2], bool), "whole image"
 
 
-def refine_frame(image: np.ndarray, reference: np.ndarray, H0: np.ndarray, region: np.ndarray,
-                 width: int, height: int, config: EccConfig,
-                 entry: dict) -> tuple[str | None, np.ndarray | None]:
+def refine_frame(
+    image: np.ndarray,
+    reference: np.ndarray,
+    H0: np.ndarray,
+    region: np.ndarray,
+    width: int,
+    height: int,
+    config: EccConfig,
+    entry: dict,
+) -> tuple[str | None, np.ndarray | None]:
     """One frame of ``aligner.refine_ecc``: ``(reason it is dropped or None, refined H or
     None)``; the correlation, shift and residual go into ``entry``. A refinement that leaves
     the plane, when ``H0`` was on it, or moves the sample beyond ``max_shift_px`` is refused
     (no H); one whose residual exceeds ``max_residual_px`` keeps its H but is dropped."""
     try:
-        H, corr = refine_ecc_pyramid(image, reference, H0, region, levels=config.levels,
-                                     iterations=config.iterations, eps=config.eps,
-                                     hp_sigma=config.hp_sigma)
+        H, corr = refine_ecc_pyramid(
+            image,
+            reference,
+            H0,
+            region,
+            levels=config.levels,
+            iterations=config.iterations,
+            eps=config.eps,
+            hp_sigma=config.hp_sigma,
+        )
     except EccFailure as exc:
         return f"ECC refinement failed: {exc}", None
     entry["ecc_correlation"] = round(corr, 5)
     defect = homography_defect(H, width, height, max_scale=config.max_scale)
-    if defect is not None and homography_defect(H0, width, height,
-                                                max_scale=config.max_scale) is None:
+    if (
+        defect is not None
+        and homography_defect(H0, width, height, max_scale=config.max_scale) is None
+    ):
         return f"ECC refinement left the plane: {defect}", None
     shift = region_shift(H0, H, region)
     entry["refine_shift_px"] = round(shift, 4)
     if shift > config.max_shift_px:
-        return (f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
-                f"{config.max_shift_px:g}): it converged elsewhere"), None
+        return (
+            f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
+            f"{config.max_shift_px:g}): it converged elsewhere"
+        ), None
     entry.update(residual_misalignment(image, reference, H, region))
     entry["refined"] = True
     limit = config.max_residual_px
     residual = entry.get("residual_px")
     if limit is not None and residual is not None and residual > limit:
-        return (f"residual misalignment {residual:.2f} px after ECC above max_residual_px "
-                f"{limit:g}"), H
+        return (
+            f"residual misalignment {residual:.2f} px after ECC above max_residual_px {limit:g}"
+        ), H
     return None, H
 
 
-def ecc_record(region: np.ndarray, how: str, kept: list, todo: list, dropped: dict,
-               dropped_before: dict, residuals: dict) -> dict:
+def ecc_record(
+    region: np.ndarray,
+    how: str,
+    kept: list,
+    todo: list,
+    dropped: dict,
+    dropped_before: dict,
+    residuals: dict,
+) -> dict:
     """The run record of ``aligner.refine_ecc``."""
     measured = [v for v in residuals.values() if v is not None]
-    return dict(region=how, region_fraction=round(float(region.mean()), 4),
-                refined=len(kept),
-                dropped_here=len([i for i in todo if i in dropped and i not in dropped_before]),
-                residual_px={str(i): v for i, v in sorted(residuals.items())},
-                residual_px_median=float(np.median(measured)) if measured else None)
+    return dict(
+        region=how,
+        region_fraction=round(float(region.mean()), 4),
+        refined=len(kept),
+        dropped_here=len([i for i in todo if i in dropped and i not in dropped_before]),
+        residual_px={str(i): v for i, v in sorted(residuals.items())},
+        residual_px_median=float(np.median(measured)) if measured else None,
+    )
 
 
 class EccRefiner(Stage):
@@ -305,26 +374,74 @@ class EccRefiner(Stage):
     inputs = {"capture": Capture, "alignment": Alignment}
     outputs = {"alignment": Alignment}
     params = (
-        Param("levels", "int", 3, "pyramid levels (factor 2; fewer if the image is small)",
-              minimum=1, maximum=10),
+        Param(
+            "levels",
+            "int",
+            3,
+            "pyramid levels (factor 2; fewer if the image is small)",
+            minimum=1,
+            maximum=10,
+        ),
         Param("iterations", "int", 60, "ECC iterations per level", minimum=1, maximum=500),
-        Param("eps", "float", 1e-6, "ECC convergence threshold (correlation increment)",
-              minimum=0.0, maximum=1.0),
-        Param("hp_sigma", "float", 3.0, "high-pass Gaussian sd (px of each level)", minimum=0.5,
-              maximum=32.0),
-        Param("region", "str", "sample", "pixels aligned on: sample (flood fill of the "
-              "reference, see margin_px) or all", choices=("sample", "all")),
-        Param("margin_px", "int", 8, "grow (shrink if negative) the sample region by this (its "
-              "outline then takes part: it fixes the position where the texture is weak)",
-              minimum=-50, maximum=50),
-        Param("max_shift_px", "float", 6.0, "drop a frame whose refinement moves the sample's "
-              "corners further than this (it converged elsewhere)", minimum=0.0,
-              maximum=1000.0),
-        Param("max_residual_px", "float", 1.0, "drop a frame whose measured residual "
-              "misalignment (median tile shift) exceeds this (null: keep)", minimum=0.0,
-              maximum=100.0, nullable=True),
-        Param("max_scale", "float", 8.0, "plane-plausibility limit of homography_defect",
-              minimum=1.0, maximum=MAX_SCALE),
+        Param(
+            "eps",
+            "float",
+            1e-6,
+            "ECC convergence threshold (correlation increment)",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "hp_sigma",
+            "float",
+            3.0,
+            "high-pass Gaussian sd (px of each level)",
+            minimum=0.5,
+            maximum=32.0,
+        ),
+        Param(
+            "region",
+            "str",
+            "sample",
+            "pixels aligned on: sample (flood fill of the reference, see margin_px) or all",
+            choices=("sample", "all"),
+        ),
+        Param(
+            "margin_px",
+            "int",
+            8,
+            "grow (shrink if negative) the sample region by this (its "
+            "outline then takes part: it fixes the position where the texture is weak)",
+            minimum=-50,
+            maximum=50,
+        ),
+        Param(
+            "max_shift_px",
+            "float",
+            6.0,
+            "drop a frame whose refinement moves the sample's "
+            "corners further than this (it converged elsewhere)",
+            minimum=0.0,
+            maximum=1000.0,
+        ),
+        Param(
+            "max_residual_px",
+            "float",
+            1.0,
+            "drop a frame whose measured residual "
+            "misalignment (median tile shift) exceeds this (null: keep)",
+            minimum=0.0,
+            maximum=100.0,
+            nullable=True,
+        ),
+        Param(
+            "max_scale",
+            "float",
+            8.0,
+            "plane-plausibility limit of homography_defect",
+            minimum=1.0,
+            maximum=MAX_SCALE,
+        ),
     )
     version = "1"
 
@@ -344,15 +461,24 @@ class EccRefiner(Stage):
             if image is None:
                 return f"cannot load frame: {why}", None, None
             entry = dict(info.get(i, {}))
-            return refine_frame(image, reference, homographies[i], region, capture.width,
-                                capture.height, config, entry) + (entry,)
+            return refine_frame(
+                image,
+                reference,
+                homographies[i],
+                region,
+                capture.width,
+                capture.height,
+                config,
+                entry,
+            ) + (entry,)
 
         # frames are independent and OpenCV releases the GIL: refined in threads, results
         # taken in frame order (the same as one after another)
         with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
             results = pool.map(refine, todo)
-            for i, (reason, H, entry) in zip(todo, ctx.progress(results, len(todo),
-                                                                f"{ctx.stage_id}: ECC")):
+            for i, (reason, H, entry) in zip(
+                todo, ctx.progress(results, len(todo), f"{ctx.stage_id}: ECC")
+            ):
                 if entry is None:
                     dropped[i] = reason
                     continue
@@ -360,14 +486,16 @@ class EccRefiner(Stage):
                 self.keep_result(i, reason, H, entry, homographies, dropped, residuals)
         info.setdefault(ref_index, {}).update(residual_px=0.0)
         kept = [i for i in todo if i not in dropped]
-        ctx.record.update(ecc_record(region, how, kept, todo, dropped, alignment.dropped,
-                                     residuals))
+        ctx.record.update(
+            ecc_record(region, how, kept, todo, dropped, alignment.dropped, residuals)
+        )
         if todo and not kept:
             reasons = sorted({dropped[i] for i in todo})
-            raise StageError(f"ECC refinement dropped all {len(todo)} aligned frames "
-                             f"({'; '.join(reasons[:2])})", path=capture.yaml_path,
-                             fix=f"relax {ctx.stage_id}.max_residual_px or max_shift_px, or "
-                                 f"use region: all")
+            raise StageError(
+                f"ECC refinement dropped all {len(todo)} aligned frames ({'; '.join(reasons[:2])})",
+                path=capture.yaml_path,
+                fix=f"relax {ctx.stage_id}.max_residual_px or max_shift_px, or use region: all",
+            )
         return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
 
     @staticmethod

@@ -9,6 +9,7 @@ phase correlation of the whole images (the sample's outline is unique even when 
 repeats), then refined by ECC. Each candidate is scored by the ECC correlation over the whole
 image after refinement, and the better kept.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,17 +19,22 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from difftex import run_warnings
 from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
-from difftex import run_warnings
-from difftex.params import Param
-from difftex.geometry import (camera_from_world, homography_defect, project_points,
-                              resize_transform, warp_to_reference)
+from difftex.geometry import (
+    camera_from_world,
+    homography_defect,
+    project_points,
+    resize_transform,
+    warp_to_reference,
+)
 from difftex.imaging import as_grey, high_pass
+from difftex.params import Param
 
-from .matcher import SiftMatcher
 from .ecc import EccFailure, ecc_threads, refine_ecc_pyramid
+from .matcher import SiftMatcher
 
 
 def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
@@ -47,7 +53,7 @@ def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
 
     def plane_to_image(q):
         R = camera_from_world(q)
-        axis = R.T @ np.array([0.0, 0.0, 1.0])      # optical axis in world coordinates
+        axis = R.T @ np.array([0.0, 0.0, 1.0])  # optical axis in world coordinates
         if axis[2] >= -1e-6:
             raise ValueError("camera does not look down at the plane")
         centre = -(d / -axis[2]) * axis
@@ -57,28 +63,32 @@ def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
     return H / H[2, 2]
 
 
-def prediction_disagreement(H: np.ndarray, H_pred: np.ndarray, width: int,
-                            height: int) -> float:
+def prediction_disagreement(H: np.ndarray, H_pred: np.ndarray, width: int, height: int) -> float:
     """How far ``H`` is from ``H_pred`` up to the similarity the prediction leaves free: the
     largest distance (px) at the image corners between ``H`` and the best similarity applied
     after ``H_pred`` (least squares at the corners)."""
-    corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]],
-                       np.float64)
+    corners = np.array(
+        [[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], np.float64
+    )
     frame_pts = corners
     a = project_points(H_pred, frame_pts)
     b = project_points(H, frame_pts)
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         return float("inf")
-    M, _ = cv2.estimateAffinePartial2D(a.astype(np.float32), b.astype(np.float32),
-                                       method=cv2.LMEDS)
+    M, _ = cv2.estimateAffinePartial2D(a.astype(np.float32), b.astype(np.float32), method=cv2.LMEDS)
     if M is None:
         return float("inf")
     fitted = a @ M[:, :2].T + M[:, 2]
     return float(np.max(np.linalg.norm(fitted - b, axis=1)))
 
 
-def register_by_correlation(frame: np.ndarray, reference: np.ndarray, H_pred: np.ndarray,
-                            scales=None, working_size: int = 320) -> tuple[np.ndarray, float]:
+def register_by_correlation(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    H_pred: np.ndarray,
+    scales=None,
+    working_size: int = 320,
+) -> tuple[np.ndarray, float]:
     """The prediction completed by a scale search and phase correlation of the whole images.
 
     For each scale ``s`` (about the reference's centre) the frame is warped by
@@ -94,14 +104,19 @@ def register_by_correlation(frame: np.ndarray, reference: np.ndarray, H_pred: np
     ref_small = high_pass(cv2.resize(ref_g, size, interpolation=cv2.INTER_AREA), 2.0)
     img_g = as_grey(frame)
     fh, fw = img_g.shape
-    F = resize_transform((fw, fh), size if (fw, fh) == (w, h) else
-                         (max(16, round(fw * scale)), max(16, round(fh * scale))))
-    img_small = cv2.resize(img_g, (max(16, round(fw * scale)), max(16, round(fh * scale))),
-                           interpolation=cv2.INTER_AREA)
+    F = resize_transform(
+        (fw, fh),
+        size if (fw, fh) == (w, h) else (max(16, round(fw * scale)), max(16, round(fh * scale))),
+    )
+    img_small = cv2.resize(
+        img_g,
+        (max(16, round(fw * scale)), max(16, round(fh * scale))),
+        interpolation=cv2.INTER_AREA,
+    )
     window = cv2.createHanningWindow(size, cv2.CV_32F)
     centre = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
     best = (None, -1.0)
-    for s in (scales if scales is not None else np.exp(np.linspace(-0.5, 0.5, 21))):
+    for s in scales if scales is not None else np.exp(np.linspace(-0.5, 0.5, 21)):
         Z = np.array([[s, 0, (1 - s) * centre[0]], [0, s, (1 - s) * centre[1]], [0, 0, 1.0]])
         Hs = Z @ S @ H_pred @ np.linalg.inv(F)
         warped, valid = warp_to_reference(img_small, Hs, size)
@@ -125,12 +140,13 @@ class GuideConfig:
     working_size: int = 320
 
     @classmethod
-    def from_params(cls, p: dict) -> "GuideConfig":
+    def from_params(cls, p: dict) -> GuideConfig:
         return cls(p["max_disagreement"], p["always_challenge"], p["guide_working_size"])
 
 
-def best_candidate(image: np.ndarray, reference: np.ndarray, candidates: dict,
-                   width: int, height: int) -> tuple[str, np.ndarray, float] | None:
+def best_candidate(
+    image: np.ndarray, reference: np.ndarray, candidates: dict, width: int, height: int
+) -> tuple[str, np.ndarray, float] | None:
     """The candidate homography (by name) with the highest ECC correlation over the whole
     image once refined, as ``(name, refined H, correlation)``; None if none converges on the
     plane."""
@@ -151,8 +167,14 @@ class _Guidance:
     """The SIFT alignment of one run being checked against the orientation prior, frame by
     frame (:meth:`frame`); :meth:`alignment` is the result."""
 
-    def __init__(self, capture: Capture, reference: np.ndarray, ref_orientation,
-                 alignment: Alignment, config: GuideConfig):
+    def __init__(
+        self,
+        capture: Capture,
+        reference: np.ndarray,
+        ref_orientation,
+        alignment: Alignment,
+        config: GuideConfig,
+    ):
         self.capture, self.reference, self.ref_orientation = capture, reference, ref_orientation
         self.config = config
         self.K = capture.intrinsics().matrix()
@@ -188,11 +210,13 @@ class _Guidance:
             if image is None:
                 return None, None, None
         entry = {}
-        disagreement = (prediction_disagreement(self.homographies[i], H_pred, capture.width,
-                                                capture.height) if sift_ok else None)
-        entry["prior_disagreement_px"] = (None if disagreement is None
-                                          else round(disagreement, 2))
-        doubtful = (not sift_ok or disagreement > self.config.max_disagreement * self.diag)
+        disagreement = (
+            prediction_disagreement(self.homographies[i], H_pred, capture.width, capture.height)
+            if sift_ok
+            else None
+        )
+        entry["prior_disagreement_px"] = None if disagreement is None else round(disagreement, 2)
+        doubtful = not sift_ok or disagreement > self.config.max_disagreement * self.diag
         if not doubtful and not self.config.always_challenge:
             return "sift (agrees with the prior)", entry, None
         if image is None:
@@ -202,8 +226,9 @@ class _Guidance:
         candidates = {}
         if sift_ok:
             candidates["sift"] = self.homographies[i]
-        H_corr, response = register_by_correlation(image, self.reference, H_pred,
-                                                   working_size=self.config.working_size)
+        H_corr, response = register_by_correlation(
+            image, self.reference, H_pred, working_size=self.config.working_size
+        )
         entry["correlation_response"] = round(response, 4)
         if H_corr is not None:
             candidates["prior"] = H_corr
@@ -242,13 +267,30 @@ class GuidedSiftMatcher(SiftMatcher):
     name = "matcher.guided"
     summary = "SIFT + RANSAC verified by the IMU-predicted homography, correlation fallback"
     params = SiftMatcher.params + (
-        Param("max_disagreement", "float", 0.05, "SIFT homographies farther than this "
-              "fraction of the image diagonal from the prediction (up to a similarity) are "
-              "challenged by the correlation candidate", minimum=0.0, maximum=1.0),
-        Param("always_challenge", "bool", False, "try the correlation candidate for every "
-                                                 "frame, not only doubtful ones"),
-        Param("guide_working_size", "int", 320, "long side of the correlation search images "
-              "(never above the frame's)", minimum=64, maximum=1024),
+        Param(
+            "max_disagreement",
+            "float",
+            0.05,
+            "SIFT homographies farther than this "
+            "fraction of the image diagonal from the prediction (up to a similarity) are "
+            "challenged by the correlation candidate",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "always_challenge",
+            "bool",
+            False,
+            "try the correlation candidate for every frame, not only doubtful ones",
+        ),
+        Param(
+            "guide_working_size",
+            "int",
+            320,
+            "long side of the correlation search images (never above the frame's)",
+            minimum=64,
+            maximum=1024,
+        ),
     )
 
     def run(self, ctx, capture: Capture, selection: Selection):
@@ -261,28 +303,38 @@ class GuidedSiftMatcher(SiftMatcher):
         ref_orientation = capture.frames[ref_index].orientation
         if ref_orientation is None:
             ctx.record["guided"] = "reference has no orientation: plain SIFT"
-            ctx.warn("the reference frame has no IMU orientation: plain SIFT, not checked "
-                     "against the orientation prior", code=run_warnings.NO_IMU)
+            ctx.warn(
+                "the reference frame has no IMU orientation: plain SIFT, not checked "
+                "against the orientation prior",
+                code=run_warnings.NO_IMU,
+            )
             return {"alignment": alignment}
         guide = _Guidance(capture, capture.load(ref_index), ref_orientation, alignment, config)
-        todo = [i for i in dict.fromkeys(int(i) for i in selection.indices)
-                if i != ref_index and 0 <= i < len(capture.frames)]
+        todo = [
+            i
+            for i in dict.fromkeys(int(i) for i in selection.indices)
+            if i != ref_index and 0 <= i < len(capture.frames)
+        ]
         decisions = {}
         # frames are checked in threads (OpenCV releases the GIL) and kept in frame order
         with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
             checks = pool.map(guide.check, todo)
-            for i, checked in zip(todo, ctx.progress(checks, len(todo),
-                                                     f"{ctx.stage_id}: guiding")):
+            for i, checked in zip(
+                todo, ctx.progress(checks, len(todo), f"{ctx.stage_id}: guiding")
+            ):
                 decision = guide.apply(i, checked)
                 if decision is not None:
                     decisions[str(i)] = decision
         ctx.record["guided"] = decisions
         result = guide.alignment()
-        if todo and not [i for i in result.homographies
-                         if i not in result.dropped and i != ref_index]:
-            raise StageError(f"none of the {len(todo)} selected frames could be aligned to the "
-                             f"reference, with or without the orientation prior",
-                             path=capture.yaml_path,
-                             fix=f"relax {ctx.stage_id}.min_inliers or ratio with --set, or "
-                                 f"check the frames' orientations")
+        if todo and not [
+            i for i in result.homographies if i not in result.dropped and i != ref_index
+        ]:
+            raise StageError(
+                f"none of the {len(todo)} selected frames could be aligned to the "
+                f"reference, with or without the orientation prior",
+                path=capture.yaml_path,
+                fix=f"relax {ctx.stage_id}.min_inliers or ratio with --set, or "
+                f"check the frames' orientations",
+            )
         return {"alignment": result}

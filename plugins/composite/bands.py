@@ -7,6 +7,7 @@ height is chosen so that this stays under ``memory_mb`` (:func:`band_rows`; a ha
 around each band keeps the low bands exact, :func:`band_halo`). With one band every frame is
 decoded once; with more, once per band.
 """
+
 from __future__ import annotations
 
 import math
@@ -42,8 +43,15 @@ class BandLoader:
     """Warps the planned frames onto bands of reference rows, in linear radiance, vignetting
     and gain undone: the stack a band is combined from."""
 
-    def __init__(self, capture: Capture, plans: list[FramePlan], tone: ToneCurve,
-                 vignetting: float, keep_frames: bool, reapply_reference_vignette: bool = True):
+    def __init__(
+        self,
+        capture: Capture,
+        plans: list[FramePlan],
+        tone: ToneCurve,
+        vignetting: float,
+        keep_frames: bool,
+        reapply_reference_vignette: bool = True,
+    ):
         self.capture = capture
         self.plans = plans
         self.tone = tone
@@ -72,8 +80,11 @@ class BandLoader:
         resolution = np.empty((n, h, width), np.float32)
         shift = np.array([[1.0, 0, 0], [0, 1.0, -r0], [0, 0, 1.0]])
         ys, xs = np.mgrid[r0:r1, 0:width].astype(np.float64)
-        v_ref = (vignette_at(xs, ys, cap.width, cap.height, self.vignetting) if self.reapply
-                 else np.ones(xs.shape, np.float32))
+        v_ref = (
+            vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
+            if self.reapply
+            else np.ones(xs.shape, np.float32)
+        )
         for k, plan in enumerate(self.plans):
             warped, ok = warp_to_reference(self.linear(plan), shift @ plan.H, (width, h))
             if self.vignetting:
@@ -86,16 +97,16 @@ class BandLoader:
         return stack, valid, resolution
 
 
-def band_rows(height: int, width: int, frames: int, memory_mb: float,
-              halo: int) -> int:
+def band_rows(height: int, width: int, frames: int, memory_mb: float, halo: int) -> int:
     """Rows per band so the band's stack and temporaries stay under ``memory_mb``."""
     per_row = frames * width * 3 * 4 * TEMPORARIES
-    rows = int(memory_mb * 2 ** 20 // max(per_row, 1)) - 2 * halo
+    rows = int(memory_mb * 2**20 // max(per_row, 1)) - 2 * halo
     return max(16, min(height, rows))
 
 
-def band_halo(method: str, glare_sigma: float, glare_fine_sigma: float, low_sigma: float,
-              lean_sigma: float) -> int:
+def band_halo(
+    method: str, glare_sigma: float, glare_fine_sigma: float, low_sigma: float, lean_sigma: float
+) -> int:
     """Rows read above and below each band so that its low bands (3 sd of the widest Gaussian)
     and, for ``emg``, the split lean's low band (4 sd) are those of the whole image; ``window``
     works per pixel and needs none."""
@@ -108,8 +119,13 @@ def band_halo(method: str, glare_sigma: float, glare_fine_sigma: float, low_sigm
     return halo
 
 
-def plan_frames(capture: Capture, alignment: Alignment, order: list[int],
-                ref_linear: np.ndarray, skipped: dict[int, str]) -> list[FramePlan]:
+def plan_frames(
+    capture: Capture,
+    alignment: Alignment,
+    order: list[int],
+    ref_linear: np.ndarray,
+    skipped: dict[int, str],
+) -> list[FramePlan]:
     """A plan per frame of ``order`` that decodes, the reference with its ``ref_linear`` pixels;
     a frame that does not decode is added to ``skipped`` with its reason."""
     plans: list[FramePlan] = []
@@ -125,8 +141,14 @@ def plan_frames(capture: Capture, alignment: Alignment, order: list[int],
     return plans
 
 
-def estimate_gains(loader: BandLoader, plans: list[FramePlan], ref_linear: np.ndarray,
-                   reference_index: int, method: str, min_correction: float) -> dict:
+def estimate_gains(
+    loader: BandLoader,
+    plans: list[FramePlan],
+    ref_linear: np.ndarray,
+    reference_index: int,
+    method: str,
+    min_correction: float,
+) -> dict:
     """Sets each plan's per-channel ``gain`` against the reference where it is trusted and
     large enough to matter; returns the record of every estimate (``exposure: true``).
 
@@ -151,7 +173,7 @@ def estimate_gains(loader: BandLoader, plans: list[FramePlan], ref_linear: np.nd
         spread = float(np.nanmean(estimate.spread)) if estimate.spread else float("nan")
         deviation = float(np.max(np.abs(estimate.gain - 1.0)))
         if not np.isfinite(spread) or spread > MAX_GAIN_SPREAD:
-            entry["applied"] = "no: unreliable (ratio spread above %g)" % MAX_GAIN_SPREAD
+            entry["applied"] = f"no: unreliable (ratio spread above {MAX_GAIN_SPREAD:g})"
         elif deviation < min_correction:
             entry["applied"] = f"no: within min_gain_correction {min_correction:g}"
         else:
@@ -161,5 +183,13 @@ def estimate_gains(loader: BandLoader, plans: list[FramePlan], ref_linear: np.nd
     return info
 
 
-__all__ = ["FramePlan", "BandLoader", "band_rows", "band_halo", "plan_frames", "estimate_gains",
-           "TEMPORARIES", "MAX_GAIN_SPREAD"]
+__all__ = [
+    "FramePlan",
+    "BandLoader",
+    "band_rows",
+    "band_halo",
+    "plan_frames",
+    "estimate_gains",
+    "TEMPORARIES",
+    "MAX_GAIN_SPREAD",
+]

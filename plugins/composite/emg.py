@@ -8,10 +8,11 @@ the frames' low bands, where noise is small (:func:`glare_scale_map`, :func:`ban
 :func:`split_lean` keeps only the smooth part of a leaning envelope's offset.
 :func:`emg_composite` is the whole method on one band of rows.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -39,8 +40,12 @@ def noise_excess_factor(n: int, draws: int = 4000) -> float:
 _EXCESS_CACHE: dict[int, float] = {}
 
 
-def glare_scale_map(lows: np.ndarray, low_valid: np.ndarray,
-                    low_sigma: np.ndarray | None = None, noise_weight: float = 1.0) -> np.ndarray:
+def glare_scale_map(
+    lows: np.ndarray,
+    low_valid: np.ndarray,
+    low_sigma: np.ndarray | None = None,
+    noise_weight: float = 1.0,
+) -> np.ndarray:
     """Per pixel and channel, the typical glare a frame adds above the least-glare frame.
 
     The median excess of the frames' low bands over the lowest one (the lowest itself left
@@ -53,11 +58,12 @@ def glare_scale_map(lows: np.ndarray, low_valid: np.ndarray,
     if lows.shape[0] < 2:
         return np.zeros(lows.shape[1:], np.float32)
     ordered = np.sort(np.where(low_valid[..., None], lows, np.float32(np.inf)), axis=0)
-    count = low_valid.sum(axis=0)                         # (h, w); the lowest is ordered[0]
+    count = low_valid.sum(axis=0)  # (h, w); the lowest is ordered[0]
     median = sorted_median_excess(ordered, count)
     if low_sigma is not None:
-        factors = np.array([noise_excess_factor(int(c)) for c in range(ordered.shape[0] + 1)],
-                           np.float32)
+        factors = np.array(
+            [noise_excess_factor(int(c)) for c in range(ordered.shape[0] + 1)], np.float32
+        )
         median = np.maximum(median - noise_weight * factors[count][..., None] * low_sigma, 0.0)
     return (median / math.log(2.0)).astype(np.float32)
 
@@ -68,19 +74,28 @@ def sorted_median_excess(ordered: np.ndarray, count: np.ndarray) -> np.ndarray:
     0 with each pixel's ``count`` valid samples first: the median is read off the sorted array
     (the middle one, or the mean of the middle two), as ``np.nanmedian`` would give it without
     sorting again."""
-    others = np.maximum(count - 1, 1)[None, ..., None]    # samples besides the lowest
+    others = np.maximum(count - 1, 1)[None, ..., None]  # samples besides the lowest
     lo = 1 + (others - 1) // 2
     hi = 1 + others // 2
-    middle = (np.take_along_axis(ordered, np.broadcast_to(lo, (1,) + ordered.shape[1:]), 0)
-              + np.take_along_axis(ordered, np.broadcast_to(hi, (1,) + ordered.shape[1:]), 0))
-    with np.errstate(invalid="ignore"):                 # inf - inf where nothing is valid
+    middle = np.take_along_axis(
+        ordered, np.broadcast_to(lo, (1,) + ordered.shape[1:]), 0
+    ) + np.take_along_axis(ordered, np.broadcast_to(hi, (1,) + ordered.shape[1:]), 0)
+    with np.errstate(invalid="ignore"):  # inf - inf where nothing is valid
         median = middle[0] * np.float32(0.5) - ordered[0]
     return np.where((count >= 2)[..., None], median, 0.0).astype(np.float32)
 
 
-def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare: np.ndarray,
-                 start: np.ndarray, weights: np.ndarray | None = None, *,
-                 outlier_sigma: float = 4.0, iterations: int = 12) -> np.ndarray:
+def emg_envelope(
+    stack: np.ndarray,
+    valid: np.ndarray,
+    sigma: np.ndarray,
+    glare: np.ndarray,
+    start: np.ndarray,
+    weights: np.ndarray | None = None,
+    *,
+    outlier_sigma: float = 4.0,
+    iterations: int = 12,
+) -> np.ndarray:
     """Reference function: the maximum-likelihood diffuse value under additive glare.
 
     Model: a sample is ``x_k = D + S_k + n_k`` with noise ``n_k ~ N(0, sigma_k^2)`` and glare
@@ -104,7 +119,7 @@ def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare:
     # keeps sigma / glare, and the cancellation in the gradient, finite
     mu = np.maximum(np.asarray(glare, np.float64)[None], sig / MAX_NOISE_TO_GLARE)
     lam = 1.0 / mu
-    a = sig * lam                                       # sigma / glare
+    a = sig * lam  # sigma / glare
     w = valid.astype(np.float64) if weights is None else (valid * weights).astype(np.float64)
     w = w[..., None]
     x = np.where(valid[..., None], stack, 0.0).astype(np.float64)
@@ -120,7 +135,7 @@ def emg_envelope(stack: np.ndarray, valid: np.ndarray, sigma: np.ndarray, glare:
     for _ in range(iterations):
         r = x - D[None]
         logf, z = log_emg(r)
-        h = np.exp(-0.5 * z * z - 0.9189385 - log_ndtr(z))     # phi / Phi
+        h = np.exp(-0.5 * z * z - 0.9189385 - log_ndtr(z))  # phi / Phi
         rho = 1.0 / (1.0 + np.exp(np.clip(floor - logf, -50, 50)))  # not an outlier
         grad = (w * rho * (lam - h / sig)).sum(axis=0)
         curv = (w * rho * (-h * (z + h)) / (sig * sig)).sum(axis=0)
@@ -145,12 +160,25 @@ def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
     return glare, low_valid.sum(axis=0) >= 2
 
 
-def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_support=2,
-                  glare_sigma=8.0, glare_fine_sigma=2.0, resolution_power=2.0,
-                  glare_multiplier=1.0,
-                  outlier_sigma=4.0, noise_excess_weight=1.0, detail_glare_multiplier=None,
-                  lean_sigma=0.0, envelope: Callable = emg_envelope,
-                  keep: tuple[int, int] | None = None) -> Combined:
+def emg_composite(
+    stack,
+    valid,
+    resolution,
+    noise: FrameNoise,
+    *,
+    k=3.0,
+    min_support=2,
+    glare_sigma=8.0,
+    glare_fine_sigma=2.0,
+    resolution_power=2.0,
+    glare_multiplier=1.0,
+    outlier_sigma=4.0,
+    noise_excess_weight=1.0,
+    detail_glare_multiplier=None,
+    lean_sigma=0.0,
+    envelope: Callable = emg_envelope,
+    keep: tuple[int, int] | None = None,
+) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
     from the frames' low bands (Gaussian ``glare_sigma``; :func:`glare_scale_map` x
     ``glare_multiplier``), each sample
@@ -196,28 +224,44 @@ def emg_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, min_sup
     glare, seed = glare[part], seed[part]
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
-    value = envelope(stack, valid, sigma, glare * np.float32(glare_multiplier), seed,
-                     weights, outlier_sigma=outlier_sigma)
+    value = envelope(
+        stack,
+        valid,
+        sigma,
+        glare * np.float32(glare_multiplier),
+        seed,
+        weights,
+        outlier_sigma=outlier_sigma,
+    )
     if lean_sigma > 0:
         detail_multiplier = 1.0 if detail_glare_multiplier is None else detail_glare_multiplier
-        detail = envelope(stack, valid, sigma, glare * np.float32(detail_multiplier),
-                          seed, weights, outlier_sigma=outlier_sigma)
+        detail = envelope(
+            stack,
+            valid,
+            sigma,
+            glare * np.float32(detail_multiplier),
+            seed,
+            weights,
+            outlier_sigma=outlier_sigma,
+        )
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
-    agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)
-             ).sum(axis=0)
+    agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)).sum(
+        axis=0
+    )
     if (e0, e1) == (0, height):
         return Combined(value, agree, covered)
     # back to the band's rows; rows outside [e0, e1) are not kept by the caller
-    whole = Combined(np.zeros((height,) + value.shape[1:], np.float32),
-                     np.zeros((height,) + agree.shape[1:], agree.dtype),
-                     np.zeros((height,) + covered.shape[1:], bool))
+    whole = Combined(
+        np.zeros((height,) + value.shape[1:], np.float32),
+        np.zeros((height,) + agree.shape[1:], agree.dtype),
+        np.zeros((height,) + covered.shape[1:], bool),
+    )
     whole.value[part], whole.agree[part], whole.covered[part] = value, agree, covered
     return whole
 
 
-def envelope_rows(height: int, keep: tuple[int, int] | None, lean_sigma: float
-                  ) -> tuple[int, int]:
+def envelope_rows(height: int, keep: tuple[int, int] | None, lean_sigma: float) -> tuple[int, int]:
     """The rows of a band the envelope is solved on: ``keep`` (None: all) and, with a split
     lean, its Gaussian's reach around them (OpenCV's kernel radius for that sd is at most
     ``ceil(4 sd)``; one row more), so the rows kept are exactly those of the whole band."""
@@ -227,8 +271,9 @@ def envelope_rows(height: int, keep: tuple[int, int] | None, lean_sigma: float
     return max(0, keep[0] - margin), min(height, keep[1] + margin)
 
 
-def split_lean(detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray,
-               sigma: float) -> np.ndarray:
+def split_lean(
+    detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray, sigma: float
+) -> np.ndarray:
     """Reference function: ``detail`` plus the low band (Gaussian ``sigma``, normalised over
     ``covered``) of ``leaning - detail``.
 
@@ -242,5 +287,14 @@ def split_lean(detail: np.ndarray, leaning: np.ndarray, covered: np.ndarray,
     return (detail + offset).astype(np.float32)
 
 
-__all__ = ["emg_envelope", "emg_composite", "glare_scale_map", "sorted_median_excess",
-           "noise_excess_factor", "band_glare", "split_lean", "envelope_rows", "MAX_NOISE_TO_GLARE"]
+__all__ = [
+    "emg_envelope",
+    "emg_composite",
+    "glare_scale_map",
+    "sorted_median_excess",
+    "noise_excess_factor",
+    "band_glare",
+    "split_lean",
+    "envelope_rows",
+    "MAX_NOISE_TO_GLARE",
+]

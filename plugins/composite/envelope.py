@@ -7,11 +7,12 @@
 from the best-resolved clean frames: glare on a coat is mostly smooth and a frame's noise
 mostly lives in fine detail. Every function takes and returns linear radiance.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -19,10 +20,16 @@ import numpy as np
 from .noise_model import FrameNoise
 
 
-def robust_envelope(stack: np.ndarray, valid: np.ndarray,
-                    variance: Callable[[np.ndarray], np.ndarray], *, k: float = 3.0,
-                    iterations: int = 2, min_support: int = 2,
-                    candidates: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def robust_envelope(
+    stack: np.ndarray,
+    valid: np.ndarray,
+    variance: Callable[[np.ndarray], np.ndarray],
+    *,
+    k: float = 3.0,
+    iterations: int = 2,
+    min_support: int = 2,
+    candidates: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
     """Reference function: the noise-aware lower envelope of a stack of linear samples.
 
     ``stack`` (N, h, w, C), ``valid`` (N, h, w), ``variance(mu)`` -> (N, h, w, C) each
@@ -69,14 +76,20 @@ def robust_envelope(stack: np.ndarray, valid: np.ndarray,
     return value, in_window
 
 
-def masked_lowpass(image: np.ndarray, valid: np.ndarray, sigma: float) -> tuple[np.ndarray,
-                                                                                np.ndarray]:
+def masked_lowpass(
+    image: np.ndarray, valid: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian low band of ``image`` over its ``valid`` pixels (normalised convolution), and
     ``valid`` eroded by ``2 sigma`` (image and band edges are not eroded: only data borders)."""
-    blurred = cv2.GaussianBlur(np.where(valid[..., None], image, 0).astype(np.float32), (0, 0),
-                               sigma, borderType=cv2.BORDER_REFLECT)
-    weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma,
-                              borderType=cv2.BORDER_REFLECT)
+    blurred = cv2.GaussianBlur(
+        np.where(valid[..., None], image, 0).astype(np.float32),
+        (0, 0),
+        sigma,
+        borderType=cv2.BORDER_REFLECT,
+    )
+    weight = cv2.GaussianBlur(
+        valid.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REFLECT
+    )
     low = blurred / np.maximum(weight, np.float32(1e-6))[..., None]
     radius = max(1, int(math.ceil(2 * sigma)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
@@ -93,24 +106,38 @@ def lowpass_noise_factor(sigma: float) -> float:
 class Combined:
     """One band's result: linear value, frames agreeing per pixel, unconfirmed pixels."""
 
-    value: np.ndarray          # (h, w, 3) linear
-    agree: np.ndarray          # (h, w) int: frames agreeing on the value in every channel
-    covered: np.ndarray        # (h, w) bool
-    high_band_frames: np.ndarray | None = None   # (h, w) effective number of high-band frames
+    value: np.ndarray  # (h, w, 3) linear
+    agree: np.ndarray  # (h, w) int: frames agreeing on the value in every channel
+    covered: np.ndarray  # (h, w) bool
+    high_band_frames: np.ndarray | None = None  # (h, w) effective number of high-band frames
 
 
-def single_band_composite(stack, valid, noise: FrameNoise, *, k=3.0, iterations=2,
-                          min_support=2) -> Combined:
+def single_band_composite(
+    stack, valid, noise: FrameNoise, *, k=3.0, iterations=2, min_support=2
+) -> Combined:
     """:func:`robust_envelope` at full resolution (``two_band: false``)."""
-    value, in_window = robust_envelope(stack, valid, noise, k=k, iterations=iterations,
-                                       min_support=min_support)
+    value, in_window = robust_envelope(
+        stack, valid, noise, k=k, iterations=iterations, min_support=min_support
+    )
     agree = in_window.all(axis=3).sum(axis=0)
     return Combined(value, agree, valid.any(axis=0))
 
 
-def two_band_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, iterations=2,
-                       min_support=2, low_sigma=2.0, resolution_power=2.0, k_low=1.0,
-                       glare_tolerance=0.1, glare_extrapolation=0.0) -> Combined:
+def two_band_composite(
+    stack,
+    valid,
+    resolution,
+    noise: FrameNoise,
+    *,
+    k=3.0,
+    iterations=2,
+    min_support=2,
+    low_sigma=2.0,
+    resolution_power=2.0,
+    k_low=1.0,
+    glare_tolerance=0.1,
+    glare_extrapolation=0.0,
+) -> Combined:
     """Reference function of the resolution-aware composite (see the module docstring).
 
     ``stack`` (N, h, w, 3) linear, ``valid`` (N, h, w), ``resolution`` (N, h, w): each frame's
@@ -148,8 +175,9 @@ def two_band_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, it
     def low_variance(mu):
         return noise(mu) * factor2
 
-    low, _ = robust_envelope(lows, low_valid, low_variance, k=k_low, iterations=iterations,
-                             min_support=1)
+    low, _ = robust_envelope(
+        lows, low_valid, low_variance, k=k_low, iterations=iterations, min_support=1
+    )
     if glare_extrapolation > 0 and n > 1:
         ordered = np.sort(np.where(low_valid[..., None], lows, np.float32(np.inf)), axis=0)
         gap = ordered[1] - ordered[0]
@@ -164,9 +192,11 @@ def two_band_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, it
     highs = stack - lows
     del lows
     base_weight = (res ** np.float32(resolution_power))[..., None] / np.maximum(
-        noise(low), np.float32(1e-20))
-    full, full_window = robust_envelope(stack, valid, noise, k=k, iterations=iterations,
-                                        min_support=min_support)
+        noise(low), np.float32(1e-20)
+    )
+    full, full_window = robust_envelope(
+        stack, valid, noise, k=k, iterations=iterations, min_support=min_support
+    )
     has_low = low_valid.any(axis=0)
 
     def combine(use):
@@ -190,5 +220,11 @@ def two_band_composite(stack, valid, resolution, noise: FrameNoise, *, k=3.0, it
     return Combined(value, agree, valid.any(axis=0), effective)
 
 
-__all__ = ["robust_envelope", "masked_lowpass", "lowpass_noise_factor", "Combined",
-           "single_band_composite", "two_band_composite"]
+__all__ = [
+    "robust_envelope",
+    "masked_lowpass",
+    "lowpass_noise_factor",
+    "Combined",
+    "single_band_composite",
+    "two_band_composite",
+]

@@ -22,6 +22,7 @@ capture's sensor block (``metadata.sensor.vignetting``, the simulator's model ``
 r_corner^2``) gives the fall-off, :func:`vignette_at` undoes it per frame and re-applies the
 reference's, so the composite matches what the reference camera records.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -39,20 +40,25 @@ GAIN_BRIGHT_CEILING = 0.9
 
 # --------------------------------------------------------------------------- tone curve
 
+
 def srgb_to_linear(encoded: np.ndarray) -> np.ndarray:
     """IEC 61966-2-1 sRGB decoding of values in [0, 1] (float32 out)."""
     e = np.clip(np.asarray(encoded, dtype=np.float32), 0.0, 1.0)
-    return np.where(e <= 0.04045, e * np.float32(1 / 12.92),
-                    ((e + np.float32(0.055)) * np.float32(1 / 1.055)) ** np.float32(2.4)
-                    ).astype(np.float32)
+    return np.where(
+        e <= 0.04045,
+        e * np.float32(1 / 12.92),
+        ((e + np.float32(0.055)) * np.float32(1 / 1.055)) ** np.float32(2.4),
+    ).astype(np.float32)
 
 
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     """sRGB encoding of linear values (clipped to [0, 1], float32 out)."""
     x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, x * np.float32(12.92),
-                    np.float32(1.055) * x ** np.float32(1 / 2.4) - np.float32(0.055)
-                    ).astype(np.float32)
+    return np.where(
+        x <= 0.0031308,
+        x * np.float32(12.92),
+        np.float32(1.055) * x ** np.float32(1 / 2.4) - np.float32(0.055),
+    ).astype(np.float32)
 
 
 def srgb_slope(linear: np.ndarray) -> np.ndarray:
@@ -60,8 +66,9 @@ def srgb_slope(linear: np.ndarray) -> np.ndarray:
     # with e = 1.055 x^(1/2.4) - 0.055: 2.4 / 1.055 ((e + 0.055) / 1.055)^1.4 = 2.4 / 1.055
     # x^(7/12), one power instead of two (the noise model calls this on every stacked sample)
     x = np.clip(np.asarray(linear, dtype=np.float32), np.float32(1e-7), np.float32(1.0))
-    return np.where(x <= 0.0031308, np.float32(1 / 12.92),
-                    np.float32(2.4 / 1.055) * x ** np.float32(7 / 12)).astype(np.float32)
+    return np.where(
+        x <= 0.0031308, np.float32(1 / 12.92), np.float32(2.4 / 1.055) * x ** np.float32(7 / 12)
+    ).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -100,8 +107,10 @@ def tone_curve_for(metadata: dict | None, bit_depth: int, choice: str = "auto") 
 
 # --------------------------------------------------------------------------- vignetting
 
-def vignette_at(points_x: np.ndarray, points_y: np.ndarray, width: int, height: int,
-                strength: float) -> np.ndarray:
+
+def vignette_at(
+    points_x: np.ndarray, points_y: np.ndarray, width: int, height: int, strength: float
+) -> np.ndarray:
     """The simulator's vignetting gain ``1 - v r^2 / r_corner^2`` (about the image centre) at
     frame pixel coordinates (any shape); 1 everywhere when ``strength`` is 0."""
     if strength == 0:
@@ -114,41 +123,54 @@ def vignette_at(points_x: np.ndarray, points_y: np.ndarray, width: int, height: 
 
 # --------------------------------------------------------------------------- gains
 
+
 @dataclass
 class GainEstimate:
     """Per-channel gain (BGR) of a frame relative to the reference, and how it was found."""
 
-    gain: np.ndarray                     # (3,) float64; frame_linear ~ gain * reference_linear
-    pixels: list[int] = field(default_factory=list)   # inlier pixels per channel
+    gain: np.ndarray  # (3,) float64; frame_linear ~ gain * reference_linear
+    pixels: list[int] = field(default_factory=list)  # inlier pixels per channel
     spread: list[float] = field(default_factory=list)  # robust sd of the ratio per channel
     method: str = "ratio"
 
     def info(self) -> dict:
-        return {"gain_bgr": [round(float(g), 5) for g in self.gain], "pixels": self.pixels,
-                "ratio_sd": [round(float(s), 5) for s in self.spread], "method": self.method}
+        return {
+            "gain_bgr": [round(float(g), 5) for g in self.gain],
+            "pixels": self.pixels,
+            "ratio_sd": [round(float(s), 5) for s in self.spread],
+            "method": self.method,
+        }
 
 
-def _masked_blur(image: np.ndarray, valid: np.ndarray, sigma: float) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
+def _masked_blur(
+    image: np.ndarray, valid: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian blur of ``image`` over ``valid`` pixels only; valid eroded by the kernel."""
     if sigma <= 0:
         return image, valid
     radius = int(np.ceil(3 * sigma))
-    blurred = cv2.GaussianBlur(np.where(valid[..., None], image, 0).astype(np.float32), (0, 0),
-                               sigma)
+    blurred = cv2.GaussianBlur(
+        np.where(valid[..., None], image, 0).astype(np.float32), (0, 0), sigma
+    )
     weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
     out = blurred / np.maximum(weight, 1e-6)[..., None]
     kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     # only data borders erode: at the image edge the normalised blur is a fair average
-    inner = cv2.erode(valid.astype(np.uint8), kernel,
-                      borderType=cv2.BORDER_REPLICATE).astype(bool)
+    inner = cv2.erode(valid.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
     return out.astype(np.float32), inner
 
 
-def estimate_gain(frame: np.ndarray, reference: np.ndarray, valid: np.ndarray | None = None, *,
-                  blur_sigma: float = 1.5, dark_floor: float = GAIN_DARK_FLOOR,
-                  bright_ceiling: float = GAIN_BRIGHT_CEILING, iterations: int = 5,
-                  min_pixels: int = 200) -> GainEstimate:
+def estimate_gain(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    blur_sigma: float = 1.5,
+    dark_floor: float = GAIN_DARK_FLOOR,
+    bright_ceiling: float = GAIN_BRIGHT_CEILING,
+    iterations: int = 5,
+    min_pixels: int = 200,
+) -> GainEstimate:
     """Reference function: per-channel gain of ``frame`` relative to ``reference``.
 
     Both are *linear*, aligned (the frame warped onto the reference), H x W x 3; ``valid`` marks
@@ -167,8 +189,13 @@ def estimate_gain(frame: np.ndarray, reference: np.ndarray, valid: np.ndarray | 
     gains, pixels, spreads = np.ones(3), [], []
     for c in range(3):
         a, b = f[..., c], r[..., c]
-        use = inner & (a >= dark_floor) & (a <= bright_ceiling) & (b >= dark_floor) \
+        use = (
+            inner
+            & (a >= dark_floor)
+            & (a <= bright_ceiling)
+            & (b >= dark_floor)
             & (b <= bright_ceiling)
+        )
         ratio = np.log(a[use]) - np.log(b[use])
         if ratio.size < min_pixels:
             pixels.append(int(ratio.size))
@@ -189,8 +216,9 @@ def estimate_gain(frame: np.ndarray, reference: np.ndarray, valid: np.ndarray | 
     return GainEstimate(gains, pixels, spreads)
 
 
-def band_pass(image: np.ndarray, valid: np.ndarray, inner_sigma: float, outer_sigma: float
-              ) -> tuple[np.ndarray, np.ndarray]:
+def band_pass(
+    image: np.ndarray, valid: np.ndarray, inner_sigma: float, outer_sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Difference of two Gaussians over ``valid`` pixels (normalised convolutions), and the
     pixels where both are fully supported."""
     a, va = _masked_blur(image, valid, inner_sigma)
@@ -198,11 +226,19 @@ def band_pass(image: np.ndarray, valid: np.ndarray, inner_sigma: float, outer_si
     return a - b, va & vb
 
 
-def estimate_contrast_gain(frame: np.ndarray, reference: np.ndarray,
-                           valid: np.ndarray | None = None, *, inner_sigma: float = 3.0,
-                           outer_sigma: float = 12.0, tile: int = 24,
-                           bright_ceiling: float = GAIN_BRIGHT_CEILING, top_fraction: float = 0.5,
-                           iterations: int = 5, min_tiles: int = 8) -> GainEstimate | None:
+def estimate_contrast_gain(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    inner_sigma: float = 3.0,
+    outer_sigma: float = 12.0,
+    tile: int = 24,
+    bright_ceiling: float = GAIN_BRIGHT_CEILING,
+    top_fraction: float = 0.5,
+    iterations: int = 5,
+    min_tiles: int = 8,
+) -> GainEstimate | None:
     """Reference function: per-channel gain from the ratio of *texture contrast*.
 
     A glossy coat adds a smooth glare to every frame, different in each: the plain ratio of
@@ -228,17 +264,18 @@ def estimate_contrast_gain(frame: np.ndarray, reference: np.ndarray,
     br, _ = band_pass(reference, np.ones_like(valid), inner_sigma, outer_sigma)
     unclipped = (frame.max(axis=2) < bright_ceiling) & (reference.max(axis=2) < bright_ceiling)
     radius = int(np.ceil(2 * inner_sigma))
-    unclipped = cv2.erode(unclipped.astype(np.uint8),
-                          np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)).astype(bool)
+    unclipped = cv2.erode(
+        unclipped.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    ).astype(bool)
     ok = vf & unclipped
     h, w = ok.shape
     sums_f, sums_r = [], []
     for y in range(0, h - tile + 1, tile):
         for x in range(0, w - tile + 1, tile):
-            if not ok[y:y + tile, x:x + tile].all():
+            if not ok[y : y + tile, x : x + tile].all():
                 continue
-            sums_f.append(np.abs(bf[y:y + tile, x:x + tile]).sum(axis=(0, 1)))
-            sums_r.append(np.abs(br[y:y + tile, x:x + tile]).sum(axis=(0, 1)))
+            sums_f.append(np.abs(bf[y : y + tile, x : x + tile]).sum(axis=(0, 1)))
+            sums_r.append(np.abs(br[y : y + tile, x : x + tile]).sum(axis=(0, 1)))
     if len(sums_r) < min_tiles / max(top_fraction, 1e-3):
         return None
     sums_f, sums_r = np.array(sums_f), np.array(sums_r)
@@ -272,8 +309,13 @@ def working_scale(width: int, height: int, working_size: int | None) -> tuple[in
     return max(1, round(width * s)), max(1, round(height * s))
 
 
-def frame_gain(frame_linear: np.ndarray, H: np.ndarray, reference_linear: np.ndarray,
-               working_size: int | None = 640, method: str = "contrast") -> GainEstimate:
+def frame_gain(
+    frame_linear: np.ndarray,
+    H: np.ndarray,
+    reference_linear: np.ndarray,
+    working_size: int | None = 640,
+    method: str = "contrast",
+) -> GainEstimate:
     """The gain of a whole frame (linear, not yet warped; ``H`` frame -> reference) against the
     linear reference, both reduced (``INTER_AREA``) so the long side is at most
     ``working_size``: a gain is a statistic over many pixels and needs no full resolution.
@@ -284,8 +326,9 @@ def frame_gain(frame_linear: np.ndarray, H: np.ndarray, reference_linear: np.nda
     to_work = resize_transform((w, h), size)
     fh, fw = frame_linear.shape[:2]
     f_to_work = resize_transform((fw, fh), working_scale(fw, fh, working_size))
-    small_frame = cv2.resize(frame_linear, working_scale(fw, fh, working_size),
-                             interpolation=cv2.INTER_AREA)
+    small_frame = cv2.resize(
+        frame_linear, working_scale(fw, fh, working_size), interpolation=cv2.INTER_AREA
+    )
     small_ref = cv2.resize(reference_linear, size, interpolation=cv2.INTER_AREA)
     Hw = to_work @ np.asarray(H, np.float64) @ np.linalg.inv(f_to_work)
     warped, valid = warp_to_reference(small_frame, Hw, size)
@@ -299,6 +342,17 @@ def frame_gain(frame_linear: np.ndarray, H: np.ndarray, reference_linear: np.nda
     return estimate
 
 
-__all__ = ["srgb_to_linear", "linear_to_srgb", "srgb_slope", "ToneCurve", "tone_curve_for",
-           "vignette_at", "GainEstimate", "estimate_gain", "estimate_contrast_gain", "band_pass",
-           "frame_gain", "working_scale"]
+__all__ = [
+    "srgb_to_linear",
+    "linear_to_srgb",
+    "srgb_slope",
+    "ToneCurve",
+    "tone_curve_for",
+    "vignette_at",
+    "GainEstimate",
+    "estimate_gain",
+    "estimate_contrast_gain",
+    "band_pass",
+    "frame_gain",
+    "working_scale",
+]

@@ -5,6 +5,7 @@ A frame seen at a grazing angle, warped onto the reference, is an enlargement of
 ``compositor.robust_min`` weights each sample by its frame's resolution there
 (:func:`warp_resolution`) and undoes vignetting at the frame coordinates (:func:`inverse_map`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,7 +36,7 @@ def warp_resolution(H: np.ndarray, width: int, rows: tuple[int, int]) -> np.ndar
     warped frame is an enlargement there (blurred along that direction); the reference itself
     is 1 everywhere. float32 (r1 - r0, width).
     """
-    ys, xs = np.mgrid[rows[0]:rows[1], 0:width].astype(np.float64)
+    ys, xs = np.mgrid[rows[0] : rows[1], 0:width].astype(np.float64)
     _, _, (a, b, c, d) = inverse_map(H, xs, ys)
     frob = a * a + b * b + c * c + d * d
     det = a * d - b * c

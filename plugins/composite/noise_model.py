@@ -9,11 +9,12 @@ when present; it is estimated from the data (:func:`estimate_noise`: per-pixel M
 frames, binned by level, fitted by non-negative least squares) when it is not, and for JPEG
 frames the larger of the two is used at each level (:func:`capture_noise`).
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -31,16 +32,19 @@ class NoiseModel:
 
     read_noise: float
     shot_noise: float
-    quant: float                     # encoded-domain variance (quantisation, compression)
+    quant: float  # encoded-domain variance (quantisation, compression)
     tone: ToneCurve = ToneCurve("srgb")
     source: str = "sensor"
-    floor: "NoiseModel | None" = None  # take the larger variance of self and floor
+    floor: NoiseModel | None = None  # take the larger variance of self and floor
 
     def variance(self, linear: np.ndarray) -> np.ndarray:
         x = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
         slope = self.tone.slope(x)
-        var = (np.float32(self.shot_noise) * x + np.float32(self.read_noise ** 2)
-               + np.float32(self.quant) * slope * slope)
+        var = (
+            np.float32(self.shot_noise) * x
+            + np.float32(self.read_noise**2)
+            + np.float32(self.quant) * slope * slope
+        )
         if self.floor is not None:
             var = np.maximum(var, self.floor.variance(x))
         return var.astype(np.float32)
@@ -48,34 +52,53 @@ class NoiseModel:
     def sigma_levels(self, linear: float = 0.18) -> float:
         """The noise at ``linear`` in 8-bit levels of the encoded value (for the record)."""
         x = np.float32(linear)
-        return float(np.sqrt(self.variance(np.array([x]))[0]) / self.tone.slope(np.array([x]))[0]
-                     * 255.0)
+        return float(
+            np.sqrt(self.variance(np.array([x]))[0]) / self.tone.slope(np.array([x]))[0] * 255.0
+        )
 
     def info(self) -> dict:
-        out = {"source": self.source, "read_noise": float(self.read_noise),
-               "shot_noise": float(self.shot_noise), "quant": float(self.quant),
-               "tone_curve": self.tone.name,
-               "sigma_levels_at_0.18": round(self.sigma_levels(0.18), 4),
-               "sigma_levels_at_0.03": round(self.sigma_levels(0.03), 4)}
+        out = {
+            "source": self.source,
+            "read_noise": float(self.read_noise),
+            "shot_noise": float(self.shot_noise),
+            "quant": float(self.quant),
+            "tone_curve": self.tone.name,
+            "sigma_levels_at_0.18": round(self.sigma_levels(0.18), 4),
+            "sigma_levels_at_0.03": round(self.sigma_levels(0.03), 4),
+        }
         if self.floor is not None:
             out["floor"] = self.floor.info()
         return out
 
-    def scaled(self, scale: float) -> "NoiseModel":
+    def scaled(self, scale: float) -> NoiseModel:
         """This model with every sd multiplied by ``scale`` (variances by ``scale^2``); the floor
         is scaled alike and keeps this model's tone curve."""
-        floor = None if self.floor is None else NoiseModel(
-            self.floor.read_noise * scale, self.floor.shot_noise * scale ** 2,
-            self.floor.quant * scale ** 2, self.tone, self.floor.source)
-        return NoiseModel(self.read_noise * scale, self.shot_noise * scale ** 2,
-                          self.quant * scale ** 2, self.tone, self.source + "*scale", floor)
+        floor = (
+            None
+            if self.floor is None
+            else NoiseModel(
+                self.floor.read_noise * scale,
+                self.floor.shot_noise * scale**2,
+                self.floor.quant * scale**2,
+                self.tone,
+                self.floor.source,
+            )
+        )
+        return NoiseModel(
+            self.read_noise * scale,
+            self.shot_noise * scale**2,
+            self.quant * scale**2,
+            self.tone,
+            self.source + "*scale",
+            floor,
+        )
 
 
 def quantisation_variance(bit_depth: int) -> float:
     """Encoded-domain variance of rounding to ``bit_depth`` bits (0 for float frames)."""
     if bit_depth >= 32:
         return 0.0
-    step = 1.0 / (2 ** bit_depth - 1)
+    step = 1.0 / (2**bit_depth - 1)
     return step * step / 12.0
 
 
@@ -95,12 +118,19 @@ def sensor_noise(metadata: dict | None, bit_depth: int, tone: ToneCurve) -> Nois
         return None
     white = float(sensor.get("white_level") or 1.0)
     bits = int(sensor.get("bit_depth") or bit_depth)
-    return NoiseModel(float(read) / white, float(shot) / white, quantisation_variance(bits),
-                      tone, "sensor")
+    return NoiseModel(
+        float(read) / white, float(shot) / white, quantisation_variance(bits), tone, "sensor"
+    )
 
 
-def estimate_noise(stack: np.ndarray, valid: np.ndarray, tone: ToneCurve, bit_depth: int,
-                   bins: int = 16, min_frames: int = 4) -> NoiseModel | None:
+def estimate_noise(
+    stack: np.ndarray,
+    valid: np.ndarray,
+    tone: ToneCurve,
+    bit_depth: int,
+    bins: int = 16,
+    min_frames: int = 4,
+) -> NoiseModel | None:
     """Reference function: a noise model fitted to the spread of aligned linear samples.
 
     ``stack`` (N, H, W, 3) linear, ``valid`` (N, H, W). For every pixel-channel seen by at least
@@ -117,7 +147,7 @@ def estimate_noise(stack: np.ndarray, valid: np.ndarray, tone: ToneCurve, bit_de
     use = n >= min_frames
     if use.sum() < bins * 20:
         return None
-    data = np.where(valid[..., None], stack, np.nan)[:, use]       # (N, P, 3)
+    data = np.where(valid[..., None], stack, np.nan)[:, use]  # (N, P, 3)
     med = np.nanmedian(data, axis=0)
     mad = np.nanmedian(np.abs(data - med[None]), axis=0) * MAD_TO_SIGMA
     med, mad = med.ravel(), mad.ravel()
@@ -138,12 +168,13 @@ def estimate_noise(stack: np.ndarray, valid: np.ndarray, tone: ToneCurve, bit_de
         return None
     x = np.array(xs)
     slope = tone.slope(x.astype(np.float32)).astype(np.float64)
-    design = np.column_stack([x, np.ones_like(x), slope ** 2])
-    weights = 1.0 / np.maximum(np.array(vs), 1e-12)       # relative error per bin
-    coef, _ = nnls(design * weights[:, None] ** 0.5, np.array(vs) * weights ** 0.5)
+    design = np.column_stack([x, np.ones_like(x), slope**2])
+    weights = 1.0 / np.maximum(np.array(vs), 1e-12)  # relative error per bin
+    coef, _ = nnls(design * weights[:, None] ** 0.5, np.array(vs) * weights**0.5)
     shot, read2, quant = (float(c) for c in coef)
-    return NoiseModel(math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone,
-                      "data")
+    return NoiseModel(
+        math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone, "data"
+    )
 
 
 class FrameNoise:
@@ -161,14 +192,21 @@ class FrameNoise:
         the same: computed once and broadcast (read-only), N times less work, same values
         (``1 * mu`` and ``/ 1`` are exact)."""
         if np.all(self.gains == 1.0):
-            return np.broadcast_to(self.model.variance(mu[None]),
-                                   (self.gains.shape[0],) + np.shape(mu))
+            return np.broadcast_to(
+                self.model.variance(mu[None]), (self.gains.shape[0],) + np.shape(mu)
+            )
         return self.model.variance(self.gains * mu[None]) / (self.gains * self.gains)
 
 
-def capture_noise(capture: Capture, sample_band: Callable[[int, int], tuple], tone: ToneCurve,
-                  choice: str, scale: float, rows: int,
-                  warn: Callable[[str], None]) -> NoiseModel:
+def capture_noise(
+    capture: Capture,
+    sample_band: Callable[[int, int], tuple],
+    tone: ToneCurve,
+    choice: str,
+    scale: float,
+    rows: int,
+    warn: Callable[[str], None],
+) -> NoiseModel:
     """The noise model a run uses, following ``noise: choice`` (auto, sensor or data).
 
     Parameters
@@ -191,11 +229,15 @@ def capture_noise(capture: Capture, sample_band: Callable[[int, int], tuple], to
     from_sensor = sensor_noise(capture.metadata, capture.bit_depth, tone)
     sensor = (capture.metadata or {}).get("sensor") or {}
     jpeg = sensor.get("jpeg_quality") is not None or any(
-        f.path.suffix.lower() in (".jpg", ".jpeg") for f in capture.frames[:1])
+        f.path.suffix.lower() in (".jpg", ".jpeg") for f in capture.frames[:1]
+    )
     want_data = choice == "data" or from_sensor is None or (choice == "auto" and jpeg)
     if choice == "sensor" and from_sensor is None:
-        raise StageError("noise: sensor but capture.yaml has no metadata.sensor block",
-                         path=capture.yaml_path, fix="use noise: auto or data")
+        raise StageError(
+            "noise: sensor but capture.yaml has no metadata.sensor block",
+            path=capture.yaml_path,
+            fix="use noise: auto or data",
+        )
     model = from_sensor
     if want_data and choice != "sensor":
         r0 = max(0, capture.height // 2 - rows // 2)
@@ -206,11 +248,27 @@ def capture_noise(capture: Capture, sample_band: Callable[[int, int], tuple], to
             warn("too few frames to estimate the noise; assuming 1 level of 8 bits")
             measured = NoiseModel(0.0, 0.0, (1 / 255) ** 2, tone, "assumed")
         if measured is not None:
-            model = (NoiseModel(measured.read_noise, measured.shot_noise, measured.quant,
-                                tone, "sensor+data", floor=from_sensor)
-                     if from_sensor is not None and choice == "auto" else measured)
+            model = (
+                NoiseModel(
+                    measured.read_noise,
+                    measured.shot_noise,
+                    measured.quant,
+                    tone,
+                    "sensor+data",
+                    floor=from_sensor,
+                )
+                if from_sensor is not None and choice == "auto"
+                else measured
+            )
     return model.scaled(scale) if scale != 1.0 else model
 
 
-__all__ = ["NoiseModel", "FrameNoise", "quantisation_variance", "sensor_noise", "estimate_noise",
-           "capture_noise", "MAD_TO_SIGMA"]
+__all__ = [
+    "NoiseModel",
+    "FrameNoise",
+    "quantisation_variance",
+    "sensor_noise",
+    "estimate_noise",
+    "capture_noise",
+    "MAD_TO_SIGMA",
+]

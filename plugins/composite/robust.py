@@ -44,10 +44,11 @@ where fewer than ``min_support`` frames agree is *unconfirmed*: no two frames sa
 same (lowest) value, so it may never have been seen without a highlight; the record gives their
 fraction (``unconfirmed_fraction``) and the mean confidence.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Callable
 
 import numpy as np
 
@@ -95,66 +96,105 @@ class RobustConfig:
     memory_mb: float
 
     @classmethod
-    def from_params(cls, params) -> "RobustConfig":
+    def from_params(cls, params) -> RobustConfig:
         """The config of a stage's validated params (extra ones, such as OpenCL's, ignored)."""
         return cls(**{f.name: params[f.name] for f in fields(cls)})
 
     @property
     def halo(self) -> int:
         """Rows read around each band (:func:`~.bands.band_halo`)."""
-        return band_halo(self.method, self.glare_sigma_px, self.glare_fine_sigma_px,
-                         self.low_sigma_px, self.lean_sigma_px)
+        return band_halo(
+            self.method,
+            self.glare_sigma_px,
+            self.glare_fine_sigma_px,
+            self.low_sigma_px,
+            self.lean_sigma_px,
+        )
 
 
-def combine_band(stack: np.ndarray, valid: np.ndarray, resolution: np.ndarray,
-                 noise: FrameNoise, config: RobustConfig,
-                 envelope: Callable | None, keep: tuple[int, int] | None = None) -> Combined:
+def combine_band(
+    stack: np.ndarray,
+    valid: np.ndarray,
+    resolution: np.ndarray,
+    noise: FrameNoise,
+    config: RobustConfig,
+    envelope: Callable | None,
+    keep: tuple[int, int] | None = None,
+) -> Combined:
     """One band's stack combined by ``config.method``; ``envelope`` solves ``emg``'s.
     ``keep``: the band's rows the caller keeps (``emg`` solves its envelope only there and
     where the split lean needs it; other rows may be left 0); None: all."""
     if config.method == "emg":
-        return emg_composite(stack, valid, resolution, noise, k=config.k,
-                             min_support=config.min_support,
-                             glare_sigma=config.glare_sigma_px,
-                             glare_fine_sigma=config.glare_fine_sigma_px,
-                             resolution_power=config.resolution_power,
-                             glare_multiplier=config.glare_multiplier,
-                             outlier_sigma=config.outlier_sigma,
-                             noise_excess_weight=config.noise_excess_weight,
-                             detail_glare_multiplier=config.detail_glare_multiplier,
-                             lean_sigma=config.lean_sigma_px, envelope=envelope,
-                             keep=keep)
+        return emg_composite(
+            stack,
+            valid,
+            resolution,
+            noise,
+            k=config.k,
+            min_support=config.min_support,
+            glare_sigma=config.glare_sigma_px,
+            glare_fine_sigma=config.glare_fine_sigma_px,
+            resolution_power=config.resolution_power,
+            glare_multiplier=config.glare_multiplier,
+            outlier_sigma=config.outlier_sigma,
+            noise_excess_weight=config.noise_excess_weight,
+            detail_glare_multiplier=config.detail_glare_multiplier,
+            lean_sigma=config.lean_sigma_px,
+            envelope=envelope,
+            keep=keep,
+        )
     if config.method == "two_band":
-        return two_band_composite(stack, valid, resolution, noise, k=config.k,
-                                  iterations=config.iterations,
-                                  min_support=config.min_support,
-                                  low_sigma=config.low_sigma_px,
-                                  resolution_power=config.resolution_power,
-                                  k_low=config.k_low,
-                                  glare_tolerance=config.glare_tolerance,
-                                  glare_extrapolation=config.glare_extrapolation)
-    return single_band_composite(stack, valid, noise, k=config.k,
-                                 iterations=config.iterations,
-                                 min_support=config.min_support)
+        return two_band_composite(
+            stack,
+            valid,
+            resolution,
+            noise,
+            k=config.k,
+            iterations=config.iterations,
+            min_support=config.min_support,
+            low_sigma=config.low_sigma_px,
+            resolution_power=config.resolution_power,
+            k_low=config.k_low,
+            glare_tolerance=config.glare_tolerance,
+            glare_extrapolation=config.glare_extrapolation,
+        )
+    return single_band_composite(
+        stack,
+        valid,
+        noise,
+        k=config.k,
+        iterations=config.iterations,
+        min_support=config.min_support,
+    )
 
 
-def composite_bands(ctx: StageContext, loader: BandLoader, noise: FrameNoise,
-                    config: RobustConfig, rows: int,
-                    envelope: Callable | None) -> tuple[Combined, int]:
+def composite_bands(
+    ctx: StageContext,
+    loader: BandLoader,
+    noise: FrameNoise,
+    config: RobustConfig,
+    rows: int,
+    envelope: Callable | None,
+) -> tuple[Combined, int]:
     """The whole reference image combined in bands of ``rows`` rows (each read with its halo,
     only its own rows kept); returns the result (``high_band_frames`` 0 outside ``two_band``)
     and the number of bands."""
     height, width = loader.capture.height, loader.capture.width
     halo = config.halo
-    whole = Combined(np.zeros((height, width, 3), np.float32), np.zeros((height, width), np.int32),
-                     np.zeros((height, width), bool), np.zeros((height, width), np.float32))
+    whole = Combined(
+        np.zeros((height, width, 3), np.float32),
+        np.zeros((height, width), np.int32),
+        np.zeros((height, width), bool),
+        np.zeros((height, width), np.float32),
+    )
     bands = list(range(0, height, rows))
     for r0 in ctx.progress(bands, len(bands), f"{ctx.stage_id}: bands"):
         r1 = min(height, r0 + rows)
         a0, a1 = max(0, r0 - halo), min(height, r1 + halo)
         inner = slice(r0 - a0, r0 - a0 + (r1 - r0))
-        result = combine_band(*loader.band(a0, a1), noise, config, envelope,
-                              keep=(inner.start, inner.stop))
+        result = combine_band(
+            *loader.band(a0, a1), noise, config, envelope, keep=(inner.start, inner.stop)
+        )
         whole.value[r0:r1] = result.value[inner]
         whole.agree[r0:r1] = result.agree[inner]
         whole.covered[r0:r1] = result.covered[inner]
@@ -163,8 +203,13 @@ def composite_bands(ctx: StageContext, loader: BandLoader, noise: FrameNoise,
     return whole, len(bands)
 
 
-def encode_outputs(tone: ToneCurve, value: np.ndarray, covered: np.ndarray, vignetting: float,
-                   vignetting_output: str) -> tuple[np.ndarray, np.ndarray]:
+def encode_outputs(
+    tone: ToneCurve,
+    value: np.ndarray,
+    covered: np.ndarray,
+    vignetting: float,
+    vignetting_output: str,
+) -> tuple[np.ndarray, np.ndarray]:
     """``(diffuse, diffuse_flat)`` encoded with ``tone``, 0 where no frame covers: the flat one
     has the reference's vignetting divided out of the linear value when ``diffuse`` keeps it."""
     image = np.clip(tone.from_linear(value), 0.0, 1.0).astype(np.float32)
@@ -174,8 +219,9 @@ def encode_outputs(tone: ToneCurve, value: np.ndarray, covered: np.ndarray, vign
         height, width = covered.shape
         ys, xs = np.mgrid[0:height, 0:width]
         v_ref = vignette_at(xs, ys, width, height, vignetting)
-        flat = np.clip(tone.from_linear(value / np.maximum(v_ref, 1e-3)[..., None]),
-                       0.0, 1.0).astype(np.float32)
+        flat = np.clip(
+            tone.from_linear(value / np.maximum(v_ref, 1e-3)[..., None]), 0.0, 1.0
+        ).astype(np.float32)
         flat[~covered] = 0.0
     return image, flat
 
@@ -186,8 +232,9 @@ def sensor_vignetting(capture: Capture) -> float:
     return float(sensor.get("vignetting") or 0.0)
 
 
-def confidence_record(whole: Combined, confidence: np.ndarray, unconfirmed: np.ndarray,
-                      method: str) -> dict:
+def confidence_record(
+    whole: Combined, confidence: np.ndarray, unconfirmed: np.ndarray, method: str
+) -> dict:
     """The record's agreement figures: mean confidence, median agreeing frames, the unconfirmed
     fraction and, for ``two_band``, the median effective number of high-band frames."""
     covered = whole.covered
@@ -197,8 +244,9 @@ def confidence_record(whole: Combined, confidence: np.ndarray, unconfirmed: np.n
         "unconfirmed_fraction": float(unconfirmed.mean()),
     }
     if method == "two_band" and covered.any():
-        record["high_band_effective_frames_median"] = float(np.median(
-            whole.high_band_frames[covered]))
+        record["high_band_effective_frames_median"] = float(
+            np.median(whole.high_band_frames[covered])
+        )
     return record
 
 
@@ -206,87 +254,238 @@ class RobustMinCompositor(Stage):
     """Noise-aware lower envelope with exposure, vignetting and resolution awareness."""
 
     name = "compositor.robust_min"
-    summary = ("noise-aware lower envelope in linear radiance (exposure-compensated, "
-               "resolution-aware two-band), with a confidence map")
+    summary = (
+        "noise-aware lower envelope in linear radiance (exposure-compensated, "
+        "resolution-aware two-band), with a confidence map"
+    )
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image, "confidence": Image, "diffuse_flat": Image}
     products = {"diffuse": "diffuse.png", "confidence": "confidence.png"}
     params = (
-        Param("k", "float", 3.0, "agreement tolerance in noise sd: a frame agrees with the "
-              "value (confidence) within it; window/two_band also average within it (beyond "
-              "100 sd every sample agrees)", minimum=0.5, maximum=100.0),
-        Param("iterations", "int", 2, "window/two_band: re-centring passes of the mean (the "
-              "window settles in a few; each pass costs a few passes over the whole stack, so "
-              "at most 20)", minimum=1, maximum=20),
-        Param("min_support", "int", 2, "pixels where fewer frames agree are unconfirmed; "
-              "window/two_band: a lowest value needs this many frames to be trusted (at most "
-              "1000: more than a capture has frames)", minimum=1, maximum=1000),
-        Param("noise", "str", "auto", "noise model: sensor (capture.yaml metadata.sensor), "
-              "data (estimated from the frames' spread), auto (sensor when given, the larger "
-              "of both for JPEG, data otherwise)", choices=("auto", "sensor", "data")),
-        Param("noise_scale", "float", 1.0, "multiply the noise sd by this (at most 100: "
-              "beyond, every sample lies within k sd of every other)", minimum=0.01,
-              maximum=100.0),
-        Param("exposure", "bool", False, "estimate and divide out each frame's per-channel gain "
-              "relative to the reference (for captures whose exposure was not locked)"),
-        Param("gain_method", "str", "contrast", "how gains are measured: contrast (band-pass "
-              "ratio: blind to the smooth glare a coat adds) or ratio (median linear ratio)",
-              choices=("contrast", "ratio")),
-        Param("min_gain_correction", "float", 0.06, "gains closer to 1 than this in every "
-              "channel are not applied (glare, blur and highlight edges bias the estimate by "
-              "up to ~5 percent; 1: only gains of 2 or more)", minimum=0.0, maximum=1.0),
+        Param(
+            "k",
+            "float",
+            3.0,
+            "agreement tolerance in noise sd: a frame agrees with the "
+            "value (confidence) within it; window/two_band also average within it (beyond "
+            "100 sd every sample agrees)",
+            minimum=0.5,
+            maximum=100.0,
+        ),
+        Param(
+            "iterations",
+            "int",
+            2,
+            "window/two_band: re-centring passes of the mean (the "
+            "window settles in a few; each pass costs a few passes over the whole stack, so "
+            "at most 20)",
+            minimum=1,
+            maximum=20,
+        ),
+        Param(
+            "min_support",
+            "int",
+            2,
+            "pixels where fewer frames agree are unconfirmed; "
+            "window/two_band: a lowest value needs this many frames to be trusted (at most "
+            "1000: more than a capture has frames)",
+            minimum=1,
+            maximum=1000,
+        ),
+        Param(
+            "noise",
+            "str",
+            "auto",
+            "noise model: sensor (capture.yaml metadata.sensor), "
+            "data (estimated from the frames' spread), auto (sensor when given, the larger "
+            "of both for JPEG, data otherwise)",
+            choices=("auto", "sensor", "data"),
+        ),
+        Param(
+            "noise_scale",
+            "float",
+            1.0,
+            "multiply the noise sd by this (at most 100: "
+            "beyond, every sample lies within k sd of every other)",
+            minimum=0.01,
+            maximum=100.0,
+        ),
+        Param(
+            "exposure",
+            "bool",
+            False,
+            "estimate and divide out each frame's per-channel gain "
+            "relative to the reference (for captures whose exposure was not locked)",
+        ),
+        Param(
+            "gain_method",
+            "str",
+            "contrast",
+            "how gains are measured: contrast (band-pass "
+            "ratio: blind to the smooth glare a coat adds) or ratio (median linear ratio)",
+            choices=("contrast", "ratio"),
+        ),
+        Param(
+            "min_gain_correction",
+            "float",
+            0.06,
+            "gains closer to 1 than this in every "
+            "channel are not applied (glare, blur and highlight edges bias the estimate by "
+            "up to ~5 percent; 1: only gains of 2 or more)",
+            minimum=0.0,
+            maximum=1.0,
+        ),
         Param("vignetting", "bool", True, "undo the vignetting given in metadata.sensor"),
-        Param("vignetting_output", "str", "reference", "diffuse with vignetting undone: "
-              "reference (re-apply the reference frame's, as diffuse_reference records it) or "
-              "none (flat, as diffuse_texture is); diffuse_flat is always flat",
-              choices=("reference", "none")),
-        Param("method", "str", "emg", "emg: maximum likelihood under noise plus exponential "
-              "glare, samples weighted by resolution; two_band: low band from the least-glare "
-              "frames, high band from the best-resolved clean ones; window: mean of the samples "
-              "within k sd of the lowest cluster", choices=("emg", "two_band", "window")),
-        Param("glare_multiplier", "float", 3.0, "emg: scale the glare estimated from the "
-              "low bands by this (larger: closer to the minimum; 100 is the minimum's "
-              "behaviour)", minimum=0.01, maximum=100.0),
-        Param("lean_sigma_px", "float", 6.0, "emg: keep only the smooth part (Gaussian sd, "
-              "reference pixels) of the glare_multiplier lean; the detail comes from the "
-              "envelope with detail_glare_multiplier (less noise); 0 = the leaning envelope "
-              "alone; at most 24: each band re-reads 4 sd of rows above and below it",
-              minimum=0.0, maximum=24.0),
-        Param("detail_glare_multiplier", "float", 1.0, "emg with lean_sigma_px > 0: glare "
-              "multiplier of the envelope that gives the detail", minimum=0.01, maximum=100.0),
-        Param("noise_excess_weight", "float", 1.0, "emg: how much of the spread that noise "
-              "alone gives the low bands is taken off the glare estimate (0..1; below 1 the "
-              "leftover noise reads as glare and the envelope leans further)", minimum=0.0,
-              maximum=1.0),
-        Param("glare_sigma_px", "float", 8.0, "emg: Gaussian sd of the bands the glare scale is "
-              "measured on, reference pixels (coarse: an oblique frame's blur and residual "
-              "misalignment of fine texture must not read as glare; at most 16: each band "
-              "re-reads 3 sd of rows above and below it)", minimum=0.3, maximum=16.0),
-        Param("glare_fine_sigma_px", "float", 2.0, "emg: the glare scale is also measured on "
-              "bands of this sd and the smaller taken per pixel (a wide band spreads compact "
-              "highlights); 0 = the wide band alone; at most 16, as glare_sigma_px",
-              minimum=0.0, maximum=16.0),
-        Param("outlier_sigma", "float", 4.0, "emg: samples this many sd below the estimate "
-              "count as outliers (seams, dead pixels); at most 100", minimum=1.0,
-              maximum=100.0),
-        Param("low_sigma_px", "float", 2.0, "two_band: Gaussian sd of the low band, reference "
-              "pixels (at most 16, as glare_sigma_px)", minimum=0.3, maximum=16.0),
-        Param("k_low", "float", 1.0, "low band: samples within k_low low-band noise sd of "
-              "the lowest are averaged (small: take the least-glare frame)", minimum=0.1,
-              maximum=100.0),
-        Param("glare_tolerance", "float", 0.1, "high band: frames whose low band is within "
-              "max(k sd, this fraction of the value) of the chosen low band contribute (10: "
-              "every frame)", minimum=0.0, maximum=10.0),
-        Param("glare_extrapolation", "float", 0.0, "low band: subtract this times the gap "
-              "between the two lowest frames (the glare left in the least-glare frame, "
-              "extrapolated to none); 0 = off", minimum=0.0, maximum=2.0),
-        Param("resolution_power", "float", 2.0, "high-band weight = resolution^power "
-              "(resolution: frame pixels per reference pixel, at most 1; power at most 10)",
-              minimum=0.0, maximum=10.0),
-        Param("tone_curve", "str", "auto", "frames' encoding: srgb, linear, or auto (sensor "
-              "block, else linear for float frames)", choices=("auto", "srgb", "linear")),
-        Param("memory_mb", "float", 1024.0, "memory for the stacked band of frames (16 MB to "
-              "64 GB)", minimum=16, maximum=65536),
+        Param(
+            "vignetting_output",
+            "str",
+            "reference",
+            "diffuse with vignetting undone: "
+            "reference (re-apply the reference frame's, as diffuse_reference records it) or "
+            "none (flat, as diffuse_texture is); diffuse_flat is always flat",
+            choices=("reference", "none"),
+        ),
+        Param(
+            "method",
+            "str",
+            "emg",
+            "emg: maximum likelihood under noise plus exponential "
+            "glare, samples weighted by resolution; two_band: low band from the least-glare "
+            "frames, high band from the best-resolved clean ones; window: mean of the samples "
+            "within k sd of the lowest cluster",
+            choices=("emg", "two_band", "window"),
+        ),
+        Param(
+            "glare_multiplier",
+            "float",
+            3.0,
+            "emg: scale the glare estimated from the "
+            "low bands by this (larger: closer to the minimum; 100 is the minimum's "
+            "behaviour)",
+            minimum=0.01,
+            maximum=100.0,
+        ),
+        Param(
+            "lean_sigma_px",
+            "float",
+            6.0,
+            "emg: keep only the smooth part (Gaussian sd, "
+            "reference pixels) of the glare_multiplier lean; the detail comes from the "
+            "envelope with detail_glare_multiplier (less noise); 0 = the leaning envelope "
+            "alone; at most 24: each band re-reads 4 sd of rows above and below it",
+            minimum=0.0,
+            maximum=24.0,
+        ),
+        Param(
+            "detail_glare_multiplier",
+            "float",
+            1.0,
+            "emg with lean_sigma_px > 0: glare multiplier of the envelope that gives the detail",
+            minimum=0.01,
+            maximum=100.0,
+        ),
+        Param(
+            "noise_excess_weight",
+            "float",
+            1.0,
+            "emg: how much of the spread that noise "
+            "alone gives the low bands is taken off the glare estimate (0..1; below 1 the "
+            "leftover noise reads as glare and the envelope leans further)",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "glare_sigma_px",
+            "float",
+            8.0,
+            "emg: Gaussian sd of the bands the glare scale is "
+            "measured on, reference pixels (coarse: an oblique frame's blur and residual "
+            "misalignment of fine texture must not read as glare; at most 16: each band "
+            "re-reads 3 sd of rows above and below it)",
+            minimum=0.3,
+            maximum=16.0,
+        ),
+        Param(
+            "glare_fine_sigma_px",
+            "float",
+            2.0,
+            "emg: the glare scale is also measured on "
+            "bands of this sd and the smaller taken per pixel (a wide band spreads compact "
+            "highlights); 0 = the wide band alone; at most 16, as glare_sigma_px",
+            minimum=0.0,
+            maximum=16.0,
+        ),
+        Param(
+            "outlier_sigma",
+            "float",
+            4.0,
+            "emg: samples this many sd below the estimate "
+            "count as outliers (seams, dead pixels); at most 100",
+            minimum=1.0,
+            maximum=100.0,
+        ),
+        Param(
+            "low_sigma_px",
+            "float",
+            2.0,
+            "two_band: Gaussian sd of the low band, reference "
+            "pixels (at most 16, as glare_sigma_px)",
+            minimum=0.3,
+            maximum=16.0,
+        ),
+        Param(
+            "k_low",
+            "float",
+            1.0,
+            "low band: samples within k_low low-band noise sd of "
+            "the lowest are averaged (small: take the least-glare frame)",
+            minimum=0.1,
+            maximum=100.0,
+        ),
+        Param(
+            "glare_tolerance",
+            "float",
+            0.1,
+            "high band: frames whose low band is within "
+            "max(k sd, this fraction of the value) of the chosen low band contribute (10: "
+            "every frame)",
+            minimum=0.0,
+            maximum=10.0,
+        ),
+        Param(
+            "glare_extrapolation",
+            "float",
+            0.0,
+            "low band: subtract this times the gap "
+            "between the two lowest frames (the glare left in the least-glare frame, "
+            "extrapolated to none); 0 = off",
+            minimum=0.0,
+            maximum=2.0,
+        ),
+        Param(
+            "resolution_power",
+            "float",
+            2.0,
+            "high-band weight = resolution^power "
+            "(resolution: frame pixels per reference pixel, at most 1; power at most 10)",
+            minimum=0.0,
+            maximum=10.0,
+        ),
+        Param(
+            "tone_curve",
+            "str",
+            "auto",
+            "frames' encoding: srgb, linear, or auto (sensor block, else linear for float frames)",
+            choices=("auto", "srgb", "linear"),
+        ),
+        Param(
+            "memory_mb",
+            "float",
+            1024.0,
+            "memory for the stacked band of frames (16 MB to 64 GB)",
+            minimum=16,
+            maximum=65536,
+        ),
     )
     version = "3"
 
@@ -298,39 +497,69 @@ class RobustMinCompositor(Stage):
         reference = capture.load(capture.reference)
         ref_linear = tone.to_linear(reference)
         plans = plan_frames(capture, alignment, order, ref_linear, skipped)
-        rows = band_rows(capture.height, capture.width, len(plans), config.memory_mb,
-                         config.halo)
-        loader = BandLoader(capture, plans, tone, vignetting, keep_frames=rows >= capture.height,
-                            reapply_reference_vignette=config.vignetting_output == "reference")
-        gains_info = (estimate_gains(loader, plans, ref_linear, capture.reference,
-                                     config.gain_method, config.min_gain_correction)
-                      if config.exposure else {})
-        model = capture_noise(capture, loader.band, tone, config.noise, config.noise_scale, rows,
-                              ctx.warn)
+        rows = band_rows(capture.height, capture.width, len(plans), config.memory_mb, config.halo)
+        loader = BandLoader(
+            capture,
+            plans,
+            tone,
+            vignetting,
+            keep_frames=rows >= capture.height,
+            reapply_reference_vignette=config.vignetting_output == "reference",
+        )
+        gains_info = (
+            estimate_gains(
+                loader,
+                plans,
+                ref_linear,
+                capture.reference,
+                config.gain_method,
+                config.min_gain_correction,
+            )
+            if config.exposure
+            else {}
+        )
+        model = capture_noise(
+            capture, loader.band, tone, config.noise, config.noise_scale, rows, ctx.warn
+        )
         noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
         envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
         whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope)
-        image, flat = encode_outputs(tone, whole.value, whole.covered, vignetting,
-                                     config.vignetting_output)
+        image, flat = encode_outputs(
+            tone, whole.value, whole.covered, vignetting, config.vignetting_output
+        )
         used = [pl.index for pl in plans]
         for i, reason in sorted(skipped.items()):
             ctx.warn(f"frame {i} not composited: {reason}")
         confidence = np.clip(whole.agree / max(1, len(plans)), 0.0, 1.0).astype(np.float32)
         unconfirmed = whole.covered & (whole.agree < min(config.min_support, len(plans)))
         ctx.record.update(composite_record(image, whole.covered, reference, used, skipped))
-        ctx.record.update({
-            "noise_model": model.info(), "gains": gains_info,
-            "vignetting_undone": vignetting, "method": config.method,
-            "bands": n_bands, "band_rows": rows, "frame_decodes": loader.decodes,
-            "stack_mb_per_band": round(len(plans) * min(rows + 2 * config.halo, capture.height)
-                                       * capture.width * 3 * 4 / 2 ** 20, 2)})
+        ctx.record.update(
+            {
+                "noise_model": model.info(),
+                "gains": gains_info,
+                "vignetting_undone": vignetting,
+                "method": config.method,
+                "bands": n_bands,
+                "band_rows": rows,
+                "frame_decodes": loader.decodes,
+                "stack_mb_per_band": round(
+                    len(plans)
+                    * min(rows + 2 * config.halo, capture.height)
+                    * capture.width
+                    * 3
+                    * 4
+                    / 2**20,
+                    2,
+                ),
+            }
+        )
         ctx.record.update(confidence_record(whole, confidence, unconfirmed, config.method))
         self.debug_pictures(ctx, image, confidence, unconfirmed)
-        return self.output_images(image, flat, whole.covered, confidence, used, vignetting,
-                                  config)
+        return self.output_images(image, flat, whole.covered, confidence, used, vignetting, config)
 
-    def debug_pictures(self, ctx: StageContext, image: np.ndarray, confidence: np.ndarray,
-                       unconfirmed: np.ndarray) -> None:
+    def debug_pictures(
+        self, ctx: StageContext, image: np.ndarray, confidence: np.ndarray, unconfirmed: np.ndarray
+    ) -> None:
         """The composite and the confidence (grey, unconfirmed pixels red)."""
         if not ctx.debug_enabled:
             return
@@ -339,19 +568,34 @@ class RobustMinCompositor(Stage):
         picture[unconfirmed] = (0.0, 0.0, 1.0)
         ctx.debug("confidence", picture)
 
-    def output_images(self, image: np.ndarray, flat: np.ndarray, covered: np.ndarray,
-                      confidence: np.ndarray, used: list[int], vignetting: float,
-                      config: RobustConfig) -> dict:
+    def output_images(
+        self,
+        image: np.ndarray,
+        flat: np.ndarray,
+        covered: np.ndarray,
+        confidence: np.ndarray,
+        used: list[int],
+        vignetting: float,
+        config: RobustConfig,
+    ) -> dict:
         """The stage's three outputs, each ``info`` naming the vignetting it carries."""
         info = {"compositor": self.name, "frames_used": used}
-        conf_image = Image(pixels=np.repeat(confidence[..., None], 3, axis=2), valid=covered,
-                           info={"frames_used": len(used), "min_support": config.min_support})
+        conf_image = Image(
+            pixels=np.repeat(confidence[..., None], 3, axis=2),
+            valid=covered,
+            info={"frames_used": len(used), "min_support": config.min_support},
+        )
         flat_info = dict(info, vignetting="none" if vignetting else "none given")
-        info["vignetting"] = ("reference" if vignetting and config.vignetting_output == "reference"
-                              else flat_info["vignetting"])
-        return {"diffuse": Image(pixels=image, valid=covered, info=info),
-                "diffuse_flat": Image(pixels=flat, valid=covered, info=flat_info),
-                "confidence": conf_image}
+        info["vignetting"] = (
+            "reference"
+            if vignetting and config.vignetting_output == "reference"
+            else flat_info["vignetting"]
+        )
+        return {
+            "diffuse": Image(pixels=image, valid=covered, info=info),
+            "diffuse_flat": Image(pixels=flat, valid=covered, info=flat_info),
+            "confidence": conf_image,
+        }
 
     def emg_envelope_function(self, ctx: StageContext, capture: Capture) -> Callable:
         """The solver of ``method: emg``'s envelope, asked once per run: :func:`emg_envelope`
@@ -359,5 +603,12 @@ class RobustMinCompositor(Stage):
         return emg_envelope
 
 
-__all__ = ["RobustMinCompositor", "RobustConfig", "combine_band", "composite_bands",
-           "encode_outputs", "confidence_record", "sensor_vignetting"]
+__all__ = [
+    "RobustMinCompositor",
+    "RobustConfig",
+    "combine_band",
+    "composite_bands",
+    "encode_outputs",
+    "confidence_record",
+    "sensor_vignetting",
+]

@@ -21,9 +21,10 @@ have not converged in their iterations can differ slightly from the reference. W
 OpenCL device the stage warns once and computes the envelope with the numpy reference, or
 fails with exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 """
+
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -58,10 +59,19 @@ def emg_kernel(ocl: opencl.OpenCLContext, use_double: bool):
     return opencl.get_kernel(program, KERNEL_NAME)
 
 
-def emg_envelope_opencl(ocl: opencl.OpenCLContext, stack: np.ndarray, valid: np.ndarray,
-                        sigma: np.ndarray, glare: np.ndarray, start: np.ndarray,
-                        weights: np.ndarray | None = None, *, outlier_sigma: float = 4.0,
-                        iterations: int = 12, use_double: bool | None = None) -> np.ndarray:
+def emg_envelope_opencl(
+    ocl: opencl.OpenCLContext,
+    stack: np.ndarray,
+    valid: np.ndarray,
+    sigma: np.ndarray,
+    glare: np.ndarray,
+    start: np.ndarray,
+    weights: np.ndarray | None = None,
+    *,
+    outlier_sigma: float = 4.0,
+    iterations: int = 12,
+    use_double: bool | None = None,
+) -> np.ndarray:
     """:func:`~difftex.plugins.composite.emg.emg_envelope` on the device: same arguments
     (plus the context), same model and iterations; (h, w, C) float32.
 
@@ -71,6 +81,7 @@ def emg_envelope_opencl(ocl: opencl.OpenCLContext, stack: np.ndarray, valid: np.
     device has it (:func:`has_fp64`).
     """
     import pyopencl as cl
+
     stack = np.ascontiguousarray(stack, np.float32)
     if stack.ndim != 4:
         raise ValueError(f"stack must be (N, h, w, C), got shape {stack.shape}")
@@ -98,13 +109,24 @@ def emg_envelope_opencl(ocl: opencl.OpenCLContext, stack: np.ndarray, valid: np.
     global_size = round_up(items, local)
     out = np.empty((h, w, c), np.float32)
     buffers = [opencl.input_buffer(ocl, a) for a in (stack, valid, sigma, glare, start)]
-    buffers.append(opencl.input_buffer(ocl, weights if weights is not None
-                                       else np.zeros(1, np.float32)))
+    buffers.append(
+        opencl.input_buffer(ocl, weights if weights is not None else np.zeros(1, np.float32))
+    )
     out_buf = opencl.output_buffer(ocl, out)
     emg_kernel(ocl, bool(use_double))(
-        ocl.queue, (global_size,), (local,), *buffers, np.int32(weights is not None),
-        np.int32(n), np.int32(h * w), np.int32(c), np.float32(outlier_sigma),
-        np.int32(iterations), out_buf, cl.LocalMemory(local * n * vector_bytes))
+        ocl.queue,
+        (global_size,),
+        (local,),
+        *buffers,
+        np.int32(weights is not None),
+        np.int32(n),
+        np.int32(h * w),
+        np.int32(c),
+        np.float32(outlier_sigma),
+        np.int32(iterations),
+        out_buf,
+        cl.LocalMemory(local * n * vector_bytes),
+    )
     opencl.fetch(ocl, out_buf, out)
     for buf in (*buffers, out_buf):
         buf.release()
@@ -115,8 +137,10 @@ class RobustMinOpenclCompositor(RobustMinCompositor):
     """``compositor.robust_min`` with :func:`emg_envelope_opencl` for ``method: emg``."""
 
     name = "compositor.robust_min_opencl"
-    summary = ("noise-aware lower envelope in linear radiance with a confidence map "
-               "(compositor.robust_min), its EMG envelope as an OpenCL kernel")
+    summary = (
+        "noise-aware lower envelope in linear radiance with a confidence map "
+        "(compositor.robust_min), its EMG envelope as an OpenCL kernel"
+    )
     params = RobustMinCompositor.params + opencl.OPENCL_PARAMS
     version = "2"
 
@@ -129,10 +153,20 @@ class RobustMinOpenclCompositor(RobustMinCompositor):
         ctx.record["kernel"] = f"{KERNEL_FILE}:{KERNEL_NAME}"
         ctx.record["kernel_precision"] = "double" if has_fp64(ocl) else "float"
 
-        def envelope(stack, valid, sigma, glare, start, weights=None, *, outlier_sigma=4.0,
-                     iterations=12):
-            return emg_envelope_opencl(ocl, stack, valid, sigma, glare, start, weights,
-                                       outlier_sigma=outlier_sigma, iterations=iterations)
+        def envelope(
+            stack, valid, sigma, glare, start, weights=None, *, outlier_sigma=4.0, iterations=12
+        ):
+            return emg_envelope_opencl(
+                ocl,
+                stack,
+                valid,
+                sigma,
+                glare,
+                start,
+                weights,
+                outlier_sigma=outlier_sigma,
+                iterations=iterations,
+            )
 
         return envelope
 

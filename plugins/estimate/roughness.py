@@ -35,10 +35,11 @@ reprojected to the texture's size with the texture's quad
 
 Reference function: :func:`roughness_maps` (numpy).
 """
+
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 
@@ -68,8 +69,12 @@ class RoughnessConfig(StageConfig):
     fill_rough: float
 
 
-def roughness_maps(frames: Iterable[tuple[np.ndarray, np.ndarray]], diffuse: np.ndarray,
-                   transfer: str, config: RoughnessConfig) -> dict[str, np.ndarray]:
+def roughness_maps(
+    frames: Iterable[tuple[np.ndarray, np.ndarray]],
+    diffuse: np.ndarray,
+    transfer: str,
+    config: RoughnessConfig,
+) -> dict[str, np.ndarray]:
     """Per reference pixel, from ``frames`` (``(warped, valid)`` pairs, encoded values) and the
     ``diffuse`` image (encoded): ``roughness`` (0..1, float32), ``fill`` (mean / max excess),
     ``peak`` (largest excess over ``d + floor``), ``views`` (frames seeing it) and ``seen``
@@ -94,19 +99,30 @@ def roughness_maps(frames: Iterable[tuple[np.ndarray, np.ndarray]], diffuse: np.
         fill = np.where(seen, total / np.maximum(views, 1) / np.maximum(peak, 1e-12), 0.0)
     fill = fill.astype(np.float32)
     rough = np.where(seen, np.clip(fill / np.float32(config.fill_rough), 0.0, 1.0), 1.0)
-    return {"roughness": rough.astype(np.float32), "fill": fill,
-            "peak": (peak / level).astype(np.float32), "views": views, "seen": seen}
+    return {
+        "roughness": rough.astype(np.float32),
+        "fill": fill,
+        "peak": (peak / level).astype(np.float32),
+        "views": views,
+        "seen": seen,
+    }
 
 
-def spread_scores(capture: Capture, alignment: Alignment, scores: Scores,
-                  min_ncc: float | None) -> Scores:
+def spread_scores(
+    capture: Capture, alignment: Alignment, scores: Scores, min_ncc: float | None
+) -> Scores:
     """The scores whose ``kept`` frames the estimate uses: the scorer's (``min_ncc`` None), or
     every aligned frame with an NCC of at least ``min_ncc``, the reference first."""
     if min_ncc is None:
         return scores
-    kept = [capture.reference] + [i for i in sorted(scores.ncc) if i != capture.reference
-                                  and i in alignment.homographies and i not in alignment.dropped
-                                  and scores.ncc[i] >= min_ncc]
+    kept = [capture.reference] + [
+        i
+        for i in sorted(scores.ncc)
+        if i != capture.reference
+        and i in alignment.homographies
+        and i not in alignment.dropped
+        and scores.ncc[i] >= min_ncc
+    ]
     return Scores(ncc=scores.ncc, kept=kept, dropped=scores.dropped, info=scores.info)
 
 
@@ -115,21 +131,53 @@ class RoughnessEstimator(Stage):
 
     name = "estimator.roughness"
     summary = "rough 0..1 roughness estimate from the highlight's spread across views (heuristic)"
-    inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores, "diffuse": Image,
-              "quad": Quad, "texture": Image}
+    inputs = {
+        "capture": Capture,
+        "alignment": Alignment,
+        "scores": Scores,
+        "diffuse": Image,
+        "quad": Quad,
+        "texture": Image,
+    }
     outputs = {"roughness": Image}
     products = {"roughness": "roughness.png"}
     params = (
-        Param("min_ncc", "float", MIN_NCC, "frames used: every aligned frame whose NCC "
-              "reaches this; null = the compositor's (the scorer's kept frames only)",
-              minimum=0.0, maximum=1.0, nullable=True),
-        Param("highlight", "float", 0.1, "a texel shows a highlight where some view exceeds "
-              "the diffuse level by this fraction of (diffuse + floor), in linear luma",
-              minimum=0.001, maximum=10.0),
-        Param("floor", "float", 0.02, "linear level added to the diffuse level in that test, "
-              "so noise on dark texels is not a highlight", minimum=0.0, maximum=1.0),
-        Param("fill_rough", "float", 0.5, "fill factor (mean / max excess over the views) "
-              "that maps to roughness 1", minimum=0.01, maximum=1.0),
+        Param(
+            "min_ncc",
+            "float",
+            MIN_NCC,
+            "frames used: every aligned frame whose NCC "
+            "reaches this; null = the compositor's (the scorer's kept frames only)",
+            minimum=0.0,
+            maximum=1.0,
+            nullable=True,
+        ),
+        Param(
+            "highlight",
+            "float",
+            0.1,
+            "a texel shows a highlight where some view exceeds "
+            "the diffuse level by this fraction of (diffuse + floor), in linear luma",
+            minimum=0.001,
+            maximum=10.0,
+        ),
+        Param(
+            "floor",
+            "float",
+            0.02,
+            "linear level added to the diffuse level in that test, "
+            "so noise on dark texels is not a highlight",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "fill_rough",
+            "float",
+            0.5,
+            "fill factor (mean / max excess over the views) that maps to roughness 1",
+            minimum=0.01,
+            maximum=1.0,
+        ),
     )
     version = "1"
 
@@ -138,24 +186,35 @@ class RoughnessEstimator(Stage):
         corners, _ = checked_quad(ctx.stage_id, capture, quad)
         if texture.pixels.size == 0:
             raise StageError(f"{ctx.stage_id}: the texture is empty", capture.yaml_path)
-        frames = _AlignedFrames(ctx, capture, alignment,
-                                spread_scores(capture, alignment, scores, config.min_ncc))
-        maps = roughness_maps(frames, diffuse.pixels,
-                              capture_transfer(capture.metadata, capture.bit_depth), config)
+        frames = _AlignedFrames(
+            ctx, capture, alignment, spread_scores(capture, alignment, scores, config.min_ncc)
+        )
+        maps = roughness_maps(
+            frames, diffuse.pixels, capture_transfer(capture.metadata, capture.bit_depth), config
+        )
         size = (texture.pixels.shape[1], texture.pixels.shape[0])
         rough = reproject(maps["roughness"], corners, size, "linear")
         fill = reproject(maps["fill"], corners, size, "linear")
         seen = reproject(maps["seen"].astype(np.float32), corners, size, "linear") >= 0.5
         factor = float(np.median(rough))
-        ctx.record.update({
-            "frames_used": [int(i) for i in frames.used], "roughness_factor": round(factor, 4),
-            "roughness_mean": round(float(rough.mean()), 4),
-            "fill_median": round(float(np.median(fill[seen])), 4) if seen.any() else None,
-            "peak_median": round(float(np.median(reproject(maps["peak"], corners, size,
-                                                           "linear")[seen])), 4)
-            if seen.any() else None,
-            "no_highlight_fraction": round(float(1.0 - seen.mean()), 4)})
+        ctx.record.update(
+            {
+                "frames_used": [int(i) for i in frames.used],
+                "roughness_factor": round(factor, 4),
+                "roughness_mean": round(float(rough.mean()), 4),
+                "fill_median": round(float(np.median(fill[seen])), 4) if seen.any() else None,
+                "peak_median": round(
+                    float(np.median(reproject(maps["peak"], corners, size, "linear")[seen])), 4
+                )
+                if seen.any()
+                else None,
+                "no_highlight_fraction": round(float(1.0 - seen.mean()), 4),
+            }
+        )
         ctx.debug("roughness", np.repeat(rough[..., None], 3, axis=2))
         pixels = np.repeat(np.clip(rough, 0.0, 1.0)[..., None], 3, axis=2).astype(np.float32)
-        return {"roughness": Image(pixels, valid=texture.valid,
-                                   info={"roughness_factor": factor, "estimate": True})}
+        return {
+            "roughness": Image(
+                pixels, valid=texture.valid, info={"roughness_factor": factor, "estimate": True}
+            )
+        }

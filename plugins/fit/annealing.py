@@ -2,6 +2,7 @@
 annealing chain, edge pushing and polish, and the corner order of the result
 (:func:`anneal_rectangle`, the reference implementation of ``fitter.annealing``).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,14 +26,19 @@ def _contour_on_plane(problem: RectangleProblem) -> tuple[np.ndarray, np.ndarray
     (N,)), the pixel contour simplified first (Douglas-Peucker, 1.5 px) so that its sides are
     long, straight chords; ``on_border`` marks vertices on the image's outermost pixels (a cut
     by the border, not an edge of the sample)."""
-    contours, _ = cv2.findContours(_as_uint8(problem.mask), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(
+        _as_uint8(problem.mask), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+    )
     if not contours:
         return np.zeros((0, 2)), np.zeros(0, bool)
     contour = max(contours, key=cv2.contourArea)
     pix = cv2.approxPolyDP(contour, 1.5, True).reshape(-1, 2).astype(np.float64)
-    on_border = ((pix[:, 0] <= 0) | (pix[:, 1] <= 0) | (pix[:, 0] >= problem.width - 1)
-                 | (pix[:, 1] >= problem.height - 1))
+    on_border = (
+        (pix[:, 0] <= 0)
+        | (pix[:, 1] <= 0)
+        | (pix[:, 0] >= problem.width - 1)
+        | (pix[:, 1] >= problem.height - 1)
+    )
     plane = problem.to_plane(pix)
     good = np.all(np.isfinite(plane), axis=1)
     return plane[good], on_border[good]
@@ -55,7 +61,7 @@ def dominant_angles(plane_polygon, on_border, count: int = 2) -> list[float]:
     if len(sides) == 0:
         return [0.0]
     length = np.hypot(sides[:, 0], sides[:, 1])
-    angle4 = 4.0 * np.arctan2(sides[:, 1], sides[:, 0])    # period 90 deg -> 360 deg
+    angle4 = 4.0 * np.arctan2(sides[:, 1], sides[:, 0])  # period 90 deg -> 360 deg
     bins = np.floor(((angle4 % (2 * np.pi)) / (2 * np.pi)) * 90).astype(int) % 90
     hist = np.bincount(bins, weights=length, minlength=90)
     smooth = sum(np.roll(hist, k) for k in range(-2, 3))
@@ -104,8 +110,9 @@ def _bounding_state(plane_contour, theta: float) -> np.ndarray:
     pu, pv = plane_contour @ u, plane_contour @ v
     cu, cv_ = 0.5 * (pu.min() + pu.max()), 0.5 * (pv.min() + pv.max())
     centre = cu * u + cv_ * v
-    return np.array([centre[0], centre[1], 0.5 * (pu.max() - pu.min()),
-                     0.5 * (pv.max() - pv.min()), theta])
+    return np.array(
+        [centre[0], centre[1], 0.5 * (pu.max() - pu.min()), 0.5 * (pv.max() - pv.min()), theta]
+    )
 
 
 def _square_at(problem: RectangleProblem, pixel, radius: float, theta: float):
@@ -157,8 +164,9 @@ class StartCandidates:
     push: frozenset
 
 
-def start_candidates(problem: RectangleProblem, restarts: int,
-                     rng: np.random.Generator) -> StartCandidates:
+def start_candidates(
+    problem: RectangleProblem, restarts: int, rng: np.random.Generator
+) -> StartCandidates:
     """The unshrunk starts of :func:`initial_states` (all its random draws, in its order)."""
     dist, (ox, oy) = material_distance(problem.mask)
     peak = float(dist.max()) if dist.size else 0.0
@@ -221,6 +229,7 @@ def initial_states(problem: RectangleProblem, restarts: int, rng: np.random.Gene
 
 # ---------------------------------------------------------------------------- annealing
 
+
 @dataclass(frozen=True)
 class Schedule:
     """Amplitude (relative step size) and temperature (relative area loss accepted with
@@ -239,8 +248,9 @@ class Schedule:
         return amp, temp
 
 
-def anneal_chain(problem: RectangleProblem, state, schedule: Schedule,
-                 rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
+def anneal_chain(
+    problem: RectangleProblem, state, schedule: Schedule, rng: np.random.Generator
+) -> tuple[np.ndarray, float, float]:
     """One Metropolis chain from a feasible ``state``: (best state, best area, acceptance rate).
 
     Each step picks a move uniformly (four edge pushes, one rotation) with a normal step scaled
@@ -264,8 +274,9 @@ def anneal_chain(problem: RectangleProblem, state, schedule: Schedule,
     return best, best_area, accepted / max(schedule.iterations, 1)
 
 
-def push_edges(problem: RectangleProblem, state, passes: int = 2,
-               bisections: int = 14) -> np.ndarray:
+def push_edges(
+    problem: RectangleProblem, state, passes: int = 2, bisections: int = 14
+) -> np.ndarray:
     """Push each edge outwards as far as it stays feasible (doubling, then bisection),
     ``passes`` times round."""
     state = np.asarray(state, dtype=np.float64)
@@ -303,8 +314,9 @@ def polish_state(problem: RectangleProblem, state) -> np.ndarray:
         for _ in range(3):
             improved = False
             for sign in (1.0, -1.0):
-                candidate = push_edges(problem, rotate_inside(state, sign * math.radians(degrees)),
-                                       bisections=10)
+                candidate = push_edges(
+                    problem, rotate_inside(state, sign * math.radians(degrees)), bisections=10
+                )
                 candidate_area = problem.evaluate(candidate)
                 if candidate_area > area * (1 + 1e-7):
                     state, area, improved = candidate, candidate_area, True
@@ -315,6 +327,7 @@ def polish_state(problem: RectangleProblem, state) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- corner order
+
 
 def order_corners(corners, H_inv) -> tuple[np.ndarray, float]:
     """Corners in the texture's order and the metric aspect (width / height on the plane).
@@ -348,8 +361,17 @@ def plane_aspect(corners, H_inv) -> float:
 
 # ---------------------------------------------------------------------------- reference
 
-def anneal_rectangle(mask, K, R_cam_from_world=None, restarts: int = 7, iterations: int = 200,
-                     rng=None, schedule: Schedule | None = None, polish: bool = True):
+
+def anneal_rectangle(
+    mask,
+    K,
+    R_cam_from_world=None,
+    restarts: int = 7,
+    iterations: int = 200,
+    rng=None,
+    schedule: Schedule | None = None,
+    polish: bool = True,
+):
     """The largest projected rectangle inside ``mask``: ``(corners, area, info)``.
 
     - ``mask``: bool H x W, True = material; the background must be connected to the border
@@ -368,8 +390,13 @@ def anneal_rectangle(mask, K, R_cam_from_world=None, restarts: int = 7, iteratio
     """
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     sched = schedule or Schedule()
-    sched = Schedule(iterations, sched.amplitude_start, sched.amplitude_end,
-                     sched.temperature_start, sched.temperature_end)
+    sched = Schedule(
+        iterations,
+        sched.amplitude_start,
+        sched.amplitude_end,
+        sched.temperature_start,
+        sched.temperature_end,
+    )
     problem = RectangleProblem.create(mask, K, R_cam_from_world)
     starts = initial_states(problem, restarts, rng)
     results = []
@@ -381,8 +408,7 @@ def anneal_rectangle(mask, K, R_cam_from_world=None, restarts: int = 7, iteratio
     return finish_annealing(problem, starts, results, polish)
 
 
-def finish_annealing(problem: RectangleProblem, starts, results, polish=True,
-                     start_areas=None):
+def finish_annealing(problem: RectangleProblem, starts, results, polish=True, start_areas=None):
     """Pick the best restart, polish it and order its corners (shared with the OpenCL fitter).
 
     ``results``: per restart (state, area, acceptance) or None. ``polish``: True for
@@ -391,9 +417,11 @@ def finish_annealing(problem: RectangleProblem, starts, results, polish=True,
     """
     if start_areas is None:
         start_areas = [None if s is None else problem.evaluate(s) for s in starts]
-    info = {"restart_areas": [None if r is None else float(r[1]) for r in results],
-            "acceptance": [None if r is None else float(r[2]) for r in results],
-            "start_areas": [None if a is None else float(a) for a in start_areas]}
+    info = {
+        "restart_areas": [None if r is None else float(r[1]) for r in results],
+        "acceptance": [None if r is None else float(r[2]) for r in results],
+        "start_areas": [None if a is None else float(a) for a in start_areas],
+    }
     scored = [(r[1], i) for i, r in enumerate(results) if r is not None]
     if not scored:
         info["aspect"] = None

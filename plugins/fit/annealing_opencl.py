@@ -21,10 +21,12 @@ evaluates a few thousand.
 With ``population: 1`` the device runs the reference's search (with other random numbers). The
 default (null) is 32 chains per restart on a GPU, where they run side by side for about the price
 of one, and on a CPU ``max(4, compute units // restarts)`` (a CPU device runs only as many chains
-at once as it has cores, and one chain per restart too often ends in a local optimum). Without an OpenCL device the stage warns once and runs the
+at once as it has cores, and one chain per restart too often ends in a local optimum). Without an
+OpenCL device the stage warns once and runs the
 reference (``strict: true`` makes that an error); :mod:`difftex.opencl` chooses the device and
 caches the program. benchmarks/bench_fitter.py measures both stages.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,10 +34,10 @@ import numpy as np
 from difftex import opencl
 from difftex.params import Param, check_product
 
-from .stage import FITTER_PARAMS, AnnealingFitter, check_fitter_params, schedule_from
-from .rectangle import MIN_HALF_SIZE, ROTATION_SCALE, RectangleProblem
 from .annealing import POLISH_TURNS_DEG, _shrink_to_fit, start_candidates
 from .edges import refine_corners
+from .rectangle import MIN_HALF_SIZE, ROTATION_SCALE, RectangleProblem
+from .stage import FITTER_PARAMS, AnnealingFitter, check_fitter_params, schedule_from
 
 KERNEL_FILE = "anneal.cl"
 KERNEL_NAMES = ("evaluate_states", "shrink_states", "anneal_chains", "polish_state")
@@ -50,6 +52,7 @@ def _kernels(program) -> dict:
     entry = _KERNELS.get(id(program))
     if entry is None or entry[0] is not program:
         import pyopencl as cl
+
         entry = (program, {name: cl.Kernel(program, name) for name in KERNEL_NAMES})
         _KERNELS[id(program)] = entry
     return entry[1]
@@ -66,8 +69,7 @@ def check_opencl_fitter_params(params: dict) -> None:
     """Load-time bounds: the reference's restarts x iterations, and the device's chain steps
     restarts x population x iterations (population null: at most 32 chains a restart)."""
     check_fitter_params(params)
-    check_product(params, ("restarts", "population", "iterations"), MAX_CHAIN_STEPS,
-                  "chain steps")
+    check_product(params, ("restarts", "population", "iterations"), MAX_CHAIN_STEPS, "chain steps")
 
 
 def auto_population(ocl: opencl.OpenCLContext, restarts: int) -> int:
@@ -87,17 +89,22 @@ class DeviceProblem:
 
     def __init__(self, ocl: opencl.OpenCLContext, problem: RectangleProblem):
         import pyopencl as cl
+
         self.cl = cl
         self.ocl = ocl
         self.problem = problem
-        self.kernels = _kernels(opencl.build_program(ocl, opencl.kernel_source(__package__,
-                                                                              KERNEL_FILE)))
+        self.kernels = _kernels(
+            opencl.build_program(ocl, opencl.kernel_source(__package__, KERNEL_FILE))
+        )
         mf = cl.mem_flags
         mask8 = np.ascontiguousarray(problem.mask, dtype=bool).view(np.uint8)
         self.mask = cl.Buffer(ocl.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=mask8)
-        H = problem.H / np.abs(problem.H).max()          # a positive scale keeps depth's sign
-        self.H = cl.Buffer(ocl.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                           hostbuf=np.ascontiguousarray(H, dtype=np.float32).ravel())
+        H = problem.H / np.abs(problem.H).max()  # a positive scale keeps depth's sign
+        self.H = cl.Buffer(
+            ocl.context,
+            mf.READ_ONLY | mf.COPY_HOST_PTR,
+            hostbuf=np.ascontiguousarray(H, dtype=np.float32).ravel(),
+        )
         self.width = np.int32(problem.width)
         self.height = np.int32(problem.height)
 
@@ -117,9 +124,15 @@ class DeviceProblem:
         """Projected areas (float32, -1 where infeasible) of (N, 5) states, on the device."""
         states = np.asarray(states, dtype=np.float32).reshape(-1, 5)
         areas, areas_buf = self._out(len(states), np.float32)
-        self.kernels["evaluate_states"](self.ocl.queue, (len(states),), None,
-                                        *self._problem_args(), self._buffer(states),
-                                        np.int32(len(states)), areas_buf)
+        self.kernels["evaluate_states"](
+            self.ocl.queue,
+            (len(states),),
+            None,
+            *self._problem_args(),
+            self._buffer(states),
+            np.int32(len(states)),
+            areas_buf,
+        )
         self.cl.enqueue_copy(self.ocl.queue, areas, areas_buf)
         return areas
 
@@ -128,11 +141,17 @@ class DeviceProblem:
         where ``push``), float64 copies of the device's float32; NaN rows where none fits."""
         states = np.asarray(states, dtype=np.float32).reshape(-1, 5)
         out, out_buf = self._out(states.shape, np.float32)
-        self.kernels["shrink_states"](self.ocl.queue, (len(states),), None,
-                                      *self._problem_args(), self._buffer(states),
-                                      self._buffer(np.asarray(push, dtype=np.int32)),
-                                      np.int32(len(states)), np.int32(SHRINK_BISECTIONS),
-                                      out_buf)
+        self.kernels["shrink_states"](
+            self.ocl.queue,
+            (len(states),),
+            None,
+            *self._problem_args(),
+            self._buffer(states),
+            self._buffer(np.asarray(push, dtype=np.int32)),
+            np.int32(len(states)),
+            np.int32(SHRINK_BISECTIONS),
+            out_buf,
+        )
         self.cl.enqueue_copy(self.ocl.queue, out, out_buf)
         out = out.astype(np.float64)
         out[out[:, 2] <= 0] = np.nan
@@ -147,25 +166,47 @@ class DeviceProblem:
         areas, areas_buf = self._out(n, np.float32)
         accepted, accepted_buf = self._out(n, np.uint32)
         self.kernels["anneal_chains"](
-            self.ocl.queue, (n,), None, *self._problem_args(),
-            self._buffer(starts), np.int32(len(starts)), np.int32(population),
-            np.int32(schedule.iterations), np.float32(schedule.amplitude_start),
-            np.float32(schedule.amplitude_end), np.float32(schedule.temperature_start),
-            np.float32(schedule.temperature_end), np.float32(ROTATION_SCALE),
-            np.uint32(seed), states_buf, areas_buf, accepted_buf)
+            self.ocl.queue,
+            (n,),
+            None,
+            *self._problem_args(),
+            self._buffer(starts),
+            np.int32(len(starts)),
+            np.int32(population),
+            np.int32(schedule.iterations),
+            np.float32(schedule.amplitude_start),
+            np.float32(schedule.amplitude_end),
+            np.float32(schedule.temperature_start),
+            np.float32(schedule.temperature_end),
+            np.float32(ROTATION_SCALE),
+            np.uint32(seed),
+            states_buf,
+            areas_buf,
+            accepted_buf,
+        )
         for host, buf in ((states, states_buf), (areas, areas_buf), (accepted, accepted_buf)):
             self.cl.enqueue_copy(self.ocl.queue, host, buf)
         shape = (len(starts), population)
-        return (states.astype(np.float64).reshape(shape + (5,)), areas.reshape(shape),
-                accepted.reshape(shape))
+        return (
+            states.astype(np.float64).reshape(shape + (5,)),
+            areas.reshape(shape),
+            accepted.reshape(shape),
+        )
 
     def polish(self, state) -> np.ndarray:
         """The reference's polish (edges pushed out, then small turns), on the device."""
         io = np.asarray(state, dtype=np.float32).reshape(5).copy()
         io_buf = self._buffer(io, write=True)
         turns = np.radians(np.asarray(POLISH_TURNS_DEG, dtype=np.float64)).astype(np.float32)
-        self.kernels["polish_state"](self.ocl.queue, (1,), None, *self._problem_args(),
-                                     io_buf, self._buffer(turns), np.int32(len(turns)))
+        self.kernels["polish_state"](
+            self.ocl.queue,
+            (1,),
+            None,
+            *self._problem_args(),
+            io_buf,
+            self._buffer(turns),
+            np.int32(len(turns)),
+        )
         self.cl.enqueue_copy(self.ocl.queue, io, io_buf)
         return io.astype(np.float64)
 
@@ -193,8 +234,9 @@ def device_starts(device: DeviceProblem, restarts: int, rng) -> tuple[list, list
     starts, areas = [None] * restarts, [None] * restarts
     if not rows:
         return starts, areas
-    shrunk = device.shrink([candidates.states[i] for i in rows],
-                           [i in candidates.push for i in rows])
+    shrunk = device.shrink(
+        [candidates.states[i] for i in rows], [i in candidates.push for i in rows]
+    )
     fit = np.all(np.isfinite(shrunk), axis=1)
     dev_areas = device.evaluate(np.where(fit[:, None], shrunk, 0.0))
     for row, i in enumerate(rows):
@@ -213,8 +255,7 @@ def anneal_on_device(device: DeviceProblem, starts, population: int, schedule, s
     results = [None] * len(starts)
     if not valid:
         return results
-    states, areas, accepted = device.anneal([starts[i] for i in valid], population, schedule,
-                                            seed)
+    states, areas, accepted = device.anneal([starts[i] for i in valid], population, schedule, seed)
     candidates = {}
     for row, restart in enumerate(valid):
         rate = float(accepted[row].mean()) / max(schedule.iterations, 1)
@@ -248,13 +289,26 @@ class AnnealingOpenclFitter(AnnealingFitter):
     the polish on an OpenCL device; see the module doc."""
 
     name = "fitter.annealing_opencl"
-    summary = ("largest projected rectangle inside the mask: restarts x population annealing "
-               "chains on an OpenCL device, edges refined")
-    params = FITTER_PARAMS + (
-        Param("population", "int", None, "annealing chains per restart on the device; null = "
-              "32 on a GPU, on a CPU one per compute unit and restart (at least 1)",
-              minimum=1, maximum=4096, nullable=True),
-    ) + opencl.OPENCL_PARAMS
+    summary = (
+        "largest projected rectangle inside the mask: restarts x population annealing "
+        "chains on an OpenCL device, edges refined"
+    )
+    params = (
+        FITTER_PARAMS
+        + (
+            Param(
+                "population",
+                "int",
+                None,
+                "annealing chains per restart on the device; null = "
+                "32 on a GPU, on a CPU one per compute unit and restart (at least 1)",
+                minimum=1,
+                maximum=4096,
+                nullable=True,
+            ),
+        )
+        + opencl.OPENCL_PARAMS
+    )
     version = "3"
     check_params = staticmethod(check_opencl_fitter_params)
 
@@ -268,8 +322,9 @@ class AnnealingOpenclFitter(AnnealingFitter):
         if self._ocl is None:
             return super().initial_states(ctx, problem)
         self._device = DeviceProblem(self._ocl, problem)
-        starts, self._start_areas = device_starts(self._device, int(ctx.params["restarts"]),
-                                                  ctx.rng)
+        starts, self._start_areas = device_starts(
+            self._device, int(ctx.params["restarts"]), ctx.rng
+        )
         return starts
 
     def start_areas(self, problem, starts):
@@ -282,8 +337,9 @@ class AnnealingOpenclFitter(AnnealingFitter):
         population = ctx.params["population"] or auto_population(self._ocl, len(starts))
         ctx.record["population"] = population
         ctx.record["device_chains"] = population * sum(s is not None for s in starts)
-        return anneal_on_device(self._device, starts, population, schedule_from(ctx.params),
-                                ctx.stage_seed())
+        return anneal_on_device(
+            self._device, starts, population, schedule_from(ctx.params), ctx.stage_seed()
+        )
 
     def polish(self, ctx, problem, state):
         if self._device is None:

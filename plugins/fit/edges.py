@@ -2,6 +2,7 @@
 onto the image's gradient peak (``gradient``) or onto the 50 % crossing of the material's
 coverage (``coverage``), along profiles across it.
 """
+
 from __future__ import annotations
 
 import math
@@ -84,10 +85,11 @@ def _sample_profiles(maskf, gx, gy, pts, n, origin=(0, 0)):
     (N, S, 2) image points, of images whose pixel (0, 0) is image pixel ``origin``."""
     mx = pts[..., 0].astype(np.float32) - np.float32(origin[0])
     my = pts[..., 1].astype(np.float32) - np.float32(origin[1])
-    m = cv2.remap(maskf, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=1.0)
-    g = np.abs(cv2.remap(gx, mx, my, cv2.INTER_LINEAR) * n[0]
-               + cv2.remap(gy, mx, my, cv2.INTER_LINEAR) * n[1])
+    m = cv2.remap(maskf, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+    g = np.abs(
+        cv2.remap(gx, mx, my, cv2.INTER_LINEAR) * n[0]
+        + cv2.remap(gy, mx, my, cv2.INTER_LINEAR) * n[1]
+    )
     return m, g
 
 
@@ -110,8 +112,8 @@ def _cropped_sampler(image, mask, blur_sigma: float):
         per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
         ms, gs = [], []
         for k in range(0, count, per):
-            chunk = pts[k:k + per]
-            ends = chunk[[0, 0, -1, -1], [0, -1, 0, -1]]      # the profiles' grid's corners
+            chunk = pts[k : k + per]
+            ends = chunk[[0, 0, -1, -1], [0, -1, 0, -1]]  # the profiles' grid's corners
             lo = np.floor(ends.min(axis=0)).astype(int) - margin
             hi = np.floor(ends.max(axis=0)).astype(int) + margin + 2
             x0, y0 = min(max(lo[0], 0), w - 1), min(max(lo[1], 0), h - 1)
@@ -122,6 +124,7 @@ def _cropped_sampler(image, mask, blur_sigma: float):
             ms.append(m)
             gs.append(g)
         return np.concatenate(ms), np.concatenate(gs)
+
     return sample
 
 
@@ -138,8 +141,14 @@ COVERAGE_MIN_CONTRAST = 0.01
 CLIP_LEVEL = 0.995
 
 
-def _coverage_offsets(values, blocked, offsets, start, min_contrast: float = COVERAGE_MIN_CONTRAST,
-                      iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def _coverage_offsets(
+    values,
+    blocked,
+    offsets,
+    start,
+    min_contrast: float = COVERAGE_MIN_CONTRAST,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel edge positions from the area under each profile: (usable (N,) bool, offset).
 
     ``values``: (N, S, C) *linear* colour profiles at ``offsets`` (S,) along the outward
@@ -154,7 +163,8 @@ def _coverage_offsets(values, blocked, offsets, start, min_contrast: float = COV
     ends of a bilinear ramp when the edge is off a pixel centre (up to 0.03 px), a trade for
     keeping texture next to the edge (a tile's bright rim) out, which wider windows let in
     (simulated scenes: 0.02-0.11 px with +-1, 0.04-0.24 px with +-1.5). A gradient peak
-    instead moves with such texture and, in an sRGB-encoded image, with the contrast's sign. Repeated ``iterations``
+    instead moves with such texture and, in an sRGB-encoded image, with the contrast's sign.
+    Repeated ``iterations``
     times from the new estimate; a profile is unusable where the contrast is below
     ``min_contrast``, a side window is empty, or the window touches a clipped pixel.
     """
@@ -172,14 +182,17 @@ def _coverage_offsets(values, blocked, offsets, start, min_contrast: float = COV
         backgr = np.einsum("ns,nsc->nc", outer, values) / np.maximum(n_out, 1)[:, None]
         d = sample - backgr
         contrast2 = np.einsum("nc,nc->n", d, d)
-        alpha = (np.einsum("nsc,nc->ns", values - backgr[:, None, :], d)
-                 / np.maximum(contrast2, 1e-12)[:, None])
+        alpha = (
+            np.einsum("nsc,nc->ns", values - backgr[:, None, :], d)
+            / np.maximum(contrast2, 1e-12)[:, None]
+        )
         # the window as a box of width 2 * half over the samples (fractional weights at its ends)
         weight = np.clip((half - np.abs(x)) / step + 0.5, 0.0, 1.0)
         edge = s - half + (alpha * weight).sum(axis=1) * step
         touched = (blocked & ((x >= -far) & (x <= far))).any(axis=1)
-        usable = ((contrast2 >= min_contrast ** 2) & (n_in > 0) & (n_out > 0) & ~touched
-                  & np.isfinite(edge))
+        usable = (
+            (contrast2 >= min_contrast**2) & (n_in > 0) & (n_out > 0) & ~touched & np.isfinite(edge)
+        )
         s = np.where(usable, edge, s)
     return usable, s
 
@@ -223,14 +236,25 @@ def _value_sampler(values, to_linear, crop: bool, clip_level: float = CLIP_LEVEL
         count = len(pts)
         spacing = float(np.linalg.norm(pts[-1, 0] - pts[0, 0])) / max(count - 1, 1)
         per = max(1, int(CROP_LENGTH_PX / max(spacing, 1e-9)))
-        parts = [sample(pts[k:k + per]) for k in range(0, count, per)]
+        parts = [sample(pts[k : k + per]) for k in range(0, count, per)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
     return chunked
 
 
-def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: float = 0.5,
-                   min_gradient: float = 0.01, blur_sigma: float = 1.0, crop: bool = False,
-                   method: str = "gradient", values=None, to_linear=None):
+def refine_corners(
+    image,
+    mask,
+    corners,
+    search_px: float = 3.0,
+    min_fraction: float = 0.5,
+    min_gradient: float = 0.01,
+    blur_sigma: float = 1.0,
+    crop: bool = False,
+    method: str = "gradient",
+    values=None,
+    to_linear=None,
+):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 
     The annealed quad is the largest one whose outline pixels are material, so it sits up to a
@@ -277,6 +301,7 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
 
         def sample(pts, n):
             return _sample_profiles(maskf, gx, gy, pts, n)
+
     centre = c.mean(axis=0)
     offsets = np.arange(-search_px, search_px + 1e-9, 0.25)
     lines, edges_info = [], []
@@ -308,8 +333,9 @@ def refine_corners(image, mask, corners, search_px: float = 3.0, min_fraction: f
             else:
                 entry["estimator"] = "gradient"
         if fraction >= min_fraction and len(found) >= 4:
-            vx, vy, x0, y0 = cv2.fitLine(np.asarray(found, np.float32), cv2.DIST_HUBER, 0,
-                                         0.01, 0.01).ravel()
+            vx, vy, x0, y0 = cv2.fitLine(
+                np.asarray(found, np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
+            ).ravel()
             direction = np.array([vx, vy], np.float64)
             point = np.array([x0, y0], np.float64)
             shift = float(np.dot(point - (p + q) / 2, n))

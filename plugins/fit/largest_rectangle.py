@@ -16,6 +16,7 @@ each row, every column's run of mask pixels upwards (``height``) and the widest 
 a few numpy passes (running maximum / minimum accumulations for the nearest gaps). Exact, and
 O(W x H) work.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -69,8 +70,10 @@ def rectangle_corners(rect) -> np.ndarray:
     """(4, 2) corners, texture order TL, TR, BR, BL, of the pixels ``(x0, y0, x1, y1)`` (ends
     exclusive): their outer edges, half a pixel beyond the outermost pixel centres."""
     x0, y0, x1, y1 = rect
-    return np.array([[x0 - 0.5, y0 - 0.5], [x1 - 0.5, y0 - 0.5], [x1 - 0.5, y1 - 0.5],
-                     [x0 - 0.5, y1 - 0.5]], dtype=np.float64)
+    return np.array(
+        [[x0 - 0.5, y0 - 0.5], [x1 - 0.5, y0 - 0.5], [x1 - 0.5, y1 - 0.5], [x0 - 0.5, y1 - 0.5]],
+        dtype=np.float64,
+    )
 
 
 @dataclass(frozen=True)
@@ -90,10 +93,21 @@ class LargestRectangleFitter(Stage):
     outputs = {"quad": Quad}
     products = {"quad": "corners"}
     params = (
-        Param("min_area_fraction", "float", 0.05, "refuse a rectangle smaller than this "
-              "fraction of the image", minimum=0.0, maximum=1.0),
-        Param("use_orientation", "bool", False, "compute the aspect through the reference "
-              "frame's IMU orientation (a floor); false: the view is square-on (a wall)"),
+        Param(
+            "min_area_fraction",
+            "float",
+            0.05,
+            "refuse a rectangle smaller than this fraction of the image",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "use_orientation",
+            "bool",
+            False,
+            "compute the aspect through the reference "
+            "frame's IMU orientation (a floor); false: the view is square-on (a wall)",
+        ),
     )
     version = "1"
 
@@ -101,36 +115,53 @@ class LargestRectangleFitter(Stage):
         config = LargestRectangleConfig.from_params(ctx.params)
         m = np.asarray(mask.mask, dtype=bool)
         if diffuse.pixels.shape[:2] != m.shape:
-            raise StageError(f"{ctx.stage_id}: the mask is {m.shape[1]}x{m.shape[0]} but the "
-                             f"diffuse image is {diffuse.pixels.shape[1]}x"
-                             f"{diffuse.pixels.shape[0]}", capture.yaml_path,
-                             fix="give the fitter the segmenter's mask of this diffuse image")
+            raise StageError(
+                f"{ctx.stage_id}: the mask is {m.shape[1]}x{m.shape[0]} but the "
+                f"diffuse image is {diffuse.pixels.shape[1]}x"
+                f"{diffuse.pixels.shape[0]}",
+                capture.yaml_path,
+                fix="give the fitter the segmenter's mask of this diffuse image",
+            )
         rect = largest_rectangle(m)
         area = 0 if rect is None else (rect[2] - rect[0]) * (rect[3] - rect[1])
         fraction = area / m.size
         if rect is None or fraction < config.min_area_fraction:
             ctx.debug("quad", quad_picture(m, None))
-            raise StageError(f"{ctx.stage_id}: the largest rectangle inside the mask covers "
-                             f"{fraction:.2%} of the image (the mask {m.mean():.1%})",
-                             capture.yaml_path, fix="check the segmenter's mask (debug picture) "
-                             "or lower min_area_fraction")
+            raise StageError(
+                f"{ctx.stage_id}: the largest rectangle inside the mask covers "
+                f"{fraction:.2%} of the image (the mask {m.mean():.1%})",
+                capture.yaml_path,
+                fix="check the segmenter's mask (debug picture) or lower min_area_fraction",
+            )
         corners = rectangle_corners(rect)
         K, R, source = capture_geometry(ctx, capture, m.shape)
         with np.errstate(all="ignore"):
             H_inv = np.linalg.inv(plane_homography(K, R))
         aspect = plane_aspect(corners, H_inv)
         if not np.isfinite(aspect) or aspect <= 0:
-            raise StageError(f"{ctx.stage_id}: the camera gives the rectangle an aspect of "
-                             f"{aspect}", capture.yaml_path,
-                             fix="check camera fx, fy, cx and cy in capture.yaml, or set "
-                                 "use_orientation: false")
-        ctx.record.update(jsonable({"rect_xywh": [rect[0], rect[1], rect[2] - rect[0],
-                                                  rect[3] - rect[1]],
-                                    "area_fraction": round(fraction, 6),
-                                    "full_frame": area == m.size, "projection": source,
-                                    "corners": corners, "aspect": aspect}))
+            raise StageError(
+                f"{ctx.stage_id}: the camera gives the rectangle an aspect of {aspect}",
+                capture.yaml_path,
+                fix="check camera fx, fy, cx and cy in capture.yaml, or set use_orientation: false",
+            )
+        ctx.record.update(
+            jsonable(
+                {
+                    "rect_xywh": [rect[0], rect[1], rect[2] - rect[0], rect[3] - rect[1]],
+                    "area_fraction": round(fraction, 6),
+                    "full_frame": area == m.size,
+                    "projection": source,
+                    "corners": corners,
+                    "aspect": aspect,
+                }
+            )
+        )
         if ctx.debug_enabled:
             ctx.debug("quad", quad_picture(m, corners))
-        return {"quad": Quad(corners=corners, aspect=aspect,
-                             info=jsonable({"area_px": area, "projection": source,
-                                            "refined": False}))}
+        return {
+            "quad": Quad(
+                corners=corners,
+                aspect=aspect,
+                info=jsonable({"area_px": area, "projection": source, "refined": False}),
+            )
+        }

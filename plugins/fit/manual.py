@@ -16,6 +16,7 @@ runs, within :data:`IMAGE_SIZES` image sizes of the reference image. The aspect 
 height) is ``aspect`` if given, else the quad's on the plane seen through the reference frame's
 IMU orientation, as ``fitter.annealing`` computes it, so the same corners give the same texture.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -40,8 +41,10 @@ IMAGE_SIZES = 2.0
 #: largest coordinate accepted at load time, before the image size is known (px)
 MAX_COORDINATE = 1e6
 
-FIX = ("give 8 numbers x1,y1,...,x4,y4: the texture's top-left, top-right, bottom-right and "
-       "bottom-left corners in reference-image pixels, clockwise on screen")
+FIX = (
+    "give 8 numbers x1,y1,...,x4,y4: the texture's top-left, top-right, bottom-right and "
+    "bottom-left corners in reference-image pixels, clockwise on screen"
+)
 
 
 def check_corners(corners) -> np.ndarray:
@@ -51,26 +54,36 @@ def check_corners(corners) -> np.ndarray:
         raise ParamConflict(f"corners must be 8 numbers (4 x, y pairs), not {len(values)}", FIX)
     quad = np.asarray(values, dtype=np.float64).reshape(4, 2)
     if not np.all(np.isfinite(quad)) or np.abs(quad).max() > MAX_COORDINATE:
-        raise ParamConflict(f"corners must be finite pixel coordinates of at most "
-                            f"{MAX_COORDINATE:g}, not {quad.tolist()}", FIX)
+        raise ParamConflict(
+            f"corners must be finite pixel coordinates of at most "
+            f"{MAX_COORDINATE:g}, not {quad.tolist()}",
+            FIX,
+        )
     edges = np.roll(quad, -1, axis=0) - quad
     lengths = np.linalg.norm(edges, axis=1)
     if lengths.min() < 1.0:
-        raise ParamConflict(f"corners {quad.tolist()} are a degenerate quad (an edge under "
-                            f"one pixel)", FIX)
+        raise ParamConflict(
+            f"corners {quad.tolist()} are a degenerate quad (an edge under one pixel)", FIX
+        )
     prev = np.roll(edges, 1, axis=0)
-    turns = (prev[:, 0] * edges[:, 1] - prev[:, 1] * edges[:, 0]) / (
-        np.roll(lengths, 1) * lengths)
+    turns = (prev[:, 0] * edges[:, 1] - prev[:, 1] * edges[:, 0]) / (np.roll(lengths, 1) * lengths)
     if np.all(turns < -MIN_TURN_SINE):
-        raise ParamConflict(f"corners {quad.tolist()} run counter-clockwise on screen (the "
-                            f"texture would be mirrored)", "list them top-left, top-right, "
-                            "bottom-right, bottom-left of the texture, clockwise on screen")
+        raise ParamConflict(
+            f"corners {quad.tolist()} run counter-clockwise on screen (the "
+            f"texture would be mirrored)",
+            "list them top-left, top-right, "
+            "bottom-right, bottom-left of the texture, clockwise on screen",
+        )
     if not np.all(turns > MIN_TURN_SINE):
-        raise ParamConflict(f"corners {quad.tolist()} are not a convex quad (crossed, "
-                            f"dented or with a straight corner)", FIX)
+        raise ParamConflict(
+            f"corners {quad.tolist()} are not a convex quad (crossed, "
+            f"dented or with a straight corner)",
+            FIX,
+        )
     if signed_area(quad) < 1.0:
-        raise ParamConflict(f"corners {quad.tolist()} are a degenerate quad (area under one "
-                            f"pixel)", FIX)
+        raise ParamConflict(
+            f"corners {quad.tolist()} are a degenerate quad (area under one pixel)", FIX
+        )
     return quad
 
 
@@ -98,14 +111,31 @@ class ManualFitter(Stage):
     outputs = {"quad": Quad}
     products = {"quad": "corners"}
     params = (
-        Param("corners", "list", None, "x1,y1,...,x4,y4: the texture's top-left, top-right, "
-              "bottom-right, bottom-left corners in reference-image pixels (clockwise on screen)",
-              nullable=True, items="float"),
-        Param("aspect", "float", None, "metric width / height of the texture; null: the quad's "
-              "on the plane, through the reference orientation", minimum=0.01, maximum=100.0,
-              nullable=True),
-        Param("use_orientation", "bool", True,
-              "project from the reference frame's IMU orientation (false: fronto-parallel)"),
+        Param(
+            "corners",
+            "list",
+            None,
+            "x1,y1,...,x4,y4: the texture's top-left, top-right, "
+            "bottom-right, bottom-left corners in reference-image pixels (clockwise on screen)",
+            nullable=True,
+            items="float",
+        ),
+        Param(
+            "aspect",
+            "float",
+            None,
+            "metric width / height of the texture; null: the quad's "
+            "on the plane, through the reference orientation",
+            minimum=0.01,
+            maximum=100.0,
+            nullable=True,
+        ),
+        Param(
+            "use_orientation",
+            "bool",
+            True,
+            "project from the reference frame's IMU orientation (false: fronto-parallel)",
+        ),
     )
     version = "1"
     check_params = staticmethod(check_manual_params)
@@ -113,8 +143,11 @@ class ManualFitter(Stage):
     def run(self, ctx, capture, diffuse):
         config = ManualConfig.from_params(ctx.params)
         if config.corners is None:
-            raise StageError(f"{ctx.stage_id}: fitter.manual has no corners", capture.yaml_path,
-                             fix="give --corners x1,y1,...,x4,y4 or set its corners parameter")
+            raise StageError(
+                f"{ctx.stage_id}: fitter.manual has no corners",
+                capture.yaml_path,
+                fix="give --corners x1,y1,...,x4,y4 or set its corners parameter",
+            )
         try:
             corners = check_corners(config.corners)
         except ParamConflict as exc:
@@ -123,10 +156,13 @@ class ManualFitter(Stage):
         lo = -IMAGE_SIZES * np.array([w, h])
         hi = (1.0 + IMAGE_SIZES) * np.array([w, h])
         if np.any(corners < lo) or np.any(corners > hi):
-            raise StageError(f"{ctx.stage_id}: the corners {corners.tolist()} lie more than "
-                             f"{IMAGE_SIZES:g} image sizes outside the {w}x{h} reference image",
-                             capture.yaml_path, fix="give --corners in reference-image pixels "
-                             "(frame 0 of capture.yaml unless 'reference:' says otherwise)")
+            raise StageError(
+                f"{ctx.stage_id}: the corners {corners.tolist()} lie more than "
+                f"{IMAGE_SIZES:g} image sizes outside the {w}x{h} reference image",
+                capture.yaml_path,
+                fix="give --corners in reference-image pixels "
+                "(frame 0 of capture.yaml unless 'reference:' says otherwise)",
+            )
         K, R, source = capture_geometry(ctx, capture, (h, w))
         if config.aspect is not None:
             aspect, source = float(config.aspect), "given (aspect)"
@@ -135,12 +171,19 @@ class ManualFitter(Stage):
             with np.errstate(all="ignore"):
                 aspect = plane_aspect(corners, problem.H_inv)
             if not np.isfinite(aspect) or aspect <= 0:
-                raise StageError(f"{ctx.stage_id}: the corners do not project to a quad in "
-                                 f"front of the camera ({source})", capture.yaml_path,
-                                 fix="set fit.aspect, or fit.use_orientation=false")
+                raise StageError(
+                    f"{ctx.stage_id}: the corners do not project to a quad in "
+                    f"front of the camera ({source})",
+                    capture.yaml_path,
+                    fix="set fit.aspect, or fit.use_orientation=false",
+                )
         ctx.record.update(jsonable({"corners": corners, "aspect": aspect, "projection": source}))
         if ctx.debug_enabled:
             ctx.debug("quad", quad_picture(np.ones((h, w), bool), corners))
-        return {"quad": Quad(corners=corners, aspect=aspect,
-                             info=jsonable({"projection": source, "manual": True,
-                                            "refined": False}))}
+        return {
+            "quad": Quad(
+                corners=corners,
+                aspect=aspect,
+                info=jsonable({"projection": source, "manual": True, "refined": False}),
+            )
+        }

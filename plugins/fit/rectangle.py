@@ -3,6 +3,7 @@ reference image, its outline pixels and the moves the annealing proposes.
 
 See :mod:`difftex.plugins.fit.stage` for the geometry and the objective.
 """
+
 from __future__ import annotations
 
 import math
@@ -11,7 +12,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from difftex.geometry import plane_homography, project_with_depth
-
 
 #: smallest half size of a candidate, in plane units (about pixels)
 MIN_HALF_SIZE = 0.5
@@ -26,6 +26,7 @@ MIN_CAMERA_ELEVATION = 0.1
 
 
 # ---------------------------------------------------------------------------- geometry
+
 
 def rectangle_corners(state) -> np.ndarray:
     """Plane corners (4, 2) of ``state = (cx, cy, a, b, theta)`` (centre, half sizes along the
@@ -79,10 +80,12 @@ def outline_pixels(corners, width: int, height: int) -> tuple[np.ndarray, np.nda
     """(ix, iy) of the pixels inside the image that the closed polygon's outline passes
     through (:func:`segment_cells` of each edge); pixels outside the image are left out (they
     count as material)."""
-    cells = np.concatenate([segment_cells(corners[i], corners[(i + 1) % len(corners)])
-                            for i in range(len(corners))])
-    inside = ((cells[:, 0] >= 0) & (cells[:, 0] < width) & (cells[:, 1] >= 0)
-              & (cells[:, 1] < height))
+    cells = np.concatenate(
+        [segment_cells(corners[i], corners[(i + 1) % len(corners)]) for i in range(len(corners))]
+    )
+    inside = (
+        (cells[:, 0] >= 0) & (cells[:, 0] < width) & (cells[:, 1] >= 0) & (cells[:, 1] < height)
+    )
     return cells[inside, 0], cells[inside, 1]
 
 
@@ -93,12 +96,12 @@ class RectangleProblem:
     Shared by the numpy reference and the OpenCL fitter so both search the same space.
     """
 
-    mask: np.ndarray           # bool H x W, True = material
-    H: np.ndarray              # plane -> image
-    H_inv: np.ndarray          # image -> plane
+    mask: np.ndarray  # bool H x W, True = material
+    H: np.ndarray  # plane -> image
+    H_inv: np.ndarray  # image -> plane
 
     @classmethod
-    def create(cls, mask, K, R_cam_from_world=None) -> "RectangleProblem":
+    def create(cls, mask, K, R_cam_from_world=None) -> RectangleProblem:
         H = plane_homography(K, R_cam_from_world)
         return cls(np.ascontiguousarray(mask, dtype=bool), H, np.linalg.inv(H))
 
@@ -118,11 +121,13 @@ class RectangleProblem:
 
     def inside_image(self, corners, depth) -> bool:
         eps = 1e-9
-        return bool(np.all(depth > 0)
-                    and np.all(corners[:, 0] >= -0.5 - eps)
-                    and np.all(corners[:, 0] <= self.width - 0.5 + eps)
-                    and np.all(corners[:, 1] >= -0.5 - eps)
-                    and np.all(corners[:, 1] <= self.height - 0.5 + eps))
+        return bool(
+            np.all(depth > 0)
+            and np.all(corners[:, 0] >= -0.5 - eps)
+            and np.all(corners[:, 0] <= self.width - 0.5 + eps)
+            and np.all(corners[:, 1] >= -0.5 - eps)
+            and np.all(corners[:, 1] <= self.height - 0.5 + eps)
+        )
 
     def evaluate(self, state) -> float:
         """Projected area in pixels if ``state`` is feasible, else -1."""
@@ -143,8 +148,9 @@ def move_edge(state, edge: int, delta: float) -> np.ndarray:
     cx, cy, a, b, t = state
     u = (math.cos(t), math.sin(t))
     v = (-u[1], u[0])
-    axis, sign = (u, 1.0) if edge == 0 else (u, -1.0) if edge == 1 else \
-        (v, 1.0) if edge == 2 else (v, -1.0)
+    axis, sign = (
+        (u, 1.0) if edge == 0 else (u, -1.0) if edge == 1 else (v, 1.0) if edge == 2 else (v, -1.0)
+    )
     half = 0.5 * delta
     out = np.array([cx + sign * half * axis[0], cy + sign * half * axis[1], a, b, t])
     out[2 if edge < 2 else 3] += half

@@ -9,7 +9,8 @@ orientation and the camera intrinsics, and the position is what the rectangle's 
 size parametrise. The search therefore has five parameters (centre, half sizes, in-plane angle),
 not eight, and every candidate is a plausible view of a rectangle.
 
-Geometry (:func:`difftex.geometry.plane_homography`): world z is the plane's normal; the camera is placed
+Geometry (:func:`difftex.geometry.plane_homography`): world z is the plane's normal; the camera is
+placed
 ``fx`` units above the world origin (so that one plane unit is about one pixel near the principal
 point of a fronto-parallel view); a plane point ``(X, Y)`` maps to ``K @ R_cw @ ((X, Y, 0) - C)``.
 ``R_cw`` (world -> OpenCV camera) is ``diag(1, -1, -1) @ R(q).T`` for the device -> world
@@ -20,7 +21,8 @@ phone flat, camera looking straight down).
 Objective and constraint: maximise the projected area in pixels with no background pixel (mask
 False) inside. The segmenter floods the background from the image border, so every background
 pixel is connected to the border; a candidate inside the image then contains a background pixel
-only if one lies on its outline. The test is therefore the outline alone (:func:`.rectangle.outline_pixels`):
+only if one lies on its outline. The test is therefore the outline alone
+(:func:`.rectangle.outline_pixels`):
 every pixel whose square an edge passes through (an exact grid traversal, 4-connected, so that no
 background path can slip through between two outline pixels). Pixels outside the image count as
 material (a
@@ -32,6 +34,7 @@ top-left pixel is (0, 0)) of the texture's corners (0, 0), (W, 0), (W, H), (0, H
 material's *edges*, clockwise on screen, corner 0 the one that makes texture "up" point up in the
 image (:func:`.annealing.order_corners`). ``Quad.aspect`` is the metric width / height on the plane.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,15 +46,21 @@ import numpy as np
 from difftex.artifacts import Image, Mask, Quad, jsonable
 from difftex.capture import Capture
 from difftex.errors import StageError
+from difftex.geometry import camera_direction, camera_from_world, resize_transform
 from difftex.params import Param, StageConfig, check_product
 from difftex.stage import Stage
-from difftex.geometry import camera_direction, camera_from_world, resize_transform
 
 from ..composite.exposure import tone_curve_for
-from .rectangle import MIN_CAMERA_ELEVATION, RectangleProblem
-from .annealing import Schedule, anneal_chain, finish_annealing, initial_states, order_corners, polish_state
+from .annealing import (
+    Schedule,
+    anneal_chain,
+    finish_annealing,
+    initial_states,
+    order_corners,
+    polish_state,
+)
 from .edges import refine_corners
-
+from .rectangle import MIN_CAMERA_ELEVATION, RectangleProblem
 
 #: most annealing steps of a run, restarts x iterations (the reference takes a few hundred
 #: microseconds a step on a small mask: 10000 steps are seconds)
@@ -60,38 +69,88 @@ MAX_STEPS = 10_000
 MAX_SEARCH_PX = 50.0
 
 FITTER_PARAMS = (
-    Param("restarts", "int", 7, "independent annealing restarts (the paper: 7)", minimum=1,
-          maximum=1000),
-    Param("iterations", "int", 200, "annealing steps per restart (the paper: 200; restarts x "
-          f"iterations at most {MAX_STEPS})", minimum=1, maximum=MAX_STEPS),
-    Param("amplitude_start", "float", 0.25,
-          "first step size, relative to the rectangle's size", minimum=1e-6, maximum=1.0),
-    Param("amplitude_end", "float", 0.002, "last step size, relative", minimum=1e-6,
-          maximum=1.0),
-    Param("temperature_start", "float", 0.01,
-          "first temperature: relative area loss accepted with probability 1/e", minimum=1e-9,
-          maximum=1.0),
+    Param(
+        "restarts",
+        "int",
+        7,
+        "independent annealing restarts (the paper: 7)",
+        minimum=1,
+        maximum=1000,
+    ),
+    Param(
+        "iterations",
+        "int",
+        200,
+        f"annealing steps per restart (the paper: 200; restarts x iterations at most {MAX_STEPS})",
+        minimum=1,
+        maximum=MAX_STEPS,
+    ),
+    Param(
+        "amplitude_start",
+        "float",
+        0.25,
+        "first step size, relative to the rectangle's size",
+        minimum=1e-6,
+        maximum=1.0,
+    ),
+    Param("amplitude_end", "float", 0.002, "last step size, relative", minimum=1e-6, maximum=1.0),
+    Param(
+        "temperature_start",
+        "float",
+        0.01,
+        "first temperature: relative area loss accepted with probability 1/e",
+        minimum=1e-9,
+        maximum=1.0,
+    ),
     Param("temperature_end", "float", 1e-4, "last temperature", minimum=1e-9, maximum=1.0),
-    Param("polish", "bool", True,
-          "push each edge of the best rectangle out to the constraint (bisection)"),
-    Param("use_orientation", "bool", True,
-          "project from the reference frame's IMU orientation (false: fronto-parallel)"),
+    Param(
+        "polish",
+        "bool",
+        True,
+        "push each edge of the best rectangle out to the constraint (bisection)",
+    ),
+    Param(
+        "use_orientation",
+        "bool",
+        True,
+        "project from the reference frame's IMU orientation (false: fronto-parallel)",
+    ),
     Param("refine", "bool", True, "refine the corners to the image's edges, sub-pixel"),
-    Param("refine_search_px", "float", 3.0,
-          "how far (px, for a 1280-px image; scaled with the image size) refinement looks "
-          "for an edge on either side of the fitted one",
-          minimum=0.5, maximum=MAX_SEARCH_PX),
-    Param("refine_image", "str", "diffuse",
-          "image whose edges the refinement finds: diffuse (the composite) or reference (the "
-          "reference frame itself, unresampled: a minimum over warped frames loses the "
-          "blended edge pixels to the darker side)", choices=("diffuse", "reference")),
-    Param("refine_method", "str", "gradient",
-          "gradient: the directional derivative's peak; coverage: where each edge profile's "
-          "area in linear radiance puts the edge (unbiased by texture at the edge and by the "
-          "contrast's sign)", choices=("gradient", "coverage")),
-    Param("tone_curve", "str", "auto", "the images' encoding for refine_method coverage: "
-          "srgb, linear, or auto (sensor block, else linear for float frames)",
-          choices=("auto", "srgb", "linear")),
+    Param(
+        "refine_search_px",
+        "float",
+        3.0,
+        "how far (px, for a 1280-px image; scaled with the image size) refinement looks "
+        "for an edge on either side of the fitted one",
+        minimum=0.5,
+        maximum=MAX_SEARCH_PX,
+    ),
+    Param(
+        "refine_image",
+        "str",
+        "diffuse",
+        "image whose edges the refinement finds: diffuse (the composite) or reference (the "
+        "reference frame itself, unresampled: a minimum over warped frames loses the "
+        "blended edge pixels to the darker side)",
+        choices=("diffuse", "reference"),
+    ),
+    Param(
+        "refine_method",
+        "str",
+        "gradient",
+        "gradient: the directional derivative's peak; coverage: where each edge profile's "
+        "area in linear radiance puts the edge (unbiased by texture at the edge and by the "
+        "contrast's sign)",
+        choices=("gradient", "coverage"),
+    ),
+    Param(
+        "tone_curve",
+        "str",
+        "auto",
+        "the images' encoding for refine_method coverage: "
+        "srgb, linear, or auto (sensor block, else linear for float frames)",
+        choices=("auto", "srgb", "linear"),
+    ),
 )
 
 
@@ -119,8 +178,7 @@ def check_fitter_params(params: dict) -> None:
     check_product(params, ("restarts", "iterations"), MAX_STEPS, "annealing steps")
 
 
-def rectangle_problem(stage_id: str, capture: Capture, mask: np.ndarray, K,
-                      R) -> RectangleProblem:
+def rectangle_problem(stage_id: str, capture: Capture, mask: np.ndarray, K, R) -> RectangleProblem:
     """:meth:`RectangleProblem.create`, with a :class:`StageError` naming the intrinsics when
     the projection is not finite or singular (absurd fx, fy, cx, cy): no rectangle can be
     mapped to the image then."""
@@ -131,13 +189,19 @@ def rectangle_problem(stage_id: str, capture: Capture, mask: np.ndarray, K,
             H = problem.H
         except np.linalg.LinAlgError:
             problem = None
-        ok = (problem is not None and np.all(np.isfinite(problem.H))
-              and np.all(np.isfinite(problem.H_inv)))
+        ok = (
+            problem is not None
+            and np.all(np.isfinite(problem.H))
+            and np.all(np.isfinite(problem.H_inv))
+        )
     if not ok:
-        raise StageError(f"{stage_id}: the camera intrinsics give a singular plane-to-image "
-                         f"projection (K {np.asarray(K).tolist()}, H "
-                         f"{None if H is None else np.asarray(H).tolist()})", capture.yaml_path,
-                         fix="check camera fx, fy, cx and cy in capture.yaml")
+        raise StageError(
+            f"{stage_id}: the camera intrinsics give a singular plane-to-image "
+            f"projection (K {np.asarray(K).tolist()}, H "
+            f"{None if H is None else np.asarray(H).tolist()})",
+            capture.yaml_path,
+            fix="check camera fx, fy, cx and cy in capture.yaml",
+        )
     return problem
 
 
@@ -161,8 +225,10 @@ def capture_geometry(ctx, capture: Capture, shape) -> tuple[np.ndarray, np.ndarr
     elevation = float(camera_direction(q)[2])
     if elevation < MIN_CAMERA_ELEVATION:
         degrees = math.degrees(math.asin(max(-1.0, min(1.0, elevation))))
-        ctx.warn(f"the reference orientation puts the camera {degrees:.0f} degrees above the "
-                 "plane; fitting fronto-parallel instead")
+        ctx.warn(
+            f"the reference orientation puts the camera {degrees:.0f} degrees above the "
+            "plane; fitting fronto-parallel instead"
+        )
         return K, None, f"fronto-parallel (camera elevation {elevation:.2f} too low)"
     return K, camera_from_world(q), "reference frame orientation"
 
@@ -179,8 +245,10 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
         if frame is None:
             ctx.warn(f"cannot read the reference frame ({reason}); refining on the diffuse image")
         elif frame.shape[:2] != image.shape[:2]:
-            ctx.warn(f"the reference frame is {frame.shape[1]}x{frame.shape[0]}, the diffuse "
-                     f"image {image.shape[1]}x{image.shape[0]}; refining on the diffuse image")
+            ctx.warn(
+                f"the reference frame is {frame.shape[1]}x{frame.shape[0]}, the diffuse "
+                f"image {image.shape[1]}x{image.shape[0]}; refining on the diffuse image"
+            )
         else:
             image, source = frame, "reference frame"
     options = {"method": p.get("refine_method", "gradient")}
@@ -194,9 +262,13 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
 def schedule_from(params) -> Schedule:
     """The annealing schedule of a stage's params (a dict or a :class:`FitterConfig`)."""
     config = params if isinstance(params, FitterConfig) else FitterConfig.from_params(params)
-    return Schedule(int(config.iterations), float(config.amplitude_start),
-                    float(config.amplitude_end), float(config.temperature_start),
-                    float(config.temperature_end))
+    return Schedule(
+        int(config.iterations),
+        float(config.amplitude_start),
+        float(config.amplitude_end),
+        float(config.temperature_start),
+        float(config.temperature_end),
+    )
 
 
 def quad_picture(mask, corners, start_corners=()) -> np.ndarray:
@@ -210,8 +282,15 @@ def quad_picture(mask, corners, start_corners=()) -> np.ndarray:
         pts = np.round(np.asarray(corners) * (1 << shift)).astype(np.int32)
         thick = max(1, int(round(max(mask.shape) / 400)))
         cv2.polylines(pic, [pts], True, (0, 220, 0), thick, cv2.LINE_AA, shift)
-        cv2.circle(pic, tuple(int(v) for v in pts[0]), 4 * thick << shift, (0, 0, 255), thick,
-                   cv2.LINE_AA, shift)
+        cv2.circle(
+            pic,
+            tuple(int(v) for v in pts[0]),
+            4 * thick << shift,
+            (0, 0, 255),
+            thick,
+            cv2.LINE_AA,
+            shift,
+        )
     return pic
 
 
@@ -230,10 +309,13 @@ class AnnealingFitter(Stage):
     def run(self, ctx, capture, diffuse, mask):
         m = np.asarray(mask.mask, dtype=bool)
         if diffuse.pixels.shape[:2] != m.shape:
-            raise StageError(f"{ctx.stage_id}: the mask is {m.shape[1]}x{m.shape[0]} but the "
-                             f"diffuse image is {diffuse.pixels.shape[1]}x"
-                             f"{diffuse.pixels.shape[0]}", capture.yaml_path,
-                             fix="give the fitter the segmenter's mask of this diffuse image")
+            raise StageError(
+                f"{ctx.stage_id}: the mask is {m.shape[1]}x{m.shape[0]} but the "
+                f"diffuse image is {diffuse.pixels.shape[1]}x"
+                f"{diffuse.pixels.shape[0]}",
+                capture.yaml_path,
+                fix="give the fitter the segmenter's mask of this diffuse image",
+            )
         K, R, source = capture_geometry(ctx, capture, m.shape)
         ctx.record["projection"] = source
         problem = rectangle_problem(ctx.stage_id, capture, m, K, R)
@@ -256,8 +338,10 @@ class AnnealingFitter(Stage):
     def anneal(self, ctx, problem, starts):
         """Per restart (state, area, acceptance) or None (overridden by the OpenCL fitter)."""
         sched = schedule_from(ctx.params)
-        return [None if s is None else anneal_chain(problem, s, sched, ctx.rng)
-                for s in ctx.progress(starts, len(starts), f"{ctx.stage_id}: annealing")]
+        return [
+            None if s is None else anneal_chain(problem, s, sched, ctx.rng)
+            for s in ctx.progress(starts, len(starts), f"{ctx.stage_id}: annealing")
+        ]
 
     def polish(self, ctx, problem, state):
         """:func:`polish_state` (overridden by the OpenCL fitter)."""
@@ -265,23 +349,39 @@ class AnnealingFitter(Stage):
 
     def finish(self, ctx, capture, diffuse, problem, starts, results) -> Quad:
         polisher = (lambda s: self.polish(ctx, problem, s)) if ctx.params["polish"] else False
-        corners, area, info = finish_annealing(problem, starts, results, polisher,
-                                               self.start_areas(problem, starts))
-        ctx.record.update(jsonable({k: info[k] for k in ("restart_areas", "acceptance",
-                                                         "start_areas", "annealed_area",
-                                                         "polished_area") if k in info}))
+        corners, area, info = finish_annealing(
+            problem, starts, results, polisher, self.start_areas(problem, starts)
+        )
+        ctx.record.update(
+            jsonable(
+                {
+                    k: info[k]
+                    for k in (
+                        "restart_areas",
+                        "acceptance",
+                        "start_areas",
+                        "annealed_area",
+                        "polished_area",
+                    )
+                    if k in info
+                }
+            )
+        )
         if corners is None:
             ctx.debug("quad", quad_picture(problem.mask, None))
-            raise StageError(f"{ctx.stage_id}: no rectangle fits inside the sample mask (the mask "
-                             f"covers {problem.mask.mean():.1%} of the image)", capture.yaml_path,
-                             fix="check the segmenter's mask (debug picture) or relax its "
-                                 "threshold")
+            raise StageError(
+                f"{ctx.stage_id}: no rectangle fits inside the sample mask (the mask "
+                f"covers {problem.mask.mean():.1%} of the image)",
+                capture.yaml_path,
+                fix="check the segmenter's mask (debug picture) or relax its threshold",
+            )
         ctx.record["area_px"] = area
         ctx.record["annealed_corners"] = corners.tolist()
         config = FitterConfig.from_params(ctx.params)
         if config.refine:
-            corners, aspect, refine_info = self.refine_edges(ctx, capture, diffuse, problem,
-                                                             corners, config)
+            corners, aspect, refine_info = self.refine_edges(
+                ctx, capture, diffuse, problem, corners, config
+            )
         else:
             ctx.record["refine"] = {"moved": False, "skipped": "refine: false"}
             aspect, refine_info = info["aspect"], None
@@ -290,9 +390,17 @@ class AnnealingFitter(Stage):
         if ctx.debug_enabled:
             start_quads = [problem.image_corners(s)[0] for s in starts if s is not None]
             ctx.debug("quad", quad_picture(problem.mask, corners, start_quads))
-        return Quad(corners=corners, aspect=aspect,
-                    info=jsonable({"area_px": area, "projection": ctx.record["projection"],
-                                   "refined": refine_info is not None}))
+        return Quad(
+            corners=corners,
+            aspect=aspect,
+            info=jsonable(
+                {
+                    "area_px": area,
+                    "projection": ctx.record["projection"],
+                    "refined": refine_info is not None,
+                }
+            ),
+        )
 
     def refine_edges(self, ctx, capture, diffuse, problem, corners, config: FitterConfig):
         """(corners, aspect, refinement info): the annealed corners moved onto the image's
@@ -304,7 +412,8 @@ class AnnealingFitter(Stage):
         refine_info["image"] = source
         refine_info["method"] = options["method"]
         moved = float(np.abs(refined - corners).max())
-        ctx.record["refine"] = jsonable(refine_info | {"moved": moved > 1e-6,
-                                                      "max_move_px": round(moved, 4)})
+        ctx.record["refine"] = jsonable(
+            refine_info | {"moved": moved > 1e-6, "max_move_px": round(moved, 4)}
+        )
         corners, aspect = order_corners(refined, problem.H_inv)
         return corners, aspect, refine_info

@@ -1,3 +1,4 @@
 """Reprojection: the texture, rectified from the fitted quad (``reprojector.*``).
 
-``warp`` is the reference implementation, ``warp_opencl`` its OpenCL twin (kernels in ``kernels/``)."""
+``warp`` is the reference implementation, ``warp_opencl`` its OpenCL twin (kernels in
+``kernels/``)."""

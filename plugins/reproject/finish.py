@@ -15,6 +15,7 @@ for (``power_of_two``, ``tileable``), in one place so ``reprojector.warp`` and
   Texels outside the bands are unchanged. A cross-fade, not a synthesis: a strong feature near
   one border shows faintly, mirrored, near the other.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,12 +30,28 @@ from difftex.params import Param
 DEFAULT_TILE_BAND = 0.125
 
 PARAMS = (
-    Param("power_of_two", "bool", False, "round each texture side to the nearest power of two "
-          "(before resampling; material.gltf keeps the sample's aspect)"),
-    Param("tileable", "bool", False, "also write texture_tileable.png: opposite borders "
-          "cross-faded over tile_band so the texture repeats without a seam"),
-    Param("tile_band", "float", DEFAULT_TILE_BAND, "width of the cross-faded border band of "
-          "the tileable texture, as a fraction of each side", minimum=0.01, maximum=0.5),
+    Param(
+        "power_of_two",
+        "bool",
+        False,
+        "round each texture side to the nearest power of two "
+        "(before resampling; material.gltf keeps the sample's aspect)",
+    ),
+    Param(
+        "tileable",
+        "bool",
+        False,
+        "also write texture_tileable.png: opposite borders "
+        "cross-faded over tile_band so the texture repeats without a seam",
+    ),
+    Param(
+        "tile_band",
+        "float",
+        DEFAULT_TILE_BAND,
+        "width of the cross-faded border band of the tileable texture, as a fraction of each side",
+        minimum=0.01,
+        maximum=0.5,
+    ),
 )
 
 
@@ -87,6 +104,9 @@ def finish(texture: Image, params: dict, aspect: float) -> dict[str, Image]:
     if not params.get("tileable", False):
         return {"texture": texture, "tileable": products.not_produced()}
     band = float(params.get("tile_band", DEFAULT_TILE_BAND))
-    tiled = Image(tileable(texture.pixels, band), valid=texture.valid,
-                  info={"tile_band": band, "aspect": float(aspect)})
+    tiled = Image(
+        tileable(texture.pixels, band),
+        valid=texture.valid,
+        info={"tile_band": band, "aspect": float(aspect)},
+    )
     return {"texture": texture, "tileable": tiled}

@@ -21,6 +21,7 @@ footprint. The supersampled texture follows the same corner convention, so the b
 pixel (i, j) is centred on (i, j) and nothing shifts. Samples are bicubic by default
 (``interpolation``; bilinear blurs a near 1:1 resampling visibly), clipped to the image's range.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,8 +40,11 @@ from . import finish
 
 #: sampling filters; bicubic reproduces a smooth texture from a near 1:1 view with about a third
 #: of bilinear's error (bilinear blurs), Lanczos a little better still but rings at sharp edges
-INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
-                  "lanczos": cv2.INTER_LANCZOS4}
+INTERPOLATIONS = {
+    "linear": cv2.INTER_LINEAR,
+    "cubic": cv2.INTER_CUBIC,
+    "lanczos": cv2.INTER_LANCZOS4,
+}
 #: the largest supersampling factor (a 1:8 minification is averaged over 64 samples per pixel)
 DEFAULT_MAX_SUPERSAMPLE = 8
 #: supersampled pixels rendered at a time (strips of texture rows keep memory bounded)
@@ -113,8 +117,9 @@ def default_size(corners, aspect: float) -> tuple[int, int]:
     return w, max(int(round(w / aspect)), 1)
 
 
-def texture_size(corners, aspect: float, width: int | None = None,
-                 height: int | None = None) -> tuple[int, int]:
+def texture_size(
+    corners, aspect: float, width: int | None = None, height: int | None = None
+) -> tuple[int, int]:
     """(W, H): both given -> as given; one given -> the other from ``aspect``; none ->
     :func:`default_size`."""
     if width is not None and height is not None:
@@ -126,8 +131,13 @@ def texture_size(corners, aspect: float, width: int | None = None,
     return default_size(corners, aspect)
 
 
-def reproject(image, corners, size, interpolation: str = "cubic",
-              max_supersample: int = DEFAULT_MAX_SUPERSAMPLE) -> np.ndarray:
+def reproject(
+    image,
+    corners,
+    size,
+    interpolation: str = "cubic",
+    max_supersample: int = DEFAULT_MAX_SUPERSAMPLE,
+) -> np.ndarray:
     """The quad ``corners`` of ``image`` as a ``size = (W, H)`` texture (float32, channels kept).
 
     ``corners``: (4, 2) reference points of the texture's corners (0,0), (W,0), (W,H), (0,H)
@@ -147,8 +157,9 @@ def reproject(image, corners, size, interpolation: str = "cubic",
     for r0 in range(0, h, rows):
         r1 = min(r0 + rows, h)
         shift = np.array([[1.0, 0, 0], [0, 1.0, r0 * s], [0, 0, 1.0]])
-        strip = cv2.warpPerspective(img, T @ shift, (w * s, (r1 - r0) * s), flags=flags,
-                                    borderMode=cv2.BORDER_REPLICATE)
+        strip = cv2.warpPerspective(
+            img, T @ shift, (w * s, (r1 - r0) * s), flags=flags, borderMode=cv2.BORDER_REPLICATE
+        )
         if s > 1:
             strip = cv2.resize(strip, (w, r1 - r0), interpolation=cv2.INTER_AREA)
         out[r0:r1] = strip.reshape(out[r0:r1].shape)
@@ -170,8 +181,12 @@ def texture_coverage(image_shape, corners, size) -> np.ndarray:
         ys, xs = np.mgrid[r0:r1, 0:w]
         hom = np.stack([xs.ravel(), ys.ravel(), np.ones(w * (r1 - r0))]).T @ T.T
         uv = hom[:, :2] / hom[:, 2:3]
-        inside[r0:r1] = ((uv[:, 0] >= -0.5) & (uv[:, 0] <= iw - 0.5) & (uv[:, 1] >= -0.5)
-                         & (uv[:, 1] <= ih - 0.5)).reshape(r1 - r0, w)
+        inside[r0:r1] = (
+            (uv[:, 0] >= -0.5)
+            & (uv[:, 0] <= iw - 0.5)
+            & (uv[:, 1] >= -0.5)
+            & (uv[:, 1] <= ih - 0.5)
+        ).reshape(r1 - r0, w)
     return inside
 
 
@@ -196,23 +211,30 @@ def checked_quad(stage_id: str, capture: Capture, quad: Quad) -> tuple[np.ndarra
     corners = np.asarray(quad.corners, dtype=np.float64).reshape(4, 2)
     aspect = float(quad.aspect)
     if not np.all(np.isfinite(corners)) or not (np.isfinite(aspect) and aspect > 0):
-        raise StageError(f"{stage_id}: the fitted quad is degenerate (corners "
-                         f"{corners.tolist()}, aspect {aspect})", capture.yaml_path,
-                         fix="check the fitter's debug picture")
+        raise StageError(
+            f"{stage_id}: the fitted quad is degenerate (corners "
+            f"{corners.tolist()}, aspect {aspect})",
+            capture.yaml_path,
+            fix="check the fitter's debug picture",
+        )
     return corners, aspect
 
 
-def checked_texture_size(stage_id: str, capture: Capture, corners, aspect: float,
-                         config: WarpConfig) -> tuple[int, int]:
+def checked_texture_size(
+    stage_id: str, capture: Capture, corners, aspect: float, config: WarpConfig
+) -> tuple[int, int]:
     """:func:`texture_size` (sides rounded to powers of two with ``power_of_two``), refused
     (StageError) when the side derived from the aspect takes the texture past MAX_SIDE or
     MAX_TEXELS (the load-time check only sees given sides)."""
     size = texture_size(corners, aspect, config.width, config.height)
     size = finish.finished_size(size, config.power_of_two, MAX_SIDE)
     if max(size) > MAX_SIDE or size[0] * size[1] > MAX_TEXELS:
-        raise StageError(f"{stage_id}: a {size[0]}x{size[1]} texture (aspect {aspect:.3g}) is "
-                         f"beyond {MAX_SIDE} px a side or {MAX_TEXELS} texels",
-                         capture.yaml_path, fix="give a smaller width or height")
+        raise StageError(
+            f"{stage_id}: a {size[0]}x{size[1]} texture (aspect {aspect:.3g}) is "
+            f"beyond {MAX_SIDE} px a side or {MAX_TEXELS} texels",
+            capture.yaml_path,
+            fix="give a smaller width or height",
+        )
     return size
 
 
@@ -220,15 +242,21 @@ def texture_record(corners, aspect: float, size, s: int, coverage: np.ndarray) -
     """What both reprojectors record: size, aspect, supersampling, minification, the part of
     the texture outside the reference image."""
     T = texture_to_reference(corners, size)
-    return {"texture_size": list(size), "aspect": aspect, "supersample": s,
-            "minification": round(minification(T, size), 4),
-            "outside_image_fraction": round(float(1.0 - coverage.mean()), 5)}
+    return {
+        "texture_size": list(size),
+        "aspect": aspect,
+        "supersample": s,
+        "minification": round(minification(T, size), 4),
+        "outside_image_fraction": round(float(1.0 - coverage.mean()), 5),
+    }
 
 
 def warn_outside(ctx, coverage: np.ndarray) -> None:
     if not coverage.all():
-        ctx.warn(f"{1.0 - coverage.mean():.1%} of the texture lies outside the reference "
-                 "image (border pixels repeated there)")
+        ctx.warn(
+            f"{1.0 - coverage.mean():.1%} of the texture lies outside the reference "
+            "image (border pixels repeated there)"
+        )
 
 
 class WarpReprojector(Stage):
@@ -240,16 +268,41 @@ class WarpReprojector(Stage):
     outputs = {"texture": Image, "tileable": Image}
     products = {"texture": "texture.png", "tileable": "texture_tileable.png"}
     params = (
-        Param("width", "int", None, "texture width in pixels; null = from height and the "
-              "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
-              minimum=1, maximum=MAX_SIDE, nullable=True),
-        Param("height", "int", None, "texture height in pixels; null = width / aspect (width "
-              f"x height at most {MAX_TEXELS})", minimum=1, maximum=MAX_SIDE, nullable=True),
-        Param("interpolation", "str", "cubic", "sampling filter (linear, cubic, lanczos)",
-              choices=tuple(INTERPOLATIONS)),
-        Param("max_supersample", "int", DEFAULT_MAX_SUPERSAMPLE,
-              "largest supersampling factor against aliasing where the texture minifies",
-              minimum=1, maximum=32),
+        Param(
+            "width",
+            "int",
+            None,
+            "texture width in pixels; null = from height and the "
+            "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
+            minimum=1,
+            maximum=MAX_SIDE,
+            nullable=True,
+        ),
+        Param(
+            "height",
+            "int",
+            None,
+            "texture height in pixels; null = width / aspect (width "
+            f"x height at most {MAX_TEXELS})",
+            minimum=1,
+            maximum=MAX_SIDE,
+            nullable=True,
+        ),
+        Param(
+            "interpolation",
+            "str",
+            "cubic",
+            "sampling filter (linear, cubic, lanczos)",
+            choices=tuple(INTERPOLATIONS),
+        ),
+        Param(
+            "max_supersample",
+            "int",
+            DEFAULT_MAX_SUPERSAMPLE,
+            "largest supersampling factor against aliasing where the texture minifies",
+            minimum=1,
+            maximum=32,
+        ),
     ) + finish.PARAMS
     version = "1"
 
@@ -260,12 +313,19 @@ class WarpReprojector(Stage):
         corners, aspect = checked_quad(ctx.stage_id, capture, quad)
         size = checked_texture_size(ctx.stage_id, capture, corners, aspect, config)
         s = supersample_factor(corners, size, config.max_supersample)
-        texture = reproject(diffuse.pixels, corners, size, config.interpolation,
-                            config.max_supersample)
+        texture = reproject(
+            diffuse.pixels, corners, size, config.interpolation, config.max_supersample
+        )
         coverage = texture_coverage(diffuse.pixels.shape, corners, size)
         ctx.record.update(jsonable(texture_record(corners, aspect, size, s, coverage)))
         warn_outside(ctx, coverage)
         ctx.debug("texture", np.clip(texture, 0.0, 1.0))
-        return finish.finish(Image(texture.astype(np.float32), valid=coverage,
-                                   info={"texture_size": list(size), "supersample": s}),
-                             ctx.params, aspect)
+        return finish.finish(
+            Image(
+                texture.astype(np.float32),
+                valid=coverage,
+                info={"texture_size": list(size), "supersample": s},
+            ),
+            ctx.params,
+            aspect,
+        )

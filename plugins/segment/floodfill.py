@@ -49,6 +49,7 @@ compositors the reference covers every pixel, so this only matters for partial c
 Where the sample crosses the image border its border pixels are outliers, so they seed nothing
 and the mask reaches the edge.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -56,11 +57,11 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 
+from difftex import run_warnings
 from difftex.artifacts import Image, Mask
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.params import Param, StageConfig
-from difftex import run_warnings
 from difftex.stage import Stage, StageContext
 
 #: MAD -> standard deviation for normally distributed data
@@ -79,8 +80,10 @@ MASK_TINY_FRACTION = 0.02
 FILL_OUTLINE_SHARE = 0.5
 FILL_TINY_AREA = 0.05
 FILL_TEXTURED_L_SD = 4.0
-FILL_ADVICE = ("the sample seems to fill the frame: use pipelines/wall.yaml (segmenter.full_frame) "
-               "or give --corners")
+FILL_ADVICE = (
+    "the sample seems to fill the frame: use pipelines/wall.yaml (segmenter.full_frame) "
+    "or give --corners"
+)
 
 
 class SegmentationError(ValueError):
@@ -117,8 +120,7 @@ def to_lab(image: np.ndarray, median_ksize: int = 3) -> np.ndarray:
     return cv2.cvtColor(denoise(image, median_ksize), cv2.COLOR_BGR2Lab)
 
 
-def robust_inliers(samples: np.ndarray, outlier_sigma: float,
-                   noise_floor: float) -> np.ndarray:
+def robust_inliers(samples: np.ndarray, outlier_sigma: float, noise_floor: float) -> np.ndarray:
     """Bool mask of the rows of ``samples`` (N x 3) within ``outlier_sigma`` robust deviations
     (median / MAD per channel; MAD floored at ``noise_floor``) of the median in every channel."""
     centre = np.median(samples, axis=0)
@@ -154,21 +156,25 @@ def masked_mean_cov(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np
     cov = np.empty((3, 3))
     for i in range(3):
         for j in range(i, 3):
-            cov[i, j] = cov[j, i] = cv2.mean(cv2.multiply(channels[i], channels[j]),
-                                             m8)[0] * n / (n - 1)
+            cov[i, j] = cov[j, i] = (
+                cv2.mean(cv2.multiply(channels[i], channels[j]), m8)[0] * n / (n - 1)
+            )
     return mean, cov, n
 
 
 def _mean_cov(chosen: np.ndarray, noise_floor: float) -> tuple[np.ndarray, np.ndarray]:
     if len(chosen) < 4:
-        raise SegmentationError(f"only {len(chosen)} border pixels look like background",
-                                fix="raise outlier_sigma or border_width")
+        raise SegmentationError(
+            f"only {len(chosen)} border pixels look like background",
+            fix="raise outlier_sigma or border_width",
+        )
     chosen = chosen.astype(np.float64)
-    return chosen.mean(axis=0), np.cov(chosen, rowvar=False) + np.eye(3) * noise_floor ** 2
+    return chosen.mean(axis=0), np.cov(chosen, rowvar=False) + np.eye(3) * noise_floor**2
 
 
-def fit_background(samples: np.ndarray, outlier_sigma: float,
-                   noise_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fit_background(
+    samples: np.ndarray, outlier_sigma: float, noise_floor: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust background colour model from border samples (N x 3 Lab): ``(mean, cov, inliers)``.
 
     Median/MAD rejection first (robust to a sample covering up to half the border), then one
@@ -193,8 +199,9 @@ def smooth(image: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def local_background(lab: np.ndarray, background: np.ndarray, sigma: float,
-                     fallback: np.ndarray) -> np.ndarray:
+def local_background(
+    lab: np.ndarray, background: np.ndarray, sigma: float, fallback: np.ndarray
+) -> np.ndarray:
     """Smooth per-pixel background colour: a Gaussian-weighted mean (``sigma`` px) of the
     background pixels only (normalised convolution), so it follows slow shading of the table and
     is never pulled towards the sample; far from any background it tends to ``fallback``."""
@@ -205,16 +212,18 @@ def local_background(lab: np.ndarray, background: np.ndarray, sigma: float,
     return (num + eps * fallback.astype(np.float32)) / (den + eps)[..., None]
 
 
-def _normalised_blur(image: np.ndarray, weight: np.ndarray,
-                     sigma: float) -> tuple[np.ndarray, np.ndarray]:
+def _normalised_blur(
+    image: np.ndarray, weight: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     w = weight.astype(np.float32)
     num = cv2.GaussianBlur(image * w[..., None], (0, 0), sigma)
     den = cv2.GaussianBlur(w, (0, 0), sigma)
     return num / np.maximum(den, 1e-6)[..., None], den
 
 
-def refine_edges(image: np.ndarray, mask: np.ndarray, valid: np.ndarray,
-                 sigma: float = 3.0) -> np.ndarray:
+def refine_edges(
+    image: np.ndarray, mask: np.ndarray, valid: np.ndarray, sigma: float = 3.0
+) -> np.ndarray:
     """Move the mask boundary to where each edge pixel is at least half sample.
 
     The flood fill's threshold sits close to the background colour, so every anti-aliased edge
@@ -249,8 +258,9 @@ def refine_edges(image: np.ndarray, mask: np.ndarray, valid: np.ndarray,
     d = s_px - b_px
     contrast2 = (d * d).sum(axis=1)
     alpha = ((i_px - b_px) * d).sum(axis=1) / np.maximum(contrast2, 1e-12)
-    decide = ((w_sample[by, bx] > 0.05) & (w_backgr[by, bx] > 0.05)
-              & (contrast2 >= EDGE_MIN_CONTRAST ** 2))
+    decide = (
+        (w_sample[by, bx] > 0.05) & (w_backgr[by, bx] > 0.05) & (contrast2 >= EDGE_MIN_CONTRAST**2)
+    )
     out[ys[decide], xs[decide]] = alpha[decide] >= 0.5
     return out
 
@@ -259,8 +269,7 @@ def _disk(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-def _components_touching(region: np.ndarray, seeds: np.ndarray,
-                         connectivity: int) -> np.ndarray:
+def _components_touching(region: np.ndarray, seeds: np.ndarray, connectivity: int) -> np.ndarray:
     """The parts of ``region`` connected to any True pixel of ``seeds & region``."""
     n, labels = cv2.connectedComponents(region.astype(np.uint8), connectivity=connectivity)
     hit = np.zeros(n, dtype=bool)
@@ -269,8 +278,9 @@ def _components_touching(region: np.ndarray, seeds: np.ndarray,
     return hit[labels]
 
 
-def drop_foreign(lab: np.ndarray, mask: np.ndarray, tolerance: float, noise_floor: float,
-                 radius: int) -> tuple[np.ndarray, int]:
+def drop_foreign(
+    lab: np.ndarray, mask: np.ndarray, tolerance: float, noise_floor: float, radius: int
+) -> tuple[np.ndarray, int]:
     """Cut off parts of the mask that have neither the background's colour nor the sample's.
 
     The flood fill makes sample of everything unlike the table, so dark marks printed on a base
@@ -310,12 +320,22 @@ class Segmentation:
     record: dict
 
 
-def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
-                      border_width: float = 0.03, outlier_sigma: float = 3.0,
-                      tolerance: float = 4.0, noise_floor: float = 0.5, median_ksize: int = 3,
-                      shading_sigma: float = 0.05, refine_passes: int = 4,
-                      open_radius: int = 2, close_radius: int = 4,
-                      edge_refine: bool = True, sample_tolerance: float = 0.0) -> Segmentation:
+def segment_floodfill(
+    image: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    border_width: float = 0.03,
+    outlier_sigma: float = 3.0,
+    tolerance: float = 4.0,
+    noise_floor: float = 0.5,
+    median_ksize: int = 3,
+    shading_sigma: float = 0.05,
+    refine_passes: int = 4,
+    open_radius: int = 2,
+    close_radius: int = 4,
+    edge_refine: bool = True,
+    sample_tolerance: float = 0.0,
+) -> Segmentation:
     """The sample mask of a highlight-free BGR float image (``valid``: pixels holding data).
 
     See the module docstring for the method. Raises :class:`SegmentationError` when no
@@ -338,8 +358,9 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
     seeds = border_seeds & candidate
     background = _components_touching(candidate, seeds, connectivity=4)
     if not background.any():
-        raise SegmentationError("no border pixel is within tolerance of the background model",
-                                fix="raise tolerance")
+        raise SegmentationError(
+            "no border pixel is within tolerance of the background model", fix="raise tolerance"
+        )
     global_fraction = float(background.mean())
 
     sigma_px = shading_sigma * min(h, w) if shading_sigma < 1 else shading_sigma
@@ -348,7 +369,7 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
     while passes < refine_passes and background.sum() >= 4 and sigma_px > 0:
         local = local_background(lab, background, sigma_px, mean)
         residual = lab - local
-        residual_cov = masked_mean_cov(residual, background)[1] + np.eye(3) * noise_floor ** 2
+        residual_cov = masked_mean_cov(residual, background)[1] + np.eye(3) * noise_floor**2
         distance = mahalanobis(residual, np.zeros(3), residual_cov)
         candidate = valid & (distance <= tolerance)
         seeds = border_seeds & candidate
@@ -365,8 +386,10 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(close_radius))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if n < 2:
-        raise SegmentationError("everything matched the background colour: no sample found",
-                                fix=f"lower tolerance; or, {FILL_ADVICE}")
+        raise SegmentationError(
+            "everything matched the background colour: no sample found",
+            fix=f"lower tolerance; or, {FILL_ADVICE}",
+        )
     areas = stats[1:, cv2.CC_STAT_AREA]
     largest = 1 + int(np.argmax(areas))
     mask = labels == largest
@@ -389,9 +412,16 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
 
     ys, xs = np.nonzero(mask)
     outline_border = outline_border_share(mask)
-    touches = [side for side, hit in (("top", ys.min() == 0), ("bottom", ys.max() == h - 1),
-                                      ("left", xs.min() == 0), ("right", xs.max() == w - 1))
-               if hit]
+    touches = [
+        side
+        for side, hit in (
+            ("top", ys.min() == 0),
+            ("bottom", ys.max() == h - 1),
+            ("left", xs.min() == 0),
+            ("right", xs.max() == w - 1),
+        )
+        if hit
+    ]
     record = {
         "border_width_px": band_px,
         "border_samples": int(border.sum()),
@@ -406,8 +436,12 @@ def segment_floodfill(image: np.ndarray, valid: np.ndarray | None = None, *,
         "background_residual_sd": [round(float(v), 3) for v in np.sqrt(np.diag(residual_cov))],
         "background_fraction": float(background.mean()),
         "area_fraction": float(mask.mean()),
-        "bbox_xywh": [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
-                      int(ys.max() - ys.min() + 1)],
+        "bbox_xywh": [
+            int(xs.min()),
+            int(ys.min()),
+            int(xs.max() - xs.min() + 1),
+            int(ys.max() - ys.min() + 1),
+        ],
         "touches_border": touches,
         "outline_border_fraction": round(outline_border, 4),
         "components_dropped": int(n - 2),
@@ -425,14 +459,22 @@ def outline_border_share(mask: np.ndarray) -> float:
     or the image) that lie on the image border: 0 for a sample inside the view, 1 for a mask
     that is the whole image."""
     m8 = np.ascontiguousarray(mask, dtype=np.uint8)
-    inner = cv2.erode(m8, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)),
-                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    inner = cv2.erode(
+        m8,
+        cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)),
+        borderType=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     outline = mask & ~inner.astype(bool)
     total = int(outline.sum())
     if total == 0:
         return 0.0
-    on_edge = (int(outline[0].sum()) + int(outline[-1].sum()) + int(outline[1:-1, 0].sum())
-               + int(outline[1:-1, -1].sum()))
+    on_edge = (
+        int(outline[0].sum())
+        + int(outline[-1].sum())
+        + int(outline[1:-1, 0].sum())
+        + int(outline[1:-1, -1].sum())
+    )
     return on_edge / total
 
 
@@ -441,8 +483,7 @@ def mask_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     base = np.clip(np.rint(np.asarray(image, dtype=np.float32) * 255), 0, 255).astype(np.uint8)
     tint = base.copy()
     tint[mask] = (0.6 * tint[mask] + 0.4 * np.array([0, 255, 0])).astype(np.uint8)
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(tint, contours, -1, (0, 0, 255), 1)
     return tint
 
@@ -468,8 +509,11 @@ class SegmenterConfig(StageConfig):
 
     def segment_options(self) -> dict:
         """The keyword arguments of :func:`segment_floodfill`."""
-        return {f.name: getattr(self, f.name) for f in fields(self)
-                if f.name not in ("min_area_fraction", "working_size", "fill_check")}
+        return {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name not in ("min_area_fraction", "working_size", "fill_check")
+        }
 
 
 def working_copy(pixels: np.ndarray, valid: np.ndarray | None, working_size: int | None):
@@ -495,8 +539,9 @@ def full_size_mask(mask: np.ndarray, shape, valid: np.ndarray | None) -> np.ndar
     return mask
 
 
-def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
-                       config: SegmenterConfig) -> None:
+def check_segmentation(
+    ctx: StageContext, capture: Capture, record: dict, config: SegmenterConfig
+) -> None:
     """Refuse a mask that looks cut out of a surface filling the frame (``fill_check``: most
     of its outline on the image border, or a tiny mask inside a textured border), then a
     sample below ``min_area_fraction`` (StageError); warn when the border or the mask suggests
@@ -505,31 +550,46 @@ def check_segmentation(ctx: StageContext, capture: Capture, record: dict,
         share, area = record["outline_border_fraction"], record["area_fraction"]
         textured = record["background_lab_sd"][0]
         if share > FILL_OUTLINE_SHARE:
-            raise StageError(f"{share:.0%} of the sample mask's outline lies on the image border "
-                             f"(the mask covers {area:.1%} of the image)", path=capture.yaml_path,
-                             fix=f"{FILL_ADVICE} (or set fill_check: false)")
+            raise StageError(
+                f"{share:.0%} of the sample mask's outline lies on the image border "
+                f"(the mask covers {area:.1%} of the image)",
+                path=capture.yaml_path,
+                fix=f"{FILL_ADVICE} (or set fill_check: false)",
+            )
         if area < FILL_TINY_AREA and textured > FILL_TEXTURED_L_SD:
-            raise StageError(f"the sample found covers only {area:.2%} of the image and the "
-                             f"border is textured (lightness sd {textured:.1f}, a plain table "
-                             f"under {FILL_TEXTURED_L_SD:g})", path=capture.yaml_path,
-                             fix=f"{FILL_ADVICE} (or set fill_check: false)")
+            raise StageError(
+                f"the sample found covers only {area:.2%} of the image and the "
+                f"border is textured (lightness sd {textured:.1f}, a plain table "
+                f"under {FILL_TEXTURED_L_SD:g})",
+                path=capture.yaml_path,
+                fix=f"{FILL_ADVICE} (or set fill_check: false)",
+            )
     if record["area_fraction"] < config.min_area_fraction:
-        raise StageError(f"the sample found covers only {record['area_fraction']:.2%} of "
-                         f"the image", path=capture.yaml_path,
-                         fix="lower tolerance or min_area_fraction")
+        raise StageError(
+            f"the sample found covers only {record['area_fraction']:.2%} of the image",
+            path=capture.yaml_path,
+            fix="lower tolerance or min_area_fraction",
+        )
     if record["border_inlier_fraction"] < 0.5:
-        ctx.warn(f"only {record['border_inlier_fraction']:.0%} of the border looks like "
-                 f"background: the sample may fill the frame (raise border_width?)")
+        ctx.warn(
+            f"only {record['border_inlier_fraction']:.0%} of the border looks like "
+            f"background: the sample may fill the frame (raise border_width?)"
+        )
     if record["area_fraction"] > 0.95:
         ctx.warn("the mask covers almost the whole image: little background was found")
     if record["area_fraction"] < MASK_TINY_FRACTION:  # a sliver, though above the minimum
-        ctx.warn(f"the sample mask covers only {record['area_fraction']:.1%} of the frame "
-                 f"(under {MASK_TINY_FRACTION:.0%}): the texture will be small and may be the "
-                 f"wrong region (see debug/{ctx.stage_id}-mask.png)", code=run_warnings.MASK_TINY)
+        ctx.warn(
+            f"the sample mask covers only {record['area_fraction']:.1%} of the frame "
+            f"(under {MASK_TINY_FRACTION:.0%}): the texture will be small and may be the "
+            f"wrong region (see debug/{ctx.stage_id}-mask.png)",
+            code=run_warnings.MASK_TINY,
+        )
     if record["touches_border"]:
-        ctx.warn(f"the sample mask touches the {', '.join(record['touches_border'])} edge of "
-                 f"the frame: the sample may be cut off (see debug/{ctx.stage_id}-mask.png)",
-                 code=run_warnings.MASK_BORDER)
+        ctx.warn(
+            f"the sample mask touches the {', '.join(record['touches_border'])} edge of "
+            f"the frame: the sample may be cut off (see debug/{ctx.stage_id}-mask.png)",
+            code=run_warnings.MASK_BORDER,
+        )
 
 
 class FloodfillSegmenter(Stage):
@@ -538,42 +598,127 @@ class FloodfillSegmenter(Stage):
     inputs = {"capture": Capture, "diffuse": Image}
     outputs = {"mask": Mask}
     params = (
-        Param("border_width", "float", 0.03, "band along the image edge sampled as background: "
-              "a fraction of the shorter side if < 1, else pixels", minimum=0.0, maximum=4096.0),
-        Param("outlier_sigma", "float", 3.0, "border samples farther than this many robust "
-              "deviations (MAD) from the median background colour are ignored", minimum=0.5,
-              maximum=100.0),
-        Param("tolerance", "float", 4.0, "Mahalanobis distance (Lab) to the background model "
-              "under which a connected pixel is background", minimum=0.1, maximum=1000.0),
-        Param("noise_floor", "float", 0.5, "smallest background spread per Lab channel "
-              "(Lab channels span about 100 to 255)", minimum=0.01, maximum=100.0),
-        Param("median_ksize", "int", 3, "median filter before segmenting (1 = none)",
-              choices=(1, 3, 5)),
-        Param("shading_sigma", "float", 0.05, "scale of the local background colour that follows "
-              "slow shading of the table: a fraction of the shorter side if < 1, else pixels; "
-              "0 = one global colour model", minimum=0.0, maximum=4096.0),
-        Param("refine_passes", "int", 4, "at most this many flood fills repeated with the local "
-              "background model, each reaching further into shading (0 = global model only)",
-              minimum=0, maximum=100),
-        Param("edge_refine", "bool", True, "move edge pixels to the side they are mostly on "
-              "(removes the half-pixel growth of a threshold near the background colour)"),
-        Param("open_radius", "int", 2, "opening radius in px (removes spurs and speckle)",
-              minimum=0, maximum=MAX_RADIUS),
-        Param("close_radius", "int", 4, "closing radius in px (fills notches at the edge)",
-              minimum=0, maximum=MAX_RADIUS),
-        Param("sample_tolerance", "float", 0.0, "if > 0, cut off parts of the mask farther than "
-              "this Mahalanobis distance from the sample's own (single) colour model, e.g. dark "
-              "marks of a printed base plate touching a plain sample; off by default: it cuts "
-              "into multi-coloured samples (tiles, grout)", minimum=0.0, maximum=1000.0),
-        Param("min_area_fraction", "float", 0.01, "smallest acceptable sample area as a "
-              "fraction of the image", minimum=0.0, maximum=1.0),
-        Param("working_size", "int", 1600,
-              "segment at most this long side (px) and scale the mask back up (null: full "
-              "size); the fitter refines the edges against the full-size image anyway",
-              minimum=64, maximum=65536, nullable=True),
-        Param("fill_check", "bool", True, "refuse a mask that looks cut out of a surface "
-              "filling the frame (most of its outline on the image border, or a tiny mask in "
-              "a textured border) with advice: pipelines/wall.yaml or --corners"),
+        Param(
+            "border_width",
+            "float",
+            0.03,
+            "band along the image edge sampled as background: "
+            "a fraction of the shorter side if < 1, else pixels",
+            minimum=0.0,
+            maximum=4096.0,
+        ),
+        Param(
+            "outlier_sigma",
+            "float",
+            3.0,
+            "border samples farther than this many robust "
+            "deviations (MAD) from the median background colour are ignored",
+            minimum=0.5,
+            maximum=100.0,
+        ),
+        Param(
+            "tolerance",
+            "float",
+            4.0,
+            "Mahalanobis distance (Lab) to the background model "
+            "under which a connected pixel is background",
+            minimum=0.1,
+            maximum=1000.0,
+        ),
+        Param(
+            "noise_floor",
+            "float",
+            0.5,
+            "smallest background spread per Lab channel (Lab channels span about 100 to 255)",
+            minimum=0.01,
+            maximum=100.0,
+        ),
+        Param(
+            "median_ksize",
+            "int",
+            3,
+            "median filter before segmenting (1 = none)",
+            choices=(1, 3, 5),
+        ),
+        Param(
+            "shading_sigma",
+            "float",
+            0.05,
+            "scale of the local background colour that follows "
+            "slow shading of the table: a fraction of the shorter side if < 1, else pixels; "
+            "0 = one global colour model",
+            minimum=0.0,
+            maximum=4096.0,
+        ),
+        Param(
+            "refine_passes",
+            "int",
+            4,
+            "at most this many flood fills repeated with the local "
+            "background model, each reaching further into shading (0 = global model only)",
+            minimum=0,
+            maximum=100,
+        ),
+        Param(
+            "edge_refine",
+            "bool",
+            True,
+            "move edge pixels to the side they are mostly on "
+            "(removes the half-pixel growth of a threshold near the background colour)",
+        ),
+        Param(
+            "open_radius",
+            "int",
+            2,
+            "opening radius in px (removes spurs and speckle)",
+            minimum=0,
+            maximum=MAX_RADIUS,
+        ),
+        Param(
+            "close_radius",
+            "int",
+            4,
+            "closing radius in px (fills notches at the edge)",
+            minimum=0,
+            maximum=MAX_RADIUS,
+        ),
+        Param(
+            "sample_tolerance",
+            "float",
+            0.0,
+            "if > 0, cut off parts of the mask farther than "
+            "this Mahalanobis distance from the sample's own (single) colour model, e.g. dark "
+            "marks of a printed base plate touching a plain sample; off by default: it cuts "
+            "into multi-coloured samples (tiles, grout)",
+            minimum=0.0,
+            maximum=1000.0,
+        ),
+        Param(
+            "min_area_fraction",
+            "float",
+            0.01,
+            "smallest acceptable sample area as a fraction of the image",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "working_size",
+            "int",
+            1600,
+            "segment at most this long side (px) and scale the mask back up (null: full "
+            "size); the fitter refines the edges against the full-size image anyway",
+            minimum=64,
+            maximum=65536,
+            nullable=True,
+        ),
+        Param(
+            "fill_check",
+            "bool",
+            True,
+            "refuse a mask that looks cut out of a surface "
+            "filling the frame (most of its outline on the image border, or a tiny mask in "
+            "a textured border) with advice: pipelines/wall.yaml or --corners",
+        ),
     )
     version = "1"
 
@@ -583,8 +728,9 @@ class FloodfillSegmenter(Stage):
         try:
             seg = segment_floodfill(pixels, valid, **config.segment_options())
         except SegmentationError as exc:
-            raise StageError(f"segmentation failed: {exc}", path=capture.yaml_path,
-                             fix=exc.fix) from None
+            raise StageError(
+                f"segmentation failed: {exc}", path=capture.yaml_path, fix=exc.fix
+            ) from None
         mask, record = seg.mask, seg.record
         if scale != 1.0:
             mask = full_size_mask(mask, diffuse.pixels.shape, diffuse.valid)
@@ -593,7 +739,18 @@ class FloodfillSegmenter(Stage):
         check_segmentation(ctx, capture, record, config)
         if ctx.debug_enabled:
             ctx.debug("mask", mask_overlay(diffuse.pixels, mask))
-            ctx.debug("distance", np.clip(seg.distance / (2 * config.tolerance), 0, 1)
-                      .astype(np.float32)[..., None].repeat(3, axis=2))
-        return {"mask": Mask(mask=mask, info={"area_fraction": record["area_fraction"],
-                                              "touches_border": record["touches_border"]})}
+            ctx.debug(
+                "distance",
+                np.clip(seg.distance / (2 * config.tolerance), 0, 1)
+                .astype(np.float32)[..., None]
+                .repeat(3, axis=2),
+            )
+        return {
+            "mask": Mask(
+                mask=mask,
+                info={
+                    "area_fraction": record["area_fraction"],
+                    "touches_border": record["touches_border"],
+                },
+            )
+        }

@@ -8,6 +8,7 @@ as the usual ones do), optionally shrunk by ``margin`` pixels, from the frame's 
 vignetting and distortion are worst there). ``fitter.largest_rectangle`` then puts the quad on
 the largest axis-aligned rectangle inside it; ``pipelines/wall.yaml`` wires the two.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -34,15 +35,22 @@ def full_frame_mask(valid: np.ndarray | None, shape, margin: int = 0) -> np.ndar
     if margin <= 0:
         return mask.copy()
     kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
-    eroded = cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
-                       borderValue=0)
+    eroded = cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return eroded.astype(bool)
 
 
 def touching_sides(mask: np.ndarray) -> list[str]:
     """The image sides the mask reaches (as ``segmenter.floodfill`` records them)."""
-    return [side for side, line in (("top", mask[0]), ("bottom", mask[-1]),
-                                    ("left", mask[:, 0]), ("right", mask[:, -1])) if line.any()]
+    return [
+        side
+        for side, line in (
+            ("top", mask[0]),
+            ("bottom", mask[-1]),
+            ("left", mask[:, 0]),
+            ("right", mask[:, -1]),
+        )
+        if line.any()
+    ]
 
 
 class FullFrameSegmenter(Stage):
@@ -53,8 +61,14 @@ class FullFrameSegmenter(Stage):
     inputs = {"capture": Capture, "diffuse": Image}
     outputs = {"mask": Mask}
     params = (
-        Param("margin", "int", 0, "shrink the covered area by this many pixels, from the "
-              "image's edges too", minimum=0, maximum=MAX_MARGIN),
+        Param(
+            "margin",
+            "int",
+            0,
+            "shrink the covered area by this many pixels, from the image's edges too",
+            minimum=0,
+            maximum=MAX_MARGIN,
+        ),
     )
     version = "1"
 
@@ -63,14 +77,25 @@ class FullFrameSegmenter(Stage):
         mask = full_frame_mask(diffuse.valid, diffuse.pixels.shape, margin)
         covered = 1.0 if diffuse.valid is None else float(np.mean(diffuse.valid))
         if not mask.any():
-            raise StageError(f"{ctx.stage_id}: nothing is left of the frame ({covered:.1%} "
-                             f"covered) after a margin of {margin} px", capture.yaml_path,
-                             fix="lower margin")
+            raise StageError(
+                f"{ctx.stage_id}: nothing is left of the frame ({covered:.1%} "
+                f"covered) after a margin of {margin} px",
+                capture.yaml_path,
+                fix="lower margin",
+            )
         sides = touching_sides(mask)
-        ctx.record.update({"coverage_fraction": round(covered, 6), "margin_px": margin,
-                           "area_fraction": round(float(mask.mean()), 6),
-                           "touches_border": sides})
+        ctx.record.update(
+            {
+                "coverage_fraction": round(covered, 6),
+                "margin_px": margin,
+                "area_fraction": round(float(mask.mean()), 6),
+                "touches_border": sides,
+            }
+        )
         if ctx.debug_enabled:
             ctx.debug("mask", mask_overlay(diffuse.pixels, mask))
-        return {"mask": Mask(mask=mask, info={"area_fraction": float(mask.mean()),
-                                              "touches_border": sides})}
+        return {
+            "mask": Mask(
+                mask=mask, info={"area_fraction": float(mask.mean()), "touches_border": sides}
+            )
+        }

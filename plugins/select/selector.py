@@ -11,6 +11,7 @@ flat has the upper hemisphere ``z >= 0`` above it.
 
 Reference function: :func:`select_by_direction`.
 """
+
 from __future__ import annotations
 
 import math
@@ -18,19 +19,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from difftex import run_warnings
 from difftex.artifacts import Selection
 from difftex.capture import Capture
-from difftex.params import Param, StageConfig
-from difftex import run_warnings
-from difftex.stage import Stage
-
 from difftex.geometry import angle_deg, camera_direction
+from difftex.params import Param, StageConfig
+from difftex.stage import Stage
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
-def hemisphere_directions(count: int, method: str = "fibonacci",
-                          rng: np.random.Generator | None = None) -> np.ndarray:
+def hemisphere_directions(
+    count: int, method: str = "fibonacci", rng: np.random.Generator | None = None
+) -> np.ndarray:
     """``count`` unit vectors spread uniformly (by solid angle) over the hemisphere z > 0.
 
     ``fibonacci``: the deterministic Fibonacci spiral: heights ``z_k = 1 - (k + 0.5) / count``
@@ -65,8 +66,9 @@ def rotation_to_axis(axis: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx * (1.0 / (1.0 + c))
 
 
-def select_by_direction(frame_dirs: dict[int, np.ndarray], targets: np.ndarray,
-                        count: int, reference: int | None = None) -> list[int]:
+def select_by_direction(
+    frame_dirs: dict[int, np.ndarray], targets: np.ndarray, count: int, reference: int | None = None
+) -> list[int]:
     """Greedy nearest-direction selection (reference function of ``selector.hemisphere``).
 
     ``frame_dirs``: frame index -> unit camera direction; ``targets``: (K, 3) sample directions
@@ -124,11 +126,13 @@ def _spread(dirs: list[np.ndarray], axis: np.ndarray) -> dict:
     np.fill_diagonal(pair, np.inf)
     nearest = pair.min(axis=1) if len(d) > 1 else np.array([0.0])
     np.fill_diagonal(pair, 0.0)
-    return {"polar_min_deg": round(float(min(polar)), 2),
-            "polar_max_deg": round(float(max(polar)), 2),
-            "polar_mean_deg": round(float(np.mean(polar)), 2),
-            "max_pairwise_deg": round(float(pair.max()), 2),
-            "mean_nearest_neighbour_deg": round(float(np.mean(nearest)), 2)}
+    return {
+        "polar_min_deg": round(float(min(polar)), 2),
+        "polar_max_deg": round(float(max(polar)), 2),
+        "polar_mean_deg": round(float(np.mean(polar)), 2),
+        "max_pairwise_deg": round(float(pair.max()), 2),
+        "mean_nearest_neighbour_deg": round(float(np.mean(nearest)), 2),
+    }
 
 
 @dataclass(frozen=True)
@@ -146,14 +150,21 @@ def select_in_order(usable: list[int], ref: int, count: int, info: dict) -> list
     chosen = evenly_spaced(usable, count)
     if ref not in chosen:
         chosen = evenly_spaced([i for i in usable if i != ref], count - 1) + [ref]
-    info["fallback"] = ("evenly spaced in capture order: fewer than two usable frames "
-                        "carry an orientation")
+    info["fallback"] = (
+        "evenly spaced in capture order: fewer than two usable frames carry an orientation"
+    )
     info["order"] = sorted(chosen)
     return chosen
 
 
-def select_oriented(oriented: dict[int, np.ndarray], unoriented: list[int], ref: int,
-                    config: SelectorConfig, rng, info: dict) -> list[int]:
+def select_oriented(
+    oriented: dict[int, np.ndarray],
+    unoriented: list[int],
+    ref: int,
+    config: SelectorConfig,
+    rng,
+    info: dict,
+) -> list[int]:
     """Frames by direction (:func:`select_by_direction` towards :func:`hemisphere_directions`
     about the configured pole), the reference first, topped up with unoriented frames evenly
     spaced in capture order; ``info`` gains the targets, the order, the fallback, the chosen
@@ -170,19 +181,22 @@ def select_oriented(oriented: dict[int, np.ndarray], unoriented: list[int], ref:
     info["targets"] = np.round(targets, 4).tolist()
     info["axis"] = np.round(axis, 4).tolist()
     if ref not in chosen:
-        chosen = [ref] + chosen[:count - 1]
+        chosen = [ref] + chosen[: count - 1]
     fill = count - len(chosen)
     if fill > 0 and unoriented:
         extra = evenly_spaced([i for i in unoriented if i not in chosen], fill)
         chosen += extra
-        info["fallback"] = (f"{len(extra)} frames without orientation added, evenly "
-                            f"spaced in capture order, to reach count")
+        info["fallback"] = (
+            f"{len(extra)} frames without orientation added, evenly "
+            f"spaced in capture order, to reach count"
+        )
     elif unoriented:
         info["fallback"] = f"{len(unoriented)} frames without orientation ignored"
     else:
         info["fallback"] = None
-    info["directions"] = {str(i): np.round(oriented[i], 4).tolist()
-                          for i in sorted(chosen) if i in oriented}
+    info["directions"] = {
+        str(i): np.round(oriented[i], 4).tolist() for i in sorted(chosen) if i in oriented
+    }
     info["spread"] = _spread([oriented[i] for i in chosen if i in oriented], axis)
     return chosen
 
@@ -206,14 +220,30 @@ class HemisphereSelector(Stage):
     inputs = {"capture": Capture}
     outputs = {"selection": Selection}
     params = (
-        Param("count", "int", 30, "frames to select, the reference included", minimum=1,
-              maximum=100_000),
-        Param("sampling", "str", "fibonacci",
-              "target directions: fibonacci (deterministic spiral) or stratified (seeded random, "
-              "one per equal-area band)", choices=("fibonacci", "stratified")),
-        Param("axis", "str", "world_z",
-              "hemisphere pole: world_z (sample lying flat) or reference (the reference camera's "
-              "direction, for a sample that is not horizontal)", choices=("world_z", "reference")),
+        Param(
+            "count",
+            "int",
+            30,
+            "frames to select, the reference included",
+            minimum=1,
+            maximum=100_000,
+        ),
+        Param(
+            "sampling",
+            "str",
+            "fibonacci",
+            "target directions: fibonacci (deterministic spiral) or stratified (seeded random, "
+            "one per equal-area band)",
+            choices=("fibonacci", "stratified"),
+        ),
+        Param(
+            "axis",
+            "str",
+            "world_z",
+            "hemisphere pole: world_z (sample lying flat) or reference (the reference camera's "
+            "direction, for a sample that is not horizontal)",
+            choices=("world_z", "reference"),
+        ),
     )
 
     def run(self, ctx, capture: Capture):
@@ -222,16 +252,25 @@ class HemisphereSelector(Stage):
         usable = [i for i in capture.usable]
         if ref not in usable:
             usable = sorted(set(usable) | {ref})
-        oriented = {i: camera_direction(capture.frames[i].orientation) for i in usable
-                    if capture.frames[i].orientation is not None}
+        oriented = {
+            i: camera_direction(capture.frames[i].orientation)
+            for i in usable
+            if capture.frames[i].orientation is not None
+        }
         unoriented = [i for i in usable if i not in oriented]
-        info: dict = {"usable": len(usable), "without_orientation": len(unoriented),
-                      "count": config.count, "sampling": config.sampling}
+        info: dict = {
+            "usable": len(usable),
+            "without_orientation": len(unoriented),
+            "count": config.count,
+            "sampling": config.sampling,
+        }
         if len(oriented) < 2:
             chosen = select_in_order(usable, ref, config.count, info)
-            ctx.warn(f"{len(oriented)} of {len(usable)} usable frames carry an IMU orientation: "
-                     f"frames chosen evenly spaced in capture order, not by direction",
-                     code=run_warnings.NO_IMU)
+            ctx.warn(
+                f"{len(oriented)} of {len(usable)} usable frames carry an IMU orientation: "
+                f"frames chosen evenly spaced in capture order, not by direction",
+                code=run_warnings.NO_IMU,
+            )
         else:
             chosen = select_oriented(oriented, unoriented, ref, config, ctx.rng, info)
         indices = sorted(set(chosen))

@@ -3,6 +3,7 @@
 ``selector.every_nth`` takes every n-th usable frame in capture order (plus the reference):
 what you want for a video sweep, where neighbouring frames are nearly identical.
 """
+
 from difftex.artifacts import Selection
 from difftex.capture import Capture
 from difftex.params import Param
@@ -14,8 +15,10 @@ class EveryNthSelector(Stage):
     summary = "every n-th usable frame in capture order, plus the reference"
     inputs = {"capture": Capture}
     outputs = {"selection": Selection}
-    params = (Param("step", "int", 2, "take one frame in every `step`", minimum=1),
-              Param("offset", "int", 0, "index of the first frame taken", minimum=0))
+    params = (
+        Param("step", "int", 2, "take one frame in every `step`", minimum=1),
+        Param("offset", "int", 0, "index of the first frame taken", minimum=0),
+    )
 
     def run(self, ctx, capture):
         step, offset = ctx.params["step"], ctx.params["offset"]
