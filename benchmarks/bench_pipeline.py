@@ -20,6 +20,7 @@ Peak RSS is the child's own ``ru_maxrss`` (``os.wait4``).
     python benchmarks/bench_pipeline.py --quick               # 640x480, 12 frames (smoke run)
     python benchmarks/bench_pipeline.py --only 960x720x40 --rows floor,naive,default --repeat 3
     python benchmarks/bench_pipeline.py --only 2592x1944x60 --rows floor,default  # memory growth
+    python benchmarks/bench_pipeline.py --tree /tmp/old --rows floor,default@old,default  # A/B
 """
 from __future__ import annotations
 
@@ -173,10 +174,16 @@ def child_main(row: str, capture_dir: str, out: str) -> None:
 
 # --- the parent: one subprocess per row and repeat --------------------------------------------
 
+#: ``--tree DIR``: the source tree the ``ROW@old`` rows import difftex from (before/after in one
+#: run; a copy of the repository with ``difftex/plugins`` and ``difftex/simulator`` symlinked)
+OLD_TREE: Path | None = None
+
+
 def command(row: str, capture_dir: Path, out: Path) -> list[str]:
     if row in CHILDREN:
         return [sys.executable, __file__, "--child", row, str(capture_dir), str(out)]
-    return [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / f"{row}.yaml"),
+    pipe = row.partition("@")[0]
+    return [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / f"{pipe}.yaml"),
             "--capture", str(capture_dir), "--out", str(out), "--no-cache", "--no-debug",
             "-q"]
 
@@ -187,7 +194,10 @@ def run_row(row: str, capture_dir: Path, tmp: Path) -> dict:
     if row in CHILDREN:
         out = out.with_suffix(".json")
     start = time.perf_counter()
-    proc = subprocess.Popen(command(row, capture_dir, out), cwd=ROOT)
+    env = dict(os.environ)
+    if row.endswith("@old"):
+        env["PYTHONPATH"] = str(OLD_TREE)
+    proc = subprocess.Popen(command(row, capture_dir, out), cwd=ROOT, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -235,18 +245,18 @@ def measure(name: str, rows: list[str], repeat: int) -> dict:
 def print_table(results: dict) -> None:
     naive = results.get("naive", {}).get("wall")
     floor = results.get("floor", {}).get("wall")
-    print(f"   {'row':<8} {'wall s':>7} {'/naive':>7} {'/floor':>7} {'peak MB':>8} "
+    print(f"   {'row':<11} {'wall s':>7} {'/naive':>7} {'/floor':>7} {'peak MB':>8} "
           f"{'texture_mse':>11}  slowest stages (s)   [walls]")
     for row, r in results.items():
         if "failed" in r:
-            print(f"   {row:<8} failed (exit {r['failed']})")
+            print(f"   {row:<11} failed (exit {r['failed']})")
             continue
         ratio = lambda base: f"{r['wall'] / base:6.2f}x" if base else "      -"  # noqa: E731
         mse = r.get("metrics", {}).get("texture_mse")
         mse_text = f"{mse:11.2f}" if mse is not None else f"{'-':>11}"
         stages = sorted(r.get("stages", {}).items(), key=lambda kv: -kv[1])[:3]
         stage_text = ", ".join(f"{k} {v:.2f}" for k, v in stages)
-        print(f"   {row:<8} {r['wall']:7.2f} {ratio(naive)} {ratio(floor)} "
+        print(f"   {row:<11} {r['wall']:7.2f} {ratio(naive)} {ratio(floor)} "
               f"{r['rss_mb']:8.0f} {mse_text}  {stage_text}   {r.get('walls')}", flush=True)
 
 
@@ -263,9 +273,15 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1,
                         help="run each row this many times and report the median")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--tree", type=Path,
+                        help="source tree for the default@old / best@old rows (before/after)")
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
-    unknown = sorted(set(rows) - set(ROWS))
+    unknown = sorted({r.removesuffix("@old") for r in rows} - set(ROWS))
+    global OLD_TREE
+    OLD_TREE = args.tree
+    if any(r.endswith("@old") for r in rows) and OLD_TREE is None:
+        parser.error("ROW@old rows need --tree DIR")
     if unknown:
         parser.error(f"unknown rows {unknown} (choose from {', '.join(ROWS)})")
     names = args.only or (["640x480x12"] if args.quick else DEFAULT_CAPTURES)

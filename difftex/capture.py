@@ -33,6 +33,9 @@ DEFAULT_FRAME_CACHE_MB = 160
 #: long side of the grey thumbnails kept per frame (:meth:`Capture.grey_thumbnail`): the
 #: scorer's working size, so scoring reads them instead of decoding every frame again
 THUMBNAIL_LONG_SIDE = 640
+#: long side of the colour previews kept per decoded frame (:meth:`Capture.try_preview`):
+#: report.html shows every frame, and decoding them all again cost more than the pipeline
+PREVIEW_LONG_SIDE = 320
 #: the largest frame cache accepted (1 TiB): a larger figure is a typo
 FRAME_CACHE_MAX_MB = 2**20
 #: the largest image side a capture's camera block may give (the pixel budget bounds the area)
@@ -142,6 +145,7 @@ class Capture(Artifact):
     _decoded_lock: threading.Lock = field(default_factory=threading.Lock, repr=False,
                                           compare=False)
     _thumbs: dict = field(default_factory=dict, repr=False, compare=False)
+    _previews: dict = field(default_factory=dict, repr=False, compare=False)
     pixel_budget: int = DEFAULT_PIXEL_BUDGET
 
     @property
@@ -175,6 +179,7 @@ class Capture(Artifact):
                 self._decoded.move_to_end(index)
                 return cached.copy()
         image = self._decode(index)
+        self._keep_preview(index, image)
         budget = _frame_cache_bytes()
         if image.nbytes > budget:
             return image
@@ -204,6 +209,31 @@ class Capture(Artifact):
     def load(self, index: int) -> np.ndarray:
         """The frame as float32 BGR in [0, 1]; raises :class:`FrameError`."""
         return to_float(self.load_raw(index))
+
+    def _keep_preview(self, index: int, image: np.ndarray) -> None:
+        if index in self._previews:
+            return
+        import cv2
+        size = self.thumbnail_size(PREVIEW_LONG_SIDE)
+        small = image if image.shape[1::-1] == size else cv2.resize(
+            image, size, interpolation=cv2.INTER_AREA)
+        small = small.copy() if small is image else small
+        small.setflags(write=False)
+        self._previews[index] = small
+
+    def try_preview(self, index: int) -> tuple[np.ndarray | None, str | None]:
+        """(the frame as stored, reduced so its long side is at most PREVIEW_LONG_SIDE, None)
+        or (None, reason), like :meth:`try_load`: kept from when the frame was decoded, else
+        decoded now (not kept in the frame cache)."""
+        if index not in self._previews:
+            try:
+                if index in self.unusable:
+                    raise FrameError(self.unusable[index], self.frames[index].path)
+                self._keep_preview(index, self._decode(index))
+            except FrameError as exc:
+                self.unusable[index] = exc.message
+                return None, exc.message
+        return self._previews[index], None
 
     def thumbnail_size(self, long_side: int = THUMBNAIL_LONG_SIDE) -> tuple[int, int]:
         """(width, height) of a frame reduced so its long side is at most ``long_side``."""

@@ -117,7 +117,9 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
     for n, spec in enumerate(order, start=1):
         inputs = {slot: values[src] for slot, src in spec.inputs.items()}
         input_digests = {slot: digests[src] for slot, src in spec.inputs.items()}
-        key = stage_key(plugin=spec.use, version=spec.cls.version, code=code_digest(spec.cls),
+        # the code digest (parsing the stage's package) matters only to the cache
+        key = stage_key(plugin=spec.use, version=spec.cls.version,
+                        code=code_digest(spec.cls) if cache else "",
                         params=spec.params, seed=pipeline.seed, stage_id=spec.id,
                         inputs=input_digests, context=spec.cls.cache_context(spec.params))
         t0 = time.perf_counter()

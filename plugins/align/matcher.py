@@ -185,6 +185,7 @@ class _FrameJob:
             return i, None, f"cannot load frame: {why}", None, 0.0
         detector, index = self.tools()
         grey = as_grey(image)
+        del image  # only the grey is used from here: a 5 MP float BGR frame is 60 MB a thread
         frame, _, stretched = self.detect.find(detector, grey)
         frame_config = replace(self.config, seed=(self.base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
         result = align_to_reference(frame, self.reference, index, frame_config, capture.width,

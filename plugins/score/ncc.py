@@ -153,12 +153,13 @@ class ReferenceGrid:
         frame_size = grey.shape[1::-1]
         if frame_size != self.size:
             grey = cv2.resize(grey, self.size, interpolation=cv2.INTER_AREA)
-        return self.score_grey(grey, frame_size, H)
+        warped, judged, cover, masked = self.prepare(grey, frame_size, H)
+        return masked_ncc(warped, self.grey, judged), cover, masked
 
-    def score_grey(self, grey: np.ndarray, frame_size: tuple[int, int],
-                   H) -> tuple[float, float, float | None]:
-        """:meth:`score_one` of a frame of ``frame_size`` (width, height) already reduced to
-        this grid's size (``grey``: float32, as :meth:`Capture.grey_thumbnail` gives it)."""
+    def prepare(self, grey: np.ndarray, frame_size: tuple[int, int], H):
+        """``(warped, judged pixels, overlap, glare-masked fraction or None)`` of a frame of
+        ``frame_size`` (width, height) already reduced to this grid's size (``grey``: float32,
+        as :meth:`Capture.grey_thumbnail` gives it): all of :meth:`score_one` but the NCC."""
         if tuple(frame_size) != self.size:
             frame_to_work = resize_transform(tuple(frame_size), self.size)
         else:
@@ -171,7 +172,7 @@ class ReferenceGrid:
             enough = free.sum() >= self.glare.min_kept * max(1, valid.sum())
             judged = free if enough else valid
             masked = 1.0 - float(judged.sum()) / max(1, int(valid.sum()))
-        return masked_ncc(warped, self.grey, judged), float(valid.mean()), masked
+        return warped, judged, float(valid.mean()), masked
 
 
 def score_frames(reference: np.ndarray, frames: dict[int, np.ndarray],
@@ -258,18 +259,10 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
         except FrameError as exc:
             capture.unusable[i] = exc.message
             return i, exc.message, None
-        return i, None, grid.score_grey(grey, (capture.width, capture.height),
-                                        alignment.homographies[i])
+        return i, None, grid.prepare(grey, (capture.width, capture.height),
+                                     alignment.homographies[i])
 
-    # frames decoded and scored on a thread pool (OpenCV and numpy release the GIL); results
-    # come back in order, each computed from its own frame only, so threads change nothing
-    with ThreadPoolExecutor(max_workers=max(1, min(threads or os.cpu_count() or 1, 8))) as pool:
-        results = list(progress(pool.map(one, frames)))
-    for i, why, result in results:
-        if result is None:
-            dropped[i] = f"cannot load frame: {why}"
-            continue
-        value, cover, glare = result
+    def _record(i: int, value: float, cover: float, glare: float | None) -> None:
         overlap[i] = round(cover, 4)
         if glare is not None:
             masked[i] = round(glare, 4)
@@ -280,7 +273,20 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
             ncc[i] = value
         elif i not in dropped:
             dropped[i] = "ncc undefined (no overlap or no contrast)"
+
+    # warps and glare masks on a thread pool (OpenCV releases the GIL), in order; the NCC's
+    # dot products after it, alone: OpenBLAS splits a dot by the threads it finds idle, so one
+    # run beside the pool sums in another order (last-bit differences; 1.5 MB a frame held)
+    with ThreadPoolExecutor(max_workers=max(1, min(threads or os.cpu_count() or 1, 8))) as pool:
+        prepared = list(progress(pool.map(one, frames)))
+    for i, why, result in prepared:
+        if result is None:
+            dropped[i] = f"cannot load frame: {why}"
+            continue
+        warped, judged, cover, glare = result
+        _record(i, masked_ncc(warped, grid.grey, judged), cover, glare)
     return ncc, overlap, dropped, masked
+
 
 
 def none_passed(stage_id: str, capture: Capture, judged: dict[int, float], candidates: int,
