@@ -51,9 +51,14 @@ DECODE_THREADS = 2
 
 
 def make_capture(values: dict) -> Path:
-    from difftex.simulator.testing import make_capture as simulate
-    return simulate(None, "studio", sets={"render.spp": 16, "render.supersample": 1, **values},
-                    cache=True)
+    """The cached capture, rendered in a subprocess: Linux starts a forked child's ru_maxrss at
+    its parent's RSS, so a parent that rendered in-process would inflate every row's peak."""
+    code = ("import json, sys; from difftex.simulator.testing import make_capture as m; "
+            "print(m(None, 'studio', sets=json.loads(sys.argv[1]), cache=True))")
+    sets = {"render.spp": 16, "render.supersample": 1, **values}
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(sets)], check=True,
+                         stdout=subprocess.PIPE, text=True, cwd=ROOT).stdout
+    return Path(out.strip().splitlines()[-1])
 
 
 # --- the rows, each run as `bench_pipeline.py --child ROW CAPTURE OUT` -----------------------
@@ -228,10 +233,8 @@ def summarise(runs: list[dict]) -> dict:
 def measure(name: str, rows: list[str], repeat: int) -> dict:
     print(f"\n== {name}: rendering/caching the capture ...", flush=True)
     capture_dir = make_capture(CAPTURES[name])
-    from difftex.capture import open_capture
-    cap = open_capture(capture_dir)
-    print(f"   {len(cap.frames)} frames of {cap.width}x{cap.height} "
-          f"({cap.frames[0].path.suffix[1:]}) at {capture_dir}", flush=True)
+    frames = sorted((capture_dir / "frames").iterdir())  # not open_capture: keep the parent small
+    print(f"   {len(frames)} frames ({frames[0].suffix[1:]}) at {capture_dir}", flush=True)
     runs: dict[str, list[dict]] = {row: [] for row in rows}
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         for _ in range(repeat):  # interleaved, so a busy spell hits every row alike
