@@ -121,14 +121,39 @@ class _MarkingLoader(yaml.SafeLoader):
     def construct_yaml_int(self, node):
         try:
             return super().construct_yaml_int(node)
-        except ValueError:  # more digits than Python converts (sys.get_int_max_str_digits)
+        except ValueError:
             line, col = _pos(node)
+            if not node.value.lstrip("+-").replace("_", "").isdigit():  # e.g. `!!int abc`
+                raise YamlError(
+                    f"{_short_repr(node.value)} is not an integer",
+                    self._filename,
+                    line,
+                    col,
+                    fix="write an integer, or drop the !!int tag",
+                ) from None
+            # more digits than Python converts (sys.get_int_max_str_digits)
             raise YamlError(
                 f"integer of {len(node.value)} characters is too long",
                 self._filename,
                 line,
                 col,
                 fix="write a number that fits in 64 bits",
+            ) from None
+
+    def construct_object(self, node, deep=False):
+        """An explicit tag whose value does not fit it (``!!float abc``, ``!!bool maybe``,
+        ``!!timestamp 2001-13-45``, ``!!map [1]``) makes PyYAML's constructors raise plain
+        Python errors: each becomes a :class:`YamlError` at the node."""
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, TypeError, KeyError, AttributeError, OverflowError):
+            line, col = _pos(node)
+            raise YamlError(
+                f"the value does not fit its tag {node.tag.rsplit(':', 1)[-1]!r}",
+                self._filename,
+                line,
+                col,
+                fix="write a plain value, or drop the explicit '!!' tag",
             ) from None
 
     def construct_yaml_seq(self, node):

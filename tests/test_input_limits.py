@@ -382,3 +382,30 @@ def test_import_options_that_no_capture_can_use(tmp_path):
         ["--hfov", "nan"],
     ):
         assert main(["import", str(photos), "--out", str(tmp_path / "o"), *flag]) == 2, flag
+
+
+@pytest.mark.parametrize(
+    "text, tag",
+    [
+        ("a: !!timestamp 2001-12-14 x", "timestamp"),
+        ("a: !!timestamp 2001-13-45", "timestamp"),
+        ("a: !!float abc", "float"),
+        ("a: [1, !!float .]", "float"),
+        ("a: {b: !!bool maybe}", "bool"),
+        ("a: !!map [1]", "map"),
+        ("a: !!seq {b: 1}", "seq"),
+    ],
+)
+def test_a_value_that_does_not_fit_its_explicit_tag_is_a_yaml_error(text, tag):
+    """PyYAML's constructors raise plain ValueError / KeyError / TypeError / AttributeError
+    for these (an internal error, exit 1, before): each is a YamlError at the value."""
+    with pytest.raises(YamlError) as info:
+        loads_yaml(text, "f.yaml")
+    assert f"does not fit its tag '{tag}'" in str(info.value)
+    assert info.value.line == 1 and info.value.column == text.index("!!") + 1
+
+
+def test_an_int_tag_on_text_says_so():
+    with pytest.raises(YamlError) as info:
+        loads_yaml("a: !!int abc", "f.yaml")
+    assert "'abc' is not an integer" in str(info.value)
