@@ -22,6 +22,7 @@ Peak RSS is the child's own ``ru_maxrss`` (``os.wait4``).
     python benchmarks/bench_pipeline.py --only 2592x1944x60 --rows floor,default  # memory growth
     python benchmarks/bench_pipeline.py --tree /tmp/old --rows floor,default@old,default  # A/B
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,10 +40,20 @@ ROOT = Path(__file__).resolve().parents[1]
 #: renders in minutes rather than half an hour and changes no timing
 CAPTURES = {
     "960x720x40": {"camera.width": 960, "camera.height": 720, "trajectory.frames": 39},
-    "2592x1944x30": {"camera.width": 2592, "camera.height": 1944, "trajectory.frames": 29,
-                     "camera.jpeg_quality": 92, "render.spp": 4},
-    "2592x1944x60": {"camera.width": 2592, "camera.height": 1944, "trajectory.frames": 59,
-                     "camera.jpeg_quality": 92, "render.spp": 4},
+    "2592x1944x30": {
+        "camera.width": 2592,
+        "camera.height": 1944,
+        "trajectory.frames": 29,
+        "camera.jpeg_quality": 92,
+        "render.spp": 4,
+    },
+    "2592x1944x60": {
+        "camera.width": 2592,
+        "camera.height": 1944,
+        "trajectory.frames": 59,
+        "camera.jpeg_quality": 92,
+        "render.spp": 4,
+    },
     "640x480x12": {"camera.width": 640, "camera.height": 480, "trajectory.frames": 11},
 }
 DEFAULT_CAPTURES = ["960x720x40", "2592x1944x30"]
@@ -53,15 +64,23 @@ DECODE_THREADS = 2
 def make_capture(values: dict) -> Path:
     """The cached capture, rendered in a subprocess: Linux starts a forked child's ru_maxrss at
     its parent's RSS, so a parent that rendered in-process would inflate every row's peak."""
-    code = ("import json, sys; from difftex.simulator.testing import make_capture as m; "
-            "print(m(None, 'studio', sets=json.loads(sys.argv[1]), cache=True))")
+    code = (
+        "import json, sys; from difftex.simulator.testing import make_capture as m; "
+        "print(m(None, 'studio', sets=json.loads(sys.argv[1]), cache=True))"
+    )
     sets = {"render.spp": 16, "render.supersample": 1, **values}
-    out = subprocess.run([sys.executable, "-c", code, json.dumps(sets)], check=True,
-                         stdout=subprocess.PIPE, text=True, cwd=ROOT).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(sets)],
+        check=True,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    ).stdout
     return Path(out.strip().splitlines()[-1])
 
 
 # --- the rows, each run as `bench_pipeline.py --child ROW CAPTURE OUT` -----------------------
+
 
 def child_floor(capture_dir: Path, out: Path) -> dict:
     """Decode every frame on a 2-thread pool (OpenCV releases the GIL): the least any
@@ -69,30 +88,41 @@ def child_floor(capture_dir: Path, out: Path) -> dict:
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
+
     # the frame files as listed, without parsing capture.yaml and the truth (not decoding)
-    paths = sorted(str(p) for p in (capture_dir / "frames").iterdir()
-                   if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff"))
+    paths = sorted(
+        str(p)
+        for p in (capture_dir / "frames").iterdir()
+        if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+    )
     with ThreadPoolExecutor(DECODE_THREADS) as pool:
-        pixels = sum(im.shape[0] * im.shape[1] for im in
-                     pool.map(lambda p: cv2.imread(p, cv2.IMREAD_UNCHANGED), paths))
+        pixels = sum(
+            im.shape[0] * im.shape[1]
+            for im in pool.map(lambda p: cv2.imread(p, cv2.IMREAD_UNCHANGED), paths)
+        )
     return {"frames": len(paths), "pixels": pixels}
 
 
 def child_naive(capture_dir: Path, out: Path) -> dict:
     """The naive script; its texture_mse against the truth."""
     import numpy as np
+
     from difftex import metrics
     from difftex.capture import open_capture
+
     seconds, texture = baseline(capture_dir)
     truth = open_capture(capture_dir).truth.load("diffuse_texture")
-    return {"stages": seconds,
-            "metrics": {"texture_mse": metrics.texture_mse(texture.astype(np.float32), truth)}}
+    return {
+        "stages": seconds,
+        "metrics": {"texture_mse": metrics.texture_mse(texture.astype(np.float32), truth)},
+    }
 
 
 def baseline(capture_dir: Path):
     """The naive script. Returns seconds per stage and the texture."""
     import cv2
     import numpy as np
+
     from difftex.artifacts import Image
     from difftex.capture import open_capture
     from difftex.plugins.fit.stage import AnnealingFitter
@@ -116,8 +146,11 @@ def baseline(capture_dir: Path):
         kp, des = sift.detectAndCompute(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), None)
         if des is None or len(kp) < 8:
             continue
-        good = [m for m, n in (p for p in bf.knnMatch(des, des_ref, k=2) if len(p) == 2)
-                if m.distance < 0.75 * n.distance]
+        good = [
+            m
+            for m, n in (p for p in bf.knnMatch(des, des_ref, k=2) if len(p) == 2)
+            if m.distance < 0.75 * n.distance
+        ]
         if len(good) < 15:
             continue
         src = np.float32([kp[m.queryIdx].pt for m in good])
@@ -140,7 +173,7 @@ def baseline(capture_dir: Path):
         a, b = warped[valid] - warped[valid].mean(), ref_f[valid] - ref_f[valid].mean()
         ncc[i] = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
     ranked = sorted((i for i in ncc if ncc[i] > 0.75), key=lambda i: -ncc[i])
-    kept = [cap.reference] + ranked[:max(3, round(0.2 * len(ncc)))]
+    kept = [cap.reference] + ranked[: max(3, round(0.2 * len(ncc)))]
     t["score"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -155,16 +188,19 @@ def baseline(capture_dir: Path):
 
     ctx = lambda stage_id, cls: StageContext(stage_id, cls.defaults(), 0)  # noqa: E731
     start = time.perf_counter()
-    mask = FloodfillSegmenter().run(ctx("segment", FloodfillSegmenter), capture=cap,
-                                    diffuse=diffuse)["mask"]
+    mask = FloodfillSegmenter().run(
+        ctx("segment", FloodfillSegmenter), capture=cap, diffuse=diffuse
+    )["mask"]
     t["segment"] = time.perf_counter() - start
     start = time.perf_counter()
-    quad = AnnealingFitter().run(ctx("fit", AnnealingFitter), capture=cap, diffuse=diffuse,
-                                 mask=mask)["quad"]
+    quad = AnnealingFitter().run(
+        ctx("fit", AnnealingFitter), capture=cap, diffuse=diffuse, mask=mask
+    )["quad"]
     t["fit"] = time.perf_counter() - start
     start = time.perf_counter()
-    texture = WarpReprojector().run(ctx("reproject", WarpReprojector), capture=cap,
-                                    diffuse=diffuse, quad=quad)["texture"]
+    texture = WarpReprojector().run(
+        ctx("reproject", WarpReprojector), capture=cap, diffuse=diffuse, quad=quad
+    )["texture"]
     t["reproject"] = time.perf_counter() - start
     return t, np.clip(np.rint(texture.pixels * 255), 0, 255) / 255.0
 
@@ -188,9 +224,20 @@ def command(row: str, capture_dir: Path, out: Path) -> list[str]:
     if row in CHILDREN:
         return [sys.executable, __file__, "--child", row, str(capture_dir), str(out)]
     pipe = row.partition("@")[0]
-    return [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / f"{pipe}.yaml"),
-            "--capture", str(capture_dir), "--out", str(out), "--no-cache", "--no-debug",
-            "-q"]
+    return [
+        sys.executable,
+        "-m",
+        "difftex",
+        "run",
+        str(ROOT / "pipelines" / f"{pipe}.yaml"),
+        "--capture",
+        str(capture_dir),
+        "--out",
+        str(out),
+        "--no-cache",
+        "--no-debug",
+        "-q",
+    ]
 
 
 def run_row(row: str, capture_dir: Path, tmp: Path) -> dict:
@@ -212,9 +259,11 @@ def run_row(row: str, capture_dir: Path, tmp: Path) -> dict:
         info = json.loads(out.read_text())
     else:
         report = json.loads((out / "report.json").read_text())
-        info = {"stages": {s["id"]: s["seconds"] for s in report["stages"]},
-                "metrics": report.get("metrics", {}),
-                "kept": len(report.get("frames", {}).get("used", []))}
+        info = {
+            "stages": {s["id"]: s["seconds"] for s in report["stages"]},
+            "metrics": report.get("metrics", {}),
+            "kept": len(report.get("frames", {}).get("used", [])),
+        }
     return {"wall": wall, "rss_mb": usage.ru_maxrss / 1024, **info}
 
 
@@ -225,9 +274,12 @@ def summarise(runs: list[dict]) -> dict:
         return runs[0]
     ok.sort(key=lambda r: r["wall"])
     mid = ok[(len(ok) - 1) // 2]
-    return {**mid, "wall": statistics.median(r["wall"] for r in ok),
-            "rss_mb": statistics.median(r["rss_mb"] for r in ok),
-            "walls": [round(r["wall"], 2) for r in runs]}
+    return {
+        **mid,
+        "wall": statistics.median(r["wall"] for r in ok),
+        "rss_mb": statistics.median(r["rss_mb"] for r in ok),
+        "walls": [round(r["wall"], 2) for r in runs],
+    }
 
 
 def measure(name: str, rows: list[str], repeat: int) -> dict:
@@ -248,19 +300,27 @@ def measure(name: str, rows: list[str], repeat: int) -> dict:
 def print_table(results: dict) -> None:
     naive = results.get("naive", {}).get("wall")
     floor = results.get("floor", {}).get("wall")
-    print(f"   {'row':<11} {'wall s':>7} {'/naive':>7} {'/floor':>7} {'peak MB':>8} "
-          f"{'texture_mse':>11}  slowest stages (s)   [walls]")
+    print(
+        f"   {'row':<11} {'wall s':>7} {'/naive':>7} {'/floor':>7} {'peak MB':>8} "
+        f"{'texture_mse':>11}  slowest stages (s)   [walls]"
+    )
     for row, r in results.items():
         if "failed" in r:
             print(f"   {row:<11} failed (exit {r['failed']})")
             continue
-        ratio = lambda base: f"{r['wall'] / base:6.2f}x" if base else "      -"  # noqa: E731
+
+        def ratio(base, wall=r["wall"]):
+            return f"{wall / base:6.2f}x" if base else "      -"
+
         mse = r.get("metrics", {}).get("texture_mse")
         mse_text = f"{mse:11.2f}" if mse is not None else f"{'-':>11}"
         stages = sorted(r.get("stages", {}).items(), key=lambda kv: -kv[1])[:3]
         stage_text = ", ".join(f"{k} {v:.2f}" for k, v in stages)
-        print(f"   {row:<11} {r['wall']:7.2f} {ratio(naive)} {ratio(floor)} "
-              f"{r['rss_mb']:8.0f} {mse_text}  {stage_text}   {r.get('walls')}", flush=True)
+        print(
+            f"   {row:<11} {r['wall']:7.2f} {ratio(naive)} {ratio(floor)} "
+            f"{r['rss_mb']:8.0f} {mse_text}  {stage_text}   {r.get('walls')}",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -269,15 +329,24 @@ def main() -> None:
         return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one small capture only")
-    parser.add_argument("--only", choices=sorted(CAPTURES), action="append",
-                        help="measure only this capture (repeatable)")
-    parser.add_argument("--rows", default=",".join(ROWS),
-                        help=f"comma-separated rows to run (default {','.join(ROWS)})")
-    parser.add_argument("--repeat", type=int, default=1,
-                        help="run each row this many times and report the median")
+    parser.add_argument(
+        "--only",
+        choices=sorted(CAPTURES),
+        action="append",
+        help="measure only this capture (repeatable)",
+    )
+    parser.add_argument(
+        "--rows",
+        default=",".join(ROWS),
+        help=f"comma-separated rows to run (default {','.join(ROWS)})",
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="run each row this many times and report the median"
+    )
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
-    parser.add_argument("--tree", type=Path,
-                        help="source tree for the default@old / best@old rows (before/after)")
+    parser.add_argument(
+        "--tree", type=Path, help="source tree for the default@old / best@old rows (before/after)"
+    )
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted({r.removesuffix("@old") for r in rows} - set(ROWS))
@@ -289,9 +358,18 @@ def main() -> None:
         parser.error(f"unknown rows {unknown} (choose from {', '.join(ROWS)})")
     names = args.only or (["640x480x12"] if args.quick else DEFAULT_CAPTURES)
     # Build the OpenCL programs once (their first build is cached on disk, not timed here).
-    warm = [sys.executable, "-m", "difftex", "run", str(ROOT / "pipelines" / "default.yaml"),
-            "--capture", str(make_capture(CAPTURES["640x480x12"])), "--no-cache",
-            "--no-debug", "-q"]
+    warm = [
+        sys.executable,
+        "-m",
+        "difftex",
+        "run",
+        str(ROOT / "pipelines" / "default.yaml"),
+        "--capture",
+        str(make_capture(CAPTURES["640x480x12"])),
+        "--no-cache",
+        "--no-debug",
+        "-q",
+    ]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         subprocess.run(warm + ["--out", str(Path(tmp) / "warm")], check=False, cwd=ROOT)

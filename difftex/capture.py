@@ -5,6 +5,7 @@ reference frame, and parses ``ground_truth/truth.yaml`` when present. Other fram
 cheaply here (exists, not truncated) and decoded on use; a frame that fails is reported through
 :meth:`Capture.try_load` so stages drop it with its reason instead of crashing.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -20,8 +21,14 @@ import numpy as np
 
 from .artifacts import Artifact
 from .errors import CaptureError, FrameError
-from .imageio import (DEFAULT_PIXEL_BUDGET, IMAGE_SUFFIXES, check_frame_file,
-                      configured_pixel_budget, read_image, to_float)
+from .imageio import (
+    DEFAULT_PIXEL_BUDGET,
+    IMAGE_SUFFIXES,
+    check_frame_file,
+    configured_pixel_budget,
+    read_image,
+    to_float,
+)
 from .yamlio import Node, _short_number, load_yaml
 
 CAPTURE_FILE = "capture.yaml"
@@ -47,13 +54,20 @@ PRINCIPAL_RANGE = 2.0
 #: the keys of ``metadata.sensor`` that difftex reads: (kind, minimum, maximum); noise figures
 #: are in units of ``white_level`` (checked against it separately)
 SENSOR_KEYS = {
-    "read_noise": (float, 0.0, None), "shot_noise": (float, 0.0, None),
-    "gain": (float, 0.0, None), "white_level": (float, 1e-3, 2.0**32),
-    "black_level": (float, 0.0, 2.0**32), "bit_depth": (int, 1, 32),
-    "exposure": (float, 1e-12, 1e12), "vignetting": (float, 0.0, 0.99),
-    "exposure_jitter": (float, 0.0, 5.0), "white_balance_jitter": (float, 0.0, 5.0),
-    "jpeg_quality": ((int, type(None)), 1, 100), "tone_curve": (str, None, None),
-    "model": (str, None, None), "noise_domain": (str, None, None),
+    "read_noise": (float, 0.0, None),
+    "shot_noise": (float, 0.0, None),
+    "gain": (float, 0.0, None),
+    "white_level": (float, 1e-3, 2.0**32),
+    "black_level": (float, 0.0, 2.0**32),
+    "bit_depth": (int, 1, 32),
+    "exposure": (float, 1e-12, 1e12),
+    "vignetting": (float, 0.0, 0.99),
+    "exposure_jitter": (float, 0.0, 5.0),
+    "white_balance_jitter": (float, 0.0, 5.0),
+    "jpeg_quality": ((int, type(None)), 1, 100),
+    "tone_curve": (str, None, None),
+    "model": (str, None, None),
+    "noise_domain": (str, None, None),
 }
 TONE_CURVES = ("srgb", "linear")
 QUATERNION_LIMIT = 1e6
@@ -75,7 +89,7 @@ class Camera:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
     @classmethod
-    def default(cls, width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> "Camera":
+    def default(cls, width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> Camera:
         f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
         return cls(width, height, f, f, width / 2 - 0.5, height / 2 - 0.5)
 
@@ -83,10 +97,10 @@ class Camera:
 @dataclass
 class Frame:
     index: int
-    image: str                       # as written in capture.yaml
-    path: Path                       # resolved
+    image: str  # as written in capture.yaml
+    path: Path  # resolved
     time: float | None = None
-    orientation: np.ndarray | None = None   # unit quaternion [w, x, y, z], device -> world
+    orientation: np.ndarray | None = None  # unit quaternion [w, x, y, z], device -> world
 
 
 @dataclass
@@ -96,14 +110,18 @@ class Truth:
     root: Path
     raw: dict
     material_corners: np.ndarray | None = None
-    homographies: list = field(default_factory=list)        # per frame: 3x3 or None
-    orientations_true: list = field(default_factory=list)   # per frame: [w,x,y,z] or None
+    homographies: list = field(default_factory=list)  # per frame: 3x3 or None
+    orientations_true: list = field(default_factory=list)  # per frame: [w,x,y,z] or None
 
     def image_path(self, key: str) -> Path | None:
         """The file named at ``key``, if it is a name inside the capture directory."""
         name = self.raw.get(key)
-        if not isinstance(name, str) or not name or _bad_file_name(name) or \
-                Path(name).is_absolute():
+        if (
+            not isinstance(name, str)
+            or not name
+            or _bad_file_name(name)
+            or Path(name).is_absolute()
+        ):
             return None
         return _inside(self.root.parent, str(Path(self.root.name) / name))  # in the capture
 
@@ -117,8 +135,11 @@ class Truth:
 
 def _three_channels(image: np.ndarray, path: Path) -> np.ndarray:
     if image.ndim == 2:
-        raise FrameError("grey (single-channel) image; difftex needs colour frames", path,
-                         fix="export the frame in colour")
+        raise FrameError(
+            "grey (single-channel) image; difftex needs colour frames",
+            path,
+            fix="export the frame in colour",
+        )
     if image.shape[2] == 4:
         raise FrameError("image has an alpha channel", path, fix="export it without alpha")
     if image.shape[2] != 3:
@@ -142,8 +163,7 @@ class Capture(Artifact):
     metadata: dict = field(default_factory=dict)
     unusable: dict[int, str] = field(default_factory=dict)  # known-bad frames and why
     _decoded: OrderedDict = field(default_factory=OrderedDict, repr=False, compare=False)
-    _decoded_lock: threading.Lock = field(default_factory=threading.Lock, repr=False,
-                                          compare=False)
+    _decoded_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
     _thumbs: dict = field(default_factory=dict, repr=False, compare=False)
     _previews: dict = field(default_factory=dict, repr=False, compare=False)
     pixel_budget: int = DEFAULT_PIXEL_BUDGET
@@ -197,13 +217,18 @@ class Capture(Artifact):
         frame = self.frames[index]
         image = _three_channels(read_image(frame.path, self.pixel_budget), frame.path)
         if image.shape[:2] != (self.height, self.width):
-            raise FrameError(f"image is {image.shape[1]}x{image.shape[0]} but the reference is "
-                             f"{self.width}x{self.height}", frame.path,
-                             fix="use frames of one size")
+            raise FrameError(
+                f"image is {image.shape[1]}x{image.shape[0]} but the reference is "
+                f"{self.width}x{self.height}",
+                frame.path,
+                fix="use frames of one size",
+            )
         if image.dtype != self.dtype:
-            raise FrameError(f"image is {image.dtype} but the reference is "
-                             f"{np.dtype(self.dtype)}", frame.path,
-                             fix="use one bit depth for all frames")
+            raise FrameError(
+                f"image is {image.dtype} but the reference is {np.dtype(self.dtype)}",
+                frame.path,
+                fix="use one bit depth for all frames",
+            )
         return image
 
     def load(self, index: int) -> np.ndarray:
@@ -214,9 +239,13 @@ class Capture(Artifact):
         if index in self._previews:
             return
         import cv2
+
         size = self.thumbnail_size(PREVIEW_LONG_SIDE)
-        small = image if image.shape[1::-1] == size else cv2.resize(
-            image, size, interpolation=cv2.INTER_AREA)
+        small = (
+            image
+            if image.shape[1::-1] == size
+            else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        )
         small = small.copy() if small is image else small
         small.setflags(write=False)
         self._previews[index] = small
@@ -243,8 +272,9 @@ class Capture(Artifact):
         s = long_side / max(width, height)
         return max(1, round(width * s)), max(1, round(height * s))
 
-    def grey_thumbnail(self, index: int, size: tuple[int, int],
-                       grey: np.ndarray | None = None) -> np.ndarray:
+    def grey_thumbnail(
+        self, index: int, size: tuple[int, int], grey: np.ndarray | None = None
+    ) -> np.ndarray:
         """Frame ``index`` as float32 grey reduced (``INTER_AREA``) to ``size`` (width, height),
         from its full-resolution grey ``grey`` if the caller has it (the matcher does), else
         loaded. Those of :meth:`thumbnail_size` are kept (a megabyte a frame), so a later stage
@@ -256,10 +286,14 @@ class Capture(Artifact):
         import cv2
 
         from .imaging import as_grey
+
         if grey is None:
             grey = as_grey(self.load(index))
-        small = grey if grey.shape[1::-1] == tuple(size) else cv2.resize(
-            grey, tuple(size), interpolation=cv2.INTER_AREA)
+        small = (
+            grey
+            if grey.shape[1::-1] == tuple(size)
+            else cv2.resize(grey, tuple(size), interpolation=cv2.INTER_AREA)
+        )
         if tuple(size) == self.thumbnail_size():
             small = small.copy() if small is grey else small  # the caller's array stays its own
             small.setflags(write=False)  # shared between stages
@@ -285,8 +319,11 @@ class Capture(Artifact):
                 if frame.index in self.unusable:  # not read again (it may be 2 GiB)
                     h.update(f"<unusable: {self.unusable[frame.index]}>".encode())
                     continue
-                h.update(hashlib.sha256(frame.path.read_bytes()).digest()
-                         if frame.path.is_file() else b"<missing>")
+                h.update(
+                    hashlib.sha256(frame.path.read_bytes()).digest()
+                    if frame.path.is_file()
+                    else b"<missing>"
+                )
             except OSError:
                 h.update(b"<missing>")
         truth = self.root / TRUTH_FILE
@@ -309,10 +346,13 @@ def _frame_cache_bytes() -> int:
     except ValueError:
         value = math.nan
     if not 0 <= value <= FRAME_CACHE_MAX_MB:  # also false for nan
-        raise CaptureError(f"{FRAME_CACHE_ENV}={text!r} is not a number of megabytes from 0 to "
-                           f"{FRAME_CACHE_MAX_MB}", FRAME_CACHE_ENV,
-                           fix=f"set {FRAME_CACHE_ENV} to e.g. {DEFAULT_FRAME_CACHE_MB}, 0 for "
-                               "no cache, or unset it")
+        raise CaptureError(
+            f"{FRAME_CACHE_ENV}={text!r} is not a number of megabytes from 0 to "
+            f"{FRAME_CACHE_MAX_MB}",
+            FRAME_CACHE_ENV,
+            fix=f"set {FRAME_CACHE_ENV} to e.g. {DEFAULT_FRAME_CACHE_MB}, 0 for "
+            "no cache, or unset it",
+        )
     return int(value * 2**20)
 
 
@@ -346,10 +386,18 @@ def _bad_file_name(rel: str) -> str | None:
 
 def _quaternion(value, name: str, path: Path, mark) -> np.ndarray:
     line, col = mark
-    if not isinstance(value, list) or len(value) != 4 or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise CaptureError(f"{name} must be a list of four numbers [w, x, y, z]", path, line, col,
-                           fix="write orientation: [w, x, y, z]")
+    if (
+        not isinstance(value, list)
+        or len(value) != 4
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    ):
+        raise CaptureError(
+            f"{name} must be a list of four numbers [w, x, y, z]",
+            path,
+            line,
+            col,
+            fix="write orientation: [w, x, y, z]",
+        )
     marks = getattr(value, "item_marks", None) or [mark] * 4
     for k, v in enumerate(value):
         try:
@@ -358,32 +406,44 @@ def _quaternion(value, name: str, path: Path, mark) -> np.ndarray:
             number = math.inf
         # a unit quaternion written out: a component beyond QUATERNION_LIMIT is a corrupt file
         if not abs(number) <= QUATERNION_LIMIT:
-            raise CaptureError(f"{name} has a non-finite value or one beyond "
-                               f"{QUATERNION_LIMIT:g} (component {k}: {_short_number(v)})",
-                               path, *marks[k], fix="fix or remove this frame's orientation")
+            raise CaptureError(
+                f"{name} has a non-finite value or one beyond "
+                f"{QUATERNION_LIMIT:g} (component {k}: {_short_number(v)})",
+                path,
+                *marks[k],
+                fix="fix or remove this frame's orientation",
+            )
     q = np.array(value, dtype=np.float64)
     norm = float(np.linalg.norm(q))
     if norm < 1e-6:
-        raise CaptureError(f"{name} is a zero quaternion", path, line, col,
-                           fix="fix or remove this frame's orientation")
+        raise CaptureError(
+            f"{name} is a zero quaternion",
+            path,
+            line,
+            col,
+            fix="fix or remove this frame's orientation",
+        )
     return q / norm
 
 
 def _camera(node: Node) -> Camera:
     """The camera block, with intrinsics bounded by the image size: a focal length or principal
     point far outside them makes the fitter's matrices singular rather than giving a message."""
-    node.check_keys(["width", "height", "fx", "fy", "cx", "cy"],
-                    ["width", "height", "fx", "fy", "cx", "cy"])
+    node.check_keys(
+        ["width", "height", "fx", "fy", "cx", "cy"], ["width", "height", "fx", "fy", "cx", "cy"]
+    )
     width = node.get("width", int, minimum=1, maximum=MAX_SIDE)
     height = node.get("height", int, minimum=1, maximum=MAX_SIDE)
     side = max(width, height)
     lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
     fx = node.get("fx", float, minimum=lo, maximum=hi)
     fy = node.get("fy", float, minimum=lo, maximum=hi)
-    cx = node.get("cx", float, minimum=-PRINCIPAL_RANGE * width,
-                  maximum=(1 + PRINCIPAL_RANGE) * width)
-    cy = node.get("cy", float, minimum=-PRINCIPAL_RANGE * height,
-                  maximum=(1 + PRINCIPAL_RANGE) * height)
+    cx = node.get(
+        "cx", float, minimum=-PRINCIPAL_RANGE * width, maximum=(1 + PRINCIPAL_RANGE) * width
+    )
+    cy = node.get(
+        "cy", float, minimum=-PRINCIPAL_RANGE * height, maximum=(1 + PRINCIPAL_RANGE) * height
+    )
     return Camera(width, height, fx, fy, cx, cy)
 
 
@@ -401,16 +461,25 @@ def _check_sensor(metadata: Node) -> None:
     white = values.get("white_level", 1.0)
     for key in ("read_noise", "shot_noise", "gain"):
         if values.get(key, 0.0) > white:
-            sensor.fail(f"{sensor.context}.{key} = {values[key]} exceeds the white level "
-                        f"({white:g}): noise larger than the whole signal range", key,
-                        fix="give noise in the units of white_level (1 = clipping without one)")
+            sensor.fail(
+                f"{sensor.context}.{key} = {values[key]} exceeds the white level "
+                f"({white:g}): noise larger than the whole signal range",
+                key,
+                fix="give noise in the units of white_level (1 = clipping without one)",
+            )
     if values.get("black_level", 0.0) >= white:
-        sensor.fail(f"{sensor.context}.black_level must be below the white level ({white:g})",
-                    "black_level", fix="give black_level and white_level in the same units")
+        sensor.fail(
+            f"{sensor.context}.black_level must be below the white level ({white:g})",
+            "black_level",
+            fix="give black_level and white_level in the same units",
+        )
     if "tone_curve" in values and values["tone_curve"].lower() not in TONE_CURVES:
-        sensor.fail(f"{sensor.context}.tone_curve must be one of {', '.join(TONE_CURVES)}, "
-                    f"not {values['tone_curve']!r}", "tone_curve",
-                    fix="write tone_curve: srgb (8/16-bit phone frames) or linear")
+        sensor.fail(
+            f"{sensor.context}.tone_curve must be one of {', '.join(TONE_CURVES)}, "
+            f"not {values['tone_curve']!r}",
+            "tone_curve",
+            fix="write tone_curve: srgb (8/16-bit phone frames) or linear",
+        )
 
 
 def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capture:
@@ -423,30 +492,41 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
     _frame_cache_bytes()  # a bad $DIFFTEX_FRAME_CACHE_MB is refused before any work
     root = Path(directory)
     if not root.is_dir():
-        raise CaptureError("capture directory not found", root,
-                           fix="pass a directory holding capture.yaml")
+        raise CaptureError(
+            "capture directory not found", root, fix="pass a directory holding capture.yaml"
+        )
     yaml_path = root / CAPTURE_FILE
     if not yaml_path.exists():
-        raise CaptureError(f"no {CAPTURE_FILE} in the capture directory", root,
-                           fix="run 'difftex import' on a folder of photos or write capture.yaml")
+        raise CaptureError(
+            f"no {CAPTURE_FILE} in the capture directory",
+            root,
+            fix="run 'difftex import' on a folder of photos or write capture.yaml",
+        )
     data = load_yaml(yaml_path)
     node = Node(data, yaml_path, error=CaptureError)
-    node.check_keys(["difftex_capture", "camera", "reference", "frames", "metadata"],
-                    required=["difftex_capture", "frames"])
+    node.check_keys(
+        ["difftex_capture", "camera", "reference", "frames", "metadata"],
+        required=["difftex_capture", "frames"],
+    )
     version = node.get("difftex_capture", int)
     if version != 1:
-        node.fail(f"unsupported capture version {version}", "difftex_capture",
-                  fix="this difftex reads difftex_capture: 1")
+        node.fail(
+            f"unsupported capture version {version}",
+            "difftex_capture",
+            fix="this difftex reads difftex_capture: 1",
+        )
     camera = None
     cam_node = node.child("camera", None)
     if cam_node is not None:
-        cam_node.check_keys(["width", "height", "fx", "fy", "cx", "cy"],
-                            ["width", "height", "fx", "fy", "cx", "cy"])
+        cam_node.check_keys(
+            ["width", "height", "fx", "fy", "cx", "cy"], ["width", "height", "fx", "fy", "cx", "cy"]
+        )
         camera = _camera(cam_node)
     metadata = node.get("metadata", (dict, type(None)), {}) or {}
     if "sensor" in metadata:
-        _check_sensor(Node(metadata, yaml_path, "metadata", node.value_mark("metadata"),
-                           CaptureError))
+        _check_sensor(
+            Node(metadata, yaml_path, "metadata", node.value_mark("metadata"), CaptureError)
+        )
     frames: list[Frame] = []
     items = node.items_of("frames")
     if not items:
@@ -460,21 +540,34 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
             fnode.fail(f"frame path {rel!r} {bad}", "image", fix="rename the frame file")
         resolved = _inside(root, rel)
         if resolved is None:
-            fnode.fail(f"frame path {rel!r} leaves the capture directory", "image",
-                       fix="use a path relative to the capture, without '..'")
+            fnode.fail(
+                f"frame path {rel!r} leaves the capture directory",
+                "image",
+                fix="use a path relative to the capture, without '..'",
+            )
         if Path(rel).suffix.lower() not in IMAGE_SUFFIXES:
-            fnode.fail(f"frame {rel!r} is not an image ({', '.join(IMAGE_SUFFIXES)})", "image",
-                       fix="use PNG, JPEG, TIFF or EXR frames")
+            fnode.fail(
+                f"frame {rel!r} is not an image ({', '.join(IMAGE_SUFFIXES)})",
+                "image",
+                fix="use PNG, JPEG, TIFF or EXR frames",
+            )
         time = fnode.get("time", float, None)
         orientation = None
         if fnode.has("orientation") and fnode.data["orientation"] is not None:
-            orientation = _quaternion(fnode.data["orientation"], f"frames[{i}].orientation",
-                                      yaml_path, fnode.value_mark("orientation"))
+            orientation = _quaternion(
+                fnode.data["orientation"],
+                f"frames[{i}].orientation",
+                yaml_path,
+                fnode.value_mark("orientation"),
+            )
         frames.append(Frame(i, rel, resolved, time, orientation))
     reference = node.get("reference", int, 0, minimum=0)
     if reference >= len(frames):
-        node.fail(f"reference {reference} is out of range (there are {len(frames)} frames)",
-                  "reference", fix=f"use an index from 0 to {len(frames) - 1}")
+        node.fail(
+            f"reference {reference} is out of range (there are {len(frames)} frames)",
+            "reference",
+            fix=f"use an index from 0 to {len(frames) - 1}",
+        )
     unusable: dict[int, str] = {}
     for frame in frames:
         try:
@@ -487,22 +580,39 @@ def open_capture(directory: str | Path, pixel_budget: int | None = None) -> Capt
             unusable[frame.index] = f"cannot read image: {exc.strerror or exc}"
     ref = frames[reference]
     if reference in unusable:
-        raise CaptureError(f"the reference frame is unusable: {unusable[reference]}", ref.path,
-                           fix="repair it or choose another frame as 'reference' in capture.yaml")
+        raise CaptureError(
+            f"the reference frame is unusable: {unusable[reference]}",
+            ref.path,
+            fix="repair it or choose another frame as 'reference' in capture.yaml",
+        )
     try:
         ref_image = _three_channels(read_image(ref.path, pixel_budget), ref.path)
     except FrameError as exc:
-        raise CaptureError(f"the reference frame is unusable: {exc.message}", ref.path,
-                           fix="repair it or choose another frame as 'reference' in capture.yaml") \
-            from None
+        raise CaptureError(
+            f"the reference frame is unusable: {exc.message}",
+            ref.path,
+            fix="repair it or choose another frame as 'reference' in capture.yaml",
+        ) from None
     height, width = ref_image.shape[:2]
     if camera is not None and (camera.width, camera.height) != (width, height):
-        cam_node.fail(f"camera is {camera.width}x{camera.height} but the reference frame is "
-                      f"{width}x{height}", fix="make camera width/height match the frames")
+        cam_node.fail(
+            f"camera is {camera.width}x{camera.height} but the reference frame is {width}x{height}",
+            fix="make camera width/height match the frames",
+        )
     truth = _open_truth(root, len(frames))
-    return Capture(root=root, frames=frames, reference=reference, camera=camera, width=width,
-                   height=height, dtype=ref_image.dtype, truth=truth, metadata=dict(metadata),
-                   unusable=unusable, pixel_budget=pixel_budget)
+    return Capture(
+        root=root,
+        frames=frames,
+        reference=reference,
+        camera=camera,
+        width=width,
+        height=height,
+        dtype=ref_image.dtype,
+        truth=truth,
+        metadata=dict(metadata),
+        unusable=unusable,
+        pixel_budget=pixel_budget,
+    )
 
 
 #: truth coordinates and matrix entries beyond this are a corrupt file, not a geometry
@@ -513,8 +623,11 @@ def _numbers(value, shape) -> bool:
     """Whether ``value`` is nested lists of numbers (not booleans, not strings) of ``shape``."""
     if not shape:
         return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(value, list) and len(value) == shape[0] and \
-        all(_numbers(v, shape[1:]) for v in value)
+    return (
+        isinstance(value, list)
+        and len(value) == shape[0]
+        and all(_numbers(v, shape[1:]) for v in value)
+    )
 
 
 def _matrix(value, shape, name, path, mark) -> np.ndarray:
@@ -524,12 +637,19 @@ def _matrix(value, shape, name, path, mark) -> np.ndarray:
             m = np.array(value, dtype=np.float64)
         except OverflowError:  # an integer of 400 digits
             m = None
-    if m is None or m.shape != shape or not np.all(np.isfinite(m)) or \
-            np.any(np.abs(m) > TRUTH_LIMIT):
+    if (
+        m is None
+        or m.shape != shape
+        or not np.all(np.isfinite(m))
+        or np.any(np.abs(m) > TRUTH_LIMIT)
+    ):
         what = f"a {shape[0]}x{shape[1]} matrix" if len(shape) == 2 else f"{shape[0]} numbers"
-        raise CaptureError(f"{name} must be {what} of finite numbers (at most "
-                           f"{TRUTH_LIMIT:g} in size)", path, *mark,
-                           fix="regenerate the ground truth")
+        raise CaptureError(
+            f"{name} must be {what} of finite numbers (at most {TRUTH_LIMIT:g} in size)",
+            path,
+            *mark,
+            fix="regenerate the ground truth",
+        )
     return m
 
 
@@ -542,26 +662,48 @@ def _open_truth(root: Path, n_frames: int | None) -> Truth | None:
     data = load_yaml(path)
     node = Node(data, path, error=CaptureError)
     if node.get("difftex_truth", int, None) != 1:
-        node.fail("missing or unsupported difftex_truth version", "difftex_truth",
-                  fix="this difftex reads difftex_truth: 1")
+        node.fail(
+            "missing or unsupported difftex_truth version",
+            "difftex_truth",
+            fix="this difftex reads difftex_truth: 1",
+        )
     truth = Truth(root=path.parent, raw=dict(data))
     if node.has("material_corners"):
-        truth.material_corners = _matrix(node.data["material_corners"], (4, 2),
-                                         "material_corners", path,
-                                         node.value_mark("material_corners"))
+        truth.material_corners = _matrix(
+            node.data["material_corners"],
+            (4, 2),
+            "material_corners",
+            path,
+            node.value_mark("material_corners"),
+        )
     if node.has("frames"):
         items = node.items_of("frames")
         if n_frames is not None and len(items) != n_frames:
-            node.fail(f"truth lists {len(items)} frames but the capture has {n_frames}", "frames",
-                      fix="regenerate the ground truth")
+            node.fail(
+                f"truth lists {len(items)} frames but the capture has {n_frames}",
+                "frames",
+                fix="regenerate the ground truth",
+            )
         for i, (item, mark) in enumerate(items):
             fnode = Node(item, path, f"frames[{i}]", mark, CaptureError)
             h = fnode.data.get("homography")
             truth.homographies.append(
-                None if h is None else _matrix(h, (3, 3), f"frames[{i}].homography", path,
-                                               fnode.value_mark("homography")))
+                None
+                if h is None
+                else _matrix(
+                    h, (3, 3), f"frames[{i}].homography", path, fnode.value_mark("homography")
+                )
+            )
             q = fnode.data.get("orientation_true")
             truth.orientations_true.append(
-                None if q is None else _matrix(q, (4,), f"frames[{i}].orientation_true", path,
-                                               fnode.value_mark("orientation_true")))
+                None
+                if q is None
+                else _matrix(
+                    q,
+                    (4,),
+                    f"frames[{i}].orientation_true",
+                    path,
+                    fnode.value_mark("orientation_true"),
+                )
+            )
     return truth

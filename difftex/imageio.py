@@ -12,6 +12,7 @@ by its size before it is read (:func:`read_frame_bytes`); float frames holding n
 absurd values are refused after decoding; EXR decodes through Mitsuba where OpenCV has no
 OpenEXR codec. Writes go to a temporary name in the same folder and are renamed into place.
 """
+
 from __future__ import annotations
 
 import io
@@ -32,12 +33,20 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
 DEFAULT_PIXEL_BUDGET = 200_000_000
 #: environment variable that overrides DEFAULT_PIXEL_BUDGET (:func:`configured_pixel_budget`)
 PIXEL_BUDGET_ENV = "DIFFTEX_PIXEL_BUDGET"
-_SUFFIX_FORMATS = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG", ".tif": "TIFF",
-                   ".tiff": "TIFF", ".exr": "EXR"}
+_SUFFIX_FORMATS = {
+    ".png": "PNG",
+    ".jpg": "JPEG",
+    ".jpeg": "JPEG",
+    ".tif": "TIFF",
+    ".tiff": "TIFF",
+    ".exr": "EXR",
+}
 #: libjpeg warnings that mean the picture it returned is damaged (jerror.h JWRN_*)
-_JPEG_DAMAGE = re.compile(r"Corrupt JPEG data[^\n]*|Premature end of JPEG file|Invalid SOS "
-                          r"parameters[^\n]*|Inconsistent progression sequence[^\n]*|"
-                          r"Application transferred too few scanlines")
+_JPEG_DAMAGE = re.compile(
+    r"Corrupt JPEG data[^\n]*|Premature end of JPEG file|Invalid SOS "
+    r"parameters[^\n]*|Inconsistent progression sequence[^\n]*|"
+    r"Application transferred too few scanlines"
+)
 _STDERR_LOCK = threading.Lock()
 #: a frame file may hold at most this many bytes per pixel (4 float32 channels, uncompressed) ...
 BYTES_PER_PIXEL_CAP = 16
@@ -56,6 +65,7 @@ def __getattr__(name: str):
     CLI's start and ``difftex --version`` do not need)."""
     if name == "cv2":
         import cv2
+
         return cv2
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
@@ -70,9 +80,11 @@ def configured_pixel_budget(default: int = DEFAULT_PIXEL_BUDGET) -> int:
     except ValueError:
         value = 0
     if value <= 0:
-        raise FrameError(f"{PIXEL_BUDGET_ENV}={text!r} is not a positive integer",
-                         PIXEL_BUDGET_ENV, fix=f"set {PIXEL_BUDGET_ENV} to a pixel count, "
-                                               f"e.g. {DEFAULT_PIXEL_BUDGET}")
+        raise FrameError(
+            f"{PIXEL_BUDGET_ENV}={text!r} is not a positive integer",
+            PIXEL_BUDGET_ENV,
+            fix=f"set {PIXEL_BUDGET_ENV} to a pixel count, e.g. {DEFAULT_PIXEL_BUDGET}",
+        )
     return value
 
 
@@ -113,7 +125,7 @@ def jpeg_frame_header(data: bytes) -> int | None:
             continue
         if marker in _JPEG_SOF:
             return i
-        i += 2 + struct.unpack(">H", data[i + 2:i + 4])[0]
+        i += 2 + struct.unpack(">H", data[i + 2 : i + 4])[0]
     return None
 
 
@@ -121,14 +133,14 @@ def _jpeg_size(data: bytes):
     i = jpeg_frame_header(data)
     if i is None:
         return None
-    h, w = struct.unpack(">HH", data[i + 5:i + 9])
+    h, w = struct.unpack(">HH", data[i + 5 : i + 9])
     return w, h
 
 
 def _tiff_size(data: bytes, read=None):
     """(width, height) of the first image of a classic or BigTIFF file, or None; ``read(offset,
     count)`` fetches bytes beyond ``data`` (the IFD may sit at the end of a large file)."""
-    read = read or (lambda start, count: data[start:start + count])
+    read = read or (lambda start, count: data[start : start + count])
     try:
         order = "<" if data[:2] == b"II" else ">"
         big = struct.unpack(order + "H", data[2:4])[0] == 43
@@ -144,12 +156,15 @@ def _tiff_size(data: bytes, read=None):
         table = read(first, count * step)
         found = {}
         for k in range(count):
-            entry = table[k * step:(k + 1) * step]
+            entry = table[k * step : (k + 1) * step]
             tag, kind = struct.unpack(order + "HH", entry[:4])
             if tag in (256, 257):
                 value = entry[head:]
-                found[tag] = struct.unpack(order + "H", value[:2])[0] if kind == 3 else \
-                    struct.unpack(order + vfmt, value)[0]
+                found[tag] = (
+                    struct.unpack(order + "H", value[:2])[0]
+                    if kind == 3
+                    else struct.unpack(order + vfmt, value)[0]
+                )
         return (found[256], found[257]) if len(found) == 2 else None
     except (struct.error, KeyError):
         return None
@@ -162,9 +177,9 @@ def _exr_size(data: bytes):
         while i < len(data) and data[i] != 0:
             name_end = data.index(b"\0", i)
             type_end = data.index(b"\0", name_end + 1)
-            size = struct.unpack("<i", data[type_end + 1:type_end + 5])[0]
-            value = data[type_end + 5:type_end + 5 + size]
-            if data[i:name_end] == b"dataWindow" and data[name_end + 1:type_end] == b"box2i":
+            size = struct.unpack("<i", data[type_end + 1 : type_end + 5])[0]
+            value = data[type_end + 5 : type_end + 5 + size]
+            if data[i:name_end] == b"dataWindow" and data[name_end + 1 : type_end] == b"box2i":
                 x0, y0, x1, y1 = struct.unpack("<iiii", value[:16])
                 return x1 - x0 + 1, y1 - y0 + 1
             if size < 0:
@@ -184,8 +199,11 @@ def check_container(data: bytes, path: Path, pixel_budget: int | None = None) ->
     fmt = sniff_format(data)
     named = _SUFFIX_FORMATS.get(Path(path).suffix.lower())
     if fmt is not None and named is not None and fmt != named:
-        raise FrameError(f"the file holds {fmt} data but is named {Path(path).suffix}", path,
-                         fix=f"rename it with the {fmt} extension (and in capture.yaml)")
+        raise FrameError(
+            f"the file holds {fmt} data but is named {Path(path).suffix}",
+            path,
+            fix=f"rename it with the {fmt} extension (and in capture.yaml)",
+        )
     size = None
     if fmt == "TIFF":
         size = _tiff_size(data)
@@ -197,16 +215,22 @@ def check_container(data: bytes, path: Path, pixel_budget: int | None = None) ->
         size = _png_size(data)
     elif data[:2] == b"\xff\xd8":
         if b"\xff\xd9" not in data.rstrip(b"\x00")[-4:]:
-            raise FrameError("truncated JPEG (no end-of-image marker)", path,
-                             fix="re-export the frame")
+            raise FrameError(
+                "truncated JPEG (no end-of-image marker)", path, fix="re-export the frame"
+            )
         size = _jpeg_size(data)
     if size is not None and (size[0] <= 0 or size[1] <= 0):
-        raise FrameError(f"image header gives an invalid size {size[0]}x{size[1]}", path,
-                         fix="re-export the frame")
+        raise FrameError(
+            f"image header gives an invalid size {size[0]}x{size[1]}",
+            path,
+            fix="re-export the frame",
+        )
     if size is not None and size[0] * size[1] > budget:
-        raise FrameError(f"image of {size[0]}x{size[1]} pixels exceeds the pixel budget of "
-                         f"{budget}", path,
-                         fix=f"downscale it or raise the budget ({PIXEL_BUDGET_ENV})")
+        raise FrameError(
+            f"image of {size[0]}x{size[1]} pixels exceeds the pixel budget of {budget}",
+            path,
+            fix=f"downscale it or raise the budget ({PIXEL_BUDGET_ENV})",
+        )
 
 
 def header_size(head: bytes, read=None) -> tuple[int, int] | None:
@@ -236,6 +260,7 @@ def read_frame_bytes(path: str | Path, pixel_budget: int | None = None) -> bytes
     pixels its header promises (of the pixel budget when the header is unreadable, at most
     UNPARSED_BYTES_CAP). Raises :class:`FrameError`."""
     from .safeio import UnsafeFileError, open_regular
+
     path = Path(path)
     budget = configured_pixel_budget() if pixel_budget is None else pixel_budget
     limit = frame_byte_cap(budget)
@@ -246,7 +271,7 @@ def read_frame_bytes(path: str | Path, pixel_budget: int | None = None) -> bytes
 
             def read(start: int, count: int) -> bytes:
                 if start + count <= len(head):
-                    return head[start:start + count]
+                    return head[start : start + count]
                 f.seek(start)
                 return f.read(min(count, HEADER_BYTES))
 
@@ -258,9 +283,11 @@ def read_frame_bytes(path: str | Path, pixel_budget: int | None = None) -> bytes
                 limit = min(limit, UNPARSED_BYTES_CAP)
                 what = "a frame whose header gives no size"
             if size > limit:
-                raise FrameError(f"file of {size} bytes is larger than {what} can need "
-                                 f"({limit} bytes)", path,
-                                 fix="re-export the frame (the file is damaged or padded)")
+                raise FrameError(
+                    f"file of {size} bytes is larger than {what} can need ({limit} bytes)",
+                    path,
+                    fix="re-export the frame (the file is damaged or padded)",
+                )
             f.seek(0)
             data = f.read(limit + 1)
     except UnsafeFileError as exc:
@@ -268,11 +295,15 @@ def read_frame_bytes(path: str | Path, pixel_budget: int | None = None) -> bytes
             raise FrameError("image file not found", path, fix="check the frame path") from None
         raise FrameError(f"cannot read image: it {exc.reason}", path, fix=exc.fix) from None
     except OSError as exc:
-        raise FrameError(f"cannot read image: {exc.strerror or exc}", path,
-                         fix="check the file") from None
+        raise FrameError(
+            f"cannot read image: {exc.strerror or exc}", path, fix="check the file"
+        ) from None
     if len(data) > limit:
-        raise FrameError(f"file grew past {limit} bytes while being read", path,
-                         fix="let the frame finish writing")
+        raise FrameError(
+            f"file grew past {limit} bytes while being read",
+            path,
+            fix="let the frame finish writing",
+        )
     return data
 
 
@@ -302,12 +333,18 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
         messages = "" if image is not None and image.size else _decode_watching_stderr(data)[1]
     if image is None or image.size == 0:
         detail = f" ({' '.join(messages.split())[:200]})" if messages.strip() else ""
-        raise FrameError(f"cannot decode image (corrupt or unsupported format){detail}", path,
-                         fix="re-export the frame as PNG or JPEG")
+        raise FrameError(
+            f"cannot decode image (corrupt or unsupported format){detail}",
+            path,
+            fix="re-export the frame as PNG or JPEG",
+        )
     damage = _JPEG_DAMAGE.search(messages)
     if damage:
-        raise FrameError(f"damaged JPEG data (libjpeg: {damage.group(0).strip()})", path,
-                         fix="re-export or remove the frame")
+        raise FrameError(
+            f"damaged JPEG data (libjpeg: {damage.group(0).strip()})",
+            path,
+            fix="re-export or remove the frame",
+        )
     if is_jpeg:
         _check_dc_desync(data, image, path)
     if messages.strip():  # harmless codec warnings (and other threads' text) pass through
@@ -328,13 +365,19 @@ def _check_radiometric(image: np.ndarray, path: Path) -> None:
     finite = np.isfinite(image)
     if not finite.all():
         bad = int(image.size - np.count_nonzero(finite))
-        raise FrameError(f"float image holds {bad} non-finite values (NaN or infinity)", path,
-                         fix="re-export the frame with finite values")
+        raise FrameError(
+            f"float image holds {bad} non-finite values (NaN or infinity)",
+            path,
+            fix="re-export the frame with finite values",
+        )
     lo, hi = float(image.min()), float(image.max())
     if lo < low or hi > high:
-        raise FrameError(f"float image holds values from {lo:.3g} to {hi:.3g}, outside the "
-                         f"radiometric range {low:g}..{high:g} (1 is white)", path,
-                         fix="re-export the frame scaled so that white is 1")
+        raise FrameError(
+            f"float image holds values from {lo:.3g} to {hi:.3g}, outside the "
+            f"radiometric range {low:g}..{high:g} (1 is white)",
+            path,
+            fix="re-export the frame scaled so that white is 1",
+        )
 
 
 def _decode_exr(data: bytes, path: Path) -> np.ndarray:
@@ -347,13 +390,17 @@ def _decode_exr(data: bytes, path: Path) -> np.ndarray:
     if image is not None and image.size:
         return image.astype(np.float32, copy=False)
     import OpenEXR
+
     try:
         with OpenEXR.File(io.BytesIO(data)) as exr:
             channels = {name: channel.pixels for name, channel in exr.channels().items()}
     except Exception as exc:  # the bindings raise RuntimeError for any damaged file
         detail = " ".join(str(exc).split())[:200]
-        raise FrameError(f"cannot decode image (corrupt or unsupported EXR: {detail})", path,
-                         fix="re-export the frame") from None
+        raise FrameError(
+            f"cannot decode image (corrupt or unsupported EXR: {detail})",
+            path,
+            fix="re-export the frame",
+        ) from None
     return _exr_planes_as_bgr(channels, path)
 
 
@@ -365,14 +412,15 @@ def encode_exr(image: np.ndarray) -> bytes:
     holds exactly what the caller computed (e.g. linear light for texture.exr). The bytes are
     a function of the pixels alone (no timestamp in the header), so runs stay reproducible."""
     import OpenEXR
+
     pixels = np.asarray(image, dtype=np.float32)
     if pixels.ndim == 3 and pixels.shape[2] == 1:
         pixels = pixels[..., 0]
     if pixels.ndim == 2:
         channels = {"Y": np.ascontiguousarray(pixels)}
     elif pixels.ndim == 3 and pixels.shape[2] in (3, 4):
-        order = [2, 1, 0, 3][:pixels.shape[2]]  # OpenCV's BGR(A) -> EXR's RGB(A)
-        channels = {"RGBA"[:pixels.shape[2]]: np.ascontiguousarray(pixels[..., order])}
+        order = [2, 1, 0, 3][: pixels.shape[2]]  # OpenCV's BGR(A) -> EXR's RGB(A)
+        channels = {"RGBA"[: pixels.shape[2]]: np.ascontiguousarray(pixels[..., order])}
     else:
         raise ValueError(f"cannot write an EXR of shape {pixels.shape}")
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
@@ -387,16 +435,20 @@ def _exr_planes_as_bgr(channels: dict, path: Path) -> np.ndarray:
     for name in ("RGBA", "RGB"):
         if name in channels and np.ndim(channels[name]) == 3:
             rgb = np.asarray(channels[name], np.float32)
-            order = [2, 1, 0, 3][:rgb.shape[2]]
+            order = [2, 1, 0, 3][: rgb.shape[2]]
             return np.ascontiguousarray(rgb[..., order])
     if all(c in channels for c in "RGB"):
         names = "BGRA" if "A" in channels else "BGR"
         return np.ascontiguousarray(
-            np.stack([np.asarray(channels[c], np.float32) for c in names], axis=-1))
+            np.stack([np.asarray(channels[c], np.float32) for c in names], axis=-1)
+        )
     if "Y" in channels and np.ndim(channels["Y"]) == 2:
         return np.asarray(channels["Y"], np.float32)
-    raise FrameError(f"EXR holds no RGB or Y channels (it has {', '.join(sorted(channels))})",
-                     path, fix="re-export the frame with R, G, B (or Y) channels")
+    raise FrameError(
+        f"EXR holds no RGB or Y channels (it has {', '.join(sorted(channels))})",
+        path,
+        fix="re-export the frame with R, G, B (or Y) channels",
+    )
 
 
 def _check_dc_desync(data: bytes, image: np.ndarray, path: Path) -> None:
@@ -405,12 +457,15 @@ def _check_dc_desync(data: bytes, image: np.ndarray, path: Path) -> None:
     if os.environ.get("DIFFTEX_JPEG_DESYNC_CHECK", "1").strip() == "0":
         return
     from .jpegdesync import find_dc_desync, mcu_size
+
     mcu = mcu_size(data)
     found = find_dc_desync(image, mcu) if mcu is not None else None
     if found is not None:
-        raise FrameError(f"damaged JPEG data: {found.describe()}", path,
-                         fix="re-export or remove the frame (DIFFTEX_JPEG_DESYNC_CHECK=0 "
-                             "skips this check)")
+        raise FrameError(
+            f"damaged JPEG data: {found.describe()}",
+            path,
+            fix="re-export or remove the frame (DIFFTEX_JPEG_DESYNC_CHECK=0 skips this check)",
+        )
 
 
 def _decode_watching_stderr(data: bytes) -> tuple[np.ndarray | None, str]:

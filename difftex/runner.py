@@ -7,6 +7,7 @@ run file or feeds the metrics is what the stages declare (``Stage.products``, se
 (``Stage.report_fragment``), and progress and test stop points are hooks
 (:mod:`difftex.hooks`), none by default.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -18,9 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from . import __version__, run_warnings
 from . import products as run_products
-from . import run_warnings
 from .artifacts import Artifact, jsonable, register_artifact_type
 from .cache import StageCache, code_digest, stage_key
 from .capture import Capture
@@ -44,8 +44,9 @@ class DebugPictures(Artifact):
         self.images = images
 
     def to_state(self):
-        return {"names": sorted(self.images)}, {f"p{i}": self.images[name] for i, name
-                                                  in enumerate(sorted(self.images))}
+        return {"names": sorted(self.images)}, {
+            f"p{i}": self.images[name] for i, name in enumerate(sorted(self.images))
+        }
 
     @classmethod
     def from_state(cls, meta, arrays):
@@ -64,10 +65,20 @@ class InternalError(RuntimeError):
     """A stage broke its contract (bug in a plugin): exit 1, not 2."""
 
 
-def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
-                 use_cache: bool = True, cache_dir: Path | None = None, overwrite: bool = False,
-                 debug: bool = True, progress: Any = None, hooks: Any = None,
-                 capture_label: str | None = None, previewer: Any = None) -> dict:
+def run_pipeline(
+    pipeline: Pipeline,
+    capture: Capture,
+    out: str | Path,
+    *,
+    use_cache: bool = True,
+    cache_dir: Path | None = None,
+    overwrite: bool = False,
+    debug: bool = True,
+    progress: Any = None,
+    hooks: Any = None,
+    capture_label: str | None = None,
+    previewer: Any = None,
+) -> dict:
     """Run ``pipeline`` on ``capture`` into ``out``; returns the report dict (also written).
 
     ``hooks``: a hook or a list of hooks (:mod:`difftex.hooks`) told of the run's progress;
@@ -78,8 +89,9 @@ def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
     outdir.claim()
     try:
         hooks.before_run(pipeline, len(pipeline.stages))
-        report = _execute(pipeline, capture, outdir, use_cache, cache_dir, debug, hooks,
-                          capture_label, previewer)
+        report = _execute(
+            pipeline, capture, outdir, use_cache, cache_dir, debug, hooks, capture_label, previewer
+        )
         hooks.reporting(report, outdir, capture)  # e.g. report.html, staged and recorded
         outdir.write_report(report)
         hooks.before_commit()
@@ -92,9 +104,17 @@ def run_pipeline(pipeline: Pipeline, capture: Capture, out: str | Path, *,
             outdir.release()
 
 
-def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache: bool,
-             cache_dir, debug: bool, hooks: HookManager, capture_label,
-             previewer=None) -> dict:
+def _execute(
+    pipeline: Pipeline,
+    capture: Capture,
+    outdir: OutputDir,
+    use_cache: bool,
+    cache_dir,
+    debug: bool,
+    hooks: HookManager,
+    capture_label,
+    previewer=None,
+) -> dict:
     started = time.perf_counter()
     cache = StageCache(cache_dir) if use_cache else None
     capture_digest = capture.digest()
@@ -118,10 +138,16 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         inputs = {slot: values[src] for slot, src in spec.inputs.items()}
         input_digests = {slot: digests[src] for slot, src in spec.inputs.items()}
         # the code digest (parsing the stage's package) matters only to the cache
-        key = stage_key(plugin=spec.use, version=spec.cls.version,
-                        code=code_digest(spec.cls) if cache else "",
-                        params=spec.params, seed=pipeline.seed, stage_id=spec.id,
-                        inputs=input_digests, context=spec.cls.cache_context(spec.params))
+        key = stage_key(
+            plugin=spec.use,
+            version=spec.cls.version,
+            code=code_digest(spec.cls) if cache else "",
+            params=spec.params,
+            seed=pipeline.seed,
+            stage_id=spec.id,
+            inputs=input_digests,
+            context=spec.cls.cache_context(spec.params),
+        )
         t0 = time.perf_counter()
         cached = cache.load(key, spec.cls.outputs) if cache else None
         if cached is not None and debug:
@@ -136,25 +162,40 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         if cached is not None:
             outputs, saved = cached
             record, seconds = saved.get("record", {}), saved.get("seconds", 0.0)
-            stage_warnings = [run_warnings.RunWarning.from_json(w, spec.id)
-                              for w in saved.get("warnings", [])]
+            stage_warnings = [
+                run_warnings.RunWarning.from_json(w, spec.id) for w in saved.get("warnings", [])
+            ]
         else:
             pictures.clear()
-            ctx = StageContext(spec.id, spec.params, pipeline.seed,
-                               progress=hooks.frames,
-                               debug_writer=debug_writer if debug else None)
+            ctx = StageContext(
+                spec.id,
+                spec.params,
+                pipeline.seed,
+                progress=hooks.frames,
+                debug_writer=debug_writer if debug else None,
+            )
             try:
                 outputs = spec.cls().run(ctx, **inputs)
             except MemoryError:
-                raise StageError(f"stage {spec.id!r} ({spec.use}) ran out of memory",
-                                 pipeline.path, fix="lower its size parameters ('difftex "
-                                 "plugins' lists them) or use smaller frames") from None
+                raise StageError(
+                    f"stage {spec.id!r} ({spec.use}) ran out of memory",
+                    pipeline.path,
+                    fix="lower its size parameters ('difftex "
+                    "plugins' lists them) or use smaller frames",
+                ) from None
             seconds = time.perf_counter() - t0
             _check_outputs(spec, outputs)
             record, stage_warnings = jsonable(ctx.record), list(ctx.run_warnings)
             if cache:
-                cache.store(key, outputs, {"record": record, "seconds": seconds,
-                                           "warnings": [w.to_json() for w in stage_warnings]})
+                cache.store(
+                    key,
+                    outputs,
+                    {
+                        "record": record,
+                        "seconds": seconds,
+                        "warnings": [w.to_json() for w in stage_warnings],
+                    },
+                )
                 if debug:
                     cache.store(_debug_key(key), {"pictures": DebugPictures(dict(pictures))}, {})
         hooks.after_stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
@@ -165,15 +206,26 @@ def _execute(pipeline: Pipeline, capture: Capture, outdir: OutputDir, use_cache:
         for slot, name in spec.cls.products.items():
             chosen[name] = outputs[slot]
         merge_fragment(fragments, jsonable(spec.cls().report_fragment(outputs)))
-        stage_reports.append({"id": spec.id, "plugin": spec.use, "params": jsonable(spec.params),
-                              "seconds": round(float(seconds), 4), "cached": cached is not None,
-                              "record": record})
+        stage_reports.append(
+            {
+                "id": spec.id,
+                "plugin": spec.use,
+                "params": jsonable(spec.params),
+                "seconds": round(float(seconds), 4),
+                "cached": cached is not None,
+                "record": record,
+            }
+        )
 
     report = _report(pipeline, capture, fragments, stage_reports, capture_label)
     for name, data in run_products.run_files(capture, chosen, previewer).items():
         outdir.write_bytes(name, data)  # previewer: renders preview.png (None: no preview)
-    _announce(run_warnings.run_level(report, capture, getattr(
-        pipeline, "min_frames", run_warnings.DEFAULT_MIN_FRAMES)), warnings_all)
+    _announce(
+        run_warnings.run_level(
+            report, capture, getattr(pipeline, "min_frames", run_warnings.DEFAULT_MIN_FRAMES)
+        ),
+        warnings_all,
+    )
     glare, glare_picture, glare_figures = run_warnings.glare_left(capture, chosen, run_products)
     if glare_figures:
         report["glare_left"] = glare_figures
@@ -211,8 +263,10 @@ def _check_outputs(spec: StageSpec, outputs) -> None:
         if slot not in outputs:
             raise InternalError(f"stage {spec.use} did not produce its output {slot!r}")
         if isinstance(cls, type) and not isinstance(outputs[slot], cls):
-            raise InternalError(f"stage {spec.use} output {slot!r} is "
-                                f"{type(outputs[slot]).__name__}, not {cls.__name__}")
+            raise InternalError(
+                f"stage {spec.use} output {slot!r} is "
+                f"{type(outputs[slot]).__name__}, not {cls.__name__}"
+            )
         if not isinstance(outputs[slot], Artifact):
             raise InternalError(f"stage {spec.use} output {slot!r} is not an Artifact")
 
@@ -238,14 +292,20 @@ def _frames_section(capture: Capture, fragment: dict) -> dict:
         else:
             reason = "not used by the compositor"
         dropped[str(i)] = reason
-    section = {"total": len(capture.frames), "selected": selected, "used": used,
-               "ncc": fragment.get("ncc", {}), "homographies": fragment.get("homographies", {}),
-               "dropped": dropped}
+    section = {
+        "total": len(capture.frames),
+        "selected": selected,
+        "used": used,
+        "ncc": fragment.get("ncc", {}),
+        "homographies": fragment.get("homographies", {}),
+        "dropped": dropped,
+    }
     return {**section, **{k: v for k, v in fragment.items() if k not in section}}
 
 
-def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list,
-            capture_label) -> dict:
+def _report(
+    pipeline: Pipeline, capture: Capture, fragments: dict, stages: list, capture_label
+) -> dict:
     import cv2
 
     report: dict[str, Any] = {
@@ -260,12 +320,21 @@ def _report(pipeline: Pipeline, capture: Capture, fragments: dict, stages: list,
     for key, value in fragments.items():
         if key not in report:  # a stage may add keys, never replace the framework's
             report[key] = value
-    device = next((s["record"].get("opencl_device") for s in stages
-                   if isinstance(s.get("record"), dict) and s["record"].get("opencl_device")),
-                  None)
-    report["versions"] = {"difftex": __version__, "opencv": cv2.__version__,
-                          "numpy": np.__version__, "python": platform.python_version(),
-                          "opencl_device": device or "none (no OpenCL stage ran)"}
+    device = next(
+        (
+            s["record"].get("opencl_device")
+            for s in stages
+            if isinstance(s.get("record"), dict) and s["record"].get("opencl_device")
+        ),
+        None,
+    )
+    report["versions"] = {
+        "difftex": __version__,
+        "opencv": cv2.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "opencl_device": device or "none (no OpenCL stage ran)",
+    }
     return report
 
 
@@ -277,12 +346,15 @@ def _metrics(capture: Capture, chosen: dict, details: dict) -> dict:
         return {}
     from . import metrics
 
-    values = metrics.compute_metrics(truth=capture.truth,
-                                     reference_frame=capture.load(capture.reference),
-                                     details=details,
-                                     **run_products.metric_inputs(capture, chosen))
-    return {k: (v if isinstance(v, int) or v is None else round(float(v), 6))
-            for k, v in values.items()}
+    values = metrics.compute_metrics(
+        truth=capture.truth,
+        reference_frame=capture.load(capture.reference),
+        details=details,
+        **run_products.metric_inputs(capture, chosen),
+    )
+    return {
+        k: (v if isinstance(v, int) or v is None else round(float(v), 6)) for k, v in values.items()
+    }
 
 
 def default_out_dir(pipeline: Pipeline, base: Path | None = None) -> Path:

@@ -222,7 +222,11 @@ def test_guided_matcher_without_imu_warns(tmp_path, monkeypatch):
     [(0.30, [], []), (0.015, [], ["mask_tiny"]), (0.30, ["left", "top"], ["mask_touches_border"])],
 )
 def test_segmenter_mask_warnings(tmp_path, area, touches, codes):
-    from plugins.segment.floodfill import FloodfillSegmenter, SegmenterConfig, check_segmentation
+    from difftex.plugins.segment.floodfill import (
+        FloodfillSegmenter,
+        SegmenterConfig,
+        check_segmentation,
+    )
 
     cap = open_capture(write_capture(tmp_path / "c", n_frames=1))
     params = dict(FloodfillSegmenter.defaults(), fill_check=False)

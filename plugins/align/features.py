@@ -2,6 +2,7 @@
 the reference's descriptor index, Lowe's ratio test, the robust homography fit and guided
 re-matching (:func:`align_to_reference`: one frame against precomputed reference features).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -9,10 +10,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from difftex.imaging import as_grey
 from difftex.geometry import homography_defect, project_points, resize_transform
-
-
+from difftex.imaging import as_grey
 
 #: robust estimators of cv2.findHomography by parameter value
 ESTIMATORS = {
@@ -72,8 +71,9 @@ class FrameAlignment:
     inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
-def working_grey(image: np.ndarray, working_size: int | None,
-                 contrast: str = "stretch") -> tuple[np.ndarray, np.ndarray]:
+def working_grey(
+    image: np.ndarray, working_size: int | None, contrast: str = "stretch"
+) -> tuple[np.ndarray, np.ndarray]:
     """``image`` (BGR float [0,1], or its grey already) as the uint8 grey picture features are
     found on, and the 3 x 3 map from full-resolution to working pixels.
 
@@ -97,9 +97,14 @@ def working_grey(image: np.ndarray, working_size: int | None,
     return grey8, resize_transform((width, height), size)
 
 
-def detect_features(detector, grey: np.ndarray, to_work: np.ndarray,
-                    max_features: int | None, keep_image: bool = False,
-                    pyramid_scale: float | None = None) -> Features:
+def detect_features(
+    detector,
+    grey: np.ndarray,
+    to_work: np.ndarray,
+    max_features: int | None,
+    keep_image: bool = False,
+    pyramid_scale: float | None = None,
+) -> Features:
     """Detect and describe; keep the ``max_features`` strongest; map positions to full res.
 
     ``pyramid_scale``: for detectors that report a level-``L`` keypoint at ``u * scale**L``
@@ -112,7 +117,7 @@ def detect_features(detector, grey: np.ndarray, to_work: np.ndarray,
     resp = np.array([kp.response for kp in keypoints], dtype=np.float64)
     if pyramid_scale is not None and n:
         level = np.array([kp.octave for kp in keypoints], dtype=np.float64)
-        pts += 0.5 * (pyramid_scale ** level - 1.0)[:, None]
+        pts += 0.5 * (pyramid_scale**level - 1.0)[:, None]
     if max_features is not None and n > max_features:
         keep = np.sort(np.argsort(-resp, kind="stable")[:max_features])
         pts, resp, descriptors = pts[keep], resp[keep], descriptors[keep]
@@ -120,9 +125,16 @@ def detect_features(detector, grey: np.ndarray, to_work: np.ndarray,
     return Features(full, pts, descriptors, resp, grey if keep_image else None)
 
 
-def find_features(detector, image: np.ndarray, working_size: int | None, contrast: str,
-                  max_features: int | None, stretch_below: int = 500, keep_image: bool = False,
-                  pyramid_scale: float | None = None) -> tuple[Features, tuple[int, int], bool]:
+def find_features(
+    detector,
+    image: np.ndarray,
+    working_size: int | None,
+    contrast: str,
+    max_features: int | None,
+    stretch_below: int = 500,
+    keep_image: bool = False,
+    pyramid_scale: float | None = None,
+) -> tuple[Features, tuple[int, int], bool]:
     """Features of one frame: ``(features, working (width, height), stretched)``.
 
     ``contrast``: ``none`` or ``stretch`` (see :func:`working_grey`), or ``auto``: as is, and
@@ -136,8 +148,7 @@ def find_features(detector, image: np.ndarray, working_size: int | None, contras
     stretched = first == "stretch"
     if contrast == "auto" and len(features) < stretch_below:
         grey, to_work = working_grey(image, working_size, "stretch")
-        features = detect_features(detector, grey, to_work, max_features, keep_image,
-                                   pyramid_scale)
+        features = detect_features(detector, grey, to_work, max_features, keep_image, pyramid_scale)
         stretched = True
     return features, (grey.shape[1], grey.shape[0]), stretched
 
@@ -151,16 +162,25 @@ class DescriptorIndex:
     every answer) is the same on every run.
     """
 
-    def __init__(self, descriptors: np.ndarray, binary: bool, method: str = "flann",
-                 seed: int = 0, checks: int = 32):
+    def __init__(
+        self,
+        descriptors: np.ndarray,
+        binary: bool,
+        method: str = "flann",
+        seed: int = 0,
+        checks: int = 32,
+    ):
         self.binary = binary
         self.method = method
         self.checks = checks
         self.train = descriptors if binary else np.asarray(descriptors, dtype=np.float32)
         cv2.setRNGSeed(int(seed))
         if method == "flann":
-            params = (dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1)
-                      if binary else dict(algorithm=1, trees=4))
+            params = (
+                dict(algorithm=6, table_number=6, key_size=12, multi_probe_level=1)
+                if binary
+                else dict(algorithm=1, trees=4)
+            )
             self.index = cv2.flann_Index(self.train, params)
         else:
             self.index = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
@@ -185,8 +205,9 @@ class DescriptorIndex:
         return idx, dist
 
 
-def ratio_matches(index: DescriptorIndex, descriptors: np.ndarray | None,
-                  ratio: float) -> np.ndarray:
+def ratio_matches(
+    index: DescriptorIndex, descriptors: np.ndarray | None, ratio: float
+) -> np.ndarray:
     """(M, 3) array of (frame index, reference index, distance) passing Lowe's ratio test, one
     match per reference feature (its closest), sorted by distance (best first; USAC_PROSAC
     relies on that order)."""
@@ -202,8 +223,14 @@ def ratio_matches(index: DescriptorIndex, descriptors: np.ndarray | None,
     return rows[np.sort(first)]
 
 
-def align_to_reference(frame: Features, reference: Features, index: "DescriptorIndex",
-                       config: MatchConfig, width: int, height: int) -> FrameAlignment:
+def align_to_reference(
+    frame: Features,
+    reference: Features,
+    index: DescriptorIndex,
+    config: MatchConfig,
+    width: int,
+    height: int,
+) -> FrameAlignment:
     """Reference function: the homography frame -> reference from precomputed features.
 
     ``index`` is the :class:`DescriptorIndex` of the reference descriptors; ``width`` and
@@ -213,16 +240,20 @@ def align_to_reference(frame: Features, reference: Features, index: "DescriptorI
     need = config.min_inliers
     info: dict = {"n_features": len(frame), "n_reference_features": len(reference)}
     if len(frame) < need:
-        return FrameAlignment(None, f"too few features: {len(frame)} (need {need}, "
-                                    f"min_inliers)", info)
+        return FrameAlignment(
+            None, f"too few features: {len(frame)} (need {need}, min_inliers)", info
+        )
     matches = ratio_matches(index, frame.descriptors, config.ratio)
     info["n_matches"] = len(matches)
     floor = min(need, config.rematch_from) if config.rematch else need
     if len(matches) < max(floor, 4):
-        return FrameAlignment(None, f"too few matches: {len(matches)} of {len(frame)} features "
-                                    f"pass the ratio test {config.ratio:g} (need {floor}, "
-                                    f"{'rematch_from' if floor < need else 'min_inliers'})",
-                              info)
+        return FrameAlignment(
+            None,
+            f"too few matches: {len(matches)} of {len(frame)} features "
+            f"pass the ratio test {config.ratio:g} (need {floor}, "
+            f"{'rematch_from' if floor < need else 'min_inliers'})",
+            info,
+        )
     qi = matches[:, 0].astype(np.int64)
     ti = matches[:, 1].astype(np.int64)
     src = frame.points[qi].astype(np.float32)
@@ -241,29 +272,41 @@ def align_to_reference(frame: Features, reference: Features, index: "DescriptorI
         info["n_guided_matches"] = len(matches)
         need = max(need, config.rematch_min_inliers)
     residual = np.linalg.norm(project_points(H, src[inl]) - dst[inl], axis=1)
-    info.update(n_inliers=n_inliers, inlier_ratio=round(n_inliers / len(matches), 4),
-                inlier_rmse_px=round(float(np.sqrt(np.mean(residual ** 2))), 4)
-                if n_inliers else None)
+    info.update(
+        n_inliers=n_inliers,
+        inlier_ratio=round(n_inliers / len(matches), 4),
+        inlier_rmse_px=round(float(np.sqrt(np.mean(residual**2))), 4) if n_inliers else None,
+    )
     inliers = np.column_stack([qi[inl], ti[inl]])
     if n_inliers < need:
         which = "rematch_min_inliers" if "n_guided_matches" in info else "min_inliers"
-        return FrameAlignment(H, f"too few inliers: {n_inliers} of {len(matches)} matches within "
-                                 f"{config.ransac_threshold:g} px (need {need}, {which})",
-                              info, inliers)
+        return FrameAlignment(
+            H,
+            f"too few inliers: {n_inliers} of {len(matches)} matches within "
+            f"{config.ransac_threshold:g} px (need {need}, {which})",
+            info,
+            inliers,
+        )
     defect = homography_defect(H, width, height, points=src[inl], max_scale=config.max_scale)
     if defect is not None:
         return FrameAlignment(H, f"degenerate homography: {defect}", info, inliers)
     return FrameAlignment(H, None, info, inliers)
 
 
-def _robust_homography(src: np.ndarray, dst: np.ndarray,
-                       config: MatchConfig) -> tuple[np.ndarray | None, np.ndarray | None]:
+def _robust_homography(
+    src: np.ndarray, dst: np.ndarray, config: MatchConfig
+) -> tuple[np.ndarray | None, np.ndarray | None]:
     """``cv2.findHomography`` with the configured estimator, OpenCV's RNG seeded first:
     ``(H normalised to H[2, 2] = 1, bool inlier mask)`` or ``(None, None)``."""
     cv2.setRNGSeed(int(config.seed))
-    H, mask = cv2.findHomography(np.asarray(src, np.float32), np.asarray(dst, np.float32),
-                                 ESTIMATORS[config.estimator], config.ransac_threshold,
-                                 maxIters=config.max_iters, confidence=config.confidence)
+    H, mask = cv2.findHomography(
+        np.asarray(src, np.float32),
+        np.asarray(dst, np.float32),
+        ESTIMATORS[config.estimator],
+        config.ransac_threshold,
+        maxIters=config.max_iters,
+        confidence=config.confidence,
+    )
     if H is None or mask is None:
         return None, None
     H = np.asarray(H, dtype=np.float64)
@@ -272,9 +315,16 @@ def _robust_homography(src: np.ndarray, dst: np.ndarray,
     return H, mask.ravel().astype(bool)
 
 
-def rematch(frame: Features, reference: Features, H: np.ndarray, inliers: np.ndarray,
-            matches: np.ndarray, config: MatchConfig, width: int,
-            height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rematch(
+    frame: Features,
+    reference: Features,
+    H: np.ndarray,
+    inliers: np.ndarray,
+    matches: np.ndarray,
+    config: MatchConfig,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Guided matching (Hartley & Zisserman, 4.8): grow a first homography's support.
 
     Used for frames whose first fit has at least ``rematch_from`` but fewer than
@@ -296,13 +346,18 @@ def rematch(frame: Features, reference: Features, H: np.ndarray, inliers: np.nda
     """
     max_distance = float(matches[inliers, 2].max()) * 1.25
     n_inliers = int(inliers.sum())
-    for radius in (config.rematch_radius * float(np.hypot(width, height)),
-                   2.0 * config.ransac_threshold):
+    for radius in (
+        config.rematch_radius * float(np.hypot(width, height)),
+        2.0 * config.ransac_threshold,
+    ):
         rows = guided_matches(frame, reference, H, radius, config.ratio, max_distance)
         if len(rows) < max(n_inliers, 4):
             break
-        H_g, inl_g = _robust_homography(frame.points[rows[:, 0].astype(np.int64)],
-                                        reference.points[rows[:, 1].astype(np.int64)], config)
+        H_g, inl_g = _robust_homography(
+            frame.points[rows[:, 0].astype(np.int64)],
+            reference.points[rows[:, 1].astype(np.int64)],
+            config,
+        )
         if H_g is None or int(inl_g.sum()) < n_inliers:
             break
         H, inliers, matches, n_inliers = H_g, inl_g, rows, int(inl_g.sum())
@@ -323,8 +378,14 @@ def rematch(frame: Features, reference: Features, H: np.ndarray, inliers: np.nda
     return H, inliers, matches
 
 
-def guided_matches(frame: Features, reference: Features, H: np.ndarray, radius: float,
-                   ratio: float, max_distance: float) -> np.ndarray:
+def guided_matches(
+    frame: Features,
+    reference: Features,
+    H: np.ndarray,
+    radius: float,
+    ratio: float,
+    max_distance: float,
+) -> np.ndarray:
     """Matches found again with a homography's help (guided matching): ``(M, 3)`` rows of
     (frame index, reference index, distance) as :func:`ratio_matches` returns them.
 
@@ -362,8 +423,7 @@ def guided_matches(frame: Features, reference: Features, H: np.ndarray, radius: 
     second = np.where(rows[runner_up] == rows[best], dist[runner_up], np.inf)
     second[runner_up == best] = np.inf
     keep = (dist[best] <= max_distance) & (dist[best] < ratio * second)
-    out = np.column_stack([rows[best][keep], cols[best][keep], dist[best][keep]]).astype(
-        np.float64)
+    out = np.column_stack([rows[best][keep], cols[best][keep], dist[best][keep]]).astype(np.float64)
     if len(out) == 0:
         return np.zeros((0, 3))
     out = out[np.lexsort((out[:, 0], out[:, 2]))]
@@ -371,8 +431,9 @@ def guided_matches(frame: Features, reference: Features, H: np.ndarray, radius: 
     return out[np.sort(first_ref)]
 
 
-def _draw_matches(frame: Features, reference: Features, inliers: np.ndarray,
-                  frame_index: int, limit: int = 300) -> np.ndarray:
+def _draw_matches(
+    frame: Features, reference: Features, inliers: np.ndarray, frame_index: int, limit: int = 300
+) -> np.ndarray:
     """The paper's Figure 3: inlier matches of one frame (left) against the reference (right)."""
     if len(inliers) > limit:
         inliers = inliers[np.linspace(0, len(inliers) - 1, limit).astype(int)]
@@ -381,8 +442,16 @@ def _draw_matches(frame: Features, reference: Features, inliers: np.ndarray,
     dm = [cv2.DMatch(int(q), int(t), 0.0) for q, t in inliers]
     left = cv2.cvtColor(frame.work_image, cv2.COLOR_GRAY2BGR)
     right = cv2.cvtColor(reference.work_image, cv2.COLOR_GRAY2BGR)
-    picture = cv2.drawMatches(left, kp_f, right, kp_r, dm, None, matchColor=(0, 255, 0),
-                              singlePointColor=(0, 0, 255))
-    cv2.putText(picture, f"frame {frame_index}: {len(dm)} inliers shown", (10, 30),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 255, 255), 2)
+    picture = cv2.drawMatches(
+        left, kp_f, right, kp_r, dm, None, matchColor=(0, 255, 0), singlePointColor=(0, 0, 255)
+    )
+    cv2.putText(
+        picture,
+        f"frame {frame_index}: {len(dm)} inliers shown",
+        (10, 30),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.8,
+        (0, 255, 255),
+        2,
+    )
     return picture

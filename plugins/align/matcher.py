@@ -32,6 +32,7 @@ which other frames were matched before it.
 Reference function: :func:`.features.align_to_reference` (one frame against precomputed
 reference features, in :mod:`.features`); :func:`match_pair` wraps it for two images.
 """
+
 from __future__ import annotations
 
 import math
@@ -47,14 +48,21 @@ import numpy as np
 from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
+from difftex.imaging import as_grey
 from difftex.params import Param
 from difftex.stage import Stage
-from difftex.imaging import as_grey
 
-from .polish import (FlowConfig, FlowImage, flow_image, reference_corners,
-                     refine_homography_flow)
-from .features import (ESTIMATORS, DescriptorIndex, Features, FrameAlignment, MatchConfig,
-                       _draw_matches, align_to_reference, find_features)
+from .features import (
+    ESTIMATORS,
+    DescriptorIndex,
+    Features,
+    FrameAlignment,
+    MatchConfig,
+    _draw_matches,
+    align_to_reference,
+    find_features,
+)
+from .polish import FlowConfig, FlowImage, flow_image, reference_corners, refine_homography_flow
 
 
 def flow_config(p: dict, full_long: int, work_long: int) -> FlowConfig:
@@ -66,8 +74,12 @@ def flow_config(p: dict, full_long: int, work_long: int) -> FlowConfig:
     levels = p["flow_levels"]
     if levels is None:
         levels = max(1, math.ceil(math.log2(max(flow_long / work_long, 1.0))))
-    return FlowConfig(window=p["flow_window"], levels=levels, size=p["flow_size"],
-                      max_shift_px=p["flow_max_shift_px"] * max(full_long / work_long, 1.0))
+    return FlowConfig(
+        window=p["flow_window"],
+        levels=levels,
+        size=p["flow_size"],
+        max_shift_px=p["flow_max_shift_px"] * max(full_long / work_long, 1.0),
+    )
 
 
 def working_size(p: dict, width: int, height: int) -> int | None:
@@ -91,16 +103,35 @@ class DetectConfig:
     pyramid_scale: float | None = None
 
     @classmethod
-    def from_params(cls, p: dict, width: int, height: int, keep_images: bool = False,
-                    pyramid_scale: float | None = None) -> "DetectConfig":
-        return cls(working_size(p, width, height), p["contrast"], p["max_features"],
-                   p["stretch_below"], keep_images, pyramid_scale)
+    def from_params(
+        cls,
+        p: dict,
+        width: int,
+        height: int,
+        keep_images: bool = False,
+        pyramid_scale: float | None = None,
+    ) -> DetectConfig:
+        return cls(
+            working_size(p, width, height),
+            p["contrast"],
+            p["max_features"],
+            p["stretch_below"],
+            keep_images,
+            pyramid_scale,
+        )
 
     def find(self, detector, image: np.ndarray) -> tuple[Features, tuple[int, int], bool]:
         """``(features, working (width, height), stretched)`` of one image."""
-        return find_features(detector, image, self.working_size, self.contrast,
-                             self.max_features, self.stretch_below, self.keep_images,
-                             self.pyramid_scale)
+        return find_features(
+            detector,
+            image,
+            self.working_size,
+            self.contrast,
+            self.max_features,
+            self.stretch_below,
+            self.keep_images,
+            self.pyramid_scale,
+        )
 
 
 @dataclass(frozen=True)
@@ -115,16 +146,25 @@ class FlowReference:
 
 def match_config(p: dict, seed: int = 0) -> MatchConfig:
     """The :class:`.features.MatchConfig` of the stage params ``p``."""
-    return MatchConfig(ratio=p["ratio"], estimator=p["estimator"],
-                       ransac_threshold=p["ransac_threshold"], min_inliers=p["min_inliers"],
-                       max_iters=p["max_iters"], confidence=p["confidence"],
-                       max_scale=p["max_scale"], seed=seed, rematch=p["rematch"],
-                       rematch_radius=p["rematch_radius"], rematch_from=p["rematch_from"],
-                       rematch_min_inliers=p["rematch_min_inliers"])
+    return MatchConfig(
+        ratio=p["ratio"],
+        estimator=p["estimator"],
+        ransac_threshold=p["ransac_threshold"],
+        min_inliers=p["min_inliers"],
+        max_iters=p["max_iters"],
+        confidence=p["confidence"],
+        max_scale=p["max_scale"],
+        seed=seed,
+        rematch=p["rematch"],
+        rematch_radius=p["rematch_radius"],
+        rematch_from=p["rematch_from"],
+        rematch_min_inliers=p["rematch_min_inliers"],
+    )
 
 
-def flow_reference(p: dict, reference: np.ndarray, width: int, height: int,
-                   work_long: int) -> FlowReference | None:
+def flow_reference(
+    p: dict, reference: np.ndarray, width: int, height: int, work_long: int
+) -> FlowReference | None:
     """The polish's reference data for ``reference`` (BGR or grey, ``width`` x ``height``),
     features found at ``work_long``; None when ``polish`` is ``none``."""
     if p["polish"] != "flow":
@@ -134,14 +174,27 @@ def flow_reference(p: dict, reference: np.ndarray, width: int, height: int,
     return FlowReference(image, reference_corners(image), config)
 
 
-def polish_alignment(result: FrameAlignment, image: np.ndarray, frame: Features,
-                     flow: FlowReference, seed: int, max_scale: float) -> FrameAlignment:
+def polish_alignment(
+    result: FrameAlignment,
+    image: np.ndarray,
+    frame: Features,
+    flow: FlowReference,
+    seed: int,
+    max_scale: float,
+) -> FrameAlignment:
     """Sub-pixel polish by sparse optical flow (:mod:`.polish`) of ``image`` (BGR or grey); a
     refused polish keeps the feature homography and records why."""
     support = frame.points[result.inliers[:, 0]]
     polished, info = refine_homography_flow(
-        flow_image(image, flow.config.size), flow.image, flow.corners, result.H,
-        replace(flow.config, seed=seed), support, max_scale, (image.shape[1], image.shape[0]))
+        flow_image(image, flow.config.size),
+        flow.image,
+        flow.corners,
+        result.H,
+        replace(flow.config, seed=seed),
+        support,
+        max_scale,
+        (image.shape[1], image.shape[0]),
+    )
     result.info.update(info)
     result.info["polished"] = polished is not None
     if polished is not None:
@@ -157,9 +210,17 @@ class _FrameJob:
     same for any number of threads.
     """
 
-    def __init__(self, stage: "FeatureMatcher", p: dict, capture: Capture, reference: Features,
-                 detect: DetectConfig, config: MatchConfig, flow: FlowReference | None,
-                 base_seed: int):
+    def __init__(
+        self,
+        stage: FeatureMatcher,
+        p: dict,
+        capture: Capture,
+        reference: Features,
+        detect: DetectConfig,
+        config: MatchConfig,
+        flow: FlowReference | None,
+        base_seed: int,
+    ):
         self.stage, self.p, self.capture, self.reference = stage, p, capture, reference
         self.detect, self.config, self.flow, self.base_seed = detect, config, flow, base_seed
         self.local = threading.local()
@@ -168,17 +229,20 @@ class _FrameJob:
         local = self.local
         if not hasattr(local, "detector"):
             local.detector = self.stage.make_detector(self.p)
-            local.index = DescriptorIndex(self.reference.descriptors, self.stage.binary,
-                                          self.p["matcher"], self.base_seed,
-                                          self.p["flann_checks"])
+            local.index = DescriptorIndex(
+                self.reference.descriptors,
+                self.stage.binary,
+                self.p["matcher"],
+                self.base_seed,
+                self.p["flann_checks"],
+            )
         return local.detector, local.index
 
     def __call__(self, i: int):
         """``(i, FrameAlignment or None, reason it is None, features, seconds)``."""
         capture = self.capture
         if not 0 <= i < len(capture.frames):
-            return i, None, f"not a frame of this capture ({len(capture.frames)} frames)", \
-                None, 0.0
+            return i, None, f"not a frame of this capture ({len(capture.frames)} frames)", None, 0.0
         start = time.perf_counter()
         image, why = capture.try_load(i)
         if image is None:
@@ -188,11 +252,13 @@ class _FrameJob:
         del image  # only the grey is used from here: a 5 MP float BGR frame is 60 MB a thread
         frame, _, stretched = self.detect.find(detector, grey)
         frame_config = replace(self.config, seed=(self.base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
-        result = align_to_reference(frame, self.reference, index, frame_config, capture.width,
-                                    capture.height)
+        result = align_to_reference(
+            frame, self.reference, index, frame_config, capture.width, capture.height
+        )
         if result.reason is None and self.flow is not None:
-            result = polish_alignment(result, grey, frame, self.flow, frame_config.seed,
-                                      self.p["max_scale"])
+            result = polish_alignment(
+                result, grey, frame, self.flow, frame_config.seed, self.p["max_scale"]
+            )
         if result.reason is None:  # the scorer's input, while the grey is at hand
             capture.grey_thumbnail(i, capture.thumbnail_size(), grey)
         result.info["stretched"] = stretched
@@ -207,8 +273,9 @@ def map_frames(job: _FrameJob, todo: list[int], threads: int | None):
         yield from pool.map(job, todo)
 
 
-def collect(results, ref_index: int, reference_info: dict,
-            keep_images: bool) -> tuple[Alignment, dict, list[float]]:
+def collect(
+    results, ref_index: int, reference_info: dict, keep_images: bool
+) -> tuple[Alignment, dict, list[float]]:
     """The :class:`Alignment` of the frame results (:class:`_FrameJob`), the features and
     inliers of the aligned frames (``keep_images``: for the debug picture) and the seconds
     each frame took."""
@@ -247,59 +314,80 @@ class FeatureMatcher(Stage):
 
     def run(self, ctx, capture: Capture, selection: Selection):
         p = ctx.params
-        detect = DetectConfig.from_params(p, capture.width, capture.height, ctx.debug_enabled,
-                                          self.pyramid_scale)
+        detect = DetectConfig.from_params(
+            p, capture.width, capture.height, ctx.debug_enabled, self.pyramid_scale
+        )
         ref_index = capture.reference
         reference_grey = as_grey(capture.load(ref_index))
         reference, work_size, ref_stretched = detect.find(self.make_detector(p), reference_grey)
         self._require_features(reference, capture, p)
         flow = flow_reference(p, reference_grey, capture.width, capture.height, max(work_size))
         todo = [i for i in dict.fromkeys(int(i) for i in selection.indices) if i != ref_index]
-        job = _FrameJob(self, p, capture, reference, detect, match_config(p), flow,
-                        ctx.stage_seed())
-        results = ctx.progress(map_frames(job, todo, p["threads"]), total=len(todo),
-                               desc=f"{ctx.stage_id}: matching")
+        job = _FrameJob(
+            self, p, capture, reference, detect, match_config(p), flow, ctx.stage_seed()
+        )
+        results = ctx.progress(
+            map_frames(job, todo, p["threads"]), total=len(todo), desc=f"{ctx.stage_id}: matching"
+        )
         alignment, kept, seconds = collect(
-            results, ref_index, {"reference": True, "n_features": len(reference),
-                                 "stretched": ref_stretched}, ctx.debug_enabled)
+            results,
+            ref_index,
+            {"reference": True, "n_features": len(reference), "stretched": ref_stretched},
+            ctx.debug_enabled,
+        )
         self._write_debug(ctx, reference, kept, alignment.info)
-        ctx.record.update(self._record(alignment, ref_index, len(reference), work_size,
-                                       seconds, p))
+        ctx.record.update(self._record(alignment, ref_index, len(reference), work_size, seconds, p))
         if len(alignment.aligned) == 1 and todo:
             raise self._none_aligned(alignment.dropped, len(todo), capture, ctx.stage_id, p)
         return {"alignment": alignment}
 
     def _require_features(self, reference: Features, capture: Capture, p: dict) -> None:
         if len(reference) < p["min_inliers"]:
-            raise StageError(f"the reference frame has only {len(reference)} {self.name} "
-                             f"features (need {p['min_inliers']})", path=capture.yaml_path,
-                             fix="use a more textured sample or view, raise working_size, or "
-                                 "lower min_inliers")
+            raise StageError(
+                f"the reference frame has only {len(reference)} {self.name} "
+                f"features (need {p['min_inliers']})",
+                path=capture.yaml_path,
+                fix="use a more textured sample or view, raise working_size, or lower min_inliers",
+            )
 
     @staticmethod
-    def _record(alignment: Alignment, ref_index: int, n_reference: int, work_size,
-                seconds: list[float], p: dict) -> dict:
+    def _record(
+        alignment: Alignment,
+        ref_index: int,
+        n_reference: int,
+        work_size,
+        seconds: list[float],
+        p: dict,
+    ) -> dict:
         info, dropped = alignment.info, alignment.dropped
         aligned = [i for i in alignment.homographies if i not in dropped]
         return dict(
-            reference=ref_index, reference_features=n_reference,
-            working_size=list(work_size), estimator=p["estimator"],
-            aligned=len(aligned), dropped=len(dropped), polish=p["polish"],
+            reference=ref_index,
+            reference_features=n_reference,
+            working_size=list(work_size),
+            estimator=p["estimator"],
+            aligned=len(aligned),
+            dropped=len(dropped),
+            polish=p["polish"],
             polished=sum(1 for i in aligned if info[i].get("polished")),
-            inliers_median=float(np.median([info[i]["n_inliers"] for i in aligned
-                                            if i != ref_index] or [0])),
-            seconds_per_frame=round(float(np.mean(seconds)), 4) if seconds else None)
+            inliers_median=float(
+                np.median([info[i]["n_inliers"] for i in aligned if i != ref_index] or [0])
+            ),
+            seconds_per_frame=round(float(np.mean(seconds)), 4) if seconds else None,
+        )
 
     @staticmethod
-    def _none_aligned(dropped: dict, n_todo: int, capture: Capture, stage_id: str,
-                      p: dict) -> StageError:
+    def _none_aligned(
+        dropped: dict, n_todo: int, capture: Capture, stage_id: str, p: dict
+    ) -> StageError:
         reasons = sorted(set(dropped.values()))
         return StageError(
             f"none of the {n_todo} selected frames could be aligned to the reference "
             f"({'; '.join(reasons[:2])}{'; ...' if len(reasons) > 2 else ''})",
             path=capture.yaml_path,
             fix=f"relax {stage_id}.min_inliers (now {p['min_inliers']}) or "
-                f"{stage_id}.ratio (now {p['ratio']:g}) with --set, or try another matcher")
+            f"{stage_id}.ratio (now {p['ratio']:g}) with --set, or try another matcher",
+        )
 
     def _write_debug(self, ctx, reference: Features, kept: dict, info: dict) -> None:
         if not ctx.debug_enabled or not kept:
@@ -319,80 +407,219 @@ MAX_FEATURES = 100_000
 MAX_SCALE = 100.0
 
 
-def _common_params(working_size: int, ratio: float, max_features: int, matcher: str,
-                   estimator: str = "ransac", polish: str = "flow"):
+def _common_params(
+    working_size: int,
+    ratio: float,
+    max_features: int,
+    matcher: str,
+    estimator: str = "ransac",
+    polish: str = "flow",
+):
     return (
-        Param("working_size", "int", working_size,
-              "long side in pixels of the image features are found on (null: full resolution)",
-              minimum=64, maximum=65536, nullable=True),
-        Param("max_downscale", "float", 4.0,
-              "find features at no less than the frame's long side / max_downscale, whatever "
-              "working_size says (large frames)", minimum=1.0, maximum=64.0),
-        Param("max_features", "int", max_features,
-              "keep at most this many strongest features per frame (null: all)", minimum=4,
-              maximum=MAX_FEATURES, nullable=True),
-        Param("ratio", "float", ratio, "Lowe's ratio test: best / second-best distance below this",
-              minimum=0.1, maximum=1.0),
-        Param("matcher", "str", matcher, "descriptor search: flann (kd-tree / LSH) or brute_force",
-              choices=("flann", "brute_force")),
-        Param("flann_checks", "int", 32, "FLANN leaves searched per query (more: slower, exact)",
-              minimum=1, maximum=100_000),
-        Param("estimator", "str", estimator,
-              "robust homography estimator (ransac as in the paper, or OpenCV USAC variants)",
-              choices=tuple(ESTIMATORS)),
-        Param("ransac_threshold", "float", 3.0,
-              "inlier reprojection threshold in full-resolution pixels", minimum=0.1,
-              maximum=100.0),
-        Param("min_inliers", "int", 15, "frames with fewer inliers are dropped", minimum=4,
-              maximum=MAX_FEATURES),
-        Param("rematch", "bool", True,
-              "guided matching for frames short of min_inliers: match again near where the first "
-              "homography sends each feature (ratio test among neighbours) and refit; recovers "
-              "feature-poor and repetitive frames"),
-        Param("rematch_radius", "float", 0.01,
-              "first guided-matching search radius, a fraction of the image diagonal",
-              minimum=0.0, maximum=0.2),
-        Param("rematch_from", "int", 6,
-              "guided matching starts from a first homography with at least this many inliers "
-              "(the result must still reach min_inliers)", minimum=4, maximum=MAX_FEATURES),
-        Param("rematch_min_inliers", "int", 30,
-              "inliers a guided re-match must reach (its matches are less distinctive than the "
-              "ratio test's: on a small repetitive frame a low count can lock one period off)",
-              minimum=4, maximum=MAX_FEATURES),
-        Param("max_iters", "int", 2000, "maximum robust-estimator iterations", minimum=10,
-              maximum=100_000),
-        Param("confidence", "float", 0.995, "robust-estimator confidence", minimum=0.5,
-              maximum=0.999999),
-        Param("max_scale", "float", 8.0,
-              "drop homographies that scale areas (at the inliers) beyond max_scale^2 or below "
-              "its inverse", minimum=1.0, maximum=MAX_SCALE),
-        Param("contrast", "str", "auto",
-              "grey normalisation before detection: stretch (1st..99th percentile to full "
-              "range), none, or auto (stretch frames that have fewer than stretch_below "
-              "features as they are)", choices=("auto", "stretch", "none")),
-        Param("stretch_below", "int", 100, "feature count below which auto stretches",
-              minimum=0, maximum=MAX_FEATURES),
-        Param("polish", "str", polish,
-              "sub-pixel polish of each homography at full resolution: flow (Lucas-Kanade "
-              "tracks of the reference's corners into the warped frame, RANSAC refit; a few ms "
-              "a frame, lets a small working_size reach full-resolution precision) or none",
-              choices=("none", "flow")),
-        Param("flow_window", "int", 25, "Lucas-Kanade window side in pixels (polish: flow)",
-              minimum=5, maximum=101),
-        Param("flow_levels", "int", None,
-              "Lucas-Kanade pyramid levels above the flow's resolution (polish: flow; null: one "
-              "per halving from there to the working resolution, at least one)",
-              minimum=0, maximum=8, nullable=True),
-        Param("flow_size", "int", 2048,
-              "long side of the images the flow runs on (polish: flow; larger frames are "
-              "downscaled: their pixels are softer than a 25 px window needs; null: full)",
-              minimum=64, maximum=65536, nullable=True),
-        Param("flow_max_shift_px", "float", 3.0,
-              "a polish that moves the feature inliers further than this many working-"
-              "resolution pixels is refused (polish: flow)", minimum=0.1, maximum=100.0),
-        Param("threads", "int", None,
-              "frames matched at once (null: one per CPU core); results do not depend on it",
-              minimum=1, maximum=256, nullable=True),
+        Param(
+            "working_size",
+            "int",
+            working_size,
+            "long side in pixels of the image features are found on (null: full resolution)",
+            minimum=64,
+            maximum=65536,
+            nullable=True,
+        ),
+        Param(
+            "max_downscale",
+            "float",
+            4.0,
+            "find features at no less than the frame's long side / max_downscale, whatever "
+            "working_size says (large frames)",
+            minimum=1.0,
+            maximum=64.0,
+        ),
+        Param(
+            "max_features",
+            "int",
+            max_features,
+            "keep at most this many strongest features per frame (null: all)",
+            minimum=4,
+            maximum=MAX_FEATURES,
+            nullable=True,
+        ),
+        Param(
+            "ratio",
+            "float",
+            ratio,
+            "Lowe's ratio test: best / second-best distance below this",
+            minimum=0.1,
+            maximum=1.0,
+        ),
+        Param(
+            "matcher",
+            "str",
+            matcher,
+            "descriptor search: flann (kd-tree / LSH) or brute_force",
+            choices=("flann", "brute_force"),
+        ),
+        Param(
+            "flann_checks",
+            "int",
+            32,
+            "FLANN leaves searched per query (more: slower, exact)",
+            minimum=1,
+            maximum=100_000,
+        ),
+        Param(
+            "estimator",
+            "str",
+            estimator,
+            "robust homography estimator (ransac as in the paper, or OpenCV USAC variants)",
+            choices=tuple(ESTIMATORS),
+        ),
+        Param(
+            "ransac_threshold",
+            "float",
+            3.0,
+            "inlier reprojection threshold in full-resolution pixels",
+            minimum=0.1,
+            maximum=100.0,
+        ),
+        Param(
+            "min_inliers",
+            "int",
+            15,
+            "frames with fewer inliers are dropped",
+            minimum=4,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "rematch",
+            "bool",
+            True,
+            "guided matching for frames short of min_inliers: match again near where the first "
+            "homography sends each feature (ratio test among neighbours) and refit; recovers "
+            "feature-poor and repetitive frames",
+        ),
+        Param(
+            "rematch_radius",
+            "float",
+            0.01,
+            "first guided-matching search radius, a fraction of the image diagonal",
+            minimum=0.0,
+            maximum=0.2,
+        ),
+        Param(
+            "rematch_from",
+            "int",
+            6,
+            "guided matching starts from a first homography with at least this many inliers "
+            "(the result must still reach min_inliers)",
+            minimum=4,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "rematch_min_inliers",
+            "int",
+            30,
+            "inliers a guided re-match must reach (its matches are less distinctive than the "
+            "ratio test's: on a small repetitive frame a low count can lock one period off)",
+            minimum=4,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "max_iters",
+            "int",
+            2000,
+            "maximum robust-estimator iterations",
+            minimum=10,
+            maximum=100_000,
+        ),
+        Param(
+            "confidence",
+            "float",
+            0.995,
+            "robust-estimator confidence",
+            minimum=0.5,
+            maximum=0.999999,
+        ),
+        Param(
+            "max_scale",
+            "float",
+            8.0,
+            "drop homographies that scale areas (at the inliers) beyond max_scale^2 or below "
+            "its inverse",
+            minimum=1.0,
+            maximum=MAX_SCALE,
+        ),
+        Param(
+            "contrast",
+            "str",
+            "auto",
+            "grey normalisation before detection: stretch (1st..99th percentile to full "
+            "range), none, or auto (stretch frames that have fewer than stretch_below "
+            "features as they are)",
+            choices=("auto", "stretch", "none"),
+        ),
+        Param(
+            "stretch_below",
+            "int",
+            100,
+            "feature count below which auto stretches",
+            minimum=0,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "polish",
+            "str",
+            polish,
+            "sub-pixel polish of each homography at full resolution: flow (Lucas-Kanade "
+            "tracks of the reference's corners into the warped frame, RANSAC refit; a few ms "
+            "a frame, lets a small working_size reach full-resolution precision) or none",
+            choices=("none", "flow"),
+        ),
+        Param(
+            "flow_window",
+            "int",
+            25,
+            "Lucas-Kanade window side in pixels (polish: flow)",
+            minimum=5,
+            maximum=101,
+        ),
+        Param(
+            "flow_levels",
+            "int",
+            None,
+            "Lucas-Kanade pyramid levels above the flow's resolution (polish: flow; null: one "
+            "per halving from there to the working resolution, at least one)",
+            minimum=0,
+            maximum=8,
+            nullable=True,
+        ),
+        Param(
+            "flow_size",
+            "int",
+            2048,
+            "long side of the images the flow runs on (polish: flow; larger frames are "
+            "downscaled: their pixels are softer than a 25 px window needs; null: full)",
+            minimum=64,
+            maximum=65536,
+            nullable=True,
+        ),
+        Param(
+            "flow_max_shift_px",
+            "float",
+            3.0,
+            "a polish that moves the feature inliers further than this many working-"
+            "resolution pixels is refused (polish: flow)",
+            minimum=0.1,
+            maximum=100.0,
+        ),
+        Param(
+            "threads",
+            "int",
+            None,
+            "frames matched at once (null: one per CPU core); results do not depend on it",
+            minimum=1,
+            maximum=256,
+            nullable=True,
+        ),
     )
 
 
@@ -402,16 +629,19 @@ class SiftMatcher(FeatureMatcher):
     name = "matcher.sift"
     summary = "SIFT features, ratio test, robust homography to the reference (the paper's)"
     params = _common_params(640, 0.75, 4000, "flann") + (
-        Param("contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0,
-              maximum=1.0),
+        Param(
+            "contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0, maximum=1.0
+        ),
     )
 
     def make_detector(self, p):
         # precise upscale: OpenCV's default doubling of the first octave shifts every
         # keypoint by a quarter pixel, which shows as corner error at scale changes
-        return cv2.SIFT_create(nfeatures=p["max_features"] or 0,
-                               contrastThreshold=p["contrast_threshold"],
-                               enable_precise_upscale=True)
+        return cv2.SIFT_create(
+            nfeatures=p["max_features"] or 0,
+            contrastThreshold=p["contrast_threshold"],
+            enable_precise_upscale=True,
+        )
 
 
 class OrbMatcher(FeatureMatcher):
@@ -431,16 +661,25 @@ class OrbMatcher(FeatureMatcher):
     binary = True
     pyramid_scale = 1.2
     params = _common_params(1280, 0.8, 3000, "brute_force", "usac_accurate") + (
-        Param("fast_threshold", "int", 12, "FAST corner threshold (grey levels)", minimum=1,
-              maximum=255),
-        Param("levels", "int", 5, "pyramid levels (scale factor 1.2 each)", minimum=1,
-              maximum=32),
+        Param(
+            "fast_threshold",
+            "int",
+            12,
+            "FAST corner threshold (grey levels)",
+            minimum=1,
+            maximum=255,
+        ),
+        Param("levels", "int", 5, "pyramid levels (scale factor 1.2 each)", minimum=1, maximum=32),
     )
 
     def make_detector(self, p):
         n = p["max_features"] or MAX_FEATURES
-        return cv2.ORB_create(nfeatures=n, scaleFactor=self.pyramid_scale,
-                              fastThreshold=p["fast_threshold"], nlevels=p["levels"])
+        return cv2.ORB_create(
+            nfeatures=n,
+            scaleFactor=self.pyramid_scale,
+            fastThreshold=p["fast_threshold"],
+            nlevels=p["levels"],
+        )
 
 
 class AkazeMatcher(FeatureMatcher):
@@ -451,23 +690,31 @@ class AkazeMatcher(FeatureMatcher):
     summary = "AKAZE binary features, ratio test, robust homography to the reference"
     binary = True
     params = _common_params(800, 0.8, 5000, "brute_force", "usac_accurate") + (
-        Param("threshold", "float", 0.0003, "AKAZE detector response threshold", minimum=0.0,
-              maximum=1.0),
+        Param(
+            "threshold",
+            "float",
+            0.0003,
+            "AKAZE detector response threshold",
+            minimum=0.0,
+            maximum=1.0,
+        ),
     )
 
     def make_detector(self, p):
         return cv2.xfeatures2d.AKAZE_create(threshold=p["threshold"])
 
 
-def match_pair(image: np.ndarray, reference: np.ndarray, method: str = "sift",
-               seed: int = 0, **params) -> FrameAlignment:
+def match_pair(
+    image: np.ndarray, reference: np.ndarray, method: str = "sift", seed: int = 0, **params
+) -> FrameAlignment:
     """Align one image to a reference outside any pipeline (tests, benchmarks): the stage's
     defaults for ``method`` (sift, orb, akaze) overridden by ``params``."""
     cls = {"sift": SiftMatcher, "orb": OrbMatcher, "akaze": AkazeMatcher}[method]
     p = cls.defaults() | params
     detector = cls().make_detector(p)
-    detect = DetectConfig.from_params(p, reference.shape[1], reference.shape[0],
-                                      pyramid_scale=cls.pyramid_scale)
+    detect = DetectConfig.from_params(
+        p, reference.shape[1], reference.shape[0], pyramid_scale=cls.pyramid_scale
+    )
     ref, ref_size, _ = detect.find(detector, reference)
     if len(ref) < 2:
         return FrameAlignment(None, f"reference has only {len(ref)} features", {})

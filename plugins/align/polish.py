@@ -29,6 +29,7 @@ right.
 
 Reference implementation; its result is tested against the simulator's true homographies.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -103,8 +104,12 @@ def flow_image(image: np.ndarray, size: int | None = None) -> FlowImage:
     return FlowImage(texture, (grey >= SATURATED).astype(np.uint8), to_flow)
 
 
-def reference_corners(reference: FlowImage, max_corners: int = 400,
-                      min_distance: float | None = None, quality: float = 0.001) -> np.ndarray:
+def reference_corners(
+    reference: FlowImage,
+    max_corners: int = 400,
+    min_distance: float | None = None,
+    quality: float = 0.001,
+) -> np.ndarray:
     """(N, 2) float32 Shi-Tomasi corners of the reference, none near clipped highlights (those
     move between views) nor within a window of the border.
 
@@ -123,34 +128,46 @@ def reference_corners(reference: FlowImage, max_corners: int = 400,
     unclipped[-12:, :] = 0
     unclipped[:, :12] = 0
     unclipped[:, -12:] = 0
-    corners = cv2.goodFeaturesToTrack(texture, max_corners, quality, min_distance,
-                                      mask=unclipped, blockSize=7)
+    corners = cv2.goodFeaturesToTrack(
+        texture, max_corners, quality, min_distance, mask=unclipped, blockSize=7
+    )
     return np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
 
 
-def _track(reference: np.ndarray, warped: np.ndarray, points: np.ndarray,
-           config: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
+def _track(
+    reference: np.ndarray, warped: np.ndarray, points: np.ndarray, config: FlowConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Forward-backward LK: ``(start points, end points)`` of the tracks that came back."""
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     win = (config.window, config.window)
     p0 = points.reshape(-1, 1, 2).astype(np.float32)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(reference, warped, p0, None, winSize=win,
-                                          maxLevel=config.levels, criteria=criteria)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(warped, reference, p1, None, winSize=win,
-                                           maxLevel=config.levels, criteria=criteria)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+        reference, warped, p0, None, winSize=win, maxLevel=config.levels, criteria=criteria
+    )
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
+        warped, reference, p1, None, winSize=win, maxLevel=config.levels, criteria=criteria
+    )
     a, b, back = p0.reshape(-1, 2), p1.reshape(-1, 2), p0b.reshape(-1, 2)
-    ok = (st1.ravel() > 0) & (st2.ravel() > 0) & \
-        (np.linalg.norm(back - a, axis=1) < FORWARD_BACKWARD_PX)
+    ok = (
+        (st1.ravel() > 0)
+        & (st2.ravel() > 0)
+        & (np.linalg.norm(back - a, axis=1) < FORWARD_BACKWARD_PX)
+    )
     h, w = warped.shape
     ok &= (b[:, 0] >= 0) & (b[:, 1] >= 0) & (b[:, 0] <= w - 1) & (b[:, 1] <= h - 1)
     return a[ok].astype(np.float64), b[ok].astype(np.float64)
 
 
-def refine_homography_flow(frame: FlowImage, reference: FlowImage, corners: np.ndarray,
-                           H: np.ndarray, config: FlowConfig,
-                           support: np.ndarray | None = None, max_scale: float = 8.0,
-                           frame_size: tuple[int, int] | None = None
-                           ) -> tuple[np.ndarray | None, dict]:
+def refine_homography_flow(
+    frame: FlowImage,
+    reference: FlowImage,
+    corners: np.ndarray,
+    H: np.ndarray,
+    config: FlowConfig,
+    support: np.ndarray | None = None,
+    max_scale: float = 8.0,
+    frame_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray | None, dict]:
     """Polish ``H`` (frame -> reference, full-resolution pixels): ``(refined H or None, info)``.
 
     ``frame``, ``reference``: :func:`flow_image` of the two images (same size and
@@ -171,53 +188,75 @@ def refine_homography_flow(frame: FlowImage, reference: FlowImage, corners: np.n
     # only corners whose window lies inside the frame, and off its highlights, once mapped there
     pad = config.window / 2.0 + 2.0
     in_frame = project_points(np.linalg.inv(current), corners)
-    seen = np.all(np.isfinite(in_frame), axis=1) & (in_frame[:, 0] >= pad) & \
-        (in_frame[:, 1] >= pad) & (in_frame[:, 0] <= fw - 1 - pad) & \
-        (in_frame[:, 1] <= fh - 1 - pad)
+    seen = (
+        np.all(np.isfinite(in_frame), axis=1)
+        & (in_frame[:, 0] >= pad)
+        & (in_frame[:, 1] >= pad)
+        & (in_frame[:, 0] <= fw - 1 - pad)
+        & (in_frame[:, 1] <= fh - 1 - pad)
+    )
     glare = cv2.dilate(frame.clipped, np.ones((config.window, config.window), np.uint8))
     xy = np.round(in_frame[seen]).astype(np.int64)
     seen[np.nonzero(seen)[0][glare[xy[:, 1], xy[:, 0]] > 0]] = False
     points = corners[seen]
     for _ in range(max(1, config.passes)):
-        warped = cv2.warpPerspective(frame.texture, current, (width, height),
-                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped = cv2.warpPerspective(
+            frame.texture,
+            current,
+            (width, height),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         ref_pts, warped_pts = _track(reference.texture, warped, points, config)
         info["flow_tracks"] = int(len(ref_pts))
         if len(ref_pts) < config.min_tracks:
-            info["flow_reason"] = (f"{len(ref_pts)} flow tracks survive the forward-backward "
-                                   f"check (need {config.min_tracks})")
+            info["flow_reason"] = (
+                f"{len(ref_pts)} flow tracks survive the forward-backward "
+                f"check (need {config.min_tracks})"
+            )
             return None, info
         src = project_points(np.linalg.inv(current), warped_pts)
         cv2.setRNGSeed(int(config.seed))
-        H_new, mask = cv2.findHomography(src.astype(np.float32), ref_pts.astype(np.float32),
-                                         cv2.RANSAC, config.threshold_px, maxIters=2000,
-                                         confidence=0.999)
+        H_new, mask = cv2.findHomography(
+            src.astype(np.float32),
+            ref_pts.astype(np.float32),
+            cv2.RANSAC,
+            config.threshold_px,
+            maxIters=2000,
+            confidence=0.999,
+        )
         if H_new is None or mask is None or abs(H_new[2, 2]) < 1e-12:
             info["flow_reason"] = "no homography fits the flow tracks"
             return None, info
         inl = mask.ravel().astype(bool)
         info["flow_inliers"] = int(inl.sum())
         if inl.sum() < config.min_tracks:
-            info["flow_reason"] = (f"{int(inl.sum())} flow tracks agree within "
-                                   f"{config.threshold_px:g} px (need {config.min_tracks})")
+            info["flow_reason"] = (
+                f"{int(inl.sum())} flow tracks agree within "
+                f"{config.threshold_px:g} px (need {config.min_tracks})"
+            )
             return None, info
         current = np.asarray(H_new, np.float64) / H_new[2, 2]
         residual = np.linalg.norm(project_points(current, src[inl]) - ref_pts[inl], axis=1)
-        info["flow_rmse_px"] = round(float(np.sqrt(np.mean(residual ** 2))), 4)
+        info["flow_rmse_px"] = round(float(np.sqrt(np.mean(residual**2))), 4)
         support_pts = src[inl]
     polished = np.linalg.inv(to_flow) @ current @ to_flow
     polished = polished / polished[2, 2]
     support_full = project_points(np.linalg.inv(to_flow), support_pts)
     check = support if support is not None and len(support) else support_full
-    shift = float(np.max(np.linalg.norm(project_points(polished, check)
-                                        - project_points(H_full, check), axis=1)))
+    shift = float(
+        np.max(
+            np.linalg.norm(project_points(polished, check) - project_points(H_full, check), axis=1)
+        )
+    )
     info["flow_shift_px"] = round(shift, 4)
     if shift > config.max_shift_px:
-        info["flow_reason"] = (f"the polish would move the feature inliers by {shift:.2f} px "
-                               f"(more than {config.max_shift_px:g}, flow_max_shift_px)")
+        info["flow_reason"] = (
+            f"the polish would move the feature inliers by {shift:.2f} px "
+            f"(more than {config.max_shift_px:g}, flow_max_shift_px)"
+        )
         return None, info
-    defect = homography_defect(polished, full_w, full_h, points=support_full,
-                               max_scale=max_scale)
+    defect = homography_defect(polished, full_w, full_h, points=support_full, max_scale=max_scale)
     if defect is not None:
         info["flow_reason"] = f"polished homography is degenerate: {defect}"
         return None, info

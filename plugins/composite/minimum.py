@@ -24,15 +24,15 @@ The module-level functions (:func:`composite_min`, :func:`min_over_frames`,
 :func:`composite_percentile`, :func:`composite_luma_min`) are the numpy/OpenCV references that
 fast kernels are parity-tested against.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from dataclasses import dataclass
 
 from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
@@ -52,6 +52,7 @@ Frames = Iterable[tuple[np.ndarray, np.ndarray]]
 
 
 # --------------------------------------------------------------------------- reference functions
+
 
 def composite_min(frames: Frames) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel, per-channel minimum over ``frames`` (``(warped, valid)`` pairs).
@@ -73,8 +74,9 @@ def composite_min(frames: Frames) -> tuple[np.ndarray, np.ndarray]:
     return acc, covered
 
 
-def min_over_frames(capture: Capture, homographies: dict[int, np.ndarray],
-                    indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
+def min_over_frames(
+    capture: Capture, homographies: dict[int, np.ndarray], indices: Iterable[int]
+) -> tuple[np.ndarray, np.ndarray]:
     """The paper's diffuse image: minimum over the frames ``indices`` warped to the reference.
 
     For each index in order: ``capture.load(i)`` (float32 BGR [0, 1]), warp with
@@ -109,8 +111,9 @@ def _stack(frames: Frames) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(images), np.stack(valids)
 
 
-def composite_percentile(frames: Frames, q: float,
-                         rows_per_band: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def composite_percentile(
+    frames: Frames, q: float, rows_per_band: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel, per-channel ``q``-th percentile (0..100) over the valid values of ``frames``.
 
     Same definition as ``numpy.percentile`` (linear interpolation between the sorted values at
@@ -182,10 +185,22 @@ def composite_luma_min(frames: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarr
 #: the seam parameters of compositor.min and compositor.min_opencl (issue 17): both default to
 #: the paper's plain minimum
 SEAM_PARAMS = (
-    Param("exposure", "bool", False, "scale each frame to the reference's exposure first (a "
-          "per-channel gain found on the overlap, glare excluded)"),
-    Param("feather_px", "int", 0, "fade each frame in over this many px from the edge of its "
-          "coverage, so no seam shows where it ends (0: hard edge)", minimum=0, maximum=512),
+    Param(
+        "exposure",
+        "bool",
+        False,
+        "scale each frame to the reference's exposure first (a "
+        "per-channel gain found on the overlap, glare excluded)",
+    ),
+    Param(
+        "feather_px",
+        "int",
+        0,
+        "fade each frame in over this many px from the edge of its "
+        "coverage, so no seam shows where it ends (0: hard edge)",
+        minimum=0,
+        maximum=512,
+    ),
 )
 
 
@@ -197,7 +212,7 @@ class SeamConfig:
     feather_px: int = 0
 
     @classmethod
-    def from_params(cls, params: dict) -> "SeamConfig":
+    def from_params(cls, params: dict) -> SeamConfig:
         return cls(bool(params.get("exposure", False)), int(params.get("feather_px", 0)))
 
     @property
@@ -215,9 +230,9 @@ def feather_weights(valid: np.ndarray, band_px: int) -> np.ndarray:
     return np.clip(distance / np.float32(band_px), 0.0, 1.0).astype(np.float32)
 
 
-def seamless_frames(frames: Frames, config: SeamConfig) -> tuple[list[tuple[np.ndarray,
-                                                                               np.ndarray]],
-                                                                   list[list[float]]]:
+def seamless_frames(
+    frames: Frames, config: SeamConfig
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[list[float]]]:
     """Reference function: the pre-pass that hides seams, on the stack of ``frames`` (the
     reference first); returns the adjusted ``(warped, valid)`` pairs and each frame's BGR gain.
 
@@ -261,8 +276,10 @@ def seamless_frames(frames: Frames, config: SeamConfig) -> tuple[list[tuple[np.n
 
 # --------------------------------------------------------------------------- stage plumbing
 
-def frames_to_use(capture: Capture, alignment: Alignment,
-                  scores: Scores) -> tuple[list[int], dict[int, str]]:
+
+def frames_to_use(
+    capture: Capture, alignment: Alignment, scores: Scores
+) -> tuple[list[int], dict[int, str]]:
     """The reference first, then ``scores.kept`` in order; kept frames without a homography are
     left out with a reason."""
     ref = capture.reference
@@ -291,11 +308,20 @@ def contact_sheet(thumbs: list[tuple[int, np.ndarray]], columns: int | None = No
         r, c = divmod(k, cols)
         y, x = pad + r * (th + pad), pad + c * (tw + pad)
         tile = np.clip(np.rint(thumb * 255), 0, 255).astype(np.uint8)
-        cv2.putText(tile, str(index), (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3,
-                    cv2.LINE_AA)
-        cv2.putText(tile, str(index), (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
-                    cv2.LINE_AA)
-        sheet[y:y + th, x:x + tw] = tile
+        cv2.putText(
+            tile, str(index), (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA
+        )
+        cv2.putText(
+            tile,
+            str(index),
+            (4, 16),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
+        sheet[y : y + th, x : x + tw] = tile
     return sheet
 
 
@@ -305,8 +331,7 @@ class _AlignedFrames:
 
     THUMB_WIDTH = 200
 
-    def __init__(self, ctx: StageContext, capture: Capture, alignment: Alignment,
-                 scores: Scores):
+    def __init__(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
         self.ctx = ctx
         self.capture = capture
         self.alignment = alignment
@@ -359,8 +384,9 @@ class _FrameCompositor(Stage):
             ctx.warn(f"frame {i} not composited: {reason}")
         if len(frames.used) == 1 and len(frames.order) > 1:
             ctx.warn("only the reference frame could be used: the result keeps its highlights")
-        ctx.record.update(composite_record(image, valid, frames.reference, frames.used,
-                                           frames.skipped))
+        ctx.record.update(
+            composite_record(image, valid, frames.reference, frames.used, frames.skipped)
+        )
         if ctx.debug_enabled:
             if frames.thumbs:
                 ctx.debug("aligned", contact_sheet(frames.thumbs))
@@ -369,13 +395,20 @@ class _FrameCompositor(Stage):
         return {"diffuse": Image(pixels=image, valid=valid, info=info)}
 
 
-def composite_record(image: np.ndarray, valid: np.ndarray, reference: np.ndarray | None,
-                     used: list[int], skipped: dict[int, str]) -> dict:
+def composite_record(
+    image: np.ndarray,
+    valid: np.ndarray,
+    reference: np.ndarray | None,
+    used: list[int],
+    skipped: dict[int, str],
+) -> dict:
     """What the compositor did, for report.json: frames, coverage, and how much darker than
     the reference the result is (the highlight it removed), on the 8-bit scale."""
-    record = {"frames_used": [int(i) for i in used],
-              "frames_skipped": {str(k): v for k, v in sorted(skipped.items())},
-              "coverage_fraction": float(valid.mean())}
+    record = {
+        "frames_used": [int(i) for i in used],
+        "frames_skipped": {str(k): v for k, v in sorted(skipped.items())},
+        "coverage_fraction": float(valid.mean()),
+    }
     if reference is not None and valid.any():
         darker = (reference - image).mean(axis=2)[valid] * 255.0
         record["mean_darkening_levels"] = float(darker.mean())
@@ -411,8 +444,16 @@ class MedianCompositor(_FrameCompositor):
 class PercentileCompositor(_FrameCompositor):
     name = "compositor.percentile"
     summary = "per-pixel q-th percentile over the aligned frames (0 = minimum, 50 = median)"
-    params = (Param("q", "float", 10.0, "percentile of each pixel's values over the frames "
-                    "(0 = minimum, 50 = median)", minimum=0.0, maximum=100.0),)
+    params = (
+        Param(
+            "q",
+            "float",
+            10.0,
+            "percentile of each pixel's values over the frames (0 = minimum, 50 = median)",
+            minimum=0.0,
+            maximum=100.0,
+        ),
+    )
     version = "1"
 
     def combine(self, ctx, frames):
@@ -429,8 +470,7 @@ class LumaMinCompositor(_FrameCompositor):
         image, valid, source = composite_luma_min(frames)
         counts = np.bincount(source[source >= 0].ravel(), minlength=len(frames.used))
         total = max(1, int(counts.sum()))
-        ctx.record["pixel_share"] = {str(i): float(c) / total
-                                     for i, c in zip(frames.used, counts)}
+        ctx.record["pixel_share"] = {str(i): float(c) / total for i, c in zip(frames.used, counts)}
         return image, valid
 
 
@@ -445,16 +485,38 @@ class ReferenceCompositor(Stage):
     def run(self, ctx, capture, alignment, scores):
         image = capture.load(capture.reference)
         valid = np.ones(image.shape[:2], dtype=bool)
-        ctx.record.update({"frames_used": [int(capture.reference)], "frames_skipped": {},
-                           "coverage_fraction": 1.0, "mean_darkening_levels": 0.0})
+        ctx.record.update(
+            {
+                "frames_used": [int(capture.reference)],
+                "frames_skipped": {},
+                "coverage_fraction": 1.0,
+                "mean_darkening_levels": 0.0,
+            }
+        )
         if ctx.debug_enabled:
             ctx.debug("composite", image)
         info = {"compositor": self.name, "frames_used": [int(capture.reference)]}
         return {"diffuse": Image(pixels=image, valid=valid, info=info)}
 
 
-__all__ = ["SEAM_PARAMS", "SeamConfig", "feather_weights", "seamless_frames", "MinCompositor",
-           "MedianCompositor", "PercentileCompositor", "LumaMinCompositor",
-           "ReferenceCompositor", "composite_min", "min_over_frames", "composite_percentile",
-           "composite_median", "composite_luma_min", "luminance", "frames_to_use",
-           "contact_sheet", "composite_record", "warp_to_reference"]
+__all__ = [
+    "SEAM_PARAMS",
+    "SeamConfig",
+    "feather_weights",
+    "seamless_frames",
+    "MinCompositor",
+    "MedianCompositor",
+    "PercentileCompositor",
+    "LumaMinCompositor",
+    "ReferenceCompositor",
+    "composite_min",
+    "min_over_frames",
+    "composite_percentile",
+    "composite_median",
+    "composite_luma_min",
+    "luminance",
+    "frames_to_use",
+    "contact_sheet",
+    "composite_record",
+    "warp_to_reference",
+]

@@ -12,9 +12,10 @@ frame plus the running buffer whatever the number of frames.
 Without an OpenCL device the stage runs ``compositor.min`` itself after one warning, or fails
 with exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 """
+
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -23,12 +24,19 @@ from difftex import opencl
 from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
 from difftex.errors import FrameError
-from difftex.imageio import to_float
-from difftex.plugins.composite.minimum import (SEAM_PARAMS, MinCompositor, SeamConfig,
-                                               _AlignedFrames, composite_record, contact_sheet,
-                                               frames_to_use, seamless_frames)
 from difftex.geometry import resize_transform, warp_to_reference
+from difftex.imageio import to_float
 from difftex.imaging import round_up
+from difftex.plugins.composite.minimum import (
+    SEAM_PARAMS,
+    MinCompositor,
+    SeamConfig,
+    _AlignedFrames,
+    composite_record,
+    contact_sheet,
+    frames_to_use,
+    seamless_frames,
+)
 from difftex.stage import Stage, StageContext
 
 KERNEL_FILE = "composite_min.cl"
@@ -37,9 +45,11 @@ LANES = 8
 #: work-group shape of min_update: 16 x 8 work items, i.e. 128 x 8 pixels
 LOCAL_SIZE = (16, 8)
 #: stored pixel type -> (OpenCL type, factor to [0, 1]) exactly as imageio.to_float scales
-PIXEL_TYPES = {np.dtype(np.uint8): ("uchar", np.float32(1 / 255)),
-               np.dtype(np.uint16): ("ushort", np.float32(1 / 65535)),
-               np.dtype(np.float32): ("float", np.float32(1.0))}
+PIXEL_TYPES = {
+    np.dtype(np.uint8): ("uchar", np.float32(1 / 255)),
+    np.dtype(np.uint16): ("ushort", np.float32(1 / 65535)),
+    np.dtype(np.float32): ("float", np.float32(1.0)),
+}
 THUMB_WIDTH = 200
 
 
@@ -56,6 +66,7 @@ class FusedMinimum:
 
     def __init__(self, ocl: opencl.OpenCLContext, width: int, height: int):
         import pyopencl as cl
+
         self.ocl = ocl
         self.width, self.height = int(width), int(height)
         self.padded_width = round_up(self.width, LANES)
@@ -78,6 +89,7 @@ class FusedMinimum:
         so do not change it before the next :meth:`add` or :meth:`result`.
         """
         import pyopencl as cl
+
         frame = np.asarray(frame)
         if frame.dtype not in PIXEL_TYPES:
             frame = to_float(frame)
@@ -92,11 +104,21 @@ class FusedMinimum:
         m = np.zeros(16, dtype=np.float32)
         m[:9] = np.linalg.inv(np.asarray(H, dtype=np.float64)).ravel()
         kernel = self._kernel("min_update", frame.dtype)
-        event = kernel(self.ocl.queue, (round_up(self.padded_width // LANES, LOCAL_SIZE[0]),
-                                        round_up(self.height, LOCAL_SIZE[1])),
-                       LOCAL_SIZE, frame_buf, np.int32(fw), np.int32(fh),
-                       m.view(cl.cltypes.float16)[0], self._running,
-                       np.int32(self.padded_width), np.int32(self.height))
+        event = kernel(
+            self.ocl.queue,
+            (
+                round_up(self.padded_width // LANES, LOCAL_SIZE[0]),
+                round_up(self.height, LOCAL_SIZE[1]),
+            ),
+            LOCAL_SIZE,
+            frame_buf,
+            np.int32(fw),
+            np.int32(fh),
+            m.view(cl.cltypes.float16)[0],
+            self._running,
+            np.int32(self.padded_width),
+            np.int32(self.height),
+        )
         self._pending = (event, frame_buf, frame)
         self.frames += 1
 
@@ -118,9 +140,17 @@ class FusedMinimum:
         out = opencl.output_buffer(self.ocl, image)
         covered = opencl.output_buffer(self.ocl, valid)
         finish = self._kernel("min_finish", np.dtype(np.uint8))
-        finish(self.ocl.queue, (round_up(self.width, 32), round_up(self.height, 4)), (32, 4),
-               self._running, np.int32(self.padded_width), np.int32(self.width),
-               np.int32(self.height), out, covered)
+        finish(
+            self.ocl.queue,
+            (round_up(self.width, 32), round_up(self.height, 4)),
+            (32, 4),
+            self._running,
+            np.int32(self.padded_width),
+            np.int32(self.width),
+            np.int32(self.height),
+            out,
+            covered,
+        )
         opencl.fetch(self.ocl, out, image)
         opencl.fetch(self.ocl, covered, valid)
         covered.release()
@@ -129,9 +159,12 @@ class FusedMinimum:
         return image, valid.view(bool)
 
 
-def min_over_frames_opencl(ocl: opencl.OpenCLContext, capture: Capture,
-                           homographies: dict[int, np.ndarray],
-                           indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
+def min_over_frames_opencl(
+    ocl: opencl.OpenCLContext,
+    capture: Capture,
+    homographies: dict[int, np.ndarray],
+    indices: Iterable[int],
+) -> tuple[np.ndarray, np.ndarray]:
     """:func:`~difftex.plugins.compositor.min_over_frames` on the device: same arguments (plus
     the context), same result within float rounding; raises :class:`FrameError` for a frame
     that cannot be loaded."""
@@ -155,8 +188,9 @@ def _try_load_raw(capture: Capture, index: int) -> tuple[np.ndarray | None, str 
         return None, exc.message
 
 
-def warped_thumbnail(image: np.ndarray, H, size: tuple[int, int],
-                     width: int = THUMB_WIDTH) -> np.ndarray:
+def warped_thumbnail(
+    image: np.ndarray, H, size: tuple[int, int], width: int = THUMB_WIDTH
+) -> np.ndarray:
     """The frame as warped onto the reference, at thumbnail size, for the contact sheet: the
     frame is shrunk first and warped small, so no full-size warp is ever made."""
     ref_w, ref_h = size
@@ -165,8 +199,11 @@ def warped_thumbnail(image: np.ndarray, H, size: tuple[int, int],
     fh, fw = image.shape[:2]
     ftw, fth = max(1, round(fw * tw / ref_w)), max(1, round(fh * tw / ref_w))
     small = cv2.resize(image, (ftw, fth), interpolation=cv2.INTER_AREA)
-    H_small = resize_transform(size, (tw, th)) @ np.asarray(H, dtype=np.float64) \
+    H_small = (
+        resize_transform(size, (tw, th))
+        @ np.asarray(H, dtype=np.float64)
         @ np.linalg.inv(resize_transform((fw, fh), (ftw, fth)))
+    )
     warped, valid = warp_to_reference(small, H_small, (tw, th))
     return np.where(valid[..., None], warped, 0.0).astype(np.float32)
 
@@ -223,8 +260,16 @@ class MinOpenclCompositor(Stage):
             acc.add(np.where(valid[..., None], warped, base).astype(np.float32), np.eye(3))
         image, valid = acc.result()
         ctx.record["gains_bgr"] = {str(i): g for i, g in zip(frames.used, gains)}
-        return self._finish(ctx, image, valid, frames.reference, frames.used, frames.order,
-                            frames.skipped, frames.thumbs)
+        return self._finish(
+            ctx,
+            image,
+            valid,
+            frames.reference,
+            frames.used,
+            frames.order,
+            frames.skipped,
+            frames.thumbs,
+        )
 
     def _finish(self, ctx, image, valid, reference, used, order, skipped, thumbs):
         for i, reason in sorted(skipped.items()):

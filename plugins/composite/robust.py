@@ -48,7 +48,6 @@ fraction (``unconfirmed_fraction``) and the mean confidence.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -57,197 +56,18 @@ from difftex.capture import Capture
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
-from .bands import BandLoader, band_halo, band_rows, estimate_gains, plan_frames
-from .emg import emg_composite, emg_envelope
-from .envelope import Combined, single_band_composite, two_band_composite
-from .exposure import ToneCurve, tone_curve_for, vignette_at
+from .bands import BandLoader, band_rows, estimate_gains, plan_frames
+from .combine import (
+    RobustConfig,
+    composite_bands,
+    confidence_record,
+    encode_outputs,
+    sensor_vignetting,
+)
+from .emg import emg_envelope
+from .exposure import tone_curve_for
 from .minimum import composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
-
-
-@dataclass(frozen=True)
-class RobustConfig:
-    """The stage's parameters, typed (see :attr:`RobustMinCompositor.params` for each)."""
-
-    k: float
-    iterations: int
-    min_support: int
-    noise: str
-    noise_scale: float
-    exposure: bool
-    gain_method: str
-    min_gain_correction: float
-    vignetting: bool
-    vignetting_output: str
-    method: str
-    glare_multiplier: float
-    lean_sigma_px: float
-    detail_glare_multiplier: float
-    noise_excess_weight: float
-    glare_sigma_px: float
-    glare_fine_sigma_px: float
-    outlier_sigma: float
-    low_sigma_px: float
-    k_low: float
-    glare_tolerance: float
-    glare_extrapolation: float
-    resolution_power: float
-    tone_curve: str
-    memory_mb: float
-
-    @classmethod
-    def from_params(cls, params) -> RobustConfig:
-        """The config of a stage's validated params (extra ones, such as OpenCL's, ignored)."""
-        return cls(**{f.name: params[f.name] for f in fields(cls)})
-
-    @property
-    def halo(self) -> int:
-        """Rows read around each band (:func:`~.bands.band_halo`)."""
-        return band_halo(
-            self.method,
-            self.glare_sigma_px,
-            self.glare_fine_sigma_px,
-            self.low_sigma_px,
-            self.lean_sigma_px,
-        )
-
-
-def combine_band(
-    stack: np.ndarray,
-    valid: np.ndarray,
-    resolution: np.ndarray,
-    noise: FrameNoise,
-    config: RobustConfig,
-    envelope: Callable | None,
-    keep: tuple[int, int] | None = None,
-) -> Combined:
-    """One band's stack combined by ``config.method``; ``envelope`` solves ``emg``'s.
-    ``keep``: the band's rows the caller keeps (``emg`` solves its envelope only there and
-    where the split lean needs it; other rows may be left 0); None: all."""
-    if config.method == "emg":
-        return emg_composite(
-            stack,
-            valid,
-            resolution,
-            noise,
-            k=config.k,
-            min_support=config.min_support,
-            glare_sigma=config.glare_sigma_px,
-            glare_fine_sigma=config.glare_fine_sigma_px,
-            resolution_power=config.resolution_power,
-            glare_multiplier=config.glare_multiplier,
-            outlier_sigma=config.outlier_sigma,
-            noise_excess_weight=config.noise_excess_weight,
-            detail_glare_multiplier=config.detail_glare_multiplier,
-            lean_sigma=config.lean_sigma_px,
-            envelope=envelope,
-            keep=keep,
-        )
-    if config.method == "two_band":
-        return two_band_composite(
-            stack,
-            valid,
-            resolution,
-            noise,
-            k=config.k,
-            iterations=config.iterations,
-            min_support=config.min_support,
-            low_sigma=config.low_sigma_px,
-            resolution_power=config.resolution_power,
-            k_low=config.k_low,
-            glare_tolerance=config.glare_tolerance,
-            glare_extrapolation=config.glare_extrapolation,
-        )
-    return single_band_composite(
-        stack,
-        valid,
-        noise,
-        k=config.k,
-        iterations=config.iterations,
-        min_support=config.min_support,
-    )
-
-
-def composite_bands(
-    ctx: StageContext,
-    loader: BandLoader,
-    noise: FrameNoise,
-    config: RobustConfig,
-    rows: int,
-    envelope: Callable | None,
-) -> tuple[Combined, int]:
-    """The whole reference image combined in bands of ``rows`` rows (each read with its halo,
-    only its own rows kept); returns the result (``high_band_frames`` 0 outside ``two_band``)
-    and the number of bands."""
-    height, width = loader.capture.height, loader.capture.width
-    halo = config.halo
-    whole = Combined(
-        np.zeros((height, width, 3), np.float32),
-        np.zeros((height, width), np.int32),
-        np.zeros((height, width), bool),
-        np.zeros((height, width), np.float32),
-    )
-    bands = list(range(0, height, rows))
-    for r0 in ctx.progress(bands, len(bands), f"{ctx.stage_id}: bands"):
-        r1 = min(height, r0 + rows)
-        a0, a1 = max(0, r0 - halo), min(height, r1 + halo)
-        inner = slice(r0 - a0, r0 - a0 + (r1 - r0))
-        result = combine_band(
-            *loader.band(a0, a1), noise, config, envelope, keep=(inner.start, inner.stop)
-        )
-        whole.value[r0:r1] = result.value[inner]
-        whole.agree[r0:r1] = result.agree[inner]
-        whole.covered[r0:r1] = result.covered[inner]
-        if result.high_band_frames is not None:
-            whole.high_band_frames[r0:r1] = result.high_band_frames[inner]
-    return whole, len(bands)
-
-
-def encode_outputs(
-    tone: ToneCurve,
-    value: np.ndarray,
-    covered: np.ndarray,
-    vignetting: float,
-    vignetting_output: str,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(diffuse, diffuse_flat)`` encoded with ``tone``, 0 where no frame covers: the flat one
-    has the reference's vignetting divided out of the linear value when ``diffuse`` keeps it."""
-    image = np.clip(tone.from_linear(value), 0.0, 1.0).astype(np.float32)
-    image[~covered] = 0.0
-    flat = image
-    if vignetting and vignetting_output == "reference":
-        height, width = covered.shape
-        ys, xs = np.mgrid[0:height, 0:width]
-        v_ref = vignette_at(xs, ys, width, height, vignetting)
-        flat = np.clip(
-            tone.from_linear(value / np.maximum(v_ref, 1e-3)[..., None]), 0.0, 1.0
-        ).astype(np.float32)
-        flat[~covered] = 0.0
-    return image, flat
-
-
-def sensor_vignetting(capture: Capture) -> float:
-    """The vignetting strength of the capture's ``metadata.sensor`` block (0 when none)."""
-    sensor = (capture.metadata or {}).get("sensor") or {}
-    return float(sensor.get("vignetting") or 0.0)
-
-
-def confidence_record(
-    whole: Combined, confidence: np.ndarray, unconfirmed: np.ndarray, method: str
-) -> dict:
-    """The record's agreement figures: mean confidence, median agreeing frames, the unconfirmed
-    fraction and, for ``two_band``, the median effective number of high-band frames."""
-    covered = whole.covered
-    record = {
-        "confidence_mean": float(confidence[covered].mean()) if covered.any() else 0.0,
-        "agreeing_frames_median": float(np.median(whole.agree[covered])) if covered.any() else 0,
-        "unconfirmed_fraction": float(unconfirmed.mean()),
-    }
-    if method == "two_band" and covered.any():
-        record["high_band_effective_frames_median"] = float(
-            np.median(whole.high_band_frames[covered])
-        )
-    return record
 
 
 class RobustMinCompositor(Stage):
@@ -601,14 +421,3 @@ class RobustMinCompositor(Stage):
         """The solver of ``method: emg``'s envelope, asked once per run: :func:`emg_envelope`
         (a subclass returns a faster one with the same signature and results)."""
         return emg_envelope
-
-
-__all__ = [
-    "RobustMinCompositor",
-    "RobustConfig",
-    "combine_band",
-    "composite_bands",
-    "encode_outputs",
-    "confidence_record",
-    "sensor_vignetting",
-]

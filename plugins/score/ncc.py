@@ -16,7 +16,8 @@ that sits at a different place in every frame. It dominates the grey variance of
 sample, so two perfectly aligned frames with their glare in different places correlate poorly
 (the synthetic glossy book of tests/glare_book.py: NCC 0.66 and 0.55 for frames with their true
 homographies), and the frame that would remove the reference's glare -- typically one from the
-side that sees the cover only partly -- is the one dropped. With ``glare_mask`` NCC skips the pixels where either image shows glare:
+side that sees the cover only partly -- is the one dropped. With ``glare_mask`` NCC skips the
+pixels where either image shows glare:
 near saturation in either, or where the low-passed log ratio of the two departs from its robust
 centre by more than ``glare_k`` robust sd (:func:`glare_free`). Exposure is a constant log ratio
 and texture cancels in it once both are aligned; a misalignment makes the ratio noisy
@@ -28,6 +29,7 @@ seeing 60 % of the reference is judged on that 60 %.
 Reference functions: :func:`masked_ncc`, :func:`glare_free`, :func:`score_frames`,
 :func:`choose_frames`; :func:`difftex.plugins.geometry.warp_to_reference` does the warping.
 """
+
 from __future__ import annotations
 
 import math
@@ -38,14 +40,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from difftex.errors import FrameError, StageError
 from difftex.artifacts import Alignment, Scores
 from difftex.capture import Capture
-from difftex.params import Param, StageConfig
-from difftex.stage import Stage
-
+from difftex.errors import FrameError, StageError
 from difftex.geometry import resize_transform, warp_to_reference
 from difftex.imaging import as_grey
+from difftex.params import Param, StageConfig
+from difftex.stage import Stage
 
 #: fewer valid pixels than this fraction of the reference: the overlap is too small to judge
 MIN_OVERLAP = 0.05
@@ -107,12 +108,16 @@ def glare_free(a: np.ndarray, b: np.ndarray, valid: np.ndarray, rule: GlareRule)
     valid = np.asarray(valid, dtype=bool)
     if valid.sum() < 2:
         return valid
-    ratio = (np.log(_normalised_blur(a, valid, rule.sigma) + 0.02)
-             - np.log(_normalised_blur(b, valid, rule.sigma) + 0.02))
+    ratio = np.log(_normalised_blur(a, valid, rule.sigma) + 0.02) - np.log(
+        _normalised_blur(b, valid, rule.sigma) + 0.02
+    )
     centre = float(np.median(ratio[valid]))
     spread = 1.4826 * float(np.median(np.abs(ratio[valid] - centre)))
-    glare = (np.abs(ratio - centre) > max(rule.k * spread, rule.floor)) \
-        | (a >= rule.saturation) | (b >= rule.saturation)
+    glare = (
+        (np.abs(ratio - centre) > max(rule.k * spread, rule.floor))
+        | (a >= rule.saturation)
+        | (b >= rule.saturation)
+    )
     if rule.grow > 0:
         kernel = np.ones((2 * rule.grow + 1, 2 * rule.grow + 1), np.uint8)
         glare = cv2.dilate(glare.astype(np.uint8), kernel).astype(bool)
@@ -123,8 +128,9 @@ class ReferenceGrid:
     """The reference prepared once for scoring: its grey image at the working size, and the map
     from full-resolution reference pixels to working pixels."""
 
-    def __init__(self, reference: np.ndarray, working_size: int | None = None,
-                 glare: GlareRule | None = None):
+    def __init__(
+        self, reference: np.ndarray, working_size: int | None = None, glare: GlareRule | None = None
+    ):
         self.glare = glare
         #: per scored frame, the fraction of its overlap left out as glare (with ``glare``)
         self.masked: list[float] = []
@@ -175,9 +181,13 @@ class ReferenceGrid:
         return warped, judged, float(valid.mean()), masked
 
 
-def score_frames(reference: np.ndarray, frames: dict[int, np.ndarray],
-                 homographies: dict[int, np.ndarray], working_size: int | None = None,
-                 glare: GlareRule | None = None) -> dict[int, tuple[float, float]]:
+def score_frames(
+    reference: np.ndarray,
+    frames: dict[int, np.ndarray],
+    homographies: dict[int, np.ndarray],
+    working_size: int | None = None,
+    glare: GlareRule | None = None,
+) -> dict[int, tuple[float, float]]:
     """Reference function: ``{index: (ncc, overlap)}`` for frames (BGR float) warped onto
     ``reference`` by their homographies; ``overlap`` is the valid fraction of the reference.
 
@@ -190,8 +200,9 @@ def score_frames(reference: np.ndarray, frames: dict[int, np.ndarray],
     return {i: grid.score(image, homographies[i]) for i, image in frames.items()}
 
 
-def choose_frames(ncc: dict[int, float], reference: int, fraction: float, threshold: float,
-                  min_frames: int) -> tuple[list[int], dict[int, str]]:
+def choose_frames(
+    ncc: dict[int, float], reference: int, fraction: float, threshold: float, min_frames: int
+) -> tuple[list[int], dict[int, str]]:
     """Reference function of the keep/drop rule: ``(kept, dropped reasons)``.
 
     Candidates are the non-reference frames; those with NCC above ``threshold`` pass. Of the
@@ -239,8 +250,14 @@ class ScorerConfig(StageConfig):
         return GlareRule(saturation=self.saturation, k=self.glare_k) if self.glare_mask else None
 
 
-def score_aligned(capture: Capture, alignment: Alignment, frames, config: ScorerConfig,
-                  threads: int | None = None, progress=iter):
+def score_aligned(
+    capture: Capture,
+    alignment: Alignment,
+    frames,
+    config: ScorerConfig,
+    threads: int | None = None,
+    progress=iter,
+):
     """(ncc, overlap, dropped, glare-masked fraction) of ``frames`` (aligned indices, the
     reference excluded) scored against the reference on ``threads`` threads (None: one per CPU
     core; ``progress`` wraps the iterator of results): NCC where defined, the covered fraction
@@ -259,16 +276,20 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
         except FrameError as exc:
             capture.unusable[i] = exc.message
             return i, exc.message, None
-        return i, None, grid.prepare(grey, (capture.width, capture.height),
-                                     alignment.homographies[i])
+        return (
+            i,
+            None,
+            grid.prepare(grey, (capture.width, capture.height), alignment.homographies[i]),
+        )
 
     def _record(i: int, value: float, cover: float, glare: float | None) -> None:
         overlap[i] = round(cover, 4)
         if glare is not None:
             masked[i] = round(glare, 4)
         if cover < config.min_overlap:
-            dropped[i] = (f"overlap {cover:.2f} of the reference below min_overlap "
-                          f"{config.min_overlap:g}")
+            dropped[i] = (
+                f"overlap {cover:.2f} of the reference below min_overlap {config.min_overlap:g}"
+            )
         if np.isfinite(value):
             ncc[i] = value
         elif i not in dropped:
@@ -288,18 +309,21 @@ def score_aligned(capture: Capture, alignment: Alignment, frames, config: Scorer
     return ncc, overlap, dropped, masked
 
 
-
-def none_passed(stage_id: str, capture: Capture, judged: dict[int, float], candidates: int,
-                threshold: float) -> StageError:
+def none_passed(
+    stage_id: str, capture: Capture, judged: dict[int, float], candidates: int, threshold: float
+) -> StageError:
     """The error when every aligned frame fails the threshold: the best NCC and a threshold
     that would let it pass."""
     best = max((v for i, v in judged.items() if i != capture.reference), default=None)
     best_text = f"best {best:.3f}" if best is not None else "none could be scored"
     relaxed = max(-1.0, round((best if best is not None else threshold) - 0.05, 2))
-    return StageError(f"all {candidates} aligned frames were rejected: none has NCC above "
-                      f"{threshold:g} ({best_text})", path=capture.yaml_path,
-                      fix=f"relax the threshold, e.g. --set {stage_id}.threshold={relaxed:g}"
-                          f", or check the alignment")
+    return StageError(
+        f"all {candidates} aligned frames were rejected: none has NCC above "
+        f"{threshold:g} ({best_text})",
+        path=capture.yaml_path,
+        fix=f"relax the threshold, e.g. --set {stage_id}.threshold={relaxed:g}"
+        f", or check the alignment",
+    )
 
 
 class NccScorer(Stage):
@@ -315,25 +339,69 @@ class NccScorer(Stage):
     inputs = {"capture": Capture, "alignment": Alignment}
     outputs = {"scores": Scores}
     params = (
-        Param("fraction", "float", 0.2, "keep this best fraction of the aligned frames",
-              minimum=0.0, maximum=1.0),
-        Param("threshold", "float", 0.75, "drop frames whose NCC is not above this",
-              minimum=-1.0, maximum=1.0),
-        Param("min_frames", "int", 3,
-              "keep at least this many passing frames when the fraction rounds to fewer",
-              minimum=0, maximum=100_000),
-        Param("working_size", "int", 640,
-              "long side in pixels of the images NCC is computed on (null: full resolution)",
-              minimum=32, maximum=65536, nullable=True),
-        Param("min_overlap", "float", MIN_OVERLAP,
-              "frames covering less than this fraction of the reference are dropped",
-              minimum=0.0, maximum=1.0),
-        Param("glare_mask", "bool", GLARE_MASK_DEFAULT,
-              "leave glare (near saturation, or far brighter than the other image) out of NCC"),
-        Param("glare_k", "float", 3.0, "glare: low-passed log ratio this many robust sd from "
-              "its median", minimum=1.0, maximum=100.0),
-        Param("saturation", "float", 0.92, "glare: grey values (0..1) at or above this",
-              minimum=0.5, maximum=1.0),
+        Param(
+            "fraction",
+            "float",
+            0.2,
+            "keep this best fraction of the aligned frames",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "threshold",
+            "float",
+            0.75,
+            "drop frames whose NCC is not above this",
+            minimum=-1.0,
+            maximum=1.0,
+        ),
+        Param(
+            "min_frames",
+            "int",
+            3,
+            "keep at least this many passing frames when the fraction rounds to fewer",
+            minimum=0,
+            maximum=100_000,
+        ),
+        Param(
+            "working_size",
+            "int",
+            640,
+            "long side in pixels of the images NCC is computed on (null: full resolution)",
+            minimum=32,
+            maximum=65536,
+            nullable=True,
+        ),
+        Param(
+            "min_overlap",
+            "float",
+            MIN_OVERLAP,
+            "frames covering less than this fraction of the reference are dropped",
+            minimum=0.0,
+            maximum=1.0,
+        ),
+        Param(
+            "glare_mask",
+            "bool",
+            GLARE_MASK_DEFAULT,
+            "leave glare (near saturation, or far brighter than the other image) out of NCC",
+        ),
+        Param(
+            "glare_k",
+            "float",
+            3.0,
+            "glare: low-passed log ratio this many robust sd from its median",
+            minimum=1.0,
+            maximum=100.0,
+        ),
+        Param(
+            "saturation",
+            "float",
+            0.92,
+            "glare: grey values (0..1) at or above this",
+            minimum=0.5,
+            maximum=1.0,
+        ),
     )
 
     def run(self, ctx, capture: Capture, alignment: Alignment):
@@ -341,21 +409,36 @@ class NccScorer(Stage):
         ref = capture.reference
         todo = [i for i in alignment.aligned if i != ref]
         ncc, overlap, dropped, masked = score_aligned(
-            capture, alignment, todo, config, progress=lambda results: ctx.progress(
-                results, total=len(todo), desc=f"{ctx.stage_id}: scoring"))
+            capture,
+            alignment,
+            todo,
+            config,
+            progress=lambda results: ctx.progress(
+                results, total=len(todo), desc=f"{ctx.stage_id}: scoring"
+            ),
+        )
         judged = {i: v for i, v in ncc.items() if i not in dropped}
-        kept, reasons = choose_frames(judged, ref, config.fraction, config.threshold,
-                                      config.min_frames)
+        kept, reasons = choose_frames(
+            judged, ref, config.fraction, config.threshold, config.min_frames
+        )
         dropped.update(reasons)
         passing = [i for i, v in judged.items() if i != ref and v > config.threshold]
-        ctx.record.update(candidates=len(todo), passing=len(passing), kept=kept,
-                          ncc={str(i): round(v, 4) for i, v in sorted(ncc.items())})
+        ctx.record.update(
+            candidates=len(todo),
+            passing=len(passing),
+            kept=kept,
+            ncc={str(i): round(v, 4) for i, v in sorted(ncc.items())},
+        )
         if config.glare_mask:
             ctx.record["glare_masked"] = {str(i): v for i, v in sorted(masked.items())}
         if todo and not passing:
             raise none_passed(ctx.stage_id, capture, judged, len(todo), config.threshold)
-        info = {"overlap": {str(k): v for k, v in sorted(overlap.items())},
-                "fraction": config.fraction, "threshold": config.threshold}
-        scores = Scores(ncc={i: float(v) for i, v in ncc.items()}, kept=kept,
-                        dropped=dropped, info=info)
+        info = {
+            "overlap": {str(k): v for k, v in sorted(overlap.items())},
+            "fraction": config.fraction,
+            "threshold": config.threshold,
+        }
+        scores = Scores(
+            ncc={i: float(v) for i, v in ncc.items()}, kept=kept, dropped=dropped, info=info
+        )
         return {"scores": scores}
