@@ -11,17 +11,15 @@ import yaml
 from difftex.artifacts import Image
 from difftex.capture import open_capture
 from difftex.errors import StageError
-from difftex.plugins.segment.floodfill import (
-    FloodfillSegmenter,
+from difftex.plugins.segment.background import (
     border_pixels,
     fit_background,
     mahalanobis,
-    mask_overlay,
     masked_mean_cov,
     refine_edges,
-    segment_floodfill,
     to_lab,
 )
+from difftex.plugins.segment.floodfill import FloodfillSegmenter, mask_overlay, segment_floodfill
 from difftex.stage import StageContext
 
 W, H = 400, 300
