@@ -42,7 +42,7 @@ from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
 from ..segment.floodfill import SegmentationError, segment_floodfill
-from .matcher import MAX_SCALE
+from .matcher_params import MAX_SCALE
 
 
 def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> int:
