@@ -35,7 +35,7 @@ CAPTURE_FILE = "capture.yaml"
 TRUTH_FILE = "ground_truth/truth.yaml"
 FRAME_CACHE_ENV = "DIFFTEX_FRAME_CACHE_MB"
 #: default frame cache: every frame of a 40 x 960x720 capture fits; at 5 MP it holds ten
-#: frames, so memory stays bounded however many frames there are (issue 15)
+#: frames, so memory stays bounded however many frames there are
 DEFAULT_FRAME_CACHE_MB = 160
 #: long side of the grey thumbnails kept per frame (:meth:`Capture.grey_thumbnail`): the
 #: scorer's working size, so scoring reads them instead of decoding every frame again

@@ -182,7 +182,7 @@ def composite_luma_min(frames: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 # --------------------------------------------------------------------------- seams
 
-#: the seam parameters of compositor.min and compositor.min_opencl (issue 17): both default to
+#: the seam parameters of compositor.min and compositor.min_opencl: both default to
 #: the paper's plain minimum
 SEAM_PARAMS = (
     Param(

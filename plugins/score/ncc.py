@@ -11,7 +11,7 @@ black outside a frame never counts as disagreement. Grey rather than per-channel
 colour of highlights changes between views while the structure that alignment errors disturb
 is the same in every channel; a third of the work too.
 
-Glare (``glare_mask``, issue 17): a flash glare is an additive, smooth, often saturating blob
+Glare (``glare_mask``): a flash glare is an additive, smooth, often saturating blob
 that sits at a different place in every frame. It dominates the grey variance of a glossy
 sample, so two perfectly aligned frames with their glare in different places correlate poorly
 (the synthetic glossy book of tests/glare_book.py: NCC 0.66 and 0.55 for frames with their true
