@@ -113,6 +113,10 @@ class Sandbox:
         self._n += 1
         return self.outs / f"out{self._n}"
 
+    def run_argv(self, out: Path, *flags: str) -> list[str]:
+        """``difftex run`` of the tiny pipeline on the sandbox capture into ``out``."""
+        return ["run", str(self.pipeline), "--capture", str(self.cap), "--out", str(out), *flags]
+
     def work_file(self, name: str, text: str | bytes) -> Path:
         path = self.root / "work" / name
         if path.is_symlink() or path.exists():

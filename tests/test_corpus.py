@@ -86,17 +86,7 @@ def populated_cache(tmp_path_factory):
     box = fz.Sandbox(root / "box")
     cache = root / "cache"
     with env_and_cwd({"DIFFTEX_CACHE_DIR": str(cache)}, box.root / "cwd"):
-        rc, _, err = fz.invoke(
-            [
-                "run",
-                str(box.pipeline),
-                "--capture",
-                str(box.cap),
-                "--out",
-                str(box.fresh_out()),
-                "--no-debug",
-            ]
-        )
+        rc, _, err = fz.invoke(box.run_argv(box.fresh_out(), "--no-debug"))
     assert rc == 0, err
     return cache
 

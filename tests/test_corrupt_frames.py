@@ -115,6 +115,12 @@ def cli(argv: list[str]) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
+def run_default(capture, out, *flags: str) -> tuple[int, str]:
+    """:func:`cli` running pipelines/default.yaml on ``capture`` into ``out``."""
+    default = REPO / "pipelines" / "default.yaml"
+    return cli(["run", str(default), "--capture", str(capture), "--out", str(out), *flags])
+
+
 @pytest.fixture()
 def isolated_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
@@ -204,21 +210,7 @@ def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_pa
     run on the capture without those frames (losing the three best views costs accuracy:
     diffuse_mse 6.4 -> about 22 at this size, damaged or left out alike)."""
     clean_out = tmp_path / "clean"
-    assert (
-        cli(
-            [
-                "run",
-                str(REPO / "pipelines" / "default.yaml"),
-                "--capture",
-                str(sim_capture),
-                "--out",
-                str(clean_out),
-                "--no-cache",
-                "--no-debug",
-            ]
-        )[0]
-        == 0
-    )
+    assert run_default(sim_capture, clean_out, "--no-cache", "--no-debug")[0] == 0
     clean = json.loads((clean_out / "report.json").read_text())
     used = [i for i in clean["frames"]["used"] if i != 0]
     assert len(used) == 3
@@ -232,18 +224,7 @@ def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_pa
         expected[str(index)] = reason
     save(root, doc)
     out = tmp_path / "out"
-    rc, err = cli(
-        [
-            "run",
-            str(REPO / "pipelines" / "default.yaml"),
-            "--capture",
-            str(root),
-            "--out",
-            str(out),
-            "--no-cache",
-            "--no-debug",
-        ]
-    )
+    rc, err = run_default(root, out, "--no-cache", "--no-debug")
     assert rc == 0, err
     report = json.loads((out / "report.json").read_text())
     frames = report["frames"]
@@ -254,21 +235,7 @@ def test_a_fifth_of_the_frames_damaged_still_gives_a_texture(sim_capture, tmp_pa
     assert (out / "texture.png").is_file() and len(frames["used"]) >= 3
     removed_out = tmp_path / "removed"
     removed = without_frames(sim_capture, tmp_path / "removed-cap", used)
-    assert (
-        cli(
-            [
-                "run",
-                str(REPO / "pipelines" / "default.yaml"),
-                "--capture",
-                str(removed),
-                "--out",
-                str(removed_out),
-                "--no-cache",
-                "--no-debug",
-            ]
-        )[0]
-        == 0
-    )
+    assert run_default(removed, removed_out, "--no-cache", "--no-debug")[0] == 0
     baseline = json.loads((removed_out / "report.json").read_text())["metrics"]
     metrics = report["metrics"]
     assert metrics["diffuse_mse"] < 1.25 * baseline["diffuse_mse"] + 1.0, (metrics, baseline)
@@ -348,42 +315,14 @@ def test_silent_jpeg_desync_is_not_used(sim_capture, tmp_path, isolated_cache, m
     each is dropped as desynchronised, and the run still makes its texture."""
     root, doc = jpeg_capture(sim_capture, tmp_path / "cap")
     out_clean = tmp_path / "clean"
-    assert (
-        cli(
-            [
-                "run",
-                str(REPO / "pipelines" / "default.yaml"),
-                "--capture",
-                str(root),
-                "--out",
-                str(out_clean),
-                "--no-cache",
-                "--no-debug",
-            ]
-        )[0]
-        == 0
-    )
+    assert run_default(root, out_clean, "--no-cache", "--no-debug")[0] == 0
     used = [
         i for i in json.loads((out_clean / "report.json").read_text())["frames"]["used"] if i != 0
     ]
     silent = [i for i in used if silent_desync(root, doc, i, monkeypatch)]
     assert len(silent) >= 2, "too few silent desyncs found to test with"
     out = tmp_path / "out"
-    assert (
-        cli(
-            [
-                "run",
-                str(REPO / "pipelines" / "default.yaml"),
-                "--capture",
-                str(root),
-                "--out",
-                str(out),
-                "--no-cache",
-                "--no-debug",
-            ]
-        )[0]
-        == 0
-    )
+    assert run_default(root, out, "--no-cache", "--no-debug")[0] == 0
     frames = json.loads((out / "report.json").read_text())["frames"]
     assert not set(silent) & set(frames["used"]), (silent, frames["used"], frames["dropped"])
     for i in silent:
@@ -413,17 +352,7 @@ def test_silent_desync_of_the_reference_is_refused(tmp_path, isolated_cache):
     doc = yaml.safe_load((root / "capture.yaml").read_text())
     install(root, doc, 0, ".jpg", (FIXTURES / "desync-reference.jpg").read_bytes())
     save(root, doc)
-    code, err = cli(
-        [
-            "run",
-            str(REPO / "pipelines" / "default.yaml"),
-            "--capture",
-            str(root),
-            "--out",
-            str(tmp_path / "out"),
-            "--no-debug",
-        ]
-    )
+    code, err = run_default(root, tmp_path / "out", "--no-debug")
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1, err
     assert "libjpeg does not report" in err and "damaged-0000.jpg" in err, err
@@ -512,17 +441,7 @@ def test_absurd_float_tiff_values_are_refused(tmp_path, isolated_cache, value, r
     doc["reference"] = 0
     save(root, doc)
     out = tmp_path / "out"
-    rc, err = cli(
-        [
-            "run",
-            str(REPO / "pipelines" / "default.yaml"),
-            "--capture",
-            str(root),
-            "--out",
-            str(out),
-            "--no-debug",
-        ]
-    )
+    rc, err = run_default(root, out, "--no-debug")
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert "frames/0000.tif" in err and reason in err, err
     assert not out.exists()
@@ -547,17 +466,7 @@ def test_a_2_gib_frame_is_dropped_by_its_size_before_it_is_read(tmp_path, isolat
     capture.digest()  # does not read the padded file either
     sparse_frame(root / doc["frames"][0]["image"])
     out = tmp_path / "out"
-    rc, err = cli(
-        [
-            "run",
-            str(REPO / "pipelines" / "default.yaml"),
-            "--capture",
-            str(root),
-            "--out",
-            str(out),
-            "--no-debug",
-        ]
-    )
+    rc, err = run_default(root, out, "--no-debug")
     assert rc == 2 and "frames/0000.png" in err and "2147483648 bytes" in err, err
     assert not out.exists()
 

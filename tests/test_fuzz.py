@@ -338,16 +338,7 @@ def test_capture_yaml_mutations_run_or_refuse(sandbox):
             out = sandbox.fresh_out()
             check_contract(
                 sandbox,
-                [
-                    "run",
-                    str(sandbox.pipeline),
-                    "--capture",
-                    str(sandbox.cap),
-                    "--out",
-                    str(out),
-                    "--no-cache",
-                    "--no-debug",
-                ],
+                sandbox.run_argv(out, "--no-cache", "--no-debug"),
                 "capture-run",
                 out,
             )
@@ -370,16 +361,7 @@ def test_truth_yaml_mutations_run_or_refuse(sandbox):
     assert (
         check_contract(
             sandbox,
-            [
-                "run",
-                str(sandbox.pipeline),
-                "--capture",
-                str(sandbox.cap),
-                "--out",
-                str(out),
-                "--no-cache",
-                "--no-debug",
-            ],
+            sandbox.run_argv(out, "--no-cache", "--no-debug"),
             "truth-run",
             out,
         )
@@ -398,16 +380,7 @@ def test_truth_yaml_mutations_run_or_refuse(sandbox):
             out = sandbox.fresh_out()
             check_contract(
                 sandbox,
-                [
-                    "run",
-                    str(sandbox.pipeline),
-                    "--capture",
-                    str(sandbox.cap),
-                    "--out",
-                    str(out),
-                    "--no-cache",
-                    "--no-debug",
-                ],
+                sandbox.run_argv(out, "--no-cache", "--no-debug"),
                 "truth-run",
                 out,
             )
@@ -424,16 +397,7 @@ def test_truth_yaml_mutations_run_or_refuse(sandbox):
             assert (
                 check_contract(
                     sandbox,
-                    [
-                        "run",
-                        str(sandbox.pipeline),
-                        "--capture",
-                        str(sandbox.cap),
-                        "--out",
-                        str(out),
-                        "--no-cache",
-                        "--no-debug",
-                    ],
+                    sandbox.run_argv(out, "--no-cache", "--no-debug"),
                     "truth-run",
                     out,
                 )
@@ -793,16 +757,7 @@ def test_frame_paths_never_leave_the_capture(sandbox):
                 out = sandbox.fresh_out()
                 rc = check_contract(
                     sandbox,
-                    [
-                        "run",
-                        str(sandbox.pipeline),
-                        "--capture",
-                        str(sandbox.cap),
-                        "--out",
-                        str(out),
-                        "--no-cache",
-                        "--no-debug",
-                    ],
+                    sandbox.run_argv(out, "--no-cache", "--no-debug"),
                     "frame-path",
                     out,
                 )
@@ -834,15 +789,7 @@ def test_out_directories_that_must_not_be_written(sandbox):
     ):
         rc = check_contract(
             sandbox,
-            [
-                "run",
-                str(sandbox.pipeline),
-                "--capture",
-                str(sandbox.cap),
-                "--out",
-                str(out),
-                "--no-cache",
-            ],
+            sandbox.run_argv(out, "--no-cache"),
             "out-policy",
             names=(str(out),),
         )
@@ -855,16 +802,7 @@ def test_out_directories_that_must_not_be_written(sandbox):
         (out / name).symlink_to(target)
         rc = check_contract(
             sandbox,
-            [
-                "run",
-                str(sandbox.pipeline),
-                "--capture",
-                str(sandbox.cap),
-                "--out",
-                str(out),
-                "--no-cache",
-                "--overwrite",
-            ],
+            sandbox.run_argv(out, "--no-cache", "--overwrite"),
             "out-policy",
             names=(str(out),),
         )
