@@ -166,3 +166,35 @@ def test_tilted_warp_blurs_where_it_minifies():
 def test_unknown_kernel_is_refused():
     with pytest.raises(ValueError, match="kernel must be one of"):
         warp_image(source_image(), np.eye(3), (10, 10), "nearest")
+
+
+def test_band_loader_warps_with_the_kernel_alike_in_every_band(tmp_path):
+    from helpers import write_capture
+
+    from difftex.capture import open_capture
+    from difftex.plugins.composite.bands import BandLoader, FramePlan
+    from difftex.plugins.composite.exposure import ToneCurve
+
+    capture = open_capture(write_capture(tmp_path / "cap", n_frames=2, size=(64, 48)))
+    # frame 1 shrinks by 1.6 onto the reference: the prefilter blurs it
+    H = np.array([[0.62, 0.02, 4.0], [-0.01, 0.6, 3.0], [1e-4, 0.0, 1.0]])
+    tone = ToneCurve("srgb")
+
+    def loader(kernel):
+        plans = [FramePlan(0, np.eye(3)), FramePlan(1, H)]
+        return BandLoader(capture, plans, tone, 0.0, keep_frames=True, kernel=kernel)
+
+    linear = tone.to_linear(capture.load(1))
+    whole = loader("sharp").band(0, 48)
+    expected, ok = warp_image(linear, H, (64, 48), "sharp")
+    np.testing.assert_array_equal(whole[1][1], ok)
+    np.testing.assert_allclose(whole[0][1], expected, atol=1e-6)
+    sharp = loader("sharp")
+    top, bottom = sharp.band(0, 20), sharp.band(20, 48)
+    np.testing.assert_allclose(np.concatenate([top[0], bottom[0]], axis=1), whole[0], atol=1e-5)
+    bilinear = loader("bilinear").band(0, 48)
+    reference, _ = warp_to_reference(linear, H, (64, 48))
+    assert bilinear[0][1].tobytes() == reference.tobytes()
+    assert np.abs(bilinear[0][1] - whole[0][1])[ok].mean() > 1e-3
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        loader("cubic")

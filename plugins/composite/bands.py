@@ -6,6 +6,11 @@ each band holds about ``TEMPORARIES x frames x width x 3 x 4`` bytes per row, an
 height is chosen so that this stays under ``memory_mb`` (:func:`band_rows`; a halo of rows
 around each band keeps the low bands exact, :func:`band_halo`). With one band every frame is
 decoded once; with more, once per band.
+
+Warp kernel (``kernel``): ``bilinear`` is :func:`~difftex.geometry.warp_to_reference` as ever;
+``bicubic``, ``lanczos`` and ``sharp`` go through
+:func:`~difftex.plugins.composite.resample.warp_image` (prefiltered where a frame minifies, with
+the blur levels of the whole reference so that every band blurs alike).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from difftex.geometry import warp_to_reference
 
 from .exposure import ToneCurve, frame_gain, vignette_at
 from .jacobian import inverse_map, warp_resolution
+from .resample import KERNELS, prefilter_levels, warp_image
 
 #: bytes of temporaries per stacked float32 sample during combination (sort, masks, weights)
 TEMPORARIES = 12
@@ -51,14 +57,29 @@ class BandLoader:
         vignetting: float,
         keep_frames: bool,
         reapply_reference_vignette: bool = True,
+        kernel: str = "bilinear",
     ):
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, not {kernel!r}")
         self.capture = capture
         self.plans = plans
         self.tone = tone
         self.vignetting = vignetting
         self.keep = keep_frames
         self.reapply = reapply_reference_vignette
+        self.kernel = kernel
         self.decodes = 0
+
+    def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int):
+        """``image`` (the plan's frame) warped onto reference rows [r0, r1) with the kernel."""
+        cap = self.capture
+        shift = np.array([[1.0, 0, 0], [0, 1.0, -r0], [0, 0, 1.0]])
+        if self.kernel == "bilinear":
+            return warp_to_reference(image, shift @ plan.H, (cap.width, r1 - r0))
+        levels = prefilter_levels(plan.H, image.shape, (cap.width, cap.height))
+        return warp_image(
+            image, shift @ plan.H, (cap.width, r1 - r0), self.kernel, prefilter=True, levels=levels
+        )
 
     def linear(self, plan: FramePlan) -> np.ndarray:
         if plan.linear is not None:
@@ -78,7 +99,6 @@ class BandLoader:
         stack = np.empty((n, h, width, 3), np.float32)
         valid = np.empty((n, h, width), bool)
         resolution = np.empty((n, h, width), np.float32)
-        shift = np.array([[1.0, 0, 0], [0, 1.0, -r0], [0, 0, 1.0]])
         ys, xs = np.mgrid[r0:r1, 0:width].astype(np.float64)
         v_ref = (
             vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
@@ -86,7 +106,7 @@ class BandLoader:
             else np.ones(xs.shape, np.float32)
         )
         for k, plan in enumerate(self.plans):
-            warped, ok = warp_to_reference(self.linear(plan), shift @ plan.H, (width, h))
+            warped, ok = self._warp(self.linear(plan), plan, r0, r1)
             if self.vignetting:
                 qx, qy, _ = inverse_map(plan.H, xs, ys)
                 v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
