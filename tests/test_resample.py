@@ -198,3 +198,69 @@ def test_band_loader_warps_with_the_kernel_alike_in_every_band(tmp_path):
     assert np.abs(bilinear[0][1] - whole[0][1])[ok].mean() > 1e-3
     with pytest.raises(ValueError, match="kernel must be one of"):
         loader("cubic")
+
+
+# --------------------------------------------------------------------------- the min compositors
+
+#: frame -> reference homographies of a 96x72 capture (frame 0 is the reference); frame 2 shrinks
+HOMS = {
+    0: np.eye(3),
+    1: np.array([[1.02, 0.03, -2.5], [-0.02, 0.99, 1.7], [1e-4, -5e-5, 1.0]]),
+    2: np.array([[0.7, 0.01, 12.0], [0.0, 0.72, 9.0], [2e-4, 0.0, 1.0]]),
+    3: np.array([[0.98, -0.04, 3.1], [0.03, 1.01, -2.2], [-1e-4, 1e-4, 1.0]]),
+}
+
+
+def min_inputs(tmp_path):
+    from helpers import write_capture
+
+    from difftex.artifacts import Alignment, Scores
+    from difftex.capture import open_capture
+
+    capture = open_capture(write_capture(tmp_path / "cap", n_frames=4, size=(96, 72)))
+    alignment = Alignment(homographies=dict(HOMS))
+    scores = Scores(ncc={i: 0.9 for i in HOMS}, kept=list(HOMS))
+    return {"capture": capture, "alignment": alignment, "scores": scores}
+
+
+def run_min(cls, inputs, **params):
+    from difftex.stage import StageContext
+
+    ctx = StageContext("composite", cls.defaults() | params, seed=0)
+    return ctx, cls().run(ctx, **inputs)["diffuse"]
+
+
+@pytest.mark.parametrize("kernel", ["bicubic", "lanczos", "sharp"])
+def test_compositor_min_warps_with_the_kernel(tmp_path, kernel):
+    from difftex.plugins.composite.minimum import MinCompositor, composite_min
+
+    inputs = min_inputs(tmp_path)
+    capture = inputs["capture"]
+    ctx, out = run_min(MinCompositor, inputs, kernel=kernel)
+    size = (capture.width, capture.height)
+    expected, covered = composite_min(
+        warp_image(capture.load(i), HOMS[i], size, kernel) for i in HOMS
+    )
+    np.testing.assert_array_equal(out.pixels, expected)
+    np.testing.assert_array_equal(out.valid, covered)
+    assert ctx.record["warp_kernel"] == kernel
+    _, bilinear = run_min(MinCompositor, inputs)
+    assert np.abs(bilinear.pixels - out.pixels).mean() > 1e-3
+
+
+@pytest.mark.parametrize("kernel", ["bicubic", "sharp"])
+def test_compositor_min_opencl_equals_compositor_min_with_the_kernel(ocl, tmp_path, kernel):
+    from difftex.plugins.composite.minimum import MinCompositor
+    from difftex.plugins.composite.minimum_opencl import MinOpenclCompositor
+
+    inputs = min_inputs(tmp_path)
+    _, ref = run_min(MinCompositor, inputs, kernel=kernel)
+    ctx, out = run_min(MinOpenclCompositor, inputs, kernel=kernel)
+    np.testing.assert_array_equal(out.valid, ref.valid)
+    np.testing.assert_allclose(out.pixels, ref.pixels, atol=1e-6)
+    assert ctx.record["warp_kernel"] == kernel
+    assert ctx.record["opencl_device"] == ocl.description
+    # with feathering too: the seam pre-pass runs on the kernel's warps
+    _, ref_f = run_min(MinCompositor, inputs, kernel=kernel, feather_px=4)
+    _, out_f = run_min(MinOpenclCompositor, inputs, kernel=kernel, feather_px=4)
+    np.testing.assert_allclose(out_f.pixels, ref_f.pixels, atol=1e-6)

@@ -17,8 +17,12 @@ the darkest value seen is the diffuse one. The other compositors exist to show w
 Frames used are ``scores.kept``, always with the reference (identity homography) first; a kept
 frame without a homography or that cannot be decoded is skipped with its reason in the record.
 Every frame is warped with :func:`warp_to_reference` (``cv2.warpPerspective``, INTER_LINEAR,
-BORDER_CONSTANT); only pixels fully inside a warped frame count. ``Image.valid`` marks pixels
-that at least one used frame covers, which with the reference included is all of them.
+BORDER_CONSTANT); only pixels fully inside a warped frame count. ``compositor.min`` and
+``compositor.min_opencl`` take ``kernel`` (:data:`KERNEL_PARAM`): bicubic, lanczos or sharp warp
+through :func:`~difftex.plugins.composite.resample.warp_image` instead (same validity), which
+keeps the detail a bilinear sample blurs away; bilinear, the default, is the paper's warp.
+``Image.valid`` marks pixels that at least one used frame covers, which with the reference
+included is all of them.
 
 The module-level functions (:func:`composite_min`, :func:`min_over_frames`,
 :func:`composite_percentile`, :func:`composite_luma_min`) are the numpy/OpenCV references that
@@ -41,6 +45,7 @@ from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
 from .exposure import estimate_gain, linear_to_srgb, srgb_to_linear
+from .resample import KERNELS, warp_image
 
 #: Rec.709 luma weights in BGR order, applied to the encoded values as stored
 LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], dtype=np.float32)
@@ -204,6 +209,26 @@ SEAM_PARAMS = (
 )
 
 
+#: the warp kernel of compositor.min and compositor.min_opencl (plugins/composite/resample.py)
+KERNEL_PARAM = Param(
+    "kernel",
+    "str",
+    "bilinear",
+    "warp kernel onto the reference: bilinear (the paper's), bicubic, lanczos, or sharp "
+    "(Lanczos clamped to the bilinear neighbourhood's range: sharp without ringing)",
+    choices=KERNELS,
+)
+
+
+def warp_frame(image: np.ndarray, H, size: tuple[int, int], kernel: str = "bilinear"):
+    """``(warped, valid)`` of a frame on the reference with ``kernel``: exactly
+    :func:`warp_to_reference` for bilinear, else :func:`warp_image` (prefiltered where the
+    frame minifies)."""
+    if kernel == "bilinear":
+        return warp_to_reference(image, H, size)
+    return warp_image(image, H, size, kernel, prefilter=True)
+
+
 @dataclass(frozen=True)
 class SeamConfig:
     """``exposure`` and ``feather_px`` of the min compositors (see :data:`SEAM_PARAMS`)."""
@@ -331,8 +356,16 @@ class _AlignedFrames:
 
     THUMB_WIDTH = 200
 
-    def __init__(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
+    def __init__(
+        self,
+        ctx: StageContext,
+        capture: Capture,
+        alignment: Alignment,
+        scores: Scores,
+        kernel: str = "bilinear",
+    ):
         self.ctx = ctx
+        self.kernel = kernel
         self.capture = capture
         self.alignment = alignment
         self.order, self.skipped = frames_to_use(capture, alignment, scores)
@@ -346,14 +379,15 @@ class _AlignedFrames:
         for i in self.ctx.progress(self.order, len(self.order), "compositing"):
             if i == cap.reference:
                 image = cap.load(i)  # open_capture already decoded it once: it is usable
-                warped, valid = warp_to_reference(image, np.eye(3), size)
+                warped, valid = warp_frame(image, np.eye(3), size, self.kernel)
                 self.reference = image
             else:
                 image, reason = cap.try_load(i)
                 if image is None:
                     self.skipped[i] = reason
                     continue
-                warped, valid = warp_to_reference(image, self.alignment.homographies[i], size)
+                H = self.alignment.homographies[i]
+                warped, valid = warp_frame(image, H, size, self.kernel)
             self.used.append(i)
             if self.ctx.debug_enabled:
                 self._thumb(i, warped, valid)
@@ -378,8 +412,11 @@ class _FrameCompositor(Stage):
         raise NotImplementedError
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
-        frames = _AlignedFrames(ctx, capture, alignment, scores)
+        kernel = str(ctx.params.get("kernel", "bilinear"))
+        frames = _AlignedFrames(ctx, capture, alignment, scores, kernel)
         image, valid = self.combine(ctx, frames)
+        if kernel != "bilinear":
+            ctx.record["warp_kernel"] = kernel
         for i, reason in sorted(frames.skipped.items()):
             ctx.warn(f"frame {i} not composited: {reason}")
         if len(frames.used) == 1 and len(frames.order) > 1:
@@ -420,7 +457,7 @@ def composite_record(
 class MinCompositor(_FrameCompositor):
     name = "compositor.min"
     summary = "per-pixel minimum over the aligned frames (removes moving highlights)"
-    params = SEAM_PARAMS
+    params = SEAM_PARAMS + (KERNEL_PARAM,)
     version = "1"
 
     def combine(self, ctx, frames):
@@ -501,6 +538,8 @@ class ReferenceCompositor(Stage):
 
 __all__ = [
     "SEAM_PARAMS",
+    "KERNEL_PARAM",
+    "warp_frame",
     "SeamConfig",
     "feather_weights",
     "seamless_frames",

@@ -9,6 +9,11 @@ only where the frame fully covers the sample. Warped frames never exist, frames 
 device as stored (8-bit frames are a quarter of the bytes of float ones), and memory is one
 frame plus the running buffer whatever the number of frames.
 
+With ``kernel`` other than bilinear (bicubic, lanczos, sharp: see
+:mod:`difftex.plugins.composite.resample`) the frames are warped on the host by the same function
+``compositor.min`` uses, one at a time, and lowered into the device minimum at the identity; the
+minimum itself stays on the device.
+
 Without an OpenCL device the stage runs ``compositor.min`` itself after one warning, or fails
 with exit 2 when ``strict: true`` (see :mod:`difftex.opencl`).
 """
@@ -28,6 +33,7 @@ from difftex.geometry import resize_transform, warp_to_reference
 from difftex.imageio import to_float
 from difftex.imaging import round_up
 from difftex.plugins.composite.minimum import (
+    KERNEL_PARAM,
     SEAM_PARAMS,
     MinCompositor,
     SeamConfig,
@@ -214,7 +220,7 @@ class MinOpenclCompositor(Stage):
     inputs = {"capture": Capture, "alignment": Alignment, "scores": Scores}
     outputs = {"diffuse": Image}
     products = {"diffuse": "diffuse.png"}
-    params = opencl.OPENCL_PARAMS + SEAM_PARAMS
+    params = opencl.OPENCL_PARAMS + SEAM_PARAMS + (KERNEL_PARAM,)
     version = "1"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
@@ -222,8 +228,9 @@ class MinOpenclCompositor(Stage):
         if ocl is None:
             return MinCompositor().run(ctx, capture=capture, alignment=alignment, scores=scores)
         seam = SeamConfig.from_params(ctx.params)
-        if seam.active:
-            return self._run_prepared(ctx, ocl, capture, alignment, scores, seam)
+        kernel = str(ctx.params.get("kernel", "bilinear"))
+        if seam.active or kernel != "bilinear":
+            return self._run_prepared(ctx, ocl, capture, alignment, scores, seam, kernel)
         order, skipped = frames_to_use(capture, alignment, scores)
         size = (capture.width, capture.height)
         acc = FusedMinimum(ocl, *size)
@@ -247,19 +254,31 @@ class MinOpenclCompositor(Stage):
         image, valid = acc.result()
         return self._finish(ctx, image, valid, reference, used, order, skipped, thumbs)
 
-    def _run_prepared(self, ctx, ocl, capture, alignment, scores, seam: SeamConfig):
-        """With exposure matching or feathering: the frames are warped on the host and
+    def _run_prepared(
+        self, ctx, ocl, capture, alignment, scores, seam: SeamConfig, kernel: str = "bilinear"
+    ):
+        """With exposure matching, feathering or a non-bilinear kernel: the frames are warped
+        on the host (with ``kernel``, as ``compositor.min`` does) and, with a seam option,
         adjusted by :func:`seamless_frames` (the pre-pass ``compositor.min`` uses), then lowered
         into the device minimum at the identity, where bilinear sampling returns each pixel
-        exactly. Uncovered pixels carry the reference's value, which cannot lower the minimum."""
-        frames = _AlignedFrames(ctx, capture, alignment, scores)
-        prepared, gains = seamless_frames(frames, seam)
+        exactly. Uncovered pixels carry the reference's value, which cannot lower the minimum.
+        Without a seam option the frames stream (one warped frame on the host at a time)."""
+        frames = _AlignedFrames(ctx, capture, alignment, scores, kernel)
+        if seam.active:
+            prepared, gains = seamless_frames(frames, seam)
+        else:
+            prepared, gains = frames, None
         acc = FusedMinimum(ocl, capture.width, capture.height)
-        base = prepared[0][0]
+        base = None
         for warped, valid in prepared:
+            if base is None:
+                base = warped  # the reference, first
             acc.add(np.where(valid[..., None], warped, base).astype(np.float32), np.eye(3))
         image, valid = acc.result()
-        ctx.record["gains_bgr"] = {str(i): g for i, g in zip(frames.used, gains)}
+        if gains is not None:
+            ctx.record["gains_bgr"] = {str(i): g for i, g in zip(frames.used, gains)}
+        if kernel != "bilinear":
+            ctx.record["warp_kernel"] = kernel
         return self._finish(
             ctx,
             image,
