@@ -43,6 +43,14 @@ def register(subparsers) -> None:
         "folder must be shared with its workers",
     )
     p.add_argument(
+        "--split",
+        dest="bench_split",
+        choices=("train", "heldout", "all"),
+        default="all",
+        help="run only the train or the held-out members of the suite's scene families "
+        "(default all: every input)",
+    )
+    p.add_argument(
         "--no-cache",
         dest="bench_no_cache",
         action="store_true",
@@ -169,6 +177,7 @@ def _run(args) -> tuple[dict, int]:
         cache_dir=args.bench_cache_dir,
         overwrite=args.bench_overwrite,
         progress=progress_enabled(),
+        split=args.bench_split,
     )
     runs = results["runs"]
     ok = sum(r["status"] == "ok" for r in runs)

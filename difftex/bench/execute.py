@@ -422,15 +422,18 @@ def run_suite(
     overwrite: bool = False,
     progress: bool | None = None,
     write_report: bool = True,
+    split: str = "all",
 ) -> dict:
     """Run every combination of ``suite`` (a :class:`~.suite.Suite` or a suite path) into
     ``out``; returns the results dict (also written as results.json, results.csv, summary.md,
-    report.html). ``cache``: reuse the stage cache (default: the suite's ``cache:``)."""
+    report.html). ``cache``: reuse the stage cache (default: the suite's ``cache:``);
+    ``split``: run only the family members of ``train`` or ``heldout`` (default all inputs)."""
     from .results import build_results, write_outputs
     from .suite import Suite, load_suite
 
     if not isinstance(suite, Suite):
         suite = load_suite(suite)
+    suite = suite.select_split(split)
     out = Path(out) if out is not None else default_bench_dir(suite.name)
     prepare_out_dir(out, overwrite)
     out = out.resolve()
@@ -468,6 +471,7 @@ def run_suite(
         "cache_dir": cache_dir,
         "debug": suite.debug,
         "frames_param": suite.frames_param,
+        "split": split,
     }
     results = build_results(
         suite, combos, by_id, captures, out, settings, started_at, time.perf_counter() - t0

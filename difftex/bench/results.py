@@ -40,6 +40,7 @@ RESOURCE_DIRECTION = {"seconds_total": -1, "peak_rss_mb": -1}
 COMPARABLE_FIELDS = (
     "id",
     "scene",
+    "split",
     "pipeline",
     "frames",
     "status",
@@ -78,6 +79,8 @@ def build_row(combo, result: dict, capture: str) -> dict:
         "id": combo.id,
         "scene": combo.input.name,
         "scene_kind": combo.input.kind,
+        "split": combo.input.split,
+        "family": combo.input.family,
         "pipeline": combo.pipeline.name,
         "frames": combo.frames,
         "status": result.get("status", "error"),
@@ -189,6 +192,8 @@ def build_results(
                 "kind": i.kind,
                 "path": str(i.path),
                 "sets": i.sets,
+                "split": i.split,
+                "family": i.family,
                 "capture": captures[i.name]["capture"],
                 "render_seconds": captures[i.name]["seconds"],
             }
@@ -234,7 +239,7 @@ def csv_columns(rows: list[dict]) -> list[str]:
     present = {k for r in rows for k in r["metrics"]}
     metrics = [k for k in metric_keys() if k in present]
     return (
-        ["id", "scene", "pipeline", "frames", "status"]
+        ["id", "scene", "split", "pipeline", "frames", "status"]
         + metrics
         + [
             "frames_total",

@@ -11,6 +11,7 @@ Paths in a suite are relative to the suite file.
 
 from __future__ import annotations
 
+import dataclasses
 import glob as globlib
 import json
 import re
@@ -56,6 +57,8 @@ class Input:
     path: Path
     sets: dict = field(default_factory=dict)  # dotted scene key -> value (scenes only)
     line: int | None = None
+    split: str | None = None  # "train" or "heldout" for a family member, else None
+    family: str | None = None  # the family entry's name (members only)
 
     @property
     def slug(self) -> str:
@@ -114,7 +117,11 @@ class Expectation:
 
     def matches(self, combo: Combination) -> bool:
         return (
-            (self.scenes is None or combo.input.name in self.scenes)
+            (
+                self.scenes is None
+                or combo.input.name in self.scenes
+                or combo.input.family in self.scenes
+            )
             and (self.pipelines is None or combo.pipeline.name in self.pipelines)
             and (self.frames is None or self.frames == combo.frames)
         )
@@ -147,6 +154,27 @@ class Suite:
 
     def expectations_for(self, combo: Combination) -> list[Expectation]:
         return [e for e in self.expectations if e.matches(combo)]
+
+    def select_split(self, split: str = "all") -> Suite:
+        """The suite with only the family members of ``split`` (``train`` or ``heldout``);
+        ``all`` keeps every input, families or not. Inputs outside any family belong to no
+        split, so only ``all`` keeps them."""
+        from .families import SPLIT_CHOICES
+
+        if split not in SPLIT_CHOICES:
+            raise SuiteError(
+                f"unknown split {split!r}", self.path, fix="choose train, heldout or all"
+            )
+        if split == "all":
+            return self
+        inputs = [i for i in self.inputs if i.split == split]
+        if not inputs:
+            raise SuiteError(
+                f"the suite has no {split} scenes (no scene entry lists seeds: {{{split}: ...}})",
+                self.path,
+                fix="pass --split all, or add seeds to a scene entry",
+            )
+        return dataclasses.replace(self, inputs=inputs)
 
 
 def slug(name: str) -> str:
@@ -295,7 +323,7 @@ def _scenes(node: Node, base: Path, scene_set: dict) -> list[Input]:
     out: list[Input] = []
     for i, (raw, mark) in enumerate(_items(node, "scenes")):
         item = _item_node(raw, mark, node.path, f"scenes[{i}]", "scene")
-        item.check_keys(["scene", "glob", "name", "set"])
+        item.check_keys(["scene", "glob", "name", "set", "vary", "seeds"])
         sets = dict(scene_set)
         if item.has("set"):
             sets.update(_sets(item, "set"))
@@ -311,6 +339,14 @@ def _scenes(node: Node, base: Path, scene_set: dict) -> list[Input]:
                     "name",
                     fix="remove 'name:' or list the scene on its own",
                 )
+            for key in ("vary", "seeds"):
+                if item.has(key):
+                    item.fail(
+                        f"a glob entry cannot be a family ('{key}:')",
+                        key,
+                        at_value=False,
+                        fix="list the family's scene file on its own with 'scene:'",
+                    )
             listed = {(i.path, tuple(sorted(i.sets.items()))) for i in out}
             for p in _expand_glob(item, base, SCENE_SUFFIXES):
                 if (p.resolve(), tuple(sorted(sets.items()))) not in listed:
@@ -329,7 +365,36 @@ def _scenes(node: Node, base: Path, scene_set: dict) -> list[Input]:
                 "scene",
                 fix="paths are relative to the suite file",
             )
-        out.append(Input(_name(item, path.stem), "scene", path.resolve(), sets, _line(mark)))
+        name = _name(item, path.stem)
+        if item.has("vary") or item.has("seeds"):
+            out.extend(_family(item, name, path.resolve(), sets, _line(mark)))
+        else:
+            out.append(Input(name, "scene", path.resolve(), sets, _line(mark)))
+    return out
+
+
+def _family(item: Node, name: str, path: Path, sets: dict, line: int | None) -> list[Input]:
+    """One input per seed of a family entry (:mod:`.families`), its values checked against the
+    scene schema when a simulator is installed."""
+    from .families import check_member, draw, member_name, parse_seeds, parse_vary, scene_loader
+
+    if not item.has("seeds"):
+        item.fail(
+            "'vary:' needs 'seeds:' (one scene is made per seed)",
+            "vary",
+            at_value=False,
+            fix="add e.g. seeds: {train: [1], heldout: [101]}",
+        )
+    varies = parse_vary(item) if item.has("vary") else []
+    loader = scene_loader()
+    out = []
+    for seed, split in parse_seeds(item):
+        member = member_name(name, seed)
+        base = {**sets, "seed": seed}
+        drawn = draw(varies, name, seed)
+        if loader is not None:
+            check_member(loader, path, base, drawn, varies, item, member)
+        out.append(Input(member, "scene", path, {**base, **drawn}, line, split, name))
     return out
 
 
@@ -517,6 +582,7 @@ def _expectations(node: Node, suite: Suite) -> list[Expectation]:
 
     out = []
     inputs = [i.name for i in suite.inputs]
+    inputs += [f for f in dict.fromkeys(i.family for i in suite.inputs) if f and f not in inputs]
     pipelines = [p.name for p in suite.pipelines]
     for i, (raw, mark) in enumerate(_items(node, "expect")):
         item = Node(raw, node.path, f"expect[{i}]", mark, SuiteError)

@@ -87,8 +87,12 @@ def best_of(values: list, direction: int):
     return max(present) if direction > 0 else min(present)
 
 
-def metric_table(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
-    """Markdown lines: one row per run label, one column per scene, best per column in bold."""
+def metric_table(
+    rows: list[dict], metric: str, extra_rows=(), mean_column: bool = False
+) -> list[str]:
+    """Markdown lines: one row per run label, one column per scene, best per column in bold;
+    with ``mean_column`` a last column of each label's mean over the scenes it ran on ok
+    (a failed run leaves the mean out: "-")."""
     scenes = ordered(r["scene"] for r in rows)
     labels = ordered(run_label(r) for r in rows)
     cell = {
@@ -98,7 +102,8 @@ def metric_table(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
     failed = {(run_label(r), r["scene"]) for r in rows if r["status"] != "ok"}
     direction = DIRECTIONS.get(metric, 0)
     best = {s: best_of([cell.get((label, s)) for label in labels], direction) for s in scenes}
-    lines = ["| pipeline | " + " | ".join(scenes) + " |", "|---|" + "---:|" * len(scenes)]
+    columns = scenes + (["mean"] if mean_column else [])
+    lines = ["| pipeline | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
     for label in labels:
         cells = []
         for s in scenes:
@@ -107,12 +112,51 @@ def metric_table(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
             if v is not None and v == best[s] and len(labels) > 1:
                 text = f"**{text}**"
             cells.append(text)
+        if mean_column:
+            values = [cell.get((label, s)) for s in scenes]
+            complete = all(v is not None for v in values)
+            cells.append(fmt(mean(values), metric) if complete else "-")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for label, values in extra_rows:
-        lines.append(
-            f"| {label} | " + " | ".join(fmt(values.get(s), metric) for s in scenes) + " |"
-        )
+        cells = [fmt(values.get(s), metric) for s in scenes]
+        if mean_column:
+            cells.append(fmt(mean(values.get(s) for s in scenes), metric))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
+
+
+#: how summary.md heads each split's tables (held-out first: the figures that count)
+SPLIT_TITLES = {"heldout": "held-out scenes", "train": "train scenes", None: "other inputs"}
+
+
+def split_groups(rows: list[dict]) -> list[tuple[str | None, list[dict]]]:
+    """Rows grouped by split, held-out first, then train, then inputs outside any family;
+    one group of every row (split None) when the suite has no families."""
+    if not any(r.get("split") for r in rows):
+        return [(None, rows)]
+    return [
+        (split, [r for r in rows if r.get("split") == split])
+        for split in ("heldout", "train", None)
+        if any(r.get("split") == split for r in rows)
+    ]
+
+
+def split_tables(rows: list[dict], metric: str, extra_rows=()) -> list[str]:
+    """:func:`metric_table` per split (held-out first, each with a mean over its scenes), or
+    the one table when the suite has no families."""
+    groups = split_groups(rows)
+    if len(groups) == 1 and groups[0][0] is None:
+        return metric_table(rows, metric, extra_rows)
+    lines: list[str] = []
+    for split, group in groups:
+        scenes = set(r["scene"] for r in group)
+        extra = [
+            (label, {s: v for s, v in values.items() if s in scenes})
+            for label, values in extra_rows
+        ]
+        lines += [f"**{SPLIT_TITLES[split]}**", ""]
+        lines += metric_table(group, metric, extra, mean_column=True) + [""]
+    return lines[:-1]
 
 
 def mean(values) -> float | None:
@@ -230,6 +274,8 @@ def header_lines(results: dict) -> list[str]:
     ok = sum(r["status"] == "ok" for r in runs)
     s, m = results["settings"], results["machine"]
     cache = "stage cache on" if s["cache"] else "stage cache off"
+    if s.get("split", "all") != "all":
+        cache += f"; only the {SPLIT_TITLES[s['split']]}"
     return [
         f"# difftex bench: {results['name']}",
         "",
@@ -264,7 +310,7 @@ def summary_lines(results: dict, plots: dict[str, Path] | None = None) -> list[s
             ref = {r["scene"]: r["metrics"].get("highlight_residual_reference") for r in rows}
             extra = [("(reference frame, no method)", ref)]
         lines += [f"## {metric} ({better})", "", METRIC_NOTES.get(metric, ""), ""]
-        lines += metric_table(rows, metric, extra) + [""]
+        lines += split_tables(rows, metric, extra) + [""]
     lines += [
         "## Time and memory",
         "",
@@ -275,9 +321,9 @@ def summary_lines(results: dict, plots: dict[str, Path] | None = None) -> list[s
     ]
     lines += stage_table(rows) + [""]
     lines += ["## seconds_total (lower is better)", ""]
-    lines += metric_table([_as_metric(r, "seconds_total") for r in rows], "seconds_total") + [""]
+    lines += split_tables([_as_metric(r, "seconds_total") for r in rows], "seconds_total") + [""]
     lines += ["## peak_rss_mb (lower is better)", ""]
-    lines += metric_table([_as_metric(r, "peak_rss_mb") for r in rows], "peak_rss_mb") + [""]
+    lines += split_tables([_as_metric(r, "peak_rss_mb") for r in rows], "peak_rss_mb") + [""]
     if any(r.get("frames") is not None for r in rows):
         lines += [
             "## Scaling: seconds against selected frames",
