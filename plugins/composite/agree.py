@@ -17,6 +17,7 @@ frames: a per-channel choice would mix frames and shift the colour of the noise.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from functools import cache
 
@@ -38,6 +39,27 @@ def expected_min_offset(n: int) -> float:
     return -NormalDist().inv_cdf((1.0 - 0.375) / (n + 0.25))
 
 
+@cache
+def window_bias(n: int, k: float, iterations: int, monotone: bool, draws: int = 8000) -> float:
+    """Mean error of :func:`combine_agreeing` on ``n`` honest samples (no glare), in one
+    sample's luminance sd: what selection bias the symmetric window leaves (the seed's noise
+    shifts where the window settles; a low start cuts the top of the honest spread). Seeded
+    Monte Carlo, cached; about -0.06 sd for n = 4 at k = 2, -0.02 for n = 30."""
+    if n <= 1:
+        return 0.0
+    rng = np.random.default_rng(1000 + n)
+    x = rng.standard_normal((n, draws, 3)).astype(np.float32)
+    ok = np.ones((n, draws), bool)
+    lum = x.mean(axis=2)
+    seed = np.argmin(lum, axis=0)
+
+    def unit(mu):
+        return np.broadcast_to(np.float32(1.0), (n,) + mu.shape)
+
+    est, _, _ = _agree_flat(x, lum, ok, ok.astype(np.float32), unit, seed, k, iterations, monotone)
+    return float(est.mean() * math.sqrt(3.0))
+
+
 def _min_offsets(count: np.ndarray) -> np.ndarray:
     """:func:`expected_min_offset` of each pixel's valid-sample count (float32)."""
     top = int(count.max()) if count.size else 0
@@ -45,10 +67,16 @@ def _min_offsets(count: np.ndarray) -> np.ndarray:
     return table[count]
 
 
-def _variances(variance_of: Callable, mu: np.ndarray, n: int) -> np.ndarray:
-    """``variance_of`` on a flat (P, 3) estimate, as (N, P, 3): the callable takes an image
-    (h, w, 3), so the pixels are passed as one row."""
-    return np.asarray(variance_of(mu[None]), np.float32).reshape(n, mu.shape[0], 3)
+def _variances(variance_of: Callable, mu: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
+    """``variance_of`` on a flat (P, 3) estimate: ``(variances, shared)``. The callable takes an
+    image (h, w, 3), so the pixels are passed as one row. Where it returns one variance
+    broadcast to every frame (:class:`~.noise_model.FrameNoise` with unit gains: a stride of 0
+    along the frames) the variances are (P, 3) and ``shared`` is True (N times less work; the
+    inverse-variance weights then cancel in the mean); otherwise (N, P, 3)."""
+    var = np.asarray(variance_of(mu[None]), np.float32)
+    if var.ndim == 4 and var.strides[0] == 0:
+        return var[0].reshape(mu.shape[0], 3), True
+    return var.reshape(n, mu.shape[0], 3), False
 
 
 def _agree_flat(
@@ -64,37 +92,51 @@ def _agree_flat(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The symmetric-window iteration on flat pixels: ``x`` (N, P, 3), ``lum`` (N, P), ``ok``
     (N, P), ``w`` (N, P) > 0 where ok, ``seed`` (P,) index of the sample to start from.
-    Returns ``(value (P, 3), in_window (N, P))``."""
+    Returns ``(value (P, 3), in_window (N, P), variance (P, 3))``: the last window's
+    variances, averaged over the frames."""
     n, p = lum.shape
     cols = np.arange(p)
     count = ok.sum(axis=0)
     start = x[seed, cols]  # (P, 3)
-    var = _variances(variance_of, start, n)[seed, cols]  # (P, 3) of the seed's frame
+    all_var, shared = _variances(variance_of, start, n)
+    var = all_var if shared else all_var[seed, cols]  # (P, 3) of the seed's frame
     sig_l = np.sqrt(var.sum(axis=1) * _LUMA_VAR)
     # raise the seed by the expected offset of the minimum of `count` honest samples; each
     # channel by its share of the luminance's offset (its regression on the luminance)
     offset = _min_offsets(count) / np.maximum(sig_l, np.float32(1e-20))
     est = start + offset[:, None] * var * np.float32(1.0 / 3.0)
-    upper = np.full((n, p), np.inf, np.float32)
+    upper = np.full((1, p) if shared else (n, p), np.inf, np.float32)
     in_window = ok.copy()
     k = np.float32(k)
-    for _ in range(max(1, iterations)):
-        var = _variances(variance_of, est, n)  # (N, P, 3)
-        sig = np.sqrt(var.sum(axis=2) * _LUMA_VAR)  # (N, P) one sample's luminance sd
-        centre = est.mean(axis=1)  # (P,)
-        dist = lum - centre[None]
-        window = ok & (np.abs(dist) <= k * sig)
+    tiny = np.float32(1e-20)
+    for it in range(max(1, iterations)):
+        # the first window uses the variances at the seed (a few sd away: the same sd to a
+        # few percent), one evaluation of the noise model fewer
+        var, shared = (all_var, shared) if it == 0 else _variances(variance_of, est, n)
+        # one sample's luminance sd: (1, P) when every frame shares it, else (N, P)
+        sig = np.sqrt(var.sum(axis=-1) * _LUMA_VAR)
+        if shared:
+            sig = sig[None]
+        reach = k * sig
+        centre = est.mean(axis=1)[None]  # (1, P)
+        window = ok & (lum >= centre - reach)
         # what once sat above the window is glare: the window's top only ever comes down
-        if monotone:
-            upper = np.minimum(upper, centre[None] + k * sig)
-            window &= lum <= upper
-        weight = (w * window)[..., None] / np.maximum(var, np.float32(1e-20))
-        total = weight.sum(axis=0)
-        mean = (weight * x).sum(axis=0) / np.maximum(total, np.float32(1e-30))
-        has = total[:, 0] > 0
+        upper = np.minimum(upper, centre + reach) if monotone else centre + reach
+        window &= lum <= upper
+        weight = w * window  # (N, P)
+        if shared:
+            total = weight.sum(axis=0)
+            mean = np.einsum("np,npc->pc", weight, x) / np.maximum(total, tiny)[:, None]
+        else:
+            weight3 = weight[..., None] / np.maximum(var, tiny)
+            total = weight3.sum(axis=0)[:, 0]
+            mean = np.einsum("npc,npc->pc", weight3, x) / np.maximum(
+                weight3.sum(axis=0), np.float32(1e-30)
+            )
+        has = total > 0
         est = np.where(has[:, None], mean, est).astype(np.float32)
         in_window = np.where(has[None], window, in_window)
-    return est, in_window
+    return est, in_window, var if shared else var.mean(axis=0)
 
 
 def combine_agreeing(
@@ -108,6 +150,7 @@ def combine_agreeing(
     min_support: int = 1,
     candidates: int = 3,
     monotone: bool = True,
+    correct: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reference function: per pixel, the weighted mean of the samples that agree with the
     lowest within ``k`` noise sd.
@@ -131,9 +174,16 @@ def combine_agreeing(
     min_support
         a seed whose window ends with fewer samples than this (where that many are valid) is
         taken for an outlier below the data (a seam, a dead pixel) and the next lowest sample
-        is tried, up to ``candidates`` of them; the first seed's result is kept if none does.
+        is tried, up to ``candidates`` of them; the lowest seed's result is kept if none does.
         1 (default) trusts a lone lowest sample as the minimum does: with few frames and much
         glare the only glare-free sample is often alone, and passing it over takes a glare one.
+
+    monotone
+        a sample once above the window stays out (the window's top only comes down).
+    correct
+        subtract the selection bias the window leaves on honest samples
+        (:func:`window_bias` of the support), mapped to each channel by its regression on the
+        luminance; without it the mean error is up to -0.06 sd (n = 4, k = 2).
 
     Returns
     -------
@@ -161,42 +211,61 @@ def combine_agreeing(
     lum = x.mean(axis=2)
     count = ok.sum(axis=0)
     covered = count > 0
-    order = np.argsort(np.where(ok, lum, np.inf), axis=0, kind="stable")
-    value = np.zeros((p, 3), np.float32)
-    support = np.zeros(p, np.int32)
-    todo = np.flatnonzero(covered)
-    first_value = first_support = None
+    masked = np.where(ok, lum, np.inf)
+    # the first seed, the lowest sample, over every pixel at once (no copy of the stack)
+    value, window, var = _agree_flat(
+        x, lum, ok, w, variance_of, np.argmin(masked, axis=0), k, iterations, monotone
+    )
+    support = window.sum(axis=0).astype(np.int32)
     need = np.minimum(count, max(1, int(min_support)))
-    for j in range(max(1, min(int(candidates), n))):
-        if todo.size == 0:
-            break
-        seed = order[j, todo]
-        est, window = _agree_flat(
-            x[:, todo],
-            lum[:, todo],
-            ok[:, todo],
-            w[:, todo],
-            variance_of,
-            seed,
-            k,
-            iterations,
-            monotone,
-        )
-        got = window.sum(axis=0).astype(np.int32)
-        if j == 0:
-            first_value, first_support = est, got
-            first_index = todo
-        done = got >= need[todo]
-        value[todo[done]] = est[done]
-        support[todo[done]] = got[done]
-        todo = todo[~done & (count[todo] > j + 1)]
-    if first_value is not None:
-        # pixels no candidate resolved keep the lowest sample's result
-        left = covered & (support == 0)
-        pos = np.searchsorted(first_index, np.flatnonzero(left))
-        value[left] = first_value[pos]
-        support[left] = first_support[pos]
+    todo = np.flatnonzero(covered & (support < need))
+    if todo.size and candidates > 1:
+        order = np.argsort(masked[:, todo], axis=0, kind="stable")
+        for j in range(1, min(int(candidates), n)):
+            live = count[todo] > j
+            todo, order = todo[live], order[:, live]
+            if todo.size == 0:
+                break
+            est, win, var_j = _agree_flat(
+                x[:, todo],
+                lum[:, todo],
+                ok[:, todo],
+                w[:, todo],
+                variance_of,
+                order[j],
+                k,
+                iterations,
+                monotone,
+            )
+            got = win.sum(axis=0).astype(np.int32)
+            done = got >= need[todo]
+            value[todo[done]] = est[done]
+            var[todo[done]] = var_j[done]
+            support[todo[done]] = got[done]
+            todo, order = todo[~done], order[:, ~done]
+    value[~covered] = 0.0
+    support[~covered] = 0
+    if correct:
+        value = _debias(value, support, var, k, iterations, monotone)
     return value.reshape(h, wd, 3), support.reshape(h, wd)
 
 
-__all__ = ["combine_agreeing", "expected_min_offset"]
+def _debias(value, support, var, k, iterations, monotone) -> np.ndarray:
+    """``value`` (P, 3) less the honest-sample selection bias of its support (luminance sd,
+    :func:`window_bias`), each channel by its share ``var_j / (3 sigma_L)``; ``var`` (P, 3):
+    the last window's variances averaged over the frames (the bias is a property of the set,
+    not of one frame)."""
+    top = int(support.max()) if support.size else 0
+    table = np.array(
+        [window_bias(s, float(k), int(iterations), bool(monotone)) for s in range(top + 1)],
+        np.float32,
+    )
+    bias = table[support]
+    if not np.any(bias):
+        return value
+    sig_l = np.sqrt(var.sum(axis=1) * _LUMA_VAR)
+    shift = (bias / np.maximum(sig_l, np.float32(1e-20)))[:, None] * var * np.float32(1 / 3)
+    return (value - shift).astype(np.float32)
+
+
+__all__ = ["combine_agreeing", "expected_min_offset", "window_bias"]
