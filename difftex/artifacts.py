@@ -57,13 +57,16 @@ class Alignment(Artifact):
 
     ``homographies`` holds every homography that was estimated, including those of frames that
     were then dropped (e.g. degenerate), as DESIGN.md section 3 asks. ``info`` holds JSON-able
-    per-frame details (matches, inliers, residual).
+    per-frame details (matches, inliers, residual). ``inliers`` (optional) holds, per frame,
+    the feature matches its homography was fitted to as float32 (K, 4) rows (frame x, y,
+    reference x, y): a later refinement checks that it stays consistent with them.
     """
 
     kind: ClassVar[str] = "alignment"
     homographies: dict[int, np.ndarray]
     dropped: dict[int, str] = field(default_factory=dict)
     info: dict[int, dict] = field(default_factory=dict)
+    inliers: dict[int, np.ndarray] = field(default_factory=dict)
 
     @property
     def aligned(self) -> list[int]:
@@ -78,15 +81,28 @@ class Alignment(Artifact):
             "dropped": {str(k): v for k, v in self.dropped.items()},
             "info": {str(k): v for k, v in self.info.items()},
         }
-        return meta, {"homographies": stack}
+        arrays = {"homographies": stack}
+        if self.inliers:  # only when carried: an alignment without them keeps its old state
+            order = sorted(self.inliers)
+            meta["inlier_keys"] = [int(k) for k in order]  # lists: JSON may reorder a dict
+            meta["inlier_counts"] = [int(len(self.inliers[k])) for k in order]
+            arrays["inlier_points"] = np.concatenate(
+                [np.asarray(self.inliers[k], np.float32).reshape(-1, 4) for k in order]
+            )
+        return meta, arrays
 
     @classmethod
     def from_state(cls, meta, arrays):
         stack = arrays["homographies"]
+        inliers, start = {}, 0
+        for k, n in zip(meta.get("inlier_keys", []), meta.get("inlier_counts", [])):
+            inliers[int(k)] = np.asarray(arrays["inlier_points"][start : start + n], np.float32)
+            start += n
         return cls(
             homographies={int(k): stack[i] for i, k in enumerate(meta["keys"])},
             dropped=_int_keys(meta["dropped"]),
             info=_int_keys(meta["info"]),
+            inliers=inliers,
         )
 
 

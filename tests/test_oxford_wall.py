@@ -24,6 +24,8 @@ import yaml
 from difftex.artifacts import Selection
 from difftex.capture import open_capture
 from difftex.geometry import project_points, warp_to_reference
+from difftex.plugins.align.ecc import EccRefiner
+from difftex.plugins.align.guided import GuidedSiftMatcher
 from difftex.plugins.align.matcher import SiftMatcher
 from difftex.plugins.score.ncc import masked_ncc
 from difftex.stage import StageContext
@@ -93,3 +95,35 @@ def test_estimate_aligns_pixels_at_least_as_well_as_the_published_one(wall, fram
     published = masked_ncc(warped, ref, valid)
     assert ours >= published
     assert ours > 0.8
+
+
+@pytest.fixture(scope="module")
+def best(wall):
+    """best.yaml's alignment on the same frames: matcher.guided (no orientations here: plain
+    SIFT) then aligner.refine_ecc, both with their defaults."""
+    capture = wall[0]
+    ctx = StageContext(stage_id="align", params=GuidedSiftMatcher.defaults(), seed=0)
+    aligned = GuidedSiftMatcher().run(
+        ctx, capture=capture, selection=Selection(list(range(len(capture.frames))))
+    )["alignment"]
+    ctx = StageContext(stage_id="refine", params=EccRefiner.defaults(), seed=0)
+    return EccRefiner().run(ctx, capture=capture, alignment=aligned)["alignment"]
+
+
+@pytest.mark.parametrize("frame", [1, 2, 3], ids=[f"1-{k}" for k in PAIRS])
+def test_refinement_is_no_worse_than_the_features(wall, best, frame):
+    """The refined homographies of best.yaml are no farther from the published truth than the
+    default matcher's by more than 0.2 px on average over the grid (measured: 1-2 1.46 -> 1.44,
+    1-3 0.69 -> 0.75, 1-4 1.40 -> 1.32; the truth itself is off by a few px at the far
+    corners), and no frame is dropped. The refinement was accepted (it raised the agreement,
+    kept the inliers) and carries the figures it was judged by."""
+    capture, alignment, truths = wall
+    assert frame in best.aligned, best.dropped
+    default = grid_errors(alignment.homographies[frame], truths[frame]).mean()
+    refined = grid_errors(best.homographies[frame], truths[frame]).mean()
+    assert refined <= default + 0.2, (default, refined)
+    info = best.info[frame]
+    assert info["refine_status"] == "accepted"
+    assert info["agreement_refined"] >= info["agreement_unrefined"]
+    assert info["feature_error_px_refined"] < 1.0
+    assert len(best.inliers[frame]) >= 500

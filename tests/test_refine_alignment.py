@@ -170,18 +170,38 @@ def test_residual_measures_a_known_shift(sim_capture):
 
 
 def test_a_frame_that_cannot_be_refined_is_dropped(sim_capture):
-    """A homography 40 px off: ECC either fails or lands elsewhere; the frame is dropped with
-    the reason, its homography kept."""
+    """Unguarded (guard: false), a homography 40 px off: ECC either fails or lands elsewhere;
+    the frame is dropped with the reason, its homography kept."""
     capture = open_capture(sim_capture)
     true = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
     wrong = np.array([[1, 0, 40.0], [0, 1, 25.0], [0, 0, 1.0]]) @ true[2]
     alignment = Alignment({0: np.eye(3), 2: wrong, 3: true[3]})
     out = EccRefiner().run(
-        StageContext("refine", EccRefiner.defaults()), capture=capture, alignment=alignment
+        StageContext("refine", EccRefiner.defaults() | {"guard": False}),
+        capture=capture,
+        alignment=alignment,
     )["alignment"]
     assert 2 in out.dropped and ("ECC" in out.dropped[2] or "residual" in out.dropped[2])
     assert 2 in out.homographies
     assert 3 in out.aligned and error_px(capture, 3, out.homographies[3]) < 0.15
+
+
+def test_a_refinement_that_goes_elsewhere_is_rejected_not_dropped(sim_capture):
+    """Guarded (the default), the same homography 40 px off keeps its place: the frame is not
+    dropped by the refinement (the scorer judges it), the refinement is rejected with its
+    reason; the good frame is still refined to within 0.15 px."""
+    capture = open_capture(sim_capture)
+    true = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
+    wrong = np.array([[1, 0, 40.0], [0, 1, 25.0], [0, 0, 1.0]]) @ true[2]
+    alignment = Alignment({0: np.eye(3), 2: wrong, 3: true[3]})
+    ctx = StageContext("refine", EccRefiner.defaults())
+    out = EccRefiner().run(ctx, capture=capture, alignment=alignment)["alignment"]
+    assert 2 in out.aligned
+    assert out.info[2]["refine_status"].startswith("rejected: ")
+    assert ctx.record["rejected"] == {"2": out.info[2]["refine_status"]}
+    np.testing.assert_array_equal(out.homographies[2], wrong)
+    assert 3 in out.aligned and error_px(capture, 3, out.homographies[3]) < 0.15
+    assert out.info[3]["refine_status"] == "accepted"
 
 
 def test_orientation_prior_predicts_up_to_a_similarity(sim_capture):

@@ -12,9 +12,22 @@ coefficient (``cv2.findTransformECCWithMask``, homography motion) between the hi
 frame and reference, coarse to fine over an image pyramid (each level's result seeds the next),
 on the *sample* only: the reference's flood-fill segmentation (the homography is that of the
 sample's plane, and a table below it or a background at another depth would pull the fit), with
-saturated pixels masked in both images. A frame whose refinement raises, leaves the plane
-(:func:`~difftex.geometry.homography_defect`), jumps further than ``max_shift_px`` or
-keeps a residual above ``max_residual_px`` is dropped with its reason.
+saturated pixels masked in both images.
+
+A refinement must not make an alignment worse (``guard``, on by default). ECC over a pyramid can
+converge elsewhere than it started: a coarse level locks onto glare or a shading gradient, the
+finer levels then hold a wrong optimum (a periodic texture one period off, a flat region where
+nothing pins the fit). So a refined homography is accepted only if (a) the agreement ECC
+optimises, measured at full resolution the same way for both (:func:`ecc_agreement`), is not
+lower than the unrefined homography's, and (b) it stays with the features: the median
+reprojection error of the matcher's RANSAC inliers (carried in ``Alignment.inliers``) under it is
+at most ``max(1.5 x, +1 px)`` theirs under the feature homography (:func:`feature_error`).
+Otherwise, and when ECC fails, leaves the plane (:func:`~difftex.geometry.homography_defect`),
+jumps further than ``max_shift_px`` or leaves a residual above ``max_residual_px`` that the
+unrefined homography does not, the frame keeps its feature homography and
+``Alignment.info[i]["refine_status"]`` says why (``rejected: lowers agreement``, ``rejected:
+moves away from features``, ...): the refinement never drops a frame the matcher kept. With
+``guard: false`` those frames are dropped with their reason instead (the unguarded behaviour).
 
 The residual misalignment is measured independently of ECC (:func:`residual_misalignment`):
 the warped frame and the reference are cut into tiles over the sample, each tile's shift is
@@ -159,6 +172,90 @@ def refine_ecc_pyramid(
     return H, float(correlation)
 
 
+def ecc_agreement(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    homographies: list[np.ndarray],
+    region: np.ndarray | None = None,
+    *,
+    hp_sigma: float = 3.0,
+    gauss_size: int = 3,
+) -> list[float]:
+    """Reference function: the correlation ECC maximises, at full resolution, for each of
+    ``homographies`` (frame -> reference), over one common set of pixels.
+
+    As :func:`refine_ecc_pyramid` prepares its finest level: grey, high-passed (``hp_sigma``),
+    smoothed by ``cv2.findTransformECC``'s ``gauss_size`` Gaussian; the frame is warped onto the
+    reference by each homography. The pixels compared are those of ``region`` unclipped in the
+    reference and, under *every* homography, covered and unclipped in the warped frame, so the
+    values differ only by the homographies. Each value is the zero-mean normalised correlation
+    there (NaN when fewer than 64 pixels are common or an image is flat).
+    """
+    ref_g, img_g = as_grey(reference), as_grey(frame)
+    h, w = ref_g.shape
+    common = np.ones((h, w), bool) if region is None else np.asarray(region, bool).copy()
+    common &= ref_g < SATURATED
+    k = (gauss_size, gauss_size)
+    ref_t = cv2.GaussianBlur(high_pass(ref_g, hp_sigma), k, 0)
+    img_t = cv2.GaussianBlur(high_pass(img_g, hp_sigma), k, 0)
+    clipped = (img_g >= SATURATED).astype(np.float32)
+    warped = []
+    for H in homographies:
+        texture, valid = warp_to_reference(img_t, H, (w, h))
+        glare, _ = warp_to_reference(clipped, H, (w, h))
+        common &= valid & (glare < 0.5)
+        warped.append(texture)
+    if common.sum() < 64:
+        return [float("nan")] * len(homographies)
+    r = ref_t[common].astype(np.float64)
+    r -= r.mean()
+    rr = float(np.dot(r, r))
+    out = []
+    for texture in warped:
+        t = texture[common].astype(np.float64)
+        t -= t.mean()
+        denom = math.sqrt(rr * float(np.dot(t, t)))
+        out.append(float(np.dot(r, t) / denom) if denom > 1e-12 else float("nan"))
+    return out
+
+
+def feature_error(H: np.ndarray, points: np.ndarray) -> float:
+    """Median distance (reference px) between where ``H`` sends the frame side of ``points``
+    ((K, 4) rows: frame x, y, reference x, y, as ``Alignment.inliers`` carries them) and their
+    reference side."""
+    pts = np.asarray(points, np.float64).reshape(-1, 4)
+    return float(np.median(np.linalg.norm(project_points(H, pts[:, :2]) - pts[:, 2:], axis=1)))
+
+
+def guard_refinement(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    H0: np.ndarray,
+    H: np.ndarray,
+    region: np.ndarray,
+    points: np.ndarray | None,
+    hp_sigma: float,
+    entry: dict,
+) -> str | None:
+    """Why the refined ``H`` must not replace ``H0`` (None: it may): it lowers the agreement
+    ECC optimises (:func:`ecc_agreement`), or it moves away from the feature inliers
+    ``points`` (median error above ``max(1.5 x, 1 px more than)`` theirs under ``H0``; not
+    checked without points). The figures go into ``entry``."""
+    before, after = ecc_agreement(frame, reference, [H0, H], region, hp_sigma=hp_sigma)
+    entry["agreement_unrefined"] = round(before, 5) if math.isfinite(before) else None
+    entry["agreement_refined"] = round(after, 5) if math.isfinite(after) else None
+    why = None
+    if math.isfinite(before) and not (math.isfinite(after) and after >= before):
+        why = "lowers agreement"
+    if points is not None and len(points) >= 4:
+        e0, e1 = feature_error(H0, points), feature_error(H, points)
+        entry["feature_error_px_unrefined"] = round(e0, 4)
+        entry["feature_error_px_refined"] = round(e1, 4)
+        if why is None and e1 > max(1.5 * e0, e0 + 1.0):
+            why = "moves away from features"
+    return why
+
+
 def _cell_shift(
     ref: np.ndarray, img: np.ndarray, use: np.ndarray, iterations: int, min_eigen: float
 ) -> np.ndarray | None:
@@ -281,6 +378,7 @@ class EccConfig:
     max_shift_px: float = 6.0
     max_residual_px: float | None = 1.0
     max_scale: float = 8.0
+    guard: bool = True
 
     @classmethod
     def from_params(cls, p: dict) -> EccConfig:
@@ -302,11 +400,26 @@ def refine_frame(
     height: int,
     config: EccConfig,
     entry: dict,
+    points: np.ndarray | None = None,
 ) -> tuple[str | None, np.ndarray | None]:
-    """One frame of ``aligner.refine_ecc``: ``(reason it is dropped or None, refined H or
-    None)``; the correlation, shift and residual go into ``entry``. A refinement that leaves
-    the plane, when ``H0`` was on it, or moves the sample beyond ``max_shift_px`` is refused
-    (no H); one whose residual exceeds ``max_residual_px`` keeps its H but is dropped."""
+    """One frame of ``aligner.refine_ecc``: ``(reason it is dropped or None, its H or None)``;
+    the correlation, shift, residual and the guard's figures go into ``entry``.
+
+    Guarded (``config.guard``): a refinement that fails, leaves the plane (when ``H0`` was on
+    it), moves the sample beyond ``max_shift_px``, fails :func:`guard_refinement` against the
+    feature inliers ``points``, or leaves a residual above ``max_residual_px`` larger than
+    ``H0``'s is rejected: the frame keeps ``H0`` (never dropped) and
+    ``entry["refine_status"]`` says why. Unguarded: such a frame is dropped (no H, or the
+    refined H when only the residual is too large)."""
+
+    def reject(why: str, H_dropped: np.ndarray | None = None):
+        if not config.guard:
+            return why, H_dropped
+        entry["refined"] = False
+        entry["refine_status"] = f"rejected: {why}"
+        entry.update(residual_misalignment(image, reference, H0, region))
+        return None, np.asarray(H0, np.float64)
+
     try:
         H, corr = refine_ecc_pyramid(
             image,
@@ -319,29 +432,39 @@ def refine_frame(
             hp_sigma=config.hp_sigma,
         )
     except EccFailure as exc:
-        return f"ECC refinement failed: {exc}", None
+        return reject(f"ECC refinement failed: {exc}")
     entry["ecc_correlation"] = round(corr, 5)
     defect = homography_defect(H, width, height, max_scale=config.max_scale)
     if (
         defect is not None
         and homography_defect(H0, width, height, max_scale=config.max_scale) is None
     ):
-        return f"ECC refinement left the plane: {defect}", None
+        return reject(f"ECC refinement left the plane: {defect}")
     shift = region_shift(H0, H, region)
     entry["refine_shift_px"] = round(shift, 4)
     if shift > config.max_shift_px:
-        return (
+        return reject(
             f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
             f"{config.max_shift_px:g}): it converged elsewhere"
-        ), None
+        )
+    if config.guard:
+        why = guard_refinement(image, reference, H0, H, region, points, config.hp_sigma, entry)
+        if why is not None:
+            return reject(why)
     entry.update(residual_misalignment(image, reference, H, region))
-    entry["refined"] = True
     limit = config.max_residual_px
     residual = entry.get("residual_px")
     if limit is not None and residual is not None and residual > limit:
-        return (
-            f"residual misalignment {residual:.2f} px after ECC above max_residual_px {limit:g}"
-        ), H
+        why = f"residual misalignment {residual:.2f} px after ECC above max_residual_px {limit:g}"
+        if not config.guard:
+            entry["refined"] = True
+            return why, H
+        unrefined = residual_misalignment(image, reference, H0, region).get("residual_px")
+        if unrefined is not None and unrefined < residual:
+            return reject(why)
+    entry["refined"] = True
+    if config.guard:
+        entry["refine_status"] = "accepted"
     return None, H
 
 
@@ -353,8 +476,10 @@ def ecc_record(
     dropped: dict,
     dropped_before: dict,
     residuals: dict,
+    statuses: dict | None = None,
 ) -> dict:
-    """The run record of ``aligner.refine_ecc``."""
+    """The run record of ``aligner.refine_ecc``; ``statuses``: the guard's verdict by frame."""
+    statuses = statuses or {}
     measured = [v for v in residuals.values() if v is not None]
     return dict(
         region=how,
@@ -363,6 +488,11 @@ def ecc_record(
         dropped_here=len([i for i in todo if i in dropped and i not in dropped_before]),
         residual_px={str(i): v for i, v in sorted(residuals.items())},
         residual_px_median=float(np.median(measured)) if measured else None,
+        rejected={
+            str(i): status
+            for i, status in sorted(statuses.items())
+            if status.startswith("rejected")
+        },
     )
 
 
@@ -442,8 +572,16 @@ class EccRefiner(Stage):
             minimum=1.0,
             maximum=MAX_SCALE,
         ),
+        Param(
+            "guard",
+            "bool",
+            True,
+            "accept a refinement only if it does not lower ECC's agreement at full resolution "
+            "and stays with the feature inliers; otherwise (and when ECC fails or jumps) keep "
+            "the feature homography (false: drop such frames)",
+        ),
     )
-    version = "1"
+    version = "2"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment):
         config = EccConfig.from_params(ctx.params)
@@ -470,6 +608,7 @@ class EccRefiner(Stage):
                 capture.height,
                 config,
                 entry,
+                alignment.inliers.get(i),
             ) + (entry,)
 
         # frames are independent and OpenCV releases the GIL: refined in threads, results
@@ -486,8 +625,9 @@ class EccRefiner(Stage):
                 self.keep_result(i, reason, H, entry, homographies, dropped, residuals)
         info.setdefault(ref_index, {}).update(residual_px=0.0)
         kept = [i for i in todo if i not in dropped]
+        statuses = {i: info[i]["refine_status"] for i in todo if "refine_status" in info.get(i, {})}
         ctx.record.update(
-            ecc_record(region, how, kept, todo, dropped, alignment.dropped, residuals)
+            ecc_record(region, how, kept, todo, dropped, alignment.dropped, residuals, statuses)
         )
         if todo and not kept:
             reasons = sorted({dropped[i] for i in todo})
@@ -496,7 +636,14 @@ class EccRefiner(Stage):
                 path=capture.yaml_path,
                 fix=f"relax {ctx.stage_id}.max_residual_px or max_shift_px, or use region: all",
             )
-        return {"alignment": Alignment(homographies=homographies, dropped=dropped, info=info)}
+        return {
+            "alignment": Alignment(
+                homographies=homographies,
+                dropped=dropped,
+                info=info,
+                inliers=dict(alignment.inliers),
+            )
+        }
 
     @staticmethod
     def keep_result(i, reason, H, entry, homographies, dropped, residuals) -> None:

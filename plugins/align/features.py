@@ -69,6 +69,21 @@ class FrameAlignment:
     reason: str | None
     info: dict
     inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    #: the inliers' positions (:meth:`inlier_points`) once the matcher has taken them
+    points: np.ndarray | None = None
+
+    def inlier_points(
+        self, frame: Features, reference: Features, limit: int | None = None
+    ) -> np.ndarray:
+        """The inlier matches as float32 (K, 4) rows (frame x, y, reference x, y), what
+        :class:`~difftex.artifacts.Alignment` carries; at most ``limit`` of them, spread
+        evenly over the list (a median over a thousand is as good as over all)."""
+        pairs = self.inliers
+        if limit is not None and len(pairs) > limit:
+            pairs = pairs[np.linspace(0, len(pairs) - 1, limit).astype(np.int64)]
+        return np.column_stack([frame.points[pairs[:, 0]], reference.points[pairs[:, 1]]]).astype(
+            np.float32
+        )
 
 
 def working_grey(

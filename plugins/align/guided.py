@@ -182,9 +182,15 @@ class _Guidance:
         self.homographies = dict(alignment.homographies)
         self.dropped = dict(alignment.dropped)
         self.info = {i: dict(v) for i, v in alignment.info.items()}
+        self.inliers = dict(alignment.inliers)
 
     def alignment(self) -> Alignment:
-        return Alignment(homographies=self.homographies, dropped=self.dropped, info=self.info)
+        return Alignment(
+            homographies=self.homographies,
+            dropped=self.dropped,
+            info=self.info,
+            inliers=self.inliers,
+        )
 
     def frame(self, i: int) -> str | None:
         """Check frame ``i`` and keep the better candidate; the decision, or None for a frame
@@ -247,8 +253,10 @@ class _Guidance:
             self.info.setdefault(i, {}).update(updates)
         if H is not None:
             self.homographies[i] = H
-            if decision == "prior" and i in self.dropped:
-                del self.dropped[i]
+            if decision == "prior":
+                # not the features' homography: their inliers no longer vouch for it
+                self.inliers.pop(i, None)
+                self.dropped.pop(i, None)
         return decision
 
 

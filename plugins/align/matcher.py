@@ -64,6 +64,9 @@ from .features import (
 from .matcher_params import MAX_FEATURES, common_params
 from .polish import FlowConfig, FlowImage, flow_image, reference_corners, refine_homography_flow
 
+#: most inlier matches a frame's alignment carries to the refinement (its consistency check)
+CARRIED_INLIERS = 1000
+
 
 def flow_config(p: dict, full_long: int, work_long: int) -> FlowConfig:
     """The flow polish's settings from the stage params, for frames whose long side is
@@ -262,6 +265,8 @@ class _FrameJob:
         if result.reason is None:  # the scorer's input, while the grey is at hand
             capture.grey_thumbnail(i, capture.thumbnail_size(), grey)
         result.info["stretched"] = stretched
+        if result.reason is None:
+            result.points = result.inlier_points(frame, self.reference, CARRIED_INLIERS)
         return i, result, None, frame, time.perf_counter() - start
 
 
@@ -282,6 +287,7 @@ def collect(
     homographies = {ref_index: np.eye(3)}
     dropped: dict[int, str] = {}
     info: dict[int, dict] = {ref_index: reference_info}
+    inliers: dict[int, np.ndarray] = {}
     kept: dict[int, tuple[Features, np.ndarray]] = {}
     seconds = []
     for i, result, why, frame, elapsed in results:
@@ -294,9 +300,12 @@ def collect(
             dropped[i] = result.reason
         elif keep_images:
             kept[i] = (frame, result.inliers)
+        if result.reason is None and result.points is not None:
+            inliers[i] = result.points
         info[i] = result.info
         seconds.append(elapsed)
-    return Alignment(homographies=homographies, dropped=dropped, info=info), kept, seconds
+    alignment = Alignment(homographies=homographies, dropped=dropped, info=info, inliers=inliers)
+    return alignment, kept, seconds
 
 
 class FeatureMatcher(Stage):
