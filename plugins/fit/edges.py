@@ -12,6 +12,8 @@ import numpy as np
 
 from difftex.imaging import as_grey
 
+from .rectangle import signed_area
+
 
 def _line_intersection(p1, d1, p2, d2):
     """Intersection of lines p1 + s d1 and p2 + t d2, or None if (nearly) parallel."""
@@ -242,6 +244,175 @@ def _value_sampler(values, to_linear, crop: bool, clip_level: float = CLIP_LEVEL
     return chunked
 
 
+#: the coarse (free quadrilateral) step's first band round each annealed edge: this fraction of
+#: the quad's longest edge, and at least QUAD_BAND_SEARCH times the fine search
+QUAD_BAND_FRACTION = 0.05
+QUAD_BAND_SEARCH = 2.0
+#: the second pass keeps the boundary points within this many px (and at least half the fine
+#: search) of the first pass's lines
+QUAD_REFIT_BAND_PX = 2.0
+#: boundary points within this fraction of an edge's length of either corner are left out (the
+#: mask's corners are rounded, and a corner's points belong to both edges)
+QUAD_END_FRACTION = 0.1
+#: least share of an edge's expected boundary points a line needs (else the edge keeps its place)
+QUAD_MIN_SUPPORT = 0.3
+#: the outline ring's mask fraction at or above which a coarse quad is accepted even when the
+#: annealed quad's was higher
+QUAD_RING_ACCEPT = 0.98
+
+
+def _boundary_points(mask) -> np.ndarray:
+    """Sub-pixel points (N, 2) on the boundary of the mask's largest component, holes filled:
+    the midpoint of every pair of 4-neighbour pixels of which one is material, the other not.
+
+    The mask holds the pixels whose centres lie inside the material, so the edge crosses the
+    segment between such a pair's centres; for an edge at a uniformly random sub-pixel offset
+    the midpoint is unbiased (a pixel contour's centres lie half a pixel inside on average).
+    The image's border gives no points: a sample cut by it has no boundary there.
+    """
+    mask8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    contours, _ = cv2.findContours(mask8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2))
+    x, y, w, h = cv2.boundingRect(max(contours, key=cv2.contourArea))
+    x0, y0 = max(x - 1, 0), max(y - 1, 0)
+    solid = np.zeros(
+        (min(y + h + 1, mask8.shape[0]) - y0, min(x + w + 1, mask8.shape[1]) - x0), np.uint8
+    )
+    cv2.drawContours(
+        solid, [max(contours, key=cv2.contourArea)], -1, 1, cv2.FILLED, offset=(-x0, -y0)
+    )
+    sy, sx = np.nonzero(solid[:, 1:] != solid[:, :-1])
+    ty, tx = np.nonzero(solid[1:, :] != solid[:-1, :])
+    return np.concatenate(
+        [
+            np.column_stack([sx + x0 + 0.5, sy + y0]),
+            np.column_stack([tx + x0, ty + y0 + 0.5]),
+        ]
+    ).astype(np.float64)
+
+
+def _quad_lines(corners):
+    """Per edge i (corner i -> i + 1): (start, unit direction, outward normal, length)."""
+    centre = corners.mean(axis=0)
+    out = []
+    for i in range(4):
+        p, q = corners[i], corners[(i + 1) % 4]
+        length = float(np.linalg.norm(q - p))
+        d = (q - p) / max(length, 1e-12)
+        n = np.array([d[1], -d[0]])
+        if np.dot(n, (p + q) / 2 - centre) < 0:
+            n = -n
+        out.append((p, d, n, length))
+    return out
+
+
+def _assign_to_edges(points, corners, band: float, end: float):
+    """Per edge, the boundary points within ``band`` px of its line, between ``end`` and
+    ``1 - end`` of its length, and nearer to it than to any other edge so placed."""
+    lines = _quad_lines(corners)
+    dist = np.full((len(points), 4), np.inf)
+    for i, (p, d, n, length) in enumerate(lines):
+        rel = points - p
+        t = rel @ d / max(length, 1e-12)
+        s = np.abs(rel @ n)
+        dist[:, i] = np.where((t >= end) & (t <= 1 - end) & (s <= band), s, np.inf)
+    nearest = np.argmin(dist, axis=1)
+    ok = np.isfinite(dist[np.arange(len(points)), nearest])
+    return [points[ok & (nearest == i)] for i in range(4)], lines
+
+
+def _ring_fraction(mask, corners, inset: float = 1.0) -> float:
+    """Share of material under the quad's outline moved ``inset`` px inwards (points about 1 px
+    apart along every edge, nearest pixel; outside the image counts as material, as for the
+    annealing's outline): 1 for a quad with no background just inside its edges."""
+    h, w = np.shape(mask)[:2]
+    values = []
+    for p, d, n, length in _quad_lines(corners):
+        t = np.linspace(0.0, 1.0, max(int(length), 2))
+        pts = p + (t * length)[:, None] * d - inset * n
+        ix, iy = np.rint(pts[:, 0]).astype(np.intp), np.rint(pts[:, 1]).astype(np.intp)
+        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        v = np.ones(len(pts))
+        v[inside] = np.asarray(mask)[iy[inside], ix[inside]]
+        values.append(v)
+    return float(np.concatenate(values).mean())
+
+
+def _convex(corners) -> bool:
+    """Whether the quad turns the same way at every corner (strictly)."""
+    c = np.asarray(corners)
+    e = np.roll(c, -1, axis=0) - c
+    cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    return bool(np.all(cross > 0) or np.all(cross < 0))
+
+
+def coarse_quad(mask, corners, search_px: float = 3.0):
+    """The four edges fitted as free lines to the mask's boundary: ``(corners, info)``.
+
+    A projected rectangle from a wrong orientation cannot reach all four corners of the sample
+    (one ends several px inside it), and the fine refinement's short search cannot close that,
+    so before it each edge becomes a robust (Huber) line through the boundary points
+    (:func:`_boundary_points`) assigned to it (:func:`_assign_to_edges`: within a band of
+    QUAD_BAND_FRACTION of the quad's longest edge, at least QUAD_BAND_SEARCH x ``search_px``,
+    10-90 % of its length), fitted again to the points within QUAD_REFIT_BAND_PX of that line
+    (a notch, or background mistaken for material, farther out no longer pulls it), and
+    consecutive lines intersect. An edge with too few points (one along the image border)
+    keeps its place. Accepted (``info["accepted"]``) only if the new quad is convex with the
+    same winding, each new edge's ends lie within the band of the old edge, and the mask
+    fraction just inside its outline (:func:`_ring_fraction`) is at least the annealed quad's
+    or QUAD_RING_ACCEPT: it must not take in background the annealed quad kept out. Otherwise
+    the input corners come back.
+    """
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    points = _boundary_points(mask)
+    lengths = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+    band = max(QUAD_BAND_FRACTION * float(lengths.max()), QUAD_BAND_SEARCH * float(search_px))
+    refit = max(QUAD_REFIT_BAND_PX, 0.5 * float(search_px))
+    info = {"band_px": round(band, 3), "accepted": False}
+    assigned, lines = _assign_to_edges(points, c, band, QUAD_END_FRACTION)
+    fitted, counts = [], []
+    for (p, d, n, length), pts in zip(lines, assigned, strict=True):
+        # crack points per px of edge: |nx| + |ny| (one per row and one per column crossed)
+        expected = (1 - 2 * QUAD_END_FRACTION) * length * (abs(n[0]) + abs(n[1]))
+        line = None
+        for _ in range(2):
+            if len(pts) < max(8, QUAD_MIN_SUPPORT * expected):
+                line = None
+                break
+            vx, vy, x0, y0 = cv2.fitLine(
+                np.asarray(pts, np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
+            ).ravel()
+            line = (np.array([x0, y0], np.float64), np.array([vx, vy], np.float64))
+            normal = np.array([-line[1][1], line[1][0]])
+            near = np.abs((pts - line[0]) @ normal) <= refit
+            pts = pts[near]
+        counts.append(int(len(pts)) if line is not None else 0)
+        fitted.append(line if line is not None else (p, d))
+    info["points"] = counts
+    new = []
+    for i in range(4):
+        x = _line_intersection(*fitted[(i - 1) % 4], *fitted[i])
+        new.append(c[i] if x is None else x)
+    new = np.array(new)
+    info["corner_moves_px"] = [round(float(v), 3) for v in np.linalg.norm(new - c, axis=1)]
+    if not np.all(np.isfinite(new)) or not _convex(new) or signed_area(new) * signed_area(c) <= 0:
+        info["rejected"] = "not a convex quad of the same winding"
+        return c, info
+    for i, (p, d, n, length) in enumerate(lines):
+        ends = np.array([new[i], new[(i + 1) % 4]])
+        if np.abs((ends - p) @ n).max() > band or np.abs((ends - p) @ d - [0, length]).max() > band:
+            info["rejected"] = f"edge {i} leaves its band"
+            return c, info
+    ring_old, ring_new = _ring_fraction(mask, c), _ring_fraction(mask, new)
+    info["ring_fraction"] = [round(ring_old, 4), round(ring_new, 4)]
+    if ring_new < ring_old and ring_new < QUAD_RING_ACCEPT:
+        info["rejected"] = "more background inside its outline than the annealed quad's"
+        return c, info
+    info["accepted"] = True
+    return new, info
+
+
 def refine_corners(
     image,
     mask,
@@ -254,6 +425,7 @@ def refine_corners(
     method: str = "gradient",
     values=None,
     to_linear=None,
+    quad: bool = False,
 ):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 
@@ -284,10 +456,18 @@ def refine_corners(
     ``crop``: compute the gradients (and decode the values) only round the profiles
     (:func:`_cropped_sampler`, :func:`_value_sampler`: the same result, several times faster on
     large images); the reference differentiates the whole image.
+
+    ``quad``: first fit the four edges as free lines to the mask's boundary
+    (:func:`coarse_quad`, ``info["quad"]``); when that is accepted, the profiles start from its
+    edges (a rectangle projected with a wrong orientation can be several px off at one corner,
+    beyond the short search) and the ``2 * search_px`` limit is counted from its corners.
     """
     if method not in ("gradient", "coverage"):
         raise ValueError(f"unknown edge refinement method {method!r}")
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    coarse_info = None
+    if quad:
+        c, coarse_info = coarse_quad(mask, c, search_px)
     img = np.asarray(image, dtype=np.float32)
     coverage = method == "coverage"
     if coverage:
@@ -359,6 +539,8 @@ def refine_corners(
     refined = np.array(refined)
     moves = np.linalg.norm(refined - c, axis=1)
     info = {"edges": edges_info, "corner_moves_px": [round(float(v), 3) for v in moves]}
+    if coarse_info is not None:
+        info["quad"] = coarse_info
     if not np.all(np.isfinite(refined)) or moves.max() > 2 * search_px:
         info["rejected"] = "a corner would move more than 2 * search_px"
         return c, info

@@ -117,6 +117,14 @@ FITTER_PARAMS = (
     ),
     Param("refine", "bool", True, "refine the corners to the image's edges, sub-pixel"),
     Param(
+        "refine_quad",
+        "bool",
+        True,
+        "before the sub-pixel profiles, fit each edge as a free line to the mask's boundary "
+        "(a rectangle projected with a wrong IMU orientation misses a corner by several px, "
+        "beyond refine_search_px); kept only if it takes in no background",
+    ),
+    Param(
         "refine_search_px",
         "float",
         3.0,
@@ -167,6 +175,7 @@ class FitterConfig(StageConfig):
     polish: bool
     use_orientation: bool
     refine: bool
+    refine_quad: bool
     refine_search_px: float
     refine_image: str
     refine_method: str
@@ -251,7 +260,7 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
             )
         else:
             image, source = frame, "reference frame"
-    options = {"method": p.get("refine_method", "gradient")}
+    options = {"method": p.get("refine_method", "gradient"), "quad": p.get("refine_quad", True)}
     if options["method"] == "coverage":
         tone = tone_curve_for(capture.metadata, capture.bit_depth, p.get("tone_curve", "auto"))
         options["to_linear"] = tone.to_linear
