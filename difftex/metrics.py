@@ -30,6 +30,7 @@ numpy arrays and return plain Python floats.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -102,15 +103,15 @@ def _check_same_shape(a: np.ndarray, b: np.ndarray, what: str) -> None:
 
 def mse(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Mean squared error over ``mask`` (bool H x W; all pixels if None) and channels, 0..255."""
-    a, b = _channels(to_levels(a)), _channels(to_levels(b))
+    a, b = _channels(np.asarray(a)), _channels(np.asarray(b))
     _check_same_shape(a, b, "mse")
-    diff = a - b
     if mask is not None:
         if mask.shape != a.shape[:2]:
             raise ValueError(f"mse: mask is {mask.shape}, images are {a.shape[:2]}")
         if not mask.any():
             raise ValueError("mse: the mask selects no pixel")
-        diff = diff[mask]
+        a, b = a[mask], b[mask]  # the masked pixels only, in the same order
+    diff = to_levels(a) - to_levels(b)
     return float(np.mean(diff * diff))
 
 
@@ -137,9 +138,17 @@ def quad_mask(shape: tuple[int, ...], corners, erode_px: float = 0.0) -> np.ndar
 
     Inside is the even-odd rule on pixel centres; the distance is to the nearest edge segment,
     so the test is exact at sub-pixel precision for any simple quad, convex or not, either winding.
+    The same mask is asked for several times per report (each image-space score, and the
+    floor's): the last few are kept (:func:`_quad_mask_cached`) and returned as copies.
     """
-    h, w = int(shape[0]), int(shape[1])
     c = _as_corners(corners)
+    key = (int(shape[0]), int(shape[1]), c.tobytes(), float(erode_px))
+    return _quad_mask_cached(*key).copy()
+
+
+@functools.lru_cache(maxsize=4)
+def _quad_mask_cached(h: int, w: int, corner_bytes: bytes, erode_px: float) -> np.ndarray:
+    c = np.frombuffer(corner_bytes, dtype=np.float64).reshape(4, 2)
     mask = np.zeros((h, w), dtype=bool)
     x0 = max(int(math.floor(c[:, 0].min())), 0)
     x1 = min(int(math.ceil(c[:, 0].max())), w - 1)
@@ -532,6 +541,41 @@ def floor_metrics(
         skip(keys, str(exc))
 
 
+#: margin (px) of :func:`sample_window` round the true quad: the SSIM window's radius, the
+#: erosion's reach and a pixel of rounding
+WINDOW_MARGIN_PX = SSIM_RADIUS + 2
+
+
+def sample_window(shape: tuple[int, ...], corners) -> tuple[tuple[slice, slice], np.ndarray]:
+    """The image window that holds the quad ``corners`` plus :data:`WINDOW_MARGIN_PX` (clipped
+    to ``shape``) and the corners in the window's coordinates.
+
+    Every image-space metric reads only pixels whose centres lie inside the quad (SSIM: within
+    its window's radius of them), so scoring the window gives exactly the full image's figures;
+    the corners move by whole pixels, which is exact in floating point."""
+    c = _as_corners(corners)
+    h, w = int(shape[0]), int(shape[1])
+    x0 = min(max(int(math.floor(c[:, 0].min())) - WINDOW_MARGIN_PX, 0), w)
+    y0 = min(max(int(math.floor(c[:, 1].min())) - WINDOW_MARGIN_PX, 0), h)
+    x1 = max(min(int(math.ceil(c[:, 0].max())) + WINDOW_MARGIN_PX + 1, w), x0)
+    y1 = max(min(int(math.ceil(c[:, 1].max())) + WINDOW_MARGIN_PX + 1, h), y0)
+    return (slice(y0, y1), slice(x0, x1)), c - np.array([x0, y0], dtype=np.float64)
+
+
+def _windowed_loader(load, window, full_shape):
+    """``load`` for reference-space truth images (the floor), cut to ``window``; one of another size
+    than the frame (``full_shape``) comes whole, so that the callers' shape checks still see
+    the mismatch."""
+
+    def windowed(key):
+        image, reason = load(key)
+        if image is not None and image.shape == full_shape:
+            image = image[window]
+        return image, reason
+
+    return windowed
+
+
 def compute_metrics(
     *,
     truth,
@@ -588,6 +632,7 @@ def compute_metrics(
         skip(image_keys + reference_keys + floor_keys, "no diffuse image or reference frame")
     else:
         truth_ref, reason = load("diffuse_reference")
+        full_shape = None if truth_ref is None else truth_ref.shape
         if truth_ref is None or true_corners is None:
             skip(image_keys + reference_keys + floor_keys, reason or corners_reason)
         else:
@@ -600,28 +645,36 @@ def compute_metrics(
                     f"reference frame is {np.shape(reference_frame)}, truth is {truth_ref.shape}",
                 )
                 reference_frame = None
+            # every image-space score lies inside the true quad (SSIM windows a little beyond):
+            # score a window round it, not the whole frame (the same pixels, the same sums, and
+            # at 5 MP a fraction of the memory and time)
+            window, quad = sample_window(truth_ref.shape, true_corners)
+            truth_ref = truth_ref[window]
+            diffuse = None if diffuse is None else diffuse[window]
+            reference_frame = None if reference_frame is None else reference_frame[window]
+            load_window = _windowed_loader(load, window, full_shape)
             if diffuse is not None:
                 try:
-                    out["diffuse_mse"] = diffuse_mse(diffuse, truth_ref, true_corners)
+                    out["diffuse_mse"] = diffuse_mse(diffuse, truth_ref, quad)
                     out["diffuse_psnr"] = psnr(out["diffuse_mse"])
-                    out["diffuse_ssim"] = diffuse_ssim(diffuse, truth_ref, true_corners)
+                    out["diffuse_ssim"] = diffuse_ssim(diffuse, truth_ref, quad)
                 except ValueError as exc:  # quad (nearly) outside the image
                     skip(["diffuse_mse", "diffuse_psnr", "diffuse_ssim"], str(exc))
             else:
                 skip(image_keys, "no diffuse image")
             if reference_frame is not None:
-                mask = highlight_mask(truth_ref, reference_frame, true_corners)
+                mask = highlight_mask(truth_ref, reference_frame, quad)
                 out["highlight_pixels"] = int(mask.sum())
                 out["highlight_residual_reference"] = highlight_residual(
-                    reference_frame, truth_ref, reference_frame, true_corners
+                    reference_frame, truth_ref, reference_frame, quad
                 )
                 if diffuse is not None:
                     out["highlight_residual"] = highlight_residual(
-                        diffuse, truth_ref, reference_frame, true_corners
+                        diffuse, truth_ref, reference_frame, quad
                     )
             else:
                 skip(reference_keys + ["highlight_residual"], "no reference frame")
-            floor_metrics(out, skip, load, truth_ref, diffuse, true_corners)
+            floor_metrics(out, skip, load_window, truth_ref, diffuse, quad)
 
     texture_keys = [
         "texture_mse",

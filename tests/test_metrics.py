@@ -405,3 +405,37 @@ def test_compute_metrics_skips_a_diffuse_of_the_wrong_size(tmp_path):
     assert set(result) == {"highlight_pixels", "highlight_residual_reference"}
     assert "(10, 10, 3)" in details["skipped"]["diffuse_mse"]
     assert details["skipped"]["floor_mse"] == "truth has no diffuse_floor_reference"
+
+
+@pytest.mark.parametrize(
+    "quad",
+    [
+        [[30.3, 20.7], [150.2, 25.1], [140.8, 100.4], [35.6, 95.9]],  # inside, off-centre
+        [[-4.0, 50.2], [90.5, 48.0], [95.1, 119.6], [-2.2, 125.0]],  # cut by two borders
+    ],
+)
+def test_compute_metrics_scores_a_window_like_the_whole_frame(tmp_path, quad):
+    """compute_metrics scores a window round the true quad (sample_window); every image-space
+    figure must equal the whole-frame function's, to the last bit."""
+    rng = np.random.default_rng(5)
+    truth_ref = rng.integers(40, 200, (128, 176, 3), dtype=np.uint8)
+    floor_ref = np.clip(truth_ref.astype(int) + rng.integers(0, 6, truth_ref.shape), 0, 255)
+    floor_ref = floor_ref.astype(np.uint8)
+    reference = truth_ref.copy()
+    reference[40:70, 60:110] += np.uint8(30)  # a highlight inside the quad
+    diffuse = np.clip(truth_ref.astype(int) + rng.integers(-3, 4, truth_ref.shape), 0, 255)
+    diffuse = diffuse.astype(np.uint8)
+    truth = write_truth(tmp_path, truth_ref, corners=quad, diffuse_floor_reference=floor_ref)
+    result = m.compute_metrics(truth=truth, diffuse=diffuse, reference_frame=reference)
+    q = np.asarray(quad, float)
+    truth_ref = truth.load("diffuse_reference")  # as compute_metrics reads them
+    floor_ref = truth.load("diffuse_floor_reference")
+    assert result["diffuse_mse"] == m.diffuse_mse(diffuse, truth_ref, q)
+    assert result["diffuse_ssim"] == m.diffuse_ssim(diffuse, truth_ref, q)
+    assert result["highlight_pixels"] == int(m.highlight_mask(truth_ref, reference, q).sum())
+    assert result["highlight_residual"] == m.highlight_residual(diffuse, truth_ref, reference, q)
+    assert result["floor_mse"] == m.diffuse_mse(floor_ref, truth_ref, q)
+    assert result["diffuse_mse_floor"] == m.diffuse_mse(diffuse, floor_ref, q)
+    window, moved = m.sample_window(truth_ref.shape, q)
+    assert truth_ref[window].size < truth_ref.size
+    np.testing.assert_array_equal(moved + [window[1].start, window[0].start], q)
