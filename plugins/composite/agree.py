@@ -220,6 +220,7 @@ def combine_agreeing(
     need = np.minimum(count, max(1, int(min_support)))
     todo = np.flatnonzero(covered & (support < need))
     if todo.size and candidates > 1:
+        var = np.array(var, np.float32)  # may be a read-only broadcast of one frame's
         order = np.argsort(masked[:, todo], axis=0, kind="stable")
         for j in range(1, min(int(candidates), n)):
             live = count[todo] > j

@@ -13,6 +13,7 @@ import numpy as np
 from difftex.capture import Capture
 from difftex.stage import StageContext
 
+from .agree import combine_agreeing
 from .bands import BandLoader, band_halo
 from .emg import emg_composite
 from .envelope import Combined, single_band_composite, two_band_composite
@@ -49,6 +50,7 @@ class RobustConfig:
     resolution_power: float
     tone_curve: str
     memory_mb: float
+    kernel: str
 
     @classmethod
     def from_params(cls, params) -> RobustConfig:
@@ -57,7 +59,10 @@ class RobustConfig:
 
     @property
     def halo(self) -> int:
-        """Rows read around each band (:func:`~.bands.band_halo`)."""
+        """Rows read around each band (:func:`~.bands.band_halo`; ``agree`` works per pixel
+        and needs none)."""
+        if self.method == "agree":
+            return 0
         return band_halo(
             self.method,
             self.glare_sigma_px,
@@ -98,6 +103,16 @@ def combine_band(
             envelope=envelope,
             keep=keep,
         )
+    if config.method == "agree":
+        return agree_composite(
+            stack,
+            valid,
+            resolution,
+            noise,
+            k=config.k,
+            iterations=config.iterations,
+            resolution_power=config.resolution_power,
+        )
     if config.method == "two_band":
         return two_band_composite(
             stack,
@@ -121,6 +136,27 @@ def combine_band(
         iterations=config.iterations,
         min_support=config.min_support,
     )
+
+
+def agree_composite(
+    stack: np.ndarray,
+    valid: np.ndarray,
+    resolution: np.ndarray,
+    noise: FrameNoise,
+    *,
+    k: float = 2.0,
+    iterations: int = 3,
+    resolution_power: float = 2.0,
+) -> Combined:
+    """``method: agree``: :func:`~.agree.combine_agreeing` with each sample weighted by
+    ``min(resolution, 1) ** resolution_power`` (as ``emg`` and ``two_band`` weight it); a
+    frame *agrees* when it was combined. The stage's ``min_support`` only marks pixels
+    unconfirmed here: a lone lowest sample is trusted, as the minimum trusts it (passing it
+    over with much glare takes a glare sample)."""
+    res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
+    weights = res ** np.float32(resolution_power)
+    value, support = combine_agreeing(stack, valid, weights, noise, k=k, iterations=iterations)
+    return Combined(value, support, valid.any(axis=0))
 
 
 def composite_bands(

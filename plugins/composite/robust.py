@@ -11,7 +11,11 @@ The paper's per-pixel minimum has faults that this stage removes:
   strongly, so where glare is small against the noise the estimate is the mean (no noise
   bias) and where it is large it approaches the lowest samples. ``method: window`` is the
   simpler inverse-variance mean of the samples within ``k`` sigma of the lowest supported
-  cluster (:func:`~.envelope.robust_envelope`).
+  cluster (:func:`~.envelope.robust_envelope`). ``method: agree`` is the resolution-weighted
+  mean of the samples that agree with the lowest within the noise: a window symmetric about
+  the estimate (so no lean below the data), seeded by the lowest sample raised by a minimum's
+  expected offset, chosen on luminance (:func:`~.agree.combine_agreeing`); ``k`` is its
+  half-width (docs/best.md: k 2).
 - **The lean's noise.** The default glare prior (``glare_multiplier`` 3) leans towards the
   lowest samples: it takes off part of the smooth glare floor every frame carries, and picks
   each pixel's luckiest noise draw. With ``lean_sigma_px`` > 0 the envelope is also solved
@@ -29,9 +33,10 @@ The paper's per-pixel minimum has faults that this stage removes:
   (:func:`~.exposure.estimate_contrast_gain`, :func:`~.bands.estimate_gains`) and divided
   out; a vignetting strength in the capture's sensor block is undone per frame.
 
-All of it happens in linear radiance: frames are decoded with the tone curve (sRGB unless the
-sensor block or a float format says linear), combined band by band within ``memory_mb``
-(:mod:`.bands`), and encoded back.
+``kernel`` picks the warp onto the reference (:mod:`.resample`: bilinear as ever, bicubic,
+lanczos, sharp). All of it happens in linear radiance: frames are decoded with the tone curve
+(sRGB unless the sensor block or a float format says linear), combined band by band within
+``memory_mb`` (:mod:`.bands`), and encoded back.
 
 Outputs: ``diffuse`` (encoded like the frames), ``diffuse_flat`` and ``confidence``. With a
 vignetting strength in the sensor block, ``diffuse`` carries the reference frame's vignetting
@@ -66,7 +71,7 @@ from .combine import (
 )
 from .emg import emg_envelope
 from .exposure import tone_curve_for
-from .minimum import composite_record, frames_to_use
+from .minimum import KERNEL_PARAM, composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
 
 
@@ -172,8 +177,9 @@ class RobustMinCompositor(Stage):
             "emg: maximum likelihood under noise plus exponential "
             "glare, samples weighted by resolution; two_band: low band from the least-glare "
             "frames, high band from the best-resolved clean ones; window: mean of the samples "
-            "within k sd of the lowest cluster",
-            choices=("emg", "two_band", "window"),
+            "within k sd of the lowest cluster; agree: resolution-weighted mean of the samples "
+            "within a symmetric k-sd window of the estimate seeded by the lowest (k 2)",
+            choices=("emg", "two_band", "window", "agree"),
         ),
         Param(
             "glare_multiplier",
@@ -306,6 +312,7 @@ class RobustMinCompositor(Stage):
             minimum=16,
             maximum=65536,
         ),
+        KERNEL_PARAM,
     )
     version = "3"
 
@@ -325,6 +332,7 @@ class RobustMinCompositor(Stage):
             vignetting,
             keep_frames=rows >= capture.height,
             reapply_reference_vignette=config.vignetting_output == "reference",
+            kernel=config.kernel,
         )
         gains_info = (
             estimate_gains(
@@ -359,6 +367,7 @@ class RobustMinCompositor(Stage):
                 "gains": gains_info,
                 "vignetting_undone": vignetting,
                 "method": config.method,
+                "warp_kernel": config.kernel,
                 "bands": n_bands,
                 "band_rows": rows,
                 "frame_decodes": loader.decodes,
