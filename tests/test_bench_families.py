@@ -246,3 +246,46 @@ def test_results_rows_and_csv_carry_the_split(tmp_path):
     write_results_csv(results, tmp_path / "r.csv")
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[4].startswith("tiles-s101__numpy,tiles-s101,heldout,numpy,")
+
+
+# --------------------------------------------------------------------------- shipped suites
+
+SHARED = ROOT.parent / "shared" / "data"
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data (the real assets) is absent")
+@pytest.mark.parametrize("name,size", [("heldout", (960, 720)), ("heldout-small", (480, 360))])
+def test_heldout_suites_load(name, size):
+    suite = load_suite(ROOT / "suites" / f"{name}.yaml")
+    assert [p.name for p in suite.pipelines] == ["naive", "oracle", "default", "best"]
+    families = list(dict.fromkeys(i.family for i in suite.inputs))
+    assert len(families) == 6 and None not in families
+    assert [i.split for i in suite.inputs] == ["train", "heldout"] * 6
+    assert [i.sets["seed"] for i in suite.inputs] == [1, 101] * 6
+    for inp in suite.inputs:
+        assert inp.path.parent == ROOT / "scenes" / "families"
+        assert -4 <= inp.sets["imu.yaw_bias_deg"] <= 4
+        assert 0.8 <= inp.sets["imu.noise_deg"] <= 1.6
+    # the scene files' own sizes, or the small suite's overrides
+    sizes = {
+        i.family: (i.sets.get("camera.width"), i.sets.get("camera.height")) for i in suite.inputs
+    }
+    if name == "heldout":
+        assert sizes.pop("printed_page_office") == (1280, 960)
+        assert set(sizes.values()) == {(None, None)}  # 960x720 from the scene files
+    else:
+        assert set(sizes.values()) == {size}
+        assert {i.sets["trajectory.frames"] for i in suite.inputs} == {19}
+    # the standard suite's glob does not pick up the family scenes
+    standard = load_suite(ROOT / "suites" / "standard.yaml")
+    assert not any("families" in str(i.path) for i in standard.inputs)
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data (the real assets) is absent")
+def test_family_scene_files_are_full_size():
+    from difftex.simulator.scene import load_scene
+
+    for path in sorted((ROOT / "scenes" / "families").glob("*.yaml")):
+        scene = load_scene(path)
+        assert (scene.camera.width, scene.camera.height) == (960, 720), path
+        assert scene.trajectory.frames == 39 and scene.render.spp >= 32, path

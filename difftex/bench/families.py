@@ -102,9 +102,9 @@ def parse_vary(item: Node) -> list[Vary]:
             if not values:
                 dist.fail(f"{name} is empty", kind, fix="list at least one value")
             for j, v in enumerate(values):
-                if isinstance(v, (dict, list)):
+                if isinstance(v, dict):
                     dist.fail(
-                        f"{name}[{j}] must be a plain value (a number, text, true/false or null)",
+                        f"{name}[{j}] must be a value or a list, not a mapping",
                         kind,
                         fix="vary each key of a section on its own",
                     )
