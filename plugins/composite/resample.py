@@ -52,8 +52,9 @@ _FLAGS = {
     "lanczos": cv2.INTER_LANCZOS4,
     "sharp": cv2.INTER_LANCZOS4,
 }
-#: a prefilter below this sd (source px; a minification under about 1.04) is not applied
-MIN_SIGMA = 0.15
+#: a prefilter below this sd (source px; a minification under about 1.12) is not applied: it
+#: would cost a warp per level for a blur that hardly changes the result
+MIN_SIGMA = 0.25
 #: at most this many blur levels per warp (each costs one blur and one warp of the source)
 MAX_LEVELS = 4
 #: sds that vary less than this factor over the destination are blurred at one level (the top)
