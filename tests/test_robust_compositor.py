@@ -144,7 +144,7 @@ def test_highlights_still_removed(highlight_capture):
     assert mse_lit < 6.0
 
 
-@pytest.mark.parametrize("method", ["emg", "two_band", "window"])
+@pytest.mark.parametrize("method", ["emg", "two_band", "window", "agree"])
 def test_every_method_beats_the_minimum_on_noise(highlight_capture, method):
     capture, diffuse = highlight_capture
     plain, _ = run_stage(MinCompositor, capture)
@@ -153,6 +153,39 @@ def test_every_method_beats_the_minimum_on_noise(highlight_capture, method):
         levels_error(robust["diffuse"].pixels, diffuse)[0]
         < 0.6 * levels_error(plain["diffuse"].pixels, diffuse)[0]
     )
+
+
+def test_agree_unbiased_where_the_minimum_is_not(highlight_capture):
+    """``method: agree``: the mean of the samples within a symmetric 2-sd window seeded by the
+    lowest: no lean below the data (measured: bias +0.14 levels, MSE 1.6, against -3.6 and
+    16.8 for the minimum and -0.59, 2.7 for emg), and the highlights (+0.5 linear) stay out."""
+    capture, diffuse = highlight_capture
+    plain, _ = run_stage(MinCompositor, capture)
+    agree, rec = run_stage(RobustMinCompositor, capture, method="agree", k=2.0, iterations=3)
+    mse_min, bias_min = levels_error(plain["diffuse"].pixels, diffuse)
+    mse, bias = levels_error(agree["diffuse"].pixels, diffuse)
+    assert bias_min < -2.5
+    assert abs(bias) < 0.5
+    assert mse < 0.2 * mse_min
+    reference = srgb_to_linear(capture.load(0))
+    lit = (reference - diffuse).mean(axis=2) > 0.1
+    assert levels_error(agree["diffuse"].pixels, diffuse, lit)[0] < 6.0
+    assert rec["method"] == "agree" and rec["agreeing_frames_median"] >= 6
+
+
+def test_warp_kernel_reaches_the_band_loader(highlight_capture):
+    """``kernel`` is the warp onto the reference: on half-pixel shifts lanczos and bilinear
+    give different composites (bilinear averages neighbours: measured 0.21 levels apart on
+    average; a kernel that never reached the loader would give 0)."""
+    capture, _ = highlight_capture
+    n = len(capture.frames)
+    shifts = {i: np.array([[1, 0, 0.5 * (i % 2)], [0, 1, 0], [0, 0, 1.0]]) for i in range(n)}
+    bil, rec_b = run_stage(RobustMinCompositor, capture, shifts, method="agree")
+    lan, rec_l = run_stage(RobustMinCompositor, capture, shifts, method="agree", kernel="lanczos")
+    assert rec_b["warp_kernel"] == "bilinear" and rec_l["warp_kernel"] == "lanczos"
+    inner = (slice(8, -8), slice(8, -8))
+    diff = np.abs(bil["diffuse"].pixels[inner] - lan["diffuse"].pixels[inner]) * 255
+    assert diff.mean() > 0.05
 
 
 def test_noise_estimated_from_data_matches_the_sensor(highlight_capture):
