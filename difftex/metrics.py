@@ -57,6 +57,8 @@ PSNR_CAP_DB = 100.0
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = 5  # 11 x 11 window
 SSIM_K1, SSIM_K2 = 0.01, 0.03
+#: rows per band of :func:`_ssim_map`
+SSIM_BAND_ROWS = 128
 
 METRIC_KEYS = (
     "diffuse_mse",
@@ -193,16 +195,24 @@ def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     def blur(x):
         return cv2.GaussianBlur(x, (k, k), SSIM_SIGMA, borderType=cv2.BORDER_REFLECT)
 
+    h = a.shape[0]
     total = np.zeros(a.shape[:2])
-    for ch in range(a.shape[2]):
-        x = np.ascontiguousarray(a[:, :, ch])
-        y = np.ascontiguousarray(b[:, :, ch])
-        mx, my = blur(x), blur(y)
-        sxx = blur(x * x) - mx * mx
-        syy = blur(y * y) - my * my
-        sxy = blur(x * y) - mx * my
-        numerator = (2 * mx * my + c1) * (2 * sxy + c2)
-        total += numerator / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    # in bands of rows, each read with the window's radius of rows round it: a pixel's blurred
+    # values need only those, so the map is the whole image's, bit for bit, with a band's
+    # temporaries instead of a dozen full-size float64 planes
+    for r0 in range(0, h, SSIM_BAND_ROWS):
+        r1 = min(h, r0 + SSIM_BAND_ROWS)
+        h0, h1 = max(0, r0 - SSIM_RADIUS), min(h, r1 + SSIM_RADIUS)
+        keep = slice(r0 - h0, r1 - h0)
+        for ch in range(a.shape[2]):
+            x = np.ascontiguousarray(a[h0:h1, :, ch])
+            y = np.ascontiguousarray(b[h0:h1, :, ch])
+            mx, my = blur(x), blur(y)
+            sxx = blur(x * x) - mx * mx
+            syy = blur(y * y) - my * my
+            sxy = blur(x * y) - mx * my
+            numerator = (2 * mx * my + c1) * (2 * sxy + c2)
+            total[r0:r1] += (numerator / ((mx * mx + my * my + c1) * (sxx + syy + c2)))[keep]
     return total / a.shape[2]
 
 

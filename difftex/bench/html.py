@@ -63,8 +63,10 @@ def to_display(image: np.ndarray, width: int = THUMB_WIDTH, *, enlarge: bool = T
     only made smaller, to at most ``width`` on its longer side)."""
     from difftex.metrics import to_levels
 
-    levels = to_levels(image)
-    img = np.clip(levels + 0.5, 0, 255).astype(np.uint8)
+    if image.dtype == np.uint8:  # as it is: no float copy of a full-size picture
+        img = image
+    else:
+        img = np.clip(to_levels(image) + 0.5, 0, 255).astype(np.uint8)
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     elif img.shape[2] == 4:
