@@ -127,3 +127,63 @@ def test_refinement_is_no_worse_than_the_features(wall, best, frame):
     assert info["agreement_refined"] >= info["agreement_unrefined"]
     assert info["feature_error_px_refined"] < 1.0
     assert len(best.inliers[frame]) >= 500
+
+
+OBLIQUE = (5, 6)
+
+
+@pytest.fixture(scope="module")
+def oblique(tmp_path_factory):
+    """img1 with the two most oblique views (5, 6), aligned by plain SIFT and with the affine
+    fallback made to try both (``affine_below`` 1000: plain SIFT keeps 177-192 inliers on
+    them, more than the default's 50)."""
+    if not all((WALL / f"H1to{k}p").exists() for k in OBLIQUE):
+        pytest.skip("Oxford wall views 5 and 6 not present")
+    root = tmp_path_factory.mktemp("wall-oblique")
+    (root / "frames").mkdir()
+    frames = []
+    for k in (1, *OBLIQUE):
+        cv2.imwrite(
+            str(root / f"frames/img{k}.png"), cv2.imread(str(WALL / f"img{k}.ppm"))[:680, :880]
+        )
+        frames.append({"image": f"frames/img{k}.png"})
+    (root / "capture.yaml").write_text(
+        yaml.safe_dump({"difftex_capture": 1, "reference": 0, "frames": frames}, sort_keys=False)
+    )
+    capture = open_capture(root)
+    selection = Selection(list(range(len(frames))))
+    out = {}
+    for mode, extra in (("off", {}), ("fallback", {"affine": "fallback", "affine_below": 1000})):
+        ctx = StageContext(stage_id="align", params=SiftMatcher.defaults() | extra, seed=0)
+        out[mode] = SiftMatcher().run(ctx, capture=capture, selection=selection)["alignment"]
+    truths = {i: np.loadtxt(WALL / f"H1to{k}p") for i, k in enumerate(OBLIQUE, start=1)}
+    return capture, out, truths
+
+
+@pytest.mark.parametrize("frame", [1, 2], ids=[f"1-{k}" for k in OBLIQUE])
+def test_oblique_views_with_affine_fallback(oblique, frame):
+    """Plain SIFT already aligns the wall's most oblique views (grid mean / max against the
+    published homography: 1-5 1.45 / 6.40 px, 1-6 2.57 / 7.77 px, 192 and 177 inliers); the
+    affine features find more matches on 1-5 (590 inliers, kept: 1.48 / 6.58 px) and fewer
+    on 1-6 (163: the plain fit is kept). The published homographies are the limit here: they
+    align the pixels worse than either estimate (NCC 0.66 and 0.63 against 0.81 and 0.74)."""
+    capture, out, truths = oblique
+    ref = cv2.cvtColor(capture.load(0), cv2.COLOR_BGR2GRAY)
+    img = cv2.cvtColor(capture.load(frame), cv2.COLOR_BGR2GRAY)
+    warped, valid = warp_to_reference(img, np.linalg.inv(truths[frame]), SIZE)
+    published = masked_ncc(warped, ref, valid)
+    plain, affine = out["off"], out["fallback"]
+    assert "affine_reason" not in plain.info[frame]
+    info = affine.info[frame]
+    assert info["affine_reason"].startswith("plain fit has fewer than")
+    assert info["affine_inliers"] >= 100
+    for alignment in (plain, affine):
+        assert frame in alignment.aligned, alignment.dropped
+        errors = grid_errors(alignment.homographies[frame], truths[frame])
+        assert errors.mean() < 3.0 and errors.max() < 8.5, (errors.mean(), errors.max())
+        warped, valid = warp_to_reference(img, alignment.homographies[frame], SIZE)
+        assert masked_ncc(warped, ref, valid) > published + 0.05
+    chosen = affine.homographies[frame]
+    assert grid_errors(chosen, truths[frame]).mean() < (
+        grid_errors(plain.homographies[frame], truths[frame]).mean() + 0.2
+    )

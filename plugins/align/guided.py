@@ -301,6 +301,39 @@ class GuidedSiftMatcher(SiftMatcher):
         ),
     )
 
+    def prior_disagreement(self, p: dict, capture: Capture, i: int, H) -> float | None:
+        """How far ``H`` (frame ``i``) is from the orientation prior, as a fraction of the
+        image diagonal; None without orientations or a homography."""
+        q, q_ref = capture.frames[i].orientation, capture.frames[capture.reference].orientation
+        if H is None or q is None or q_ref is None:
+            return None
+        try:
+            prior = frame_homography_prior(capture.intrinsics().matrix(), q, q_ref)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        distance = prediction_disagreement(H, prior, capture.width, capture.height)
+        return distance / math.hypot(capture.width, capture.height)
+
+    def affine_doubt(self, p, capture, i, plain):
+        """A usable plain fit is doubted when it disagrees with the orientation prior by more
+        than ``max_disagreement``."""
+        d = self.prior_disagreement(p, capture, i, plain.H)
+        if d is not None and d > p["max_disagreement"]:
+            return "plain fit disagrees with the orientation prior"
+        return None
+
+    def prefer_affine(self, p, capture, i, plain, affine):
+        """As :meth:`.matcher.FeatureMatcher.prefer_affine`, except that between two usable
+        fits the one that agrees with the orientation prior wins when the other does not."""
+        if affine.reason is None and plain.reason is None:
+            limit = p["max_disagreement"]
+            d_plain = self.prior_disagreement(p, capture, i, plain.H)
+            d_affine = self.prior_disagreement(p, capture, i, affine.H)
+            if d_plain is not None and d_affine is not None:
+                if (d_affine <= limit) != (d_plain <= limit):
+                    return d_affine <= limit
+        return super().prefer_affine(p, capture, i, plain, affine)
+
     def run(self, ctx, capture: Capture, selection: Selection):
         config = GuideConfig.from_params(ctx.params)
         try:

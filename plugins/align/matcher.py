@@ -21,6 +21,12 @@ variants. This is the pipeline's hot path, so the work is arranged for speed:
   than features on a larger one (OpenCV's SIFT doubles its input, so its cost grows with the
   working area) and land closer to the truth (docs/plugins.md, "align", has the figures).
 
+Grazing views: SIFT is invariant to scale and rotation, not to the foreshortening of a view at
+60-75 degrees from the normal, and loses such frames. ``affine: fallback`` (``matcher.sift``,
+``matcher.guided``) tries affine-invariant features on them (:class:`AffineFeatures`: ASIFT,
+SIFT on simulated tilts of both images, the reference's computed once per run) and keeps the fit
+with more inliers; ``always`` tries them on every frame.
+
 A frame that cannot be aligned is dropped with its reason (too few features, matches or inliers;
 a degenerate homography, see :func:`difftex.geometry.homography_defect`); every
 estimated homography is kept in the Alignment even when the frame is then dropped.
@@ -48,6 +54,7 @@ import numpy as np
 from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
+from difftex.geometry import camera_from_world
 from difftex.imaging import as_grey
 from difftex.params import Param
 from difftex.stage import Stage
@@ -61,7 +68,7 @@ from .features import (
     align_to_reference,
     find_features,
 )
-from .matcher_params import MAX_FEATURES, common_params
+from .matcher_params import MAX_FEATURES, affine_params, common_params
 from .polish import FlowConfig, FlowImage, flow_image, reference_corners, refine_homography_flow
 
 #: most inlier matches a frame's alignment carries to the refinement (its consistency check)
@@ -205,6 +212,72 @@ def polish_alignment(
     return result
 
 
+def obliquity_deg(orientation) -> float | None:
+    """Angle (degrees) between the optical axis of a camera with the device -> world quaternion
+    ``orientation`` and the plane's normal (world z); None without an orientation."""
+    if orientation is None:
+        return None
+    axis = camera_from_world(orientation).T @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arccos(np.clip(-axis[2], -1.0, 1.0))))
+
+
+class AffineFeatures:
+    """The affine-invariant (ASIFT) features of one matcher run (``affine`` not ``off``).
+
+    ``cv2.AffineFeature`` around SIFT detects on views of the image tilted by ``sqrt(2)^k``
+    (``k < affine_max_tilt``) in several directions each, and maps the keypoints back: a
+    foreshortened texture is seen, in one of the views, at nearly the proportions of the
+    reference's (itself simulated likewise), where SIFT's descriptors match again. It costs
+    one SIFT per view, so it runs on a reduced image (``affine_working_size``), keeps at most
+    ``affine_max_features`` features, and only on the frames that need it (``fallback``). The
+    reference's features are found once, when the first frame needs them, and shared; each
+    thread has its own detector and descriptor index (seeded alike, so results do not depend
+    on the threads).
+    """
+
+    def __init__(self, p: dict, reference_grey: np.ndarray, base_seed: int):
+        self.p, self.base_seed = p, base_seed
+        self.detect = DetectConfig(
+            p["affine_working_size"], p["contrast"], p["affine_max_features"], p["stretch_below"]
+        )
+        self._reference_grey = reference_grey
+        self._reference: Features | None = None
+        self._lock = threading.Lock()
+
+    def detector(self):
+        # per view: a share of the total, the strongest over all views are kept at the end
+        sift = cv2.SIFT_create(
+            nfeatures=max(100, self.p["affine_max_features"] // 4),
+            contrastThreshold=self.p["contrast_threshold"],
+            enable_precise_upscale=True,
+        )
+        return cv2.AffineFeature_create(sift, maxTilt=self.p["affine_max_tilt"])
+
+    def reference(self, detector) -> Features:
+        with self._lock:
+            if self._reference is None:
+                self._reference = self.detect.find(detector, self._reference_grey)[0]
+                self._reference_grey = None
+            return self._reference
+
+    def match(
+        self, local, grey: np.ndarray, config: MatchConfig, width: int, height: int
+    ) -> tuple[FrameAlignment, Features]:
+        """One frame (grey) against the reference by affine features: ``(result, features)``."""
+        if not hasattr(local, "affine_detector"):
+            local.affine_detector = self.detector()
+        reference = self.reference(local.affine_detector)
+        if len(reference) < 2:
+            return FrameAlignment(None, "reference has too few affine features", {}), reference
+        if not hasattr(local, "affine_index"):
+            local.affine_index = DescriptorIndex(
+                reference.descriptors, False, self.p["matcher"], self.base_seed, 32
+            )
+        frame = self.detect.find(local.affine_detector, grey)[0]
+        result = align_to_reference(frame, reference, local.affine_index, config, width, height)
+        return result, frame
+
+
 class _FrameJob:
     """Aligns one frame (by index) to the reference; called from several threads at once.
 
@@ -223,9 +296,11 @@ class _FrameJob:
         config: MatchConfig,
         flow: FlowReference | None,
         base_seed: int,
+        affine: AffineFeatures | None = None,
     ):
         self.stage, self.p, self.capture, self.reference = stage, p, capture, reference
         self.detect, self.config, self.flow, self.base_seed = detect, config, flow, base_seed
+        self.affine = affine
         self.local = threading.local()
 
     def tools(self):
@@ -258,6 +333,9 @@ class _FrameJob:
         result = align_to_reference(
             frame, self.reference, index, frame_config, capture.width, capture.height
         )
+        reference = self.reference
+        if self.affine is not None:
+            result, frame, reference = self.try_affine(i, grey, result, frame, frame_config)
         if result.reason is None and self.flow is not None:
             result = polish_alignment(
                 result, grey, frame, self.flow, frame_config.seed, self.p["max_scale"]
@@ -266,8 +344,33 @@ class _FrameJob:
             capture.grey_thumbnail(i, capture.thumbnail_size(), grey)
         result.info["stretched"] = stretched
         if result.reason is None:
-            result.points = result.inlier_points(frame, self.reference, CARRIED_INLIERS)
+            result.points = result.inlier_points(frame, reference, CARRIED_INLIERS)
         return i, result, None, frame, time.perf_counter() - start
+
+    def try_affine(self, i: int, grey: np.ndarray, plain: FrameAlignment, frame, config):
+        """Frame ``i``'s affine-feature fit where the stage wants one
+        (:meth:`FeatureMatcher.affine_wanted`), kept where it is better
+        (:meth:`FeatureMatcher.prefer_affine`): ``(result, its features, the reference
+        features it was matched to)``; what was tried goes into the result's info."""
+        capture, stage = self.capture, self.stage
+        why = stage.affine_wanted(self.p, capture, i, plain)
+        if why is None:
+            return plain, frame, self.reference
+        affine, affine_frame = self.affine.match(
+            self.local, grey, config, capture.width, capture.height
+        )
+        use = stage.prefer_affine(self.p, capture, i, plain, affine)
+        notes = {
+            "affine_reason": why,
+            "affine_inliers": affine.info.get("n_inliers") if affine.H is not None else None,
+            "plain_inliers": plain.info.get("n_inliers") if plain.H is not None else None,
+            "affine_used": bool(use),
+        }
+        if not use:
+            plain.info.update(notes)
+            return plain, frame, self.reference
+        affine.info.update(notes, affine_features=len(affine_frame))
+        return affine, affine_frame, self.affine.reference(None)
 
 
 def map_frames(job: _FrameJob, todo: list[int], threads: int | None):
@@ -321,6 +424,45 @@ class FeatureMatcher(Stage):
     def make_detector(self, params: dict):
         raise NotImplementedError
 
+    def affine_wanted(self, p: dict, capture: Capture, i: int, plain: FrameAlignment) -> str | None:
+        """Why frame ``i`` should be tried with affine features, given its plain fit (None:
+        it should not). ``always``: every frame; ``fallback``: a failed fit or one with fewer
+        than ``affine_below`` inliers, on a frame whose orientation (if known) is at least
+        ``affine_min_obliquity_deg`` from the normal."""
+        mode = p.get("affine", "off")
+        if mode == "always":
+            return "always"
+        if mode != "fallback":
+            return None
+        if plain.reason is not None:
+            why = "plain fit failed"
+        elif plain.info.get("n_inliers", 0) < p["affine_below"]:
+            why = f"plain fit has fewer than {p['affine_below']} inliers"
+        else:
+            why = self.affine_doubt(p, capture, i, plain)
+        if why is None:
+            return None
+        tilt = obliquity_deg(capture.frames[i].orientation)
+        if tilt is not None and tilt < p["affine_min_obliquity_deg"]:
+            return None
+        return why
+
+    def affine_doubt(self, p: dict, capture: Capture, i: int, plain: FrameAlignment) -> str | None:
+        """A further reason to doubt a usable plain fit (none here; matcher.guided asks the
+        orientation prior)."""
+        return None
+
+    def prefer_affine(
+        self, p: dict, capture: Capture, i: int, plain: FrameAlignment, affine: FrameAlignment
+    ) -> bool:
+        """Whether the affine fit replaces the plain one: it is usable and the plain one is
+        not, or it has more inliers."""
+        if affine.reason is not None:
+            return False
+        if plain.reason is not None:
+            return True
+        return affine.info["n_inliers"] > plain.info["n_inliers"]
+
     def run(self, ctx, capture: Capture, selection: Selection):
         p = ctx.params
         detect = DetectConfig.from_params(
@@ -332,8 +474,13 @@ class FeatureMatcher(Stage):
         self._require_features(reference, capture, p)
         flow = flow_reference(p, reference_grey, capture.width, capture.height, max(work_size))
         todo = [i for i in dict.fromkeys(int(i) for i in selection.indices) if i != ref_index]
+        affine = (
+            AffineFeatures(p, reference_grey, ctx.stage_seed())
+            if p.get("affine", "off") != "off"
+            else None
+        )
         job = _FrameJob(
-            self, p, capture, reference, detect, match_config(p), flow, ctx.stage_seed()
+            self, p, capture, reference, detect, match_config(p), flow, ctx.stage_seed(), affine
         )
         results = ctx.progress(
             map_frames(job, todo, p["threads"]), total=len(todo), desc=f"{ctx.stage_id}: matching"
@@ -413,10 +560,19 @@ class SiftMatcher(FeatureMatcher):
 
     name = "matcher.sift"
     summary = "SIFT features, ratio test, robust homography to the reference (the paper's)"
-    params = common_params(640, 0.75, 4000, "flann") + (
-        Param(
-            "contrast_threshold", "float", 0.04, "SIFT contrast threshold", minimum=0.0, maximum=1.0
-        ),
+    params = (
+        common_params(640, 0.75, 4000, "flann")
+        + (
+            Param(
+                "contrast_threshold",
+                "float",
+                0.04,
+                "SIFT contrast threshold",
+                minimum=0.0,
+                maximum=1.0,
+            ),
+        )
+        + affine_params()
     )
 
     def make_detector(self, p):

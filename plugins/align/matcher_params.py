@@ -230,3 +230,67 @@ def common_params(
             nullable=True,
         ),
     )
+
+
+#: the values of the SIFT matchers' ``affine`` param
+AFFINE_MODES = ("off", "fallback", "always")
+
+
+def affine_params():
+    """The affine-invariant (ASIFT) matching params of ``matcher.sift`` and ``matcher.guided``
+    (:mod:`.matcher`, :class:`.matcher.AffineFeatures`)."""
+    return (
+        Param(
+            "affine",
+            "str",
+            "off",
+            "affine-invariant matching for grazing views (ASIFT: SIFT on simulated tilts of "
+            "both images): off, fallback (frames whose plain SIFT fit fails, has fewer than "
+            "affine_below inliers or disagrees with the orientation prior, and whose "
+            "orientation, if known, is at least affine_min_obliquity_deg from the normal) or "
+            "always (every frame); the fit with more inliers is kept",
+            choices=AFFINE_MODES,
+        ),
+        Param(
+            "affine_working_size",
+            "int",
+            800,
+            "long side of the images the affine features are found on (affine)",
+            minimum=64,
+            maximum=65536,
+        ),
+        Param(
+            "affine_max_tilt",
+            "int",
+            3,
+            "simulated tilts sqrt(2)^k for k below this (3: 1, 1.41, 2; each tilt adds "
+            "views turned in steps of 72 / tilt degrees; affine)",
+            minimum=1,
+            maximum=6,
+        ),
+        Param(
+            "affine_max_features",
+            "int",
+            8000,
+            "keep at most this many strongest affine features per image (affine)",
+            minimum=4,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "affine_below",
+            "int",
+            50,
+            "affine: fallback also tries frames whose plain fit has fewer inliers than this",
+            minimum=0,
+            maximum=MAX_FEATURES,
+        ),
+        Param(
+            "affine_min_obliquity_deg",
+            "float",
+            40.0,
+            "affine: fallback tries only frames whose orientation puts the optical axis at "
+            "least this far from the plane's normal (frames without one: any)",
+            minimum=0.0,
+            maximum=90.0,
+        ),
+    )
