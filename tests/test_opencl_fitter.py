@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fitter_views import corner_distances, fit, make_view, reference_frame_refinement
+from fitter_views import (
+    corner_distances,
+    fit,
+    make_view,
+    perturbed,
+    reference_frame_refinement,
+)
 
 from difftex import opencl
 from difftex.artifacts import Image
@@ -149,6 +155,24 @@ def test_parity_on_simulated_scenes(sim_capture_factory, scene):
     np.testing.assert_array_equal(again.corners, dev.corners)
     truth = capture.truth.material_corners
     assert corner_distances(dev.corners, truth)[0].max() < 1.5
+
+
+@needs_device
+def test_free_quad_on_the_device_fitter_as_on_the_reference(tmp_path):
+    """A rectangle projected 5 degrees off misses a corner by 7-10 px on both fitters; the free
+    quadrilateral (``refine_quad``, default) brings both to the same corners, sub-pixel."""
+    view = make_view(tilt=40, yaw=10, angle=0.2, size=(640, 480), f=600.0)
+    q = perturbed(view.q, 5.0, seed=3)
+    ref, ref_ctx = fit(tmp_path / "ref", view, orientation=q)
+    dev, dev_ctx = fit(tmp_path / "dev", view, AnnealingOpenclFitter, orientation=q, population=4)
+    assert dev_ctx.record["device_chains"] == 28
+    for ctx in (ref_ctx, dev_ctx):
+        annealed = np.array(ctx.record["annealed_corners"])
+        assert corner_distances(annealed, view.corners)[0].max() > 6.0
+        assert ctx.record["refine"]["quad"]["accepted"] is True
+    assert corner_distances(dev.corners, view.corners)[0].max() < 0.3
+    d, _ = corner_distances(dev.corners, ref.corners)
+    assert d.max() < 0.05, d
 
 
 @needs_device

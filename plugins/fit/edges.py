@@ -259,6 +259,9 @@ QUAD_MIN_SUPPORT = 0.3
 #: the outline ring's mask fraction at or above which a coarse quad is accepted even when the
 #: annealed quad's was higher
 QUAD_RING_ACCEPT = 0.98
+#: the ring lies this fraction of the fine search inside the quad's edges (at least 1 px: 1 px
+#: for images up to 1280 px wide, the mask's ragged boundary growing with the image)
+QUAD_RING_INSET = 1.0 / 3.0
 
 
 def _boundary_points(mask) -> np.ndarray:
@@ -360,9 +363,11 @@ def coarse_quad(mask, corners, search_px: float = 3.0):
     consecutive lines intersect. An edge with too few points (one along the image border)
     keeps its place. Accepted (``info["accepted"]``) only if the new quad is convex with the
     same winding, each new edge's ends lie within the band of the old edge, and the mask
-    fraction just inside its outline (:func:`_ring_fraction`) is at least the annealed quad's
-    or QUAD_RING_ACCEPT: it must not take in background the annealed quad kept out. Otherwise
-    the input corners come back.
+    fraction just inside its outline (:func:`_ring_fraction`, QUAD_RING_INSET of the search, at
+    least 1 px, inside) is at least the annealed quad's or QUAD_RING_ACCEPT: it must not take
+    in background the annealed quad kept out (a notch, or a mask whose outline is no
+    quadrilateral, as a minimum over misaligned frames makes it). Otherwise the input corners
+    come back.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     points = _boundary_points(mask)
@@ -404,7 +409,8 @@ def coarse_quad(mask, corners, search_px: float = 3.0):
         if np.abs((ends - p) @ n).max() > band or np.abs((ends - p) @ d - [0, length]).max() > band:
             info["rejected"] = f"edge {i} leaves its band"
             return c, info
-    ring_old, ring_new = _ring_fraction(mask, c), _ring_fraction(mask, new)
+    inset = max(1.0, QUAD_RING_INSET * float(search_px))
+    ring_old, ring_new = _ring_fraction(mask, c, inset), _ring_fraction(mask, new, inset)
     info["ring_fraction"] = [round(ring_old, 4), round(ring_new, 4)]
     if ring_new < ring_old and ring_new < QUAD_RING_ACCEPT:
         info["rejected"] = "more background inside its outline than the annealed quad's"
@@ -458,16 +464,28 @@ def refine_corners(
     large images); the reference differentiates the whole image.
 
     ``quad``: first fit the four edges as free lines to the mask's boundary
-    (:func:`coarse_quad`, ``info["quad"]``); when that is accepted, the profiles start from its
-    edges (a rectangle projected with a wrong orientation can be several px off at one corner,
-    beyond the short search) and the ``2 * search_px`` limit is counted from its corners.
+    (:func:`coarse_quad`, ``info["quad"]``) and refine from there
+    (:func:`_refine_from_coarse_quad`).
     """
     if method not in ("gradient", "coverage"):
         raise ValueError(f"unknown edge refinement method {method!r}")
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    coarse_info = None
     if quad:
-        c, coarse_info = coarse_quad(mask, c, search_px)
+        return _refine_from_coarse_quad(
+            image,
+            mask,
+            c,
+            search_px,
+            dict(
+                min_fraction=min_fraction,
+                min_gradient=min_gradient,
+                blur_sigma=blur_sigma,
+                crop=crop,
+                method=method,
+                values=values,
+                to_linear=to_linear,
+            ),
+        )
     img = np.asarray(image, dtype=np.float32)
     coverage = method == "coverage"
     if coverage:
@@ -539,9 +557,32 @@ def refine_corners(
     refined = np.array(refined)
     moves = np.linalg.norm(refined - c, axis=1)
     info = {"edges": edges_info, "corner_moves_px": [round(float(v), 3) for v in moves]}
-    if coarse_info is not None:
-        info["quad"] = coarse_info
     if not np.all(np.isfinite(refined)) or moves.max() > 2 * search_px:
         info["rejected"] = "a corner would move more than 2 * search_px"
         return c, info
+    return refined, info
+
+
+def _refine_from_coarse_quad(image, mask, corners, search_px: float, options: dict):
+    """:func:`refine_corners` with ``quad``: from the coarse quad (:func:`coarse_quad`) when it is
+    accepted, else from ``corners`` as without it.
+
+    From an accepted coarse quad the profiles start at its edges (a rectangle projected with a
+    wrong orientation can be several px off at one corner, beyond the short search), and the
+    fine pass runs twice, the second from the first's lines: one pass places an edge to about
+    0.1 px depending on where its profiles start (on sun_clipped's reference frame, from the
+    true corners: 0.15 px at one corner; a second pass 0.02 px), and the annealed quad the
+    single pass starts from without ``quad`` is no closer. A second pass that fails, or moves a
+    corner more than ``2 * search_px`` from the coarse quad, is dropped.
+    """
+    start, coarse_info = coarse_quad(mask, corners, search_px)
+    refined, info = refine_corners(image, mask, start, search_px, **options)
+    passes = 1
+    if coarse_info["accepted"] and "rejected" not in info:
+        again, again_info = refine_corners(image, mask, refined, search_px, **options)
+        moves = np.linalg.norm(again - start, axis=1)
+        if "rejected" not in again_info and moves.max() <= 2 * search_px:
+            refined, info, passes = again, again_info, 2
+    info["quad"] = coarse_info
+    info["fine_passes"] = passes
     return refined, info
