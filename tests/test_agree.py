@@ -10,7 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from difftex.plugins.composite.agree import combine_agreeing, expected_min_offset, window_bias
+from difftex.plugins.composite.agree import (
+    combine_agreeing,
+    expected_min_offset,
+    least_glare_frames,
+    window_bias,
+)
 from difftex.plugins.composite.noise_model import FrameNoise, NoiseModel
 
 LEVEL = 0.926 / 255.0
@@ -189,3 +194,24 @@ def test_shape_error_names_the_arrays():
             np.ones((2, 1, 1), np.float32),
             constant_noise(2, LEVEL),
         )
+
+
+def test_least_glare_frames_keep_the_smooth_glare_out():
+    # 12 frames, each with a smooth glare offset from 0 to 3 luminance sd (below the noise of
+    # one sample, so the per-pixel window keeps most of them and averages their glare in: +1.7
+    # levels); narrowed on the 8 px low band to the frames with about the least glare: +0.36
+    n, h, w = 12, 48, 64
+    sigma = 2.6 * LEVEL
+    rng = np.random.default_rng(0)
+    glare = np.linspace(0, 3, n)[:, None, None, None] * sigma / np.sqrt(3)
+    x = (MU + glare + sigma * rng.standard_normal((n, h, w, 3))).astype(np.float32)
+    valid = np.ones((n, h, w), bool)
+    res = np.ones((n, h, w), np.float32)
+    var = constant_noise(n, sigma)
+    kept = least_glare_frames(x, valid, res, var, 8.0, 0.5)
+    assert kept[:2].mean() > 0.9 and not kept[6:].any()
+    every, _ = combine_agreeing(x, valid, res, var)
+    least, support = combine_agreeing(x, kept, res, var)
+    assert (every - MU).mean() / LEVEL > 1.2
+    assert abs((least - MU).mean() / LEVEL) < 0.5
+    assert np.all(support <= kept.sum(axis=0))

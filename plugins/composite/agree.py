@@ -269,4 +269,50 @@ def _debias(value, support, var, k, iterations, monotone) -> np.ndarray:
     return (value - shift).astype(np.float32)
 
 
-__all__ = ["combine_agreeing", "expected_min_offset", "window_bias"]
+def least_glare_frames(
+    samples: np.ndarray,
+    valid: np.ndarray,
+    resolution: np.ndarray,
+    variance_of: Callable[[np.ndarray], np.ndarray],
+    sigma_px: float,
+    tolerance: float,
+    k: float = 2.0,
+) -> np.ndarray:
+    """Reference function: per pixel, the frames whose smooth glare is within ``tolerance``
+    noise sd of the least: ``valid`` narrowed, (N, h, w) bool, for :func:`combine_agreeing`.
+
+    Glare a coat reflects varies smoothly over the sample, and a sample's noise does not: on a
+    Gaussian low band (``sigma_px``, normalised over each frame's valid pixels) of each frame's
+    luminance the noise is ``lowpass_noise_factor / sqrt(resolution)`` of a sample's (0.035 at
+    8 px), so glare far below the per-pixel noise shows. Per pixel, a frame is kept when its
+    low band lies at most ``tolerance`` x one sample's luminance sd (at the lowest low band)
+    plus ``k`` of its own low-band sd above the lowest low band: the per-pixel window then
+    averages only frames that carry about the least glare, not every frame within the noise of
+    it (those average their glare in: +1.8 levels on the studio scene at k 2).
+    """
+    import cv2
+
+    from .envelope import lowpass_noise_factor
+
+    n = samples.shape[0]
+    lum = samples.mean(axis=3)
+    lows = np.empty(lum.shape, np.float32)
+    for i in range(n):
+        m = valid[i].astype(np.float32)
+        num = cv2.GaussianBlur(lum[i] * m, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+        den = cv2.GaussianBlur(m, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+        lows[i] = num / np.maximum(den, np.float32(1e-6))
+    masked = np.where(valid, lows, np.inf)
+    lowest = np.argmin(masked, axis=0)
+    floor = np.take_along_axis(masked, lowest[None], axis=0)[0]
+    floor_rgb = np.take_along_axis(samples, lowest[None, ..., None], axis=0)[0]
+    level = np.where(np.isfinite(floor), 1.0, 0.0)[..., None] * np.maximum(floor_rgb, 0.0)
+    var = np.asarray(variance_of(level.astype(np.float32)), np.float32)  # (N, h, w, 3)
+    sig_l = np.sqrt(var.sum(axis=3) * _LUMA_VAR)  # (N, h, w)
+    res = np.clip(resolution, 1e-3, 1.0)
+    sig_low = sig_l * np.float32(lowpass_noise_factor(sigma_px)) / np.sqrt(res)
+    reach = np.float32(tolerance) * sig_l.min(axis=0)[None] + np.float32(k) * sig_low
+    return valid & (lows - floor[None] <= reach)
+
+
+__all__ = ["combine_agreeing", "expected_min_offset", "least_glare_frames", "window_bias"]

@@ -5,6 +5,7 @@ encoding of its outputs and the record of its confidence map.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -13,7 +14,7 @@ import numpy as np
 from difftex.capture import Capture
 from difftex.stage import StageContext
 
-from .agree import combine_agreeing
+from .agree import combine_agreeing, least_glare_frames
 from .bands import BandLoader, band_halo
 from .emg import emg_composite
 from .envelope import Combined, single_band_composite, two_band_composite
@@ -51,6 +52,8 @@ class RobustConfig:
     tone_curve: str
     memory_mb: float
     kernel: str
+    select_sigma_px: float
+    select_tolerance: float
 
     @classmethod
     def from_params(cls, params) -> RobustConfig:
@@ -60,9 +63,9 @@ class RobustConfig:
     @property
     def halo(self) -> int:
         """Rows read around each band (:func:`~.bands.band_halo`; ``agree`` works per pixel
-        and needs none)."""
+        and needs none, or 3 sd of its selection band)."""
         if self.method == "agree":
-            return 0
+            return int(math.ceil(3 * self.select_sigma_px)) + 2 if self.select_sigma_px > 0 else 0
         return band_halo(
             self.method,
             self.glare_sigma_px,
@@ -112,6 +115,9 @@ def combine_band(
             k=config.k,
             iterations=config.iterations,
             resolution_power=config.resolution_power,
+            min_support=config.min_support,
+            select_sigma=config.select_sigma_px,
+            select_tolerance=config.select_tolerance,
         )
     if config.method == "two_band":
         return two_band_composite(
@@ -147,15 +153,25 @@ def agree_composite(
     k: float = 2.0,
     iterations: int = 3,
     resolution_power: float = 2.0,
+    min_support: int = 2,
+    select_sigma: float = 0.0,
+    select_tolerance: float = 0.5,
 ) -> Combined:
     """``method: agree``: :func:`~.agree.combine_agreeing` with each sample weighted by
     ``min(resolution, 1) ** resolution_power`` (as ``emg`` and ``two_band`` weight it); a
-    frame *agrees* when it was combined. The stage's ``min_support`` only marks pixels
-    unconfirmed here: a lone lowest sample is trusted, as the minimum trusts it (passing it
-    over with much glare takes a glare sample)."""
+    frame *agrees* when it was combined. A lowest sample whose window keeps fewer than
+    ``min_support`` frames is passed over for the next (up to 3): on real captures a lone dark
+    sample is mostly a misaligned edge (a grout line one frame puts a pixel off), not the one
+    glare-free view. With ``select_sigma`` > 0 only the frames with about the least smooth glare
+    there take part (:func:`~.agree.least_glare_frames`, ``select_tolerance`` sd)."""
     res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
     weights = res ** np.float32(resolution_power)
-    value, support = combine_agreeing(stack, valid, weights, noise, k=k, iterations=iterations)
+    use = valid
+    if select_sigma > 0:
+        use = least_glare_frames(stack, valid, res, noise, select_sigma, select_tolerance, k=k)
+    value, support = combine_agreeing(
+        stack, use, weights, noise, k=k, iterations=iterations, min_support=min_support
+    )
     return Combined(value, support, valid.any(axis=0))
 
 

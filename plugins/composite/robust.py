@@ -313,6 +313,25 @@ class RobustMinCompositor(Stage):
             maximum=65536,
         ),
         KERNEL_PARAM,
+        Param(
+            "select_sigma_px",
+            "float",
+            0.0,
+            "agree: Gaussian sd (reference pixels) of the luminance low band on which each "
+            "pixel's frames are narrowed to those with about the least smooth glare; 0 = every "
+            "frame (at most 16: each band re-reads 3 sd of rows above and below it)",
+            minimum=0.0,
+            maximum=16.0,
+        ),
+        Param(
+            "select_tolerance",
+            "float",
+            0.5,
+            "agree with select_sigma_px > 0: a frame takes part where its low band is within "
+            "this many single-sample noise sd of the least-glare frame's (100: every frame)",
+            minimum=0.0,
+            maximum=100.0,
+        ),
     )
     version = "3"
 
