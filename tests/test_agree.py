@@ -215,3 +215,23 @@ def test_least_glare_frames_keep_the_smooth_glare_out():
     assert (every - MU).mean() / LEVEL > 1.2
     assert abs((least - MU).mean() / LEVEL) < 0.5
     assert np.all(support <= kept.sum(axis=0))
+
+
+def test_median_seed_ignores_a_dark_minority():
+    # 3 of 10 samples 20 sd dark (a misaligned edge): the lowest seed with min_support 2 takes
+    # their cluster, the median seed the honest majority; both unbiased on honest samples
+    n, sigma = 10, 1.0 * LEVEL
+    x = stack(n, 5000, sigma, seed=5)
+    valid, w = ones(n, 5000)
+    var = constant_noise(n, sigma)
+    for seed in ("lowest", "median"):
+        value, _ = combine_agreeing(x, valid, w, var, seed=seed)
+        assert abs((value[0] - MU).mean() / LEVEL) < 0.1
+    x[:3] -= 20 * sigma
+    low, _ = combine_agreeing(x, valid, w, var, min_support=2)
+    med, support = combine_agreeing(x, valid, w, var, seed="median")
+    assert (low[0] - MU).mean() / LEVEL < -15
+    assert abs((med[0] - MU).mean() / LEVEL) < 0.15
+    assert np.all(support <= 7)
+    with pytest.raises(ValueError, match="seed"):
+        combine_agreeing(x, valid, w, var, seed="middle")

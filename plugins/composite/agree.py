@@ -40,7 +40,9 @@ def expected_min_offset(n: int) -> float:
 
 
 @cache
-def window_bias(n: int, k: float, iterations: int, monotone: bool, draws: int = 8000) -> float:
+def window_bias(
+    n: int, k: float, iterations: int, monotone: bool, seed: str = "lowest", draws: int = 8000
+) -> float:
     """Mean error of :func:`combine_agreeing` on ``n`` honest samples (no glare), in one
     sample's luminance sd: what selection bias the symmetric window leaves (the seed's noise
     shifts where the window settles; a low start cuts the top of the honest spread). Seeded
@@ -51,12 +53,14 @@ def window_bias(n: int, k: float, iterations: int, monotone: bool, draws: int = 
     x = rng.standard_normal((n, draws, 3)).astype(np.float32)
     ok = np.ones((n, draws), bool)
     lum = x.mean(axis=2)
-    seed = np.argmin(lum, axis=0)
+    start = np.argmin(lum, axis=0) if seed == "lowest" else np.argsort(lum, axis=0)[(n - 1) // 2]
 
     def unit(mu):
         return np.broadcast_to(np.float32(1.0), (n,) + mu.shape)
 
-    est, _, _ = _agree_flat(x, lum, ok, ok.astype(np.float32), unit, seed, k, iterations, monotone)
+    est, _, _ = _agree_flat(
+        x, lum, ok, ok.astype(np.float32), unit, start, k, iterations, monotone, seed == "lowest"
+    )
     return float(est.mean() * math.sqrt(3.0))
 
 
@@ -89,6 +93,7 @@ def _agree_flat(
     k: float,
     iterations: int,
     monotone: bool = True,
+    min_offset: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The symmetric-window iteration on flat pixels: ``x`` (N, P, 3), ``lum`` (N, P), ``ok``
     (N, P), ``w`` (N, P) > 0 where ok, ``seed`` (P,) index of the sample to start from.
@@ -103,7 +108,9 @@ def _agree_flat(
     sig_l = np.sqrt(var.sum(axis=1) * _LUMA_VAR)
     # raise the seed by the expected offset of the minimum of `count` honest samples; each
     # channel by its share of the luminance's offset (its regression on the luminance)
-    offset = _min_offsets(count) / np.maximum(sig_l, np.float32(1e-20))
+    offset = (_min_offsets(count) if min_offset else np.zeros(p, np.float32)) / np.maximum(
+        sig_l, np.float32(1e-20)
+    )
     est = start + offset[:, None] * var * np.float32(1.0 / 3.0)
     upper = np.full((1, p) if shared else (n, p), np.inf, np.float32)
     in_window = ok.copy()
@@ -151,6 +158,7 @@ def combine_agreeing(
     candidates: int = 3,
     monotone: bool = True,
     correct: bool = True,
+    seed: str = "lowest",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reference function: per pixel, the weighted mean of the samples that agree with the
     lowest within ``k`` noise sd.
@@ -180,6 +188,11 @@ def combine_agreeing(
 
     monotone
         a sample once above the window stays out (the window's top only comes down).
+    seed
+        ``lowest`` (raised by the minimum's expected offset) or ``median``: the sample of median
+        luminance, for samples already narrowed to about the least glare
+        (:func:`least_glare_frames`), where a minority of dark outliers must not hold the seed;
+        ``min_support`` applies to the lowest seed only.
     correct
         subtract the selection bias the window leaves on honest samples
         (:func:`window_bias` of the support), mapped to each channel by its regression on the
@@ -212,14 +225,26 @@ def combine_agreeing(
     count = ok.sum(axis=0)
     covered = count > 0
     masked = np.where(ok, lum, np.inf)
-    # the first seed, the lowest sample, over every pixel at once (no copy of the stack)
+    if seed == "median":
+        # the sample of median luminance: no order-statistics offset, and a minority of dark
+        # outliers (a misaligned edge) cannot hold it; for frames already narrowed to those of
+        # about the least glare (least_glare_frames)
+        ordered = np.argsort(masked, axis=0, kind="stable")
+        middle = np.maximum(count - 1, 0) // 2
+        first = np.take_along_axis(ordered, middle[None], axis=0)[0]
+        del ordered
+    elif seed == "lowest":
+        first = np.argmin(masked, axis=0)
+    else:
+        raise ValueError(f"combine_agreeing: seed must be lowest or median, not {seed!r}")
+    # the first seed over every pixel at once (no copy of the stack)
     value, window, var = _agree_flat(
-        x, lum, ok, w, variance_of, np.argmin(masked, axis=0), k, iterations, monotone
+        x, lum, ok, w, variance_of, first, k, iterations, monotone, seed == "lowest"
     )
     support = window.sum(axis=0).astype(np.int32)
     need = np.minimum(count, max(1, int(min_support)))
     todo = np.flatnonzero(covered & (support < need))
-    if todo.size and candidates > 1:
+    if todo.size and candidates > 1 and seed == "lowest":
         var = np.array(var, np.float32)  # may be a read-only broadcast of one frame's
         order = np.argsort(masked[:, todo], axis=0, kind="stable")
         for j in range(1, min(int(candidates), n)):
@@ -247,18 +272,18 @@ def combine_agreeing(
     value[~covered] = 0.0
     support[~covered] = 0
     if correct:
-        value = _debias(value, support, var, k, iterations, monotone)
+        value = _debias(value, support, var, k, iterations, monotone, seed)
     return value.reshape(h, wd, 3), support.reshape(h, wd)
 
 
-def _debias(value, support, var, k, iterations, monotone) -> np.ndarray:
+def _debias(value, support, var, k, iterations, monotone, seed) -> np.ndarray:
     """``value`` (P, 3) less the honest-sample selection bias of its support (luminance sd,
     :func:`window_bias`), each channel by its share ``var_j / (3 sigma_L)``; ``var`` (P, 3):
     the last window's variances averaged over the frames (the bias is a property of the set,
     not of one frame)."""
     top = int(support.max()) if support.size else 0
     table = np.array(
-        [window_bias(s, float(k), int(iterations), bool(monotone)) for s in range(top + 1)],
+        [window_bias(s, float(k), int(iterations), bool(monotone), seed) for s in range(top + 1)],
         np.float32,
     )
     bias = table[support]

@@ -54,6 +54,7 @@ class RobustConfig:
     kernel: str
     select_sigma_px: float
     select_tolerance: float
+    agree_seed: str
 
     @classmethod
     def from_params(cls, params) -> RobustConfig:
@@ -118,6 +119,7 @@ def combine_band(
             min_support=config.min_support,
             select_sigma=config.select_sigma_px,
             select_tolerance=config.select_tolerance,
+            seed=config.agree_seed,
         )
     if config.method == "two_band":
         return two_band_composite(
@@ -156,6 +158,7 @@ def agree_composite(
     min_support: int = 2,
     select_sigma: float = 0.0,
     select_tolerance: float = 0.5,
+    seed: str = "lowest",
 ) -> Combined:
     """``method: agree``: :func:`~.agree.combine_agreeing` with each sample weighted by
     ``min(resolution, 1) ** resolution_power`` (as ``emg`` and ``two_band`` weight it); a
@@ -170,7 +173,14 @@ def agree_composite(
     if select_sigma > 0:
         use = least_glare_frames(stack, valid, res, noise, select_sigma, select_tolerance, k=k)
     value, support = combine_agreeing(
-        stack, use, weights, noise, k=k, iterations=iterations, min_support=min_support
+        stack,
+        use,
+        weights,
+        noise,
+        k=k,
+        iterations=iterations,
+        min_support=min_support,
+        seed=seed,
     )
     return Combined(value, support, valid.any(axis=0))
 

@@ -332,6 +332,14 @@ class RobustMinCompositor(Stage):
             minimum=0.0,
             maximum=100.0,
         ),
+        Param(
+            "agree_seed",
+            "str",
+            "lowest",
+            "agree: where the window starts: lowest (the lowest sample raised by the minimum's "
+            "expected offset) or median (the median sample; with select_sigma_px > 0)",
+            choices=("lowest", "median"),
+        ),
     )
     version = "3"
 
