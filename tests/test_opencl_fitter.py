@@ -77,7 +77,7 @@ def test_reference_frame_coverage_refinement_as_the_reference_fitter(tmp_path):
     """The device fitter's cropped refinement on the reference frame: the same accuracy."""
     dev = reference_frame_refinement(tmp_path / "dev", AnnealingOpenclFitter, population=4)
     ref = reference_frame_refinement(tmp_path / "ref", AnnealingFitter)
-    assert dev["default"][0].mean() > 0.2
+    assert dev["default"][0].mean() > 0.15  # the eroded outline's bias (tests/test_fitter.py)
     assert dev["reference"][0].max() < 0.06, dev["reference"][0]
     assert dev["reference"][1]["image"] == ref["reference"][1]["image"]
     assert [e.get("estimator") for e in dev["reference"][1]["edges"]] == ["coverage"] * 4
