@@ -302,6 +302,7 @@ def least_glare_frames(
     sigma_px: float,
     tolerance: float,
     k: float = 2.0,
+    shift_px: float = 0.0,
 ) -> np.ndarray:
     """Reference function: per pixel, the frames whose smooth glare is within ``tolerance``
     noise sd of the least: ``valid`` narrowed, (N, h, w) bool, for :func:`combine_agreeing`.
@@ -314,6 +315,11 @@ def least_glare_frames(
     plus ``k`` of its own low-band sd above the lowest low band: the per-pixel window then
     averages only frames that carry about the least glare, not every frame within the noise of
     it (those average their glare in: +1.8 levels on the studio scene at k 2).
+
+    ``shift_px``: residual misalignment tolerated. A frame a fraction of a pixel off moves its
+    low band by that times the low band's gradient, which on a grout line is more than the
+    glare tolerance; without it the frames kept at an edge are those shifted onto the dark side.
+    The reach grows by ``shift_px`` times the gradient of the frames' mean low band.
     """
     import cv2
 
@@ -337,6 +343,12 @@ def least_glare_frames(
     res = np.clip(resolution, 1e-3, 1.0)
     sig_low = sig_l * np.float32(lowpass_noise_factor(sigma_px)) / np.sqrt(res)
     reach = np.float32(tolerance) * sig_l.min(axis=0)[None] + np.float32(k) * sig_low
+    if shift_px > 0:
+        counts = valid.sum(axis=0)
+        mean_low = np.where(valid, lows, 0.0).sum(axis=0) / np.maximum(counts, 1)
+        gx = cv2.Sobel(mean_low.astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(mean_low.astype(np.float32), cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        reach = reach + np.float32(shift_px) * np.sqrt(gx * gx + gy * gy)[None]
     return valid & (lows - floor[None] <= reach)
 
 

@@ -54,6 +54,7 @@ class RobustConfig:
     kernel: str
     select_sigma_px: float
     select_tolerance: float
+    select_shift_px: float
     agree_seed: str
 
     @classmethod
@@ -119,6 +120,7 @@ def combine_band(
             min_support=config.min_support,
             select_sigma=config.select_sigma_px,
             select_tolerance=config.select_tolerance,
+            select_shift=config.select_shift_px,
             seed=config.agree_seed,
         )
     if config.method == "two_band":
@@ -158,6 +160,7 @@ def agree_composite(
     min_support: int = 2,
     select_sigma: float = 0.0,
     select_tolerance: float = 0.5,
+    select_shift: float = 0.5,
     seed: str = "lowest",
 ) -> Combined:
     """``method: agree``: :func:`~.agree.combine_agreeing` with each sample weighted by
@@ -166,12 +169,15 @@ def agree_composite(
     ``min_support`` frames is passed over for the next (up to 3): on real captures a lone dark
     sample is mostly a misaligned edge (a grout line one frame puts a pixel off), not the one
     glare-free view. With ``select_sigma`` > 0 only the frames with about the least smooth glare
-    there take part (:func:`~.agree.least_glare_frames`, ``select_tolerance`` sd)."""
+    there take part (:func:`~.agree.least_glare_frames`, ``select_tolerance`` sd, residual
+    misalignment ``select_shift`` px)."""
     res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
     weights = res ** np.float32(resolution_power)
     use = valid
     if select_sigma > 0:
-        use = least_glare_frames(stack, valid, res, noise, select_sigma, select_tolerance, k=k)
+        use = least_glare_frames(
+            stack, valid, res, noise, select_sigma, select_tolerance, k=k, shift_px=select_shift
+        )
     value, support = combine_agreeing(
         stack,
         use,

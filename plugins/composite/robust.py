@@ -333,6 +333,15 @@ class RobustMinCompositor(Stage):
             maximum=100.0,
         ),
         Param(
+            "select_shift_px",
+            "float",
+            0.5,
+            "agree with select_sigma_px > 0: residual misalignment tolerated, px (the low "
+            "band's gradient times it is added to the tolerance; at most 4)",
+            minimum=0.0,
+            maximum=4.0,
+        ),
+        Param(
             "agree_seed",
             "str",
             "lowest",
