@@ -75,6 +75,9 @@ scenes:
 pipelines:
   - ../pipelines/naive.yaml        # reference row: the naive OpenCV script
   - ../pipelines/oracle.yaml       # reference row: the true-homography minimum
+  - pipeline: ../pipelines/oracle.yaml   # ... over every selected frame (the minimum's noise bias)
+    name: oracle-all
+    set: {score.fraction: 1.0, score.threshold: -1.0}
   - ../pipelines/default.yaml
   - ../pipelines/best.yaml
 cache: true

@@ -257,7 +257,7 @@ SHARED = ROOT.parent / "shared" / "data"
 @pytest.mark.parametrize("name,size", [("heldout", (960, 720)), ("heldout-small", (480, 360))])
 def test_heldout_suites_load(name, size):
     suite = load_suite(ROOT / "suites" / f"{name}.yaml")
-    assert [p.name for p in suite.pipelines] == ["naive", "oracle", "default", "best"]
+    assert [p.name for p in suite.pipelines] == ["naive", "oracle", "oracle-all", "default", "best"]
     families = list(dict.fromkeys(i.family for i in suite.inputs))
     assert len(families) == 6 and None not in families
     assert [i.split for i in suite.inputs] == ["train", "heldout"] * 6
