@@ -9,6 +9,9 @@ low: it is anchored on the minimum's own noise draw and cuts the upper tail of t
 samples. Here the window is *symmetric* about the current estimate (a truncated Gaussian
 centred on its mean has that mean), seeded by the lowest sample raised by the expected offset of
 a minimum, and re-centred a few times; samples above the window are glare and never come back.
+Glare that lifts a sample by less than about k sd cannot be told from noise at one pixel and is
+averaged in; :func:`least_glare_frames` narrows the frames on a low band first, where it shows
+(docs/best.md, "Combining the agreeing samples").
 
 The set is chosen on luminance (the mean of the channels: channel-order agnostic, and for equal
 channel noise the least noisy combination), so a pixel's three channels come from the same
@@ -46,7 +49,8 @@ def window_bias(
     """Mean error of :func:`combine_agreeing` on ``n`` honest samples (no glare), in one
     sample's luminance sd: what selection bias the symmetric window leaves (the seed's noise
     shifts where the window settles; a low start cuts the top of the honest spread). Seeded
-    Monte Carlo, cached; about -0.06 sd for n = 4 at k = 2, -0.02 for n = 30."""
+    Monte Carlo, cached; at k = 2 about -0.11 luminance sd for n = 4 and -0.04 for n = 30
+    (-0.06 and -0.025 of one channel's sd)."""
     if n <= 1:
         return 0.0
     rng = np.random.default_rng(1000 + n)
