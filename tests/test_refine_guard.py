@@ -161,3 +161,33 @@ def test_alignment_carries_inliers_through_its_state():
     meta, arrays = Alignment(homographies).to_state()
     assert set(arrays) == {"homographies"} and "inlier_counts" not in meta
     assert Alignment.from_state(meta, arrays).inliers == {}
+
+
+@pytest.mark.parametrize("limit", [0.3, None])
+def test_guided_drops_an_unconfirmed_homography_that_aligns_nothing(
+    sim_capture, monkeypatch, limit
+):
+    """matcher.guided, when the prior doubts a features' homography and no candidate converges
+    (forced here): one 40 px off aligns the images with agreement ~0.1 and is dropped (the
+    refinement would now keep it, so the matcher must not); the true one is kept (null:
+    both kept, the former behaviour)."""
+    from difftex.plugins.align import guided
+
+    capture = open_capture(sim_capture)
+    true = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
+    wrong = np.array([[1, 0, 40.0], [0, 1, 25.0], [0, 0, 1.0]]) @ true[2]
+    alignment = Alignment({0: np.eye(3), 2: wrong, 3: true[3]})
+    monkeypatch.setattr(guided, "best_candidate", lambda *args: None)
+    config = guided.GuideConfig(max_disagreement=0.0, min_unconfirmed_agreement=limit)
+    guide = guided._Guidance(
+        capture, capture.load(0), capture.frames[0].orientation, alignment, config
+    )
+    assert guide.frame(2) == ("unconfirmed: dropped" if limit else "no candidate converged")
+    assert guide.frame(3) == "no candidate converged"
+    out = guide.alignment()
+    if limit is None:
+        assert out.aligned == [0, 2, 3]
+        return
+    assert out.aligned == [0, 3] and "orientation prior" in out.dropped[2]
+    assert out.info[2]["unconfirmed_agreement"] < 0.25
+    assert out.info[3]["unconfirmed_agreement"] > 0.6

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 
@@ -161,9 +162,10 @@ def refine_ecc_pyramid(
             )
         except cv2.error as exc:
             text = str(exc).strip().splitlines()[-1] if str(exc).strip() else "cv2.error"
-            raise EccFailure(
-                f"ECC did not converge at pyramid level {level}: {text[:120]}"
-            ) from None
+            # OpenCV's own words, "error: (-7:Iterations do not converge) ...", without its path
+            short = re.search(r"error: \(-?\d+:([^)]*)\)", text)
+            text = short.group(1).strip() if short else text[:120]
+            raise EccFailure(f"ECC did not converge at pyramid level {level}: {text}") from None
         if not np.all(np.isfinite(warp)) or abs(np.linalg.det(warp)) < 1e-12:
             raise EccFailure(f"ECC diverged at pyramid level {level}")
         H_l = np.linalg.inv(warp.astype(np.float64))

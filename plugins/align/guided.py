@@ -33,7 +33,7 @@ from difftex.geometry import (
 from difftex.imaging import as_grey, high_pass
 from difftex.params import Param
 
-from .ecc import EccFailure, ecc_threads, refine_ecc_pyramid
+from .ecc import EccFailure, ecc_agreement, ecc_threads, refine_ecc_pyramid
 from .matcher import SiftMatcher
 
 
@@ -138,10 +138,16 @@ class GuideConfig:
     max_disagreement: float = 0.05
     always_challenge: bool = False
     working_size: int = 320
+    min_unconfirmed_agreement: float | None = 0.3
 
     @classmethod
     def from_params(cls, p: dict) -> GuideConfig:
-        return cls(p["max_disagreement"], p["always_challenge"], p["guide_working_size"])
+        return cls(
+            p["max_disagreement"],
+            p["always_challenge"],
+            p["guide_working_size"],
+            p["min_unconfirmed_agreement"],
+        )
 
 
 def best_candidate(
@@ -240,17 +246,41 @@ class _Guidance:
             candidates["prior"] = H_corr
         best = best_candidate(image, self.reference, candidates, capture.width, capture.height)
         if best is None:
-            return "no candidate converged", entry, None
+            return self.unconfirmed(image, i, disagreement, entry)
         name, H, corr = best
         entry["guided_choice"] = name
         entry["guided_ecc_correlation"] = round(corr, 5)
         return name, entry, H
+
+    def unconfirmed(self, image: np.ndarray, i: int, disagreement, entry: dict) -> tuple:
+        """Frame ``i``'s check when no candidate converged: a feature homography that the
+        prior doubts is kept only if it aligns the images at all, by the agreement ECC
+        optimises over the whole image (:func:`.ecc.ecc_agreement`) of at least
+        ``min_unconfirmed_agreement``. The prior is no judge at grazing angles (it disagrees by
+        hundreds of pixels with right homographies there, whose agreement is 0.4-0.75), but a
+        homography tens of pixels off agrees at 0.1-0.2."""
+        limit = self.config.min_unconfirmed_agreement
+        if disagreement is None or limit is None:
+            return "no candidate converged", entry, None
+        (agreement,) = ecc_agreement(image, self.reference, [self.homographies[i]])
+        entry["unconfirmed_agreement"] = round(agreement, 4) if math.isfinite(agreement) else None
+        if math.isfinite(agreement) and agreement >= limit:
+            return "no candidate converged", entry, None
+        entry["guided_drop"] = (
+            f"the features' homography disagrees with the orientation prior by "
+            f"{disagreement:.0f} px, no candidate converged, and it aligns the images with "
+            f"agreement {agreement:.2f} (min_unconfirmed_agreement {limit:g})"
+        )
+        return "unconfirmed: dropped", entry, None
 
     def apply(self, i: int, checked: tuple) -> str | None:
         """Keep what :meth:`check` found for frame ``i``; its decision."""
         decision, updates, H = checked
         if updates is not None:
             self.info.setdefault(i, {}).update(updates)
+            if "guided_drop" in updates:
+                self.dropped[i] = updates["guided_drop"]
+                self.inliers.pop(i, None)
         if H is not None:
             self.homographies[i] = H
             if decision == "prior":
@@ -268,8 +298,9 @@ class GuidedSiftMatcher(SiftMatcher):
     by more than ``max_disagreement`` (a fraction of the image diagonal) or SIFT failed, the
     prior-plus-correlation homography (:func:`register_by_correlation`) is tried. Candidates are
     refined by ECC on the whole image (the sample's outline is what tells repeated texture
-    apart) and the one with the higher correlation wins. Frames without orientation keep the
-    plain SIFT result.
+    apart) and the one with the higher correlation wins. When none converges, the SIFT
+    homography is kept only if its own agreement reaches ``min_unconfirmed_agreement``
+    (:meth:`_Guidance.unconfirmed`). Frames without orientation keep the plain SIFT result.
     """
 
     name = "matcher.guided"
@@ -298,6 +329,17 @@ class GuidedSiftMatcher(SiftMatcher):
             "long side of the correlation search images (never above the frame's)",
             minimum=64,
             maximum=1024,
+        ),
+        Param(
+            "min_unconfirmed_agreement",
+            "float",
+            0.3,
+            "a features' homography the prior doubts and no candidate confirms is dropped "
+            "when its agreement (ECC's correlation over the whole image) is below this "
+            "(null: keep it)",
+            minimum=-1.0,
+            maximum=1.0,
+            nullable=True,
         ),
     )
 

@@ -333,13 +333,13 @@ class _FrameJob:
         result = align_to_reference(
             frame, self.reference, index, frame_config, capture.width, capture.height
         )
-        reference = self.reference
-        if self.affine is not None:
-            result, frame, reference = self.try_affine(i, grey, result, frame, frame_config)
         if result.reason is None and self.flow is not None:
             result = polish_alignment(
                 result, grey, frame, self.flow, frame_config.seed, self.p["max_scale"]
             )
+        reference = self.reference
+        if self.affine is not None:
+            result, frame, reference = self.try_affine(i, grey, result, frame, frame_config)
         if result.reason is None:  # the scorer's input, while the grey is at hand
             capture.grey_thumbnail(i, capture.thumbnail_size(), grey)
         result.info["stretched"] = stretched
@@ -349,9 +349,10 @@ class _FrameJob:
 
     def try_affine(self, i: int, grey: np.ndarray, plain: FrameAlignment, frame, config):
         """Frame ``i``'s affine-feature fit where the stage wants one
-        (:meth:`FeatureMatcher.affine_wanted`), kept where it is better
-        (:meth:`FeatureMatcher.prefer_affine`): ``(result, its features, the reference
-        features it was matched to)``; what was tried goes into the result's info."""
+        (:meth:`FeatureMatcher.affine_wanted`, asked of the plain fit as polished), polished
+        likewise and kept where it is better (:meth:`FeatureMatcher.prefer_affine`):
+        ``(result, its features, the reference features it was matched to)``; what was tried
+        goes into the result's info."""
         capture, stage = self.capture, self.stage
         why = stage.affine_wanted(self.p, capture, i, plain)
         if why is None:
@@ -359,6 +360,10 @@ class _FrameJob:
         affine, affine_frame = self.affine.match(
             self.local, grey, config, capture.width, capture.height
         )
+        if affine.reason is None and self.flow is not None:
+            affine = polish_alignment(
+                affine, grey, affine_frame, self.flow, config.seed, self.p["max_scale"]
+            )
         use = stage.prefer_affine(self.p, capture, i, plain, affine)
         notes = {
             "affine_reason": why,
@@ -456,11 +461,15 @@ class FeatureMatcher(Stage):
         self, p: dict, capture: Capture, i: int, plain: FrameAlignment, affine: FrameAlignment
     ) -> bool:
         """Whether the affine fit replaces the plain one: it is usable and the plain one is
-        not, or it has more inliers."""
+        not, or it has more inliers, unless the flow polish confirmed the plain fit and
+        refused the affine one (affine keypoints, found on tilted views, are less precisely
+        placed: more of them can still give a homography a pixel off)."""
         if affine.reason is not None:
             return False
         if plain.reason is not None:
             return True
+        if plain.info.get("polished") and affine.info.get("polished") is False:
+            return False
         return affine.info["n_inliers"] > plain.info["n_inliers"]
 
     def run(self, ctx, capture: Capture, selection: Selection):
