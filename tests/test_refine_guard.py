@@ -177,7 +177,7 @@ def test_guided_drops_an_unconfirmed_homography_that_aligns_nothing(
     true = {i: np.asarray(H, np.float64) for i, H in enumerate(capture.truth.homographies)}
     wrong = np.array([[1, 0, 40.0], [0, 1, 25.0], [0, 0, 1.0]]) @ true[2]
     alignment = Alignment({0: np.eye(3), 2: wrong, 3: true[3]})
-    monkeypatch.setattr(guided, "best_candidate", lambda *args: None)
+    monkeypatch.setattr(guided, "best_candidate", lambda *args, **kwargs: None)
     config = guided.GuideConfig(max_disagreement=0.0, min_unconfirmed_agreement=limit)
     guide = guided._Guidance(
         capture, capture.load(0), capture.frames[0].orientation, alignment, config
@@ -191,3 +191,44 @@ def test_guided_drops_an_unconfirmed_homography_that_aligns_nothing(
     assert out.aligned == [0, 3] and "orientation prior" in out.dropped[2]
     assert out.info[2]["unconfirmed_agreement"] < 0.25
     assert out.info[3]["unconfirmed_agreement"] > 0.6
+
+
+@pytest.mark.parametrize("corner_shift_px", [3.0, 60.0])
+def test_guided_refuses_a_prior_candidate_that_ecc_carried_away(
+    sim_capture, monkeypatch, corner_shift_px
+):
+    """matcher.guided's correlation candidate is vouched for by the prior alone: refined (ECC
+    forced here) to a homography that disagrees with the prior by more than max_disagreement
+    of the diagonal it is refused and the frame stays unaligned; a few px from the prior it
+    replaces the frame SIFT could not align (held-out glazed tiles: such a candidate, 100 px
+    from the prior and 470 px from the truth, was kept)."""
+    from difftex.plugins.align import guided
+
+    capture = open_capture(sim_capture)
+    w, h = capture.width, capture.height
+    K = capture.intrinsics().matrix()
+    H_pred = guided.frame_homography_prior(
+        K, capture.frames[2].orientation, capture.frames[0].orientation
+    )
+    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    moved = corners.copy()
+    moved[2] += corner_shift_px  # a keystone: no similarity undoes it
+    carried = cv2.getPerspectiveTransform(corners, moved) @ H_pred
+    monkeypatch.setattr(guided, "register_by_correlation", lambda *a, **k: (H_pred, 0.5))
+    monkeypatch.setattr(guided, "refine_ecc_pyramid", lambda *a, **k: (carried, 0.95))
+    config = guided.GuideConfig()
+    limit = config.max_disagreement * np.hypot(w, h)
+    drift = guided.prediction_disagreement(carried, H_pred, w, h)
+    guide = guided._Guidance(
+        capture, capture.load(0), capture.frames[0].orientation, Alignment({0: np.eye(3)}), config
+    )
+    decision = guide.frame(2)
+    out = guide.alignment()
+    if corner_shift_px < 10:
+        assert drift < limit
+        assert decision == "prior" and out.aligned == [0, 2]
+        np.testing.assert_allclose(out.homographies[2], carried)
+        return
+    assert drift > limit
+    assert decision == "no candidate converged" and out.aligned == [0]
+    assert "from the orientation prior" in out.info[2]["prior_candidate_refused"]

@@ -151,11 +151,16 @@ class GuideConfig:
 
 
 def best_candidate(
-    image: np.ndarray, reference: np.ndarray, candidates: dict, width: int, height: int
+    image: np.ndarray,
+    reference: np.ndarray,
+    candidates: dict,
+    width: int,
+    height: int,
+    admissible=None,
 ) -> tuple[str, np.ndarray, float] | None:
     """The candidate homography (by name) with the highest ECC correlation over the whole
     image once refined, as ``(name, refined H, correlation)``; None if none converges on the
-    plane."""
+    plane. ``admissible(name, refined H)``, if given, may refuse a refined candidate."""
     best = None
     for name, H in candidates.items():
         try:
@@ -163,6 +168,8 @@ def best_candidate(
         except EccFailure:
             continue
         if homography_defect(H_ref, width, height) is not None:
+            continue
+        if admissible is not None and not admissible(name, H_ref):
             continue
         if best is None or corr > best[2]:
             best = (name, H_ref, corr)
@@ -244,7 +251,28 @@ class _Guidance:
         entry["correlation_response"] = round(response, 4)
         if H_corr is not None:
             candidates["prior"] = H_corr
-        best = best_candidate(image, self.reference, candidates, capture.width, capture.height)
+        limit = self.config.max_disagreement * self.diag
+
+        def admissible(name: str, H: np.ndarray) -> bool:
+            # The prior's candidate has no support but the prior: once ECC has carried it
+            # farther from the prediction than a doubted SIFT fit may be, it has locked onto
+            # another stretch of a repeated texture (held-out glazed tiles: 100 px from the
+            # prior, 470 px from the truth, whose own distance to the prior was 5 px).
+            if name != "prior":
+                return True
+            drift = prediction_disagreement(H, H_pred, capture.width, capture.height)
+            if drift <= limit:
+                return True
+            entry["prior_candidate_refused"] = (
+                f"ECC carried the correlation candidate {drift:.0f} px from the orientation "
+                f"prior (max_disagreement {self.config.max_disagreement:g} of the diagonal: "
+                f"{limit:.0f} px)"
+            )
+            return False
+
+        best = best_candidate(
+            image, self.reference, candidates, capture.width, capture.height, admissible
+        )
         if best is None:
             return self.unconfirmed(image, i, disagreement, entry)
         name, H, corr = best
