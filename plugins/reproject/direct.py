@@ -54,8 +54,7 @@ from difftex.stage import Stage
 
 from . import finish
 from .warp import (
-    MAX_SIDE,
-    MAX_TEXELS,
+    TEXTURE_SIZE_PARAMS,
     check_texture_params,
     checked_quad,
     checked_texture_size,
@@ -133,65 +132,49 @@ class DirectReprojector(Stage):
     outputs = {"texture": Image, "tileable": Image}
     products = {"texture": "texture.png", "tileable": "texture_tileable.png"}
     params = (
-        Param(
-            "width",
-            "int",
-            None,
-            "texture width in pixels; null = from height and the "
-            "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
-            minimum=1,
-            maximum=MAX_SIDE,
-            nullable=True,
-        ),
-        Param(
-            "height",
-            "int",
-            None,
-            "texture height in pixels; null = width / aspect "
-            f"(width x height at most {MAX_TEXELS})",
-            minimum=1,
-            maximum=MAX_SIDE,
-            nullable=True,
-        ),
-        Param(
-            "kernel",
-            "str",
-            "sharp",
-            "warp kernel: sharp (Lanczos clamped to the bilinear neighbourhood: no ringing), "
-            "lanczos, bicubic, bilinear",
-            choices=KERNELS,
-        ),
-        Param(
-            "combine",
-            "str",
-            "min",
-            "per texel: min (per-channel minimum, the paper's) or agree (resolution-weighted "
-            "mean of the samples agreeing with the lowest within the noise)",
-            choices=COMBINES,
-        ),
-        Param(
-            "prefilter",
-            "bool",
-            True,
-            "blur a frame first where it minifies onto the texture (against aliasing)",
-        ),
-        Param(
-            "k",
-            "float",
-            2.0,
-            "combine agree: half-width of the agreement window in noise sd",
-            minimum=0.5,
-            maximum=10.0,
-        ),
-        Param(
-            "memory_mb",
-            "float",
-            512.0,
-            "memory for one band of texture rows' samples (and the frames kept as stored)",
-            minimum=16.0,
-            maximum=65536.0,
-        ),
-    ) + finish.PARAMS
+        TEXTURE_SIZE_PARAMS
+        + (
+            Param(
+                "kernel",
+                "str",
+                "sharp",
+                "warp kernel: sharp (Lanczos clamped to the bilinear neighbourhood: no ringing), "
+                "lanczos, bicubic, bilinear",
+                choices=KERNELS,
+            ),
+            Param(
+                "combine",
+                "str",
+                "min",
+                "per texel: min (per-channel minimum, the paper's) or agree (resolution-weighted "
+                "mean of the samples agreeing with the lowest within the noise)",
+                choices=COMBINES,
+            ),
+            Param(
+                "prefilter",
+                "bool",
+                True,
+                "blur a frame first where it minifies onto the texture (against aliasing)",
+            ),
+            Param(
+                "k",
+                "float",
+                2.0,
+                "combine agree: half-width of the agreement window in noise sd",
+                minimum=0.5,
+                maximum=10.0,
+            ),
+            Param(
+                "memory_mb",
+                "float",
+                512.0,
+                "memory for one band of texture rows' samples (and the frames kept as stored)",
+                minimum=16.0,
+                maximum=65536.0,
+            ),
+        )
+        + finish.PARAMS
+    )
     version = "1"
 
     check_params = staticmethod(check_texture_params)

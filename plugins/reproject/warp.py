@@ -259,6 +259,30 @@ def warn_outside(ctx, coverage: np.ndarray) -> None:
         )
 
 
+#: the texture size params every reprojector shares (checked by :func:`check_texture_params`)
+TEXTURE_SIZE_PARAMS = (
+    Param(
+        "width",
+        "int",
+        None,
+        "texture width in pixels; null = from height and the "
+        "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
+        minimum=1,
+        maximum=MAX_SIDE,
+        nullable=True,
+    ),
+    Param(
+        "height",
+        "int",
+        None,
+        f"texture height in pixels; null = width / aspect (width x height at most {MAX_TEXELS})",
+        minimum=1,
+        maximum=MAX_SIDE,
+        nullable=True,
+    ),
+)
+
+
 class WarpReprojector(Stage):
     """``reprojector.warp``: the reference (OpenCV) reprojector; see the module doc."""
 
@@ -268,42 +292,26 @@ class WarpReprojector(Stage):
     outputs = {"texture": Image, "tileable": Image}
     products = {"texture": "texture.png", "tileable": "texture_tileable.png"}
     params = (
-        Param(
-            "width",
-            "int",
-            None,
-            "texture width in pixels; null = from height and the "
-            "aspect, or (both null) the quad's longer top/bottom edge (no upsampling)",
-            minimum=1,
-            maximum=MAX_SIDE,
-            nullable=True,
-        ),
-        Param(
-            "height",
-            "int",
-            None,
-            "texture height in pixels; null = width / aspect (width "
-            f"x height at most {MAX_TEXELS})",
-            minimum=1,
-            maximum=MAX_SIDE,
-            nullable=True,
-        ),
-        Param(
-            "interpolation",
-            "str",
-            "cubic",
-            "sampling filter (linear, cubic, lanczos)",
-            choices=tuple(INTERPOLATIONS),
-        ),
-        Param(
-            "max_supersample",
-            "int",
-            DEFAULT_MAX_SUPERSAMPLE,
-            "largest supersampling factor against aliasing where the texture minifies",
-            minimum=1,
-            maximum=32,
-        ),
-    ) + finish.PARAMS
+        TEXTURE_SIZE_PARAMS
+        + (
+            Param(
+                "interpolation",
+                "str",
+                "cubic",
+                "sampling filter (linear, cubic, lanczos)",
+                choices=tuple(INTERPOLATIONS),
+            ),
+            Param(
+                "max_supersample",
+                "int",
+                DEFAULT_MAX_SUPERSAMPLE,
+                "largest supersampling factor against aliasing where the texture minifies",
+                minimum=1,
+                maximum=32,
+            ),
+        )
+        + finish.PARAMS
+    )
     version = "1"
 
     check_params = staticmethod(check_texture_params)
