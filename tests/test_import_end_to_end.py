@@ -27,13 +27,17 @@ KEEP_ALL = ["score.fraction=1.0"]
 def original(sim_capture, tmp_path_factory):
     cap = open_capture(sim_capture)
     out = tmp_path_factory.mktemp("original") / "run"
-    difftex.run(PIPELINE, capture=sim_capture, out=out, overrides=KEEP_ALL, use_cache=False)
+    report = difftex.run(
+        PIPELINE, capture=sim_capture, out=out, overrides=KEEP_ALL, use_cache=False
+    )
     truth_texture = cap.truth.load("diffuse_texture")
     frames = [cap.load_raw(i) for i in range(len(cap.frames))]
     orientations = [quat.normalize(q) for q in cap.truth.orientations_true]
     times = [f.time for f in cap.frames]
     return {
         "mse": texture_mse(out, truth_texture),
+        "mse_aligned": texture_mse_aligned(out, truth_texture),
+        "corners": np.asarray(report["corners"]),
         "truth": truth_texture,
         "frames": frames,
         "orientations": orientations,
@@ -46,12 +50,32 @@ def texture_mse(out: Path, truth) -> float:
     return metrics.texture_mse(texture, truth)
 
 
+def texture_mse_aligned(out: Path, truth) -> float:
+    texture = cv2.imread(str(out / "texture.png")).astype(np.float32) / 255
+    return metrics.texture_mse_aligned(texture, truth)
+
+
 def check(original, capture, tmp_path):
-    difftex.run(
+    """The import loses nothing: its texture is no worse than the original's by more than 10 %
+    (texture_mse), reads the same after alignment (texture_mse_aligned within 10 %: colours,
+    tone, frames) and its corners lie within 1 px of the original's.
+
+    texture_mse alone is one-sided: at 320x240 it mostly measures where the corners fall to a
+    fraction of a pixel. The JPEG import's corners were 0.19 px from the truth against the
+    original's 0.45 px, which gave it texture_mse 19.4 against 22.5 with texture_mse_aligned
+    4.31 against 4.23."""
+    report = difftex.run(
         PIPELINE, capture=capture, out=tmp_path / "run", overrides=KEEP_ALL, use_cache=False
     )
     mse = texture_mse(tmp_path / "run", original["truth"])
-    assert abs(mse - original["mse"]) <= 0.10 * original["mse"], (mse, original["mse"])
+    assert mse <= 1.10 * original["mse"], (mse, original["mse"])
+    aligned = texture_mse_aligned(tmp_path / "run", original["truth"])
+    assert abs(aligned - original["mse_aligned"]) <= 0.10 * original["mse_aligned"], (
+        aligned,
+        original["mse_aligned"],
+    )
+    moved = np.linalg.norm(np.asarray(report["corners"]) - original["corners"], axis=1)
+    assert moved.max() < 1.0, moved
 
 
 def android_log(tmp_path, original, times, seed=3):

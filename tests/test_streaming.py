@@ -45,11 +45,16 @@ def test_scores_do_not_depend_on_threads_or_thumbnails(capture_dir):
     frames = [i for i in truth if i != cap.reference]
     one = score_aligned(open_capture(capture_dir), alignment, frames, config, threads=1)
     two = score_aligned(cap, alignment, frames, config, threads=2)
-    assert one == two
+    # Equal to the last bits OpenCV leaves free: cv2.warpPerspective's coordinates depend on
+    # how its own thread pool splits the rows, and two warps at once split differently from one
+    # alone (measured: NCC differences of 1e-13, none in the masks or overlaps).
+    assert one[1:] == two[1:]
+    assert one[0] == pytest.approx(two[0], rel=1e-12, abs=0)
     grid = ReferenceGrid(cap.load(cap.reference), config.working_size, config.glare_rule())
-    for i in frames:  # the full-resolution path of the reference function agrees exactly
+    for i in frames:  # the full-resolution path of the reference function agrees
         value, cover = grid.score(cap.load(i), truth[i])
-        assert value == one[0][i] and round(cover, 4) == one[1][i]
+        assert value == pytest.approx(one[0][i], rel=1e-12, abs=0)
+        assert round(cover, 4) == one[1][i]
 
 
 def test_frame_cache_keeps_the_reference(capture_dir, monkeypatch):

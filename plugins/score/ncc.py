@@ -71,10 +71,13 @@ def masked_ncc(a: np.ndarray, b: np.ndarray, valid: np.ndarray | None = None) ->
         return float("nan")
     x = x - x.mean()
     y = y - y.mean()
-    denom = math.sqrt(float(np.dot(x, x)) * float(np.dot(y, y)))
+    # numpy's own pairwise sums, not np.dot: OpenBLAS splits a dot over the threads it finds
+    # idle, so under load the same call sums in another order (last-bit differences that make
+    # a score, and a tie in the ranking, depend on the machine's load)
+    denom = math.sqrt(float((x * x).sum()) * float((y * y).sum()))
     if denom <= 1e-12:
         return float("nan")
-    return float(np.clip(np.dot(x, y) / denom, -1.0, 1.0))
+    return float(np.clip((x * y).sum() / denom, -1.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -295,9 +298,8 @@ def score_aligned(
         elif i not in dropped:
             dropped[i] = "ncc undefined (no overlap or no contrast)"
 
-    # warps and glare masks on a thread pool (OpenCV releases the GIL), in order; the NCC's
-    # dot products after it, alone: OpenBLAS splits a dot by the threads it finds idle, so one
-    # run beside the pool sums in another order (last-bit differences; 1.5 MB a frame held)
+    # warps and glare masks on a thread pool (OpenCV releases the GIL), in order; the NCC
+    # after it (1.5 MB a frame held)
     with ThreadPoolExecutor(max_workers=max(1, min(threads or os.cpu_count() or 1, 8))) as pool:
         prepared = list(progress(pool.map(one, frames)))
     for i, why, result in prepared:
