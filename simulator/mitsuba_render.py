@@ -126,11 +126,14 @@ def specular_bsdf(mi, spec: SpecularSpec, roughness=None, strength=None) -> dict
     """roughconductor dict; ``roughness``/``strength`` are optional per-texel maps (H x W)."""
     bsdf = {"type": "roughconductor", "distribution": "ggx"}
     bsdf["alpha"] = spec.roughness if roughness is None else _bitmap_texture(mi, roughness)
-    bsdf["specular_reflectance"] = (
-        {"type": "rgb", "value": [spec.strength] * 3}
-        if strength is None
-        else _bitmap_texture(mi, np.repeat(strength[..., None], 3, axis=2))
-    )
+    if strength is not None:
+        bsdf["specular_reflectance"] = _bitmap_texture(
+            mi, np.repeat(strength[..., None], 3, axis=2)
+        )
+    elif spec.strength <= 1.0:
+        bsdf["specular_reflectance"] = {"type": "rgb", "value": [spec.strength] * 3}
+    else:  # Mitsuba refuses an RGB reflectance above 1; a uniform spectrum scales the same
+        bsdf["specular_reflectance"] = {"type": "uniform", "value": spec.strength}
     if spec.type == "dielectric":
         bsdf["eta"] = spec.ior
         bsdf["k"] = 0.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -78,6 +79,34 @@ def test_analytic_diffuse_agrees_with_mitsuba_within_mc_error(variant):
         assert err < 1.3 * mc_rms / math.sqrt(2) + 1e-4, (i, err, mc_rms)
         bias = abs(float((0.5 * (a + b)).mean() / analytic.mean()) - 1)
         assert bias < 0.004, bias
+
+
+def test_coat_strength_above_one_scales_the_specular_pass(variant):
+    """A coat's ``strength`` above 1 (the families draw up to 1.2) renders: Mitsuba refuses an
+    RGB reflectance above 1, and the uniform spectrum used instead scales the specular pass
+    linearly (same samples: 1.2 x the pass at strength 1, to float rounding)."""
+    setup = _tiny_setup()
+    mi = mr.mitsuba(variant)
+    s, m = setup.scene, setup.scene.material
+    black = mr.diffuse_bsdf(mi, constant=[0.0, 0.0, 0.0])
+    images = {}
+    for strength in (1.0, 1.2):
+        spec = dataclasses.replace(m.specular, strength=strength)
+        scene = mr.scene_dict(
+            mi,
+            setup.env,
+            s.environment.rotation_deg,
+            m.size_m,
+            m.thickness_m,
+            s.base.size_m,
+            mr.specular_bsdf(mi, spec),
+            black,
+        )
+        images[strength] = mr.Renderer(variant, scene).render(
+            setup.intr, setup.planned[0].pose, 16, 3
+        )
+    assert images[1.0].mean() > 1e-4  # the coat reflects something here
+    np.testing.assert_allclose(images[1.2], 1.2 * images[1.0], rtol=1e-4, atol=1e-7)
 
 
 def test_irradiance_closed_forms():
