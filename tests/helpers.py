@@ -308,3 +308,12 @@ def flip_run(data: bytes, position: int, length: int = 16) -> bytes:
 
 #: the smallest kernel: doubles a float buffer in place
 DOUBLE = "__kernel void twice(__global float *a) { a[get_global_id(0)] *= 2.0f; }"
+
+
+def render_or_refuse(scene: str, sets: dict, cache_dir: str | None) -> str:
+    """A bench renderer (``DIFFTEX_RENDERER=helpers:render_or_refuse``) that hands back the
+    capture named by ``DIFFTEX_TEST_CAPTURE`` and fails like a crashing renderer on any scene
+    whose path names two_materials."""
+    if "two_materials" in scene:
+        raise RuntimeError("the renderer crashed on this scene")
+    return os.environ["DIFFTEX_TEST_CAPTURE"]

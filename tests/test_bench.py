@@ -8,6 +8,7 @@ import base64
 import copy
 import csv
 import json
+import os
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -339,6 +340,43 @@ def test_a_failing_run_is_recorded_not_raised(tmp_path):
     result = run_combination(task)
     assert result["status"] == "failed" and "no-capture" in result["error"]
     assert result["exit_code"] == 0 and result["peak_rss_mb"] > 10
+
+
+def test_a_scene_that_fails_to_render_costs_its_runs_not_the_bench(
+    tmp_path, sim_capture, monkeypatch
+):
+    """A renderer that crashes on one scene (the held-out bench once lost its last two
+    families and every run to one refused draw): that scene's runs are recorded as errors
+    naming the scene and its render log, the other scene's runs are made, and the summary
+    and report are written."""
+    from difftex.bench.execute import run_suite
+
+    monkeypatch.setenv("DIFFTEX_RENDERER", "helpers:render_or_refuse")
+    monkeypatch.setenv("DIFFTEX_TEST_CAPTURE", str(sim_capture))
+    path = os.pathsep.join(p for p in (str(ROOT / "tests"), os.environ.get("PYTHONPATH")) if p)
+    monkeypatch.setenv("PYTHONPATH", path)
+    suite = write_suite(
+        tmp_path,
+        "name: partial\n"
+        "scenes:\n"
+        "  - ROOT/scenes/studio.yaml\n"
+        "  - scene: ROOT/scenes/two_materials.yaml\n"
+        "    name: broken\n"
+        "pipelines: [ROOT/pipelines/numpy.yaml]\n",
+    )
+    results = run_suite(suite, tmp_path / "out", workers=1, progress=False)
+    runs = {r["scene"]: r for r in results["runs"]}
+    assert runs["studio"]["status"] == "ok", runs["studio"]["error"]
+    assert runs["studio"]["metrics"]["diffuse_mse"] > 0
+    broken = runs["broken"]
+    assert broken["status"] == "error" and broken["capture"] is None
+    assert "rendering scene 'broken' failed" in broken["error"]
+    assert "crashed on this scene" in broken["error"] and "render-broken.log" in broken["error"]
+    inputs = {i["name"]: i for i in results["inputs"]}
+    assert inputs["broken"]["render_error"] == broken["error"]
+    assert inputs["studio"]["render_error"] is None
+    assert "was not rendered" in (tmp_path / "out" / "report.html").read_text()
+    assert "crashed on this scene" in (tmp_path / "out" / "summary.md").read_text()
 
 
 def test_output_folder_policy(tmp_path):

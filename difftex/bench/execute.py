@@ -401,10 +401,15 @@ def render_inputs(
                         inp.line,
                         fix="fix the scene file or its 'set:' values",
                     )
-                raise RuntimeError(
+                # one scene the renderer fails on (a crash, a draw the renderer refuses) costs
+                # that scene's runs, recorded as errors, not the bench
+                error = (
                     f"rendering scene {inp.name!r} failed: {result['error']} "
                     f"(log: {out / 'logs' / ('render-' + inp.slug + '.log')})"
                 )
+                print(f"difftex: bench: {error}", file=sys.stderr)
+                captures[inp.name] = {"capture": None, "seconds": 0.0, "error": error}
+                continue
             captures[result["input"]] = {"capture": result["capture"], "seconds": result["seconds"]}
     finally:
         bar.close()
@@ -450,8 +455,16 @@ def run_suite(
     try:
         captures = render_inputs(suite, executor, out, cache_dir, progress)
         combos = suite.combinations()
-        tasks = [_run_task(c, captures, out, use_cache, cache_dir, suite.debug) for c in combos]
-        by_id: dict[str, dict] = {}
+        by_id: dict[str, dict] = {
+            c.id: {"status": "error", "error": captures[c.input.name]["error"]}
+            for c in combos
+            if captures[c.input.name]["capture"] is None
+        }
+        tasks = [
+            _run_task(c, captures, out, use_cache, cache_dir, suite.debug)
+            for c in combos
+            if c.id not in by_id
+        ]
         bar = ProgressBar(len(tasks), "bench", progress)
         try:
             for result in executor.map_unordered(run_combination, tasks):

@@ -283,6 +283,12 @@ def scene_sections(results: dict, out: Path) -> list[str]:
     for inp in results["inputs"]:
         rows = [r for r in results["runs"] if r["scene"] == inp["name"]]
         parts.append(f"<h3>{html.escape(inp['name'])}</h3>")
+        if inp["capture"] is None:
+            parts.append(
+                f'<p class="error">{html.escape(inp["kind"])} '
+                f"<code>{html.escape(inp['path'])}</code> was not rendered</p>"
+            )
+            continue
         parts.append(
             f'<p class="metrics">{html.escape(inp["kind"])} '
             f"<code>{html.escape(inp['path'])}</code> &rarr; capture "

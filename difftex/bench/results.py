@@ -196,6 +196,7 @@ def build_results(
                 "family": i.family,
                 "capture": captures[i.name]["capture"],
                 "render_seconds": captures[i.name]["seconds"],
+                "render_error": captures[i.name].get("error"),
             }
             for i in suite.inputs
         ],
