@@ -100,3 +100,24 @@ def test_fallback_on_the_everyday_capture(sim_capture):
         assert fallback.info[i]["affine_used"] is True
         assert obliquity_deg(capture.frames[i].orientation) >= 40
         assert error_px(capture, i, fallback.homographies[i]) < 2.0
+
+
+def test_debug_picture_skips_affine_fits(grazing):
+    """With debug pictures on, frames kept on affine features do not go into the matches
+    picture (their inliers index the affine reference features, and they keep no working
+    image: the picture used to fail in cv2.cvtColor). Here every frame is an affine fit, so
+    there is no picture and the alignment is that of a run without debug pictures."""
+    pictures = {}
+    ctx = StageContext(
+        "align",
+        SiftMatcher.defaults() | {"affine": "fallback"},
+        seed=0,
+        debug_writer=lambda name, image: pictures.setdefault(name, image),
+    )
+    selection = Selection(list(range(len(grazing.frames))))
+    out = SiftMatcher().run(ctx, capture=grazing, selection=selection)["alignment"]
+    assert pictures == {} and "debug_frame" not in ctx.record
+    plain = align(SiftMatcher, grazing, affine="fallback")
+    assert out.aligned == plain.aligned
+    for i in out.aligned:
+        np.testing.assert_array_equal(out.homographies[i], plain.homographies[i])

@@ -406,7 +406,9 @@ def collect(
             homographies[i] = result.H
         if result.reason is not None:
             dropped[i] = result.reason
-        elif keep_images:
+        elif keep_images and not result.info.get("affine_used"):
+            # an affine fit's inliers index the affine reference features, not the plain ones
+            # the picture draws (and its features keep no working image)
             kept[i] = (frame, result.inliers)
         if result.reason is None and result.points is not None:
             inliers[i] = result.points
