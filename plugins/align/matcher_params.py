@@ -162,9 +162,10 @@ def common_params(
             "str",
             "auto",
             "grey normalisation before detection: stretch (1st..99th percentile to full "
-            "range), none, or auto (stretch frames that have fewer than stretch_below "
-            "features as they are)",
-            choices=("auto", "stretch", "none"),
+            "range), none, auto (stretch frames that have fewer than stretch_below "
+            "features as they are) or clahe (local contrast equalisation: a faint texture "
+            "beside a glint or a bright background; amplifies noise)",
+            choices=("auto", "stretch", "none", "clahe"),
         ),
         Param(
             "stretch_below",
