@@ -44,21 +44,29 @@ def _tiny_setup(name="studio", **values):
     return prepare(load_scene(builtin_scene_path(name), values=vals))
 
 
+def _renderer(setup, variant, material_bsdf, base_bsdf):
+    """A renderer of the setup's scene with the given material and base BSDFs."""
+    s, m = setup.scene, setup.scene.material
+    scene = mr.scene_dict(
+        mr.mitsuba(variant),
+        setup.env,
+        s.environment.rotation_deg,
+        m.size_m,
+        m.thickness_m,
+        s.base.size_m,
+        material_bsdf,
+        base_bsdf,
+    )
+    return mr.Renderer(variant, scene)
+
+
 def _diffuse_renderer(setup, variant):
     mi = mr.mitsuba(variant)
-    s, m = setup.scene, setup.scene.material
-    return mr.Renderer(
+    return _renderer(
+        setup,
         variant,
-        mr.scene_dict(
-            mi,
-            setup.env,
-            s.environment.rotation_deg,
-            m.size_m,
-            m.thickness_m,
-            s.base.size_m,
-            mr.diffuse_bsdf(mi, setup.flat.albedo),
-            mr.diffuse_bsdf(mi, constant=setup.flat.base_albedo),
-        ),
+        mr.diffuse_bsdf(mi, setup.flat.albedo),
+        mr.diffuse_bsdf(mi, constant=setup.flat.base_albedo),
     )
 
 
@@ -87,24 +95,12 @@ def test_coat_strength_above_one_scales_the_specular_pass(variant):
     linearly (same samples: 1.2 x the pass at strength 1, to float rounding)."""
     setup = _tiny_setup()
     mi = mr.mitsuba(variant)
-    s, m = setup.scene, setup.scene.material
     black = mr.diffuse_bsdf(mi, constant=[0.0, 0.0, 0.0])
     images = {}
     for strength in (1.0, 1.2):
-        spec = dataclasses.replace(m.specular, strength=strength)
-        scene = mr.scene_dict(
-            mi,
-            setup.env,
-            s.environment.rotation_deg,
-            m.size_m,
-            m.thickness_m,
-            s.base.size_m,
-            mr.specular_bsdf(mi, spec),
-            black,
-        )
-        images[strength] = mr.Renderer(variant, scene).render(
-            setup.intr, setup.planned[0].pose, 16, 3
-        )
+        spec = dataclasses.replace(setup.scene.material.specular, strength=strength)
+        renderer = _renderer(setup, variant, mr.specular_bsdf(mi, spec), black)
+        images[strength] = renderer.render(setup.intr, setup.planned[0].pose, 16, 3)
     assert images[1.0].mean() > 1e-4  # the coat reflects something here
     np.testing.assert_allclose(images[1.2], 1.2 * images[1.0], rtol=1e-4, atol=1e-7)
 
