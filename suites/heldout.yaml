@@ -3,7 +3,7 @@
 # (naive, oracle) and the default and best pipelines. Tune on --split train; report --split
 # heldout. 960x720 (the printed page 1280x960), 40 frames, 32 spp: a full-size render takes about
 # 3.5-5 minutes on the 2-core development VM, and `--split heldout --workers 1` (6 renders, 30
-# runs, best.yaml 35-123 s each) took 43 minutes there; more seeds (add them to each family's
+# runs, best.yaml 21-123 s each) took 43 minutes there; more seeds (add them to each family's
 # lists) are for a bigger machine. The quick version is heldout-small.yaml.
 difftex_suite: 1
 name: heldout
