@@ -43,6 +43,24 @@ def test_srgb_round_trip_and_slope():
     assert tone_curve_for(None, 8) == ToneCurve("srgb")
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("name", ["srgb", "linear"])
+def test_decode_of_stored_frames_is_to_linear_of_to_float(dtype, name):
+    """The table lookup the band loader decodes frames with gives exactly the values of
+    to_linear(to_float(frame)), for every stored value and on an image."""
+    from difftex.imageio import to_float
+
+    tone = ToneCurve(name)
+    every = np.arange(np.iinfo(dtype).max + 1, dtype=dtype)
+    assert np.array_equal(tone.decode(every), tone.to_linear(to_float(every)))
+    image = np.random.default_rng(1).integers(0, np.iinfo(dtype).max + 1, (7, 9, 3)).astype(dtype)
+    decoded = tone.decode(image)
+    assert decoded.dtype == np.float32 and decoded.shape == image.shape
+    assert np.array_equal(decoded, tone.to_linear(to_float(image)))
+    floats = to_float(image)
+    assert np.array_equal(tone.decode(floats), tone.to_linear(floats))
+
+
 def test_vignette_model():
     v = vignette_at(np.array([0.0, 49.5, 99.0]), np.array([0.0, 39.5, 79.0]), 100, 80, 0.3)
     assert np.allclose(v, [0.7, 1.0, 0.7], atol=1e-6)

@@ -8,7 +8,8 @@ pixels no sample covers.
 
 Tolerance, double (the default where the device has cl_khr_fp64): 1e-4 linear (0.026 8-bit
 levels at linear 1, 0.33 in the darkest sRGB segment, where the slope is 12.92); measured on
-PoCL 3.0 (CPU): 0, the kernel's float32 result equals the reference's in every element.
+PoCL 3.0 (CPU): at most 7e-7, from the kernel's early stop (once every lane's Newton step is
+below 1e-4 of its noise sd, where the reference runs all its iterations).
 Float (devices without fp64): almost every element within 1e-5; the few worst, up to 1.3e-4
 measured, are pixels whose 12 damped steps have not converged yet (a far low seed sliding up
 at the step limit), where a rounding difference early on moves where the 12th step lands;

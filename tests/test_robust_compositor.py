@@ -18,7 +18,7 @@ from difftex.capture import open_capture
 from difftex.plugins.composite.emg import emg_envelope
 from difftex.plugins.composite.envelope import robust_envelope
 from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
-from difftex.plugins.composite.jacobian import warp_resolution
+from difftex.plugins.composite.jacobian import warp_resolution, warp_resolution_f32
 from difftex.plugins.composite.minimum import MinCompositor
 from difftex.plugins.composite.noise_model import NoiseModel, estimate_noise, sensor_noise
 from difftex.plugins.composite.robust import RobustMinCompositor
@@ -256,6 +256,23 @@ def test_warp_resolution():
     squeezed = np.diag([1.0, 3.0, 1.0])  # frame y squeezed 3x
     assert np.allclose(warp_resolution(closer, 8, (0, 4)), 2.0, atol=1e-5)
     assert np.allclose(warp_resolution(squeezed, 8, (0, 4)), 1 / 3, atol=1e-5)
+
+
+def test_warp_resolution_f32_is_the_reference_within_float_rounding():
+    """The band loader's float32 form against the float64 reference, on grazing and
+    projective homographies (anisotropy up to 20x, where (frob - disc) / 2 cancels)."""
+    rng = np.random.default_rng(3)
+    cases = [np.diag([1.0, 20.0, 1.0]), np.diag([0.5, 0.5, 1.0])]
+    cases += [
+        np.eye(3) + rng.normal(0, [[0.3, 0.3, 40], [0.3, 0.3, 40], [4e-4, 4e-4, 0]])
+        for _ in range(6)
+    ]
+    for H in cases:
+        ref = warp_resolution(H, 320, (37, 101))
+        fast = warp_resolution_f32(H, 320, (37, 101))
+        assert fast.dtype == np.float32 and fast.shape == ref.shape
+        assert np.abs(fast - ref).max() <= 1e-5 * max(1.0, ref.max())
+    assert np.allclose(warp_resolution_f32(np.diag([1.0, 3.0, 1.0]), 8, (0, 4)), 1 / 3, atol=1e-6)
 
 
 def test_lone_dark_sample_is_not_the_seed():

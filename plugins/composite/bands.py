@@ -25,7 +25,7 @@ from difftex.capture import Capture
 from difftex.geometry import warp_to_reference
 
 from .exposure import ToneCurve, frame_gain, vignette_at
-from .jacobian import inverse_map, warp_resolution
+from .jacobian import inverse_map, warp_resolution_f32
 from .resample import KERNELS, prefilter_levels, warp_image
 
 #: bytes of temporaries per stacked float32 sample during combination (sort, masks, weights)
@@ -84,9 +84,8 @@ class BandLoader:
     def linear(self, plan: FramePlan) -> np.ndarray:
         if plan.linear is not None:
             return plan.linear
-        image = self.capture.load(plan.index)
+        linear = self.tone.decode(self.capture.load_raw(plan.index))
         self.decodes += 1
-        linear = self.tone.to_linear(image)
         if self.keep:
             plan.linear = linear
         return linear
@@ -113,7 +112,7 @@ class BandLoader:
                 warped *= (v_ref / np.maximum(v_frame, 1e-3))[..., None]
             warped /= plan.gain.astype(np.float32)
             stack[k], valid[k] = warped, ok
-            resolution[k] = warp_resolution(plan.H, width, (r0, r1))
+            resolution[k] = warp_resolution_f32(plan.H, width, (r0, r1))
         return stack, valid, resolution
 
 

@@ -25,12 +25,14 @@ reference's, so the composite matches what the reference camera records.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from difftex.geometry import resize_transform, warp_to_reference
+from difftex.imageio import to_float
 
 #: linear values below this are too dark for a gain ratio (noise dominates); above the ceiling
 #: they may be clipped
@@ -82,6 +84,17 @@ class ToneCurve:
             return np.asarray(encoded, dtype=np.float32)
         return srgb_to_linear(encoded)
 
+    def decode(self, stored: np.ndarray) -> np.ndarray:
+        """Linear float32 pixels of a frame as stored (:meth:`to_linear` of
+        :func:`difftex.imageio.to_float`, the same values): 8- and 16-bit frames through a
+        table of every stored value, one lookup per sample instead of a power."""
+        if stored.dtype == np.uint8 or stored.dtype == np.uint16:
+            table = _decode_table(self.name, stored.dtype.itemsize)
+            if stored.dtype == np.uint8:
+                return cv2.LUT(stored, table)
+            return table[stored]
+        return self.to_linear(to_float(stored))
+
     def from_linear(self, linear: np.ndarray) -> np.ndarray:
         if self.name == "linear":
             return np.asarray(linear, dtype=np.float32)
@@ -91,6 +104,16 @@ class ToneCurve:
         if self.name == "linear":
             return np.ones_like(np.asarray(linear, dtype=np.float32))
         return srgb_slope(linear)
+
+
+@functools.lru_cache(maxsize=4)
+def _decode_table(name: str, itemsize: int) -> np.ndarray:
+    """:meth:`ToneCurve.to_linear` of every 8-bit (``itemsize`` 1) or 16-bit stored value,
+    float32, as :func:`difftex.imageio.to_float` scales it."""
+    dtype = np.uint8 if itemsize == 1 else np.uint16
+    table = ToneCurve(name).to_linear(to_float(np.arange(np.iinfo(dtype).max + 1, dtype=dtype)))
+    table.setflags(write=False)
+    return table
 
 
 def tone_curve_for(metadata: dict | None, bit_depth: int, choice: str = "auto") -> ToneCurve:

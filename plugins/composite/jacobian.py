@@ -44,4 +44,35 @@ def warp_resolution(H: np.ndarray, width: int, rows: tuple[int, int]) -> np.ndar
     return np.sqrt(np.maximum((frob - disc) / 2.0, 0.0)).astype(np.float32)
 
 
-__all__ = ["inverse_map", "warp_resolution"]
+__all__ = ["inverse_map", "warp_resolution", "warp_resolution_f32"]
+
+
+def warp_resolution_f32(H: np.ndarray, width: int, rows: tuple[int, int]) -> np.ndarray:
+    """:func:`warp_resolution` in float32 over broadcast row and column coordinates: the
+    same figure within a few parts in a million (the compositor computes it for every frame
+    and band, where the float64 grids cost more than the warp).
+
+    The smallest singular value is taken as ``sqrt(2 det^2 / (frob + disc))``, the product
+    form of ``(frob - disc) / 2``, which has no cancellation where the map is strongly
+    anisotropic (grazing views)."""
+    G = np.linalg.inv(np.asarray(H, np.float64))
+    G = (G / G[2, 2]).astype(np.float32)
+    xs = np.arange(width, dtype=np.float32)[None, :]
+    ys = np.arange(rows[0], rows[1], dtype=np.float32)[:, None]
+    w = G[2, 0] * xs + (G[2, 1] * ys + G[2, 2])
+    w = np.where(np.abs(w) < np.float32(1e-12), np.float32(1e-12), w)
+    inv_w = np.float32(1.0) / w
+    qx = (G[0, 0] * xs + (G[0, 1] * ys + G[0, 2])) * inv_w
+    qy = (G[1, 0] * xs + (G[1, 1] * ys + G[1, 2])) * inv_w
+    a = (G[0, 0] - qx * G[2, 0]) * inv_w
+    b = (G[0, 1] - qx * G[2, 1]) * inv_w
+    c = (G[1, 0] - qy * G[2, 0]) * inv_w
+    d = (G[1, 1] - qy * G[2, 1]) * inv_w
+    frob = a * a + b * b + c * c + d * d
+    det = a * d - b * c
+    disc = np.sqrt(np.maximum(frob * frob - 4 * det * det, np.float32(0.0)))
+    total = frob + disc
+    safe = np.where(total > 0, total, np.float32(1.0))
+    return np.where(total > 0, np.sqrt(2 * det * det / safe), np.float32(0.0)).astype(
+        np.float32, copy=False
+    )

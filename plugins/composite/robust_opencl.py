@@ -13,7 +13,10 @@ parent's code, unchanged, which gets the envelope through
 :meth:`RobustMinCompositor.emg_envelope_function`.
 
 Arithmetic is double where the device has ``cl_khr_fp64`` (PoCL's CPU device has it): on PoCL
-its results are identical to the reference's (speed: docs/best.md, benchmarks/bench_emg.py).
+its results are the reference's within 1e-6 linear: the kernel stops a work item's
+iterations once every lane's step is below 1e-4 of its noise sd (``STEP_TOL``; about half
+the iterations on real captures, 2x faster), where the reference runs them all (speed:
+docs/best.md, benchmarks/bench_emg.py).
 The double kernel computes the normal CDF from W. J. Cody's rational approximations of erfc /
 erfcx (kept scaled, so nothing underflows) instead of SLEEF's erfc, and its outlier weight
 without a log, both for speed. Devices without fp64 get the float kernel, whose pixels that

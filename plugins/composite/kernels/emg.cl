@@ -56,6 +56,10 @@ typedef XCAT(REAL, VEC) realv;
 #define MIN_SIGMA ((real)1e-7)
 /* glare below sigma / MAX_NOISE_TO_GLARE is treated as that (MAX_NOISE_TO_GLARE in plugins/composite/emg.py) */
 #define MAX_NOISE_TO_GLARE ((real)20.0)
+/* Newton iterations stop once every lane's step is below this fraction of its noise sd */
+#ifndef STEP_TOL
+#define STEP_TOL 1e-4
+#endif
 
 #ifdef USE_DOUBLE
 /* W. J. Cody's rational Chebyshev approximations for erf, erfc and erfcx(t) = exp(t^2) erfc(t)
@@ -284,6 +288,12 @@ __kernel void emg_envelope(__global const float *stack, __global const uchar *va
         /* every lane at a fixed point: the next iterations would repeat this one exactly */
         if (all(next == D))
             break;
+        /* every lane moved by less than STEP_TOL of its largest noise sd: converged (the
+         * remaining steps would change the value by about a ten-thousandth of a level) */
+        if (all(fabs(next - D) <= (real)STEP_TOL * max_sig)) {
+            D = next;
+            break;
+        }
         D = next;
     }
     if (full) {
