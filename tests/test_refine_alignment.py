@@ -10,8 +10,10 @@ import pytest
 from difftex.artifacts import Alignment, Scores, Selection
 from difftex.capture import open_capture
 from difftex.geometry import project_points
+from difftex.plugins.align import ecc
 from difftex.plugins.align.ecc import (
     EccRefiner,
+    ecc_crop_boxes,
     refine_ecc_pyramid,
     residual_misalignment,
     sample_region,
@@ -157,6 +159,38 @@ def test_perturbed_homography_recovered(sim_capture):
     assert before["residual_px"] > 1.0
     assert after["residual_px"] < 0.3
     assert corr > 0.8
+
+
+def test_ecc_on_the_region_s_box_is_ecc_on_the_whole_images(sim_capture, monkeypatch):
+    """ECC on the sample's bounding box (and the part of the frame that maps onto it) lands
+    where ECC on the whole images does, within 0.002 px, with the same correlation. (This
+    capture is small: the margin is narrowed and any saving taken, so that a box is cut.)"""
+    monkeypatch.setattr(ecc, "CROP_MARGIN_SD", 2.0)
+    monkeypatch.setattr(ecc, "CROP_MAX_AREA", 1.0)
+    capture = open_capture(sim_capture)
+    reference = capture.load(0)
+    region, _ = sample_region(reference)
+    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    corners = np.array([[20.0, 20], [300, 20], [300, 220], [20, 220]])
+    results = {}
+    for i in (2, 4):
+        H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
+        frame = capture.load(i)
+        boxes = ecc_crop_boxes(region, H0, (capture.width, capture.height), 4, 3.0)
+        assert boxes is not None, "the sample's box is the point of this test"
+        (x0, y0, x1, y1), _ = boxes
+        assert x0 % 4 == 0 and y0 % 4 == 0 and (x1 - x0) * (y1 - y0) < reference[..., 0].size
+        ys, xs = np.nonzero(region)
+        assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+        results[i] = refine_ecc_pyramid(frame, reference, H0, region)
+    monkeypatch.setattr(ecc, "ecc_crop_boxes", lambda *args, **kwargs: None)
+    for i, (H_box, corr_box) in results.items():
+        H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
+        H_whole, corr_whole = refine_ecc_pyramid(capture.load(i), reference, H0, region)
+        moved = project_points(H_box, corners) - project_points(H_whole, corners)
+        assert np.abs(moved).max() < 0.002
+        assert abs(corr_box - corr_whole) < 1e-4
+        assert error_px(capture, i, H_box) < 0.1
 
 
 def test_residual_measures_a_known_shift(sim_capture):

@@ -123,10 +123,99 @@ def refine_ecc_pyramid(
     """
     ref_g, img_g = as_grey(reference), as_grey(frame)
     rh, rw = ref_g.shape
-    fh, fw = img_g.shape
-    region = np.ones((rh, rw), bool) if region is None else np.asarray(region, bool)
     n = pyramid_levels(rw, rh, levels)
     H = np.asarray(H, np.float64) / H[2, 2]
+    if region is None:
+        return _ecc_levels(img_g, ref_g, H, np.ones((rh, rw), bool), n, iterations, eps,
+                           hp_sigma, gauss_size)
+    region = np.asarray(region, bool)
+    boxes = ecc_crop_boxes(region, H, img_g.shape[::-1], 2 ** (n - 1), hp_sigma)
+    if boxes is None:
+        return _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size)
+    (rx0, ry0, rx1, ry1), (fx0, fy0, fx1, fy1) = boxes
+    T_r = np.array([[1.0, 0, -rx0], [0, 1.0, -ry0], [0, 0, 1.0]])
+    T_f = np.array([[1.0, 0, -fx0], [0, 1.0, -fy0], [0, 0, 1.0]])
+    H_crop, correlation = _ecc_levels(
+        img_g[fy0:fy1, fx0:fx1],
+        ref_g[ry0:ry1, rx0:rx1],
+        T_r @ H @ np.linalg.inv(T_f),
+        region[ry0:ry1, rx0:rx1],
+        n,
+        iterations,
+        eps,
+        hp_sigma,
+        gauss_size,
+    )
+    H = np.linalg.inv(T_r) @ H_crop @ T_f
+    return H / H[2, 2], correlation
+
+
+#: ECC runs on the region's bounding box when that box (and the frame's part that maps onto it)
+#: is at most this fraction of the images' area
+CROP_MAX_AREA = 0.8
+#: the crop's margin around the region: this many high-pass sd of the coarsest level (the
+#: high pass and ECC's own Gaussian then see the same neighbourhood as on the whole image)
+CROP_MARGIN_SD = 4.0
+#: and, in the frame, this many pixels more for the refinement's own shift
+CROP_SHIFT_PX = 16
+
+
+def ecc_crop_boxes(
+    region: np.ndarray, H: np.ndarray, frame_size: tuple[int, int], step: int, hp_sigma: float
+):
+    """``((x0, y0, x1, y1) in the reference, (x0, y0, x1, y1) in the frame)``: the boxes ECC
+    needs of both images to align ``region`` (bool, reference pixels) under ``H`` (frame ->
+    reference), or None when they would save little (each more than ``CROP_MAX_AREA`` of its
+    image) or the region is empty.
+
+    Why: ``cv2.findTransformECC`` costs in proportion to the template's pixels and the input's,
+    masked or not; the sample is often a third of the frame. The boxes start on multiples of
+    ``step`` (the coarsest level's factor), so every pyramid level's pixels are those of the
+    whole image's; the margin covers the high pass at the coarsest level. What ECC sees of the
+    region is then the same as on the whole images (up to the Gaussians' border rounding)."""
+    rh, rw = region.shape
+    fw, fh = frame_size
+    ys, xs = np.nonzero(region)
+    if xs.size == 0:
+        return None
+    margin = int(math.ceil(CROP_MARGIN_SD * hp_sigma * step))
+
+    def box(x0, y0, x1, y1, width, height, extra):
+        x0 = max(0, int(math.floor(x0)) - margin - extra) // step * step
+        y0 = max(0, int(math.floor(y0)) - margin - extra) // step * step
+        x1 = min(width, -(-(int(math.ceil(x1)) + 1 + margin + extra) // step) * step)
+        y1 = min(height, -(-(int(math.ceil(y1)) + 1 + margin + extra) // step) * step)
+        return x0, y0, x1, y1
+
+    ref_box = box(xs.min(), ys.min(), xs.max(), ys.max(), rw, rh, 0)
+    x0, y0, x1, y1 = ref_box
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+    try:
+        G = np.linalg.inv(np.asarray(H, np.float64))
+    except np.linalg.LinAlgError:
+        return None
+    q = np.c_[corners, np.ones(4)] @ G.T
+    if np.any(q[:, 2] <= 1e-9):  # the box reaches the horizon of the frame's plane
+        return None
+    q = q[:, :2] / q[:, 2:]
+    if not np.all(np.isfinite(q)):
+        return None
+    frame_box = box(q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max(), fw, fh,
+                    CROP_SHIFT_PX)
+    fx0, fy0, fx1, fy1 = frame_box
+    if fx1 - fx0 < 16 or fy1 - fy0 < 16:
+        return None
+    ref_share = (x1 - x0) * (y1 - y0) / (rw * rh)
+    frame_share = (fx1 - fx0) * (fy1 - fy0) / (fw * fh)
+    if ref_share > CROP_MAX_AREA and frame_share > CROP_MAX_AREA:
+        return None
+    return ref_box, frame_box
+
+
+def _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size):
+    """:func:`refine_ecc_pyramid`'s levels on grey images (``n`` of them, coarse to fine)."""
+    rh, rw = ref_g.shape
+    fh, fw = img_g.shape
     correlation = float("nan")
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, eps)
     for level in reversed(range(n)):
