@@ -109,6 +109,22 @@ def test_kernel_matches_the_reference(ocl, use_double, glare_to_noise):
     assert np.median(np.abs(ref - args[4])[covered]) > 1e-3
 
 
+def test_one_sd_map_shared_by_every_sample(ocl, use_double):
+    """A sigma broadcast over the samples (FrameNoise with unit gains) travels as one map:
+    the same result as the same values written out per sample, and as the reference."""
+    stack, valid, sigma, glare, start, weights = synthetic_stack(seed=11)
+    shared = np.broadcast_to(sigma[0], sigma.shape)
+    assert shared.strides[0] == 0
+    got = emg_envelope_opencl(ocl, stack, valid, shared, glare, start, weights, use_double=use_double)
+    written_out = emg_envelope_opencl(
+        ocl, stack, valid, np.ascontiguousarray(shared), glare, start, weights,
+        use_double=use_double,
+    )
+    assert np.array_equal(got, written_out)
+    ref = emg_envelope(stack, valid, shared, glare, start, weights)
+    assert_agrees(got, ref, use_double)
+
+
 def test_uncovered_pixels_keep_their_start(ocl, use_double):
     stack, valid, sigma, glare, start, weights = synthetic_stack(seed=3)
     start[:3, :4] = 0.25

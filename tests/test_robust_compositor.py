@@ -515,3 +515,26 @@ def test_sorted_median_excess_is_the_nanmedian_of_the_others():
                 continue
             v = np.sort(v, axis=0)
             np.testing.assert_allclose(got[y, x], np.median(v[1:] - v[0], axis=0), atol=1e-6)
+
+
+def test_band_glare_with_one_sd_map_shared_by_every_frame():
+    """With unit gains every frame has the same noise sd (a broadcast view): the glare scale
+    computed from it is the one from the same values written out per frame."""
+    from difftex.plugins.composite.emg import band_glare, noise_sd
+
+    rng = np.random.default_rng(4)
+    n, h, w = 9, 40, 50
+    glare = 0.05 * rng.exponential(1.0, (n, 1, 1, 3))  # smooth: each frame its own offset
+    stack = (0.3 + glare + 0.004 * rng.standard_normal((n, h, w, 3))).astype(np.float32)
+    valid = np.ones((n, h, w), bool)
+    valid[2, :12, :15] = valid[5, 30:, 20:] = False  # data edges
+    res = rng.uniform(0.2, 1.0, (n, h, w)).astype(np.float32)
+    variance = np.broadcast_to(rng.uniform(1e-5, 4e-5, (h, w, 3)).astype(np.float32), stack.shape)
+    sigma = noise_sd(variance)
+    assert sigma.strides[0] == 0 and np.array_equal(sigma[3], np.sqrt(variance[0]))
+    for band in (2.0, 8.0):
+        shared, defined = band_glare(stack, valid, sigma, res, band, 1.0)
+        written, defined_w = band_glare(stack, valid, np.ascontiguousarray(sigma), res, band, 1.0)
+        assert np.array_equal(defined, defined_w)
+        assert np.allclose(shared, written, rtol=1e-6, atol=1e-9)
+        assert shared.max() > 0.01  # the glare was measured, not zero everywhere

@@ -144,6 +144,20 @@ def emg_envelope(
     return D.astype(np.float32)
 
 
+def shared_by_frames(per_frame: np.ndarray) -> bool:
+    """Whether ``per_frame`` (N, ...) is one array broadcast over its frames (stride 0), as
+    :class:`~.noise_model.FrameNoise` gives every frame's variance when all gains are 1."""
+    return per_frame.ndim > 0 and per_frame.shape[0] > 1 and per_frame.strides[0] == 0
+
+
+def noise_sd(variance: np.ndarray) -> np.ndarray:
+    """``sqrt(variance)``, kept a broadcast view when every frame shares one variance (the
+    square root of one frame's, not of N copies)."""
+    if shared_by_frames(variance):
+        return np.broadcast_to(np.sqrt(variance[0]), variance.shape)
+    return np.sqrt(variance)
+
+
 def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
     """:func:`glare_scale_map` of the frames' Gaussian ``band_sigma`` low bands, and where it
     is defined (at least two frames have a low band there). ``sigma`` (N, h, w, 3): each
@@ -155,7 +169,10 @@ def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
         lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], band_sigma)
     low_valid &= valid
     factor = np.minimum(1.0, lowpass_noise_factor(band_sigma) / np.sqrt(res))
-    low_sigma_map = np.median(sigma * factor[..., None], axis=0)
+    if shared_by_frames(sigma):  # the median of s x f_k is s x the median of f_k (s >= 0)
+        low_sigma_map = sigma[0] * np.median(factor, axis=0)[..., None]
+    else:
+        low_sigma_map = np.median(sigma * factor[..., None], axis=0)
     glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight)
     return glare, low_valid.sum(axis=0) >= 2
 
@@ -209,7 +226,7 @@ def emg_composite(
     """
     seed = np.where(valid[..., None], stack, np.float32(np.inf)).min(axis=0)
     seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
-    sigma = np.sqrt(noise(seed))
+    sigma = noise_sd(noise(seed))
     res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
     glare, defined = band_glare(stack, valid, sigma, res, glare_sigma, noise_excess_weight)
     if glare_fine_sigma > 0:
@@ -246,7 +263,7 @@ def emg_composite(
         )
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
-    agree = (valid & (np.abs(stack - value[None]) <= k * np.sqrt(noise(value))).all(axis=3)).sum(
+    agree = (valid & (np.abs(stack - value[None]) <= k * noise_sd(noise(value))).all(axis=3)).sum(
         axis=0
     )
     if (e0, e1) == (0, height):
@@ -296,5 +313,7 @@ __all__ = [
     "band_glare",
     "split_lean",
     "envelope_rows",
+    "noise_sd",
+    "shared_by_frames",
     "MAX_NOISE_TO_GLARE",
 ]

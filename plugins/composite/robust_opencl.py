@@ -36,7 +36,7 @@ from difftex.capture import Capture
 from difftex.imaging import round_up
 from difftex.stage import StageContext
 
-from .emg import emg_envelope
+from .emg import emg_envelope, shared_by_frames
 from .robust import RobustMinCompositor
 
 KERNEL_FILE = "emg.cl"
@@ -78,7 +78,8 @@ def emg_envelope_opencl(
     """:func:`~difftex.plugins.composite.emg.emg_envelope` on the device: same arguments
     (plus the context), same model and iterations; (h, w, C) float32.
 
-    Inputs travel as float32 ``stack``/``sigma`` (N, h, w, C), uint8 ``valid`` (N, h, w),
+    Inputs travel as float32 ``stack``/``sigma`` (N, h, w, C; a ``sigma`` broadcast over the
+    samples travels as one (h, w, C) map), uint8 ``valid`` (N, h, w),
     float32 ``glare``/``start`` (h, w, C) and ``weights`` (N, h, w); contiguous arrays of those
     types are read in place on a CPU device (no copy). ``use_double``: None = double where the
     device has it (:func:`has_fp64`).
@@ -93,7 +94,10 @@ def emg_envelope_opencl(
     valid = valid.view(np.uint8) if valid.dtype == bool else (valid != 0).view(np.uint8)
     if valid.shape != (n, h, w):
         raise ValueError(f"valid has shape {valid.shape}, expected {(n, h, w)}")
-    sigma = np.ascontiguousarray(np.broadcast_to(sigma, stack.shape), np.float32)
+    sigma = np.broadcast_to(sigma, stack.shape)
+    # one sd map broadcast over the samples (every gain 1) travels once, not n times
+    sigma_per_sample = not shared_by_frames(sigma)
+    sigma = np.ascontiguousarray(sigma if sigma_per_sample else sigma[0], np.float32)
     glare = np.ascontiguousarray(np.broadcast_to(glare, (h, w, c)), np.float32)
     start = np.ascontiguousarray(np.broadcast_to(start, (h, w, c)), np.float32)
     if n == 0 or start.size == 0:
@@ -122,6 +126,7 @@ def emg_envelope_opencl(
         (local,),
         *buffers,
         np.int32(weights is not None),
+        np.int32(sigma_per_sample),
         np.int32(n),
         np.int32(h * w),
         np.int32(c),

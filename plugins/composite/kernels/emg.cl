@@ -11,7 +11,8 @@
  *
  * Build options: -DUSE_DOUBLE (double, needs cl_khr_fp64; else float); -DVEC=n (4, 8 or 16
  * lanes; default 4 for double, 8 for float).
- * Layout (row-major, C channels): stack, sigma (N, h, w, C) float; valid (N, h, w) uchar;
+ * Layout (row-major, C channels): stack, sigma (N, h, w, C) float (sigma (h, w, C) when
+ * sigma_per_sample == 0: one map shared by every sample); valid (N, h, w) uchar;
  * weights (N, h, w) float, read only when has_weights != 0; glare, start, out (h, w, C) float.
  */
 #ifdef USE_DOUBLE
@@ -213,7 +214,8 @@ inline realv load_lanes(__global const float *p, size_t base, size_t last, int f
 __kernel void emg_envelope(__global const float *stack, __global const uchar *valid,
                            __global const float *sigma, __global const float *glare,
                            __global const float *start, __global const float *weights,
-                           const int has_weights, const int n, const int pixels,
+                           const int has_weights, const int sigma_per_sample,
+                           const int n, const int pixels,
                            const int channels, const float outlier_sigma,
                            const int iterations, __global float *out,
                            __local realv *floor_cache)
@@ -224,6 +226,8 @@ __kernel void emg_envelope(__global const float *stack, __global const uchar *va
         return;
     const size_t lid = get_local_id(0), group = get_local_size(0);
     const size_t last = total - 1;
+    /* sigma holds one (h, w, C) map per sample, or one shared by all of them */
+    const size_t sigma_step = sigma_per_sample ? total : 0;
     const int full = base + VEC <= total;
     size_t pix[VEC];                    /* the pixel of each lane, for valid and weights */
     for (int j = 0; j < VEC; ++j)
@@ -233,7 +237,7 @@ __kernel void emg_envelope(__global const float *stack, __global const uchar *va
     const realv below = (realv)(-(real)outlier_sigma);
     realv max_sig = (realv)0.0;
     for (int k = 0; k < n; ++k) {
-        const realv sig = fmax(load_lanes(sigma + (size_t)k * total, base, last, full),
+        const realv sig = fmax(load_lanes(sigma + (size_t)k * sigma_step, base, last, full),
                                (realv)MIN_SIGMA);
         max_sig = fmax(max_sig, sig);
         const realv a = sig / fmax(g, sig / MAX_NOISE_TO_GLARE);
@@ -251,7 +255,7 @@ __kernel void emg_envelope(__global const float *stack, __global const uchar *va
 #undef WEIGHT
             if (all(w == (real)0.0))
                 continue;
-            const realv sig = fmax(load_lanes(sigma + (size_t)k * total, base, last, full),
+            const realv sig = fmax(load_lanes(sigma + (size_t)k * sigma_step, base, last, full),
                                    (realv)MIN_SIGMA);
             const realv x = select((realv)0.0, load_lanes(stack + (size_t)k * total, base,
                                                           last, full), w != (real)0.0);
