@@ -28,8 +28,10 @@ from .exposure import ToneCurve, frame_gain, vignette_at
 from .jacobian import inverse_map, warp_resolution_f32
 from .resample import KERNELS, prefilter_levels, warp_image
 
-#: bytes of temporaries per stacked float32 sample during combination (sort, masks, weights)
-TEMPORARIES = 12
+#: bytes held per stacked float32 sample value while a band is combined, over its 4: the
+#: band's stack, valid and resolution maps (1.4x the stack) and the peak of combining it
+#: (emg: 3.9x, by tracemalloc on a 24-frame 960x720 capture), 5.3 in all, and a margin
+TEMPORARIES = 6
 #: a gain estimate whose per-channel ratio spread (robust sd) exceeds this is not trusted
 MAX_GAIN_SPREAD = 0.1
 
