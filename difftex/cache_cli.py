@@ -42,7 +42,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .cache import default_cache_dir
 from .errors import DifftexError
 
 log = logging.getLogger("difftex")
@@ -97,6 +96,8 @@ def hold_entry(path: str | Path) -> None:
 
 def in_cache(path: str | Path, root: str | Path | None = None) -> bool:
     """True if ``path`` lies inside the cache root (both resolved)."""
+    from .cache import default_cache_dir  # not at the top: difftex.cache imports numpy
+
     root = Path(root) if root is not None else default_cache_dir()
     try:
         return Path(path).resolve().is_relative_to(root.resolve())
@@ -263,6 +264,8 @@ def _days(text: str) -> float:
 
 
 def _cmd_info(args) -> int:
+    from .cache import default_cache_dir
+
     root = default_cache_dir()
     entries, notes = scan(root)
     total = sum(e.size for found in entries.values() for e in found)
@@ -283,6 +286,8 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_clean(args) -> int:
+    from .cache import default_cache_dir
+
     root = default_cache_dir()
     check_root(root)
     kinds = args.cache_kind or list(KINDS)

@@ -97,7 +97,9 @@ def _cmd_plugins(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(contributed: bool = True) -> argparse.ArgumentParser:
+    """The ``difftex`` parser; ``contributed=False`` leaves out the subcommands of the
+    ``difftex.commands`` entry points (their modules are not imported)."""
     parser = argparse.ArgumentParser(
         prog="difftex",
         description="Extract the specular-free diffuse texture of a flat "
@@ -161,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plugins", help="list the installed stages and their parameters")
     p.set_defaults(func=_cmd_plugins)
 
-    for ep in metadata.entry_points(group=COMMANDS_GROUP):
+    for ep in metadata.entry_points(group=COMMANDS_GROUP) if contributed else ():
         try:
             register = ep.load()
             register(sub)
@@ -185,6 +187,20 @@ GLOBAL_FLAGS = {
         "command's own data, e.g. plugins' list, still)",
     ),
 }
+
+
+def _version_only(argv: list[str]) -> bool:
+    """True when argparse prints the version and exits before it reads a subcommand: the
+    command line is ``--version``, with at most the global flags before it. The contributed
+    subcommands then play no part, and :func:`main` does not load them (the simulator's
+    imports numpy and OpenCV)."""
+    flags = {s for strings, _ in GLOBAL_FLAGS.values() for s in strings}
+    for arg in argv:
+        if arg == "--version":
+            return True
+        if arg not in flags:
+            return False
+    return False
 
 
 def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:
@@ -309,7 +325,7 @@ def _drop_stdout(stream) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+    parser = build_parser(contributed=not _version_only(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -55,12 +55,12 @@ def _pos(node) -> tuple[int, int]:
     return (node.start_mark.line + 1, node.start_mark.column + 1)
 
 
-class _MarkingLoader(yaml.SafeLoader):
-    """SafeLoader that builds Marked containers and refuses duplicate keys."""
+class _MarkingConstructor:
+    """The constructor half of difftex's loaders (a mixin): builds Marked containers and refuses
+    duplicate keys. :class:`_MarkingLoader` puts it on PyYAML's pure-Python parser,
+    :class:`_CMarkingLoader` on libyaml's; both share one constructor and resolver table."""
 
-    def __init__(self, stream, filename: str):
-        super().__init__(stream)
-        self._filename = filename
+    _filename: str
 
     def construct_yaml_map(self, node):
         data = MarkedDict()
@@ -146,7 +146,7 @@ class _MarkingLoader(yaml.SafeLoader):
         Python errors: each becomes a :class:`YamlError` at the node."""
         try:
             return super().construct_object(node, deep=deep)
-        except (ValueError, TypeError, KeyError, AttributeError, OverflowError):
+        except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError):
             line, col = _pos(node)
             raise YamlError(
                 f"the value does not fit its tag {node.tag.rsplit(':', 1)[-1]!r}",
@@ -165,6 +165,14 @@ class _MarkingLoader(yaml.SafeLoader):
             data.item_marks.append(_pos(child))
 
 
+class _MarkingLoader(_MarkingConstructor, yaml.SafeLoader):
+    """SafeLoader that builds Marked containers and refuses duplicate keys."""
+
+    def __init__(self, stream, filename: str):
+        super().__init__(stream)
+        self._filename = filename
+
+
 _MarkingLoader.add_constructor("tag:yaml.org,2002:map", _MarkingLoader.construct_yaml_map)
 _MarkingLoader.add_constructor("tag:yaml.org,2002:seq", _MarkingLoader.construct_yaml_seq)
 _MarkingLoader.add_constructor("tag:yaml.org,2002:int", _MarkingLoader.construct_yaml_int)
@@ -179,6 +187,83 @@ _MarkingLoader.add_implicit_resolver(
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
     list("-+0123456789."),
 )
+
+#: documents nested deeper than this are read by :class:`_MarkingLoader` only (see below)
+_C_MAX_DEPTH = 50
+#: documents holding one of these are read by :class:`_MarkingLoader` only (see below)
+_PURE_ONLY_CHARACTERS = ("\t", "\ufeff", "?", "%")
+#: ... and so are those with a block scalar's header followed by a '#' ('|#', '>-#')
+_BLOCK_HEADER_COMMENT = re.compile(r"[|>][-+0-9]*#")
+
+
+class _PureOnly(Exception):
+    """Raised by :class:`_CMarkingLoader` for a document that only :class:`_MarkingLoader` reads
+    as difftex always has: one nested deeper than _C_MAX_DEPTH, or holding an empty value."""
+
+
+if yaml.__with_libyaml__:
+
+    class _CMarkingLoader(
+        _MarkingConstructor,
+        yaml.composer.Composer,
+        yaml.cyaml.CParser,
+        yaml.constructor.SafeConstructor,
+        yaml.resolver.Resolver,
+    ):
+        """:class:`_MarkingLoader` on libyaml's scanner and parser: a truth.yaml with its
+        per-frame matrices loads three to four times faster. The nodes are composed by PyYAML's
+        own Python :class:`~yaml.composer.Composer` from libyaml's events, then resolved and
+        constructed with :class:`_MarkingLoader`'s very tables, so a document reads the same,
+        marks included.
+
+        Where libyaml and PyYAML's own parser disagree, :func:`loads_yaml` reads with
+        :class:`_MarkingLoader` instead: after any error (so it is reported with the usual
+        message, line and column); a document holding a tab, a byte order mark, a ``?``, a
+        ``%`` or a ``|#`` (libyaml accepts tabs, ``?`` inside ``[...]``/``{...}`` scalars and
+        ``#`` right after a block scalar's or a directive's header, which PyYAML refuses, and
+        counts a BOM as a column); an empty value such as ``key:`` (libyaml marks it at the
+        next token, PyYAML at the indicator before it); and nesting deeper than _C_MAX_DEPTH,
+        so that how deep a document may nest before Python's recursion limit stays the pure
+        loader's (these two raise :class:`_PureOnly`)."""
+
+        def __init__(self, stream, filename: str):
+            yaml.cyaml.CParser.__init__(self, stream)
+            yaml.composer.Composer.__init__(self)
+            yaml.constructor.SafeConstructor.__init__(self)
+            yaml.resolver.Resolver.__init__(self)
+            self._filename = filename
+            self._depth = 0
+
+        def compose_scalar_node(self, anchor):
+            event = self.peek_event()
+            if not event.value and not event.style:  # an empty plain scalar: an empty value
+                raise _PureOnly
+            return super().compose_scalar_node(anchor)
+
+        def compose_sequence_node(self, anchor):
+            self._descend()
+            node = super().compose_sequence_node(anchor)
+            self._depth -= 1
+            return node
+
+        def compose_mapping_node(self, anchor):
+            self._descend()
+            node = super().compose_mapping_node(anchor)
+            self._depth -= 1
+            return node
+
+        def _descend(self):
+            self._depth += 1
+            if self._depth > _C_MAX_DEPTH:
+                raise _PureOnly
+
+    # the very same tables (not copies): both loaders resolve and construct alike
+    _CMarkingLoader.yaml_constructors = _MarkingLoader.yaml_constructors
+    _CMarkingLoader.yaml_multi_constructors = _MarkingLoader.yaml_multi_constructors
+    _CMarkingLoader.yaml_implicit_resolvers = _MarkingLoader.yaml_implicit_resolvers
+    _CMarkingLoader.yaml_path_resolvers = _MarkingLoader.yaml_path_resolvers
+else:  # PyYAML without libyaml: the pure-Python loader reads everything
+    _CMarkingLoader = None
 
 
 def _expanded_size(root, limit: int) -> int:
@@ -251,7 +336,6 @@ def _count_values(text: str, limit: int) -> tuple[int, int] | None:
 
 def loads_yaml(text: str, filename: str = "<string>") -> Any:
     """Parse YAML text; errors name ``filename`` and the line."""
-    loader = None
     try:
         # every value takes at least one character: only aliases let a shorter text hold more
         where = (
@@ -266,21 +350,40 @@ def loads_yaml(text: str, filename: str = "<string>") -> Any:
                 *where,
                 fix="split the data, or write aliases ('*') out instead of nesting them",
             )
-        loader = _MarkingLoader(text, filename)  # the reader checks the characters here
-        node = loader.get_single_node()
-        if node is None:
-            return None
-        if _expanded_size(node, MAX_YAML_VALUES) > MAX_YAML_VALUES:
-            line, col = _pos(node)
-            raise YamlError(
-                f"the document expands to more than {MAX_YAML_VALUES} values "
-                "(aliases that repeat aliases)",
-                filename,
-                line,
-                col,
-                fix="write the values out instead of nesting '*' aliases",
-            )
-        return loader.construct_document(node)
+        loaders = (_MarkingLoader,)
+        if (
+            _CMarkingLoader is not None
+            and isinstance(text, str)  # (bytes: the pure reader detects their encoding)
+            and not any(c in text for c in _PURE_ONLY_CHARACTERS)
+            and not ("#" in text and _BLOCK_HEADER_COMMENT.search(text))
+        ):
+            yaml.reader.Reader(text)  # the pure reader's character check, as below
+            loaders = (_CMarkingLoader, _MarkingLoader)
+        for loader_class in loaders:
+            loader = loader_class(text, filename)  # the pure one checks the characters here
+            try:
+                node = loader.get_single_node()
+                if node is None:
+                    return None
+                if _expanded_size(node, MAX_YAML_VALUES) > MAX_YAML_VALUES:
+                    line, col = _pos(node)
+                    raise YamlError(
+                        f"the document expands to more than {MAX_YAML_VALUES} values "
+                        "(aliases that repeat aliases)",
+                        filename,
+                        line,
+                        col,
+                        fix="write the values out instead of nesting '*' aliases",
+                    )
+                return loader.construct_document(node)
+            except Exception:
+                if loader_class is _MarkingLoader:
+                    raise
+                # libyaml's loader failed, or left the document to the pure one (_PureOnly):
+                # that one reads it again, and reports any error as it always has
+                node = None  # not two trees of a large document at once
+            finally:
+                loader.dispose()
     except YamlError:
         raise
     except yaml.MarkedYAMLError as exc:
@@ -306,9 +409,6 @@ def loads_yaml(text: str, filename: str = "<string>") -> Any:
         raise YamlError(f"not valid YAML: {exc}", filename, fix="fix the YAML syntax") from None
     except RecursionError:
         raise YamlError("YAML nested too deeply", filename, fix="flatten the document") from None
-    finally:
-        if loader is not None:
-            loader.dispose()
 
 
 def load_yaml(path: str | Path) -> Any:

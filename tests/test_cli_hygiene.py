@@ -135,6 +135,26 @@ def test_every_subcommand_takes_the_global_flags_after_it(monkeypatch):
     assert parser.parse_args(["-v", "import", "x", "--out", "y", "-q"]).verbose is True
 
 
+def test_version_and_the_command_modules_load_no_heavy_module():
+    """Issue 15: `difftex --version` loads no contributed command (the simulator's imports
+    numpy and OpenCV), and the import and cache commands' modules import neither numpy nor the
+    importer itself until they run."""
+    code = (
+        "import sys\n"
+        "from difftex.cli import main\n"
+        "import difftex.importer.cli, difftex.cache_cli\n"
+        "try:\n"
+        "    main(['-q', '--version'])\n"
+        "except SystemExit as exc:\n"
+        "    assert exc.code == 0, exc.code\n"
+        "heavy = {'numpy', 'cv2', 'difftex.simulator', 'difftex.importer.photos'}\n"
+        "print(sorted(heavy & set(sys.modules)))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == f"difftex {difftex.__version__}\n[]\n"
+
+
 # ------------------------------------------------------------------------- -q everywhere
 
 

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 import pytest
+import yaml
 from framework_stages import ALL
 from helpers import line_of
 
+from difftex import yamlio
 from difftex.errors import PipelineError, YamlError
 from difftex.pipeline import load_pipeline
 from difftex.registry import Registry
@@ -216,3 +221,149 @@ def test_version_and_shape_errors(tmp_path, registry):
 def test_error_message_is_one_line(tmp_path, registry):
     err = error_of(tmp_path, GOOD.replace("count: 3", "count: 'a\nb'"), registry)
     assert "\n" not in str(err)
+
+
+# ------------------------------------------------------------- libyaml and the pure loader
+
+REPO = Path(__file__).resolve().parents[1]
+needs_libyaml = pytest.mark.skipif(not yaml.__with_libyaml__, reason="PyYAML without libyaml")
+
+
+def marked(value):
+    """``value`` as plain tuples holding every mark, to compare two loads exactly."""
+    if isinstance(value, yamlio.MarkedDict):
+        return (
+            "map",
+            value.mark,
+            [
+                (marked(k), value.key_marks[k], value.value_marks[k], marked(v))
+                for k, v in value.items()
+            ],
+        )
+    if isinstance(value, yamlio.MarkedList):
+        return ("seq", value.mark, [(m, marked(v)) for v, m in zip(value, value.item_marks)])
+    if isinstance(value, float):
+        return ("float", "nan" if math.isnan(value) else repr(value))
+    return (type(value).__name__, value)
+
+
+def load_both(monkeypatch, text):
+    """loads_yaml as it is, and with the pure-Python loader only: each a value or an error."""
+
+    def load():
+        try:
+            return marked(yamlio.loads_yaml(text, "f.yaml"))
+        except YamlError as exc:
+            return ("error", str(exc), exc.line, exc.column)
+
+    fast = load()
+    with monkeypatch.context() as m:
+        m.setattr(yamlio, "_CMarkingLoader", None)
+        pure = load()
+    return fast, pure
+
+
+def read_with(loader_class, text):
+    loader = loader_class(text, "f.yaml")
+    try:
+        return marked(loader.construct_document(loader.get_single_node()))
+    finally:
+        loader.dispose()
+
+
+TRUTH_LIKE = yaml.safe_dump(
+    {
+        "difftex_truth": 1,
+        "material_corners": [[191.08364473, 143.571006], [763.46517648, 146.17544465]],
+        "texture_to_reference": [[1.349796523376, -0.0169821, 191.75], [3.2529836e-05, 0, 1.0]],
+        "roughness": None,
+        "model": "R_reported = Rz(yaw_bias) @ exp(drift_axis*rate*t) @ exp(noise) @ R_true",
+        "convention": "texel (i, j) centre at OpenCV (i, j); corner (0, 0) is (-0.5, -0.5) " * 3,
+        "frames": [
+            {
+                "image": f"frames/{i:04d}.png",
+                "homography": [[1.0, 0.0, -0.5 * i], [0.0, 1.0, 2.5e-7 * i], [0.0, 0.0, 1.0]],
+                "on_material": i % 2 == 0,
+                "exposure": 0.6535926191772443,
+                "count": i,
+            }
+            for i in range(40)
+        ],
+    },
+    sort_keys=False,
+)
+HANDWRITTEN = r"""# flow and block collections, anchors, a merge, tags, scalars of each kind
+base: &base {a: 1, b: [1e3, 1.5E-3, -.inf, .NaN, 0x1F, 0o17, 1_000, 12:30:00]}
+derived:
+  <<: *base
+  b: 2
+list:
+- plain words, with commas
+- 'single ''quoted'''
+- "double \u00e9 \x41 \n"
+- |
+  literal
+    block
+- >-
+  folded
+  block
+- !!str 12
+- !!float 1
+- !!binary aGVsbG8=
+- !!timestamp 2001-12-14t21:59:43.10-05:00
+- [nested, [flow, {k: v}]]
+- {x: 1, "y": [2, 3]}
+- yes
+- ~
+- é😀 unicode
+""".replace("\n- ~", "\r\n- ~\r")
+
+
+@needs_libyaml
+def test_libyaml_reads_every_document_as_the_pure_loader_does(monkeypatch):
+    """The libyaml loader gives the very values and marks of the pure-Python one: every YAML
+    file in the repository, a truth.yaml-like file and a hand-written one of every kind."""
+    files = [
+        p
+        for folder in ("pipelines", "scenes", "suites", "tests", "examples")
+        for p in sorted((REPO / folder).rglob("*.yaml"))
+    ]
+    texts = [f.read_text(encoding="utf-8") for f in files] + [TRUTH_LIKE, HANDWRITTEN]
+    assert len(texts) > 20
+    for text in texts:
+        fast, pure = load_both(monkeypatch, text)
+        assert fast == pure
+    # and not through the fallback: libyaml's loader itself reads them alike
+    for text in (TRUTH_LIKE, HANDWRITTEN):
+        assert read_with(yamlio._CMarkingLoader, text) == read_with(yamlio._MarkingLoader, text)
+
+
+@needs_libyaml
+@pytest.mark.parametrize(
+    "text",
+    [
+        "a: [1, 2\n",  # syntax errors
+        "a: 1\n b: 2\n",
+        "a: b: c\n",
+        "- a\nb: c\n",
+        "a: 'unclosed\n",
+        "a: *nowhere\n",
+        "--- a\n--- b\n",
+        "a: 1\na: 2\n",  # the constructor's errors
+        "a: !!int abc\n",
+        "a: !!python/name:os.system\n",
+        "a: 1\t\nb: 2\n",  # what libyaml accepts and PyYAML refuses: a tab,
+        "a: [x?y]\n",  # '?' in a flow scalar,
+        "a: |#\n  b\n",  # '#' right after a block scalar's or a directive's header
+        "%YAML 1.1#\n--- a\n",
+        "a: {b: }\n",  # libyaml marks an empty value elsewhere
+        "a: 1\nb: {'x\ufeffy': 1}\n",  # and counts a BOM as a column
+        "a: \x07\n",  # the reader's character check
+        "[" * 60 + "]" * 60,  # nested deeper than _C_MAX_DEPTH
+    ],
+)
+def test_errors_and_disagreements_read_as_the_pure_loader_does(monkeypatch, text):
+    """A syntax or constructor error, and each construct where libyaml and PyYAML's own parser
+    disagree, comes out exactly as from the pure-Python loader: message, line and column."""
+    fast, pure = load_both(monkeypatch, text)
+    assert fast == pure

@@ -9,20 +9,46 @@ cache. Framework code: imports no plugin and no Mitsuba.
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import CaptureError
-from .assemble import ImportResult
-from .implicit import (
-    capture_source,
-    folder_digest,
-    folder_has_images,
-    import_folder,
-    import_video_cached,
-)
-from .orientation_logs import OrientationLog, read_log, synchronise
-from .photos import PHOTO_SUFFIXES, import_photos
-from .video import VIDEO_SUFFIXES, import_video
+from .formats import PHOTO_SUFFIXES, VIDEO_SUFFIXES
+
+if TYPE_CHECKING:
+    from .assemble import ImportResult
+
+#: the names this package exports from its modules, each module imported when one of its names
+#: is first used (PEP 562): the command line (``difftex.importer.cli``) and ``run --capture
+#: CAPTURE_DIR`` (``.implicit``) do without numpy, OpenCV and the rest of the importer
+_EXPORTS = {
+    "ImportResult": "assemble",
+    "capture_source": "implicit",
+    "folder_digest": "implicit",
+    "folder_has_images": "implicit",
+    "import_folder": "implicit",
+    "import_video_cached": "implicit",
+    "OrientationLog": "orientation_logs",
+    "read_log": "orientation_logs",
+    "synchronise": "orientation_logs",
+    "import_photos": "photos",
+    "import_video": "video",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 __all__ = [
     "ImportResult",
@@ -66,6 +92,10 @@ def import_source(
     ``reference``: None (most fronto-parallel frame when orientations are known, else the
     first), an index into the imported frames, or a photo's file name.
     """
+    from .orientation_logs import read_log
+    from .photos import import_photos
+    from .video import import_video
+
     source = Path(source)
     orientation_log = read_log(log, log_format) if log is not None else None
     if source.is_dir():

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from .orientation_logs import LOG_FORMATS, SYNC_MODES
+from .formats import LOG_FORMATS, SYNC_MODES
 
 DESCRIPTION = """\
 Import a folder of phone photos (JPEG, PNG, TIFF; HEIC with pillow-heif) or a video (mp4, mov,

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .formats import HEIF_SUFFIXES
+
 log = logging.getLogger("difftex.importer")
 
 TAG_ORIENTATION = 0x0112
@@ -35,7 +37,6 @@ TAG_FOCAL_LENGTH_35MM = 0xA405
 _UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
 #: the diagonal of a 36 x 24 mm frame: "35 mm equivalent" focal lengths scale with the diagonal
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
-HEIF_SUFFIXES = (".heic", ".heif")
 
 _warned = set()
 

@@ -29,9 +29,10 @@ from ..cache import default_cache_dir
 from ..capture import CAPTURE_FILE
 from ..errors import CaptureError, OutputError
 from ..safeio import UnsafeFileError, open_regular, read_regular
-from .photos import PHOTO_SUFFIXES, import_photos, list_photo_files, suffixes_found
-from .video import VIDEO_SUFFIXES, import_video
-from .writer import IMPORT_FORMAT
+from .formats import IMPORT_FORMAT, PHOTO_SUFFIXES, VIDEO_SUFFIXES
+
+# .photos and .video (numpy, OpenCV and the rest of the importer) load when a folder or a
+# video is imported: `run --capture CAPTURE_DIR` does without them
 
 log = logging.getLogger("difftex.importer")
 IMPORTS_DIR = "imports"
@@ -72,6 +73,8 @@ def file_digest(path: Path, what: str = "photo") -> tuple[str, tuple[int, int]]:
 
 def _photo_digests(folder: Path) -> list[tuple[str, str, tuple[int, int]]]:
     """(name, content digest, (device, inode)) of each photo, in import order."""
+    from .photos import list_photo_files
+
     return [(p.name, *file_digest(p)) for p in list_photo_files(folder)]
 
 
@@ -163,6 +166,8 @@ def import_folder(path, out=None) -> Path:
     """Import photo folder ``path`` (defaults: no log, automatic reference) and return the
     capture directory: ``out`` if given, else the cache entry (reused when unchanged and
     verified)."""
+    from .photos import import_photos
+
     folder = Path(path)
     if out is not None:
         import_photos(folder, out)
@@ -184,6 +189,8 @@ def video_digest(video: Path) -> str:
 def import_video_cached(path) -> Path:
     """Import video ``path`` with the importer's defaults into the cache (reused when the
     video's content is unchanged and the import verifies) and return the capture directory."""
+    from .video import import_video
+
     video = Path(path)
     return _cached_import(
         video, video_digest(video), {}, lambda target: import_video(video, target)
@@ -211,6 +218,8 @@ def capture_source(path) -> Path:
     if folder_has_images(path):
         return import_folder(path)
     if path.is_dir() and not (path / CAPTURE_FILE).exists():
+        from .photos import suffixes_found
+
         found = suffixes_found(path)
         held = f"it holds {', '.join(found)} files" if found else "it holds no files"
         raise CaptureError(

@@ -37,6 +37,7 @@ import numpy as np
 from .. import geometry as quat
 from ..errors import CaptureError
 from ..safeio import UnsafeFileError, open_regular
+from .formats import LOG_FORMATS, SYNC_MODES
 
 log = logging.getLogger("difftex.importer")
 
@@ -47,8 +48,6 @@ MAX_LOG_ROWS = 10_000_000
 MAX_LOG_CELLS = 25_000_000
 #: a line longer than this is no sensor sample
 MAX_LOG_LINE = 1 << 20
-LOG_FORMATS = ("auto", "android", "ios")
-SYNC_MODES = ("auto", "relative", "epoch")
 #: CoreMotion's north-west-up reference -> east-north-up: +90 degrees about z
 IOS_TO_ENU = quat.about_axis([0.0, 0.0, 1.0], math.pi / 2)
 #: epoch seconds above this (2001-09-09) mean the clock is Unix time, not time since boot

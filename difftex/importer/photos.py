@@ -32,18 +32,12 @@ from .assemble import (
     intrinsics_hint,
     orientations_from_log,
 )
+from .formats import PHOTO_SUFFIXES
 from .orientation_logs import OrientationLog
 from .writer import CaptureWriter, capture_document
 
 log = logging.getLogger("difftex.importer")
 
-#: what OpenCV decodes (HEIC through pillow-heif); Netpbm (.ppm/.pgm/.pnm/.pbm) is what
-#: camera tools and ImageMagick often export
-PHOTO_SUFFIXES = (
-    (".jpg", ".jpeg", ".png", ".tif", ".tiff")
-    + exif.HEIF_SUFFIXES
-    + (".webp", ".bmp", ".ppm", ".pgm", ".pnm", ".pbm")
-)
 #: formats OpenCV reads but capture frames may not be: re-encoded as PNG
 _CONVERTED_FORMATS = tuple(s for s in PHOTO_SUFFIXES if s not in IMAGE_SUFFIXES)
 

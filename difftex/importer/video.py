@@ -37,12 +37,12 @@ from .assemble import (
     intrinsics_hint,
     orientations_from_log,
 )
+from .formats import VIDEO_SUFFIXES  # noqa: F401 (re-exported, as it was defined here)
 from .orientation_logs import OrientationLog
 from .writer import CaptureWriter, capture_document
 
 log = logging.getLogger("difftex.importer")
 
-VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".3gp", ".mts")
 DEFAULT_COUNT = 60
 DEFAULT_BLUR_RATIO = 0.3
 DEFAULT_DUPLICATE_LEVEL = 1.0

@@ -22,9 +22,8 @@ from .. import __version__
 from ..capture import CAPTURE_FILE
 from ..errors import OutputError
 from ..imageio import dir_mode, encode_image, write_atomic
+from .formats import IMPORT_FORMAT
 
-#: version of what the importer writes (bump when frames or metadata change meaning)
-IMPORT_FORMAT = 1
 IMPORTER_MARK = "difftex import"
 
 
