@@ -399,7 +399,8 @@ def test_import_options_that_no_capture_can_use(tmp_path):
 )
 def test_a_value_that_does_not_fit_its_explicit_tag_is_a_yaml_error(text, tag):
     """PyYAML's constructors raise plain ValueError / KeyError / TypeError / IndexError /
-    AttributeError for these (an internal error, exit 1, before): each is a YamlError at the value."""
+    AttributeError for these (an internal error, exit 1, before): each is a YamlError at the
+    value."""
     with pytest.raises(YamlError) as info:
         loads_yaml(text, "f.yaml")
     assert f"does not fit its tag '{tag}'" in str(info.value)

@@ -115,9 +115,17 @@ def test_one_sd_map_shared_by_every_sample(ocl, use_double):
     stack, valid, sigma, glare, start, weights = synthetic_stack(seed=11)
     shared = np.broadcast_to(sigma[0], sigma.shape)
     assert shared.strides[0] == 0
-    got = emg_envelope_opencl(ocl, stack, valid, shared, glare, start, weights, use_double=use_double)
+    got = emg_envelope_opencl(
+        ocl, stack, valid, shared, glare, start, weights, use_double=use_double
+    )
     written_out = emg_envelope_opencl(
-        ocl, stack, valid, np.ascontiguousarray(shared), glare, start, weights,
+        ocl,
+        stack,
+        valid,
+        np.ascontiguousarray(shared),
+        glare,
+        start,
+        weights,
         use_double=use_double,
     )
     assert np.array_equal(got, written_out)

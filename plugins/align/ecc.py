@@ -126,8 +126,9 @@ def refine_ecc_pyramid(
     n = pyramid_levels(rw, rh, levels)
     H = np.asarray(H, np.float64) / H[2, 2]
     if region is None:
-        return _ecc_levels(img_g, ref_g, H, np.ones((rh, rw), bool), n, iterations, eps,
-                           hp_sigma, gauss_size)
+        return _ecc_levels(
+            img_g, ref_g, H, np.ones((rh, rw), bool), n, iterations, eps, hp_sigma, gauss_size
+        )
     region = np.asarray(region, bool)
     boxes = ecc_crop_boxes(region, H, img_g.shape[::-1], 2 ** (n - 1), hp_sigma)
     if boxes is None:
@@ -200,8 +201,9 @@ def ecc_crop_boxes(
     q = q[:, :2] / q[:, 2:]
     if not np.all(np.isfinite(q)):
         return None
-    frame_box = box(q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max(), fw, fh,
-                    CROP_SHIFT_PX)
+    frame_box = box(
+        q[:, 0].min(), q[:, 1].min(), q[:, 0].max(), q[:, 1].max(), fw, fh, CROP_SHIFT_PX
+    )
     fx0, fy0, fx1, fy1 = frame_box
     if fx1 - fx0 < 16 or fy1 - fy0 < 16:
         return None
