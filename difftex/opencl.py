@@ -11,6 +11,10 @@ Choosing the device (:func:`get_context`), first match wins:
 2. the ``DIFFTEX_OPENCL_DEVICE`` environment variable, else
 3. the first GPU, then the first accelerator, then the first device of any kind.
 
+Of the devices a spec names, the first that opens and compiles a probe kernel is taken: a driver
+that lists a device it cannot compile for (PoCL 3.0, as ``pip install pyopencl[pocl]`` brings it,
+on a CPU newer than its LLVM 14: "unknown target CPU 'generic'") counts as no device.
+
 A device spec is ``"P:D"`` (platform and device index, as :func:`list_devices` numbers them),
 ``"P"`` (a platform's preferred device), ``"gpu"``/``"cpu"``/``"accelerator"``, a case-insensitive
 substring of the platform's name, vendor or version or of the device's name (``"pocl"``,
@@ -228,22 +232,13 @@ def list_devices() -> list[str]:
     ]
 
 
-def _preferred(devices: list[tuple[int, int, Any]]) -> tuple[int, int] | None:
-    import pyopencl as cl
-
-    for wanted in (cl.device_type.GPU, cl.device_type.ACCELERATOR, None):
-        for p, d, dev in devices:
-            if wanted is None or dev.type & wanted:
-                return p, d
-    return None
-
-
 class _NoDevice(Exception):
     pass
 
 
-def _resolve(spec: str | None) -> tuple[int, int]:
-    """Indices of the device ``spec`` names (see the module doc); raises _NoDevice(reason)."""
+def _candidates(spec: str | None) -> list[tuple[int, int]]:
+    """Indices of the devices ``spec`` names (see the module doc), best first; raises
+    _NoDevice(reason) when it names none."""
     if spec is None:
         spec = os.environ.get(ENV_DEVICE) or None
     if spec is not None and spec.strip().lower() in DISABLED_SPECS:
@@ -253,14 +248,12 @@ def _resolve(spec: str | None) -> tuple[int, int]:
         raise _NoDevice(_state.platform_error or "no OpenCL platform")
     flat = [(p, d, dev) for p, (_, devs) in enumerate(listing) for d, dev in enumerate(devs)]
     if spec is None or not spec.strip():
-        return _preferred(flat)
+        return _by_preference(flat)
     text = spec.strip()
     head, sep, tail = text.partition(":")
     if head.isdigit() and (not sep or tail.isdigit()):
         p = int(head)
         chosen = [(pp, d, dev) for pp, d, dev in flat if pp == p and (not sep or d == int(tail))]
-        if chosen:
-            return _preferred(chosen)
     else:
         wanted = text.lower()
         if wanted in ("gpu", "cpu", "accelerator"):
@@ -269,44 +262,101 @@ def _resolve(spec: str | None) -> tuple[int, int]:
             chosen = [
                 (p, d, dev) for p, d, dev in flat if wanted in _match_text(listing[p][0], dev)
             ]
-        if chosen:
-            return _preferred(chosen)
+    if chosen:
+        return _by_preference(chosen)
     raise _NoDevice(f"no OpenCL device matches {spec!r} (available: {'; '.join(list_devices())})")
+
+
+def _by_preference(devices: list[tuple[int, int, Any]]) -> list[tuple[int, int]]:
+    """GPUs first, then accelerators, then the rest, each group in listing order."""
+    import pyopencl as cl
+
+    def rank(entry):
+        dev = entry[2]
+        return (
+            0
+            if dev.type & cl.device_type.GPU
+            else 1
+            if dev.type & cl.device_type.ACCELERATOR
+            else 2
+        )
+
+    return [(p, d) for p, d, _ in sorted(devices, key=rank)]
+
+
+#: built once on every device before a stage may use it: a driver that lists a device but cannot
+#: compile for it (PoCL 3.0's LLVM 14 on a CPU it does not know: "unknown target CPU 'generic'")
+#: then counts as no device, and the next candidate or the reference path runs instead
+PROBE_KERNEL = "__kernel void difftex_probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+
+
+def _open(index: tuple[int, int]) -> OpenCLContext | None:
+    """The context on device ``index``, opened and probed once per process; None (and the
+    reason in ``_state.context_errors``) when the device cannot be opened or compile for."""
+    found = _state.contexts.get(index)
+    if found is not None or index in _state.context_errors:
+        return found
+    import pyopencl as cl
+
+    plat, devs = _state.platforms[index[0]]
+    dev = devs[index[1]]
+    try:
+        context = cl.Context([dev])
+        queue = cl.CommandQueue(context)
+    except cl.Error as exc:  # a driver that lists a device it cannot open
+        _state.context_errors[index] = (
+            f"cannot open {_describe(plat, dev)} ({' '.join(str(exc).split())})"
+        )
+        return None
+    try:
+        cl.Program(context, PROBE_KERNEL).build(
+            options=list(BASE_OPTIONS), cache_dir=pyopencl_cache_dir()
+        )
+    except Exception as exc:  # cl.RuntimeError with the build log
+        _state.context_errors[index] = (
+            f"{_describe(plat, dev)} cannot compile kernels ({_build_error(exc)}); "
+            "another OpenCL driver (e.g. Debian's pocl-opencl-icd) fixes this"
+        )
+        return None
+    found = OpenCLContext(context, queue, dev, _describe(plat, dev), index)
+    _state.contexts[index] = found
+    return found
+
+
+def _build_error(exc: Exception) -> str:
+    """The first ``error:`` line of a build log, else the exception's first line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for line in lines:
+        if line.lower().startswith("error"):
+            return line
+    return lines[0] if lines else type(exc).__name__
 
 
 def get_context(device: str | None = None) -> OpenCLContext | None:
     """The context for ``device`` (see the module doc), created once per process; None if there
-    is no such device (:func:`no_device_reason` says why)."""
+    is no such device or none of those it names can compile kernels (:func:`no_device_reason`
+    says why). Of several matching devices the first usable one in preference order is taken."""
     try:
-        index = _resolve(device)
+        indices = _candidates(device)
     except _NoDevice:
         return None
-    found = _state.contexts.get(index)
-    if found is None and index not in _state.context_errors:
-        import pyopencl as cl
-
-        plat, devs = _state.platforms[index[0]]
-        dev = devs[index[1]]
-        try:
-            context = cl.Context([dev])
-            queue = cl.CommandQueue(context)
-        except cl.Error as exc:  # a driver that lists a device it cannot open
-            _state.context_errors[index] = (
-                f"cannot open {_describe(plat, dev)} ({' '.join(str(exc).split())})"
-            )
-            return None
-        found = OpenCLContext(context, queue, dev, _describe(plat, dev), index)
-        _state.contexts[index] = found
-    return found
+    for index in indices:
+        found = _open(index)
+        if found is not None:
+            return found
+    return None
 
 
 def no_device_reason(device: str | None = None) -> str | None:
     """Why :func:`get_context` gives None for ``device``, or None if it gives a context."""
     try:
-        index = _resolve(device)
+        indices = _candidates(device)
     except _NoDevice as exc:
         return str(exc)
-    return _state.context_errors.get(index)
+    if any(index in _state.contexts for index in indices):
+        return None
+    reasons = [_state.context_errors[i] for i in indices if i in _state.context_errors]
+    return "; ".join(dict.fromkeys(reasons)) or None
 
 
 def mark_used(ocl: OpenCLContext) -> None:

@@ -52,7 +52,7 @@ def test_pocl_device_is_found_and_shared(fresh):
     assert ocl is not None, opencl.no_device_reason()
     assert opencl.get_context() is ocl
     assert opencl.get_context("{}:{}".format(*ocl.index)) is ocl
-    assert ocl.description.split(" / ")[0] in opencl.list_devices()[0]
+    assert any(ocl.description.split(" / ")[0] in line for line in opencl.list_devices())
     assert opencl.no_device_reason() is None
 
 
@@ -136,6 +136,54 @@ def test_no_platform_with_strict_is_a_stage_error_with_a_fix(no_platform, tmp_pa
     assert info.value.path == str(tmp_path / "capture.yaml")
     assert "strict: false" in info.value.fix
     assert "\n" not in str(info.value)
+
+
+def test_a_device_that_cannot_compile_is_no_device(fresh):
+    """A driver that lists a device but fails every build (PoCL 3.0's LLVM 14 on a CPU it does
+    not know) is caught by the probe kernel: the stage falls back with the build error named."""
+    if opencl.get_context() is None:
+        pytest.skip(opencl.no_device_reason())
+    opencl._state = opencl._State()
+    opencl.PROBE_KERNEL, probe = "__kernel void broken(", opencl.PROBE_KERNEL
+    try:
+        assert opencl.get_context() is None
+        reason = opencl.no_device_reason()
+        assert "cannot compile kernels" in reason and "error" in reason.lower(), reason
+        assert "pocl-opencl-icd" in reason
+        ctx = stage_ctx()
+        assert opencl.context_for_stage(ctx) is None
+        assert len(ctx.warnings) == 1 and "cannot compile kernels" in ctx.warnings[0]
+        assert ctx.record["opencl_fallback"] == reason
+    finally:
+        opencl.PROBE_KERNEL = probe
+
+
+def test_the_next_device_is_taken_when_the_first_cannot_compile(fresh, monkeypatch):
+    ocl = opencl.get_context()
+    if ocl is None:
+        pytest.skip(opencl.no_device_reason())
+    plat, devs = opencl._state.platforms[ocl.index[0]]
+    listed = [(plat, [devs[ocl.index[1]], devs[ocl.index[1]]])]  # the one device, twice
+    monkeypatch.setattr(opencl, "_state", opencl._State())
+    opencl._state.platforms = listed
+    real_program, probes = cl.Program, []
+
+    def failing_first(context, text):
+        if text == opencl.PROBE_KERNEL:
+            probes.append(context)
+            if len(probes) == 1:
+                raise cl.RuntimeError(
+                    "clBuildProgram failed\n\nerror: unknown target CPU 'generic'"
+                )
+        return real_program(context, text)
+
+    monkeypatch.setattr(cl, "Program", failing_first)
+    second = opencl.get_context()
+    assert second is not None and second.index == (0, 1)
+    assert len(probes) == 2 and opencl.no_device_reason() is None
+    assert "unknown target CPU 'generic'" in opencl._state.context_errors[(0, 0)]
+    assert opencl.get_context("0:0") is None
+    assert "unknown target CPU" in opencl.no_device_reason("0:0")
 
 
 def test_empty_platform_list_is_no_platform(monkeypatch):
