@@ -469,6 +469,8 @@ def test_pocl_cache_in_a_writable_folder_is_used(pocl_env):
 def test_a_fresh_process_with_an_unusable_cache_builds_kernels(tmp_path):
     """With the cache dir under a file, a kernel still builds and runs (no SIGABRT)."""
     pytest.importorskip("pyopencl")
+    if opencl.get_context() is None:
+        pytest.skip(opencl.no_device_reason())
     script = (
         "import os, pyopencl as cl\nfrom difftex import opencl\n"
         "ocl = opencl.get_context()\nassert ocl is not None, opencl.no_device_reason()\n"
@@ -487,7 +489,5 @@ def test_a_fresh_process_with_an_unusable_cache_builds_kernels(tmp_path):
     done = subprocess.run(
         [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
     )
-    if "no OpenCL" in done.stderr:
-        pytest.skip("no OpenCL device")
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["0"]

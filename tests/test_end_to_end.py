@@ -75,7 +75,11 @@ def test_default_pipeline_numbers_on_the_studio_scene(suite):
     assert set(report["frames"]["dropped"]) | set(map(str, report["frames"]["used"])) == {
         str(i) for i in range(report["frames"]["total"])
     }
-    assert "Portable Computing Language" in report["versions"]["opencl_device"]
+    from difftex import opencl
+
+    ocl = opencl.get_context()  # the device the run's OpenCL stages chose, or none usable
+    named = report["versions"]["opencl_device"]
+    assert named == ocl.description if ocl is not None else named.startswith("none ("), named
 
 
 def test_kernels_and_reference_implementations_agree(sim_capture, cache_dir, tmp_path):

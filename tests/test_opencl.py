@@ -43,28 +43,36 @@ def fresh(monkeypatch):
     monkeypatch.delenv(opencl.ENV_DEVICE, raising=False)
 
 
+@pytest.fixture
+def device(fresh):
+    """The usable device (a clean helper state); skips where none can compile kernels."""
+    ocl = opencl.get_context()
+    if ocl is None:
+        pytest.skip(opencl.no_device_reason())
+    return ocl
+
+
 def stage_ctx(**params) -> StageContext:
     return StageContext("composite", params={"device": None, "strict": False} | params)
 
 
-def test_pocl_device_is_found_and_shared(fresh):
-    ocl = opencl.get_context()
-    assert ocl is not None, opencl.no_device_reason()
+def test_pocl_device_is_found_and_shared(device):
+    ocl = device
     assert opencl.get_context() is ocl
     assert opencl.get_context("{}:{}".format(*ocl.index)) is ocl
     assert any(ocl.description.split(" / ")[0] in line for line in opencl.list_devices())
     assert opencl.no_device_reason() is None
 
 
-def test_device_specs_select_by_index_kind_and_name(fresh):
-    listing = opencl.list_devices()
-    first = opencl.get_context(listing[0].split()[0])
-    assert first is not None and first.index == (0, 0)
-    assert opencl.get_context(listing[0].split()[0].split(":")[0]).index[0] == 0
+def test_device_specs_select_by_index_kind_and_name(device):
+    p, d = device.index
+    assert f"{p}:{d}" in [line.split()[0] for line in opencl.list_devices()]
+    assert opencl.get_context(f"{p}:{d}") is device
+    assert opencl.get_context(str(p)).index[0] == p
     cpu = opencl.get_context("cpu")
     if cpu is not None:
         assert cpu.is_cpu
-    name = first.device.name.split()[0]
+    name = device.device.name.split()[0]
     assert opencl.get_context(name.upper()) is not None
 
 
@@ -75,16 +83,16 @@ def test_unknown_device_gives_no_context_and_lists_the_choices(fresh):
     assert opencl.get_context("7:3") is None
 
 
-def test_environment_variable_switches_opencl_off(fresh, monkeypatch):
+def test_environment_variable_switches_opencl_off(device, monkeypatch):
     monkeypatch.setenv(opencl.ENV_DEVICE, "none")
     assert opencl.get_context() is None
     assert "switched off" in opencl.no_device_reason()
     # an explicit device argument wins over the environment
-    assert opencl.get_context("0:0") is not None
+    assert opencl.get_context("{}:{}".format(*device.index)) is device
 
 
-def test_programs_are_built_once_per_source_and_options(fresh):
-    ocl = opencl.get_context()
+def test_programs_are_built_once_per_source_and_options(device):
+    ocl = device
     a = opencl.build_program(ocl, DOUBLE)
     assert opencl.build_program(ocl, DOUBLE) is a
     b = opencl.build_program(ocl, DOUBLE, ["-DUNUSED=1"])
@@ -105,7 +113,7 @@ def test_kernel_source_reads_the_plugins_kernel_folder():
     assert "__kernel void min_update" in text
 
 
-def test_used_device_names_the_device_for_the_report(fresh):
+def test_used_device_names_the_device_for_the_report(device):
     assert opencl.used_device() is None
     ctx = stage_ctx()
     ocl = opencl.context_for_stage(ctx)
@@ -208,6 +216,8 @@ def test_pocl_cache_goes_into_difftex_cache_dir_unless_set(monkeypatch, tmp_path
 def test_a_fresh_process_fills_the_pocl_cache_in_difftex_cache_dir(tmp_path):
     """In a new process the variable is set before PoCL loads, so the compiled kernel lands in
     DIFFTEX_CACHE_DIR/pocl (only meaningful on PoCL)."""
+    if opencl.get_context() is None:
+        pytest.skip(opencl.no_device_reason())
     script = textwrap.dedent(f"""
         import numpy as np, pyopencl as cl
         from difftex import opencl
@@ -230,8 +240,8 @@ def test_a_fresh_process_fills_the_pocl_cache_in_difftex_cache_dir(tmp_path):
     assert any(p.suffix == ".so" for p in files), files
 
 
-def test_input_and_output_buffers_round_trip(fresh):
-    ocl = opencl.get_context()
+def test_input_and_output_buffers_round_trip(device):
+    ocl = device
     kernel = opencl.get_kernel(opencl.build_program(ocl, COPY_TWICE), "copy_twice")
     data = np.arange(100, dtype=np.float32)
     src = opencl.input_buffer(ocl, data)
