@@ -20,8 +20,10 @@ stages:
   - id: composite
     # compositor.robust_min with its envelope on OpenCL (same result); glare scale from 8 px and
     # 2 px bands, the smaller per pixel; lean_sigma_px 6: only the smooth part of the glare lean
-    # (docs/best.md)
+    # (docs/best.md); region sample: the envelope on the sample's box only, the plain minimum
+    # on the background (the texture and the metrics see only the sample)
     use: compositor.robust_min_opencl
+    with: {region: sample}
   - id: segment
     use: segmenter.floodfill
   - id: fit

@@ -58,7 +58,9 @@ def test_confidence_written_and_reported(studio):
     record = stage_record(report, "composite")
     assert 0.3 < record["confidence_mean"] <= 1.0
     assert 0.0 <= record["unconfirmed_fraction"] < 0.05
-    assert abs(image.mean() / 255.0 - record["confidence_mean"]) < 0.05
+    x0, y0, x1, y1 = record["region"]["window"]  # region: sample: assessed in the box only
+    assert record["region"]["fraction"] < 0.8
+    assert abs(image[y0:y1, x0:x1].mean() / 255.0 - record["confidence_mean"]) < 0.05
 
 
 def test_residual_misalignment_in_the_report(studio):

@@ -538,3 +538,49 @@ def test_band_glare_with_one_sd_map_shared_by_every_frame():
         assert np.array_equal(defined, defined_w)
         assert np.allclose(shared, written, rtol=1e-6, atol=1e-9)
         assert shared.max() > 0.01  # the glare was measured, not zero everywhere
+
+
+@pytest.fixture(scope="module")
+def sample_on_background(tmp_path_factory):
+    """8 aligned 240x180 frames of a textured 64x48 sample on a plain dark background, a
+    highlight moving over the sample."""
+    rng = np.random.default_rng(7)
+    width, height = 240, 180
+    diffuse = np.full((height, width, 3), 0.03, np.float32)
+    diffuse[66:114, 88:152] = textured_diffuse(rng, 64, 48)
+    frames = [
+        record(diffuse + blob(90 + 9 * k, 70 + 5 * (k % 4), 8, 0.5, width, height), rng)
+        for k in range(8)
+    ]
+    root = tmp_path_factory.mktemp("sample-window") / "capture"
+    return write_capture(root, frames, {"sensor": sensor_block()}), diffuse
+
+
+def test_region_sample_solves_the_envelope_on_the_sample_s_box_only(sample_on_background):
+    """Inside the sample's box (with its margin) the result is region: all's (the halo makes
+    the box's low bands the whole image's); outside it is the mean of the samples within 4 sd
+    of the lowest: the envelope's level on a background without glare, not the minimum's."""
+    capture, diffuse = sample_on_background
+    whole, rec_all = run_stage(RobustMinCompositor, capture)
+    boxed, rec = run_stage(RobustMinCompositor, capture, region="sample")
+    x0, y0, x1, y1 = rec["region"]["window"]
+    assert x0 <= 88 and y0 <= 66 and x1 >= 152 and y1 >= 114, rec["region"]
+    assert rec["region"]["fraction"] < 0.4 and rec_all["region"]["fraction"] == 1.0
+    inside = (slice(y0, y1), slice(x0, x1))
+    a, b = whole["diffuse"].pixels, boxed["diffuse"].pixels
+    assert np.abs(a[inside] - b[inside]).max() < 1e-5
+    outside = np.ones(a.shape[:2], bool)
+    outside[inside] = False
+    assert boxed["diffuse"].valid.all()
+    frames = np.stack([capture.load(i) for i in range(len(capture.frames))])
+    mse_min, bias_min = levels_error(frames.min(axis=0), diffuse, outside)
+    mse_out, bias_out = levels_error(b, diffuse, outside)
+    _, bias_all = levels_error(a, diffuse, outside)
+    assert bias_min < -1.0 and abs(bias_out - bias_all) < 0.3 and mse_out < 0.5 * mse_min
+    confidence = boxed["confidence"].pixels[..., 0]
+    assert confidence[outside].mean() > 0.7 and confidence[inside].mean() > 0.3
+    sample = np.zeros(a.shape[:2], bool)
+    sample[66:114, 88:152] = True
+    assert (
+        levels_error(b, diffuse, sample)[0] < levels_error(frames.min(axis=0), diffuse, sample)[0]
+    )

@@ -26,6 +26,7 @@ from difftex.geometry import warp_to_reference
 
 from .exposure import ToneCurve, frame_gain, vignette_at
 from .jacobian import inverse_map, warp_resolution_f32
+from .noise_model import FrameNoise
 from .resample import KERNELS, prefilter_levels, warp_image
 
 #: bytes held per stacked float32 sample value while a band is combined, over its 4: the
@@ -72,15 +73,16 @@ class BandLoader:
         self.kernel = kernel
         self.decodes = 0
 
-    def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int):
-        """``image`` (the plan's frame) warped onto reference rows [r0, r1) with the kernel."""
+    def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
+        """``image`` (the plan's frame) warped onto reference rows [r0, r1) and columns
+        [c0, c1) with the kernel."""
         cap = self.capture
-        shift = np.array([[1.0, 0, 0], [0, 1.0, -r0], [0, 0, 1.0]])
+        shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
         if self.kernel == "bilinear":
-            return warp_to_reference(image, shift @ plan.H, (cap.width, r1 - r0))
+            return warp_to_reference(image, shift @ plan.H, (c1 - c0, r1 - r0))
         levels = prefilter_levels(plan.H, image.shape, (cap.width, cap.height))
         return warp_image(
-            image, shift @ plan.H, (cap.width, r1 - r0), self.kernel, prefilter=True, levels=levels
+            image, shift @ plan.H, (c1 - c0, r1 - r0), self.kernel, prefilter=True, levels=levels
         )
 
     def linear(self, plan: FramePlan) -> np.ndarray:
@@ -92,30 +94,84 @@ class BandLoader:
             plan.linear = linear
         return linear
 
-    def band(self, r0: int, r1: int):
-        """(stack (N, h, W, 3), valid (N, h, W), resolution (N, h, W)) for rows [r0, r1)."""
+    def band(self, r0: int, r1: int, c0: int = 0, c1: int | None = None):
+        """(stack (N, h, w, 3), valid (N, h, w), resolution (N, h, w)) for rows [r0, r1) and
+        columns [c0, c1) (default: every column)."""
         cap = self.capture
-        width, h = cap.width, r1 - r0
+        c1 = cap.width if c1 is None else c1
+        width, h = c1 - c0, r1 - r0
         n = len(self.plans)
         stack = np.empty((n, h, width, 3), np.float32)
         valid = np.empty((n, h, width), bool)
         resolution = np.empty((n, h, width), np.float32)
-        ys, xs = np.mgrid[r0:r1, 0:width].astype(np.float64)
+        ys, xs = np.mgrid[r0:r1, c0:c1].astype(np.float64)
         v_ref = (
             vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
             if self.reapply
             else np.ones(xs.shape, np.float32)
         )
         for k, plan in enumerate(self.plans):
-            warped, ok = self._warp(self.linear(plan), plan, r0, r1)
-            if self.vignetting:
-                qx, qy, _ = inverse_map(plan.H, xs, ys)
-                v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
-                warped *= (v_ref / np.maximum(v_frame, 1e-3))[..., None]
-            warped /= plan.gain.astype(np.float32)
+            warped, ok = self._warp(self.linear(plan), plan, r0, r1, c0, c1)
+            self._flatten(warped, plan, xs, ys, v_ref)
             stack[k], valid[k] = warped, ok
-            resolution[k] = warp_resolution_f32(plan.H, width, (r0, r1))
+            resolution[k] = warp_resolution_f32(plan.H, cap.width, (r0, r1), (c0, c1))
         return stack, valid, resolution
+
+    def _flatten(self, warped, plan: FramePlan, xs, ys, v_ref) -> None:
+        """Undo (in place) the frame's vignetting, putting back the reference's ``v_ref``,
+        and its exposure gain."""
+        cap = self.capture
+        if self.vignetting:
+            qx, qy, _ = inverse_map(plan.H, xs, ys)
+            v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
+            warped *= (v_ref / np.maximum(v_frame, 1e-3))[..., None]
+        warped /= plan.gain.astype(np.float32)
+
+    def _whole_frames(self):
+        """Each plan with its frame warped bilinearly onto the whole reference, flattened:
+        ``(plan, warped, valid)``, one frame at a time."""
+        cap = self.capture
+        ys, xs = np.mgrid[0 : cap.height, 0 : cap.width].astype(np.float64)
+        v_ref = (
+            vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
+            if self.reapply
+            else np.ones(xs.shape, np.float32)
+        )
+        for plan in self.plans:
+            warped, ok = warp_to_reference(self.linear(plan), plan.H, (cap.width, cap.height))
+            self._flatten(warped, plan, xs, ys, v_ref)
+            yield plan, warped, ok
+
+    def low_mean(self, noise: FrameNoise, k: float):
+        """(value (H, W, 3), agree (H, W), covered (H, W)) over the whole reference: per pixel
+        and channel the mean of the samples within ``k`` noise sd (``noise``, at the minimum's
+        value) of the lowest, in two passes of bilinear warps, one frame at a time (one image
+        held, never a stack); ``agree`` counts the samples within in every channel.
+
+        What ``region: sample`` keeps outside the sample's box: where no glare is seen it reads
+        as the envelope does (the mean of the samples truncated 4 sd above the lowest of 24
+        lies about 0.06 sd below their mean, and has about its noise), so the background keeps
+        the level and the noise the segmenter's background model is fitted to; a plain
+        minimum there lies ~2 sd below, and the step at the box's edge reads as an outline."""
+        cap = self.capture
+        low = np.full((cap.height, cap.width, 3), np.inf, np.float32)
+        covered = np.zeros((cap.height, cap.width), bool)
+        for _, warped, ok in self._whole_frames():
+            np.minimum(low, np.where(ok[..., None], warped, np.float32(np.inf)), out=low)
+            covered |= ok
+        low[~covered] = 0.0
+        total = np.zeros_like(low)
+        count = np.zeros(low.shape, np.float32)
+        agree = np.zeros(covered.shape, np.int32)
+        for plan, warped, ok in self._whole_frames():
+            gain = plan.gain.astype(np.float32)
+            sd = np.sqrt(noise.model.variance(gain * low) / (gain * gain)).astype(np.float32)
+            within = ok[..., None] & (warped <= low + np.float32(k) * sd)
+            total += np.where(within, warped, np.float32(0.0))
+            count += within
+            agree += within.all(axis=2)
+        value = np.where(count > 0, total / np.maximum(count, 1.0), low).astype(np.float32)
+        return value, agree, covered
 
 
 def band_rows(height: int, width: int, frames: int, memory_mb: float, halo: int) -> int:

@@ -56,6 +56,7 @@ class RobustConfig:
     select_tolerance: float
     select_shift_px: float
     agree_seed: str
+    region: str
 
     @classmethod
     def from_params(cls, params) -> RobustConfig:
@@ -198,11 +199,17 @@ def composite_bands(
     config: RobustConfig,
     rows: int,
     envelope: Callable | None,
+    window: tuple[int, int, int, int] | None = None,
 ) -> tuple[Combined, int]:
-    """The whole reference image combined in bands of ``rows`` rows (each read with its halo,
-    only its own rows kept); returns the result (``high_band_frames`` 0 outside ``two_band``)
-    and the number of bands."""
+    """The reference image combined in bands of ``rows`` rows (each read with its halo, only
+    its own rows kept); returns the result (``high_band_frames`` 0 outside ``two_band``) and
+    the number of bands.
+
+    ``window`` = (x0, y0, x1, y1): only that box is combined (read with the halo on every
+    side, so that its low bands are the whole image's); the rest of the result is 0 and not
+    covered, for the caller to fill."""
     height, width = loader.capture.height, loader.capture.width
+    x0, y0, x1, y1 = window if window is not None else (0, 0, width, height)
     halo = config.halo
     whole = Combined(
         np.zeros((height, width, 3), np.float32),
@@ -210,20 +217,39 @@ def composite_bands(
         np.zeros((height, width), bool),
         np.zeros((height, width), np.float32),
     )
-    bands = list(range(0, height, rows))
+    c0, c1 = max(0, x0 - halo), min(width, x1 + halo)
+    cols = slice(x0 - c0, x0 - c0 + (x1 - x0))
+    bands = list(range(y0, y1, rows))
     for r0 in ctx.progress(bands, len(bands), f"{ctx.stage_id}: bands"):
-        r1 = min(height, r0 + rows)
+        r1 = min(y1, r0 + rows)
         a0, a1 = max(0, r0 - halo), min(height, r1 + halo)
         inner = slice(r0 - a0, r0 - a0 + (r1 - r0))
         result = combine_band(
-            *loader.band(a0, a1), noise, config, envelope, keep=(inner.start, inner.stop)
+            *loader.band(a0, a1, c0, c1), noise, config, envelope, keep=(inner.start, inner.stop)
         )
-        whole.value[r0:r1] = result.value[inner]
-        whole.agree[r0:r1] = result.agree[inner]
-        whole.covered[r0:r1] = result.covered[inner]
+        whole.value[r0:r1, x0:x1] = result.value[inner, cols]
+        whole.agree[r0:r1, x0:x1] = result.agree[inner, cols]
+        whole.covered[r0:r1, x0:x1] = result.covered[inner, cols]
         if result.high_band_frames is not None:
-            whole.high_band_frames[r0:r1] = result.high_band_frames[inner]
+            whole.high_band_frames[r0:r1, x0:x1] = result.high_band_frames[inner, cols]
     return whole, len(bands)
+
+
+def fill_outside_window(
+    whole: Combined,
+    window: tuple[int, int, int, int],
+    value: np.ndarray,
+    agree: np.ndarray,
+    covered: np.ndarray,
+) -> None:
+    """Put ``value``, ``agree`` and ``covered`` (:meth:`~.bands.BandLoader.low_mean`) into
+    ``whole`` outside ``window`` (x0, y0, x1, y1), in place."""
+    x0, y0, x1, y1 = window
+    outside = np.ones(covered.shape, bool)
+    outside[y0:y1, x0:x1] = False
+    whole.value[outside] = value[outside]
+    whole.agree[outside] = agree[outside]
+    whole.covered[outside] = covered[outside]
 
 
 def encode_outputs(
@@ -256,15 +282,22 @@ def sensor_vignetting(capture: Capture) -> float:
 
 
 def confidence_record(
-    whole: Combined, confidence: np.ndarray, unconfirmed: np.ndarray, method: str
+    whole: Combined,
+    confidence: np.ndarray,
+    unconfirmed: np.ndarray,
+    method: str,
+    assessed: np.ndarray | None = None,
 ) -> dict:
     """The record's agreement figures: mean confidence, median agreeing frames, the unconfirmed
-    fraction and, for ``two_band``, the median effective number of high-band frames."""
-    covered = whole.covered
+    fraction and, for ``two_band``, the median effective number of high-band frames; over the
+    covered pixels of ``assessed`` (the combined window; default everywhere)."""
+    covered = whole.covered if assessed is None else whole.covered & assessed
     record = {
         "confidence_mean": float(confidence[covered].mean()) if covered.any() else 0.0,
         "agreeing_frames_median": float(np.median(whole.agree[covered])) if covered.any() else 0,
-        "unconfirmed_fraction": float(unconfirmed.mean()),
+        "unconfirmed_fraction": float(
+            unconfirmed.mean() if assessed is None else unconfirmed[assessed].mean()
+        ),
     }
     if method == "two_band" and covered.any():
         record["high_band_effective_frames_median"] = float(

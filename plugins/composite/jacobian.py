@@ -47,17 +47,21 @@ def warp_resolution(H: np.ndarray, width: int, rows: tuple[int, int]) -> np.ndar
 __all__ = ["inverse_map", "warp_resolution", "warp_resolution_f32"]
 
 
-def warp_resolution_f32(H: np.ndarray, width: int, rows: tuple[int, int]) -> np.ndarray:
+def warp_resolution_f32(
+    H: np.ndarray, width: int, rows: tuple[int, int], cols: tuple[int, int] | None = None
+) -> np.ndarray:
     """:func:`warp_resolution` in float32 over broadcast row and column coordinates: the
     same figure within a few parts in a million (the compositor computes it for every frame
     and band, where the float64 grids cost more than the warp).
 
     The smallest singular value is taken as ``sqrt(2 det^2 / (frob + disc))``, the product
     form of ``(frob - disc) / 2``, which has no cancellation where the map is strongly
-    anisotropic (grazing views)."""
+    anisotropic (grazing views). ``cols`` = (c0, c1): only those columns (default all
+    ``width``)."""
     G = np.linalg.inv(np.asarray(H, np.float64))
     G = (G / G[2, 2]).astype(np.float32)
-    xs = np.arange(width, dtype=np.float32)[None, :]
+    c0, c1 = cols if cols is not None else (0, width)
+    xs = np.arange(c0, c1, dtype=np.float32)[None, :]
     ys = np.arange(rows[0], rows[1], dtype=np.float32)[:, None]
     w = G[2, 0] * xs + (G[2, 1] * ys + G[2, 2])
     w = np.where(np.abs(w) < np.float32(1e-12), np.float32(1e-12), w)

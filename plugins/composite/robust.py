@@ -67,12 +67,18 @@ from .combine import (
     composite_bands,
     confidence_record,
     encode_outputs,
+    fill_outside_window,
     sensor_vignetting,
 )
 from .emg import emg_envelope
 from .exposure import tone_curve_for
 from .minimum import KERNEL_PARAM, composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
+from .region import sample_window
+
+#: ``region: sample``: outside the box, the mean of the samples within this many noise sd of the
+#: lowest (:meth:`~.bands.BandLoader.low_mean`)
+OUTSIDE_K = 4.0
 
 
 class RobustMinCompositor(Stage):
@@ -314,6 +320,15 @@ class RobustMinCompositor(Stage):
         ),
         KERNEL_PARAM,
         Param(
+            "region",
+            "str",
+            "all",
+            "where the envelope is solved: all (the whole reference) or sample (the sample's "
+            "bounding box in the reference, 24 px margin; the background gets the mean of the "
+            "samples within 4 noise sd of the lowest)",
+            choices=("all", "sample"),
+        ),
+        Param(
             "select_sigma_px",
             "float",
             0.0,
@@ -360,13 +375,19 @@ class RobustMinCompositor(Stage):
         reference = capture.load(capture.reference)
         ref_linear = tone.to_linear(reference)
         plans = plan_frames(capture, alignment, order, ref_linear, skipped)
-        rows = band_rows(capture.height, capture.width, len(plans), config.memory_mb, config.halo)
+        window, window_how = (
+            sample_window(reference) if config.region == "sample" else (None, "whole image")
+        )
+        x0, y0, x1, y1 = window or (0, 0, capture.width, capture.height)
+        halo = config.halo
+        band_width = min(capture.width, x1 + halo) - max(0, x0 - halo)
+        rows = band_rows(y1 - y0, band_width, len(plans), config.memory_mb, halo)
         loader = BandLoader(
             capture,
             plans,
             tone,
             vignetting,
-            keep_frames=rows >= capture.height,
+            keep_frames=rows >= y1 - y0,
             reapply_reference_vignette=config.vignetting_output == "reference",
             kernel=config.kernel,
         )
@@ -387,7 +408,9 @@ class RobustMinCompositor(Stage):
         )
         noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
         envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
-        whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope)
+        whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
+        if window is not None:
+            fill_outside_window(whole, window, *loader.low_mean(noise, OUTSIDE_K))
         image, flat = encode_outputs(
             tone, whole.value, whole.covered, vignetting, config.vignetting_output
         )
@@ -395,7 +418,9 @@ class RobustMinCompositor(Stage):
         for i, reason in sorted(skipped.items()):
             ctx.warn(f"frame {i} not composited: {reason}")
         confidence = np.clip(whole.agree / max(1, len(plans)), 0.0, 1.0).astype(np.float32)
-        unconfirmed = whole.covered & (whole.agree < min(config.min_support, len(plans)))
+        assessed = np.zeros(whole.covered.shape, bool)
+        assessed[y0:y1, x0:x1] = True
+        unconfirmed = whole.covered & assessed & (whole.agree < min(config.min_support, len(plans)))
         ctx.record.update(composite_record(image, whole.covered, reference, used, skipped))
         ctx.record.update(
             {
@@ -405,20 +430,22 @@ class RobustMinCompositor(Stage):
                 "method": config.method,
                 "warp_kernel": config.kernel,
                 "bands": n_bands,
+                "region": {
+                    "how": window_how,
+                    "window": list(window) if window else [0, 0, capture.width, capture.height],
+                    "fraction": round((x1 - x0) * (y1 - y0) / (capture.width * capture.height), 4),
+                },
                 "band_rows": rows,
                 "frame_decodes": loader.decodes,
                 "stack_mb_per_band": round(
-                    len(plans)
-                    * min(rows + 2 * config.halo, capture.height)
-                    * capture.width
-                    * 3
-                    * 4
-                    / 2**20,
+                    len(plans) * min(rows + 2 * halo, capture.height) * band_width * 3 * 4 / 2**20,
                     2,
                 ),
             }
         )
-        ctx.record.update(confidence_record(whole, confidence, unconfirmed, config.method))
+        ctx.record.update(
+            confidence_record(whole, confidence, unconfirmed, config.method, assessed)
+        )
         self.debug_pictures(ctx, image, confidence, unconfirmed)
         return self.output_images(image, flat, whole.covered, confidence, used, vignetting, config)
 
