@@ -220,6 +220,14 @@ def child_main(row: str, capture_dir: str, out: str) -> None:
 OLD_TREE: Path | None = None
 
 
+def tree_of(row: str) -> Path:
+    """The source tree a row runs: ``--tree`` for ``ROW@old`` rows, else this one. The row's
+    process starts there, with that tree's pipelines: ``python -m`` puts the working
+    directory first on sys.path, ahead of PYTHONPATH, so a child started in this tree would
+    import this tree's difftex whatever PYTHONPATH says."""
+    return OLD_TREE if row.endswith("@old") and OLD_TREE is not None else ROOT
+
+
 def command(row: str, capture_dir: Path, out: Path) -> list[str]:
     if row in CHILDREN:
         return [sys.executable, __file__, "--child", row, str(capture_dir), str(out)]
@@ -229,7 +237,7 @@ def command(row: str, capture_dir: Path, out: Path) -> list[str]:
         "-m",
         "difftex",
         "run",
-        str(ROOT / "pipelines" / f"{pipe}.yaml"),
+        str(tree_of(row) / "pipelines" / f"{pipe}.yaml"),
         "--capture",
         str(capture_dir),
         "--out",
@@ -249,7 +257,7 @@ def run_row(row: str, capture_dir: Path, tmp: Path) -> dict:
     env = dict(os.environ)
     if row.endswith("@old"):
         env["PYTHONPATH"] = str(OLD_TREE)
-    proc = subprocess.Popen(command(row, capture_dir, out), cwd=ROOT, env=env)
+    proc = subprocess.Popen(command(row, capture_dir, out), cwd=tree_of(row), env=env)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
     proc.returncode = os.waitstatus_to_exitcode(status)
