@@ -74,7 +74,7 @@ from .emg import emg_envelope
 from .exposure import tone_curve_for
 from .minimum import KERNEL_PARAM, composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
-from .region import sample_window
+from .region import edge_strip, level_offset, sample_window
 
 #: ``region: sample``: outside the box, the mean of the samples within this many noise sd of the
 #: lowest (:meth:`~.bands.BandLoader.low_mean`)
@@ -325,7 +325,8 @@ class RobustMinCompositor(Stage):
             "all",
             "where the envelope is solved: all (the whole reference) or sample (the sample's "
             "bounding box in the reference, 24 px margin; the background gets the mean of the "
-            "samples within 4 noise sd of the lowest)",
+            "samples within 4 noise sd of the lowest, levelled to the envelope at the box's "
+            "edge)",
             choices=("all", "sample"),
         ),
         Param(
@@ -375,8 +376,8 @@ class RobustMinCompositor(Stage):
         reference = capture.load(capture.reference)
         ref_linear = tone.to_linear(reference)
         plans = plan_frames(capture, alignment, order, ref_linear, skipped)
-        window, window_how = (
-            sample_window(reference) if config.region == "sample" else (None, "whole image")
+        window, window_how, sample = (
+            sample_window(reference) if config.region == "sample" else (None, "whole image", None)
         )
         x0, y0, x1, y1 = window or (0, 0, capture.width, capture.height)
         halo = config.halo
@@ -403,14 +404,20 @@ class RobustMinCompositor(Stage):
             if config.exposure
             else {}
         )
+        # the data's noise estimate takes one whole-image band's rows, whatever the region, so
+        # that region: sample gives region: all's envelope inside the box
+        noise_rows = band_rows(capture.height, capture.width, len(plans), config.memory_mb, halo)
         model = capture_noise(
-            capture, loader.band, tone, config.noise, config.noise_scale, rows, ctx.warn
+            capture, loader.band, tone, config.noise, config.noise_scale, noise_rows, ctx.warn
         )
         noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
         envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
         whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
+        offset = None
         if window is not None:
-            fill_outside_window(whole, window, *loader.low_mean(noise, OUTSIDE_K))
+            fill, agree, covered = loader.low_mean(noise, OUTSIDE_K)
+            offset = level_offset(whole.value, fill, covered, edge_strip(window, sample))
+            fill_outside_window(whole, window, fill + offset, agree, covered)
         image, flat = encode_outputs(
             tone, whole.value, whole.covered, vignetting, config.vignetting_output
         )
@@ -434,6 +441,7 @@ class RobustMinCompositor(Stage):
                     "how": window_how,
                     "window": list(window) if window else [0, 0, capture.width, capture.height],
                     "fraction": round((x1 - x0) * (y1 - y0) / (capture.width * capture.height), 4),
+                    "background_offset": None if offset is None else [float(v) for v in offset],
                 },
                 "band_rows": rows,
                 "frame_decodes": loader.decodes,
