@@ -7,6 +7,10 @@ package that registers in the ``difftex.stages`` entry-point group).
 
 __version__ = "0.1.0"
 __import__("os").environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # before any cv2 import
+# OpenCV's own OpenCL (T-API, which difftex never uses) would load the system's OpenCL drivers at
+# its first call, before difftex.opencl points PoCL's kernel cache into difftex's cache folder:
+# a system PoCL would then read its cache folder from HOME for the whole process
+__import__("os").environ.setdefault("OPENCV_OPENCL_RUNTIME", "disabled")
 
 from .errors import DifftexError  # noqa: E402,F401
 

@@ -177,12 +177,14 @@ def _unusable_cache_dir(target: Path) -> str | None:
 def _load_platforms() -> list:
     if _state.platforms is not None or _state.platform_error is not None:
         return _state.platforms or []
+    # before pyopencl loads: a PoCL it brings in (Debian's 3.1 beside the wheel's) may read
+    # POCL_CACHE_DIR when its library loads, not when the platforms are listed
+    configure_pocl_cache()
     try:
         cl = import_pyopencl()  # pytools' cache under difftex's (difftex.thirdparty)
     except ImportError as exc:  # pragma: no cover - pyopencl is a dependency
         _state.platform_error = f"pyopencl is not importable ({exc})"
         return []
-    configure_pocl_cache()
     try:
         platforms = cl.get_platforms()
     except Exception as exc:  # cl.LogicError (PLATFORM_NOT_FOUND_KHR), RuntimeError, ...
