@@ -288,3 +288,31 @@ def test_guided_matcher_on_a_repetitive_checker(sim_capture_factory):
     guided_good, record = good_frames(GuidedSiftMatcher)
     assert len(guided_good) >= len(sift_good) + 2, (sift_good, guided_good)
     assert any(v == "prior" for v in record["guided"].values())
+
+
+def test_ecc_on_a_large_frame_stops_a_level_above_full_resolution(sim_capture, monkeypatch):
+    """Above ECC_MAX_SIDE the pyramid's finest level is a halving: the refinement still lands
+    within 0.1 px of the truth (at full resolution) from a 1.5 px nudge, and the ECC calls
+    see no image larger than the limit. (This capture is small: the limit is lowered.)"""
+    capture = open_capture(sim_capture)
+    limit = max(capture.width, capture.height) // 2 + 8
+    monkeypatch.setattr(ecc, "ECC_MAX_SIDE", limit)
+    assert ecc.finest_level(capture.width, capture.height) == 1
+    assert ecc.finest_level(limit, limit) == 0
+    seen = []
+    real = ecc.cv2.findTransformECCWithMask
+
+    def spy(template, image, *args):
+        seen.append(max(template.shape + image.shape))
+        return real(template, image, *args)
+
+    monkeypatch.setattr(ecc.cv2, "findTransformECCWithMask", spy)
+    reference = capture.load(0)
+    region, _ = sample_region(reference)
+    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    for i in (2, 4):
+        H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
+        assert error_px(capture, i, H0) > 1.0
+        H, corr = refine_ecc_pyramid(capture.load(i), reference, H0, region)
+        assert error_px(capture, i, H) < 0.1 and corr > 0.8
+    assert seen and max(seen) <= limit

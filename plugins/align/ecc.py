@@ -58,6 +58,20 @@ from difftex.stage import Stage, StageContext
 from ..segment.floodfill import SegmentationError, segment_floodfill
 from .matcher_params import MAX_SCALE
 
+#: ECC's finest level is the largest halving of the images whose long side is at most this:
+#: ECC costs in proportion to the pixels, and at 2048 px its sub-pixel precision (a few
+#: hundredths of a pixel there) is still about 0.1 px of a 5 MP frame
+ECC_MAX_SIDE = 2048
+
+
+def finest_level(width: int, height: int) -> int:
+    """The pyramid level ECC stops at: the least k with ``max(width, height) / 2^k`` at most
+    :data:`ECC_MAX_SIDE`."""
+    k = 0
+    while max(width, height) / 2**k > ECC_MAX_SIDE:
+        k += 1
+    return k
+
 
 def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> int:
     """How many levels to use: at most ``levels``, the coarsest short side at least
@@ -123,16 +137,16 @@ def refine_ecc_pyramid(
     """
     ref_g, img_g = as_grey(reference), as_grey(frame)
     rh, rw = ref_g.shape
-    n = pyramid_levels(rw, rh, levels)
+    finest = finest_level(rw, rh)
+    n = pyramid_levels(rw // 2**finest, rh // 2**finest, levels) + finest
     H = np.asarray(H, np.float64) / H[2, 2]
+    opts = (iterations, eps, hp_sigma, gauss_size, finest)
     if region is None:
-        return _ecc_levels(
-            img_g, ref_g, H, np.ones((rh, rw), bool), n, iterations, eps, hp_sigma, gauss_size
-        )
+        return _ecc_levels(img_g, ref_g, H, np.ones((rh, rw), bool), n, *opts)
     region = np.asarray(region, bool)
     boxes = ecc_crop_boxes(region, H, img_g.shape[::-1], 2 ** (n - 1), hp_sigma)
     if boxes is None:
-        return _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size)
+        return _ecc_levels(img_g, ref_g, H, region, n, *opts)
     (rx0, ry0, rx1, ry1), (fx0, fy0, fx1, fy1) = boxes
     T_r = np.array([[1.0, 0, -rx0], [0, 1.0, -ry0], [0, 0, 1.0]])
     T_f = np.array([[1.0, 0, -fx0], [0, 1.0, -fy0], [0, 0, 1.0]])
@@ -142,10 +156,7 @@ def refine_ecc_pyramid(
         T_r @ H @ np.linalg.inv(T_f),
         region[ry0:ry1, rx0:rx1],
         n,
-        iterations,
-        eps,
-        hp_sigma,
-        gauss_size,
+        *opts,
     )
     H = np.linalg.inv(T_r) @ H_crop @ T_f
     return H / H[2, 2], correlation
@@ -214,13 +225,14 @@ def ecc_crop_boxes(
     return ref_box, frame_box
 
 
-def _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size):
-    """:func:`refine_ecc_pyramid`'s levels on grey images (``n`` of them, coarse to fine)."""
+def _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size, finest=0):
+    """:func:`refine_ecc_pyramid`'s levels on grey images (levels ``n - 1`` down to
+    ``finest``, coarse to fine; level l is reduced 2^l)."""
     rh, rw = ref_g.shape
     fh, fw = img_g.shape
     correlation = float("nan")
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, eps)
-    for level in reversed(range(n)):
+    for level in reversed(range(finest, n)):
         s = 2**level
         rsize = (max(8, round(rw / s)), max(8, round(rh / s)))
         fsize = (max(8, round(fw / s)), max(8, round(fh / s)))
