@@ -105,17 +105,21 @@ class BandLoader:
         valid = np.empty((n, h, width), bool)
         resolution = np.empty((n, h, width), np.float32)
         ys, xs = np.mgrid[r0:r1, c0:c1].astype(np.float64)
-        v_ref = (
-            vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
-            if self.reapply
-            else np.ones(xs.shape, np.float32)
-        )
+        v_ref = self._reference_vignette(xs, ys)
         for k, plan in enumerate(self.plans):
             warped, ok = self._warp(self.linear(plan), plan, r0, r1, c0, c1)
             self._flatten(warped, plan, xs, ys, v_ref)
             stack[k], valid[k] = warped, ok
             resolution[k] = warp_resolution_f32(plan.H, cap.width, (r0, r1), (c0, c1))
         return stack, valid, resolution
+
+    def _reference_vignette(self, xs, ys) -> np.ndarray:
+        """The vignetting the stack keeps at reference pixels (xs, ys): the reference's own
+        when it is put back, else none (ones)."""
+        cap = self.capture
+        if self.reapply:
+            return vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
+        return np.ones(xs.shape, np.float32)
 
     def _flatten(self, warped, plan: FramePlan, xs, ys, v_ref) -> None:
         """Undo (in place) the frame's vignetting, putting back the reference's ``v_ref``,
@@ -132,11 +136,7 @@ class BandLoader:
         ``(plan, warped, valid)``, one frame at a time."""
         cap = self.capture
         ys, xs = np.mgrid[0 : cap.height, 0 : cap.width].astype(np.float64)
-        v_ref = (
-            vignette_at(xs, ys, cap.width, cap.height, self.vignetting)
-            if self.reapply
-            else np.ones(xs.shape, np.float32)
-        )
+        v_ref = self._reference_vignette(xs, ys)
         for plan in self.plans:
             warped, ok = warp_to_reference(self.linear(plan), plan.H, (cap.width, cap.height))
             self._flatten(warped, plan, xs, ys, v_ref)

@@ -22,7 +22,7 @@ from difftex.plugins.align.ecc import sample_region
 #: segmentation of the composite both look a little beyond it
 WINDOW_MARGIN_PX = 24
 #: a box covering more of the image than this is widened to the whole image (the saving would
-#: not pay for the seam between envelope and minimum)
+#: not pay for a seam between the envelope and the background's fill)
 MAX_WINDOW_FRACTION = 0.8
 #: width of the strip inside the box's edge (and as far from the sample) where the background's
 #: fill is levelled to the envelope (:func:`level_offset`)
