@@ -203,6 +203,20 @@ def _version_only(argv: list[str]) -> bool:
     return False
 
 
+def _builtin_command(parser: argparse.ArgumentParser, argv: list[str]) -> bool:
+    """True when the command line names one of ``parser``'s own subcommands (after at most the
+    global flags): the contributed subcommands then play no part either, and :func:`main`
+    does not load them (about 0.2 s of imports for ``difftex run``)."""
+    flags = {s for strings, _ in GLOBAL_FLAGS.values() for s in strings}
+    choices = next(
+        (a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction)), {}
+    )
+    for arg in argv:
+        if arg not in flags:
+            return arg in choices
+    return False
+
+
 def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:
     """Add -v/-q to ``parser``, leaving out an option string it already defines (a
     contributed subcommand may have its own -v)."""
@@ -325,7 +339,9 @@ def _drop_stdout(stream) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(contributed=not _version_only(argv))
+    parser = build_parser(contributed=False)
+    if not (_version_only(argv) or _builtin_command(parser, argv)):
+        parser = build_parser(contributed=True)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -155,6 +155,28 @@ def test_version_and_the_command_modules_load_no_heavy_module():
     assert proc.stdout == f"difftex {difftex.__version__}\n[]\n"
 
 
+def test_a_built_in_command_loads_no_contributed_command():
+    """`difftex run --help` (or any built-in command) builds the parser without the
+    contributed subcommands: the simulator's module is not imported; `difftex --help` still
+    lists them."""
+    code = (
+        "import sys\n"
+        "from difftex.cli import main\n"
+        "try:\n"
+        "    main(['-q', 'run', '--help'])\n"
+        "except SystemExit as exc:\n"
+        "    assert exc.code == 0, exc.code\n"
+        "print(sorted(m for m in sys.modules if m.startswith('difftex.simulator')))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage: difftex run") and proc.stdout.endswith("\n[]\n")
+    listing = subprocess.run(
+        [sys.executable, "-m", "difftex", "--help"], capture_output=True, text=True
+    )
+    assert listing.returncode == 0 and "simulate" in listing.stdout
+
+
 # ------------------------------------------------------------------------- -q everywhere
 
 
