@@ -189,32 +189,29 @@ GLOBAL_FLAGS = {
 }
 
 
+def _first_word(argv: list[str]) -> str | None:
+    """The first argument that is not a global flag (-v/-q): a subcommand, ``--version``,
+    ``--help``, ...; None when there is none."""
+    flags = {s for strings, _ in GLOBAL_FLAGS.values() for s in strings}
+    return next((arg for arg in argv if arg not in flags), None)
+
+
 def _version_only(argv: list[str]) -> bool:
     """True when argparse prints the version and exits before it reads a subcommand: the
     command line is ``--version``, with at most the global flags before it. The contributed
     subcommands then play no part, and :func:`main` does not load them (the simulator's
     imports numpy and OpenCV)."""
-    flags = {s for strings, _ in GLOBAL_FLAGS.values() for s in strings}
-    for arg in argv:
-        if arg == "--version":
-            return True
-        if arg not in flags:
-            return False
-    return False
+    return _first_word(argv) == "--version"
 
 
 def _builtin_command(parser: argparse.ArgumentParser, argv: list[str]) -> bool:
     """True when the command line names one of ``parser``'s own subcommands (after at most the
     global flags): the contributed subcommands then play no part either, and :func:`main`
     does not load them (about 0.2 s of imports for ``difftex run``)."""
-    flags = {s for strings, _ in GLOBAL_FLAGS.values() for s in strings}
     choices = next(
         (a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction)), {}
     )
-    for arg in argv:
-        if arg not in flags:
-            return arg in choices
-    return False
+    return _first_word(argv) in choices
 
 
 def _add_global_flags(parser: argparse.ArgumentParser, default) -> None:

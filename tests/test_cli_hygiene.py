@@ -135,6 +135,14 @@ def test_every_subcommand_takes_the_global_flags_after_it(monkeypatch):
     assert parser.parse_args(["-v", "import", "x", "--out", "y", "-q"]).verbose is True
 
 
+def fresh_python(code: str) -> str:
+    """The standard output of ``code`` run in a new interpreter (which must exit 0): what a
+    command imports is only visible in a process that has imported nothing yet."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
 def test_version_and_the_command_modules_load_no_heavy_module():
     """Issue 15: `difftex --version` loads no contributed command (the simulator's imports
     numpy and OpenCV), and the import and cache commands' modules import neither numpy nor the
@@ -150,9 +158,7 @@ def test_version_and_the_command_modules_load_no_heavy_module():
         "heavy = {'numpy', 'cv2', 'difftex.simulator', 'difftex.importer.photos'}\n"
         "print(sorted(heavy & set(sys.modules)))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == f"difftex {difftex.__version__}\n[]\n"
+    assert fresh_python(code) == f"difftex {difftex.__version__}\n[]\n"
 
 
 def test_a_built_in_command_loads_no_contributed_command():
@@ -168,9 +174,8 @@ def test_a_built_in_command_loads_no_contributed_command():
         "    assert exc.code == 0, exc.code\n"
         "print(sorted(m for m in sys.modules if m.startswith('difftex.simulator')))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("usage: difftex run") and proc.stdout.endswith("\n[]\n")
+    out = fresh_python(code)
+    assert out.startswith("usage: difftex run") and out.endswith("\n[]\n")
     listing = subprocess.run(
         [sys.executable, "-m", "difftex", "--help"], capture_output=True, text=True
     )
