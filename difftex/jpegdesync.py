@@ -88,23 +88,69 @@ def mcu_size(data: bytes) -> tuple[int, int] | None:
     return (8 * h, 8 * v) if h and v else None
 
 
-def _masked_median(values: np.ndarray, drop: np.ndarray) -> np.ndarray:
-    """Median along axis 2 of ``values`` (L x J x M x C) without the entries where ``drop``
-    (L x J x M); NaN where fewer than half of the M remain. (``np.nanmedian`` is ~50x slower.)"""
-    filled = np.where(drop[..., None], np.inf, values)
-    ordered = np.sort(filled, axis=2)
+#: sorts after every real step of :func:`_doubled_steps` (which lie within +-1020)
+_DROPPED = np.int16(np.iinfo(np.int16).max)
+
+
+def _median_of_doubled(doubled: np.ndarray, drop: np.ndarray | None = None) -> np.ndarray:
+    """Median along axis 2 of ``doubled`` (L x J x M x C int16: twice the steps), halved, as
+    float32; without the entries where ``drop`` (L x J x M) and NaN where fewer than half of
+    the M remain. The steps are multiples of 1/2 level (means of two 8-bit rows), so sorting
+    their doubles as integers is exact and gives the float median bit for bit, several times
+    faster than ``np.median`` on floats (``np.nanmedian``: ~50x slower still)."""
+    m = doubled.shape[2]
+    if drop is None:
+        ordered = np.sort(doubled, axis=2)
+        lo, hi = ordered[:, :, (m - 1) // 2], ordered[:, :, m // 2]
+        return (lo.astype(np.float32) + hi) * np.float32(0.25)
+    ordered = np.sort(np.where(drop[..., None], _DROPPED, doubled), axis=2)
     count = (~drop).sum(axis=2)  # L x J
-    lo = np.clip((count - 1) // 2, 0, values.shape[2] - 1)[:, :, None, None]
-    hi = np.clip(count // 2, 0, values.shape[2] - 1)[:, :, None, None]
-    lo = np.take_along_axis(
-        ordered, np.broadcast_to(lo, ordered.shape[:2] + (1,) + ordered.shape[3:]), axis=2
-    )[:, :, 0]
-    hi = np.take_along_axis(
-        ordered, np.broadcast_to(hi, ordered.shape[:2] + (1,) + ordered.shape[3:]), axis=2
-    )[:, :, 0]
-    median = (lo + hi) * 0.5
-    median[count * 2 < values.shape[2]] = np.nan
+    lo = np.clip((count - 1) // 2, 0, m - 1)[:, :, None, None]
+    hi = np.clip(count // 2, 0, m - 1)[:, :, None, None]
+    shape = ordered.shape[:2] + (1,) + ordered.shape[3:]
+    lo = np.take_along_axis(ordered, np.broadcast_to(lo, shape), axis=2)[:, :, 0]
+    hi = np.take_along_axis(ordered, np.broadcast_to(hi, shape), axis=2)[:, :, 0]
+    median = (lo.astype(np.float32) + hi) * np.float32(0.25)
+    median[count * 2 < m] = np.nan
     return median
+
+
+def _boundary_rows(image: np.ndarray, mcu: tuple[int, int], offset: int):
+    """(steps array of NaN, the boundary indices measured, the 4 rows round each boundary as
+    BGR uint8: 2 above, then 2 below, each block of ``len(index)`` rows) or None when no
+    boundary can be measured."""
+    mw, mh = mcu
+    height, width = image.shape[:2]
+    columns = width // mw
+    bands = -(-height // mh)
+    steps = np.full((bands + 1, columns, 3), np.nan, np.float32)
+    rows = np.arange(1, bands) * mh + offset
+    keep = (rows >= 2) & (rows + 2 <= height)
+    rows, index = rows[keep], np.arange(1, bands)[keep]
+    if len(rows) == 0 or columns == 0:
+        return steps, None, None
+    picked = np.ascontiguousarray(
+        image[np.concatenate([rows - 2, rows - 1, rows, rows + 1]), : columns * mw]
+    )
+    return steps, index, picked
+
+
+def _doubled_steps(picked: np.ndarray, n: int, mcu_width: int) -> np.ndarray:
+    """Twice (mean of the 2 rows below) - (mean of the 2 rows above) per pixel column, in Y,
+    Cb, Cr (int16, n x J x M x 3)."""
+    ycc = cv2.cvtColor(picked, cv2.COLOR_BGR2YCrCb).astype(np.int16)
+    doubled = (ycc[2 * n : 3 * n] + ycc[3 * n :]) - (ycc[:n] + ycc[n : 2 * n])
+    return doubled.reshape(n, -1, mcu_width, 3)[..., [0, 2, 1]]
+
+
+def _one_sided_clipping(picked: np.ndarray, n: int, mcu_width: int) -> np.ndarray:
+    """Per pixel column (n x J x M), whether it is clipped (a channel at 0 or 255) on one side
+    of the boundary only."""
+    b, g, r = cv2.split(picked)
+    clipped = (cv2.min(cv2.min(b, g), r) == 0) | (cv2.max(cv2.max(b, g), r) == 255)
+    side_above = clipped[:n] | clipped[n : 2 * n]
+    side_below = clipped[2 * n : 3 * n] | clipped[3 * n :]
+    return (side_above != side_below).reshape(n, -1, mcu_width)
 
 
 def boundary_steps(
@@ -121,33 +167,28 @@ def boundary_steps(
     columns left is NaN. Rows 0 and B (no boundary there, the picture's top and bottom) and
     boundaries too close to the edge are NaN.
     """
-    mw, mh = mcu
-    height, width = image.shape[:2]
-    columns = width // mw
-    bands = -(-height // mh)
-    steps = np.full((bands + 1, columns, 3), np.nan, np.float32)
-    rows = np.arange(1, bands) * mh + offset
-    keep = (rows >= 2) & (rows + 2 <= height)
-    rows, index = rows[keep], np.arange(1, bands)[keep]
-    if len(rows) == 0 or columns == 0:
-        return steps
-    picked = np.ascontiguousarray(
-        image[np.concatenate([rows - 2, rows - 1, rows, rows + 1]), : columns * mw]
-    )
-    ycc = cv2.cvtColor(picked, cv2.COLOR_BGR2YCrCb)[..., [0, 2, 1]].astype(np.float32)
-    n = len(rows)
-    above = (ycc[:n] + ycc[n : 2 * n]) * 0.5
-    below = (ycc[2 * n : 3 * n] + ycc[3 * n :]) * 0.5
-    diff = (below - above).reshape(n, columns, mw, 3)
+    plain, clipped = _both_steps(image, mcu, offset, skip_clipped)
+    return plain if clipped is None else clipped
+
+
+def _both_steps(image: np.ndarray, mcu: tuple[int, int], offset: int, skip_clipped: bool):
+    """(:func:`boundary_steps` plain, the same with ``skip_clipped``, or None when that is
+    the plain one because no column is clipped on one side only; not computed unless
+    ``skip_clipped``)."""
+    steps, index, picked = _boundary_rows(image, mcu, offset)
+    if index is None:
+        return steps, None
+    n, mw = len(index), mcu[0]
+    doubled = _doubled_steps(picked, n, mw)
+    plain = steps.copy()
+    plain[index] = _median_of_doubled(doubled)
     if not skip_clipped:
-        steps[index] = np.median(diff, axis=2)
-        return steps
-    b, g, r = cv2.split(picked)
-    clipped = (cv2.min(cv2.min(b, g), r) == 0) | (cv2.max(cv2.max(b, g), r) == 255)
-    side_above = clipped[:n] | clipped[n : 2 * n]
-    side_below = clipped[2 * n : 3 * n] | clipped[3 * n :]
-    steps[index] = _masked_median(diff, (side_above != side_below).reshape(n, columns, mw))
-    return steps
+        return plain, None
+    drop = _one_sided_clipping(picked, n, mw)
+    if not drop.any():
+        return plain, None
+    steps[index] = _median_of_doubled(doubled, drop)
+    return plain, steps
 
 
 def _window(steps: np.ndarray, k: int, j: int) -> np.ndarray:
@@ -256,8 +297,9 @@ def find_dc_desync(image: np.ndarray, mcu: tuple[int, int]) -> Desync | None:
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         return None
-    for skip_clipped in (False, True):
-        grid = boundary_steps(image, mcu, skip_clipped=skip_clipped)
+    plain, clipped = _both_steps(image, mcu, 0, skip_clipped=True)
+    # without one-sided clipping the second pass's grid is the first's (its controls may differ)
+    for grid, skip_clipped in ((plain, False), (plain if clipped is None else clipped, True)):
         found = _best_staircase(grid, np.full(3, MIN_OFFSET), _spread(grid))
         if found is None:
             continue
