@@ -190,6 +190,14 @@ class Capture(Artifact):
         Decoded frames are kept in a small LRU cache (``DIFFTEX_FRAME_CACHE_MB``, default 160)
         because several stages read the same frames in turn; callers get their own copy. The
         reference, which every stage reads, is never evicted for another frame."""
+        image, shared = self._stored_and_shared(index)
+        return image.copy() if shared else image
+
+    def _stored(self, index: int) -> np.ndarray:
+        """:meth:`load_raw` without the copy: the array may be the cache's own (read only)."""
+        return self._stored_and_shared(index)[0]
+
+    def _stored_and_shared(self, index: int) -> tuple[np.ndarray, bool]:
         frame = self.frames[index]
         if index in self.unusable:
             raise FrameError(self.unusable[index], frame.path)
@@ -197,12 +205,13 @@ class Capture(Artifact):
             cached = self._decoded.get(index)
             if cached is not None:
                 self._decoded.move_to_end(index)
-                return cached.copy()
+                return cached, True
         image = self._decode(index)
         self._keep_preview(index, image)
         budget = _frame_cache_bytes()
         if image.nbytes > budget:
-            return image
+            return image, False
+        image.setflags(write=False)  # the cache's copy: callers of load_raw get their own
         with self._decoded_lock:  # stages may load frames from several threads
             self._decoded[index] = image
             while sum(a.nbytes for a in self._decoded.values()) > budget:
@@ -211,7 +220,7 @@ class Capture(Artifact):
                     self._decoded.move_to_end(oldest)
                     oldest = next(iter(self._decoded))
                 del self._decoded[oldest]
-        return image.copy()
+        return image, True
 
     def _decode(self, index: int) -> np.ndarray:
         frame = self.frames[index]
@@ -235,17 +244,30 @@ class Capture(Artifact):
         """The frame as float32 BGR in [0, 1]; raises :class:`FrameError`."""
         return to_float(self.load_raw(index))
 
+    def load_grey(self, index: int) -> np.ndarray:
+        """The frame as float32 grey in [0, 1], the same values as ``as_grey(load(index))``
+        without the float colour frame (:func:`difftex.imaging.grey_of_stored`): the stages
+        that read only grey (features, flow, ECC, scoring) take this; raises
+        :class:`FrameError`."""
+        from .imaging import grey_of_stored
+
+        return grey_of_stored(self._stored(index))
+
+    def try_load_grey(self, index: int) -> tuple[np.ndarray | None, str | None]:
+        """(grey image, None), or (None, reason) after marking the frame unusable."""
+        try:
+            return self.load_grey(index), None
+        except FrameError as exc:
+            self.unusable[index] = exc.message
+            return None, exc.message
+
     def _keep_preview(self, index: int, image: np.ndarray) -> None:
         if index in self._previews:
             return
         import cv2
 
         size = self.thumbnail_size(PREVIEW_LONG_SIDE)
-        small = (
-            image
-            if image.shape[1::-1] == size
-            else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        )
+        small = image if image.shape[1::-1] == size else _shrink_by_area(image, size)
         small = small.copy() if small is image else small
         small.setflags(write=False)
         self._previews[index] = small
@@ -285,10 +307,8 @@ class Capture(Artifact):
             return cached
         import cv2
 
-        from .imaging import as_grey
-
         if grey is None:
-            grey = as_grey(self.load(index))
+            grey = self.load_grey(index)
         small = (
             grey
             if grey.shape[1::-1] == tuple(size)
@@ -333,6 +353,23 @@ class Capture(Artifact):
 
     def to_state(self):
         raise TypeError("a Capture is a source, not a cached artifact")
+
+
+def _shrink_by_area(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` reduced to ``size`` (width, height) by area averaging, first by the largest
+    whole factor (OpenCV's fast path for whole factors: at 5 MP to 320 px, 8 ms against 15 ms
+    for one fractional step); the last rows and columns that do not fill a whole cell are left
+    out (at most factor - 1 of them, under 0.2 % of a frame)."""
+    import cv2
+
+    height, width = image.shape[:2]
+    k = min(width // size[0], height // size[1])
+    if k >= 2:
+        image = image[: height // k * k, : width // k * k]
+        image = cv2.resize(image, (width // k, height // k), interpolation=cv2.INTER_AREA)
+    if image.shape[1::-1] == tuple(size):
+        return image
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def _frame_cache_bytes() -> int:

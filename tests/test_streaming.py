@@ -75,8 +75,9 @@ def test_previews_are_kept_at_decode_for_report_html(capture_dir):
     assert 1 in cap._previews  # made while decoding: report.html decodes nothing again
     preview, why = cap.try_preview(1)
     assert why is None and max(preview.shape[:2]) == 320 and preview.dtype == raw.dtype
-    assert np.array_equal(
-        preview, cv2.resize(raw, preview.shape[1::-1], interpolation=cv2.INTER_AREA)
-    )
+    # area-averaged as a one-step INTER_AREA resize would be, up to the cells' weighting
+    direct = cv2.resize(raw, preview.shape[1::-1], interpolation=cv2.INTER_AREA)
+    difference = np.abs(preview.astype(np.float64) - direct)
+    assert difference.mean() < 1.0 and np.percentile(difference, 99) < 8
     fresh, _ = open_capture(capture_dir).try_preview(2)  # never decoded: decoded now
     assert fresh.shape == preview.shape

@@ -692,7 +692,8 @@ class EccRefiner(Stage):
         config = EccConfig.from_params(ctx.params)
         ref_index = capture.reference
         reference = capture.load(ref_index)
-        region, how = config.region_of(reference)
+        region, how = config.region_of(reference)  # the sample is found in colour
+        reference = capture.load_grey(ref_index)  # ECC reads only grey
         homographies = dict(alignment.homographies)
         dropped = dict(alignment.dropped)
         info = {i: dict(v) for i, v in alignment.info.items()}
@@ -700,7 +701,7 @@ class EccRefiner(Stage):
         residuals = {}
 
         def refine(i):
-            image, why = capture.try_load(i)
+            image, why = capture.try_load_grey(i)
             if image is None:
                 return f"cannot load frame: {why}", None, None
             entry = dict(info.get(i, {}))

@@ -225,7 +225,7 @@ class _Guidance:
         # a frame SIFT aligned has decoded; any other is decoded only when it is challenged
         image = None
         if not sift_ok:
-            image, why = capture.try_load(i)
+            image, why = capture.try_load_grey(i)
             if image is None:
                 return None, None, None
         entry = {}
@@ -239,7 +239,7 @@ class _Guidance:
         if not doubtful and not self.config.always_challenge:
             return "sift (agrees with the prior)", entry, None
         if image is None:
-            image, why = capture.try_load(i)
+            image, why = capture.try_load_grey(i)
             if image is None:
                 return None, entry, None
         candidates = {}
@@ -420,7 +420,8 @@ class GuidedSiftMatcher(SiftMatcher):
                 code=run_warnings.NO_IMU,
             )
             return {"alignment": alignment}
-        guide = _Guidance(capture, capture.load(ref_index), ref_orientation, alignment, config)
+        # the prior's checks (phase correlation, ECC) read only grey
+        guide = _Guidance(capture, capture.load_grey(ref_index), ref_orientation, alignment, config)
         todo = [
             i
             for i in dict.fromkeys(int(i) for i in selection.indices)

@@ -55,7 +55,6 @@ from difftex.artifacts import Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.geometry import camera_from_world
-from difftex.imaging import as_grey
 from difftex.params import Param
 from difftex.stage import Stage
 
@@ -322,12 +321,10 @@ class _FrameJob:
         if not 0 <= i < len(capture.frames):
             return i, None, f"not a frame of this capture ({len(capture.frames)} frames)", None, 0.0
         start = time.perf_counter()
-        image, why = capture.try_load(i)
-        if image is None:
+        grey, why = capture.try_load_grey(i)  # only the grey is used: no float colour frame
+        if grey is None:
             return i, None, f"cannot load frame: {why}", None, 0.0
         detector, index = self.tools()
-        grey = as_grey(image)
-        del image  # only the grey is used from here: a 5 MP float BGR frame is 60 MB a thread
         frame, _, stretched = self.detect.find(detector, grey)
         frame_config = replace(self.config, seed=(self.base_seed + 7919 * (i + 1)) & 0x7FFFFFFF)
         result = align_to_reference(
@@ -480,7 +477,7 @@ class FeatureMatcher(Stage):
             p, capture.width, capture.height, ctx.debug_enabled, self.pyramid_scale
         )
         ref_index = capture.reference
-        reference_grey = as_grey(capture.load(ref_index))
+        reference_grey = capture.load_grey(ref_index)
         reference, work_size, ref_stretched = detect.find(self.make_detector(p), reference_grey)
         self._require_features(reference, capture, p)
         flow = flow_reference(p, reference_grey, capture.width, capture.height, max(work_size))
