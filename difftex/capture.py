@@ -264,7 +264,6 @@ class Capture(Artifact):
     def _keep_preview(self, index: int, image: np.ndarray) -> None:
         if index in self._previews:
             return
-        import cv2
 
         size = self.thumbnail_size(PREVIEW_LONG_SIDE)
         small = image if image.shape[1::-1] == size else _shrink_by_area(image, size)
