@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import cv2
 import numpy as np
@@ -59,6 +60,8 @@ SSIM_RADIUS = 5  # 11 x 11 window
 SSIM_K1, SSIM_K2 = 0.01, 0.03
 #: rows per band of :func:`_ssim_map`
 SSIM_BAND_ROWS = 128
+#: rows per band of the other image-space scores (:func:`_bands`)
+LEVEL_BAND_ROWS = 64
 
 METRIC_KEYS = (
     "diffuse_mse",
@@ -112,9 +115,27 @@ def mse(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
             raise ValueError(f"mse: mask is {mask.shape}, images are {a.shape[:2]}")
         if not mask.any():
             raise ValueError("mse: the mask selects no pixel")
-        a, b = a[mask], b[mask]  # the masked pixels only, in the same order
-    diff = to_levels(a) - to_levels(b)
-    return float(np.mean(diff * diff))
+    total, count = 0.0, 0
+    for rows in _bands(a.shape[0]):
+        diff = to_levels(a[rows]) - to_levels(b[rows])
+        squares = np.square(diff, out=diff).sum(axis=2)  # per pixel, over the channels
+        # summed row by row over the mask, in row order: a window round the mask gives the
+        # whole image's figure bit for bit (rows without masked pixels add an exact 0)
+        for row, keep in zip(squares, mask[rows] if mask is not None else repeat(None)):
+            picked = row if keep is None else row[keep]
+            total += float(picked.sum())
+            count += picked.size
+    return total / (count * a.shape[2])
+
+
+def _bands(height: int, rows: int | None = None):
+    """Row slices of :data:`LEVEL_BAND_ROWS` rows covering ``height``: the image-space scores
+    convert each band to float64 levels in turn, so that no float64 copy of a whole frame is
+    written to fresh memory (at 5 MP a full copy is 120 MB, and writing it costs more than the
+    arithmetic); sums over bands equal the whole image's to rounding."""
+    step = rows or LEVEL_BAND_ROWS
+    for r0 in range(0, height, step):
+        yield slice(r0, min(height, r0 + step))
 
 
 def psnr(mse_value: float, peak: float = 255.0) -> float:
@@ -186,7 +207,8 @@ def _quad_mask_cached(h: int, w: int, corner_bytes: bytes, erode_px: float) -> n
 
 
 def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-pixel SSIM averaged over channels (levels in, H x W out)."""
+    """Per-pixel SSIM averaged over channels (images in, as :func:`to_levels` takes them,
+    converted band by band; H x W out)."""
     a, b = _channels(a), _channels(b)
     c1 = (SSIM_K1 * 255.0) ** 2
     c2 = (SSIM_K2 * 255.0) ** 2
@@ -205,8 +227,8 @@ def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         h0, h1 = max(0, r0 - SSIM_RADIUS), min(h, r1 + SSIM_RADIUS)
         keep = slice(r0 - h0, r1 - h0)
         for ch in range(a.shape[2]):
-            x = np.ascontiguousarray(a[h0:h1, :, ch])
-            y = np.ascontiguousarray(b[h0:h1, :, ch])
+            x = np.ascontiguousarray(to_levels(a[h0:h1, :, ch]))
+            y = np.ascontiguousarray(to_levels(b[h0:h1, :, ch]))
             mx, my = blur(x), blur(y)
             sxx = blur(x * x) - mx * mx
             syy = blur(y * y) - my * my
@@ -223,7 +245,8 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     implementation, which crops the border); ``mask`` further restricts the averaged pixels and
     should itself stay :data:`SSIM_RADIUS` px inside the region whose content is meaningful.
     """
-    a, b = to_levels(a), to_levels(b)
+    a, b = np.asarray(a), np.asarray(b)
+    to_levels(a[:1, :1]), to_levels(b[:1, :1])  # refuse unsupported dtypes before the work
     _check_same_shape(a, b, "ssim")
     h, w = a.shape[:2]
     if min(h, w) <= 2 * SSIM_RADIUS:
@@ -270,10 +293,12 @@ def highlight_mask(
 ) -> np.ndarray:
     """Pixels inside the eroded true quad where the reference frame exceeds the diffuse truth
     by more than ``threshold`` levels (mean over channels): the highlights a method must remove."""
-    t, r = to_levels(truth), to_levels(reference_frame)
+    t, r = np.asarray(truth), np.asarray(reference_frame)
     _check_same_shape(t, r, "highlight_mask")
-    excess = _channels(r - t).mean(axis=2)
-    return quad_mask(t.shape, corners, erode_px) & (excess > threshold)
+    excess = np.empty(t.shape[:2], bool)
+    for rows in _bands(t.shape[0]):
+        excess[rows] = _channels(to_levels(r[rows]) - to_levels(t[rows])).mean(axis=2) > threshold
+    return quad_mask(t.shape, corners, erode_px) & excess
 
 
 def highlight_residual(
@@ -292,9 +317,10 @@ def highlight_residual(
     mask = highlight_mask(truth, reference_frame, corners, threshold, erode_px)
     if not mask.any():
         return 0.0
-    d, t = to_levels(diffuse), to_levels(truth)
+    d, t = np.asarray(diffuse), np.asarray(truth)
     _check_same_shape(d, t, "highlight_residual")
-    return float(np.clip(_channels(d - t)[mask], 0.0, None).mean())
+    excess = to_levels(_channels(d)[mask]) - to_levels(_channels(t)[mask])
+    return float(np.clip(excess, 0.0, None).mean())
 
 
 # ---------------------------------------------------------------------------- corners
