@@ -505,14 +505,32 @@ def to_float(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float32, copy=False)
 
 
-def from_float(image: np.ndarray, dtype) -> np.ndarray:
-    """float32 in [0, 1] -> ``dtype`` (uint8, uint16 or float32), rounded and clipped."""
+#: rows of an image quantised at a time by :func:`from_float` (its temporaries stay in cache)
+QUANTISE_BAND_ROWS = 64
+
+
+def from_float(image: np.ndarray, dtype, clip_unit: bool = False) -> np.ndarray:
+    """float32 in [0, 1] -> ``dtype`` (uint8, uint16 or float32), rounded and clipped;
+    ``clip_unit``: clipped to [0, 1] first (as ``from_float(np.clip(image, 0, 1), dtype)``).
+
+    Integer outputs are computed in bands of rows, each band as the whole image would be (the
+    same values bit for bit): at 5 MP a whole-image float temporary is 60 MB of fresh pages,
+    several times the arithmetic's cost."""
     dtype = np.dtype(dtype)
-    if dtype == np.uint8:
-        return np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
-    if dtype == np.uint16:
-        return np.clip(np.rint(image * 65535.0), 0, 65535).astype(np.uint16)
-    return image.astype(np.float32)
+    image = np.asarray(image)
+    if dtype not in (np.uint8, np.uint16):
+        out = image.astype(np.float32)
+        return np.clip(out, 0.0, 1.0, out=out) if clip_unit else out
+    peak = 255.0 if dtype == np.uint8 else 65535.0
+    out = np.empty(image.shape, dtype)
+    for r0 in range(0, image.shape[0], QUANTISE_BAND_ROWS):
+        band = image[r0 : r0 + QUANTISE_BAND_ROWS]
+        if clip_unit:
+            band = np.clip(band, 0.0, 1.0)
+        scaled = band * peak
+        np.rint(scaled, out=scaled)
+        out[r0 : r0 + QUANTISE_BAND_ROWS] = np.clip(scaled, 0, peak, out=scaled)
+    return out
 
 
 def _umask_at_import() -> int:

@@ -84,7 +84,7 @@ def _produced(artifact) -> bool:
 def encode_for(capture, pixels: np.ndarray) -> np.ndarray:
     """Same encoding as the frames: 8-bit stays 8-bit, 16-bit and float become 16-bit PNG."""
     dtype = np.uint8 if capture.bit_depth == 8 else np.uint16
-    return from_float(np.clip(pixels, 0.0, 1.0), dtype)
+    return from_float(pixels, dtype, clip_unit=True)
 
 
 def _roundtrip(capture, pixels: np.ndarray) -> np.ndarray:
