@@ -180,8 +180,16 @@ def _quad_mask_cached(h: int, w: int, corner_bytes: bytes, erode_px: float) -> n
     if x1 < x0 or y1 < y0:
         return mask
     px = np.arange(x0, x1 + 1, dtype=np.float64)[None, :]
-    py = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
-    inside = np.zeros((y1 - y0 + 1, x1 - x0 + 1), dtype=bool)
+    # in bands of rows (every operation is per pixel: the same mask, with a band's temporaries)
+    for rows in _bands(y1 - y0 + 1):
+        py = np.arange(y0 + rows.start, y0 + rows.stop, dtype=np.float64)[:, None]
+        mask[y0 + rows.start : y0 + rows.stop, x0 : x1 + 1] = _quad_rows(c, px, py, erode_px)
+    return mask
+
+
+def _quad_rows(c: np.ndarray, px: np.ndarray, py: np.ndarray, erode_px: float) -> np.ndarray:
+    """:func:`quad_mask` on the pixel centres ``px`` (1 x W) x ``py`` (H x 1)."""
+    inside = np.zeros((py.shape[0], px.shape[1]), dtype=bool)
     dist2 = np.full(inside.shape, np.inf)
     for i in range(4):
         (ax, ay), (bx, by) = c[i], c[(i + 1) % 4]
@@ -199,8 +207,7 @@ def _quad_mask_cached(h: int, w: int, corner_bytes: bytes, erode_px: float) -> n
         )
         dx, dy = px - (ax + t * ex), py - (ay + t * ey)
         dist2 = np.minimum(dist2, dx * dx + dy * dy)
-    mask[y0 : y1 + 1, x0 : x1 + 1] = inside & (dist2 > max(float(erode_px), 0.0) ** 2)
-    return mask
+    return inside & (dist2 > max(float(erode_px), 0.0) ** 2)
 
 
 # ---------------------------------------------------------------------------- SSIM
@@ -363,10 +370,15 @@ def _turn_and_resize(levels: np.ndarray, k: int, size_wh: tuple[int, int]) -> np
 
 
 def _mse_levels(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """:func:`mse` of two images already in levels (band by band likewise)."""
     a, b = _channels(a), _channels(b)
     _check_same_shape(a, b, "texture")
-    diff = a - b if mask is None else a[mask] - b[mask]
-    return float(np.mean(diff * diff))
+    total, count = 0.0, 0
+    for rows in _bands(a.shape[0]):
+        diff = a[rows] - b[rows] if mask is None else a[rows][mask[rows]] - b[rows][mask[rows]]
+        total += float(np.square(diff, out=diff).sum())
+        count += diff.size
+    return total / count
 
 
 def best_texture_rotation(texture: np.ndarray, truth_texture: np.ndarray) -> tuple[int, float]:
