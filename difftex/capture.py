@@ -132,6 +132,14 @@ class Truth:
             return None
         return to_float(_three_channels(read_image(path), path))
 
+    def load_stored(self, key: str) -> np.ndarray | None:
+        """As :meth:`load`, with the pixels as stored (uint8, uint16 or float): what the
+        metrics read (a quarter of the float image's memory, and 8-bit levels exactly)."""
+        path = self.image_path(key)
+        if path is None or not path.is_file():
+            return None
+        return _three_channels(read_image(path), path)
+
 
 def _three_channels(image: np.ndarray, path: Path) -> np.ndarray:
     if image.ndim == 2:

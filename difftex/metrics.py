@@ -655,7 +655,7 @@ def compute_metrics(
         if truth is None:
             return None, "no ground truth"
         try:
-            image = truth.load(key)
+            image = truth.load_stored(key)
         except DifftexError as exc:
             return None, f"truth {key} unusable: {exc}"
         return image, (None if image is not None else f"truth has no {key}")

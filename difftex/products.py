@@ -181,14 +181,14 @@ def run_files(
 
 def metric_inputs(capture, chosen: dict[str, Artifact]) -> dict[str, np.ndarray | None]:
     """Keyword arguments of :func:`difftex.metrics.compute_metrics` from the products: the
-    pictures as written (quantised like the frames), the quad's corners unrounded."""
+    pictures as written (the integers the files hold), the quad's corners unrounded."""
     inputs: dict[str, np.ndarray | None] = {}
     for name, product in PRODUCTS.items():
         if product.metric is None:
             continue
         artifact = chosen.get(name)
         if _produced(artifact):
-            inputs[product.metric] = _roundtrip(capture, artifact.pixels)
+            inputs[product.metric] = encode_for(capture, artifact.pixels)
         elif isinstance(artifact, Quad):
             inputs[product.metric] = np.asarray(artifact.corners)
         else:

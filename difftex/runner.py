@@ -341,14 +341,15 @@ def _report(
 def _metrics(capture: Capture, chosen: dict, details: dict) -> dict:
     """DESIGN.md section 4 metrics against the capture's ground truth, when it has one.
 
-    Computed on the products as written (quantised like the frames), not on the float arrays."""
+    Computed on the products as written (quantised like the frames, in their stored integers),
+    not on the float arrays; likewise the reference frame and the truth images."""
     if capture.truth is None:
         return {}
     from . import metrics
 
     values = metrics.compute_metrics(
         truth=capture.truth,
-        reference_frame=capture.load(capture.reference),
+        reference_frame=capture.load_raw(capture.reference),
         details=details,
         **run_products.metric_inputs(capture, chosen),
     )

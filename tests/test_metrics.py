@@ -428,8 +428,8 @@ def test_compute_metrics_scores_a_window_like_the_whole_frame(tmp_path, quad):
     truth = write_truth(tmp_path, truth_ref, corners=quad, diffuse_floor_reference=floor_ref)
     result = m.compute_metrics(truth=truth, diffuse=diffuse, reference_frame=reference)
     q = np.asarray(quad, float)
-    truth_ref = truth.load("diffuse_reference")  # as compute_metrics reads them
-    floor_ref = truth.load("diffuse_floor_reference")
+    truth_ref = truth.load_stored("diffuse_reference")  # as compute_metrics reads them
+    floor_ref = truth.load_stored("diffuse_floor_reference")
     assert result["diffuse_mse"] == m.diffuse_mse(diffuse, truth_ref, q)
     assert result["diffuse_ssim"] == m.diffuse_ssim(diffuse, truth_ref, q)
     assert result["highlight_pixels"] == int(m.highlight_mask(truth_ref, reference, q).sum())
