@@ -27,6 +27,7 @@ from .capture import Capture
 from .errors import StageError
 from .hooks import HookManager, Progress, as_hooks  # noqa: F401 - Progress: the old import path
 from .imageio import from_float
+from .memory import return_free_memory
 from .outdir import OutputDir
 from .pipeline import SOURCE, Pipeline, StageSpec
 from .stage import StageContext, merge_fragment
@@ -198,6 +199,7 @@ def _execute(
                 )
                 if debug:
                     cache.store(_debug_key(key), {"pictures": DebugPictures(dict(pictures))}, {})
+        return_free_memory()  # what the stage freed, before the next one allocates
         hooks.after_stage(n, len(order), spec, time.perf_counter() - t0, cached is not None)
         _announce(stage_warnings, warnings_all)
         for slot, artifact in outputs.items():
@@ -238,6 +240,7 @@ def _execute(
     if warnings_all:
         report["warnings"] = [w.to_json() for w in warnings_all]
     details: dict = {}
+    return_free_memory()
     report["metrics"] = _metrics(capture, chosen, details)
     if not report["metrics"]:
         del report["metrics"]
