@@ -213,9 +213,9 @@ def _quad_rows(c: np.ndarray, px: np.ndarray, py: np.ndarray, erode_px: float) -
 # ---------------------------------------------------------------------------- SSIM
 
 
-def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _ssim_map(a: np.ndarray, b: np.ndarray, levels=to_levels) -> np.ndarray:
     """Per-pixel SSIM averaged over channels (images in, as :func:`to_levels` takes them,
-    converted band by band; H x W out)."""
+    converted band by band by ``levels``; H x W out)."""
     a, b = _channels(a), _channels(b)
     c1 = (SSIM_K1 * 255.0) ** 2
     c2 = (SSIM_K2 * 255.0) ** 2
@@ -234,8 +234,8 @@ def _ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         h0, h1 = max(0, r0 - SSIM_RADIUS), min(h, r1 + SSIM_RADIUS)
         keep = slice(r0 - h0, r1 - h0)
         for ch in range(a.shape[2]):
-            x = np.ascontiguousarray(to_levels(a[h0:h1, :, ch]))
-            y = np.ascontiguousarray(to_levels(b[h0:h1, :, ch]))
+            x = np.ascontiguousarray(levels(a[h0:h1, :, ch]), dtype=np.float64)
+            y = np.ascontiguousarray(levels(b[h0:h1, :, ch]), dtype=np.float64)
             mx, my = blur(x), blur(y)
             sxx = blur(x * x) - mx * mx
             syy = blur(y * y) - my * my
@@ -254,6 +254,12 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     """
     a, b = np.asarray(a), np.asarray(b)
     to_levels(a[:1, :1]), to_levels(b[:1, :1])  # refuse unsupported dtypes before the work
+    return _ssim(a, b, mask, to_levels)
+
+
+def _ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None, levels) -> float:
+    """:func:`ssim` of images that ``levels`` turns into levels (:func:`to_levels`, or the
+    identity for images in levels already)."""
     _check_same_shape(a, b, "ssim")
     h, w = a.shape[:2]
     if min(h, w) <= 2 * SSIM_RADIUS:
@@ -269,8 +275,12 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     ys, xs = np.nonzero(valid)
     y0, y1 = max(ys.min() - SSIM_RADIUS, 0), min(ys.max() + SSIM_RADIUS + 1, h)
     x0, x1 = max(xs.min() - SSIM_RADIUS, 0), min(xs.max() + SSIM_RADIUS + 1, w)
-    smap = _ssim_map(a[y0:y1, x0:x1], b[y0:y1, x0:x1])
+    smap = _ssim_map(a[y0:y1, x0:x1], b[y0:y1, x0:x1], levels)
     return float(smap[valid[y0:y1, x0:x1]].mean())
+
+
+def _as_is(levels: np.ndarray) -> np.ndarray:
+    return levels
 
 
 # ---------------------------------------------------------------------------- image space
@@ -383,7 +393,11 @@ def _mse_levels(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) ->
 
 def best_texture_rotation(texture: np.ndarray, truth_texture: np.ndarray) -> tuple[int, float]:
     """(k, MSE) for the quarter turn k of the truth that best matches ``texture``."""
-    tex, truth = to_levels(texture), to_levels(truth_texture)
+    return _best_rotation(to_levels(texture), to_levels(truth_texture))
+
+
+def _best_rotation(tex: np.ndarray, truth: np.ndarray) -> tuple[int, float]:
+    """:func:`best_texture_rotation` of images in levels."""
     size = (tex.shape[1], tex.shape[0])
     scores = [_mse_levels(tex, _turn_and_resize(truth, k, size)) for k in range(4)]
     k = int(np.argmin(scores))
@@ -405,7 +419,7 @@ def texture_ssim(
         rotation = best_texture_rotation(texture, truth_texture)[0]
     tex = to_levels(texture)
     truth_k = oriented_truth(truth_texture, rotation, (tex.shape[1], tex.shape[0]))
-    return ssim(tex / 255.0, truth_k / 255.0)
+    return _ssim(tex, truth_k, None, _as_is)
 
 
 def interior_mask(shape: tuple[int, ...], border_frac: float = DEFAULT_BORDER_FRAC) -> np.ndarray:
@@ -509,7 +523,15 @@ def align_truth_to_texture(
     tex = to_levels(texture)
     h, w = tex.shape[:2]
     k = best_texture_rotation(texture, truth_texture)[0] if rotation is None else rotation
-    truth_k = oriented_truth(truth_texture, k, (w, h))
+    return _align_truth(tex, oriented_truth(truth_texture, k, (w, h)), k, max_side)
+
+
+def _align_truth(
+    tex: np.ndarray, truth_k: np.ndarray, k: int, max_side: int = DEFAULT_ECC_MAX_SIDE
+) -> TextureAlignment:
+    """:func:`align_truth_to_texture` of the texture and the truth turned by ``k`` and
+    resampled to its size, both in levels."""
+    h, w = tex.shape[:2]
     result = TextureAlignment(rotation=k, aligned=truth_k)
     try:
         hom, corr, ecc_size = ecc_homography(_grey(tex), _grey(truth_k), max_side)
@@ -738,13 +760,19 @@ def compute_metrics(
         if truth_tex is None:
             skip(texture_keys, reason)
         else:
-            k, value = best_texture_rotation(texture, truth_tex)
+            # each picture in levels once (texture_ssim, align_truth_to_texture and
+            # texture_mse_aligned would each convert it again: at 5 MP, 44 MB a copy)
+            tex, truth_levels = to_levels(texture), to_levels(truth_tex)
+            k, value = _best_rotation(tex, truth_levels)
             out["texture_mse"] = value
             out["texture_psnr"] = psnr(value)
-            out["texture_ssim"] = texture_ssim(texture, truth_tex, rotation=k)
-            alignment = align_truth_to_texture(texture, truth_tex, rotation=k)
-            out["texture_mse_aligned"] = texture_mse_aligned(
-                texture, truth_tex, alignment=alignment
+            truth_k = _turn_and_resize(truth_levels, k, (tex.shape[1], tex.shape[0]))
+            del truth_levels
+            out["texture_ssim"] = _ssim(tex, truth_k, None, _as_is)
+            alignment = _align_truth(tex, truth_k, k)
+            del truth_k
+            out["texture_mse_aligned"] = _mse_levels(
+                tex, alignment.aligned, interior_mask(tex.shape, DEFAULT_BORDER_FRAC)
             )
             notes["texture_alignment"] = alignment.info()
             floor_tex, why = load("diffuse_floor_texture")
