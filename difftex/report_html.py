@@ -69,7 +69,7 @@ def render(report: dict, root: Path, files: list[str], capture=None) -> str:
 
 
 def _picture_uri(root: Path, rel: str, side: int) -> str | None:
-    image = read_picture(Path(root) / rel)
+    image = read_picture(Path(root) / rel, stored=True)
     if image is None:
         return None
     return data_uri(to_display(image, side, enlarge=False))
@@ -104,7 +104,7 @@ def pictures_section(root: Path, files: list[str]) -> list[str]:
     ordered += [f for f in pictures if f not in ordered]
     out, figs = ["<h2>Pictures</h2>"], []
     for rel in ordered:
-        image = read_picture(Path(root) / rel)
+        image = read_picture(Path(root) / rel, stored=True)
         if image is None:
             continue
         side = TEXTURE_SIDE if rel == "texture.png" else PICTURE_SIDE

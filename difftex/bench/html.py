@@ -63,6 +63,12 @@ def to_display(image: np.ndarray, width: int = THUMB_WIDTH, *, enlarge: bool = T
     only made smaller, to at most ``width`` on its longer side)."""
     from difftex.metrics import to_levels
 
+    h, w = image.shape[:2]
+    if image.dtype != np.uint8 and not enlarge and max(h, w) > width:
+        # shrunk before it is quantised: no float64 copy of a full-size picture (at 5 MP,
+        # 120 MB a copy); area averaging commutes with the scaling up to rounding
+        small = max(1, round(w * width / max(h, w))), max(1, round(h * width / max(h, w)))
+        image = cv2.resize(np.asarray(image), small, interpolation=cv2.INTER_AREA)
     if image.dtype == np.uint8:  # as it is: no float copy of a full-size picture
         img = image
     else:
@@ -110,16 +116,19 @@ def heat_map(
     return heat
 
 
-def read_picture(path: Path) -> np.ndarray | None:
-    """A picture as float [0, 1], or None when it is missing or cannot be read."""
+def read_picture(path: Path, stored: bool = False) -> np.ndarray | None:
+    """A picture as float [0, 1] (``stored``: its pixels as stored, e.g. uint8, which
+    :func:`to_display` shows without a float copy), or None when it is missing or cannot be
+    read."""
     from difftex.imageio import read_image, to_float
 
     if not path.is_file():
         return None
     try:
-        return to_float(read_image(path))
+        image = read_image(path)
     except Exception:
         return None
+    return image if stored else to_float(image)
 
 
 _read = read_picture
