@@ -252,6 +252,14 @@ class Capture(Artifact):
         """The frame as float32 BGR in [0, 1]; raises :class:`FrameError`."""
         return to_float(self.load_raw(index))
 
+    def forget_frames(self) -> None:
+        """Empty the decoded-frame cache but for the reference: once the stages are done
+        only the reference is read again (the metrics, the glare check), and at 5 MP the
+        cache holds ten 15 MB frames through the end of the run."""
+        with self._decoded_lock:
+            for index in [i for i in self._decoded if i != self.reference]:
+                del self._decoded[index]
+
     def load_grey(self, index: int) -> np.ndarray:
         """The frame as float32 grey in [0, 1], the same values as ``as_grey(load(index))``
         without the float colour frame (:func:`difftex.imaging.grey_of_stored`): the stages

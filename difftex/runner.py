@@ -219,6 +219,8 @@ def _execute(
             }
         )
 
+    capture.forget_frames()  # the stages are done: only the reference is read from here
+    return_free_memory()
     report = _report(pipeline, capture, fragments, stage_reports, capture_label)
     for name, data in run_products.run_files(capture, chosen, previewer).items():
         outdir.write_bytes(name, data)  # previewer: renders preview.png (None: no preview)

@@ -41,6 +41,7 @@ import numpy as np
 from difftex.artifacts import Alignment, Image, Scores
 from difftex.capture import Capture
 from difftex.geometry import warp_to_reference
+from difftex.imageio import to_float
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
@@ -52,6 +53,8 @@ LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], dtype=np.float32)
 #: pixels darker than the reference by more than this (8-bit levels, channel mean) count as
 #: "highlight removed" in the record
 HIGHLIGHT_LEVELS = 10.0
+#: rows per band of :func:`composite_record`'s comparison with the reference
+RECORD_BAND_ROWS = 128
 
 Frames = Iterable[tuple[np.ndarray, np.ndarray]]
 
@@ -440,17 +443,28 @@ def composite_record(
     skipped: dict[int, str],
 ) -> dict:
     """What the compositor did, for report.json: frames, coverage, and how much darker than
-    the reference the result is (the highlight it removed), on the 8-bit scale."""
+    the reference the result is (the highlight it removed), on the 8-bit scale.
+
+    ``reference`` may be the frame as stored (uint8/uint16) or in float; it is compared band
+    by band (:data:`RECORD_BAND_ROWS` rows), so no full-size float copy is made."""
     record = {
         "frames_used": [int(i) for i in used],
         "frames_skipped": {str(k): v for k, v in sorted(skipped.items())},
         "coverage_fraction": float(valid.mean()),
     }
     if reference is not None and valid.any():
-        darker = (reference - image).mean(axis=2)[valid] * 255.0
-        record["mean_darkening_levels"] = float(darker.mean())
-        record["max_darkening_levels"] = float(darker.max())
-        record["highlight_removed_fraction"] = float((darker > HIGHLIGHT_LEVELS).mean())
+        total, peak, above, count = 0.0, -math.inf, 0, 0
+        for r0 in range(0, image.shape[0], RECORD_BAND_ROWS):
+            rows = slice(r0, r0 + RECORD_BAND_ROWS)
+            darker = (to_float(reference[rows]) - image[rows]).mean(axis=2)[valid[rows]] * 255.0
+            if darker.size:
+                total += float(darker.sum(dtype=np.float64))
+                peak = max(peak, float(darker.max()))
+                above += int((darker > HIGHLIGHT_LEVELS).sum())
+                count += darker.size
+        record["mean_darkening_levels"] = total / count
+        record["max_darkening_levels"] = peak
+        record["highlight_removed_fraction"] = above / count
     return record
 
 

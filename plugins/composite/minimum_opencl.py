@@ -240,7 +240,7 @@ class MinOpenclCompositor(Stage):
         for i in ctx.progress(order, len(order), "compositing"):
             if i == capture.reference:
                 raw, H = capture.load_raw(i), np.eye(3)
-                reference = to_float(raw)
+                reference = raw  # as stored: composite_record compares it band by band
             else:
                 raw, reason = _try_load_raw(capture, i)
                 if raw is None:
