@@ -34,9 +34,9 @@ from .yamlio import Node, _short_number, load_yaml
 CAPTURE_FILE = "capture.yaml"
 TRUTH_FILE = "ground_truth/truth.yaml"
 FRAME_CACHE_ENV = "DIFFTEX_FRAME_CACHE_MB"
-#: default frame cache: every frame of a 40 x 960x720 capture fits; at 5 MP it holds ten
-#: frames, so memory stays bounded however many frames there are
-DEFAULT_FRAME_CACHE_MB = 160
+#: default frame cache: 32 frames of 960x720 (8-bit), four of 5 MP; memory stays bounded
+#: however many frames there are (at 5 MP a larger cache bought two hits a run, at 15 MB each)
+DEFAULT_FRAME_CACHE_MB = 64
 #: long side of the grey thumbnails kept per frame (:meth:`Capture.grey_thumbnail`): the
 #: scorer's working size, so scoring reads them instead of decoding every frame again
 THUMBNAIL_LONG_SIDE = 640
@@ -195,9 +195,12 @@ class Capture(Artifact):
     def load_raw(self, index: int) -> np.ndarray:
         """The frame as stored; raises :class:`FrameError` if it cannot be used.
 
-        Decoded frames are kept in a small LRU cache (``DIFFTEX_FRAME_CACHE_MB``, default 160)
+        Decoded frames are kept in a small cache (``DIFFTEX_FRAME_CACHE_MB``, default 64)
         because several stages read the same frames in turn; callers get their own copy. The
-        reference, which every stage reads, is never evicted for another frame."""
+        cache keeps the first frames that fit and then stops taking new ones: the stages read
+        the frames in the same order one after another, where least-recently-used eviction
+        would evict each frame just before it is read again (no hit at all once the frames
+        outgrow the cache). The reference, which every stage reads, is always kept."""
         image, shared = self._stored_and_shared(index)
         return image.copy() if shared else image
 
@@ -212,23 +215,26 @@ class Capture(Artifact):
         with self._decoded_lock:
             cached = self._decoded.get(index)
             if cached is not None:
-                self._decoded.move_to_end(index)
                 return cached, True
         image = self._decode(index)
         self._keep_preview(index, image)
         budget = _frame_cache_bytes()
         if image.nbytes > budget:
             return image, False
-        image.setflags(write=False)  # the cache's copy: callers of load_raw get their own
         with self._decoded_lock:  # stages may load frames from several threads
+            if index in self._decoded:  # another thread decoded it meanwhile
+                return self._decoded[index], True
+            if index == self.reference:  # always kept: the latest others make room
+                while self._cached_bytes() + image.nbytes > budget:
+                    del self._decoded[next(reversed(self._decoded))]
+            elif self._cached_bytes() + image.nbytes > budget:
+                return image, False  # full: the frames cached first stay
+            image.setflags(write=False)  # the cache's copy: callers of load_raw get their own
             self._decoded[index] = image
-            while sum(a.nbytes for a in self._decoded.values()) > budget:
-                oldest = next(iter(self._decoded))
-                if oldest == self.reference and len(self._decoded) > 1:
-                    self._decoded.move_to_end(oldest)
-                    oldest = next(iter(self._decoded))
-                del self._decoded[oldest]
         return image, True
+
+    def _cached_bytes(self) -> int:
+        return sum(a.nbytes for a in self._decoded.values())
 
     def _decode(self, index: int) -> np.ndarray:
         frame = self.frames[index]
@@ -388,7 +394,7 @@ def _shrink_by_area(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def _frame_cache_bytes() -> int:
-    """``$DIFFTEX_FRAME_CACHE_MB`` in bytes (default 512 MB; 0 turns the cache off); anything
+    """``$DIFFTEX_FRAME_CACHE_MB`` in bytes (default 64 MB; 0 turns the cache off); anything
     but a number from 0 to FRAME_CACHE_MAX_MB is a :class:`CaptureError` naming the variable."""
     text = os.environ.get(FRAME_CACHE_ENV, "").strip()
     if not text:

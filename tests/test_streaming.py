@@ -57,16 +57,25 @@ def test_scores_do_not_depend_on_threads_or_thumbnails(capture_dir):
         assert round(cover, 4) == one[1][i]
 
 
-def test_frame_cache_keeps_the_reference(capture_dir, monkeypatch):
+def test_frame_cache_keeps_the_reference_and_the_first_frames(capture_dir, monkeypatch):
+    """The cache keeps the reference and the first frames that fit: a second pass over the
+    frames in the same order (as the next stage makes) finds those, where least-recently-used
+    eviction would find none."""
     cap = open_capture(capture_dir)
     frame_mb = cap.width * cap.height * 3 / 2**20
-    monkeypatch.setenv("DIFFTEX_FRAME_CACHE_MB", str(2.5 * frame_mb))
-    cap.load(cap.reference)
+    monkeypatch.setenv("DIFFTEX_FRAME_CACHE_MB", str(3.5 * frame_mb))
     others = [i for i in range(len(cap.frames)) if i != cap.reference]
     for i in others:
         cap.load(i)
-    assert cap.reference in cap._decoded and len(cap._decoded) == 2
-    assert others[-1] in cap._decoded
+    assert list(cap._decoded) == others[:3]
+    cap.load(cap.reference)  # always kept: it takes the place of the latest frame
+    assert list(cap._decoded) == [*others[:2], cap.reference]
+    for i in others:
+        cap.load(i)
+    assert list(cap._decoded) == [*others[:2], cap.reference]
+    mine = cap.load_raw(others[0])  # a cached frame comes as the caller's own copy
+    mine[:] = 0
+    assert cap.load_raw(others[0]).any()
 
 
 def test_previews_are_kept_at_decode_for_report_html(capture_dir):
