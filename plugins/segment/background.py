@@ -138,7 +138,11 @@ def local_background(
     eps = np.float32(1e-3)
     num = smooth(lab * weight[..., None], sigma)
     den = smooth(weight, sigma)
-    return (num + eps * fallback.astype(np.float32)) / (den + eps)[..., None]
+    # (num + eps * fallback) / (den + eps), in place: at 5 MP each colour temporary is 60 MB
+    num += eps * fallback.astype(np.float32)
+    den += eps
+    num /= den[..., None]
+    return num
 
 
 def _normalised_blur(

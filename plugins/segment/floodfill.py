@@ -153,8 +153,8 @@ def segment_floodfill(
     passes = 0
     residual_cov = cov
     while passes < refine_passes and background.sum() >= 4 and sigma_px > 0:
-        local = local_background(lab, background, sigma_px, mean)
-        residual = lab - local
+        residual = local_background(lab, background, sigma_px, mean)
+        np.subtract(lab, residual, out=residual)  # lab - local, in the local model's memory
         residual_cov = masked_mean_cov(residual, background)[1] + np.eye(3) * noise_floor**2
         distance = mahalanobis(residual, np.zeros(3), residual_cov)
         candidate = valid & (distance <= tolerance)
