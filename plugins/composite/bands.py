@@ -163,10 +163,17 @@ class BandLoader:
         total = np.zeros_like(low)
         count = np.zeros(low.shape, np.float32)
         agree = np.zeros(covered.shape, np.int32)
+        # a frame with the gain of the one before shares its ceiling (every frame, when no
+        # gain is estimated): at 5 MP each noise map costs ~0.6 s of powers and clips
+        ceiling, ceiling_gain = None, None
         for plan, warped, ok in self._whole_frames():
             gain = plan.gain.astype(np.float32)
-            sd = np.sqrt(noise.model.variance(gain * low) / (gain * gain)).astype(np.float32)
-            within = ok[..., None] & (warped <= low + np.float32(k) * sd)
+            if ceiling is None or not np.array_equal(gain, ceiling_gain):
+                ceiling = None  # the previous one's memory is free for this one
+                sd = np.sqrt(noise.model.variance(gain * low) / (gain * gain)).astype(np.float32)
+                ceiling, ceiling_gain = low + np.float32(k) * sd, gain
+                del sd
+            within = ok[..., None] & (warped <= ceiling)
             total += np.where(within, warped, np.float32(0.0))
             count += within
             agree += within.all(axis=2)
