@@ -27,6 +27,7 @@ from .imageio import (
     check_frame_file,
     configured_pixel_budget,
     read_image,
+    read_preview,
     to_float,
 )
 from .yamlio import Node, _short_number, load_yaml
@@ -296,12 +297,17 @@ class Capture(Artifact):
     def try_preview(self, index: int) -> tuple[np.ndarray | None, str | None]:
         """(the frame as stored, reduced so its long side is at most PREVIEW_LONG_SIDE, None)
         or (None, reason), like :meth:`try_load`: kept from when the frame was decoded, else
-        decoded now (not kept in the frame cache)."""
+        decoded now, a JPEG at a reduced scale (:func:`difftex.imageio.read_preview`: report.html
+        shows every frame, most never decoded by the run), and not kept in the frame cache."""
         if index not in self._previews:
             try:
                 if index in self.unusable:
                     raise FrameError(self.unusable[index], self.frames[index].path)
-                self._keep_preview(index, self._decode(index))
+                size = (self.width, self.height)
+                image = read_preview(
+                    self.frames[index].path, PREVIEW_LONG_SIDE, size, self.pixel_budget
+                )
+                self._keep_preview(index, self._decode(index) if image is None else image)
             except FrameError as exc:
                 self.unusable[index] = exc.message
                 return None, exc.message

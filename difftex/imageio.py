@@ -356,6 +356,43 @@ def read_image(path: str | Path, pixel_budget: int | None = None) -> np.ndarray:
     return image
 
 
+#: JPEG decoding at 1/2, 1/4 or 1/8 scale (libjpeg's scaled inverse DCT) for a preview
+_REDUCED_COLOUR = {
+    2: "IMREAD_REDUCED_COLOR_2",
+    4: "IMREAD_REDUCED_COLOR_4",
+    8: "IMREAD_REDUCED_COLOR_8",
+}
+
+
+def read_preview(
+    path: str | Path, long_side: int, size: tuple[int, int], pixel_budget: int | None = None
+) -> np.ndarray | None:
+    """A JPEG of ``size`` (width, height) as stored, decoded at a reduced scale whose long side
+    is still at least ``long_side`` (libjpeg scales while it decodes: a 5 MP frame at 1/4 in
+    ~4 ms against ~35 ms); None for any other file, or where libjpeg complains (the caller
+    decodes it whole, with every check and its message). For pictures of a frame
+    (report.html), not its pixels: the container checks hold as in :func:`read_image`, but
+    the DC desynchronisation check needs the full-size picture and is left out. Raises
+    :class:`FrameError` for a file that cannot be read or fails the container checks."""
+    path = Path(path)
+    data = read_frame_bytes(path, pixel_budget)
+    check_container(data, path, pixel_budget)
+    if sniff_format(data) != "JPEG" or _jpeg_size(data) != tuple(size):
+        return None
+    width, height = size
+    factor = max((f for f in _REDUCED_COLOUR if max(width, height) // f >= long_side), default=None)
+    if factor is None:
+        return None
+    import cv2
+
+    # as stored: no EXIF rotation (read_image's IMREAD_UNCHANGED applies none either)
+    flags = getattr(cv2, _REDUCED_COLOUR[factor]) | cv2.IMREAD_IGNORE_ORIENTATION
+    image, messages = _decode_watching_stderr(data, flags)
+    if image is None or image.size == 0 or image.ndim != 3 or _JPEG_DAMAGE.search(messages):
+        return None
+    return image
+
+
 def _check_radiometric(image: np.ndarray, path: Path) -> None:
     """Refuse a float frame holding NaN, infinity or values no radiance can take (beyond
     FLOAT_RANGE): the stages' arithmetic would overflow or assert on them."""
@@ -468,25 +505,26 @@ def _check_dc_desync(data: bytes, image: np.ndarray, path: Path) -> None:
         )
 
 
-def _decode_watching_stderr(data: bytes) -> tuple[np.ndarray | None, str]:
+def _decode_watching_stderr(data: bytes, flags: int | None = None) -> tuple[np.ndarray | None, str]:
     """``cv2.imdecode`` with file descriptor 2 redirected to a temporary file: the codecs'
     warnings (which OpenCV neither raises nor returns) come back as text. Other text written
     meanwhile comes back too (:func:`read_image` passes it on). Watched decodes take turns, as
     fd 2 is process-wide (so JPEG frames decode one at a time; each is decoded once per run)."""
     import cv2
 
+    flags = cv2.IMREAD_UNCHANGED if flags is None else flags
     buf = np.frombuffer(data, np.uint8)
     with _STDERR_LOCK:
         try:
             sys.stderr.flush()
             saved = os.dup(2)
         except (OSError, ValueError, AttributeError):
-            return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED), ""
+            return cv2.imdecode(buf, flags), ""
         try:
             with tempfile.TemporaryFile() as sink:
                 os.dup2(sink.fileno(), 2)
                 try:
-                    image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+                    image = cv2.imdecode(buf, flags)
                 finally:
                     os.dup2(saved, 2)
                 sink.seek(0)

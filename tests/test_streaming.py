@@ -90,3 +90,45 @@ def test_previews_are_kept_at_decode_for_report_html(capture_dir):
     assert difference.mean() < 1.0 and np.percentile(difference, 99) < 8
     fresh, _ = open_capture(capture_dir).try_preview(2)  # never decoded: decoded now
     assert fresh.shape == preview.shape
+
+
+def _jpeg(path, width=1296, height=972, quality=92):
+    """A smooth colour picture with some texture, as a JPEG file."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    picture = np.stack(
+        [128 + 90 * np.sin(xs / 37.0), 128 + 90 * np.cos(ys / 23.0), 64 + (xs + ys) / 40.0],
+        axis=-1,
+    )
+    ok, data = cv2.imencode(
+        ".jpg", np.clip(picture, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    path.write_bytes(data.tobytes())
+    return path
+
+
+def test_a_jpeg_preview_is_decoded_at_a_reduced_scale_like_the_full_picture(tmp_path):
+    """report.html's frames never decoded by the run: a JPEG is decoded by libjpeg at 1/2, 1/4
+    or 1/8 scale (long side still at least the preview's), and shrinks to the same preview as
+    the whole decode does, to about a level."""
+    from difftex.capture import PREVIEW_LONG_SIDE, _shrink_by_area
+    from difftex.errors import FrameError
+    from difftex.imageio import read_image, read_preview
+
+    path = _jpeg(tmp_path / "frame.jpg")
+    reduced = read_preview(path, PREVIEW_LONG_SIDE, (1296, 972))
+    assert reduced is not None and reduced.shape == (243, 324, 3)  # 1/4: 324 >= 320 > 162
+    size = (320, 240)
+    whole = _shrink_by_area(read_image(path), size).astype(np.float64)
+    difference = np.abs(_shrink_by_area(reduced, size) - whole)
+    assert difference.mean() < 1.0 and difference.max() < 6
+    # another size than the capture's, or a damaged file: None, decoded whole by the caller
+    assert read_preview(path, PREVIEW_LONG_SIDE, (1280, 960)) is None
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 40] = b"\xff\xd3" * 20  # stray restart markers
+    (tmp_path / "damaged.jpg").write_bytes(bytes(data))
+    assert read_preview(tmp_path / "damaged.jpg", PREVIEW_LONG_SIDE, (1296, 972)) is None
+    with pytest.raises(FrameError, match="damaged JPEG"):  # what the whole decode then says
+        read_image(tmp_path / "damaged.jpg")
+    (tmp_path / "cut.jpg").write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(FrameError, match="truncated"):  # the container checks still hold
+        read_preview(tmp_path / "cut.jpg", PREVIEW_LONG_SIDE, (1296, 972))
