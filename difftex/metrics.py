@@ -7,7 +7,9 @@ Conventions
 -----------
 * **Scale.** Every figure is on the 8-bit scale 0..255, averaged over channels. Inputs may be
   float images in [0, 1] (difftex's working format, scaled by 255), ``uint8`` (taken as is) or
-  ``uint16`` (divided by 257, so 65535 -> 255); H x W x 3 BGR or H x W grey. Arithmetic is float64.
+  ``uint16`` (divided by 257, so 65535 -> 255); H x W x 3 BGR or H x W grey. Arithmetic is float64
+  (converted in bands of rows: :func:`_bands`). :func:`compute_metrics` reads the truth as stored
+  (:meth:`difftex.capture.Truth.load_stored`), so 8-bit levels are exact integers.
 * **Corners.** ``material_corners`` are reference-image points (OpenCV coordinates: the centre of
   the top-left pixel is (0, 0)) of the texture's corners (0, 0), (W, 0), (W, H), (0, H), i.e. of
   the material's *edges*. A pixel belongs to the quad when its centre lies strictly inside the
