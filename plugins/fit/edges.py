@@ -419,6 +419,10 @@ def coarse_quad(mask, corners, search_px: float = 3.0):
     return new, info
 
 
+#: how much farther an edge is searched when most of its profiles found no crossing
+WIDER_SEARCH = 2.0
+
+
 def refine_corners(
     image,
     mask,
@@ -449,8 +453,9 @@ def refine_corners(
     of the profiles found a transition (an edge that follows a notch or the image border keeps
     its place, and one along the image border snaps onto the border line x = -0.5, W - 0.5 or
     y = -0.5, H - 0.5: a cut sample ends at the image's edge); corners are the intersections of
-    consecutive lines. The whole refinement is
-    dropped if a corner would move more than ``2 * search_px``.
+    consecutive lines. An edge where fewer than ``min_fraction`` of the profiles cross the mask
+    is searched once more, :data:`WIDER_SEARCH` times as far. The whole refinement is dropped
+    if a corner would move more than twice the widest search an edge was refined with.
 
     ``method="coverage"``: the gradient's points are only the first estimate; each profile,
     extended by COVERAGE_PAD_PX on both sides, of ``values`` (the colour image, ``image`` if
@@ -501,8 +506,8 @@ def refine_corners(
             return _sample_profiles(maskf, gx, gy, pts, n)
 
     centre = c.mean(axis=0)
-    offsets = np.arange(-search_px, search_px + 1e-9, 0.25)
     lines, edges_info = [], []
+    widest = search_px
     for i in range(4):
         p, q = c[i], c[(i + 1) % 4]
         d = (q - p) / np.linalg.norm(q - p)
@@ -513,12 +518,22 @@ def refine_corners(
         count = int(np.clip(length, 8, 600))
         t = np.linspace(0.08, 0.92, count)
         base = p + t[:, None] * (q - p)
-        pts = base[:, None, :] + offsets[None, :, None] * n
-        m, g = sample(pts, n)
-        hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
+        # an edge whose profiles mostly find no mask crossing is looked for once more, twice
+        # as far: the annealed rectangle, turned by a noisy IMU orientation, can lie farther
+        # than search_px inside the outline along part of an edge (5 MP, 16 spp: 6.7 px at
+        # one end of the top edge against a 6.1 px search, so only 24 % of its profiles saw it)
+        for reach in (search_px, WIDER_SEARCH * search_px):
+            offsets = np.arange(-reach, reach + 1e-9, 0.25)
+            pts = base[:, None, :] + offsets[None, :, None] * n
+            m, g = sample(pts, n)
+            hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
+            if hit.mean() >= min_fraction:
+                break
         found = base[hit] + s_edge[hit, None] * n
         fraction = float(hit.mean())
         entry = {"profiles": count, "fraction": round(fraction, 3), "refined": False}
+        if reach > search_px:
+            entry["search_px"] = round(reach, 3)
         if coverage and fraction >= min_fraction:
             wide = np.concatenate([offsets[0] - pad[::-1], offsets, offsets[-1] + pad])
             linear, blocked = sample_values(base[:, None, :] + wide[None, :, None] * n)
@@ -538,7 +553,8 @@ def refine_corners(
             point = np.array([x0, y0], np.float64)
             shift = float(np.dot(point - (p + q) / 2, n))
             turn = abs(float(direction[0] * d[1] - direction[1] * d[0]))
-            if abs(shift) <= search_px and turn < math.sin(math.radians(5)):
+            if abs(shift) <= reach and turn < math.sin(math.radians(5)):
+                widest = max(widest, reach)
                 lines.append((point, direction))
                 entry.update(refined=True, shift_px=round(shift, 3))
                 edges_info.append(entry)
@@ -557,8 +573,8 @@ def refine_corners(
     refined = np.array(refined)
     moves = np.linalg.norm(refined - c, axis=1)
     info = {"edges": edges_info, "corner_moves_px": [round(float(v), 3) for v in moves]}
-    if not np.all(np.isfinite(refined)) or moves.max() > 2 * search_px:
-        info["rejected"] = "a corner would move more than 2 * search_px"
+    if not np.all(np.isfinite(refined)) or moves.max() > 2 * widest:
+        info["rejected"] = "a corner would move more than twice the search"
         return c, info
     return refined, info
 
