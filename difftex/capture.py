@@ -261,8 +261,8 @@ class Capture(Artifact):
 
     def forget_frames(self) -> None:
         """Empty the decoded-frame cache but for the reference: once the stages are done
-        only the reference is read again (the metrics, the glare check), and at 5 MP the
-        cache holds ten 15 MB frames through the end of the run."""
+        only the reference is read again (the metrics, the glare check), and the frames
+        cached would be held through the metrics and the report for nothing."""
         with self._decoded_lock:
             for index in [i for i in self._decoded if i != self.reference]:
                 del self._decoded[index]

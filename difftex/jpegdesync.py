@@ -117,8 +117,8 @@ def _median_of_doubled(doubled: np.ndarray, drop: np.ndarray | None = None) -> n
 
 def _boundary_rows(image: np.ndarray, mcu: tuple[int, int], offset: int):
     """(steps array of NaN, the boundary indices measured, the 4 rows round each boundary as
-    BGR uint8: 2 above, then 2 below, each block of ``len(index)`` rows) or None when no
-    boundary can be measured."""
+    BGR uint8: 2 above, then 2 below, each block of ``len(index)`` rows); the last two None
+    when no boundary can be measured."""
     mw, mh = mcu
     height, width = image.shape[:2]
     columns = width // mw
