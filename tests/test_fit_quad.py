@@ -40,7 +40,7 @@ def test_free_quad_reaches_the_corner_a_misoriented_rectangle_misses(tmp_path, d
     """The IMU orientation off by 4-5 degrees: the annealed rectangle's worst corner is 7-10 px
     inside; with the free quadrilateral every corner is within 0.3 px. Without it the fine
     refinement's 3 px search misses the edge along most of its length and searches it again
-    twice as far (edges.WIDER_SEARCH), which gets within a pixel; the free quad's second pass
+    twice as far (refine_retry_factor), which gets within a pixel; the free quad's second pass
     is what brings it to 0.3."""
     view = make_view(**VIEW)
     q = perturbed(view.q, degrees, seed=seed)

@@ -419,10 +419,6 @@ def coarse_quad(mask, corners, search_px: float = 3.0):
     return new, info
 
 
-#: how much farther an edge is searched when most of its profiles found no crossing
-WIDER_SEARCH = 2.0
-
-
 def refine_corners(
     image,
     mask,
@@ -436,6 +432,7 @@ def refine_corners(
     values=None,
     to_linear=None,
     quad: bool = False,
+    retry_factor: float = 2.0,
 ):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 
@@ -453,9 +450,10 @@ def refine_corners(
     of the profiles found a transition (an edge that follows a notch or the image border keeps
     its place, and one along the image border snaps onto the border line x = -0.5, W - 0.5 or
     y = -0.5, H - 0.5: a cut sample ends at the image's edge); corners are the intersections of
-    consecutive lines. An edge where fewer than ``min_fraction`` of the profiles cross the mask
-    is searched once more, :data:`WIDER_SEARCH` times as far. The whole refinement is dropped
-    if a corner would move more than twice the widest search an edge was refined with.
+    consecutive lines. An edge not placed so (too few crossings, or a line beyond the search)
+    is searched once more, ``retry_factor`` times as far (1: not again). The whole refinement
+    is dropped if a corner would move more than twice the widest search an edge was placed
+    with.
 
     ``method="coverage"``: the gradient's points are only the first estimate; each profile,
     extended by COVERAGE_PAD_PX on both sides, of ``values`` (the colour image, ``image`` if
@@ -489,13 +487,13 @@ def refine_corners(
                 method=method,
                 values=values,
                 to_linear=to_linear,
+                retry_factor=retry_factor,
             ),
         )
     img = np.asarray(image, dtype=np.float32)
     coverage = method == "coverage"
     if coverage:
         sample_values = _value_sampler(img if values is None else values, to_linear, crop)
-        pad = np.arange(0.25, COVERAGE_PAD_PX + 1e-9, 0.25)
     if crop:
         sample = _cropped_sampler(img, np.asarray(mask), blur_sigma)
     else:
@@ -518,47 +516,34 @@ def refine_corners(
         count = int(np.clip(length, 8, 600))
         t = np.linspace(0.08, 0.92, count)
         base = p + t[:, None] * (q - p)
-        # an edge whose profiles mostly find no mask crossing is looked for once more, twice
-        # as far: the annealed rectangle, turned by a noisy IMU orientation, can lie farther
-        # than search_px inside the outline along part of an edge (5 MP, 16 spp: 6.7 px at
-        # one end of the top edge against a 6.1 px search, so only 24 % of its profiles saw it)
-        for reach in (search_px, WIDER_SEARCH * search_px):
-            offsets = np.arange(-reach, reach + 1e-9, 0.25)
-            pts = base[:, None, :] + offsets[None, :, None] * n
-            m, g = sample(pts, n)
-            hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
-            if hit.mean() >= min_fraction:
+        # an edge not placed at search_px (most profiles find no mask crossing, or the line
+        # through them lies beyond the search) is looked for once more, twice as far: the
+        # annealed rectangle, turned by a noisy IMU orientation, can lie farther than that
+        # inside the outline along part of an edge (5 MP, 16 spp: 6.7 px at one end of the top
+        # edge against a 6.1 px search, so only 24 % of its profiles saw it)
+        reaches = (search_px, retry_factor * search_px) if retry_factor > 1 else (search_px,)
+        for reach in reaches:
+            line, entry = _place_edge(
+                sample,
+                sample_values if coverage else None,
+                base,
+                n,
+                d,
+                (p + q) / 2,
+                reach,
+                min_fraction,
+                min_gradient,
+            )
+            entry = {"profiles": count, **entry}
+            if reach > search_px:
+                entry["search_px"] = round(reach, 3)
+            if line is not None:
                 break
-        found = base[hit] + s_edge[hit, None] * n
-        fraction = float(hit.mean())
-        entry = {"profiles": count, "fraction": round(fraction, 3), "refined": False}
-        if reach > search_px:
-            entry["search_px"] = round(reach, 3)
-        if coverage and fraction >= min_fraction:
-            wide = np.concatenate([offsets[0] - pad[::-1], offsets, offsets[-1] + pad])
-            linear, blocked = sample_values(base[:, None, :] + wide[None, :, None] * n)
-            usable, s_cov = _coverage_offsets(linear, blocked, wide, s_edge)
-            usable &= hit & (np.abs(s_cov - s_edge) <= 1.5)
-            entry["coverage_fraction"] = round(float(usable.mean()), 3)
-            if usable.mean() >= min_fraction and usable.sum() >= 4:
-                found = base[usable] + s_cov[usable, None] * n
-                entry["estimator"] = "coverage"
-            else:
-                entry["estimator"] = "gradient"
-        if fraction >= min_fraction and len(found) >= 4:
-            vx, vy, x0, y0 = cv2.fitLine(
-                np.asarray(found, np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
-            ).ravel()
-            direction = np.array([vx, vy], np.float64)
-            point = np.array([x0, y0], np.float64)
-            shift = float(np.dot(point - (p + q) / 2, n))
-            turn = abs(float(direction[0] * d[1] - direction[1] * d[0]))
-            if abs(shift) <= reach and turn < math.sin(math.radians(5)):
-                widest = max(widest, reach)
-                lines.append((point, direction))
-                entry.update(refined=True, shift_px=round(shift, 3))
-                edges_info.append(entry)
-                continue
+        if line is not None:
+            widest = max(widest, reach)
+            lines.append(line)
+            edges_info.append(entry)
+            continue
         border = _border_line(p, q, np.shape(mask))
         if border is not None:
             entry["on_image_border"] = True
@@ -577,6 +562,45 @@ def refine_corners(
         info["rejected"] = "a corner would move more than twice the search"
         return c, info
     return refined, info
+
+
+def _place_edge(
+    sample, sample_values, base, n, d, middle, reach, min_fraction, min_gradient
+) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict]:
+    """One edge of :func:`refine_corners` searched ``reach`` px either side along ``n``:
+    ``((point, direction) of its line, or None when it is not placed, the record)``.
+    ``sample_values``: the coverage method's sampler (None: the gradient's points)."""
+    offsets = np.arange(-reach, reach + 1e-9, 0.25)
+    m, g = sample(base[:, None, :] + offsets[None, :, None] * n, n)
+    hit, s_edge = _edge_offsets(m, g, offsets, min_gradient)
+    found = base[hit] + s_edge[hit, None] * n
+    fraction = float(hit.mean())
+    entry = {"fraction": round(fraction, 3), "refined": False}
+    if sample_values is not None and fraction >= min_fraction:
+        pad = np.arange(0.25, COVERAGE_PAD_PX + 1e-9, 0.25)
+        wide = np.concatenate([offsets[0] - pad[::-1], offsets, offsets[-1] + pad])
+        linear, blocked = sample_values(base[:, None, :] + wide[None, :, None] * n)
+        usable, s_cov = _coverage_offsets(linear, blocked, wide, s_edge)
+        usable &= hit & (np.abs(s_cov - s_edge) <= 1.5)
+        entry["coverage_fraction"] = round(float(usable.mean()), 3)
+        if usable.mean() >= min_fraction and usable.sum() >= 4:
+            found = base[usable] + s_cov[usable, None] * n
+            entry["estimator"] = "coverage"
+        else:
+            entry["estimator"] = "gradient"
+    if fraction < min_fraction or len(found) < 4:
+        return None, entry
+    vx, vy, x0, y0 = cv2.fitLine(
+        np.asarray(found, np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
+    ).ravel()
+    direction = np.array([vx, vy], np.float64)
+    point = np.array([x0, y0], np.float64)
+    shift = float(np.dot(point - middle, n))
+    turn = abs(float(direction[0] * d[1] - direction[1] * d[0]))
+    if abs(shift) > reach or turn >= math.sin(math.radians(5)):
+        return None, entry
+    entry.update(refined=True, shift_px=round(shift, 3))
+    return (point, direction), entry
 
 
 def _refine_from_coarse_quad(image, mask, corners, search_px: float, options: dict):

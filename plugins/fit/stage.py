@@ -134,6 +134,17 @@ FITTER_PARAMS = (
         maximum=MAX_SEARCH_PX,
     ),
     Param(
+        "refine_retry_factor",
+        "float",
+        2.0,
+        "an edge the refinement cannot place within refine_search_px (most profiles cross no "
+        "mask edge, or the line lies beyond the search) is searched again this many times as "
+        "far (1: not again); a rectangle turned by a noisy IMU orientation can lie farther "
+        "inside one end of an edge",
+        minimum=1.0,
+        maximum=4.0,
+    ),
+    Param(
         "refine_image",
         "str",
         "diffuse",
@@ -260,7 +271,11 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
             )
         else:
             image, source = frame, "reference frame"
-    options = {"method": p.get("refine_method", "gradient"), "quad": p.get("refine_quad", True)}
+    options = {
+        "method": p.get("refine_method", "gradient"),
+        "quad": p.get("refine_quad", True),
+        "retry_factor": float(p.get("refine_retry_factor", 2.0)),
+    }
     if options["method"] == "coverage":
         tone = tone_curve_for(capture.metadata, capture.bit_depth, p.get("tone_curve", "auto"))
         options["to_linear"] = tone.to_linear
