@@ -38,10 +38,9 @@ def _inset_start(view, far: int = 1, far_px: float = 8.0, near_px: float = 0.6):
 @pytest.mark.parametrize("degrees,seed", [(5.0, 3), (4.0, 0)])
 def test_free_quad_reaches_the_corner_a_misoriented_rectangle_misses(tmp_path, degrees, seed):
     """The IMU orientation off by 4-5 degrees: the annealed rectangle's worst corner is 7-10 px
-    inside; with the free quadrilateral every corner is within 0.3 px. Without it the fine
-    refinement's 3 px search misses the edge along most of its length and searches it again
-    twice as far (refine_retry_factor), which gets within a pixel; the free quad's second pass
-    is what brings it to 0.3."""
+    inside; with the free quadrilateral every corner is within 0.3 px, without it the fine
+    refinement (3 px search) cannot close the gap, unless it searches an edge it could not
+    place again twice as far (refine_retry_factor 2), which gets within a pixel."""
     view = make_view(**VIEW)
     q = perturbed(view.q, degrees, seed=seed)
     quad, ctx = fit(tmp_path / "on", view, orientation=q)
@@ -52,10 +51,13 @@ def test_free_quad_reaches_the_corner_a_misoriented_rectangle_misses(tmp_path, d
     assert ctx.record["refine"]["quad"]["accepted"] is True
     plain, ctx_plain = fit(tmp_path / "off", view, orientation=q, refine_quad=False)
     d_plain, _ = corner_distances(plain.corners, view.corners)
-    assert d_plain.max() < 1.0, d_plain
-    edges = ctx_plain.record["refine"]["edges"]
-    assert any(e.get("search_px") == 6.0 for e in edges), edges
+    assert d_plain.max() > 5.0, d_plain
     assert "quad" not in ctx_plain.record["refine"]
+    wider, ctx_wider = fit(
+        tmp_path / "wider", view, orientation=q, refine_quad=False, refine_retry_factor=2.0
+    )
+    assert corner_distances(wider.corners, view.corners)[0].max() < 1.0
+    assert any(e.get("search_px") == 6.0 for e in ctx_wider.record["refine"]["edges"])
 
 
 # ---------------------------------------------------------------------------- the coarse step
@@ -88,10 +90,12 @@ def test_coarse_quad_of_an_inset_start_is_the_true_quad():
     cropped, cinfo = refine_corners(view.image, view.mask, start, 3.0, quad=True, crop=True)
     np.testing.assert_array_equal(cropped, refined)  # the OpenCL fitter's refinement
     assert cinfo == rinfo
-    # without the free quad the profiles miss the edges at 3 px and search again at 6 px, which
-    # reaches them, to within a pixel: a single pass from a turned start, not the quad's two
-    without, winfo = refine_corners(view.image, view.mask, start, 3.0)
-    assert 0.3 < corner_distances(without, view.corners)[0].max() < 1.0
+    without, _ = refine_corners(view.image, view.mask, start, 3.0)
+    assert corner_distances(without, view.corners)[0].max() > 5.0
+    # searching the edges it misses at 3 px again at 6 px reaches them, to within a pixel (one
+    # pass from a turned start, not the quad's two)
+    wider, winfo = refine_corners(view.image, view.mask, start, 3.0, retry_factor=2.0)
+    assert 0.3 < corner_distances(wider, view.corners)[0].max() < 1.0
     assert any(e.get("search_px") == 6.0 for e in winfo["edges"]), winfo
 
 

@@ -432,7 +432,7 @@ def refine_corners(
     values=None,
     to_linear=None,
     quad: bool = False,
-    retry_factor: float = 2.0,
+    retry_factor: float = 1.0,
 ):
     """Move each edge of the quad onto the material's edge, sub-pixel: ``(corners, info)``.
 

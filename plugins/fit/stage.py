@@ -136,11 +136,12 @@ FITTER_PARAMS = (
     Param(
         "refine_retry_factor",
         "float",
-        2.0,
+        1.0,
         "an edge the refinement cannot place within refine_search_px (most profiles cross no "
         "mask edge, or the line lies beyond the search) is searched again this many times as "
         "far (1: not again); a rectangle turned by a noisy IMU orientation can lie farther "
-        "inside one end of an edge",
+        "inside one end of an edge, but where the mask is wrong the wider search follows it "
+        "(docs/best.md)",
         minimum=1.0,
         maximum=4.0,
     ),
@@ -274,7 +275,7 @@ def edge_source(ctx, capture: Capture, diffuse: Image) -> tuple[np.ndarray, dict
     options = {
         "method": p.get("refine_method", "gradient"),
         "quad": p.get("refine_quad", True),
-        "retry_factor": float(p.get("refine_retry_factor", 2.0)),
+        "retry_factor": float(p.get("refine_retry_factor", 1.0)),
     }
     if options["method"] == "coverage":
         tone = tone_curve_for(capture.metadata, capture.bit_depth, p.get("tone_curve", "auto"))
