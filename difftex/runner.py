@@ -126,6 +126,11 @@ def _execute(
     chosen: dict[str, Artifact] = {}  # product name -> the last artifact declared for it
     warnings_all: list[run_warnings.RunWarning] = []
     order = pipeline.order()
+    if cache:
+        # every stage's code read now, as the process imported it: a file edited while the
+        # run goes on must not put the old code's result under the new code's key
+        for spec in order:
+            code_digest(spec.cls)
 
     pictures: dict[str, np.ndarray] = {}  # the current stage's debug pictures, for the cache
 

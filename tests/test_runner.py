@@ -184,3 +184,27 @@ def test_broken_plugin_contract_is_internal_error(setup):
     run, _, _ = setup
     with pytest.raises(InternalError, match="output 'selection' is str"):
         run("y", text="difftex_pipeline: 1\nstages:\n  - use: test.broken\n")
+
+
+def test_every_stage_s_code_is_read_before_the_first_stage_runs(setup, monkeypatch):
+    """The cache key holds a digest of each stage's source files, read from disk. Read when a
+    late stage starts, a file edited while the run goes on would file the result of the code
+    the process runs (imported at the start) under the edited code's key: so every digest is
+    taken before any stage runs."""
+    import difftex.runner as runner_mod
+
+    run, _, _ = setup
+    events = []
+    digest = runner_mod.code_digest
+    monkeypatch.setattr(
+        runner_mod, "code_digest", lambda cls: events.append(cls.name) or digest(cls)
+    )
+    original = fs.PickFrames.run
+    monkeypatch.setattr(
+        fs.PickFrames,
+        "run",
+        lambda self, ctx, capture: events.append("ran") or original(self, ctx, capture),
+    )
+    run()
+    first_run = events.index("ran")
+    assert {"test.pick", "test.mean", "test.noise", "test.threshold"} <= set(events[:first_run])
