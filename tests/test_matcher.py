@@ -376,3 +376,23 @@ def test_guided_matches_follow_the_homography_they_are_given():
     assert np.mean(residual < 1.0) > 0.95
     assert len(wrong) < 0.05 * len(right)
     assert len(np.unique(right[:, 1])) == len(right)  # one match per reference feature
+
+
+def test_pairs_within_is_every_pair_at_most_the_radius_apart():
+    """The guided re-match's neighbour search (a grid of radius-sized cells) against all pairs,
+    with points on the cells' borders and queries outside the points' extent."""
+    from difftex.plugins.align.features import pairs_within
+
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        query = rng.uniform(-40, 700, (int(rng.integers(0, 120)), 2))
+        points = rng.uniform(0, 640, (int(rng.integers(1, 150)), 2))
+        radius = float(rng.uniform(0.5, 40))
+        if trial % 3 == 0:  # on a lattice: distances equal to the radius, points on cell borders
+            radius = 10.0
+            query, points = np.round(query / 5) * 5, np.round(points / 5) * 5
+        rows, cols = pairs_within(query, points, radius)
+        gap = query[:, None, :] - points[None, :, :]
+        expected = np.argwhere(np.einsum("qpi,qpi->qp", gap, gap) <= radius * radius)
+        np.testing.assert_array_equal(np.column_stack([rows, cols]).reshape(-1, 2), expected)
+    assert [len(a) for a in pairs_within(np.zeros((0, 2)), points, 5.0)] == [0, 0]

@@ -408,6 +408,47 @@ def rematch(
     return H, inliers, matches
 
 
+def pairs_within(query: np.ndarray, points: np.ndarray, radius: float):
+    """``(query index, point index)`` of every pair of a ``query`` (Q, 2) and a ``points``
+    (P, 2) row at most ``radius`` apart, by query index (within one query by point index).
+
+    The points are bucketed on a grid of ``radius`` cells and each query compares only the
+    3 x 3 cells round its own, so it costs about the number of pairs close enough, not Q x P;
+    what ``scipy.spatial.cKDTree.query_ball_point`` gives, without loading scipy.spatial
+    (0.2-0.3 s, more than the matching)."""
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(query) == 0 or len(points) == 0 or not radius > 0:
+        return empty
+    origin = np.minimum(query.min(axis=0), points.min(axis=0))
+    cell_p = np.floor((points - origin) / radius).astype(np.int64)
+    cell_q = np.floor((query - origin) / radius).astype(np.int64)
+    stride = int(max(cell_p[:, 1].max(), cell_q[:, 1].max())) + 3  # a column of cells, padded
+    key_p = cell_p[:, 0] * stride + cell_p[:, 1]
+    order = np.argsort(key_p, kind="stable")
+    sorted_keys = key_p[order]
+    rows, cols = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            key = (cell_q[:, 0] + dx) * stride + (cell_q[:, 1] + dy)
+            lo = np.searchsorted(sorted_keys, key, "left")
+            hi = np.searchsorted(sorted_keys, key, "right")
+            counts = hi - lo
+            if not counts.any():
+                continue
+            q = np.repeat(np.arange(len(query)), counts)
+            starts = np.repeat(lo - np.cumsum(counts) + counts, counts)
+            rows.append(q)
+            cols.append(order[np.arange(len(q)) + starts])
+    if not rows:
+        return empty
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    gap = query[rows] - points[cols]
+    close = np.einsum("ij,ij->i", gap, gap) <= radius * radius
+    rows, cols = rows[close], cols[close]
+    by_query = np.lexsort((cols, rows))
+    return rows[by_query], cols[by_query]
+
+
 def guided_matches(
     frame: Features,
     reference: Features,
@@ -432,14 +473,10 @@ def guided_matches(
         return np.zeros((0, 3))
     pred = project_points(H, frame.points)
     finite = np.nonzero(np.all(np.isfinite(pred), axis=1))[0]
-    from scipy.spatial import cKDTree  # imported when needed: scipy.spatial costs 0.3 s to load
-
-    near = cKDTree(reference.points).query_ball_point(pred[finite], radius)
-    counts = np.fromiter((len(n) for n in near), np.int64, len(near))
-    if counts.sum() == 0:
+    rows, cols = pairs_within(pred[finite], np.asarray(reference.points, np.float64), radius)
+    if len(rows) == 0:
         return np.zeros((0, 3))
-    rows = np.repeat(finite, counts)
-    cols = np.concatenate([np.asarray(n, np.int64) for n in near if n])
+    rows = finite[rows]
     fd = np.asarray(frame.descriptors, np.float32)
     rd = np.asarray(reference.descriptors, np.float32)
     dist = np.empty(len(rows), np.float64)
