@@ -132,3 +132,22 @@ def test_a_jpeg_preview_is_decoded_at_a_reduced_scale_like_the_full_picture(tmp_
     (tmp_path / "cut.jpg").write_bytes(bytes(data[: len(data) // 2]))
     with pytest.raises(FrameError, match="truncated"):  # the container checks still hold
         read_preview(tmp_path / "cut.jpg", PREVIEW_LONG_SIDE, (1296, 972))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_grey_of_a_stored_frame_is_as_grey_of_its_float_frame_bit_for_bit(dtype):
+    """Capture.load_grey converts the stored frame in bands of rows (no float colour frame):
+    the same float32 values as the float path every stage used before, last bits included,
+    with a last band shorter than the others."""
+    from difftex.imageio import to_float
+    from difftex.imaging import GREY_BAND_ROWS, grey_of_stored
+
+    rng = np.random.default_rng(3)
+    peak = np.iinfo(dtype).max
+    frame = rng.integers(0, peak, (2 * GREY_BAND_ROWS + 7, 97, 3), dtype=dtype, endpoint=True)
+    np.testing.assert_array_equal(grey_of_stored(frame), as_grey(to_float(frame)))
+
+
+def test_load_grey_is_the_grey_of_load(capture_dir):
+    cap = open_capture(capture_dir)
+    np.testing.assert_array_equal(cap.load_grey(3), as_grey(cap.load(3)))
