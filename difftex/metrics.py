@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from itertools import repeat
 
@@ -648,6 +649,58 @@ def _windowed_loader(load, window, full_shape):
     return windowed
 
 
+def _texture_metrics(texture: np.ndarray | None, load) -> tuple[dict, list, dict]:
+    """:func:`compute_metrics`' texture-space scores: ``(values, [(keys, why skipped)],
+    details)``; ``load(key)`` gives a truth image as stored, or None and why."""
+    out: dict = {}
+    skipped: list = []
+    notes: dict = {}
+    texture_keys = [
+        "texture_mse",
+        "texture_mse_aligned",
+        "texture_psnr",
+        "texture_ssim",
+        "texture_floor_mse",
+    ]
+    if texture is None:
+        skipped.append((texture_keys, "no texture"))
+    else:
+        truth_tex, reason = load("diffuse_texture")
+        if truth_tex is None:
+            skipped.append((texture_keys, reason))
+        else:
+            # each picture in levels once (texture_ssim, align_truth_to_texture and
+            # texture_mse_aligned would each convert it again: at 5 MP, 44 MB a copy)
+            tex, truth_levels = to_levels(texture), to_levels(truth_tex)
+            k, value = _best_rotation(tex, truth_levels)
+            out["texture_mse"] = value
+            out["texture_psnr"] = psnr(value)
+            truth_k = _turn_and_resize(truth_levels, k, (tex.shape[1], tex.shape[0]))
+            del truth_levels
+            out["texture_ssim"] = _ssim(tex, truth_k, None, _as_is)
+            alignment = _align_truth(tex, truth_k, k)
+            del truth_k
+            out["texture_mse_aligned"] = _mse_levels(
+                tex, alignment.aligned, interior_mask(tex.shape, DEFAULT_BORDER_FRAC)
+            )
+            notes["texture_alignment"] = alignment.info()
+            floor_tex, why = load("diffuse_floor_texture")
+            if floor_tex is None:
+                skipped.append((["texture_floor_mse"], why))
+            elif floor_tex.shape != truth_tex.shape:
+                skipped.append(
+                    (
+                        ["texture_floor_mse"],
+                        f"diffuse_floor_texture is {floor_tex.shape}, truth is {truth_tex.shape}",
+                    )
+                )
+            else:  # the floor alone, on the interior texture_mse_aligned scores
+                out["texture_floor_mse"] = _mse_levels(
+                    to_levels(floor_tex), to_levels(truth_tex), interior_mask(truth_tex.shape)
+                )
+    return out, skipped, notes
+
+
 def compute_metrics(
     *,
     truth,
@@ -697,6 +750,9 @@ def compute_metrics(
     else:
         skip(["corner_error_px"], "no fitted corners")
 
+    pool = ThreadPoolExecutor(max_workers=1)
+    texture_part = pool.submit(_texture_metrics, texture, load)
+    pool.shutdown(wait=False)  # the one task runs; result() below waits for it
     image_keys = ["diffuse_mse", "diffuse_psnr", "diffuse_ssim", "highlight_residual"]
     reference_keys = ["highlight_residual_reference", "highlight_pixels"]
     floor_keys = ["floor_mse", "diffuse_mse_floor"]
@@ -748,47 +804,14 @@ def compute_metrics(
                 skip(reference_keys + ["highlight_residual"], "no reference frame")
             floor_metrics(out, skip, load_window, truth_ref, diffuse, quad)
 
-    texture_keys = [
-        "texture_mse",
-        "texture_mse_aligned",
-        "texture_psnr",
-        "texture_ssim",
-        "texture_floor_mse",
-    ]
-    if texture is None:
-        skip(texture_keys, "no texture")
-    else:
-        truth_tex, reason = load("diffuse_texture")
-        if truth_tex is None:
-            skip(texture_keys, reason)
-        else:
-            # each picture in levels once (texture_ssim, align_truth_to_texture and
-            # texture_mse_aligned would each convert it again: at 5 MP, 44 MB a copy)
-            tex, truth_levels = to_levels(texture), to_levels(truth_tex)
-            k, value = _best_rotation(tex, truth_levels)
-            out["texture_mse"] = value
-            out["texture_psnr"] = psnr(value)
-            truth_k = _turn_and_resize(truth_levels, k, (tex.shape[1], tex.shape[0]))
-            del truth_levels
-            out["texture_ssim"] = _ssim(tex, truth_k, None, _as_is)
-            alignment = _align_truth(tex, truth_k, k)
-            del truth_k
-            out["texture_mse_aligned"] = _mse_levels(
-                tex, alignment.aligned, interior_mask(tex.shape, DEFAULT_BORDER_FRAC)
-            )
-            notes["texture_alignment"] = alignment.info()
-            floor_tex, why = load("diffuse_floor_texture")
-            if floor_tex is None:
-                skip(["texture_floor_mse"], why)
-            elif floor_tex.shape != truth_tex.shape:
-                skip(
-                    ["texture_floor_mse"],
-                    f"diffuse_floor_texture is {floor_tex.shape}, truth is {truth_tex.shape}",
-                )
-            else:  # the floor alone, on the interior texture_mse_aligned scores
-                out["texture_floor_mse"] = _mse_levels(
-                    to_levels(floor_tex), to_levels(truth_tex), interior_mask(truth_tex.shape)
-                )
+    # the texture scores, computed beside the image-space ones (independent arrays; OpenCV and
+    # numpy release the GIL: at 5 MP the two halves take ~0.6 s each), merged after them in
+    # the order they were always recorded
+    texture_out, texture_skipped, texture_notes = texture_part.result()
+    out.update(texture_out)
+    for keys, reason in texture_skipped:
+        skip(keys, reason)
+    notes.update(texture_notes)
     if not skipped:
         notes.pop("skipped")
     return {key: out[key] for key in METRIC_KEYS if key in out}
