@@ -509,7 +509,7 @@ def _decode_watching_stderr(data: bytes, flags: int | None = None) -> tuple[np.n
     """``cv2.imdecode`` with file descriptor 2 redirected to a temporary file: the codecs'
     warnings (which OpenCV neither raises nor returns) come back as text. Other text written
     meanwhile comes back too (:func:`read_image` passes it on). Watched decodes take turns, as
-    fd 2 is process-wide (so JPEG frames decode one at a time; each is decoded once per run)."""
+    fd 2 is process-wide (so JPEG frames decode one at a time)."""
     import cv2
 
     flags = cv2.IMREAD_UNCHANGED if flags is None else flags

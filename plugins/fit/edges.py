@@ -516,11 +516,11 @@ def refine_corners(
         count = int(np.clip(length, 8, 600))
         t = np.linspace(0.08, 0.92, count)
         base = p + t[:, None] * (q - p)
-        # an edge not placed at search_px (most profiles find no mask crossing, or the line
-        # through them lies beyond the search) is looked for once more, twice as far: the
-        # annealed rectangle, turned by a noisy IMU orientation, can lie farther than that
-        # inside the outline along part of an edge (5 MP, 16 spp: 6.7 px at one end of the top
-        # edge against a 6.1 px search, so only 24 % of its profiles saw it)
+        # with retry_factor > 1, an edge not placed at search_px (most profiles find no mask
+        # crossing, or the line through them lies beyond the search) is looked for once more,
+        # that many times as far: the annealed rectangle, turned by a noisy IMU orientation,
+        # can lie farther than that inside the outline along part of an edge (5 MP, 16 spp:
+        # 6.7 px at one end of the top edge against a 6.1 px search)
         reaches = (search_px, retry_factor * search_px) if retry_factor > 1 else (search_px,)
         for reach in reaches:
             line, entry = _place_edge(
