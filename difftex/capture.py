@@ -278,11 +278,7 @@ class Capture(Artifact):
 
     def try_load_grey(self, index: int) -> tuple[np.ndarray | None, str | None]:
         """(grey image, None), or (None, reason) after marking the frame unusable."""
-        try:
-            return self.load_grey(index), None
-        except FrameError as exc:
-            self.unusable[index] = exc.message
-            return None, exc.message
+        return self._try(self.load_grey, index)
 
     def _keep_preview(self, index: int, image: np.ndarray) -> None:
         if index in self._previews:
@@ -349,8 +345,16 @@ class Capture(Artifact):
 
     def try_load(self, index: int) -> tuple[np.ndarray | None, str | None]:
         """(image, None), or (None, reason) after marking the frame unusable."""
+        return self._try(self.load, index)
+
+    def try_load_raw(self, index: int) -> tuple[np.ndarray | None, str | None]:
+        """(the frame as stored, None), or (None, reason) after marking the frame unusable:
+        :meth:`try_load` without the float conversion (a 5 MP frame's is 60 MB)."""
+        return self._try(self.load_raw, index)
+
+    def _try(self, load, index: int) -> tuple[np.ndarray | None, str | None]:
         try:
-            return self.load(index), None
+            return load(index), None
         except FrameError as exc:
             reason = exc.message
             self.unusable[index] = reason

@@ -8,6 +8,8 @@ capture.yaml's metadata.sensor as the simulator writes it.
 
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -20,7 +22,12 @@ from difftex.plugins.composite.envelope import robust_envelope
 from difftex.plugins.composite.exposure import linear_to_srgb, srgb_to_linear
 from difftex.plugins.composite.jacobian import warp_resolution, warp_resolution_f32
 from difftex.plugins.composite.minimum import MinCompositor
-from difftex.plugins.composite.noise_model import NoiseModel, estimate_noise, sensor_noise
+from difftex.plugins.composite.noise_model import (
+    NoiseModel,
+    estimate_noise,
+    nanmedian_of_columns,
+    sensor_noise,
+)
 from difftex.plugins.composite.robust import RobustMinCompositor
 from difftex.stage import StageContext
 
@@ -200,6 +207,26 @@ def test_noise_estimated_from_data_matches_the_sensor(highlight_capture):
     robust, rec = run_stage(RobustMinCompositor, capture, noise="data")
     assert rec["noise_model"]["source"] == "data"
 
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 4, 7, 30])
+def test_nanmedian_of_columns_is_numpy_s_nanmedian_bit_for_bit(frames):
+    """The noise estimate's medians read off one sort equal np.nanmedian's (masked) ones to
+    the last bit, for odd and even counts and columns without a number."""
+    rng = np.random.default_rng(frames)
+    valid = rng.random((frames, 400)) < 0.7
+    valid[:, :5] = False
+    data = np.where(
+        valid[..., None], rng.standard_normal((frames, 400, 3)).astype(np.float32), np.nan
+    )
+    count = np.broadcast_to(valid.sum(axis=0)[:, None], (400, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy's all-NaN columns
+        expected = np.nanmedian(data, axis=0)
+    got = nanmedian_of_columns(data, count)
+    assert got.dtype == expected.dtype == np.float32
+    assert np.array_equal(got, expected, equal_nan=True)
+    assert np.isnan(got[:5]).all() and np.isfinite(got[5:][count[5:] > 0]).all()
 
 def oblique(image, H_frame_to_ref, squeeze):
     """What a frame whose homography is ``H_frame_to_ref`` records of the reference-space

@@ -16,6 +16,7 @@ the blur levels of the whole reference so that every band blurs alike).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,7 @@ import numpy as np
 from difftex.artifacts import Alignment
 from difftex.capture import Capture
 from difftex.geometry import warp_to_reference
+from difftex.parallel import map_in_order, opencv_single_threaded
 
 from .exposure import ToneCurve, frame_gain, vignette_at
 from .jacobian import inverse_map, warp_resolution_f32
@@ -72,6 +74,7 @@ class BandLoader:
         self.reapply = reapply_reference_vignette
         self.kernel = kernel
         self.decodes = 0
+        self._count_lock = threading.Lock()
 
     def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
         """``image`` (the plan's frame) warped onto reference rows [r0, r1) and columns
@@ -89,7 +92,8 @@ class BandLoader:
         if plan.linear is not None:
             return plan.linear
         linear = self.tone.decode(self.capture.load_raw(plan.index))
-        self.decodes += 1
+        with self._count_lock:  # frames are loaded from several threads
+            self.decodes += 1
         if self.keep:
             plan.linear = linear
         return linear
@@ -106,11 +110,18 @@ class BandLoader:
         resolution = np.empty((n, h, width), np.float32)
         ys, xs = np.mgrid[r0:r1, c0:c1].astype(np.float64)
         v_ref = self._reference_vignette(xs, ys)
-        for k, plan in enumerate(self.plans):
+
+        def load(k: int) -> None:
+            plan = self.plans[k]
             warped, ok = self._warp(self.linear(plan), plan, r0, r1, c0, c1)
             self._flatten(warped, plan, xs, ys, v_ref)
             stack[k], valid[k] = warped, ok
             resolution[k] = warp_resolution_f32(plan.H, cap.width, (r0, r1), (c0, c1))
+
+        # each frame fills its own slot: decoded and warped in threads, the same stack
+        with opencv_single_threaded():
+            for _ in map_in_order(load, range(n)):
+                pass
         return stack, valid, resolution
 
     def _reference_vignette(self, xs, ys) -> np.ndarray:
@@ -137,10 +148,15 @@ class BandLoader:
         cap = self.capture
         ys, xs = np.mgrid[0 : cap.height, 0 : cap.width].astype(np.float64)
         v_ref = self._reference_vignette(xs, ys)
-        for plan in self.plans:
+
+        def load(plan: FramePlan):
             warped, ok = warp_to_reference(self.linear(plan), plan.H, (cap.width, cap.height))
             self._flatten(warped, plan, xs, ys, v_ref)
-            yield plan, warped, ok
+            return plan, warped, ok
+
+        # prepared in threads a frame or two ahead, taken in order (the caller accumulates)
+        with opencv_single_threaded():
+            yield from map_in_order(load, self.plans)
 
     def low_mean(self, noise: FrameNoise, k: float):
         """(value (H, W, 3), agree (H, W), covered (H, W)) over the whole reference: per pixel
@@ -156,8 +172,9 @@ class BandLoader:
         cap = self.capture
         low = np.full((cap.height, cap.width, 3), np.inf, np.float32)
         covered = np.zeros((cap.height, cap.width), bool)
-        for _, warped, ok in self._whole_frames():
-            np.minimum(low, np.where(ok[..., None], warped, np.float32(np.inf)), out=low)
+        for _, warped, ok in self._whole_frames():  # the frames' own copies: changed in place
+            np.copyto(warped, np.float32(np.inf), where=~ok[..., None])
+            np.minimum(low, warped, out=low)
             covered |= ok
         low[~covered] = 0.0
         total = np.zeros_like(low)
@@ -173,10 +190,15 @@ class BandLoader:
                 sd = np.sqrt(noise.model.variance(gain * low) / (gain * gain)).astype(np.float32)
                 ceiling, ceiling_gain = low + np.float32(k) * sd, gain
                 del sd
-            within = ok[..., None] & (warped <= ceiling)
-            total += np.where(within, warped, np.float32(0.0))
+            within = warped <= ceiling
+            within &= ok[..., None]
+            np.copyto(warped, np.float32(0.0), where=~within)
+            total += warped
             count += within
-            agree += within.all(axis=2)
+            agreeing = ok.copy()
+            for c in range(within.shape[2]):  # in every channel (``all(axis=2)`` is slow)
+                agreeing &= within[..., c]
+            agree += agreeing
         value = np.where(count > 0, total / np.maximum(count, 1.0), low).astype(np.float32)
         return value, agree, covered
 
@@ -213,15 +235,17 @@ def plan_frames(
     """A plan per frame of ``order`` that decodes, the reference with its ``ref_linear`` pixels;
     a frame that does not decode is added to ``skipped`` with its reason."""
     plans: list[FramePlan] = []
-    for i in order:
+
+    def reason_not_usable(i: int) -> str | None:  # only whether it decodes: in threads
+        return None if i == capture.reference else capture.try_load_raw(i)[1]
+
+    for i, reason in zip(order, map_in_order(reason_not_usable, order)):
         if i == capture.reference:
             plans.append(FramePlan(i, np.eye(3), linear=ref_linear))
-            continue
-        image, reason = capture.try_load(i)
-        if image is None:
+        elif reason is not None:
             skipped[i] = reason
-            continue
-        plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
+        else:
+            plans.append(FramePlan(i, np.asarray(alignment.homographies[i], np.float64)))
     return plans
 
 

@@ -16,6 +16,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from difftex.parallel import fill_rows, map_in_order
+
 from .envelope import Combined, lowpass_noise_factor, masked_lowpass
 from .noise_model import FrameNoise
 
@@ -165,15 +167,26 @@ def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
     over several reference pixels, so its low band keeps more of it)."""
     lows = np.empty_like(stack)
     low_valid = np.empty_like(valid)
-    for i in range(stack.shape[0]):
+
+    def low_band(i: int) -> None:
         lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], band_sigma)
+
+    for _ in map_in_order(low_band, range(stack.shape[0])):  # frames in threads
+        pass
     low_valid &= valid
     factor = np.minimum(1.0, lowpass_noise_factor(band_sigma) / np.sqrt(res))
     if shared_by_frames(sigma):  # the median of s x f_k is s x the median of f_k (s >= 0)
         low_sigma_map = sigma[0] * np.median(factor, axis=0)[..., None]
     else:
         low_sigma_map = np.median(sigma * factor[..., None], axis=0)
-    glare = glare_scale_map(lows, low_valid, low_sigma_map, noise_excess_weight)
+    glare = np.empty(lows.shape[1:], np.float32)
+
+    def rows(part: slice) -> None:  # per pixel: the rows in threads give the same map
+        glare[part] = glare_scale_map(
+            lows[:, part], low_valid[:, part], low_sigma_map[part], noise_excess_weight
+        )
+
+    fill_rows(rows, lows.shape[1])
     return glare, low_valid.sum(axis=0) >= 2
 
 
@@ -263,9 +276,12 @@ def emg_composite(
         )
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
-    agree = (valid & (np.abs(stack - value[None]) <= k * noise_sd(noise(value))).all(axis=3)).sum(
-        axis=0
-    )
+    within = np.abs(stack - value[None]) <= k * noise_sd(noise(value))
+    agreeing = valid.copy()
+    for c in range(within.shape[3]):  # in every channel (``all(axis=3)`` reduces slowly)
+        agreeing &= within[..., c]
+    del within
+    agree = agreeing.sum(axis=0)
     if (e0, e1) == (0, height):
         return Combined(value, agree, covered)
     # back to the band's rows; rows outside [e0, e1) are not kept by the caller

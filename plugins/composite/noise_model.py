@@ -148,8 +148,9 @@ def estimate_noise(
     if use.sum() < bins * 20:
         return None
     data = np.where(valid[..., None], stack, np.nan)[:, use]  # (N, P, 3)
-    med = np.nanmedian(data, axis=0)
-    mad = np.nanmedian(np.abs(data - med[None]), axis=0) * MAD_TO_SIGMA
+    count = np.broadcast_to(n[use][:, None], data.shape[1:])  # valid samples per column
+    med = nanmedian_of_columns(data, count)
+    mad = nanmedian_of_columns(np.abs(data - med[None]), count) * MAD_TO_SIGMA
     med, mad = med.ravel(), mad.ravel()
     # MAD of n samples under-estimates sd slightly for small n; finite-sample factor
     finite = np.isfinite(med) & np.isfinite(mad) & (med < 0.95)
@@ -175,6 +176,24 @@ def estimate_noise(
     return NoiseModel(
         math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone, "data"
     )
+
+
+def nanmedian_of_columns(data: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(data, axis=0)``, bit for bit, for ``data`` whose column ``j`` holds
+    ``count[j]`` numbers and NaN elsewhere (NaN where it holds none, without a warning).
+
+    Why: for fewer than 600 rows numpy takes a masked array's median, which sorts through
+    ``np.ma`` (5 of the 7 s of a 5 MP capture's noise estimate); here one plain sort puts the
+    NaNs last and the middle numbers are read off by ``count``, summed and halved in the
+    data's type as ``np.ma.median`` does."""
+    ordered = np.sort(data, axis=0)
+    count = np.asarray(count)
+    high = count // 2
+    low = np.where(count % 2 == 1, high, np.maximum(high - 1, 0))
+    pair = np.take_along_axis(ordered, np.stack([low, high]), 0)
+    median = pair[0] + pair[1]
+    median /= 2  # exact
+    return median
 
 
 class FrameNoise:
@@ -269,6 +288,7 @@ __all__ = [
     "quantisation_variance",
     "sensor_noise",
     "estimate_noise",
+    "nanmedian_of_columns",
     "capture_noise",
     "MAD_TO_SIGMA",
 ]
