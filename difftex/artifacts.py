@@ -51,6 +51,10 @@ class Selection(Artifact):
         return cls(indices=list(meta["indices"]), info=meta.get("info", {}))
 
 
+#: ``Alignment.info[i]["support"]`` of a homography only the orientation prior vouches for
+PRIOR_ONLY = "orientation prior only"
+
+
 @dataclass
 class Alignment(Artifact):
     """Per-frame homographies (frame -> reference); ``dropped`` gives each failed frame's reason.
@@ -60,6 +64,9 @@ class Alignment(Artifact):
     per-frame details (matches, inliers, residual). ``inliers`` (optional) holds, per frame,
     the feature matches its homography was fitted to as float32 (K, 4) rows (frame x, y,
     reference x, y): a later refinement checks that it stays consistent with them.
+    ``info[i]["support"] == PRIOR_ONLY`` marks a homography that no feature match supports
+    (an orientation prior and an image correlation found it): a refinement that cannot
+    converge on it has nothing else to fall back on and drops the frame.
     """
 
     kind: ClassVar[str] = "alignment"

@@ -13,6 +13,7 @@ from difftex.geometry import project_points
 from difftex.plugins.align import ecc
 from difftex.plugins.align.ecc import (
     EccRefiner,
+    ecc_agreement,
     ecc_crop_boxes,
     refine_ecc_pyramid,
     residual_misalignment,
@@ -193,6 +194,47 @@ def test_ecc_on_the_region_s_box_is_ecc_on_the_whole_images(sim_capture, monkeyp
         assert error_px(capture, i, H_box) < 0.1
 
 
+def test_the_guard_s_agreement_and_the_residual_on_the_region_s_box_are_the_whole_images(
+    sim_capture, monkeypatch
+):
+    """ecc_agreement and residual_misalignment over a region read only its box (and the part
+    of the frame that maps onto it): the same figures as on the whole images, for a right and
+    a 0.7 px nudged homography. (This capture is small: any saving is taken, so that a box is
+    cut.)"""
+    monkeypatch.setattr(ecc, "CROP_MAX_AREA", 1.0)
+    capture = open_capture(sim_capture)
+    reference = capture.load_grey(0)
+    region, _ = sample_region(capture.load(0))
+    nudge = np.array([[1, 0, 0.7], [0, 1, -0.3], [0, 0, 1.0]])
+    cut = []
+    real_crop = ecc.crop_to_region
+
+    def spy(frame, ref, *args):
+        out = real_crop(frame, ref, *args)
+        cut.append(out[1].size < ref.size)
+        return out
+
+    figures = {}
+    for crop in (True, False):
+        monkeypatch.setattr(
+            ecc, "crop_to_region", spy if crop else lambda f, r, reg, hs, sd: (f, r, reg, hs)
+        )
+        for i in (2, 4):
+            true = np.asarray(capture.truth.homographies[i], np.float64)
+            frame = capture.load_grey(i)
+            figures[crop, i] = (
+                ecc_agreement(frame, reference, [true, nudge @ true], region),
+                residual_misalignment(frame, reference, nudge @ true, region),
+            )
+    assert cut and all(cut), "the sample's box is the point of this test"
+    for i in (2, 4):
+        (agree_box, residual_box), (agree_whole, residual_whole) = figures[True, i], figures[False, i]
+        np.testing.assert_allclose(agree_box, agree_whole, atol=1e-4)
+        assert agree_box[0] > agree_box[1]  # the nudge lowers the agreement
+        assert residual_box["residual_cells"] == residual_whole["residual_cells"] > 0
+        assert abs(residual_box["residual_px"] - residual_whole["residual_px"]) < 0.01
+        assert 0.5 < residual_box["residual_px"] < 1.0  # the 0.76 px nudge is seen
+
 def test_residual_measures_a_known_shift(sim_capture):
     capture = open_capture(sim_capture)
     reference = capture.load(0)
@@ -316,3 +358,79 @@ def test_ecc_on_a_large_frame_stops_a_level_above_full_resolution(sim_capture, m
         H, corr = refine_ecc_pyramid(capture.load(i), reference, H0, region)
         assert error_px(capture, i, H) < 0.1 and corr > 0.8
     assert seen and max(seen) <= limit
+
+
+def test_guided_checks_stop_at_their_max_side_with_the_same_coarse_levels():
+    """matcher.guided's guide_ecc_max_side drops the pyramid's finest levels and keeps the
+    coarse ones ECC would start from (never fewer than one); null keeps the whole pyramid."""
+    from difftex.plugins.align.guided import CHECK_LEVELS, check_pyramid
+
+    assert check_pyramid(960, 720, None) == (CHECK_LEVELS, None)
+    assert check_pyramid(960, 720, 2048) == (CHECK_LEVELS, 2048)  # no level above it
+    assert check_pyramid(960, 720, 640) == (CHECK_LEVELS - 1, 640)  # stops at 480 px
+    assert check_pyramid(960, 720, 300) == (CHECK_LEVELS - 2, 300)  # 240 px
+    assert check_pyramid(960, 720, 64) == (1, 64)
+    # a 5 MP frame: ECC's own finest level is already a halving (1296 px); 640 px is 2 more
+    assert check_pyramid(2592, 1944, 640) == (1, 640)
+    assert check_pyramid(2592, 1944, 1400) == (CHECK_LEVELS, 1400)
+
+
+def test_guided_check_with_a_max_side_refines_below_it_and_lands_within_a_pixel(
+    sim_capture, monkeypatch
+):
+    """The guided check's ECC with guide_ecc_max_side sees no image larger than it and still
+    brings a 1.5 px nudge of the true homography within 0.25 px (half-resolution ECC), the
+    candidate's decision unchanged."""
+    from difftex.plugins.align import guided
+
+    capture = open_capture(sim_capture)
+    limit = max(capture.width, capture.height) // 2 + 8
+    seen = []
+    real = ecc.cv2.findTransformECCWithMask
+
+    def spy(template, image, *args):
+        seen.append(max(template.shape + image.shape))
+        return real(template, image, *args)
+
+    monkeypatch.setattr(ecc.cv2, "findTransformECCWithMask", spy)
+    reference = capture.load_grey(0)
+    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    i = 4
+    H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
+    best = guided.best_candidate(
+        capture.load_grey(i), reference, {"sift": H0}, capture.width, capture.height,
+        max_side=limit,
+    )
+    assert best is not None and best[0] == "sift"
+    assert error_px(capture, i, H0) > 1.0
+    assert error_px(capture, i, best[1]) < 0.25
+    assert seen and max(seen) <= limit
+
+
+def test_the_reference_is_segmented_once_per_content(sim_capture, monkeypatch):
+    """The refinement and the compositor both find the sample in the reference: the second
+    ask (a new array, the same pixels) reuses the first's segmentation; other pixels are
+    segmented anew; each caller gets its own copy."""
+    calls = []
+    real = ecc.segment_floodfill
+
+    def counting(image, *args, **kwargs):
+        calls.append(image.shape)
+        return real(image, *args, **kwargs)
+
+    monkeypatch.setattr(ecc, "segment_floodfill", counting)
+    monkeypatch.setattr(ecc, "_SEGMENTATIONS", type(ecc._SEGMENTATIONS)())
+    capture = open_capture(sim_capture)
+    first, how = sample_region(capture.load(0), 0)
+    again, _ = sample_region(capture.load(0).copy(), 8)
+    assert len(calls) == 1 and how.startswith("sample")
+    assert again.sum() > first.sum()  # the margin is applied to the kept mask
+    expected = first.copy()
+    first[:] = False  # a caller's copy: the kept mask is untouched
+    assert np.array_equal(sample_region(capture.load(0), 0)[0], expected)
+    assert np.array_equal(expected, real(capture.load(0)).mask)
+    assert len(calls) == 1
+    other = capture.load(0)
+    other[:20] = 0.0
+    sample_region(other, 0)
+    assert len(calls) == 2

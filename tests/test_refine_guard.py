@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from difftex.artifacts import Alignment
+from difftex.artifacts import PRIOR_ONLY, Alignment
 from difftex.capture import open_capture
 from difftex.plugins.align.ecc import (
     EccConfig,
@@ -70,6 +70,29 @@ def test_periodic_texture_one_period_off_is_rejected():
     assert abs(entry["feature_error_px_refined"] - 4.0) < 0.2
     assert entry["agreement_refined"] > entry["agreement_unrefined"]
 
+
+@pytest.mark.parametrize("support", [None, PRIOR_ONLY])
+def test_a_homography_only_the_prior_supports_is_dropped_when_ecc_cannot_refine_it(support):
+    """A flat frame gives ECC nothing to converge on. A homography the features found keeps
+    its place (the guard never drops such a frame); one only the orientation prior vouches
+    for (matcher.guided's correlation candidate: on a repeated texture it can lock one
+    period off) is dropped, with the reason; a refinement that converges keeps either."""
+    reference = np.full((H_, W_), 0.4, np.float32)
+    entry = {} if support is None else {"support": support}
+    reason, H = refine_frame(
+        reference.copy(), reference, np.eye(3), EVERYWHERE, W_, H_, EccConfig(), entry
+    )
+    if support is None:
+        assert reason is None
+        np.testing.assert_allclose(H, np.eye(3))
+        assert entry["refine_status"].startswith("rejected: ECC refinement failed")
+    else:
+        assert H is None and "only the orientation prior" in entry["refine_status"]
+        assert reason.startswith("ECC refinement failed") and "orientation prior" in reason
+    textured, frame, _ = periodic_pair()
+    entry = {} if support is None else {"support": support}
+    reason, H = refine_frame(frame, textured, np.eye(3), EVERYWHERE, W_, H_, EccConfig(), entry)
+    assert reason is None and H is not None and entry["refined"] is True
 
 def test_a_shifted_homography_lowers_the_agreement():
     """On a random texture, a homography 1.5 px off correlates worse than the true one, by the
@@ -228,6 +251,7 @@ def test_guided_refuses_a_prior_candidate_that_ecc_carried_away(
         assert drift < limit
         assert decision == "prior" and out.aligned == [0, 2]
         np.testing.assert_allclose(out.homographies[2], carried)
+        assert out.info[2]["support"] == PRIOR_ONLY  # the refinement must confirm it or drop it
         return
     assert drift > limit
     assert decision == "no candidate converged" and out.aligned == [0]

@@ -38,16 +38,19 @@ lengths, in reference pixels, go to ``Alignment.info[i]`` (``residual_px``,
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import re
+import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
 
-from difftex.artifacts import Alignment
+from difftex.artifacts import PRIOR_ONLY, Alignment
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.geometry import homography_defect, project_points, resize_transform, warp_to_reference
@@ -64,11 +67,12 @@ from .matcher_params import MAX_SCALE
 ECC_MAX_SIDE = 2048
 
 
-def finest_level(width: int, height: int) -> int:
+def finest_level(width: int, height: int, max_side: int | None = None) -> int:
     """The pyramid level ECC stops at: the least k with ``max(width, height) / 2^k`` at most
-    :data:`ECC_MAX_SIDE`."""
+    ``max_side`` (None: :data:`ECC_MAX_SIDE`)."""
+    limit = ECC_MAX_SIDE if max_side is None else max_side
     k = 0
-    while max(width, height) / 2**k > ECC_MAX_SIDE:
+    while max(width, height) / 2**k > limit:
         k += 1
     return k
 
@@ -82,15 +86,46 @@ def pyramid_levels(width: int, height: int, levels: int, coarsest: int = 64) -> 
     return n
 
 
+#: reference segmentations kept by content (the refinement and the compositor both ask)
+_SEGMENTATIONS: OrderedDict = OrderedDict()
+_SEGMENTATIONS_KEPT = 2
+_SEGMENTATIONS_LOCK = threading.Lock()
+
+
+def reference_segmentation(reference: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+    """``(mask, None)``: the flood-fill segmentation of ``reference``, or ``(None, why)`` when
+    it fails; a fresh copy of a result kept by the image's content (its digest, shape and
+    type), so a second stage of the same run does not segment the same frame again (at 5 MP
+    2.3 s each; hashing the image is 1/40 of it)."""
+    image = np.ascontiguousarray(reference)
+    key = (
+        hashlib.blake2b(image.data, digest_size=16).hexdigest(),
+        image.shape,
+        image.dtype.str,
+    )
+    with _SEGMENTATIONS_LOCK:
+        kept = _SEGMENTATIONS.get(key)
+    if kept is None:
+        try:
+            kept = (segment_floodfill(reference).mask, None)
+        except SegmentationError as exc:
+            kept = (None, str(exc))
+        with _SEGMENTATIONS_LOCK:
+            _SEGMENTATIONS[key] = kept
+            while len(_SEGMENTATIONS) > _SEGMENTATIONS_KEPT:
+                _SEGMENTATIONS.popitem(last=False)
+    mask, failure = kept
+    return (None if mask is None else mask.copy()), failure
+
+
 def sample_region(reference: np.ndarray, margin_px: int = 8) -> tuple[np.ndarray, str]:
     """Bool mask of the sample in the reference frame (flood-fill segmentation of the frame
     itself, highlights and all), dilated by ``margin_px`` (negative: eroded), and how it was
     found; the whole image when segmentation fails or finds less than 2 % of it."""
     h, w = reference.shape[:2]
-    try:
-        mask = segment_floodfill(reference).mask
-    except SegmentationError as exc:
-        return np.ones((h, w), bool), f"whole image (segmentation failed: {exc})"
+    mask, failure = reference_segmentation(reference)
+    if mask is None:
+        return np.ones((h, w), bool), f"whole image (segmentation failed: {failure})"
     if mask.mean() < 0.02:
         return np.ones((h, w), bool), "whole image (segmentation found too little)"
     if margin_px:
@@ -125,6 +160,7 @@ def refine_ecc_pyramid(
     eps: float = 1e-6,
     hp_sigma: float = 3.0,
     gauss_size: int = 3,
+    max_side: int | None = None,
 ) -> tuple[np.ndarray, float]:
     """Reference function: ``H`` (frame -> reference) refined by ECC on a pyramid.
 
@@ -133,11 +169,13 @@ def refine_ecc_pyramid(
     reduced (``INTER_AREA``), grey, high-passed (``hp_sigma`` px of that level), saturated
     pixels masked, and ``cv2.findTransformECCWithMask`` (homography motion) refines the
     homography conjugated to that level. Returns ``(H_refined, correlation)`` at full
-    resolution; raises :class:`EccFailure` if a level does not converge.
+    resolution; raises :class:`EccFailure` if a level does not converge. ``max_side``: the
+    finest level is the largest halving whose long side is at most this (None:
+    :data:`ECC_MAX_SIDE`); ``levels`` are counted from there.
     """
     ref_g, img_g = as_grey(reference), as_grey(frame)
     rh, rw = ref_g.shape
-    finest = finest_level(rw, rh)
+    finest = finest_level(rw, rh, max_side)
     n = pyramid_levels(rw // 2**finest, rh // 2**finest, levels) + finest
     H = np.asarray(H, np.float64) / H[2, 2]
     opts = (iterations, eps, hp_sigma, gauss_size, finest)
@@ -225,6 +263,37 @@ def ecc_crop_boxes(
     return ref_box, frame_box
 
 
+def crop_to_region(
+    frame: np.ndarray,
+    reference: np.ndarray,
+    region: np.ndarray,
+    homographies: list[np.ndarray],
+    filter_sd: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """``(frame, reference, region, homographies)`` cut to what a measurement over ``region``
+    reads: the region's bounding box in the reference and the part of the frame that maps onto
+    it (:func:`ecc_crop_boxes` for the first homography, with the margin of Gaussians of up
+    to ``filter_sd`` px), the homographies conjugated to the crops; the inputs unchanged when
+    the crop would save little.
+
+    Why: the refinement's guard and its residual measurement warp and filter the whole frame
+    once or twice per frame, though they look at the sample only (at 5 MP 0.6-0.9 s a frame,
+    more than ECC itself). The homographies compared differ by a few pixels at most (the
+    refinement's shift is bounded), inside the frame box's own margin."""
+    boxes = ecc_crop_boxes(region, homographies[0], frame.shape[1::-1], 1, filter_sd)
+    if boxes is None:
+        return frame, reference, region, list(homographies)
+    (rx0, ry0, rx1, ry1), (fx0, fy0, fx1, fy1) = boxes
+    T_r = np.array([[1.0, 0, -rx0], [0, 1.0, -ry0], [0, 0, 1.0]])
+    F_inv = np.array([[1.0, 0, fx0], [0, 1.0, fy0], [0, 0, 1.0]])
+    return (
+        frame[fy0:fy1, fx0:fx1],
+        reference[ry0:ry1, rx0:rx1],
+        np.asarray(region, bool)[ry0:ry1, rx0:rx1],
+        [T_r @ np.asarray(H, np.float64) @ F_inv for H in homographies],
+    )
+
+
 def _ecc_levels(img_g, ref_g, H, region, n, iterations, eps, hp_sigma, gauss_size, finest=0):
     """:func:`refine_ecc_pyramid`'s levels on grey images (levels ``n - 1`` down to
     ``finest``, coarse to fine; level l is reduced 2^l)."""
@@ -297,6 +366,10 @@ def ecc_agreement(
     there (NaN when fewer than 64 pixels are common or an image is flat).
     """
     ref_g, img_g = as_grey(reference), as_grey(frame)
+    if region is not None:  # only the region's box is compared (the same pixels, less work)
+        img_g, ref_g, region, homographies = crop_to_region(
+            img_g, ref_g, region, homographies, hp_sigma + gauss_size
+        )
     h, w = ref_g.shape
     common = np.ones((h, w), bool) if region is None else np.asarray(region, bool).copy()
     common &= ref_g < SATURATED
@@ -421,6 +494,8 @@ def residual_misalignment(
     is not the plane, shows as displacement in some cells.
     """
     ref_g, img_g = as_grey(reference), as_grey(frame)
+    if region is not None:  # only the region's box is measured (the same cells, less work)
+        img_g, ref_g, region, (H,) = crop_to_region(img_g, ref_g, region, [H], hp_sigma + 1)
     h, w = ref_g.shape
     region = np.ones((h, w), bool) if region is None else np.asarray(region, bool)
     warped, valid = warp_to_reference(img_g, H, (w, h))
@@ -513,13 +588,26 @@ def refine_frame(
     Guarded (``config.guard``): a refinement that fails, leaves the plane (when ``H0`` was on
     it), moves the sample beyond ``max_shift_px``, fails :func:`guard_refinement` against the
     feature inliers ``points``, or leaves a residual above ``max_residual_px`` larger than
-    ``H0``'s is rejected: the frame keeps ``H0`` (never dropped) and
-    ``entry["refine_status"]`` says why. Unguarded: such a frame is dropped (no H, or the
-    refined H when only the residual is too large)."""
+    ``H0``'s is rejected: the frame keeps ``H0`` and ``entry["refine_status"]`` says why.
+    Except for an ``H0`` nothing but the orientation prior supports (``entry["support"]`` is
+    :data:`~difftex.artifacts.PRIOR_ONLY`): when ECC fails, leaves the plane or jumps on it,
+    the frame is dropped, as nothing confirms it (a repeated texture: the correlation with the
+    prior can lock one tile period off and still score NCC 0.98; measured on metal_16bit,
+    frame 27, 55 px off). Unguarded: such frames are dropped (no H, or the refined H when
+    only the residual is too large)."""
+    unsupported = entry.get("support") == PRIOR_ONLY
 
-    def reject(why: str, H_dropped: np.ndarray | None = None):
+    def reject(why: str, H_dropped: np.ndarray | None = None, confirms: bool = True):
         if not config.guard:
             return why, H_dropped
+        if unsupported and not confirms:
+            entry["refined"] = False
+            entry["refine_status"] = f"dropped: {why}, and only the orientation prior supports it"
+            return (
+                f"{why}; nothing but the orientation prior supports its homography "
+                f"(a repeated texture can match one period off)",
+                None,
+            )
         entry["refined"] = False
         entry["refine_status"] = f"rejected: {why}"
         entry.update(residual_misalignment(image, reference, H0, region))
@@ -537,20 +625,21 @@ def refine_frame(
             hp_sigma=config.hp_sigma,
         )
     except EccFailure as exc:
-        return reject(f"ECC refinement failed: {exc}")
+        return reject(f"ECC refinement failed: {exc}", confirms=False)
     entry["ecc_correlation"] = round(corr, 5)
     defect = homography_defect(H, width, height, max_scale=config.max_scale)
     if (
         defect is not None
         and homography_defect(H0, width, height, max_scale=config.max_scale) is None
     ):
-        return reject(f"ECC refinement left the plane: {defect}")
+        return reject(f"ECC refinement left the plane: {defect}", confirms=False)
     shift = region_shift(H0, H, region)
     entry["refine_shift_px"] = round(shift, 4)
     if shift > config.max_shift_px:
         return reject(
             f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
-            f"{config.max_shift_px:g}): it converged elsewhere"
+            f"{config.max_shift_px:g}): it converged elsewhere",
+            confirms=False,
         )
     if config.guard:
         why = guard_refinement(image, reference, H0, H, region, points, config.hp_sigma, entry)

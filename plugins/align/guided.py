@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from difftex import run_warnings
-from difftex.artifacts import Alignment, Selection
+from difftex.artifacts import PRIOR_ONLY, Alignment, Selection
 from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.geometry import (
@@ -33,7 +33,7 @@ from difftex.geometry import (
 from difftex.imaging import as_grey, high_pass
 from difftex.params import Param
 
-from .ecc import EccFailure, ecc_agreement, ecc_threads, refine_ecc_pyramid
+from .ecc import EccFailure, ecc_agreement, ecc_threads, finest_level, refine_ecc_pyramid
 from .matcher import SiftMatcher
 
 
@@ -139,6 +139,7 @@ class GuideConfig:
     always_challenge: bool = False
     working_size: int = 320
     min_unconfirmed_agreement: float | None = 0.3
+    ecc_max_side: int | None = None
 
     @classmethod
     def from_params(cls, p: dict) -> GuideConfig:
@@ -147,7 +148,22 @@ class GuideConfig:
             p["always_challenge"],
             p["guide_working_size"],
             p["min_unconfirmed_agreement"],
+            p["guide_ecc_max_side"],
         )
+
+
+#: pyramid levels of the checks' ECC refinement when it stops at ECC's own finest level
+CHECK_LEVELS = 3
+
+
+def check_pyramid(width: int, height: int, max_side: int | None) -> tuple[int, int | None]:
+    """``(levels, max_side)`` of the checks' ECC: the pyramid of :data:`CHECK_LEVELS` levels
+    that ends at ECC's own finest level (:func:`.ecc.finest_level`), without the levels finer
+    than ``max_side`` (None: all of them); at least its coarsest level is kept."""
+    if max_side is None:
+        return CHECK_LEVELS, None
+    dropped = finest_level(width, height, max_side) - finest_level(width, height)
+    return max(1, CHECK_LEVELS - max(0, dropped)), max_side
 
 
 def best_candidate(
@@ -157,14 +173,20 @@ def best_candidate(
     width: int,
     height: int,
     admissible=None,
+    max_side: int | None = None,
 ) -> tuple[str, np.ndarray, float] | None:
     """The candidate homography (by name) with the highest ECC correlation over the whole
     image once refined, as ``(name, refined H, correlation)``; None if none converges on the
-    plane. ``admissible(name, refined H)``, if given, may refuse a refined candidate."""
+    plane. ``admissible(name, refined H)``, if given, may refuse a refined candidate.
+    ``max_side``: the refinement stops at this long side (:func:`check_pyramid`)."""
     best = None
+    h, w = reference.shape[:2]
+    levels, max_side = check_pyramid(w, h, max_side)
     for name, H in candidates.items():
         try:
-            H_ref, corr = refine_ecc_pyramid(image, reference, H, None, levels=3)
+            H_ref, corr = refine_ecc_pyramid(
+                image, reference, H, None, levels=levels, max_side=max_side
+            )
         except EccFailure:
             continue
         if homography_defect(H_ref, width, height) is not None:
@@ -271,7 +293,13 @@ class _Guidance:
             return False
 
         best = best_candidate(
-            image, self.reference, candidates, capture.width, capture.height, admissible
+            image,
+            self.reference,
+            candidates,
+            capture.width,
+            capture.height,
+            admissible,
+            self.config.ecc_max_side,
         )
         if best is None:
             return self.unconfirmed(image, i, disagreement, entry)
@@ -315,6 +343,7 @@ class _Guidance:
                 # not the features' homography: their inliers no longer vouch for it
                 self.inliers.pop(i, None)
                 self.dropped.pop(i, None)
+                self.info.setdefault(i, {})["support"] = PRIOR_ONLY
         return decision
 
 
@@ -367,6 +396,19 @@ class GuidedSiftMatcher(SiftMatcher):
             "(null: keep it)",
             minimum=-1.0,
             maximum=1.0,
+            nullable=True,
+        ),
+        Param(
+            "guide_ecc_max_side",
+            "int",
+            None,
+            "the checks' ECC refinement (which compares the candidates and replaces the "
+            "chosen one's homography) stops at the pyramid level whose long side is at most "
+            "this; null: at ECC's own finest level. For a pipeline whose next stage refines "
+            "every homography again (aligner.refine_ecc): the finest level is the check's "
+            "cost and not its decision",
+            minimum=64,
+            maximum=8192,
             nullable=True,
         ),
     )
