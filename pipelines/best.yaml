@@ -12,6 +12,10 @@ stages:
     with: {count: 30}
   - id: align
     use: matcher.guided
+    # the checks' ECC stops at 640 px: refine (next) refines every homography at full
+    # resolution on the sample (960x720 train seeds: the same figures within 2 %, align
+    # 1-6 s faster; docs/best.md)
+    with: {guide_ecc_max_side: 640}
   - id: refine
     use: aligner.refine_ecc
   - id: score
@@ -29,8 +33,11 @@ stages:
   - id: fit
     use: fitter.annealing_opencl
     # edges refined on the reference frame itself (no resampled, softened outline) by
-    # linear-radiance coverage
-    with: {restarts: 7, iterations: 200, refine_image: reference, refine_method: coverage}
+    # linear-radiance coverage; an edge the search could not place is searched again twice
+    # as far (a rectangle turned by the IMU's error lies 5-7 px inside at one end: at
+    # 960x720-1280x960 train seeds and 5 MP, corners 1.2-3.0 -> 0.05-0.08 px; docs/best.md)
+    with: {restarts: 7, iterations: 200, refine_image: reference, refine_method: coverage,
+           refine_retry_factor: 2}
   - id: reproject
     use: reprojector.opencl
     inputs: {diffuse: composite.diffuse_flat}   # the texture is flat (no vignetting)

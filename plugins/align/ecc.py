@@ -590,11 +590,13 @@ def refine_frame(
     feature inliers ``points``, or leaves a residual above ``max_residual_px`` larger than
     ``H0``'s is rejected: the frame keeps ``H0`` and ``entry["refine_status"]`` says why.
     Except for an ``H0`` nothing but the orientation prior supports (``entry["support"]`` is
-    :data:`~difftex.artifacts.PRIOR_ONLY`): when ECC fails, leaves the plane or jumps on it,
-    the frame is dropped, as nothing confirms it (a repeated texture: the correlation with the
-    prior can lock one tile period off and still score NCC 0.98; measured on metal_16bit,
-    frame 27, 55 px off). Unguarded: such frames are dropped (no H, or the refined H when
-    only the residual is too large)."""
+    :data:`~difftex.artifacts.PRIOR_ONLY`): when ECC does not converge on it at all, the frame
+    is dropped, as nothing confirms it (a repeated texture: the correlation with the prior can
+    lock one tile period off and still score NCC 0.98; measured on metal_16bit, frame 27,
+    55 px off, whose ECC fails; the 69 right prior-only frames of 20 captures all converged).
+    A jump beyond ``max_shift_px`` keeps ``H0`` as for any frame: on varnished wood in sun
+    every prior-only frame jumps, and dropping them left no frame. Unguarded: such frames are
+    dropped (no H, or the refined H when only the residual is too large)."""
     unsupported = entry.get("support") == PRIOR_ONLY
 
     def reject(why: str, H_dropped: np.ndarray | None = None, confirms: bool = True):
@@ -632,14 +634,13 @@ def refine_frame(
         defect is not None
         and homography_defect(H0, width, height, max_scale=config.max_scale) is None
     ):
-        return reject(f"ECC refinement left the plane: {defect}", confirms=False)
+        return reject(f"ECC refinement left the plane: {defect}")
     shift = region_shift(H0, H, region)
     entry["refine_shift_px"] = round(shift, 4)
     if shift > config.max_shift_px:
         return reject(
             f"ECC refinement moved the sample {shift:.1f} px (max_shift_px "
-            f"{config.max_shift_px:g}): it converged elsewhere",
-            confirms=False,
+            f"{config.max_shift_px:g}): it converged elsewhere"
         )
     if config.guard:
         why = guard_refinement(image, reference, H0, H, region, points, config.hp_sigma, entry)
