@@ -228,12 +228,16 @@ def test_the_guard_s_agreement_and_the_residual_on_the_region_s_box_are_the_whol
             )
     assert cut and all(cut), "the sample's box is the point of this test"
     for i in (2, 4):
-        (agree_box, residual_box), (agree_whole, residual_whole) = figures[True, i], figures[False, i]
+        (agree_box, residual_box), (agree_whole, residual_whole) = (
+            figures[True, i],
+            figures[False, i],
+        )
         np.testing.assert_allclose(agree_box, agree_whole, atol=1e-4)
         assert agree_box[0] > agree_box[1]  # the nudge lowers the agreement
         assert residual_box["residual_cells"] == residual_whole["residual_cells"] > 0
         assert abs(residual_box["residual_px"] - residual_whole["residual_px"]) < 0.01
         assert 0.5 < residual_box["residual_px"] < 1.0  # the 0.76 px nudge is seen
+
 
 def test_residual_measures_a_known_shift(sim_capture):
     capture = open_capture(sim_capture)
@@ -398,7 +402,11 @@ def test_guided_check_with_a_max_side_refines_below_it_and_lands_within_a_pixel(
     i = 4
     H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
     best = guided.best_candidate(
-        capture.load_grey(i), reference, {"sift": H0}, capture.width, capture.height,
+        capture.load_grey(i),
+        reference,
+        {"sift": H0},
+        capture.width,
+        capture.height,
         max_side=limit,
     )
     assert best is not None and best[0] == "sift"

@@ -94,6 +94,7 @@ def test_a_homography_only_the_prior_supports_is_dropped_when_ecc_cannot_refine_
     reason, H = refine_frame(frame, textured, np.eye(3), EVERYWHERE, W_, H_, EccConfig(), entry)
     assert reason is None and H is not None and entry["refined"] is True
 
+
 def test_a_shifted_homography_lowers_the_agreement():
     """On a random texture, a homography 1.5 px off correlates worse than the true one, by the
     measure ECC optimises; the guard refuses it without feature points."""

@@ -208,7 +208,6 @@ def test_noise_estimated_from_data_matches_the_sensor(highlight_capture):
     assert rec["noise_model"]["source"] == "data"
 
 
-
 @pytest.mark.parametrize("frames", [1, 2, 3, 4, 7, 30])
 def test_nanmedian_of_columns_is_numpy_s_nanmedian_bit_for_bit(frames):
     """The noise estimate's medians read off one sort equal np.nanmedian's (masked) ones to
@@ -227,6 +226,7 @@ def test_nanmedian_of_columns_is_numpy_s_nanmedian_bit_for_bit(frames):
     assert got.dtype == expected.dtype == np.float32
     assert np.array_equal(got, expected, equal_nan=True)
     assert np.isnan(got[:5]).all() and np.isfinite(got[5:][count[5:] > 0]).all()
+
 
 def oblique(image, H_frame_to_ref, squeeze):
     """What a frame whose homography is ``H_frame_to_ref`` records of the reference-space
@@ -611,3 +611,27 @@ def test_region_sample_solves_the_envelope_on_the_sample_s_box_only(sample_on_ba
     assert (
         levels_error(b, diffuse, sample)[0] < levels_error(frames.min(axis=0), diffuse, sample)[0]
     )
+
+
+def test_a_frame_that_no_longer_decodes_is_left_out_with_a_warning(tmp_path):
+    """Frames are checked in threads before the bands are stacked: one whose file is corrupt
+    by then is skipped with its reason, the others composited, the reference first."""
+    rng = np.random.default_rng(3)
+    diffuse = textured_diffuse(rng)
+    frames = [record(diffuse + blob(12 + 11 * k, 20, 7, 0.5), rng) for k in range(6)]
+    capture = write_capture(tmp_path / "capture", frames, {"sensor": sensor_block()})
+    (tmp_path / "capture" / "frames" / "0004.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    n = len(capture.frames)
+    alignment = Alignment(homographies={i: np.eye(3) for i in range(n)})
+    scores = Scores(ncc={i: 1.0 for i in range(n)}, kept=list(range(n)))
+    ctx = StageContext("composite", RobustMinCompositor.defaults(), seed=0)
+    out = RobustMinCompositor().run(ctx, capture=capture, alignment=alignment, scores=scores)
+    assert ctx.record["frames_used"] == [0, 1, 2, 3, 5]
+    assert "4" in ctx.record["frames_skipped"]
+    assert any("frame 4 not composited" in w for w in ctx.warnings)
+    # the same as compositing the five good frames alone
+    kept = [frames[i] for i in (0, 1, 2, 3, 5)]
+    alone, _ = run_stage(
+        RobustMinCompositor, write_capture(tmp_path / "five", kept, {"sensor": sensor_block()})
+    )
+    np.testing.assert_allclose(out["diffuse"].pixels, alone["diffuse"].pixels, atol=1e-6)
