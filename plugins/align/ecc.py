@@ -55,6 +55,7 @@ from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from difftex.imaging import SATURATED, as_grey, high_pass
+from difftex.parallel import opencv_single_threaded
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
@@ -809,7 +810,12 @@ class EccRefiner(Stage):
 
         # frames are independent and OpenCV releases the GIL: refined in threads, results
         # taken in frame order (the same as one after another)
-        with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
+        # OpenCV's pool off inside: the warps of the guard and the residual give the same bits
+        # in every run (difftex.parallel.opencv_single_threaded)
+        with (
+            opencv_single_threaded(),
+            ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool,
+        ):
             results = pool.map(refine, todo)
             for i, (reason, H, entry) in zip(
                 todo, ctx.progress(results, len(todo), f"{ctx.stage_id}: ECC")

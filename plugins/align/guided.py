@@ -31,6 +31,7 @@ from difftex.geometry import (
     warp_to_reference,
 )
 from difftex.imaging import as_grey, high_pass
+from difftex.parallel import opencv_single_threaded
 from difftex.params import Param
 
 from .ecc import EccFailure, ecc_agreement, ecc_threads, finest_level, refine_ecc_pyramid
@@ -471,7 +472,11 @@ class GuidedSiftMatcher(SiftMatcher):
         ]
         decisions = {}
         # frames are checked in threads (OpenCV releases the GIL) and kept in frame order
-        with ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool:
+        # OpenCV's pool off inside: warps give the same bits in every run
+        with (
+            opencv_single_threaded(),
+            ThreadPoolExecutor(max_workers=ecc_threads(len(todo))) as pool,
+        ):
             checks = pool.map(guide.check, todo)
             for i, checked in zip(
                 todo, ctx.progress(checks, len(todo), f"{ctx.stage_id}: guiding")

@@ -45,6 +45,7 @@ from difftex.capture import Capture
 from difftex.errors import FrameError, StageError
 from difftex.geometry import resize_transform, warp_to_reference
 from difftex.imaging import as_grey
+from difftex.parallel import opencv_single_threaded
 from difftex.params import Param, StageConfig
 from difftex.stage import Stage
 
@@ -299,8 +300,9 @@ def score_aligned(
             dropped[i] = "ncc undefined (no overlap or no contrast)"
 
     # warps and glare masks on a thread pool (OpenCV releases the GIL), in order; the NCC
-    # after it (1.5 MB a frame held)
-    with ThreadPoolExecutor(max_workers=max(1, min(threads or os.cpu_count() or 1, 8))) as pool:
+    # after it (1.5 MB a frame held); OpenCV's pool off inside: the same bits every run
+    workers = max(1, min(threads or os.cpu_count() or 1, 8))
+    with opencv_single_threaded(), ThreadPoolExecutor(max_workers=workers) as pool:
         prepared = list(progress(pool.map(one, frames)))
     for i, why, result in prepared:
         if result is None:
