@@ -12,10 +12,6 @@ stages:
     with: {count: 30}
   - id: align
     use: matcher.guided
-    # the checks' ECC stops at 640 px: refine (next) refines every homography at full
-    # resolution on the sample (960x720 train seeds: the same figures within 2 %, align
-    # 1-6 s faster; docs/best.md)
-    with: {guide_ecc_max_side: 640}
   - id: refine
     use: aligner.refine_ecc
   - id: score
