@@ -405,9 +405,9 @@ class GuidedSiftMatcher(SiftMatcher):
             None,
             "the checks' ECC refinement (which compares the candidates and replaces the "
             "chosen one's homography) stops at the pyramid level whose long side is at most "
-            "this; null: at ECC's own finest level. For a pipeline whose next stage refines "
-            "every homography again (aligner.refine_ecc): the finest level is the check's "
-            "cost and not its decision",
+            "this; null: at ECC's own finest level. Faster (the finest level is most of "
+            "the checks' cost), but a frame whose later refinement is rejected keeps the "
+            "coarser homography (held-out wood in sun at 640: 1.9 px off, docs/best.md)",
             minimum=64,
             maximum=8192,
             nullable=True,
