@@ -635,3 +635,25 @@ def test_a_frame_that_no_longer_decodes_is_left_out_with_a_warning(tmp_path):
         RobustMinCompositor, write_capture(tmp_path / "five", kept, {"sensor": sensor_block()})
     )
     np.testing.assert_allclose(out["diffuse"].pixels, alone["diffuse"].pixels, atol=1e-6)
+
+
+def test_the_vignetting_is_undone_in_bands_with_the_values_of_one_pass(
+    highlight_capture, monkeypatch
+):
+    """BandLoader undoes each frame's vignetting in bands of rows (a 5 MP frame's inverse map
+    is 240 MB of float64): the stack is bit for bit the one of a single pass."""
+    from difftex.plugins.composite import bands
+    from difftex.plugins.composite.exposure import ToneCurve
+
+    capture, _ = highlight_capture
+    H = np.array([[1.01, 0.02, -1.5], [-0.01, 0.99, 2.0], [1e-5, -2e-5, 1.0]])
+
+    def stack(rows, vignetting=0.3):
+        monkeypatch.setattr(bands, "FLATTEN_BAND_ROWS", rows)
+        plans = [bands.FramePlan(i, np.eye(3) if i == 0 else H) for i in range(4)]
+        loader = bands.BandLoader(capture, plans, ToneCurve("srgb"), vignetting, keep_frames=False)
+        return loader.band(3, capture.height - 2, 1, capture.width)[0]
+
+    banded, whole = stack(7), stack(10**6)
+    assert np.array_equal(banded, whole)
+    assert np.abs(whole - stack(7, vignetting=0.0)).max() > 0.003  # the vignetting was undone

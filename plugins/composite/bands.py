@@ -37,6 +37,8 @@ from .resample import KERNELS, prefilter_levels, warp_image
 TEMPORARIES = 6
 #: a gain estimate whose per-channel ratio spread (robust sd) exceeds this is not trusted
 MAX_GAIN_SPREAD = 0.1
+#: rows per band of the vignetting's undoing (:meth:`BandLoader._flatten`)
+FLATTEN_BAND_ROWS = 128
 
 
 @dataclass
@@ -137,9 +139,14 @@ class BandLoader:
         and its exposure gain."""
         cap = self.capture
         if self.vignetting:
-            qx, qy, _ = inverse_map(plan.H, xs, ys)
-            v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
-            warped *= (v_ref / np.maximum(v_frame, 1e-3))[..., None]
+            # in bands of rows: the inverse map and its Jacobian are float64 (at 5 MP a whole
+            # frame's are 240 MB, held by each thread that loads a frame); elementwise, so the
+            # same values
+            for r0 in range(0, warped.shape[0], FLATTEN_BAND_ROWS):
+                part = slice(r0, r0 + FLATTEN_BAND_ROWS)
+                qx, qy, _ = inverse_map(plan.H, xs[part], ys[part])
+                v_frame = vignette_at(qx, qy, cap.width, cap.height, self.vignetting)
+                warped[part] *= (v_ref[part] / np.maximum(v_frame, 1e-3))[..., None]
         warped /= plan.gain.astype(np.float32)
 
     def _whole_frames(self):
