@@ -594,7 +594,8 @@ def refine_frame(
     :data:`~difftex.artifacts.PRIOR_ONLY`): when ECC does not converge on it at all, the frame
     is dropped, as nothing confirms it (a repeated texture: the correlation with the prior can
     lock one tile period off and still score NCC 0.98; measured on metal_16bit, frame 27,
-    55 px off, whose ECC fails; the 69 right prior-only frames of 20 captures all converged).
+    55 px off, whose ECC fails; every right prior-only frame of the nine standard scenes and
+    the six quick train seeds converged).
     A jump beyond ``max_shift_px`` keeps ``H0`` as for any frame: on varnished wood in sun
     every prior-only frame jumps, and dropping them left no frame. Unguarded: such frames are
     dropped (no H, or the refined H when only the residual is too large)."""
