@@ -60,6 +60,16 @@ def high_pass(grey_image: np.ndarray, sigma: float) -> np.ndarray:
     return (grey_image - cv2.GaussianBlur(grey_image, (0, 0), sigma)).astype(np.float32)
 
 
+def in_every_channel(within: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """``where & within.all(axis=-1)`` for a (..., C) bool ``within`` and a (...) ``where``:
+    a pixel's test passed in every channel. One ``&`` per channel: numpy's ``all`` over a
+    3-long last axis is a slow reduction (2.5 s at 5 MP for a 30-frame stack)."""
+    out = np.array(where, dtype=bool, copy=True)
+    for c in range(within.shape[-1]):
+        out &= within[..., c]
+    return out
+
+
 def round_up(n: int, step: int) -> int:
     """The smallest multiple of ``step`` that is at least ``n`` (an OpenCL global work size must
     be a multiple of the work-group size)."""

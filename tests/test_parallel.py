@@ -119,3 +119,14 @@ def test_warps_in_threads_give_the_bits_of_one_thread_under_opencv_single_thread
             )
             assert all(np.array_equal(a, b) for a, b in zip(serial, threaded))
     assert cv2.getNumThreads() == before
+
+
+def test_in_every_channel_is_all_over_the_channels_and_the_mask():
+    from difftex.imaging import in_every_channel
+
+    rng = np.random.default_rng(4)
+    within = rng.random((5, 7, 9, 3)) < 0.8
+    where = rng.random((5, 7, 9)) < 0.9
+    got = in_every_channel(within, where)
+    assert got.dtype == bool and np.array_equal(got, where & within.all(axis=-1))
+    assert not np.shares_memory(got, where)

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import re
 import threading
 from collections import OrderedDict
@@ -55,7 +54,7 @@ from difftex.capture import Capture
 from difftex.errors import StageError
 from difftex.geometry import homography_defect, project_points, resize_transform, warp_to_reference
 from difftex.imaging import SATURATED, as_grey, high_pass
-from difftex.parallel import opencv_single_threaded
+from difftex.parallel import opencv_single_threaded, worker_count
 from difftex.params import Param
 from difftex.stage import Stage, StageContext
 
@@ -139,8 +138,8 @@ def sample_region(reference: np.ndarray, margin_px: int = 8) -> tuple[np.ndarray
 
 def ecc_threads(frames: int) -> int:
     """Threads that refine frames at once: one per CPU core (``os.cpu_count``), at most
-    ``frames``, at least 1."""
-    return max(1, min(frames, os.cpu_count() or 1))
+    ``frames``, at least 1 (:func:`difftex.parallel.worker_count`)."""
+    return worker_count(frames)
 
 
 # --------------------------------------------------------------------------- ECC

@@ -24,6 +24,7 @@ import numpy as np
 from difftex.artifacts import Alignment
 from difftex.capture import Capture
 from difftex.geometry import warp_to_reference
+from difftex.imaging import in_every_channel
 from difftex.parallel import map_in_order, opencv_single_threaded
 
 from .exposure import ToneCurve, frame_gain, vignette_at
@@ -202,10 +203,7 @@ class BandLoader:
             np.copyto(warped, np.float32(0.0), where=~within)
             total += warped
             count += within
-            agreeing = ok.copy()
-            for c in range(within.shape[2]):  # in every channel (``all(axis=2)`` is slow)
-                agreeing &= within[..., c]
-            agree += agreeing
+            agree += in_every_channel(within, ok)
         value = np.where(count > 0, total / np.maximum(count, 1.0), low).astype(np.float32)
         return value, agree, covered
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from difftex.imaging import in_every_channel
 from difftex.parallel import fill_rows, map_in_order
 
 from .envelope import Combined, lowpass_noise_factor, masked_lowpass
@@ -277,11 +278,8 @@ def emg_composite(
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
     within = np.abs(stack - value[None]) <= k * noise_sd(noise(value))
-    agreeing = valid.copy()
-    for c in range(within.shape[3]):  # in every channel (``all(axis=3)`` reduces slowly)
-        agreeing &= within[..., c]
+    agree = in_every_channel(within, valid).sum(axis=0)
     del within
-    agree = agreeing.sum(axis=0)
     if (e0, e1) == (0, height):
         return Combined(value, agree, covered)
     # back to the band's rows; rows outside [e0, e1) are not kept by the caller
