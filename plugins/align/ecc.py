@@ -26,8 +26,11 @@ Otherwise, and when ECC fails, leaves the plane (:func:`~difftex.geometry.homogr
 jumps further than ``max_shift_px`` or leaves a residual above ``max_residual_px`` that the
 unrefined homography does not, the frame keeps its feature homography and
 ``Alignment.info[i]["refine_status"]`` says why (``rejected: lowers agreement``, ``rejected:
-moves away from features``, ...): the refinement never drops a frame the matcher kept. With
-``guard: false`` those frames are dropped with their reason instead (the unguarded behaviour).
+moves away from features``, ...): the refinement never drops a frame the matcher kept, but
+one whose homography nothing but the orientation prior supports (``info[i]["support"]``,
+:data:`~difftex.artifacts.PRIOR_ONLY`) and on which ECC does not converge at all: nothing
+confirms it (:func:`refine_frame`). With ``guard: false`` those frames are dropped with their
+reason instead (the unguarded behaviour).
 
 The residual misalignment is measured independently of ECC (:func:`residual_misalignment`):
 the warped frame and the reference are cut into tiles over the sample, each tile's shift is
