@@ -34,6 +34,24 @@ def material(capture, erode=7):
     return cv2.erode(mask.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
 
 
+#: a true homography pushed 1.5 px right and scaled 1 % about (160, 120)
+NUDGE = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+
+
+def ecc_image_sides(monkeypatch) -> list[int]:
+    """The longest image side of every ``cv2.findTransformECCWithMask`` call from now on
+    (the list fills as ECC runs)."""
+    seen: list[int] = []
+    real = ecc.cv2.findTransformECCWithMask
+
+    def spy(template, image, *args):
+        seen.append(max(template.shape + image.shape))
+        return real(template, image, *args)
+
+    monkeypatch.setattr(ecc.cv2, "findTransformECCWithMask", spy)
+    return seen
+
+
 def error_px(capture, i, H):
     """Mean distance (reference px) over the material between H and the true homography."""
     ys, xs = np.nonzero(material(capture))
@@ -150,7 +168,7 @@ def test_perturbed_homography_recovered(sim_capture):
     region, _ = sample_region(reference)
     i = 4
     true = np.asarray(capture.truth.homographies[i], np.float64)
-    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    nudge = NUDGE
     frame = capture.load(i)
     before = residual_misalignment(frame, reference, nudge @ true, region)
     H, corr = refine_ecc_pyramid(frame, reference, nudge @ true, region)
@@ -171,7 +189,7 @@ def test_ecc_on_the_region_s_box_is_ecc_on_the_whole_images(sim_capture, monkeyp
     capture = open_capture(sim_capture)
     reference = capture.load(0)
     region, _ = sample_region(reference)
-    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    nudge = NUDGE
     corners = np.array([[20.0, 20], [300, 20], [300, 220], [20, 220]])
     results = {}
     for i in (2, 4):
@@ -345,17 +363,10 @@ def test_ecc_on_a_large_frame_stops_a_level_above_full_resolution(sim_capture, m
     monkeypatch.setattr(ecc, "ECC_MAX_SIDE", limit)
     assert ecc.finest_level(capture.width, capture.height) == 1
     assert ecc.finest_level(limit, limit) == 0
-    seen = []
-    real = ecc.cv2.findTransformECCWithMask
-
-    def spy(template, image, *args):
-        seen.append(max(template.shape + image.shape))
-        return real(template, image, *args)
-
-    monkeypatch.setattr(ecc.cv2, "findTransformECCWithMask", spy)
+    seen = ecc_image_sides(monkeypatch)
     reference = capture.load(0)
     region, _ = sample_region(reference)
-    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    nudge = NUDGE
     for i in (2, 4):
         H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
         assert error_px(capture, i, H0) > 1.0
@@ -389,16 +400,9 @@ def test_guided_check_with_a_max_side_refines_below_it_and_lands_within_a_pixel(
 
     capture = open_capture(sim_capture)
     limit = max(capture.width, capture.height) // 2 + 8
-    seen = []
-    real = ecc.cv2.findTransformECCWithMask
-
-    def spy(template, image, *args):
-        seen.append(max(template.shape + image.shape))
-        return real(template, image, *args)
-
-    monkeypatch.setattr(ecc.cv2, "findTransformECCWithMask", spy)
+    seen = ecc_image_sides(monkeypatch)
     reference = capture.load_grey(0)
-    nudge = np.array([[1.01, 0, 1.5 - 0.01 * 160], [0, 1.01, -0.01 * 120], [0, 0, 1.0]])
+    nudge = NUDGE
     i = 4
     H0 = nudge @ np.asarray(capture.truth.homographies[i], np.float64)
     best = guided.best_candidate(
