@@ -7,12 +7,15 @@ verifies each SIFT + RANSAC homography (a wrong one disagrees in rotation and pe
 frame warped by the prediction is registered to the reference by a search over scale with
 phase correlation of the whole images (the sample's outline is unique even when its texture
 repeats), then refined by ECC. Each candidate is scored by the ECC correlation over the whole
-image after refinement, and the better kept.
+image after refinement, and the better kept. A frame SIFT cannot align and on which no candidate
+converges is carried from its correlation candidate by flow tracks and kept when the sample's
+outline agrees under the result (:mod:`.rescue`).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -34,8 +37,16 @@ from difftex.imaging import as_grey, high_pass
 from difftex.parallel import opencv_single_threaded
 from difftex.params import Param
 
-from .ecc import EccFailure, ecc_agreement, ecc_threads, finest_level, refine_ecc_pyramid
+from .ecc import (
+    EccFailure,
+    ecc_agreement,
+    ecc_threads,
+    finest_level,
+    reference_segmentation,
+    refine_ecc_pyramid,
+)
 from .matcher import SiftMatcher
+from .rescue import FLOW_TRACKS, RescueReference, rescue_by_flow
 
 
 def frame_homography_prior(K: np.ndarray, q_frame, q_reference) -> np.ndarray:
@@ -141,15 +152,19 @@ class GuideConfig:
     working_size: int = 320
     min_unconfirmed_agreement: float | None = 0.3
     ecc_max_side: int | None = None
+    min_outline_agreement: float | None = 0.15
+    seed: int = 0
 
     @classmethod
-    def from_params(cls, p: dict) -> GuideConfig:
+    def from_params(cls, p: dict, seed: int = 0) -> GuideConfig:
         return cls(
             p["max_disagreement"],
             p["always_challenge"],
             p["guide_working_size"],
             p["min_unconfirmed_agreement"],
             p["guide_ecc_max_side"],
+            p["min_outline_agreement"],
+            seed,
         )
 
 
@@ -219,6 +234,19 @@ class _Guidance:
         self.dropped = dict(alignment.dropped)
         self.info = {i: dict(v) for i, v in alignment.info.items()}
         self.inliers = dict(alignment.inliers)
+        self._rescue_reference: RescueReference | None | bool = None
+        self._rescue_lock = threading.Lock()
+
+    def rescue_reference(self) -> RescueReference | None:
+        """The reference's flow image, corners and outline band, made at the first rescue
+        (None when the reference cannot be segmented: no outline to check against)."""
+        with self._rescue_lock:
+            if self._rescue_reference is None:
+                mask, _ = reference_segmentation(self.capture.load(self.capture.reference))
+                self._rescue_reference = (
+                    False if mask is None else RescueReference.of(self.reference, mask)
+                )
+            return self._rescue_reference or None
 
     def alignment(self) -> Alignment:
         return Alignment(
@@ -303,11 +331,31 @@ class _Guidance:
             self.config.ecc_max_side,
         )
         if best is None:
+            if not sift_ok and "prior" in candidates:
+                rescued = self.rescue(image, candidates["prior"], limit, entry)
+                if rescued is not None:
+                    return "flow", entry, rescued
             return self.unconfirmed(image, i, disagreement, entry)
         name, H, corr = best
         entry["guided_choice"] = name
         entry["guided_ecc_correlation"] = round(corr, 5)
         return name, entry, H
+
+    def rescue(self, image: np.ndarray, H_corr: np.ndarray, limit: float, entry: dict):
+        """``(H, tracks)`` of a frame SIFT could not align and no ECC candidate converged on,
+        from its correlation candidate by flow tracks (:func:`.rescue.rescue_by_flow`), or
+        None (why: in ``entry``)."""
+        if self.config.min_outline_agreement is None:
+            return None
+        reference = self.rescue_reference()
+        if reference is None:
+            entry["flow_rescue"] = "the reference cannot be segmented: no outline to check"
+            return None
+        H, info, tracks = rescue_by_flow(
+            image, reference, H_corr, limit, self.config.min_outline_agreement, self.config.seed
+        )
+        entry.update(info)
+        return None if H is None else (H, tracks)
 
     def unconfirmed(self, image: np.ndarray, i: int, disagreement, entry: dict) -> tuple:
         """Frame ``i``'s check when no candidate converged: a feature homography that the
@@ -338,7 +386,13 @@ class _Guidance:
             if "guided_drop" in updates:
                 self.dropped[i] = updates["guided_drop"]
                 self.inliers.pop(i, None)
-        if H is not None:
+        if decision == "flow":
+            H, tracks = H
+            self.homographies[i] = H
+            self.inliers[i] = tracks  # what the refinement must stay with
+            self.dropped.pop(i, None)
+            self.info.setdefault(i, {})["support"] = FLOW_TRACKS
+        elif H is not None:
             self.homographies[i] = H
             if decision == "prior":
                 # not the features' homography: their inliers no longer vouch for it
@@ -358,7 +412,9 @@ class GuidedSiftMatcher(SiftMatcher):
     refined by ECC on the whole image (the sample's outline is what tells repeated texture
     apart) and the one with the higher correlation wins. When none converges, the SIFT
     homography is kept only if its own agreement reaches ``min_unconfirmed_agreement``
-    (:meth:`_Guidance.unconfirmed`). Frames without orientation keep the plain SIFT result.
+    (:meth:`_Guidance.unconfirmed`); a frame without one is rescued by flow tracks from the
+    correlation candidate when the sample's outline agrees to ``min_outline_agreement``
+    (:mod:`.rescue`). Frames without orientation keep the plain SIFT result.
     """
 
     name = "matcher.guided"
@@ -395,6 +451,18 @@ class GuidedSiftMatcher(SiftMatcher):
             "a features' homography the prior doubts and no candidate confirms is dropped "
             "when its agreement (ECC's correlation over the whole image) is below this "
             "(null: keep it)",
+            minimum=-1.0,
+            maximum=1.0,
+            nullable=True,
+        ),
+        Param(
+            "min_outline_agreement",
+            "float",
+            0.15,
+            "a frame SIFT cannot align and no ECC candidate converges on is aligned by "
+            "flow tracks from its correlation candidate, kept when the sample's outline "
+            "agrees this well under it (gradient NCC along the outline, .rescue); null: no "
+            "such rescue",
             minimum=-1.0,
             maximum=1.0,
             nullable=True,
@@ -448,7 +516,7 @@ class GuidedSiftMatcher(SiftMatcher):
         return super().prefer_affine(p, capture, i, plain, affine)
 
     def run(self, ctx, capture: Capture, selection: Selection):
-        config = GuideConfig.from_params(ctx.params)
+        config = GuideConfig.from_params(ctx.params, ctx.stage_seed())
         try:
             alignment = super().run(ctx, capture, selection)["alignment"]
         except StageError:

@@ -177,6 +177,26 @@ def refine_homography_flow(
     holds the number of tracks and inliers, the RMS residual of the inliers (flow pixels), the
     shift (full resolution) and, when None is returned, the reason.
     """
+    polished, info, _ = track_homography(
+        frame, reference, corners, H, config, support, max_scale, frame_size
+    )
+    return polished, info
+
+
+def track_homography(
+    frame: FlowImage,
+    reference: FlowImage,
+    corners: np.ndarray,
+    H: np.ndarray,
+    config: FlowConfig,
+    support: np.ndarray | None = None,
+    max_scale: float = 8.0,
+    frame_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray | None, dict, np.ndarray | None]:
+    """:func:`refine_homography_flow` that also gives the tracks the homography was fitted
+    to: ``(H or None, info, (K, 4) float32 rows of frame x, y, reference x, y in
+    full-resolution pixels, the last pass's RANSAC inliers, or None)``, the form of
+    :attr:`difftex.artifacts.Alignment.inliers` (a later refinement is checked against them)."""
     to_flow = np.asarray(reference.to_flow, np.float64)
     height, width = reference.shape
     fh, fw = frame.shape
@@ -214,7 +234,7 @@ def refine_homography_flow(
                 f"{len(ref_pts)} flow tracks survive the forward-backward "
                 f"check (need {config.min_tracks})"
             )
-            return None, info
+            return None, info, None
         src = project_points(np.linalg.inv(current), warped_pts)
         cv2.setRNGSeed(int(config.seed))
         H_new, mask = cv2.findHomography(
@@ -227,7 +247,7 @@ def refine_homography_flow(
         )
         if H_new is None or mask is None or abs(H_new[2, 2]) < 1e-12:
             info["flow_reason"] = "no homography fits the flow tracks"
-            return None, info
+            return None, info, None
         inl = mask.ravel().astype(bool)
         info["flow_inliers"] = int(inl.sum())
         if inl.sum() < config.min_tracks:
@@ -235,7 +255,7 @@ def refine_homography_flow(
                 f"{int(inl.sum())} flow tracks agree within "
                 f"{config.threshold_px:g} px (need {config.min_tracks})"
             )
-            return None, info
+            return None, info, None
         current = np.asarray(H_new, np.float64) / H_new[2, 2]
         residual = np.linalg.norm(project_points(current, src[inl]) - ref_pts[inl], axis=1)
         info["flow_rmse_px"] = round(float(np.sqrt(np.mean(residual**2))), 4)
@@ -255,9 +275,10 @@ def refine_homography_flow(
             f"the polish would move the feature inliers by {shift:.2f} px "
             f"(more than {config.max_shift_px:g}, flow_max_shift_px)"
         )
-        return None, info
+        return None, info, None
     defect = homography_defect(polished, full_w, full_h, points=support_full, max_scale=max_scale)
     if defect is not None:
         info["flow_reason"] = f"polished homography is degenerate: {defect}"
-        return None, info
-    return polished, info
+        return None, info, None
+    pairs = np.hstack([support_full, project_points(np.linalg.inv(to_flow), ref_pts[inl])])
+    return polished, info, pairs.astype(np.float32)
