@@ -373,8 +373,31 @@ def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     monkeypatch.setattr(robust_compositor, "TEMPORARIES", 5000 // 4)
     banded, rec2 = run_stage(RobustMinCompositor, capture, memory_mb=16.0)
     assert rec1["bands"] == 1 and rec2["bands"] > 1
-    assert rec2["frame_decodes"] > rec1["frame_decodes"]
+    # each frame decoded once all the same (the reference is the stage's own copy): the
+    # bands read its rows back from the spill
+    assert rec2["frame_decodes"] == rec1["frame_decodes"] == len(rec1["frames_used"]) - 1
     assert np.abs(banded["diffuse"].pixels - whole["diffuse"].pixels).max() < 1e-5
+
+
+def test_bands_without_the_spill_decode_again_and_give_the_same_result(
+    highlight_capture, monkeypatch
+):
+    """A spill that cannot be written (disk full) falls back to decoding each frame for each
+    band: more decodes, the same diffuse."""
+    from difftex.plugins.composite import bands
+
+    capture, _ = highlight_capture
+    monkeypatch.setattr(bands, "TEMPORARIES", 5000 // 4)
+    spilled, rec1 = run_stage(RobustMinCompositor, capture, memory_mb=16.0)
+
+    def disk_full(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(bands.os, "pwrite", disk_full)
+    decoded, rec2 = run_stage(RobustMinCompositor, capture, memory_mb=16.0)
+    assert rec2["bands"] == rec1["bands"] > 1
+    assert rec2["frame_decodes"] > rec1["frame_decodes"]
+    np.testing.assert_array_equal(decoded["diffuse"].pixels, spilled["diffuse"].pixels)
 
 
 def test_vignetting_undone_diffuse_keeps_the_reference_s_and_diffuse_flat_is_flat(tmp_path):

@@ -54,9 +54,7 @@ FINE = (1, 2, 0.5, 3.0)
 def outline_band(mask: np.ndarray, half_width: int = OUTLINE_BAND_PX) -> np.ndarray:
     """Bool mask of the pixels within ``half_width`` px of the outline of ``mask`` (bool)."""
     m = np.asarray(mask, np.uint8)
-    kernel = cv2.getStructuringElement(
-        cv2.MORPH_ELLIPSE, (2 * half_width + 1, 2 * half_width + 1)
-    )
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * half_width + 1, 2 * half_width + 1))
     return cv2.dilate(m, kernel).astype(bool) & ~cv2.erode(m, kernel).astype(bool)
 
 
@@ -152,8 +150,9 @@ def rescue_by_flow(
     """``(H, info, tracks)``: ``H_start`` (frame -> reference, a correlation candidate) carried
     by flow tracks coarse to fine (:data:`COARSE`, then :data:`FINE`), or ``(None, info, None)``
     with ``info["flow_rescue"]`` saying why not: too few tracks, a coarse pass that moves the
-    candidate by more than ``max_drift_px`` at its tracks, or an outline agreement below ``min_outline_agreement``. ``tracks``: the
-    fine pass's inlier tracks (:func:`.polish.track_homography`)."""
+    candidate by more than ``max_drift_px`` at its tracks, or an outline agreement below
+    ``min_outline_agreement``. ``tracks``: the fine pass's inlier tracks
+    (:func:`.polish.track_homography`)."""
     info: dict = {}
     moving = flow_image(frame, FLOW_SIZE)
     h, w = frame.shape[:2]

@@ -16,6 +16,8 @@ the blur levels of the whole reference so that every band blurs alike).
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 import threading
 from dataclasses import dataclass, field
 
@@ -40,6 +42,103 @@ TEMPORARIES = 6
 MAX_GAIN_SPREAD = 0.1
 #: rows per band of the vignetting's undoing (:meth:`BandLoader._flatten`)
 FLATTEN_BAND_ROWS = 128
+
+
+#: pixels of the frame kept around the box a band's rows map onto (bilinear reads one more)
+SOURCE_MARGIN_PX = 3
+
+
+class FrameSpill:
+    """Each frame as stored (the decoded ``Capture.load_raw`` pixels), written once to an
+    anonymous temporary file and read back by rows.
+
+    Why: when the stack does not fit in one band, every band needs rows of every frame, and a
+    frame was decoded again for each band: at 5 MP with 25 frames, 192 JPEG decodes for 5
+    bands, and with a fixed ``memory_mb`` the bands multiply with the frames, so the decodes
+    grew with their square (48 frames: 17 bands, 816 decodes). Reading back a band's rows of
+    a stored frame is a copy from the page cache, which the process's memory does not count.
+    The file is unlinked as it is created (``tempfile.TemporaryFile``), so nothing is left
+    behind, whatever happens to the process. Writing fails soft: a frame that cannot be
+    spilled (disk full) is decoded again as before."""
+
+    def __init__(self, directory: str | None = None):
+        self._file = tempfile.TemporaryFile(prefix="difftex-frames-", dir=directory)
+        self._fd = self._file.fileno()
+        self._where: dict[int, tuple[int, tuple, np.dtype]] = {}
+        self._end = 0
+        self._lock = threading.Lock()
+        self.failed: str | None = None
+
+    def put(self, index: int, image: np.ndarray) -> None:
+        """Keep ``image`` (frame ``index`` as stored); a second put of the index is ignored."""
+        data = np.ascontiguousarray(image)
+        with self._lock:
+            if index in self._where or self.failed is not None:
+                return
+            offset, self._end = self._end, self._end + data.nbytes
+        try:
+            view = memoryview(data).cast("B")
+            written = 0
+            while written < data.nbytes:
+                written += os.pwrite(self._fd, view[written:], offset + written)
+        except OSError as exc:
+            with self._lock:
+                self.failed = f"{type(exc).__name__}: {exc}"
+            return
+        with self._lock:
+            self._where[index] = (offset, data.shape, data.dtype)
+
+    def rows(self, index: int, y0: int = 0, y1: int | None = None) -> np.ndarray | None:
+        """Rows [y0, y1) of frame ``index`` as stored (a new array), or None if not kept."""
+        with self._lock:
+            where = self._where.get(index)
+        if where is None:
+            return None
+        offset, shape, dtype = where
+        y1 = shape[0] if y1 is None else y1
+        out = np.empty((y1 - y0, *shape[1:]), dtype)
+        row_bytes = out.nbytes // max(1, y1 - y0)
+        view = memoryview(out).cast("B")
+        done = 0
+        while done < out.nbytes:
+            got = os.preadv(self._fd, [view[done:]], offset + y0 * row_bytes + done)
+            if got <= 0:
+                return None
+            done += got
+        return out
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def source_rows(
+    H: np.ndarray, r0: int, r1: int, c0: int, c1: int, frame_size: tuple[int, int]
+) -> tuple[int, int, int, int] | None:
+    """``(x0, y0, x1, y1)``: the box of the frame (``frame_size`` = width, height) that the
+    reference's rows [r0, r1) and columns [c0, c1) read under ``H`` (frame -> reference),
+    :data:`SOURCE_MARGIN_PX` wider; None when part of the box lies beyond the frame plane's
+    horizon (the whole frame is read). The rectangle's image under a homography is the convex
+    quadrilateral of its corners' images, so their bounding box holds every pixel read."""
+    try:
+        G = np.linalg.inv(np.asarray(H, np.float64))
+    except np.linalg.LinAlgError:
+        return None
+    corners = np.array(
+        [[c0, r0, 1.0], [c1 - 1, r0, 1.0], [c1 - 1, r1 - 1, 1.0], [c0, r1 - 1, 1.0]], np.float64
+    )
+    q = corners @ G.T
+    if np.any(q[:, 2] <= 1e-9):
+        return None
+    q = q[:, :2] / q[:, 2:]
+    if not np.all(np.isfinite(q)):
+        return None
+    width, height = frame_size
+    m = SOURCE_MARGIN_PX
+    x0 = int(min(max(0, math.floor(q[:, 0].min()) - m), width))
+    y0 = int(min(max(0, math.floor(q[:, 1].min()) - m), height))
+    x1 = int(max(min(width, math.ceil(q[:, 0].max()) + 1 + m), x0))
+    y1 = int(max(min(height, math.ceil(q[:, 1].max()) + 1 + m), y0))
+    return x0, y0, x1, y1
 
 
 @dataclass
@@ -78,6 +177,14 @@ class BandLoader:
         self.kernel = kernel
         self.decodes = 0
         self._count_lock = threading.Lock()
+        #: the frames as stored, decoded once, when they are not kept (:class:`FrameSpill`)
+        self.spill: FrameSpill | None = None if keep_frames else FrameSpill()
+
+    def close(self) -> None:
+        """Drop the spilled frames (the loader cannot load frames afterwards)."""
+        if self.spill is not None:
+            self.spill.close()
+            self.spill = None
 
     def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
         """``image`` (the plan's frame) warped onto reference rows [r0, r1) and columns
@@ -91,15 +198,43 @@ class BandLoader:
             image, shift @ plan.H, (c1 - c0, r1 - r0), self.kernel, prefilter=True, levels=levels
         )
 
+    def _stored(self, plan: FramePlan, y0: int = 0, y1: int | None = None) -> np.ndarray:
+        """Rows [y0, y1) of the plan's frame as stored: from the spill when it holds the frame,
+        else decoded (and spilled: the whole frame)."""
+        if self.spill is not None:
+            kept = self.spill.rows(plan.index, y0, y1)
+            if kept is not None:
+                return kept
+        stored = self.capture.load_raw(plan.index)
+        with self._count_lock:  # frames are loaded from several threads
+            self.decodes += 1
+        if self.spill is not None:
+            self.spill.put(plan.index, stored)
+        return stored[y0:y1]
+
     def linear(self, plan: FramePlan) -> np.ndarray:
         if plan.linear is not None:
             return plan.linear
-        linear = self.tone.decode(self.capture.load_raw(plan.index))
-        with self._count_lock:  # frames are loaded from several threads
-            self.decodes += 1
+        linear = self.tone.decode(self._stored(plan))
         if self.keep:
             plan.linear = linear
         return linear
+
+    def _band_frame(self, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
+        """The plan's frame warped onto reference rows [r0, r1), columns [c0, c1): bilinear
+        from only the frame's rows and columns those read (:func:`source_rows`), when the frame
+        is not kept whole; the same warp of the same pixels (the crop is an integer shift)."""
+        cap = self.capture
+        box = None
+        if plan.linear is None and self.kernel == "bilinear":
+            box = source_rows(plan.H, r0, r1, c0, c1, (cap.width, cap.height))
+        if box is None or box[2] <= box[0] or box[3] <= box[1]:
+            return self._warp(self.linear(plan), plan, r0, r1, c0, c1)
+        x0, y0, x1, y1 = box
+        linear = self.tone.decode(np.ascontiguousarray(self._stored(plan, y0, y1)[:, x0:x1]))
+        crop = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+        shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
+        return warp_to_reference(linear, shift @ plan.H @ crop, (c1 - c0, r1 - r0))
 
     def band(self, r0: int, r1: int, c0: int = 0, c1: int | None = None):
         """(stack (N, h, w, 3), valid (N, h, w), resolution (N, h, w)) for rows [r0, r1) and
@@ -116,7 +251,7 @@ class BandLoader:
 
         def load(k: int) -> None:
             plan = self.plans[k]
-            warped, ok = self._warp(self.linear(plan), plan, r0, r1, c0, c1)
+            warped, ok = self._band_frame(plan, r0, r1, c0, c1)
             self._flatten(warped, plan, xs, ys, v_ref)
             stack[k], valid[k] = warped, ok
             resolution[k] = warp_resolution_f32(plan.H, cap.width, (r0, r1), (c0, c1))
@@ -297,6 +432,8 @@ def estimate_gains(
 
 
 __all__ = [
+    "FrameSpill",
+    "source_rows",
     "FramePlan",
     "BandLoader",
     "band_rows",

@@ -392,70 +392,86 @@ class RobustMinCompositor(Stage):
             reapply_reference_vignette=config.vignetting_output == "reference",
             kernel=config.kernel,
         )
-        gains_info = (
-            estimate_gains(
-                loader,
-                plans,
-                ref_linear,
-                capture.reference,
-                config.gain_method,
-                config.min_gain_correction,
+        try:  # the loader's spilled frames are dropped however the stage ends
+            gains_info = (
+                estimate_gains(
+                    loader,
+                    plans,
+                    ref_linear,
+                    capture.reference,
+                    config.gain_method,
+                    config.min_gain_correction,
+                )
+                if config.exposure
+                else {}
             )
-            if config.exposure
-            else {}
-        )
-        # the data's noise estimate takes one whole-image band's rows, whatever the region, so
-        # that region: sample gives region: all's envelope inside the box
-        noise_rows = band_rows(capture.height, capture.width, len(plans), config.memory_mb, halo)
-        model = capture_noise(
-            capture, loader.band, tone, config.noise, config.noise_scale, noise_rows, ctx.warn
-        )
-        noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
-        envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
-        whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
-        offset = None
-        if window is not None:
-            fill, agree, covered = loader.low_mean(noise, OUTSIDE_K)
-            offset = level_offset(whole.value, fill, covered, edge_strip(window, sample))
-            fill_outside_window(whole, window, fill + offset, agree, covered)
-        image, flat = encode_outputs(
-            tone, whole.value, whole.covered, vignetting, config.vignetting_output
-        )
-        used = [pl.index for pl in plans]
-        for i, reason in sorted(skipped.items()):
-            ctx.warn(f"frame {i} not composited: {reason}")
-        confidence = np.clip(whole.agree / max(1, len(plans)), 0.0, 1.0).astype(np.float32)
-        assessed = np.zeros(whole.covered.shape, bool)
-        assessed[y0:y1, x0:x1] = True
-        unconfirmed = whole.covered & assessed & (whole.agree < min(config.min_support, len(plans)))
-        ctx.record.update(composite_record(image, whole.covered, reference, used, skipped))
-        ctx.record.update(
-            {
-                "noise_model": model.info(),
-                "gains": gains_info,
-                "vignetting_undone": vignetting,
-                "method": config.method,
-                "warp_kernel": config.kernel,
-                "bands": n_bands,
-                "region": {
-                    "how": window_how,
-                    "window": list(window) if window else [0, 0, capture.width, capture.height],
-                    "fraction": round((x1 - x0) * (y1 - y0) / (capture.width * capture.height), 4),
-                    "background_offset": None if offset is None else [float(v) for v in offset],
-                },
-                "band_rows": rows,
-                "frame_decodes": loader.decodes,
-                "stack_mb_per_band": round(
-                    len(plans) * min(rows + 2 * halo, capture.height) * band_width * 3 * 4 / 2**20,
-                    2,
-                ),
-            }
-        )
-        ctx.record.update(
-            confidence_record(whole, confidence, unconfirmed, config.method, assessed)
-        )
-        self.debug_pictures(ctx, image, confidence, unconfirmed)
-        return self.output_images(image, flat, whole.covered, confidence, used, vignetting, config)
+            # the data's noise estimate takes one whole-image band's rows, whatever the region, so
+            # that region: sample gives region: all's envelope inside the box
+            noise_rows = band_rows(
+                capture.height, capture.width, len(plans), config.memory_mb, halo
+            )
+            model = capture_noise(
+                capture, loader.band, tone, config.noise, config.noise_scale, noise_rows, ctx.warn
+            )
+            noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
+            envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
+            whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
+            offset = None
+            if window is not None:
+                fill, agree, covered = loader.low_mean(noise, OUTSIDE_K)
+                offset = level_offset(whole.value, fill, covered, edge_strip(window, sample))
+                fill_outside_window(whole, window, fill + offset, agree, covered)
+            image, flat = encode_outputs(
+                tone, whole.value, whole.covered, vignetting, config.vignetting_output
+            )
+            used = [pl.index for pl in plans]
+            for i, reason in sorted(skipped.items()):
+                ctx.warn(f"frame {i} not composited: {reason}")
+            confidence = np.clip(whole.agree / max(1, len(plans)), 0.0, 1.0).astype(np.float32)
+            assessed = np.zeros(whole.covered.shape, bool)
+            assessed[y0:y1, x0:x1] = True
+            unconfirmed = (
+                whole.covered & assessed & (whole.agree < min(config.min_support, len(plans)))
+            )
+            ctx.record.update(composite_record(image, whole.covered, reference, used, skipped))
+            ctx.record.update(
+                {
+                    "noise_model": model.info(),
+                    "gains": gains_info,
+                    "vignetting_undone": vignetting,
+                    "method": config.method,
+                    "warp_kernel": config.kernel,
+                    "bands": n_bands,
+                    "region": {
+                        "how": window_how,
+                        "window": list(window) if window else [0, 0, capture.width, capture.height],
+                        "fraction": round(
+                            (x1 - x0) * (y1 - y0) / (capture.width * capture.height), 4
+                        ),
+                        "background_offset": None if offset is None else [float(v) for v in offset],
+                    },
+                    "band_rows": rows,
+                    "frame_decodes": loader.decodes,
+                    "stack_mb_per_band": round(
+                        len(plans)
+                        * min(rows + 2 * halo, capture.height)
+                        * band_width
+                        * 3
+                        * 4
+                        / 2**20,
+                        2,
+                    ),
+                }
+            )
+            ctx.record.update(
+                confidence_record(whole, confidence, unconfirmed, config.method, assessed)
+            )
+            self.debug_pictures(ctx, image, confidence, unconfirmed)
+            return self.output_images(
+                image, flat, whole.covered, confidence, used, vignetting, config
+            )
+        finally:
+            loader.close()
 
     def debug_pictures(
         self, ctx: StageContext, image: np.ndarray, confidence: np.ndarray, unconfirmed: np.ndarray
