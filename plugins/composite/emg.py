@@ -161,11 +161,14 @@ def noise_sd(variance: np.ndarray) -> np.ndarray:
     return np.sqrt(variance)
 
 
-def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
+def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight, rows=None):
     """:func:`glare_scale_map` of the frames' Gaussian ``band_sigma`` low bands, and where it
-    is defined (at least two frames have a low band there). ``sigma`` (N, h, w, 3): each
-    sample's noise sd; ``res`` (N, h, w): resolution (an enlarged frame's noise is correlated
-    over several reference pixels, so its low band keeps more of it)."""
+    is defined (at least two frames have a low band there), on the band's ``rows`` (a slice;
+    None: all of them). ``sigma`` (N, h, w, 3): each sample's noise sd; ``res`` (N, h, w):
+    resolution (an enlarged frame's noise is correlated over several reference pixels, so its
+    low band keeps more of it), both of those rows only. The low bands are taken over the
+    whole band (their Gaussian reaches across its rows), the map, per pixel, only where it is
+    wanted: the band's halo is read for the low bands, not combined."""
     lows = np.empty_like(stack)
     low_valid = np.empty_like(valid)
 
@@ -175,6 +178,8 @@ def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight):
     for _ in map_in_order(low_band, range(stack.shape[0])):  # frames in threads
         pass
     low_valid &= valid
+    if rows is not None:
+        lows, low_valid = lows[:, rows], low_valid[:, rows]
     factor = np.minimum(1.0, lowpass_noise_factor(band_sigma) / np.sqrt(res))
     if shared_by_frames(sigma):  # the median of s x f_k is s x the median of f_k (s >= 0)
         low_sigma_map = sigma[0] * np.median(factor, axis=0)[..., None]
@@ -238,21 +243,20 @@ def emg_composite(
     band alone where the fine one is 0 = off; the fine one where the wide band has fewer than
     two frames, near data edges).
     """
-    seed = np.where(valid[..., None], stack, np.float32(np.inf)).min(axis=0)
-    seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
-    sigma = noise_sd(noise(seed))
-    res = np.clip(resolution, 1e-3, 1.0).astype(np.float32)
-    glare, defined = band_glare(stack, valid, sigma, res, glare_sigma, noise_excess_weight)
-    if glare_fine_sigma > 0:
-        fine, _ = band_glare(stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight)
-        glare = np.where(defined[..., None], np.minimum(glare, fine), fine)
     height = stack.shape[1]
     # the envelope is per pixel: solved only on the rows kept and the split lean's reach
-    # around them (the glare bands above needed the whole band)
+    # around them; the glare bands read the whole band for their low bands
     e0, e1 = envelope_rows(height, keep, lean_sigma)
     part = slice(e0, e1)
-    stack, valid, sigma, res = stack[:, part], valid[:, part], sigma[:, part], res[:, part]
-    glare, seed = glare[part], seed[part]
+    seed = np.where(valid[:, part, ..., None], stack[:, part], np.float32(np.inf)).min(axis=0)
+    seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
+    sigma = noise_sd(noise(seed))
+    res = np.clip(resolution[:, part], 1e-3, 1.0).astype(np.float32)
+    glare, defined = band_glare(stack, valid, sigma, res, glare_sigma, noise_excess_weight, part)
+    if glare_fine_sigma > 0:
+        fine, _ = band_glare(stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight, part)
+        glare = np.where(defined[..., None], np.minimum(glare, fine), fine)
+    stack, valid = stack[:, part], valid[:, part]
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
     value = envelope(
