@@ -28,6 +28,25 @@ def test_rows_come_back_as_they_were_put(dtype):
         spill.close()
 
 
+def test_the_spill_lies_in_the_cache_folder_and_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(tmp_path / "cache"))
+    spill = FrameSpill.open()
+    spill.put(0, np.ones((8, 8, 3), np.uint8))
+    assert (tmp_path / "cache" / "spill").is_dir()
+    assert list((tmp_path / "cache" / "spill").iterdir()) == []  # unlinked as it was made
+    np.testing.assert_array_equal(spill.rows(0, 2, 4), np.ones((2, 8, 3), np.uint8))
+    spill.close()
+
+
+def test_a_spill_falls_back_to_the_temporary_folder(tmp_path, monkeypatch):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("DIFFTEX_CACHE_DIR", str(blocked))
+    spill = FrameSpill.open()
+    assert spill is not None
+    spill.close()
+
+
 def test_a_spill_that_cannot_write_keeps_nothing(monkeypatch):
     from difftex.plugins.composite import bands
 

@@ -55,11 +55,14 @@ class FrameSpill:
     Why: when the stack does not fit in one band, every band needs rows of every frame, and a
     frame was decoded again for each band: at 5 MP with 25 frames, 192 JPEG decodes for 5
     bands, and with a fixed ``memory_mb`` the bands multiply with the frames, so the decodes
-    grew with their square (48 frames: 17 bands, 816 decodes). Reading back a band's rows of
+    grew with their square (48 frames: 16 bands, 893 decodes). Reading back a band's rows of
     a stored frame is a copy from the page cache, which the process's memory does not count.
-    The file is unlinked as it is created (``tempfile.TemporaryFile``), so nothing is left
-    behind, whatever happens to the process. Writing fails soft: a frame that cannot be
-    spilled (disk full) is decoded again as before."""
+    The file (the frames' stored size: 15 MB a 5 MP 8-bit frame) lies in difftex's cache
+    folder (:func:`difftex.cache.default_cache_dir`, on disk where a system's temporary
+    folder may be memory), else the system's temporary folder, and is unlinked as it is
+    created (``tempfile.TemporaryFile``): nothing is left behind, whatever happens to the
+    process. Failing is soft: without a writable folder, or once a write fails (disk full),
+    frames are decoded again for each band as before."""
 
     def __init__(self, directory: str | None = None):
         self._file = tempfile.TemporaryFile(prefix="difftex-frames-", dir=directory)
@@ -109,6 +112,22 @@ class FrameSpill:
 
     def close(self) -> None:
         self._file.close()
+
+    @classmethod
+    def open(cls) -> FrameSpill | None:
+        """A spill in difftex's cache folder, else the system's temporary folder; None when
+        neither takes a file."""
+        from difftex.cache import default_cache_dir
+
+        folder = default_cache_dir() / "spill"
+        for directory in (folder, None):
+            try:
+                if directory is not None:
+                    directory.mkdir(parents=True, exist_ok=True)
+                return cls(None if directory is None else str(directory))
+            except OSError:
+                continue
+        return None
 
 
 def source_rows(
@@ -178,7 +197,7 @@ class BandLoader:
         self.decodes = 0
         self._count_lock = threading.Lock()
         #: the frames as stored, decoded once, when they are not kept (:class:`FrameSpill`)
-        self.spill: FrameSpill | None = None if keep_frames else FrameSpill()
+        self.spill: FrameSpill | None = None if keep_frames else FrameSpill.open()
 
     def close(self) -> None:
         """Drop the spilled frames (the loader cannot load frames afterwards)."""
