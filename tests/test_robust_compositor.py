@@ -379,6 +379,15 @@ def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     assert np.abs(banded["diffuse"].pixels - whole["diffuse"].pixels).max() < 1e-5
 
 
+def test_one_band_decodes_each_frame_once_however_often_it_is_read(highlight_capture):
+    """The data noise estimate reads every frame before the band does: with one band the frames
+    are decoded once and kept."""
+    capture, _ = highlight_capture
+    _, record = run_stage(RobustMinCompositor, capture, noise="data")
+    assert record["bands"] == 1
+    assert record["frame_decodes"] == len(record["frames_used"]) - 1
+
+
 def test_bands_without_the_spill_decode_again_and_give_the_same_result(
     highlight_capture, monkeypatch
 ):

@@ -241,11 +241,12 @@ class BandLoader:
 
     def _band_frame(self, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
         """The plan's frame warped onto reference rows [r0, r1), columns [c0, c1): bilinear
-        from only the frame's rows and columns those read (:func:`source_rows`), when the frame
-        is not kept whole; the same warp of the same pixels (the crop is an integer shift)."""
+        from only the frame's rows and columns those read (:func:`source_rows`) when frames
+        are not kept (several bands), else from the whole frame, decoded once and kept; the
+        same warp of the same pixels either way (the crop is an integer shift)."""
         cap = self.capture
         box = None
-        if plan.linear is None and self.kernel == "bilinear":
+        if not self.keep and plan.linear is None and self.kernel == "bilinear":
             box = source_rows(plan.H, r0, r1, c0, c1, (cap.width, cap.height))
         if box is None or box[2] <= box[0] or box[3] <= box[1]:
             return self._warp(self.linear(plan), plan, r0, r1, c0, c1)
