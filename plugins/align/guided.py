@@ -238,7 +238,7 @@ class _Guidance:
         self._rescue_lock = threading.Lock()
 
     def rescue_reference(self) -> RescueReference | None:
-        """The reference's flow image, corners and outline band, made at the first rescue
+        """The reference's flow image, corners and outline sides, made at the first rescue
         (None when the reference cannot be segmented: no outline to check against)."""
         with self._rescue_lock:
             if self._rescue_reference is None:

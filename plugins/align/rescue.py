@@ -1,5 +1,5 @@
 """A frame no ECC candidate converged on, aligned by flow tracks from its correlation candidate
-and accepted only if the sample's outline agrees (``matcher.guided``'s ``flow_rescue``).
+and accepted only if the sample's outline agrees (``matcher.guided``'s ``min_outline_agreement``).
 
 Why: on a weakly textured, glossy sample (varnished wood under the sun: SIFT finds 19 features
 on the reference, whose centre is a clipped glint) SIFT aligns no frame, and ECC diverges on
@@ -9,20 +9,23 @@ sits in the template). The guided matcher's correlation candidate is then 3-30 p
 frame was lost: held-out wood in sun kept 2 of 30 frames. Pyramidal Lucas-Kanade on the
 reference's Shi-Tomasi corners (:func:`.polish.track_homography`) only needs the corners that
 have two-dimensional structure: coarse to fine it brings most of those frames within a pixel of
-the truth (train capture: 26 of 39 frames, median 0.4 px at the sample's corners).
+the truth (train capture: 20 of 39 frames accepted, 0.12-1.29 px at the sample box's corners,
+median 0.39).
 
-What it must not do is lock onto the wrong place. A correlation candidate 200 px off (two of
-the train capture's frames) gives tracks just as consistent (45-63 RANSAC inliers within
-0.5 px): the tracked corners are the texture's, and it repeats. The sample's outline does not
-repeat: :func:`outline_agreement` correlates the gradient magnitudes of the reference and the
-warped frame on a band along the reference's segmented outline. Right homographies give 0.2-0.7
-(what the true homographies give, to 0.05), those 200 px off 0.05-0.07. A rescued homography
-needs ``min_outline_agreement`` (0.15) and stays within the drift the prior's candidate is
-allowed (``max_disagreement`` of the diagonal).
+What it must not do is lock onto the wrong place. A correlation candidate 200 px off gives
+tracks just as consistent (45-63 RANSAC inliers within 0.5 px): the tracked corners are the
+texture's, and it repeats. The sample's outline does not repeat: :func:`outline_agreement`
+correlates the gradient magnitudes of the reference and the warped frame on a band along the
+reference's segmented outline, side by side, and takes the worst side (a shift along a repeated
+texture leaves the sides parallel to it in place). Right homographies read 0.37-0.70 there
+(what the true homographies read, to 0.05), the one 200 px off -0.01, a checker one period off
+below 0.1. A rescued homography needs ``min_outline_agreement`` (0.15), and its coarse pass may
+move the candidate no further than the prior's candidate may drift (``max_disagreement`` of
+the diagonal).
 
 Its support is recorded as :data:`FLOW_TRACKS` with the tracks as ``Alignment.inliers``, so the
 refinement treats it like a feature homography: ECC may improve it, never move it away from the
-tracks, and a failed ECC keeps it.
+tracks, and a failed ECC keeps it. Figures: docs/best.md, "Flow rescue".
 """
 
 from __future__ import annotations
