@@ -645,6 +645,50 @@ def test_region_sample_solves_the_envelope_on_the_sample_s_box_only(sample_on_ba
     )
 
 
+@pytest.mark.parametrize("memory_mb", [1024.0, 16.0])
+def test_the_background_fill_skips_the_envelope_s_box_and_is_unchanged_around_it(
+    sample_on_background, memory_mb, monkeypatch
+):
+    """low_mean around a skipped box gives the whole image's values there (per pixel; the
+    frames warped part by part, kept whole or read back from the spill), and 0 inside."""
+    from difftex.plugins.composite import bands
+    from difftex.plugins.composite.bands import BandLoader, around_box, plan_frames
+    from difftex.plugins.composite.exposure import tone_curve_for
+    from difftex.plugins.composite.noise_model import FrameNoise, capture_noise
+
+    capture, _ = sample_on_background
+    n = len(capture.frames)
+    alignment = Alignment(homographies={i: np.eye(3) for i in range(n)})
+    alignment.homographies[3] = np.array([[1.0, 0.02, 3.5], [-0.01, 1.0, -2.25], [0, 0, 1.0]])
+    tone = tone_curve_for(capture.metadata, capture.bit_depth, "auto")
+    reference = tone.to_linear(capture.load(capture.reference))
+    plans = plan_frames(capture, alignment, list(range(n)), reference, {})
+    keep = memory_mb > 100
+    if not keep:
+        monkeypatch.setattr(bands, "TEMPORARIES", 5000 // 4)
+    loader = BandLoader(capture, plans, tone, 0.0, keep_frames=keep)
+    model = capture_noise(capture, loader.band, tone, "sensor", 1.0, capture.height, lambda m: 0)
+    noise = FrameNoise(model, np.array([p.gain for p in plans]))
+    whole = loader.low_mean(noise, 4.0)
+    box = (70, 50, 170, 130)
+    part = loader.low_mean(noise, 4.0, box)
+    loader.close()
+    inside = np.zeros(capture.height * capture.width, bool).reshape(capture.height, -1)
+    inside[50:130, 70:170] = True
+    for a, b in zip(whole, part):
+        np.testing.assert_array_equal(a[~inside], b[~inside])
+        assert not b[inside].any()
+    assert around_box(240, 180, None) == [(0, 180, 0, 240)]
+    assert around_box(240, 180, box) == [
+        (0, 50, 0, 240),
+        (130, 180, 0, 240),
+        (50, 130, 0, 70),
+        (50, 130, 170, 240),
+    ]
+    assert around_box(240, 180, (0, 0, 240, 180)) == []
+    assert around_box(240, 180, (100, 100, 90, 120)) == [(0, 180, 0, 240)]
+
+
 def test_a_frame_that_no_longer_decodes_is_left_out_with_a_warning(tmp_path):
     """Frames are checked in threads before the bands are stacked: one whose file is corrupt
     by then is skipped with its reason, the others composited, the reference first."""

@@ -305,15 +305,20 @@ class BandLoader:
                 warped[part] *= (v_ref[part] / np.maximum(v_frame, 1e-3))[..., None]
         warped /= plan.gain.astype(np.float32)
 
-    def _whole_frames(self):
-        """Each plan with its frame warped bilinearly onto the whole reference, flattened:
-        ``(plan, warped, valid)``, one frame at a time."""
-        cap = self.capture
-        ys, xs = np.mgrid[0 : cap.height, 0 : cap.width].astype(np.float64)
+    def _region_frames(self, r0: int, r1: int, c0: int, c1: int):
+        """Each plan with its frame warped bilinearly onto reference rows [r0, r1) and
+        columns [c0, c1), flattened: ``(plan, warped, valid)``, one frame at a time."""
+        ys, xs = np.mgrid[r0:r1, c0:c1].astype(np.float64)
         v_ref = self._reference_vignette(xs, ys)
 
         def load(plan: FramePlan):
-            warped, ok = warp_to_reference(self.linear(plan), plan.H, (cap.width, cap.height))
+            if self.kernel == "bilinear":
+                warped, ok = self._band_frame(plan, r0, r1, c0, c1)
+            else:  # the background's fill is bilinear whatever the envelope's kernel
+                shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
+                warped, ok = warp_to_reference(
+                    self.linear(plan), shift @ plan.H, (c1 - c0, r1 - r0)
+                )
             self._flatten(warped, plan, xs, ys, v_ref)
             return plan, warped, ok
 
@@ -321,21 +326,38 @@ class BandLoader:
         with opencv_single_threaded():
             yield from map_in_order(load, self.plans)
 
-    def low_mean(self, noise: FrameNoise, k: float):
-        """(value (H, W, 3), agree (H, W), covered (H, W)) over the whole reference: per pixel
-        and channel the mean of the samples within ``k`` noise sd (``noise``, at the minimum's
-        value) of the lowest, in two passes of bilinear warps, one frame at a time (one image
-        held, never a stack); ``agree`` counts the samples within in every channel.
+    def low_mean(self, noise: FrameNoise, k: float, skip: tuple[int, int, int, int] | None = None):
+        """(value (H, W, 3), agree (H, W), covered (H, W)) over the whole reference but the box
+        ``skip`` (x0, y0, x1, y1; None: nothing skipped), which is left 0: per pixel and channel
+        the mean of the samples within ``k`` noise sd (``noise``, at the minimum's value) of the
+        lowest, in two passes of bilinear warps, one frame at a time (one image held, never a
+        stack); ``agree`` counts the samples within in every channel.
 
         What ``region: sample`` keeps outside the sample's box: where no glare is seen it reads
         as the envelope does (the mean of the samples truncated 4 sd above the lowest of 24
         lies about 0.06 sd below their mean, and has about its noise), so the background keeps
         the level and the noise the segmenter's background model is fitted to; a plain
-        minimum there lies ~2 sd below, and the step at the box's edge reads as an outline."""
+        minimum there lies ~2 sd below, and the step at the box's edge reads as an outline.
+        Per pixel, so the parts around ``skip`` are computed one after another with the same
+        values as over the whole image; the box the envelope fills is neither warped nor held
+        (at 5 MP a third of the stage's peak memory was this fill's whole-image arrays)."""
         cap = self.capture
-        low = np.full((cap.height, cap.width, 3), np.inf, np.float32)
+        value = np.zeros((cap.height, cap.width, 3), np.float32)
+        agree = np.zeros((cap.height, cap.width), np.int32)
         covered = np.zeros((cap.height, cap.width), bool)
-        for _, warped, ok in self._whole_frames():  # the frames' own copies: changed in place
+        for r0, r1, c0, c1 in around_box(cap.width, cap.height, skip):
+            part = (slice(r0, r1), slice(c0, c1))
+            value[part], agree[part], covered[part] = self._low_mean_region(
+                noise, k, r0, r1, c0, c1
+            )
+        return value, agree, covered
+
+    def _low_mean_region(self, noise: FrameNoise, k: float, r0: int, r1: int, c0: int, c1: int):
+        """:meth:`low_mean` on reference rows [r0, r1) and columns [c0, c1)."""
+        shape = (r1 - r0, c1 - c0)
+        low = np.full(shape + (3,), np.inf, np.float32)
+        covered = np.zeros(shape, bool)
+        for _, warped, ok in self._region_frames(r0, r1, c0, c1):  # their own copies: in place
             np.copyto(warped, np.float32(np.inf), where=~ok[..., None])
             np.minimum(low, warped, out=low)
             covered |= ok
@@ -346,7 +368,7 @@ class BandLoader:
         # a frame with the gain of the one before shares its ceiling (every frame, when no
         # gain is estimated): at 5 MP each noise map costs ~0.6 s of powers and clips
         ceiling, ceiling_gain = None, None
-        for plan, warped, ok in self._whole_frames():
+        for plan, warped, ok in self._region_frames(r0, r1, c0, c1):
             gain = plan.gain.astype(np.float32)
             if ceiling is None or not np.array_equal(gain, ceiling_gain):
                 ceiling = None  # the previous one's memory is free for this one
@@ -361,6 +383,23 @@ class BandLoader:
             agree += in_every_channel(within, ok)
         value = np.where(count > 0, total / np.maximum(count, 1.0), low).astype(np.float32)
         return value, agree, covered
+
+
+def around_box(
+    width: int, height: int, box: tuple[int, int, int, int] | None
+) -> list[tuple[int, int, int, int]]:
+    """``(r0, r1, c0, c1)`` rectangles that cover a ``width`` x ``height`` image but the box
+    (x0, y0, x1, y1; None or empty: the whole image, one rectangle): the rows above and below
+    it at full width, and its rows left and right of it; empty ones left out."""
+    if box is None:
+        return [(0, height, 0, width)]
+    x0, y0, x1, y1 = (int(v) for v in box)
+    x0, x1 = max(0, min(x0, width)), max(0, min(x1, width))
+    y0, y1 = max(0, min(y0, height)), max(0, min(y1, height))
+    if x1 <= x0 or y1 <= y0:
+        return [(0, height, 0, width)]
+    parts = [(0, y0, 0, width), (y1, height, 0, width), (y0, y1, 0, x0), (y0, y1, x1, width)]
+    return [(r0, r1, c0, c1) for r0, r1, c0, c1 in parts if r1 > r0 and c1 > c0]
 
 
 def band_rows(height: int, width: int, frames: int, memory_mb: float, halo: int) -> int:
@@ -454,6 +493,7 @@ def estimate_gains(
 __all__ = [
     "FrameSpill",
     "source_rows",
+    "around_box",
     "FramePlan",
     "BandLoader",
     "band_rows",

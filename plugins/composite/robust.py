@@ -74,7 +74,7 @@ from .emg import emg_envelope
 from .exposure import tone_curve_for
 from .minimum import KERNEL_PARAM, composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
-from .region import edge_strip, level_offset, sample_window
+from .region import EDGE_STRIP_PX, edge_strip, level_offset, sample_window
 
 #: ``region: sample``: outside the box, the mean of the samples within this many noise sd of the
 #: lowest (:meth:`~.bands.BandLoader.low_mean`)
@@ -418,7 +418,14 @@ class RobustMinCompositor(Stage):
             whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
             offset = None
             if window is not None:
-                fill, agree, covered = loader.low_mean(noise, OUTSIDE_K)
+                # the box's inside but for its edge strip is the envelope's: not filled
+                inner = (
+                    window[0] + EDGE_STRIP_PX,
+                    window[1] + EDGE_STRIP_PX,
+                    window[2] - EDGE_STRIP_PX,
+                    window[3] - EDGE_STRIP_PX,
+                )
+                fill, agree, covered = loader.low_mean(noise, OUTSIDE_K, inner)
                 offset = level_offset(whole.value, fill, covered, edge_strip(window, sample))
                 fill_outside_window(whole, window, fill + offset, agree, covered)
             image, flat = encode_outputs(
