@@ -379,6 +379,24 @@ def test_bands_give_the_same_result(highlight_capture, monkeypatch):
     assert np.abs(banded["diffuse"].pixels - whole["diffuse"].pixels).max() < 1e-5
 
 
+def test_memory_mb_changes_no_result_with_the_data_noise_estimate(highlight_capture, monkeypatch):
+    """The data noise estimate reads a fixed number of rows (NOISE_MEMORY_MB's band), in chunks
+    of the stack's band: two memory bounds give the same noise model and the same diffuse."""
+    from difftex.plugins.composite import bands, robust
+
+    capture, _ = highlight_capture
+    # each sample counted as 2000 bytes: 16 MB make bands of a few rows, 1024 MB one band; the
+    # noise estimate takes the 16 middle rows of NOISE_MEMORY_MB 16 either way
+    monkeypatch.setattr(bands, "TEMPORARIES", 2000 // 4)
+    monkeypatch.setattr(robust, "NOISE_MEMORY_MB", 16.0)
+    small, rec_small = run_stage(RobustMinCompositor, capture, noise="data", memory_mb=16.0)
+    large, rec_large = run_stage(RobustMinCompositor, capture, noise="data", memory_mb=1024.0)
+    assert rec_small["bands"] > 1 == rec_large["bands"]
+    assert rec_small["noise_model"] == rec_large["noise_model"]
+    assert rec_small["noise_model"]["source"] == "data"
+    assert np.abs(small["diffuse"].pixels - large["diffuse"].pixels).max() < 1e-5
+
+
 def test_one_band_decodes_each_frame_once_however_often_it_is_read(highlight_capture):
     """The data noise estimate reads every frame before the band does: with one band the frames
     are decoded once and kept."""

@@ -141,16 +141,37 @@ def estimate_noise(
     misalignments or blur disturb raises the spread; that is the spread the consistency test
     must tolerate, so it is kept. Returns None with too few samples.
     """
-    from scipy.optimize import nnls
+    med, mad = column_spread(stack, valid, min_frames)
+    return fit_noise(med, mad, tone, bit_depth, bins)
 
+
+def column_spread(
+    stack: np.ndarray, valid: np.ndarray, min_frames: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimate_noise`'s per-pixel part: ``(median, MAD sd)`` (P, 3) of the samples of
+    every pixel seen by at least ``min_frames`` frames, in row-major pixel order, so that the
+    parts of consecutive row bands, concatenated, are those of the bands together."""
     n = valid.sum(axis=0)
     use = n >= min_frames
-    if use.sum() < bins * 20:
-        return None
+    if not use.any():
+        empty = np.zeros((0, stack.shape[-1]), stack.dtype)
+        return empty, empty.copy()
     data = np.where(valid[..., None], stack, np.nan)[:, use]  # (N, P, 3)
     count = np.broadcast_to(n[use][:, None], data.shape[1:])  # valid samples per column
     med = nanmedian_of_columns(data, count)
     mad = nanmedian_of_columns(np.abs(data - med[None]), count) * MAD_TO_SIGMA
+    return med, mad
+
+
+def fit_noise(
+    med: np.ndarray, mad: np.ndarray, tone: ToneCurve, bit_depth: int, bins: int = 16
+) -> NoiseModel | None:
+    """:func:`estimate_noise`'s fit to the pixels' ``(median, MAD sd)`` (:func:`column_spread`);
+    None with too few pixels."""
+    from scipy.optimize import nnls
+
+    if med.shape[0] < bins * 20:
+        return None
     med, mad = med.ravel(), mad.ravel()
     # MAD of n samples under-estimates sd slightly for small n; finite-sample factor
     finite = np.isfinite(med) & np.isfinite(mad) & (med < 0.95)
@@ -225,6 +246,7 @@ def capture_noise(
     scale: float,
     rows: int,
     warn: Callable[[str], None],
+    chunk_rows: int | None = None,
 ) -> NoiseModel:
     """The noise model a run uses, following ``noise: choice`` (auto, sensor or data).
 
@@ -233,7 +255,8 @@ def capture_noise(
     sample_band
         ``(r0, r1) -> (stack, valid, resolution)`` of reference rows [r0, r1)
         (:meth:`~difftex.plugins.composite.bands.BandLoader.band`); the data estimate is taken
-        from the ``rows`` middle rows, one band's worth.
+        from the ``rows`` middle rows, read ``chunk_rows`` at a time (None: all at once; the
+        estimate is the same, :func:`column_spread` being per pixel).
     scale
         ``noise_scale``: every sd is multiplied by it (:meth:`NoiseModel.scaled`).
     warn
@@ -260,9 +283,16 @@ def capture_noise(
     model = from_sensor
     if want_data and choice != "sensor":
         r0 = max(0, capture.height // 2 - rows // 2)
-        stack, valid, _ = sample_band(r0, min(capture.height, r0 + rows))
-        measured = estimate_noise(stack, valid, tone, capture.bit_depth)
-        del stack, valid
+        r1 = min(capture.height, r0 + rows)
+        step = max(1, r1 - r0 if chunk_rows is None else int(chunk_rows))
+        meds, mads = [], []
+        for a in range(r0, r1, step):
+            stack, valid, _ = sample_band(a, min(r1, a + step))
+            med, mad = column_spread(stack, valid)
+            meds.append(med)
+            mads.append(mad)
+            del stack, valid
+        measured = fit_noise(np.concatenate(meds), np.concatenate(mads), tone, capture.bit_depth)
         if measured is None and from_sensor is None:
             warn("too few frames to estimate the noise; assuming 1 level of 8 bits")
             measured = NoiseModel(0.0, 0.0, (1 / 255) ** 2, tone, "assumed")
@@ -288,6 +318,8 @@ __all__ = [
     "quantisation_variance",
     "sensor_noise",
     "estimate_noise",
+    "column_spread",
+    "fit_noise",
     "nanmedian_of_columns",
     "capture_noise",
     "MAD_TO_SIGMA",

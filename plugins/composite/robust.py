@@ -76,6 +76,9 @@ from .minimum import KERNEL_PARAM, composite_record, frames_to_use
 from .noise_model import FrameNoise, capture_noise
 from .region import EDGE_STRIP_PX, edge_strip, level_offset, sample_window
 
+#: the data noise estimate's rows: those a band of this many MB holds (memory_mb's default until
+#: Dec 25; fixed, so that memory_mb, a resource bound, does not change the estimate)
+NOISE_MEMORY_MB = 1024.0
 #: ``region: sample``: outside the box, the mean of the samples within this many noise sd of the
 #: lowest (:meth:`~.bands.BandLoader.low_mean`)
 OUTSIDE_K = 4.0
@@ -313,8 +316,10 @@ class RobustMinCompositor(Stage):
         Param(
             "memory_mb",
             "float",
-            1024.0,
-            "memory for the stacked band of frames (16 MB to 64 GB)",
+            600.0,
+            "memory for the stacked band of frames (16 MB to 64 GB); a resource bound: the "
+            "result is the same to float rounding whatever it is (exact band halos, frames "
+            "decoded once and read back per band)",
             minimum=16,
             maximum=65536,
         ),
@@ -406,12 +411,20 @@ class RobustMinCompositor(Stage):
                 else {}
             )
             # the data's noise estimate takes one whole-image band's rows, whatever the region, so
-            # that region: sample gives region: all's envelope inside the box
-            noise_rows = band_rows(
-                capture.height, capture.width, len(plans), config.memory_mb, halo
-            )
+            # that region: sample gives region: all's envelope inside the box, and whatever
+            # memory_mb, so that a memory bound changes no result
+            noise_rows = band_rows(capture.height, capture.width, len(plans), NOISE_MEMORY_MB, halo)
             model = capture_noise(
-                capture, loader.band, tone, config.noise, config.noise_scale, noise_rows, ctx.warn
+                capture,
+                loader.band,
+                tone,
+                config.noise,
+                config.noise_scale,
+                noise_rows,
+                ctx.warn,
+                chunk_rows=band_rows(
+                    capture.height, capture.width, len(plans), config.memory_mb, 0
+                ),
             )
             noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
             envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
