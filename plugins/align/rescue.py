@@ -159,29 +159,23 @@ def rescue_by_flow(
     info: dict = {}
     moving = flow_image(frame, FLOW_SIZE)
     h, w = frame.shape[:2]
-    levels, passes, threshold = COARSE
-    coarse = FlowConfig(
-        levels=levels, passes=passes, threshold_px=threshold, max_shift_px=max_drift_px, seed=seed
-    )
-    H, step, _ = track_homography(
-        moving, reference.flow, reference.corners, H_start, coarse, frame_size=(w, h)
-    )
-    if H is None:
-        info["flow_rescue"] = f"coarse tracks: {step.get('flow_reason')}"
-        return None, info, None
-    levels, passes, threshold, shift = FINE
-    fine = FlowConfig(
-        levels=levels, passes=passes, threshold_px=threshold, max_shift_px=shift, seed=seed
-    )
-    H_fine, step, tracks = track_homography(
-        moving, reference.flow, reference.corners, H, fine, frame_size=(w, h)
-    )
-    if H_fine is None:
-        info["flow_rescue"] = f"fine tracks: {step.get('flow_reason')}"
-        return None, info, None
+    H = H_start
+    for name, (levels, passes, threshold), shift in (
+        ("coarse", COARSE, max_drift_px),
+        ("fine", FINE[:3], FINE[3]),
+    ):
+        config = FlowConfig(
+            levels=levels, passes=passes, threshold_px=threshold, max_shift_px=shift, seed=seed
+        )
+        H, step, tracks = track_homography(
+            moving, reference.flow, reference.corners, H, config, frame_size=(w, h)
+        )
+        if H is None:
+            info["flow_rescue"] = f"{name} tracks: {step.get('flow_reason')}"
+            return None, info, None
     info["flow_rescue_tracks"] = int(len(tracks))
     info["flow_rescue_rmse_px"] = step.get("flow_rmse_px")
-    agreement = outline_agreement(frame, reference.grey, reference.sides, H_fine)
+    agreement = outline_agreement(frame, reference.grey, reference.sides, H)
     info["outline_agreement"] = round(agreement, 4) if np.isfinite(agreement) else None
     if not np.isfinite(agreement) or agreement < min_outline_agreement:
         info["flow_rescue"] = (
@@ -191,4 +185,4 @@ def rescue_by_flow(
         )
         return None, info, None
     info["flow_rescue"] = "aligned"
-    return H_fine, info, tracks
+    return H, info, tracks
