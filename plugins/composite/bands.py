@@ -130,6 +130,24 @@ class FrameSpill:
         return None
 
 
+def warp_rows(
+    image: np.ndarray,
+    H: np.ndarray,
+    r0: int,
+    r1: int,
+    c0: int,
+    c1: int,
+    origin: tuple[int, int] = (0, 0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~difftex.geometry.warp_to_reference` by ``H`` (frame -> reference) onto
+    reference rows [r0, r1) and columns [c0, c1) only, of ``image``: the frame, or its crop
+    whose top-left pixel is the frame's ``origin`` (x, y)."""
+    M = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]]) @ H
+    if origin != (0, 0):
+        M = M @ np.array([[1.0, 0, origin[0]], [0, 1.0, origin[1]], [0, 0, 1.0]])
+    return warp_to_reference(image, M, (c1 - c0, r1 - r0))
+
+
 def source_rows(
     H: np.ndarray, r0: int, r1: int, c0: int, c1: int, frame_size: tuple[int, int]
 ) -> tuple[int, int, int, int] | None:
@@ -205,16 +223,18 @@ class BandLoader:
             self.spill.close()
             self.spill = None
 
-    def _warp(self, image: np.ndarray, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
+    def _warp(
+        self, image: np.ndarray, plan: FramePlan, r0: int, r1: int, c0: int, c1: int, kernel: str
+    ):
         """``image`` (the plan's frame) warped onto reference rows [r0, r1) and columns
-        [c0, c1) with the kernel."""
+        [c0, c1) with ``kernel``."""
+        if kernel == "bilinear":
+            return warp_rows(image, plan.H, r0, r1, c0, c1)
         cap = self.capture
         shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
-        if self.kernel == "bilinear":
-            return warp_to_reference(image, shift @ plan.H, (c1 - c0, r1 - r0))
         levels = prefilter_levels(plan.H, image.shape, (cap.width, cap.height))
         return warp_image(
-            image, shift @ plan.H, (c1 - c0, r1 - r0), self.kernel, prefilter=True, levels=levels
+            image, shift @ plan.H, (c1 - c0, r1 - r0), kernel, prefilter=True, levels=levels
         )
 
     def _stored(self, plan: FramePlan, y0: int = 0, y1: int | None = None) -> np.ndarray:
@@ -239,22 +259,24 @@ class BandLoader:
             plan.linear = linear
         return linear
 
-    def _band_frame(self, plan: FramePlan, r0: int, r1: int, c0: int, c1: int):
-        """The plan's frame warped onto reference rows [r0, r1), columns [c0, c1): bilinear
-        from only the frame's rows and columns those read (:func:`source_rows`) when frames
-        are not kept (several bands), else from the whole frame, decoded once and kept; the
-        same warp of the same pixels either way (the crop is an integer shift)."""
+    def _band_frame(
+        self, plan: FramePlan, r0: int, r1: int, c0: int, c1: int, kernel: str | None = None
+    ):
+        """The plan's frame warped onto reference rows [r0, r1), columns [c0, c1) with
+        ``kernel`` (None: the loader's): bilinear from only the frame's rows and columns those
+        read (:func:`source_rows`) when frames are not kept (several bands), else from the
+        whole frame, decoded once and kept; the same warp of the same pixels either way (the
+        crop is an integer shift)."""
+        kernel = self.kernel if kernel is None else kernel
         cap = self.capture
         box = None
-        if not self.keep and plan.linear is None and self.kernel == "bilinear":
+        if not self.keep and plan.linear is None and kernel == "bilinear":
             box = source_rows(plan.H, r0, r1, c0, c1, (cap.width, cap.height))
         if box is None or box[2] <= box[0] or box[3] <= box[1]:
-            return self._warp(self.linear(plan), plan, r0, r1, c0, c1)
+            return self._warp(self.linear(plan), plan, r0, r1, c0, c1, kernel)
         x0, y0, x1, y1 = box
         linear = self.tone.decode(np.ascontiguousarray(self._stored(plan, y0, y1)[:, x0:x1]))
-        crop = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
-        shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
-        return warp_to_reference(linear, shift @ plan.H @ crop, (c1 - c0, r1 - r0))
+        return warp_rows(linear, plan.H, r0, r1, c0, c1, origin=(x0, y0))
 
     def band(self, r0: int, r1: int, c0: int = 0, c1: int | None = None):
         """(stack (N, h, w, 3), valid (N, h, w), resolution (N, h, w)) for rows [r0, r1) and
@@ -312,13 +334,8 @@ class BandLoader:
         v_ref = self._reference_vignette(xs, ys)
 
         def load(plan: FramePlan):
-            if self.kernel == "bilinear":
-                warped, ok = self._band_frame(plan, r0, r1, c0, c1)
-            else:  # the background's fill is bilinear whatever the envelope's kernel
-                shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
-                warped, ok = warp_to_reference(
-                    self.linear(plan), shift @ plan.H, (c1 - c0, r1 - r0)
-                )
+            # the background's fill is bilinear whatever the envelope's kernel
+            warped, ok = self._band_frame(plan, r0, r1, c0, c1, kernel="bilinear")
             self._flatten(warped, plan, xs, ys, v_ref)
             return plan, warped, ok
 
