@@ -751,3 +751,137 @@ def test_the_vignetting_is_undone_in_bands_with_the_values_of_one_pass(
     banded, whole = stack(7), stack(10**6)
     assert np.array_equal(banded, whole)
     assert np.abs(whole - stack(7, vignetting=0.0)).max() > 0.003  # the vignetting was undone
+
+
+def test_noise_fit_gives_each_channel_its_own_scale():
+    """fit_noise on samples whose blue channel has twice the noise sd of green and red: the
+    per-channel variance scale reads blue about 4x the others; a 1-D array of levels is not
+    read as channels."""
+    from difftex.plugins.composite.noise_model import column_spread, fit_noise
+
+    rng = np.random.default_rng(3)
+    level = rng.uniform(0.05, 0.6, (1, 4000, 1)) * np.ones((1, 1, 3))
+    sd = np.array([0.02, 0.01, 0.01])
+    stack = (level + sd * rng.standard_normal((12, 4000, 3))).astype(np.float32)
+    valid = np.ones(stack.shape[:2], bool)
+    med, mad = column_spread(stack, valid)
+    tone = NoiseModel(0, 0, 0).tone
+    model = fit_noise(med, mad, tone, 32)
+    scale = np.array(model.channel_scale)
+    assert 3.0 < scale[0] / scale[1] < 5.3 and 0.8 < scale[2] / scale[1] < 1.25, scale
+    x = np.full((2, 2, 3), 0.3, np.float32)
+    per_channel = np.sqrt(model.variance(x)[0, 0])
+    assert np.allclose(per_channel, sd, rtol=0.2), per_channel
+    flat = model.variance(np.array([0.3, 0.3, 0.3], np.float32))
+    assert np.allclose(flat, flat[0])  # levels, not channels
+    assert model.info()["channel_scale"] == [round(float(c), 4) for c in scale]
+
+
+def test_hashed_noise_is_the_same_draw_in_any_band():
+    """lean_noise_stride's draws depend on (seed, row, column, frame, channel) only: a band of
+    rows draws what the whole image draws there; they are standard normal and change with the
+    seed."""
+    from difftex.plugins.composite.lean_noise import hashed_normal
+
+    rows, cols = np.arange(0, 400, 4), np.arange(0, 300, 4)
+    whole = hashed_normal(7, rows, cols, 6, 3)
+    assert np.array_equal(whole[:, 10:20], hashed_normal(7, rows[10:20], cols, 6, 3))
+    assert abs(float(whole.mean())) < 0.02 and abs(float(whole.std()) - 1.0) < 0.02
+    other = hashed_normal(8, rows, cols, 6, 3)
+    assert abs(float(np.corrcoef(whole.ravel(), other.ravel())[0, 1])) < 0.02
+
+
+@pytest.fixture(scope="module")
+def noisy_blue_floor_capture(tmp_path_factory):
+    """16 aligned frames of a fine texture with a smooth glare floor each (+0.01 to +0.03
+    linear) and a moving highlight, blue's read noise 2.5x the others' (as JPEG's chroma
+    leaves it), no sensor block (the noise is estimated); returns the capture and the floor
+    truth: the diffuse plus the least floor any frame carries (what no envelope can take off)."""
+    rng = np.random.default_rng(8)
+    diffuse = textured_diffuse(rng, fine=True)
+    ys, xs = np.mgrid[0:H, 0:W]
+    frames, floors = [], []
+    read = np.array([2.5, 1.0, 1.2]) * READ
+    for k in range(16):
+        floor = (0.01 + 0.02 * rng.random()) * (1 + 0.3 * np.cos(xs / 40.0 + k))
+        floors.append(floor)
+        lit = diffuse + floor[..., None].astype(np.float32) + blob(8 + 6 * k, 36, 6, 0.4)
+        frames.append(record(lit, rng, read=read, shot=SHOT))
+    root = tmp_path_factory.mktemp("bluefloor") / "capture"
+    return write_capture(root, frames), diffuse + np.min(floors, axis=0)[..., None]
+
+
+def channel_bias(image, truth_linear, mask):
+    truth = np.rint(linear_to_srgb(truth_linear) * 255)
+    err = (np.rint(np.clip(image, 0, 1) * 255) - truth)[mask]
+    return float(np.mean(err**2)), err.mean(axis=0)
+
+
+def test_lean_noise_stride_takes_the_noise_pick_off_the_lean(noisy_blue_floor_capture):
+    """The split lean keeps its noise pick's mean: measured against the floor truth, 2.2-2.5
+    levels low (MSE 6.9). Measured and taken off (lean_noise_stride 4), it is 1.1-1.4 low
+    (MSE 3.0: what is left is the lean itself, glare_multiplier 3); every pixel's own
+    measurement (stride 1) gives the same within 0.1 level."""
+    capture, floor_truth = noisy_blue_floor_capture
+    inner = np.zeros((H, W), bool)
+    inner[10:-10, 10:-10] = True
+    kept, rec = run_stage(RobustMinCompositor, capture)
+    taken, _ = run_stage(RobustMinCompositor, capture, lean_noise="all")
+    dense, _ = run_stage(RobustMinCompositor, capture, lean_noise="all", lean_noise_stride=1)
+    assert rec["noise_model"]["source"] == "data"
+    mse_kept, bias_kept = channel_bias(kept["diffuse"].pixels, floor_truth, inner)
+    mse_taken, bias_taken = channel_bias(taken["diffuse"].pixels, floor_truth, inner)
+    _, bias_dense = channel_bias(dense["diffuse"].pixels, floor_truth, inner)
+    assert mse_taken < 0.55 * mse_kept, (mse_taken, mse_kept)
+    assert np.all(bias_taken - bias_kept > 0.8), (bias_taken, bias_kept)
+    assert np.all(bias_taken < 0.0), bias_taken  # the lean still leans, without its noise
+    assert np.abs(bias_dense - bias_taken).max() < 0.15, (bias_dense, bias_taken)
+
+
+def test_lean_noise_stride_bands_give_the_same_result(noisy_blue_floor_capture, monkeypatch):
+    """The lean's noise is measured on a grid fixed to the reference image and drawn from its
+    position: bands of rows give the whole image's result."""
+    from difftex.plugins.composite import bands
+
+    capture, _ = noisy_blue_floor_capture
+    # each sample counted as 1200 bytes: 16 MB make 16-row bands, 1024 MB one band (the
+    # data noise estimate reads the same rows either way)
+    monkeypatch.setattr(bands, "TEMPORARIES", 300)
+    whole, rec1 = run_stage(
+        RobustMinCompositor, capture, lean_noise="all", noise="data", memory_mb=1024.0
+    )
+    banded, rec2 = run_stage(
+        RobustMinCompositor, capture, lean_noise="all", noise="data", memory_mb=16.0
+    )
+    assert rec1["bands"] == 1 and rec2["bands"] > 1
+    assert np.abs(banded["diffuse"].pixels - whole["diffuse"].pixels).max() < 1e-5
+
+
+def test_low_band_scale_finds_the_channel_whose_noise_is_correlated():
+    """channel_low_band_scale on 12 frames of a fine texture with a smooth glare each: white
+    noise in green and red, in blue the same sd drawn on a 2x2 grid (JPEG's chroma): a 2 px
+    low band keeps about twice blue's share (measured 1.9x), the others read 1; with white
+    noise everywhere every channel reads 1."""
+    from difftex.plugins.composite.low_band_noise import channel_low_band_scale
+
+    rng = np.random.default_rng(5)
+    rows, width, n = 64, 240, 12
+    texture = cv2.GaussianBlur(rng.random((rows, width, 3)).astype(np.float32), (0, 0), 0.7)
+    xs = np.arange(width, dtype=np.float32)
+
+    def frames(correlated_blue: bool) -> np.ndarray:
+        out = []
+        for k in range(n):
+            glare = (0.01 + 0.02 * rng.random()) * (1 + 0.3 * np.cos(xs / 40.0 + k))
+            noise = 0.01 * rng.standard_normal((rows, width, 3)).astype(np.float32)
+            if correlated_blue:
+                coarse = 0.01 * rng.standard_normal((rows // 2, width // 2)).astype(np.float32)
+                noise[..., 0] = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)
+            out.append(0.2 + 0.3 * texture + glare[None, :, None] + noise)
+        return np.stack(out)
+
+    valid = np.ones((n, rows, width), bool)
+    blue = channel_low_band_scale(frames(True), valid)
+    white = channel_low_band_scale(frames(False), valid)
+    assert 1.6 < blue[0] < 2.3 and max(blue[1:]) < 1.1 and min(blue[1:]) == 1.0, blue
+    assert max(white) < 1.1, white

@@ -56,6 +56,8 @@ class RobustConfig:
     select_tolerance: float
     select_shift_px: float
     agree_seed: str
+    lean_noise: str
+    lean_noise_stride: int
     region: str
 
     @classmethod
@@ -86,10 +88,14 @@ def combine_band(
     config: RobustConfig,
     envelope: Callable | None,
     keep: tuple[int, int] | None = None,
+    origin: tuple[int, int] = (0, 0),
+    seed: int = 0,
 ) -> Combined:
     """One band's stack combined by ``config.method``; ``envelope`` solves ``emg``'s.
     ``keep``: the band's rows the caller keeps (``emg`` solves its envelope only there and
-    where the split lean needs it; other rows may be left 0); None: all."""
+    where the split lean needs it; other rows may be left 0); None: all. ``origin``: the
+    band's (row, column) in the reference and ``seed`` the stage's: the noise draws of
+    ``lean_noise_stride`` depend on them only."""
     if config.method == "emg":
         return emg_composite(
             stack,
@@ -108,6 +114,10 @@ def combine_band(
             lean_sigma=config.lean_sigma_px,
             envelope=envelope,
             keep=keep,
+            lean_noise=config.lean_noise,
+            lean_noise_stride=config.lean_noise_stride,
+            origin=origin,
+            noise_seed=seed,
         )
     if config.method == "agree":
         return agree_composite(
@@ -225,7 +235,13 @@ def composite_bands(
         a0, a1 = max(0, r0 - halo), min(height, r1 + halo)
         inner = slice(r0 - a0, r0 - a0 + (r1 - r0))
         result = combine_band(
-            *loader.band(a0, a1, c0, c1), noise, config, envelope, keep=(inner.start, inner.stop)
+            *loader.band(a0, a1, c0, c1),
+            noise,
+            config,
+            envelope,
+            keep=(inner.start, inner.stop),
+            origin=(a0, c0),
+            seed=ctx.stage_seed(),
         )
         whole.value[r0:r1, x0:x1] = result.value[inner, cols]
         whole.agree[r0:r1, x0:x1] = result.agree[inner, cols]

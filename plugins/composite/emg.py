@@ -20,10 +20,13 @@ from difftex.imaging import in_every_channel
 from difftex.parallel import fill_rows, map_in_order
 
 from .envelope import Combined, lowpass_noise_factor, masked_lowpass
+from .lean_noise import lean_noise_bias
 from .noise_model import FrameNoise
 
 #: emg: glare scales below noise / this are treated as this (Gaussian limit, finite numbers)
 MAX_NOISE_TO_GLARE = 20.0
+#: lean_noise_stride without a fine glare band: the low bands the lean's noise is measured on
+LEAN_NOISE_LOW_SIGMA = 2.0
 
 
 def noise_excess_factor(n: int, draws: int = 4000) -> float:
@@ -161,30 +164,34 @@ def noise_sd(variance: np.ndarray) -> np.ndarray:
     return np.sqrt(variance)
 
 
-def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight, rows=None):
+def band_glare(
+    stack,
+    valid,
+    sigma,
+    res,
+    band_sigma,
+    noise_excess_weight,
+    rows=None,
+    keep_lows=False,
+    low_band_scale=None,
+):
     """:func:`glare_scale_map` of the frames' Gaussian ``band_sigma`` low bands, and where it
     is defined (at least two frames have a low band there), on the band's ``rows`` (a slice;
     None: all of them). ``sigma`` (N, h, w, 3): each sample's noise sd; ``res`` (N, h, w):
     resolution (an enlarged frame's noise is correlated over several reference pixels, so its
     low band keeps more of it), both of those rows only. The low bands are taken over the
     whole band (their Gaussian reaches across its rows), the map, per pixel, only where it is
-    wanted: the band's halo is read for the low bands, not combined."""
-    lows = np.empty_like(stack)
-    low_valid = np.empty_like(valid)
-
-    def low_band(i: int) -> None:
-        lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], band_sigma)
-
-    for _ in map_in_order(low_band, range(stack.shape[0])):  # frames in threads
-        pass
-    low_valid &= valid
-    if rows is not None:
-        lows, low_valid = lows[:, rows], low_valid[:, rows]
+    wanted: the band's halo is read for the low bands, not combined. ``keep_lows``: also
+    return the low bands and their validity on those rows. ``low_band_scale`` (C,): the
+    noise each channel's low band keeps relative to the white-noise share (None: 1)."""
+    lows, low_valid = frame_lows(stack, valid, band_sigma, slice(None) if rows is None else rows)
     factor = np.minimum(1.0, lowpass_noise_factor(band_sigma) / np.sqrt(res))
     if shared_by_frames(sigma):  # the median of s x f_k is s x the median of f_k (s >= 0)
         low_sigma_map = sigma[0] * np.median(factor, axis=0)[..., None]
     else:
         low_sigma_map = np.median(sigma * factor[..., None], axis=0)
+    if low_band_scale is not None:
+        low_sigma_map = low_sigma_map * np.asarray(low_band_scale, np.float32)
     glare = np.empty(lows.shape[1:], np.float32)
 
     def rows(part: slice) -> None:  # per pixel: the rows in threads give the same map
@@ -193,6 +200,8 @@ def band_glare(stack, valid, sigma, res, band_sigma, noise_excess_weight, rows=N
         )
 
     fill_rows(rows, lows.shape[1])
+    if keep_lows:
+        return glare, low_valid.sum(axis=0) >= 2, lows, low_valid
     return glare, low_valid.sum(axis=0) >= 2
 
 
@@ -214,6 +223,10 @@ def emg_composite(
     lean_sigma=0.0,
     envelope: Callable = emg_envelope,
     keep: tuple[int, int] | None = None,
+    lean_noise: str = "keep",
+    lean_noise_stride: int = 4,
+    origin: tuple[int, int] = (0, 0),
+    noise_seed: int = 0,
 ) -> Combined:
     """Reference function of ``method: emg``: :func:`emg_envelope` per pixel, the glare scale
     from the frames' low bands (Gaussian ``glare_sigma``; :func:`glare_scale_map` x
@@ -230,6 +243,10 @@ def emg_composite(
     samples, little noise) and with ``glare_multiplier``; the result is the first plus the
     Gaussian (``lean_sigma``) low band of their difference: the lean's offset without its
     noise (:func:`split_lean`). ``lean_sigma = 0``: the ``glare_multiplier`` envelope alone.
+    ``lean_noise = "all"``: the mean shift the noise alone gives the leaning envelope is
+    measured on every ``lean_noise_stride``-th pixel (:func:`~.lean_noise.lean_noise_bias`;
+    ``origin`` = the band's (row, column) in the reference, ``noise_seed`` its noise draws)
+    and taken off the lean before its low band.
     ``envelope``: the function that solves it, :func:`emg_envelope` or one with its signature
     and results (a device kernel).
 
@@ -246,16 +263,25 @@ def emg_composite(
     height = stack.shape[1]
     # the envelope is per pixel: solved only on the rows kept and the split lean's reach
     # around them; the glare bands read the whole band for their low bands
-    e0, e1 = envelope_rows(height, keep, lean_sigma)
+    debias = lean_sigma > 0 and lean_noise == "all"
+    e0, e1 = envelope_rows(height, keep, lean_sigma, lean_noise_stride if debias else 0)
     part = slice(e0, e1)
     seed = np.where(valid[:, part, ..., None], stack[:, part], np.float32(np.inf)).min(axis=0)
     seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
     sigma = noise_sd(noise(seed))
     res = np.clip(resolution[:, part], 1e-3, 1.0).astype(np.float32)
-    glare, defined = band_glare(stack, valid, sigma, res, glare_sigma, noise_excess_weight, part)
+    scale = noise.model.low_band_scale
+    glare, defined = band_glare(
+        stack, valid, sigma, res, glare_sigma, noise_excess_weight, part, low_band_scale=scale
+    )
+    lows = None
     if glare_fine_sigma > 0:
-        fine, _ = band_glare(stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight, part)
+        fine, _, *lows = band_glare(
+            stack, valid, sigma, res, glare_fine_sigma, noise_excess_weight, part, debias, scale
+        )
         glare = np.where(defined[..., None], np.minimum(glare, fine), fine)
+    if debias and not lows:
+        lows = frame_lows(stack, valid, LEAN_NOISE_LOW_SIGMA, part)
     stack, valid = stack[:, part], valid[:, part]
     covered = valid.any(axis=0)
     weights = res ** np.float32(resolution_power)
@@ -279,6 +305,19 @@ def emg_composite(
             weights,
             outlier_sigma=outlier_sigma,
         )
+        if debias:
+            value = value - lean_noise_bias(
+                lows[0],
+                lows[1],
+                sigma,
+                glare * np.float32(glare_multiplier),
+                weights,
+                envelope,
+                origin=(origin[0] + e0, origin[1]),
+                stride=lean_noise_stride,
+                seed=noise_seed,
+                outlier_sigma=outlier_sigma,
+            )
         value = split_lean(detail, value, covered, lean_sigma)
     value = np.where(covered[..., None], np.maximum(value, 0.0), 0.0).astype(np.float32)
     within = np.abs(stack - value[None]) <= k * noise_sd(noise(value))
@@ -296,14 +335,34 @@ def emg_composite(
     return whole
 
 
-def envelope_rows(height: int, keep: tuple[int, int] | None, lean_sigma: float) -> tuple[int, int]:
+def envelope_rows(
+    height: int, keep: tuple[int, int] | None, lean_sigma: float, cell: int = 0
+) -> tuple[int, int]:
     """The rows of a band the envelope is solved on: ``keep`` (None: all) and, with a split
     lean, its Gaussian's reach around them (OpenCV's kernel radius for that sd is at most
-    ``ceil(4 sd)``; one row more), so the rows kept are exactly those of the whole band."""
+    ``ceil(4 sd)``; one row more), so the rows kept are exactly those of the whole band;
+    ``cell`` rows more where the lean's noise is measured on a grid of that step (the rows of
+    a band before its first grid row take the next one, not the one above as in the whole
+    image)."""
     if keep is None:
         return 0, height
-    margin = int(math.ceil(4 * lean_sigma)) + 1 if lean_sigma > 0 else 0
+    margin = int(math.ceil(4 * lean_sigma)) + 1 + cell if lean_sigma > 0 else 0
     return max(0, keep[0] - margin), min(height, keep[1] + margin)
+
+
+def frame_lows(stack, valid, band_sigma, rows):
+    """Every frame's Gaussian ``band_sigma`` low band (over the whole band) and where it is
+    valid, on ``rows`` (a slice)."""
+    lows = np.empty_like(stack)
+    low_valid = np.empty_like(valid)
+
+    def low_band(i: int) -> None:
+        lows[i], low_valid[i] = masked_lowpass(stack[i], valid[i], band_sigma)
+
+    for _ in map_in_order(low_band, range(stack.shape[0])):  # frames in threads
+        pass
+    low_valid &= valid
+    return [lows[:, rows], low_valid[:, rows]]
 
 
 def split_lean(

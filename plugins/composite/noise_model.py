@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -36,8 +36,17 @@ class NoiseModel:
     tone: ToneCurve = ToneCurve("srgb")
     source: str = "sensor"
     floor: NoiseModel | None = None  # take the larger variance of self and floor
+    #: variance multiplier per colour channel (BGR), or None for one noise in every channel.
+    #: JPEG codes chroma coarser than luma, and blue (Y + 1.77 Cb) carries the most of it: on
+    #: the JPEG q90 glazed tiles blue's spread is 1.5-2x green's (:func:`fit_noise`)
+    channel_scale: tuple[float, ...] | None = None
+    #: per channel, the noise the frames' low bands keep relative to the least inflated
+    #: channel's (:mod:`.low_band_noise`; None: the same in every channel)
+    low_band_scale: tuple[float, ...] | None = None
 
     def variance(self, linear: np.ndarray) -> np.ndarray:
+        """Variance of a sample of value ``linear``; an array of two or more dimensions whose
+        last axis has one entry per channel gets :attr:`channel_scale` (a 1-D array is levels)."""
         x = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
         slope = self.tone.slope(x)
         var = (
@@ -45,6 +54,9 @@ class NoiseModel:
             + np.float32(self.read_noise**2)
             + np.float32(self.quant) * slope * slope
         )
+        if self.channel_scale is not None and x.ndim >= 2:
+            if x.shape[-1] == len(self.channel_scale):
+                var = var * np.asarray(self.channel_scale, np.float32)
         if self.floor is not None:
             var = np.maximum(var, self.floor.variance(x))
         return var.astype(np.float32)
@@ -66,6 +78,10 @@ class NoiseModel:
             "sigma_levels_at_0.18": round(self.sigma_levels(0.18), 4),
             "sigma_levels_at_0.03": round(self.sigma_levels(0.03), 4),
         }
+        if self.channel_scale is not None:
+            out["channel_scale"] = [round(float(c), 4) for c in self.channel_scale]
+        if self.low_band_scale is not None:
+            out["low_band_scale"] = [round(float(c), 4) for c in self.low_band_scale]
         if self.floor is not None:
             out["floor"] = self.floor.info()
         return out
@@ -91,6 +107,8 @@ class NoiseModel:
             self.tone,
             self.source + "*scale",
             floor,
+            self.channel_scale,
+            self.low_band_scale,
         )
 
 
@@ -172,20 +190,23 @@ def fit_noise(
 
     if med.shape[0] < bins * 20:
         return None
+    channels = med.shape[1] if med.ndim == 2 else 1
+    chan = np.broadcast_to(np.arange(channels), med.shape).ravel()
     med, mad = med.ravel(), mad.ravel()
     # MAD of n samples under-estimates sd slightly for small n; finite-sample factor
     finite = np.isfinite(med) & np.isfinite(mad) & (med < 0.95)
-    med, mad = med[finite], mad[finite]
+    med, mad, chan = med[finite], mad[finite], chan[finite]
     if med.size < bins * 20:
         return None
     edges = np.quantile(med, np.linspace(0, 1, bins + 1))
-    xs, vs = [], []
+    xs, vs, sels = [], [], []
     for lo, hi in zip(edges[:-1], edges[1:]):
         sel = (med >= lo) & (med <= hi)
         if sel.sum() < 20:
             continue
         xs.append(float(np.median(med[sel])))
         vs.append(float(np.median(mad[sel])) ** 2)
+        sels.append(sel)
     if len(xs) < 3:
         return None
     x = np.array(xs)
@@ -194,9 +215,41 @@ def fit_noise(
     weights = 1.0 / np.maximum(np.array(vs), 1e-12)  # relative error per bin
     coef, _ = nnls(design * weights[:, None] ** 0.5, np.array(vs) * weights**0.5)
     shot, read2, quant = (float(c) for c in coef)
-    return NoiseModel(
+    model = NoiseModel(
         math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone, "data"
     )
+    if channels < 2:
+        return model
+    return replace(model, channel_scale=channel_scale(model, med, mad, chan, sels, channels))
+
+
+def channel_scale(
+    model: NoiseModel,
+    med: np.ndarray,
+    mad: np.ndarray,
+    chan: np.ndarray,
+    sels: list[np.ndarray],
+    channels: int,
+) -> tuple[float, ...] | None:
+    """Per channel, the median over :func:`fit_noise`'s level bins of the channel's own binned
+    variance over the pooled fit's there: the pooled model times it is each channel's noise.
+
+    Why: one model for all channels sits between them; where the channels differ (JPEG's
+    chroma), the noisiest channel's spread then reads as glare and its envelope leans low
+    (blue -1.5 levels on the glazed tiles' train seed). None when a channel has too few bins."""
+    ratios = []
+    for c in range(channels):
+        per_bin = []
+        for sel in sels:
+            part = sel & (chan == c)
+            if part.sum() < 20:
+                continue
+            x = np.array([np.median(med[part])], np.float32)
+            per_bin.append(float(np.median(mad[part])) ** 2 / max(model.variance(x)[0], 1e-12))
+        if len(per_bin) < 3:
+            return None
+        ratios.append(float(np.median(per_bin)))
+    return tuple(ratios)
 
 
 def nanmedian_of_columns(data: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -305,6 +358,7 @@ def capture_noise(
                     tone,
                     "sensor+data",
                     floor=from_sensor,
+                    channel_scale=measured.channel_scale,
                 )
                 if from_sensor is not None and choice == "auto"
                 else measured
@@ -320,6 +374,7 @@ __all__ = [
     "estimate_noise",
     "column_spread",
     "fit_noise",
+    "channel_scale",
     "nanmedian_of_columns",
     "capture_noise",
     "MAD_TO_SIGMA",

@@ -53,6 +53,7 @@ fraction (``unconfirmed_fraction``) and the mean confidence.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -72,8 +73,9 @@ from .combine import (
 )
 from .emg import emg_envelope
 from .exposure import tone_curve_for
+from .low_band_noise import LOW_BAND_ROWS, channel_low_band_scale
 from .minimum import KERNEL_PARAM, composite_record, frames_to_use
-from .noise_model import FrameNoise, capture_noise
+from .noise_model import FrameNoise, NoiseModel, capture_noise
 from .region import EDGE_STRIP_PX, edge_strip, level_offset, sample_window
 
 #: the data noise estimate's rows: those a band of this many MB holds (memory_mb's default until
@@ -370,6 +372,24 @@ class RobustMinCompositor(Stage):
             "expected offset) or median (the median sample; with select_sigma_px > 0)",
             choices=("lowest", "median"),
         ),
+        Param(
+            "lean_noise",
+            "str",
+            "keep",
+            "emg with lean_sigma_px > 0: the mean shift the noise alone gives the lean "
+            "(measured with seeded noise added to the frames' low bands): keep it (it also "
+            "takes off part of a sheen every view carries) or take all of it off (the "
+            "estimate then sits on the least glare any frame shows, docs/best.md)",
+            choices=("keep", "all"),
+        ),
+        Param(
+            "lean_noise_stride",
+            "int",
+            4,
+            "lean_noise all: measure it on every this-many-th pixel and row",
+            minimum=1,
+            maximum=16,
+        ),
     )
     version = "3"
 
@@ -426,6 +446,8 @@ class RobustMinCompositor(Stage):
                     capture.height, capture.width, len(plans), config.memory_mb, 0
                 ),
             )
+            if config.method == "emg" and "data" in model.source:
+                model = with_low_band_scale(model, capture, loader.band)
             noise = FrameNoise(model, np.array([pl.gain for pl in plans]))
             envelope = self.emg_envelope_function(ctx, capture) if config.method == "emg" else None
             whole, n_bands = composite_bands(ctx, loader, noise, config, rows, envelope, window)
@@ -537,3 +559,16 @@ class RobustMinCompositor(Stage):
         """The solver of ``method: emg``'s envelope, asked once per run: :func:`emg_envelope`
         (a subclass returns a faster one with the same signature and results)."""
         return emg_envelope
+
+
+def with_low_band_scale(model: NoiseModel, capture: Capture, sample_band) -> NoiseModel:
+    """``model`` with the channels' low-band noise ratio measured on the middle
+    :data:`~.low_band_noise.LOW_BAND_ROWS` rows (:func:`~.low_band_noise.channel_low_band_scale`;
+    a fixed block, so no memory bound changes it); unchanged where it cannot be measured.
+    Only where the noise is read from the data (JPEG, or no sensor block): a sensor's own
+    noise is the same in every channel."""
+    r0 = max(0, capture.height // 2 - LOW_BAND_ROWS // 2)
+    r1 = min(capture.height, r0 + LOW_BAND_ROWS)
+    stack, valid, _ = sample_band(r0, r1)
+    scale = channel_low_band_scale(stack, valid)
+    return model if scale is None else replace(model, low_band_scale=scale)
