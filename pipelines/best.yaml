@@ -20,13 +20,10 @@ stages:
   - id: composite
     # compositor.robust_min with its envelope on OpenCL (same result); glare scale from 8 px and
     # 2 px bands, the smaller per pixel; lean_sigma_px 6: only the smooth part of the glare lean
-    # (docs/best.md); lean_noise all: the lean's noise pick measured and taken off, so the lean
-    # no longer grows with each pixel's noise, and glare_multiplier 5 in its place (tuned on the
-    # train seeds and the nine scenes: docs/best.md, "The lean without its noise pick");
-    # region sample: the envelope on the sample's box only, the plain minimum on the background
-    # (the texture and the metrics see only the sample)
+    # (docs/best.md); region sample: the envelope on the sample's box only, the plain minimum
+    # on the background (the texture and the metrics see only the sample)
     use: compositor.robust_min_opencl
-    with: {region: sample, lean_noise: all, glare_multiplier: 5.0}
+    with: {region: sample}
   - id: segment
     use: segmenter.floodfill
   - id: fit
