@@ -766,7 +766,7 @@ def test_noise_fit_gives_each_channel_its_own_scale():
     valid = np.ones(stack.shape[:2], bool)
     med, mad = column_spread(stack, valid)
     tone = NoiseModel(0, 0, 0).tone
-    model = fit_noise(med, mad, tone, 32)
+    model = fit_noise(med, mad, tone, 32, per_channel=True)
     scale = np.array(model.channel_scale)
     assert 3.0 < scale[0] / scale[1] < 5.3 and 0.8 < scale[2] / scale[1] < 1.25, scale
     x = np.full((2, 2, 3), 0.3, np.float32)
@@ -818,10 +818,10 @@ def channel_bias(image, truth_linear, mask):
 
 
 def test_lean_noise_stride_takes_the_noise_pick_off_the_lean(noisy_blue_floor_capture):
-    """The split lean keeps its noise pick's mean: measured against the floor truth, 2.2-2.5
-    levels low (MSE 6.9). Measured and taken off (lean_noise_stride 4), it is 1.1-1.4 low
+    """The split lean keeps its noise pick's mean: measured against the floor truth, 2.1-2.6
+    levels low (MSE 6.9). Measured and taken off (lean_noise all, stride 4), it is 1.1-1.6 low
     (MSE 3.0: what is left is the lean itself, glare_multiplier 3); every pixel's own
-    measurement (stride 1) gives the same within 0.1 level."""
+    measurement (stride 1) gives the same within 0.15 level."""
     capture, floor_truth = noisy_blue_floor_capture
     inner = np.zeros((H, W), bool)
     inner[10:-10, 10:-10] = True

@@ -30,6 +30,7 @@ class RobustConfig:
     iterations: int
     min_support: int
     noise: str
+    noise_channels: str
     noise_scale: float
     exposure: bool
     gain_method: str

@@ -182,10 +182,16 @@ def column_spread(
 
 
 def fit_noise(
-    med: np.ndarray, mad: np.ndarray, tone: ToneCurve, bit_depth: int, bins: int = 16
+    med: np.ndarray,
+    mad: np.ndarray,
+    tone: ToneCurve,
+    bit_depth: int,
+    bins: int = 16,
+    per_channel: bool = False,
 ) -> NoiseModel | None:
     """:func:`estimate_noise`'s fit to the pixels' ``(median, MAD sd)`` (:func:`column_spread`);
-    None with too few pixels."""
+    None with too few pixels. ``per_channel``: also each channel's scale
+    (:func:`channel_scale`)."""
     from scipy.optimize import nnls
 
     if med.shape[0] < bins * 20:
@@ -218,7 +224,7 @@ def fit_noise(
     model = NoiseModel(
         math.sqrt(read2), shot, max(quant, quantisation_variance(bit_depth)), tone, "data"
     )
-    if channels < 2:
+    if channels < 2 or not per_channel:
         return model
     return replace(model, channel_scale=channel_scale(model, med, mad, chan, sels, channels))
 
@@ -300,6 +306,7 @@ def capture_noise(
     rows: int,
     warn: Callable[[str], None],
     chunk_rows: int | None = None,
+    per_channel: bool = False,
 ) -> NoiseModel:
     """The noise model a run uses, following ``noise: choice`` (auto, sensor or data).
 
@@ -315,6 +322,9 @@ def capture_noise(
     warn
         Called once when the frames are too few to estimate the noise and the capture gives
         none: 1 level of 8 bits is assumed.
+    per_channel
+        ``noise_channels: each``: the data estimate gives each channel its own scale
+        (:func:`channel_scale`).
 
     Raises
     ------
@@ -345,7 +355,13 @@ def capture_noise(
             meds.append(med)
             mads.append(mad)
             del stack, valid
-        measured = fit_noise(np.concatenate(meds), np.concatenate(mads), tone, capture.bit_depth)
+        measured = fit_noise(
+            np.concatenate(meds),
+            np.concatenate(mads),
+            tone,
+            capture.bit_depth,
+            per_channel=per_channel,
+        )
         if measured is None and from_sensor is None:
             warn("too few frames to estimate the noise; assuming 1 level of 8 bits")
             measured = NoiseModel(0.0, 0.0, (1 / 255) ** 2, tone, "assumed")

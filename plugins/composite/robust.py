@@ -138,6 +138,15 @@ class RobustMinCompositor(Stage):
             choices=("auto", "sensor", "data"),
         ),
         Param(
+            "noise_channels",
+            "str",
+            "shared",
+            "the data noise estimate: one model for every channel (shared) or each channel "
+            "its own scale (each: JPEG's blue is noisiest; it moves softened outlines and the "
+            "corners fitted to them, docs/best.md)",
+            choices=("shared", "each"),
+        ),
+        Param(
             "noise_scale",
             "float",
             1.0,
@@ -391,7 +400,7 @@ class RobustMinCompositor(Stage):
             maximum=16,
         ),
     )
-    version = "3"
+    version = "4"
 
     def run(self, ctx: StageContext, capture: Capture, alignment: Alignment, scores: Scores):
         config = RobustConfig.from_params(ctx.params)
@@ -445,6 +454,7 @@ class RobustMinCompositor(Stage):
                 chunk_rows=band_rows(
                     capture.height, capture.width, len(plans), config.memory_mb, 0
                 ),
+                per_channel=config.noise_channels == "each",
             )
             if config.method == "emg" and "data" in model.source:
                 model = with_low_band_scale(model, capture, loader.band)
