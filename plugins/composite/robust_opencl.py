@@ -150,7 +150,7 @@ class RobustMinOpenclCompositor(RobustMinCompositor):
         "(compositor.robust_min), its EMG envelope as an OpenCL kernel"
     )
     params = RobustMinCompositor.params + opencl.OPENCL_PARAMS
-    version = "2"
+    version = "3"
 
     def emg_envelope_function(self, ctx: StageContext, capture: Capture) -> Callable:
         """The device envelope, or after one warning (or StageError with ``strict``) the
