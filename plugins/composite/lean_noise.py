@@ -1,4 +1,4 @@
-"""The noise part of the split lean's offset (``method: emg``, ``lean_noise_stride``).
+"""The noise part of the split lean's offset (``method: emg``, ``lean_noise: all``).
 
 The leaning envelope (:func:`~.emg.emg_composite`, ``glare_multiplier``) takes off part of the
 glare every frame carries, and also picks each pixel's luckiest noise draw. :func:`~.emg.
