@@ -19,7 +19,7 @@ import numpy as np
 from difftex.imaging import in_every_channel
 from difftex.parallel import fill_rows, map_in_order
 
-from .envelope import Combined, lowpass_noise_factor, masked_lowpass
+from .envelope import Combined, lowest_sample, lowpass_noise_factor, masked_lowpass
 from .lean_noise import lean_noise_bias
 from .noise_model import FrameNoise
 
@@ -266,8 +266,7 @@ def emg_composite(
     debias = lean_sigma > 0 and lean_noise == "all"
     e0, e1 = envelope_rows(height, keep, lean_sigma, lean_noise_stride if debias else 0)
     part = slice(e0, e1)
-    seed = np.where(valid[:, part, ..., None], stack[:, part], np.float32(np.inf)).min(axis=0)
-    seed = np.where(np.isfinite(seed), seed, 0.0).astype(np.float32)
+    seed = lowest_sample(stack[:, part], valid[:, part])
     sigma = noise_sd(noise(seed))
     res = np.clip(resolution[:, part], 1e-3, 1.0).astype(np.float32)
     scale = noise.model.low_band_scale

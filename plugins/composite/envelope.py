@@ -76,6 +76,13 @@ def robust_envelope(
     return value, in_window
 
 
+def lowest_sample(stack: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per pixel and channel the lowest valid sample of ``stack`` (N, h, w, C) under ``valid``
+    (N, h, w), 0 where none is valid (float32): the envelopes' first guess."""
+    low = np.where(valid[..., None], stack, np.float32(np.inf)).min(axis=0)
+    return np.where(np.isfinite(low), low, 0.0).astype(np.float32)
+
+
 def masked_lowpass(
     image: np.ndarray, valid: np.ndarray, sigma: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -223,6 +230,7 @@ def two_band_composite(
 __all__ = [
     "robust_envelope",
     "masked_lowpass",
+    "lowest_sample",
     "lowpass_noise_factor",
     "Combined",
     "single_band_composite",

@@ -23,6 +23,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .envelope import lowest_sample
+
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -97,12 +99,8 @@ def lean_noise_bias(
     noisy = np.ascontiguousarray(low + sd * z, np.float32)
     low = np.ascontiguousarray(low, np.float32)
 
-    def lowest(x: np.ndarray) -> np.ndarray:
-        m = np.where(ok[..., None], x, np.float32(np.inf)).min(axis=0)
-        return np.where(np.isfinite(m), m, 0.0).astype(np.float32)
-
-    clean = envelope(low, ok, sd, g, lowest(low), wt, outlier_sigma=outlier_sigma)
-    shaken = envelope(noisy, ok, sd, g, lowest(noisy), wt, outlier_sigma=outlier_sigma)
+    clean = envelope(low, ok, sd, g, lowest_sample(low, ok), wt, outlier_sigma=outlier_sigma)
+    shaken = envelope(noisy, ok, sd, g, lowest_sample(noisy, ok), wt, outlier_sigma=outlier_sigma)
     bias = np.where((ok.sum(axis=0) >= 2)[..., None], shaken - clean, 0.0).astype(np.float32)
     # back to every pixel: nearest grid point at or before it (the first point for the rows
     # and columns before the first one)

@@ -297,6 +297,13 @@ class FrameNoise:
         return self.model.variance(self.gains * mu[None]) / (self.gains * self.gains)
 
 
+def middle_rows(height: int, rows: int) -> tuple[int, int]:
+    """``(r0, r1)``: the ``rows`` rows in the middle of an image ``height`` rows high (all of
+    them when it has fewer), where the noise measurements read the stack."""
+    r0 = max(0, height // 2 - rows // 2)
+    return r0, min(height, r0 + rows)
+
+
 def capture_noise(
     capture: Capture,
     sample_band: Callable[[int, int], tuple],
@@ -345,8 +352,7 @@ def capture_noise(
         )
     model = from_sensor
     if want_data and choice != "sensor":
-        r0 = max(0, capture.height // 2 - rows // 2)
-        r1 = min(capture.height, r0 + rows)
+        r0, r1 = middle_rows(capture.height, rows)
         step = max(1, r1 - r0 if chunk_rows is None else int(chunk_rows))
         meds, mads = [], []
         for a in range(r0, r1, step):
@@ -393,5 +399,6 @@ __all__ = [
     "channel_scale",
     "nanmedian_of_columns",
     "capture_noise",
+    "middle_rows",
     "MAD_TO_SIGMA",
 ]

@@ -75,7 +75,7 @@ from .emg import emg_envelope
 from .exposure import tone_curve_for
 from .low_band_noise import LOW_BAND_ROWS, channel_low_band_scale
 from .minimum import KERNEL_PARAM, composite_record, frames_to_use
-from .noise_model import FrameNoise, NoiseModel, capture_noise
+from .noise_model import FrameNoise, NoiseModel, capture_noise, middle_rows
 from .region import EDGE_STRIP_PX, edge_strip, level_offset, sample_window
 
 #: the data noise estimate's rows: those a band of this many MB holds (memory_mb's default until
@@ -577,8 +577,6 @@ def with_low_band_scale(model: NoiseModel, capture: Capture, sample_band) -> Noi
     a fixed block, so no memory bound changes it); unchanged where it cannot be measured.
     Only where the noise is read from the data (JPEG, or no sensor block): a sensor's own
     noise is the same in every channel."""
-    r0 = max(0, capture.height // 2 - LOW_BAND_ROWS // 2)
-    r1 = min(capture.height, r0 + LOW_BAND_ROWS)
-    stack, valid, _ = sample_band(r0, r1)
+    stack, valid, _ = sample_band(*middle_rows(capture.height, LOW_BAND_ROWS))
     scale = channel_low_band_scale(stack, valid)
     return model if scale is None else replace(model, low_band_scale=scale)
